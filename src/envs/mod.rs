@@ -1,0 +1,3 @@
+//! Built-in environments with their teachers.
+
+pub mod bubblesort;

@@ -1,0 +1,10 @@
+//! hilt: a training service for hierarchical imitation learning.
+//!
+//! - [`domain`]: types that parse their input (schema, trace, hierarchy).
+//! - [`envs`]: built-in environments and teachers (BubbleSort).
+//! - [`policy`]: the call-stack executor shared by training, evaluation and serving.
+//! - [`learn`]: candle models, losses and the training loop.
+
+pub mod domain;
+pub mod envs;
+pub mod policy;
