@@ -8,3 +8,5 @@
 pub mod domain;
 pub mod envs;
 pub mod policy;
+pub mod learn;
+pub mod cli;

@@ -1,1 +1,5 @@
-fn main() {}
+use clap::Parser;
+
+fn main() -> anyhow::Result<()> {
+    hilt::cli::run(hilt::cli::Cli::parse())
+}

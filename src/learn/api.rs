@@ -1,0 +1,262 @@
+//! The public face of the learning core: what a job hands in and what it gets back.
+
+use serde::{Deserialize, Serialize};
+
+use crate::domain::{ActionId, Hierarchy, HierarchySpec, Schema, Trace};
+
+/// A training method.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Algorithm {
+    /// Variational inference of control programs (the HVIL paper): needs a hierarchy.
+    Hvil,
+    /// End-to-end recurrent baseline: 4-layer 64-unit LSTM with 64-unit MLPs in and out.
+    BcLstm,
+    /// Reactive baseline: an MLP from (task, observation) to the action.
+    BcMlp,
+}
+
+impl Algorithm {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Algorithm::Hvil => "hvil",
+            Algorithm::BcLstm => "bc-lstm",
+            Algorithm::BcMlp => "bc-mlp",
+        }
+    }
+    pub fn needs_hierarchy(&self) -> bool {
+        matches!(self, Algorithm::Hvil)
+    }
+}
+
+impl std::str::FromStr for Algorithm {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "hvil" => Ok(Algorithm::Hvil),
+            "bc-lstm" => Ok(Algorithm::BcLstm),
+            "bc-mlp" => Ok(Algorithm::BcMlp),
+            other => Err(format!(
+                "unknown algorithm {other:?} (expected hvil, bc-lstm or bc-mlp)"
+            )),
+        }
+    }
+}
+
+/// Training hyper-parameters. Every field has a default (the paper's where it gives one).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Training traces to see in all (the paper's "steps": 50K).
+    pub steps: usize,
+    /// Traces per batch, drawn with replacement (the paper: 4).
+    pub batch_size: usize,
+    pub seed: u64,
+    /// Use at most this many traces of the dataset (the first ones).
+    pub max_traces: Option<usize>,
+    /// Fraction of the traces held out for validation (0 keeps all for training).
+    pub validation_split: f64,
+    /// Training traces between two validations.
+    pub eval_every: usize,
+    /// Validations without improvement before stopping early (0: never stop early on a
+    /// plateau; a perfect validation score always stops).
+    pub patience: usize,
+    /// Training traces between two checkpoints.
+    pub checkpoint_every: usize,
+    pub learning_rate: f64,
+    /// Coupled L2 weight decay, as in PyTorch's Adam (not AdamW).
+    pub weight_decay: f64,
+    /// Worker threads for one job (data-parallel over the batch).
+    pub threads: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            steps: 50_000,
+            batch_size: 4,
+            seed: 0,
+            max_traces: None,
+            validation_split: 0.0,
+            eval_every: 2_000,
+            patience: 0,
+            checkpoint_every: 5_000,
+            learning_rate: 1e-3,
+            weight_decay: 1e-3,
+            threads: 1,
+        }
+    }
+}
+
+/// Live metrics of a running job.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Progress {
+    /// Training traces seen so far.
+    pub step: usize,
+    pub total_steps: usize,
+    /// Surrogate loss per trace of the last batch (for HVIL not a metric: watch `kl`).
+    pub loss: f64,
+    /// HVIL: the KL (negative ELBO) per trace of the last batch; BC: the cross-entropy.
+    pub kl: f64,
+    /// Exact-match rate on the validation split at the last validation.
+    pub validation_exact_match: Option<f64>,
+    pub best_validation_exact_match: Option<f64>,
+    pub traces_per_second: f64,
+    pub eta_seconds: f64,
+}
+
+/// What an observer tells the training loop after each report.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Control {
+    Continue,
+    /// Stop now (cooperative cancel): `train` returns [`TrainResult::Cancelled`].
+    Cancel,
+}
+
+/// Opaque resumable state: weights, optimizer moments, RNG and the best model so far.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Checkpoint {
+    /// Training traces seen when it was taken.
+    pub step: usize,
+    pub bytes: Vec<u8>,
+}
+
+/// Receives progress and checkpoints from a running [`train`].
+pub trait TrainObserver {
+    /// Called after every batch; return [`Control::Cancel`] to stop.
+    fn progress(&mut self, progress: &Progress) -> Control;
+    /// Called every `checkpoint_every` traces; an error aborts training.
+    fn checkpoint(&mut self, checkpoint: &Checkpoint) -> anyhow::Result<()>;
+}
+
+/// An observer that ignores everything (for tests and the CLI).
+pub struct NoObserver;
+
+impl TrainObserver for NoObserver {
+    fn progress(&mut self, _: &Progress) -> Control {
+        Control::Continue
+    }
+    fn checkpoint(&mut self, _: &Checkpoint) -> anyhow::Result<()> {
+        Ok(())
+    }
+}
+
+/// Everything a training run needs.
+pub struct TrainRequest<'a> {
+    pub algorithm: Algorithm,
+    pub schema: &'a Schema,
+    /// Required for HVIL; ignored by the flat baselines.
+    pub hierarchy: Option<&'a Hierarchy>,
+    pub traces: &'a [Trace],
+    pub config: &'a TrainConfig,
+    /// Resume from this checkpoint instead of starting at step 0.
+    pub resume: Option<&'a Checkpoint>,
+}
+
+/// Why training ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopReason {
+    /// All `steps` traces were seen.
+    Completed,
+    /// Validation exact match reached 1.0.
+    PerfectValidation,
+    /// Validation did not improve for `patience` validations.
+    Plateau,
+}
+
+/// Summary figures of a finished run, stored with the policy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainMetrics {
+    pub steps: usize,
+    pub stop_reason: StopReason,
+    pub train_traces: usize,
+    pub validation_traces: usize,
+    /// Validation exact match of the kept (best) model, when there is a validation split.
+    pub validation_exact_match: Option<f64>,
+    /// Step at which the kept model was saved.
+    pub best_step: usize,
+    pub final_loss: f64,
+    pub final_kl: f64,
+    pub seconds: f64,
+    pub traces_per_second: f64,
+}
+
+pub enum TrainResult {
+    Finished {
+        policy: PolicyArtifact,
+        metrics: TrainMetrics,
+    },
+    Cancelled {
+        step: usize,
+    },
+}
+
+/// What a trained policy is built from: enough to rebuild its models exactly.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyConfig {
+    pub algorithm: Algorithm,
+    pub schema: Schema,
+    /// The skeleton, for hierarchical policies.
+    pub hierarchy: Option<HierarchySpec>,
+    /// The model's own configuration (sizes), algorithm-specific.
+    pub model: serde_json::Value,
+}
+
+/// An immutable trained policy: `config.json` beside safetensors weights.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicyArtifact {
+    pub config: PolicyConfig,
+    /// The weights in safetensors format.
+    pub weights: Vec<u8>,
+}
+
+/// The memory of one rollout, serialisable so that a stateless API can hand it to the client.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum RolloutState {
+    /// A hierarchical policy's call stack.
+    Stack {
+        stack: crate::policy::executor::CallStack,
+    },
+    /// A recurrent policy's LSTM state and its previous action.
+    Recurrent {
+        task: Vec<f32>,
+        h: Vec<f32>,
+        c: Vec<f32>,
+        prev_action: Option<ActionId>,
+        steps: usize,
+        done: bool,
+    },
+    /// A reactive policy only remembers the task.
+    Reactive {
+        task: Vec<f32>,
+        steps: usize,
+        done: bool,
+    },
+}
+
+/// The policy's answer to one observation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepResult {
+    /// The action taken, `None` for termination.
+    pub action: Option<ActionId>,
+    pub arg: Option<u32>,
+    /// True once the policy has terminated.
+    pub done: bool,
+    /// The call stack after the step (procedure names, root first); empty for flat policies.
+    pub stack: Vec<String>,
+}
+
+/// Quality of a policy on a set of traces.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Evaluation {
+    pub traces: usize,
+    /// Fraction of traces the policy reproduces exactly, termination included.
+    pub exact_match: f64,
+    /// Fraction of steps whose action the policy predicts, running on the trace's observations.
+    pub per_step_accuracy: f64,
+    /// On annotated traces, hierarchical policies only: fraction of steps whose MAP posterior
+    /// call stack equals the teacher's.
+    pub structure_recovery: Option<f64>,
+}

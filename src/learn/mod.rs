@@ -1,0 +1,11 @@
+//! Learning: candle models (HVIL's generator and posterior PHPs, the flat baselines), their
+//! losses, the training loop, evaluation, and the policy artifact that serving loads.
+//!
+//! The entry points are [`train`] (a blocking call: run it on a worker thread, never on the
+//! async runtime), [`Policy::load`] and [`evaluate`].
+
+mod api;
+mod trained;
+
+pub use api::*;
+pub use trained::{evaluate, train, Policy};
