@@ -68,6 +68,9 @@ pub struct TrainConfig {
     pub weight_decay: f64,
     /// Worker threads for one job (data-parallel over the batch).
     pub threads: usize,
+    /// Model sizes, algorithm-specific (e.g. `{"php_hidden": 16, "lstm_hidden": 32}` for
+    /// HVIL); omitted fields take the paper's values.
+    pub model: Option<serde_json::Value>,
 }
 
 impl Default for TrainConfig {
@@ -84,6 +87,7 @@ impl Default for TrainConfig {
             learning_rate: 1e-3,
             weight_decay: 1e-3,
             threads: 1,
+            model: None,
         }
     }
 }

@@ -5,7 +5,14 @@
 //! async runtime), [`Policy::load`] and [`evaluate`].
 
 mod api;
+pub mod kernels;
+pub mod lstm;
+pub mod params;
+pub mod hvil;
+pub mod baselines;
+mod train;
 mod trained;
 
 pub use api::*;
-pub use trained::{evaluate, train, Policy};
+pub use train::train;
+pub use trained::{evaluate, score_trace, Policy, MAX_ROLLOUT_STEPS};

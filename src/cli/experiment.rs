@@ -1,0 +1,268 @@
+//! `hilt experiment bubblesort`: the HVIL paper's Figure 1 — exact match on held-out traces
+//! against the number of demonstrations, for several algorithms and seeds.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::Mutex;
+
+use anyhow::{Context, Result};
+use clap::Args;
+
+use crate::envs::bubblesort;
+use crate::learn::{self, Algorithm, NoObserver, StopReason, TrainConfig, TrainRequest, TrainResult};
+
+#[derive(Args, Debug)]
+pub struct ExperimentArgs {
+    /// The benchmark (only `bubblesort` for now).
+    #[arg(value_parser = ["bubblesort"])]
+    pub env: String,
+    /// Numbers of training demonstrations, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "10,20,40,80")]
+    pub demos: Vec<usize>,
+    /// Seeds per (algorithm, demos) cell.
+    #[arg(long, default_value_t = 3)]
+    pub seeds: u64,
+    #[arg(long, value_delimiter = ',', default_value = "hvil,bc-lstm")]
+    pub algorithms: Vec<Algorithm>,
+    /// Training traces per run (the paper: 50K).
+    #[arg(long, default_value_t = 50_000)]
+    pub steps: usize,
+    /// Held-out test traces (the paper: 100).
+    #[arg(long, default_value_t = 100)]
+    pub test: usize,
+    /// Fraction of the demos held out for validation and early stopping (0: the paper's protocol).
+    #[arg(long, default_value_t = 0.0)]
+    pub validation: f64,
+    /// Runs trained at once (one core each).
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
+    /// Train on the teacher's annotated demos (hierarchical behaviour cloning) instead of plain ones.
+    #[arg(long)]
+    pub annotated: bool,
+    /// Where the CSV and the plot go.
+    #[arg(long, default_value = "results")]
+    pub out: PathBuf,
+}
+
+#[derive(Debug, Clone)]
+struct Run {
+    algorithm: Algorithm,
+    demos: usize,
+    seed: u64,
+    exact_match: f64,
+    per_step_accuracy: f64,
+    structure_recovery: Option<f64>,
+    stop: StopReason,
+    steps: usize,
+    seconds: f64,
+}
+
+pub fn run(args: ExperimentArgs) -> Result<()> {
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let schema = bubblesort::schema();
+    let hierarchy = bubblesort::hierarchy();
+    // One fixed test set; per seed one pool of demos, so that 20 demos contain the 10.
+    let test = bubblesort::generate(args.test, 1_000_003);
+    let max_demos = args.demos.iter().copied().max().unwrap_or(0);
+    let pools: Vec<_> = (0..args.seeds)
+        .map(|s| {
+            let pool = bubblesort::generate(max_demos, 10_000 + s);
+            if args.annotated {
+                pool
+            } else {
+                pool.into_iter().map(|t| t.without_annotation()).collect()
+            }
+        })
+        .collect();
+    let mut cells = Vec::new();
+    for &algorithm in &args.algorithms {
+        for &demos in &args.demos {
+            for seed in 0..args.seeds {
+                cells.push((algorithm, demos, seed));
+            }
+        }
+    }
+    let total = cells.len();
+    println!(
+        "{total} runs: {} × demos {:?} × {} seeds, {} traces each, {} at once",
+        args.algorithms.iter().map(|a| a.name()).collect::<Vec<_>>().join(","),
+        args.demos,
+        args.seeds,
+        args.steps,
+        args.jobs
+    );
+    let queue = Mutex::new(cells.into_iter());
+    let results = Mutex::new(Vec::new());
+    std::thread::scope(|s| {
+        for _ in 0..args.jobs.max(1) {
+            s.spawn(|| loop {
+                let Some((algorithm, demos, seed)) = queue.lock().expect("queue").next() else {
+                    break;
+                };
+                let config = TrainConfig {
+                    steps: args.steps,
+                    seed,
+                    validation_split: args.validation,
+                    patience: if args.validation > 0.0 { 5 } else { 0 },
+                    ..TrainConfig::default()
+                };
+                let traces = &pools[seed as usize][..demos];
+                let outcome = learn::train(
+                    TrainRequest {
+                        algorithm,
+                        schema: &schema,
+                        hierarchy: Some(&hierarchy),
+                        traces,
+                        config: &config,
+                        resume: None,
+                    },
+                    &mut NoObserver,
+                )
+                .and_then(|r| match r {
+                    TrainResult::Finished { policy, metrics } => {
+                        let p = learn::Policy::load(&policy)?;
+                        Ok((learn::evaluate(&p, &test)?, metrics))
+                    }
+                    TrainResult::Cancelled { .. } => anyhow::bail!("cancelled"),
+                });
+                match outcome {
+                    Ok((eval, metrics)) => {
+                        let run = Run {
+                            algorithm,
+                            demos,
+                            seed,
+                            exact_match: eval.exact_match,
+                            per_step_accuracy: eval.per_step_accuracy,
+                            structure_recovery: eval.structure_recovery,
+                            stop: metrics.stop_reason,
+                            steps: metrics.steps,
+                            seconds: metrics.seconds,
+                        };
+                        let mut r = results.lock().expect("results");
+                        r.push(run.clone());
+                        println!(
+                            "[{}/{total}] {} demos={} seed={}: exact match {:.2}, per-step {:.3}{}, {} traces in {:.0}s{}",
+                            r.len(),
+                            algorithm.name(),
+                            demos,
+                            seed,
+                            run.exact_match,
+                            run.per_step_accuracy,
+                            run.structure_recovery.map_or(String::new(), |s| format!(", structure {s:.2}")),
+                            run.steps,
+                            run.seconds,
+                            if run.stop == StopReason::Completed { String::new() } else { format!(" (stopped early: {:?})", run.stop) }
+                        );
+                    }
+                    Err(e) => eprintln!("{} demos={demos} seed={seed} failed: {e:#}", algorithm.name()),
+                }
+            });
+        }
+    });
+    let mut runs = results.into_inner().expect("results");
+    runs.sort_by_key(|r| (r.algorithm.name(), r.demos, r.seed));
+    write_csv(&args.out.join("bubblesort.csv"), &runs)?;
+    let summary = summarize(&runs, &args.algorithms, &args.demos);
+    println!("\nexact match on {} held-out traces (mean [min, max] over seeds)", args.test);
+    print!("{:>6}", "demos");
+    for a in &args.algorithms {
+        print!("  {:>24}", a.name());
+    }
+    println!();
+    for &d in &args.demos {
+        print!("{d:>6}");
+        for a in &args.algorithms {
+            match summary.iter().find(|s| s.0 == *a && s.1 == d) {
+                Some((_, _, mean, min, max, early)) => {
+                    let cell = format!("{mean:.3} [{min:.2}, {max:.2}]{}", if *early > 0 { format!(" {early}↓") } else { String::new() });
+                    print!("  {cell:>24}")
+                }
+                None => print!("  {:>24}", "-"),
+            }
+        }
+        println!();
+    }
+    if summary.iter().any(|s| s.5 > 0) {
+        println!("(N↓: N runs of the cell stopped early on validation)");
+    }
+    plot(&args.out.join("bubblesort.svg"), &summary, &args.algorithms)?;
+    println!("\nwrote {} and {}", args.out.join("bubblesort.csv").display(), args.out.join("bubblesort.svg").display());
+    Ok(())
+}
+
+type Cell = (Algorithm, usize, f64, f64, f64, usize);
+
+fn summarize(runs: &[Run], algorithms: &[Algorithm], demos: &[usize]) -> Vec<Cell> {
+    let mut out = Vec::new();
+    for &a in algorithms {
+        for &d in demos {
+            let xs: Vec<&Run> = runs.iter().filter(|r| r.algorithm == a && r.demos == d).collect();
+            if xs.is_empty() {
+                continue;
+            }
+            let v: Vec<f64> = xs.iter().map(|r| r.exact_match).collect();
+            let mean = v.iter().sum::<f64>() / v.len() as f64;
+            let min = v.iter().copied().fold(f64::INFINITY, f64::min);
+            let max = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            let early = xs.iter().filter(|r| r.stop != StopReason::Completed).count();
+            out.push((a, d, mean, min, max, early));
+        }
+    }
+    out
+}
+
+fn write_csv(path: &std::path::Path, runs: &[Run]) -> Result<()> {
+    let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);
+    writeln!(f, "algorithm,demos,seed,exact_match,per_step_accuracy,structure_recovery,stop_reason,steps,seconds")?;
+    for r in runs {
+        writeln!(
+            f,
+            "{},{},{},{:.4},{:.4},{},{:?},{},{:.1}",
+            r.algorithm.name(),
+            r.demos,
+            r.seed,
+            r.exact_match,
+            r.per_step_accuracy,
+            r.structure_recovery.map_or(String::new(), |s| format!("{s:.4}")),
+            r.stop,
+            r.steps,
+            r.seconds
+        )?;
+    }
+    f.flush()?;
+    Ok(())
+}
+
+fn plot(path: &std::path::Path, summary: &[Cell], algorithms: &[Algorithm]) -> Result<()> {
+    use plotters::prelude::*;
+    let max_d = summary.iter().map(|s| s.1).max().unwrap_or(10) as f64;
+    let root = SVGBackend::new(path, (720, 480)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("BubbleSort: exact match on held-out traces", ("sans-serif", 20))
+        .margin(16)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0f64..max_d * 1.05, 0f64..1.02)?;
+    chart
+        .configure_mesh()
+        .x_desc("training demonstrations")
+        .y_desc("exact-match rate (mean over seeds; bars: min–max)")
+        .draw()?;
+    let colors = [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44), RGBColor(148, 103, 189)];
+    for (i, a) in algorithms.iter().enumerate() {
+        let color = colors[i % colors.len()];
+        let pts: Vec<&Cell> = summary.iter().filter(|s| s.0 == *a).collect();
+        chart
+            .draw_series(LineSeries::new(pts.iter().map(|s| (s.1 as f64, s.2)), color.stroke_width(2)))?
+            .label(a.name())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+        chart.draw_series(pts.iter().map(|s| Circle::new((s.1 as f64, s.2), 4, color.filled())))?;
+        chart.draw_series(pts.iter().map(|s| {
+            PathElement::new(vec![(s.1 as f64, s.3), (s.1 as f64, s.4)], color.stroke_width(1))
+        }))?;
+    }
+    chart.configure_series_labels().border_style(BLACK).background_style(WHITE).draw()?;
+    root.present()?;
+    Ok(())
+}

@@ -1,0 +1,665 @@
+//! HVIL: variational inference of control programs (Fox et al.), as the authors implemented it,
+//! batched.
+//!
+//! - Generator `p`: one PHP per procedure, an MLP over `[frame features ‖ o_t]` with a softmax
+//!   over `{terminate} ∪ callees`.
+//! - Posterior `q`: the same structure with its own weights, reading a bidirectional-LSTM
+//!   context `b_t` instead of `o_t`.
+//! - Loss per unannotated trace: sample the call stack from `q` (no gradient), then at every
+//!   decision the analytic one-step `KL(q‖p)`, plus the sequential score-function term
+//!   `Σ_i KL_i.detach() · Σ_{j<i} log q(z_j)`; annotated decisions: `−log p(z) − log q(z)`.
+//!
+//! Batching: sampling runs in plain Rust on copies of the posterior's weights; once a batch's
+//! call stacks are known, every decision's inputs are known, so each procedure's `p` and `q`
+//! logits for all its decisions are one matmul each, and the loss a handful of tensor ops.
+
+use candle_core::{Device, Module, Result, Tensor, D};
+use candle_nn::VarBuilder;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+
+use super::kernels::{self, Seq};
+use super::lstm::{CpuDense, CpuLstm, Dense, LstmLayer};
+use crate::domain::{Hierarchy, ProcId, Trace};
+use crate::policy::executor::{self, CallStack, Choice, Decider, Frame, Guide};
+
+/// Masked logits get this value: large enough to vanish, finite so `0 · log 0` stays 0.
+pub const MASKED: f32 = -1e9;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct HvilConfig {
+    /// Hidden units of every PHP's MLP (the paper: 16).
+    pub php_hidden: usize,
+    /// Units of each direction of the posterior's LSTM (the paper: 32).
+    pub lstm_hidden: usize,
+}
+
+impl Default for HvilConfig {
+    fn default() -> Self {
+        HvilConfig {
+            php_hidden: 16,
+            lstm_hidden: 32,
+        }
+    }
+}
+
+/// One parametrized hierarchical procedure: `[features ‖ context] → hidden → choices`.
+#[derive(Debug, Clone)]
+pub struct Php {
+    hidden: Dense,
+    out: Dense,
+}
+
+impl Php {
+    pub fn new(input: usize, hidden: usize, choices: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Php {
+            hidden: Dense::new(input, hidden, vb.pp("hidden"))?,
+            out: Dense::new(hidden, choices, vb.pp("out"))?,
+        })
+    }
+
+    /// `x`: `n × input` → logits `n × choices` (unmasked).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.out.forward(&self.hidden.forward(x)?.relu()?)
+    }
+
+    pub fn to_cpu(&self) -> Result<CpuPhp> {
+        Ok(CpuPhp {
+            hidden: self.hidden.to_cpu()?,
+            out: self.out.to_cpu()?,
+        })
+    }
+}
+
+/// A PHP's weights as plain vectors, for per-decision evaluation while sampling and serving.
+#[derive(Debug, Clone)]
+pub struct CpuPhp {
+    hidden: CpuDense,
+    out: CpuDense,
+}
+
+impl CpuPhp {
+    /// Logits for one input row.
+    pub fn logits(&self, x: &[f32]) -> Vec<f32> {
+        let mut h = vec![0.0; self.hidden.out_dim()];
+        self.hidden.apply(x, &mut h);
+        h.iter_mut().for_each(|v| *v = v.max(0.0));
+        let mut y = vec![0.0; self.out.out_dim()];
+        self.out.apply(&h, &mut y);
+        y
+    }
+}
+
+/// The generator and posterior PHPs and the posterior's bidirectional LSTM.
+pub struct HvilModel {
+    pub cfg: HvilConfig,
+    pub hierarchy: Hierarchy,
+    pub observation_dim: usize,
+    generator: Vec<Php>,
+    posterior: Vec<Php>,
+    lstm_fwd: LstmLayer,
+    lstm_bwd: LstmLayer,
+}
+
+/// Width of the posterior LSTM's input row: previous action (with "none"), `o_t`, and `a_t`
+/// (with "terminate").
+pub fn lstm_input_dim(num_actions: usize, observation_dim: usize) -> usize {
+    2 * (num_actions + 1) + observation_dim
+}
+
+/// Appends the posterior LSTM's input rows for `trace` to `out`.
+pub fn push_lstm_inputs(trace: &Trace, num_actions: usize, out: &mut Vec<f32>) {
+    let a1 = num_actions + 1;
+    for t in 0..trace.len() {
+        let start = out.len();
+        out.resize(start + a1, 0.0);
+        let prev = if t == 0 {
+            num_actions
+        } else {
+            trace.actions()[t - 1]
+        };
+        out[start + prev] = 1.0;
+        out.extend_from_slice(trace.observation(t));
+        let start = out.len();
+        out.resize(start + a1, 0.0);
+        out[start + trace.action(t).unwrap_or(num_actions)] = 1.0;
+    }
+}
+
+impl HvilModel {
+    pub fn new(
+        cfg: HvilConfig,
+        hierarchy: Hierarchy,
+        observation_dim: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        if let Some((p, c)) = hierarchy.procedures().iter().find_map(|p| {
+            p.callees
+                .iter()
+                .find(|&&c| hierarchy.callee_arg_size(c) > 0)
+                .map(|&c| (p, c))
+        }) {
+            candle_core::bail!(
+                "HVIL does not yet learn callee arguments: procedure {:?} calls {:?}, which takes one",
+                p.name,
+                hierarchy.callee_name(c)
+            );
+        }
+        let ctx = 2 * cfg.lstm_hidden;
+        let na = hierarchy.num_actions();
+        let mut generator = Vec::new();
+        let mut posterior = Vec::new();
+        for (k, p) in hierarchy.procedures().iter().enumerate() {
+            let f = executor::frame_feature_dim(&hierarchy, k);
+            let choices = p.num_choices();
+            generator.push(Php::new(
+                f + observation_dim,
+                cfg.php_hidden,
+                choices,
+                vb.pp("generator").pp(&p.name),
+            )?);
+            posterior.push(Php::new(
+                f + ctx,
+                cfg.php_hidden,
+                choices,
+                vb.pp("posterior").pp(&p.name),
+            )?);
+        }
+        let lin = lstm_input_dim(na, observation_dim);
+        Ok(HvilModel {
+            lstm_fwd: LstmLayer::new(lin, cfg.lstm_hidden, vb.pp("posterior").pp("lstm_fwd"))?,
+            lstm_bwd: LstmLayer::new(lin, cfg.lstm_hidden, vb.pp("posterior").pp("lstm_bwd"))?,
+            cfg,
+            hierarchy,
+            observation_dim,
+            generator,
+            posterior,
+        })
+    }
+
+    /// Posterior context `b` of packed traces: `x` is `rows × lstm_input_dim` → `rows × 2H`.
+    pub fn context(&self, x: &Tensor, seqs: &[Seq]) -> Result<Tensor> {
+        let f = self.lstm_fwd.forward(x, seqs, false)?;
+        let b = self.lstm_bwd.forward(x, seqs, true)?;
+        Tensor::cat(&[f, b], 1)
+    }
+
+    /// Plain-Rust copies of the weights, for sampling, serving and evaluation.
+    pub fn to_cpu(&self) -> Result<CpuHvil> {
+        Ok(CpuHvil {
+            generator: self.generator.iter().map(Php::to_cpu).collect::<Result<_>>()?,
+            posterior: self.posterior.iter().map(Php::to_cpu).collect::<Result<_>>()?,
+            lstm_fwd: self.lstm_fwd.to_cpu()?,
+            lstm_bwd: self.lstm_bwd.to_cpu()?,
+        })
+    }
+}
+
+/// The model's weights as plain vectors.
+#[derive(Debug, Clone)]
+pub struct CpuHvil {
+    pub generator: Vec<CpuPhp>,
+    pub posterior: Vec<CpuPhp>,
+    lstm_fwd: CpuLstm,
+    lstm_bwd: CpuLstm,
+}
+
+impl CpuHvil {
+    /// Posterior context of packed traces (`rows × 2H`, row-major), without gradient.
+    pub fn context(&self, x: &[f32], seqs: &[Seq]) -> Vec<f32> {
+        let f = self.lstm_fwd.run(x, seqs, false);
+        let b = self.lstm_bwd.run(x, seqs, true);
+        let hd = self.lstm_fwd.hidden;
+        let rows = f.len() / hd;
+        let mut out = Vec::with_capacity(rows * 2 * hd);
+        for r in 0..rows {
+            out.extend_from_slice(&f[r * hd..(r + 1) * hd]);
+            out.extend_from_slice(&b[r * hd..(r + 1) * hd]);
+        }
+        out
+    }
+}
+
+/// Picks decisions from a PHP set reading `[frame features ‖ input row]`: greedily, or by
+/// sampling from the masked softmax.
+pub struct PhpDecider<'a> {
+    pub h: &'a Hierarchy,
+    pub phps: &'a [CpuPhp],
+    /// The current step's input row (`o_t` for the generator, `b_t` for the posterior).
+    pub input: &'a [f32],
+    /// `None`: greedy; `Some`: sample.
+    pub rng: Option<&'a mut rand::rngs::StdRng>,
+    /// Every decision taken, if recording.
+    pub record: Option<&'a mut Vec<Recorded>>,
+    scratch: Vec<f32>,
+}
+
+/// A decision as the loss needs it.
+#[derive(Debug, Clone)]
+pub struct Recorded {
+    pub proc: ProcId,
+    /// The frame had taken no step yet (τ = 0): the generator may not terminate.
+    pub fresh: bool,
+    pub features: Vec<f32>,
+    pub choice: usize,
+    pub mask_q: Vec<bool>,
+}
+
+impl<'a> PhpDecider<'a> {
+    pub fn new(h: &'a Hierarchy, phps: &'a [CpuPhp], input: &'a [f32]) -> Self {
+        PhpDecider {
+            h,
+            phps,
+            input,
+            rng: None,
+            record: None,
+            scratch: Vec::new(),
+        }
+    }
+}
+
+impl Decider for PhpDecider<'_> {
+    fn decide(&mut self, _: &CallStack, f: &Frame, mask: &[bool]) -> anyhow::Result<Choice> {
+        self.scratch.clear();
+        executor::push_frame_features(self.h, f, &mut self.scratch);
+        let nf = self.scratch.len();
+        self.scratch.extend_from_slice(self.input);
+        let logits = self.phps[f.proc].logits(&self.scratch);
+        let index = match self.rng.as_deref_mut() {
+            None => kernels::argmax_masked(&logits, mask),
+            Some(rng) => sample_masked(&logits, mask, rng),
+        };
+        if let Some(rec) = self.record.as_deref_mut() {
+            rec.push(Recorded {
+                proc: f.proc,
+                fresh: f.tau == 0,
+                features: self.scratch[..nf].to_vec(),
+                choice: index,
+                mask_q: mask.to_vec(),
+            });
+        }
+        Ok(Choice::from_index(index, None))
+    }
+}
+
+/// Draws an index from `softmax(logits)` restricted to `mask`.
+pub fn sample_masked(logits: &[f32], mask: &[bool], rng: &mut impl Rng) -> usize {
+    let max = logits
+        .iter()
+        .zip(mask)
+        .filter(|(_, &m)| m)
+        .map(|(&l, _)| l)
+        .fold(f32::NEG_INFINITY, f32::max);
+    let weights: Vec<f32> = logits
+        .iter()
+        .zip(mask)
+        .map(|(&l, &m)| if m { (l - max).exp() } else { 0.0 })
+        .collect();
+    let total: f32 = weights.iter().sum();
+    let mut u = rng.random::<f32>() * total;
+    let mut last = 0;
+    for (i, &w) in weights.iter().enumerate() {
+        if w > 0.0 {
+            last = i;
+            if u < w {
+                return i;
+            }
+            u -= w;
+        }
+    }
+    last
+}
+
+/// The traces of a batch, packed row after row.
+pub struct Packed {
+    pub seqs: Vec<Seq>,
+    /// `rows × observation_dim`.
+    pub observations: Vec<f32>,
+    /// `rows × lstm_input_dim`.
+    pub lstm_inputs: Vec<f32>,
+    pub rows: usize,
+}
+
+impl Packed {
+    pub fn new(traces: &[&Trace], num_actions: usize) -> Self {
+        let mut seqs = Vec::with_capacity(traces.len());
+        let mut observations = Vec::new();
+        let mut lstm_inputs = Vec::new();
+        let mut rows = 0;
+        for t in traces {
+            seqs.push(Seq {
+                start: rows,
+                len: t.len(),
+            });
+            rows += t.len();
+            observations.extend_from_slice(t.observations());
+            push_lstm_inputs(t, num_actions, &mut lstm_inputs);
+        }
+        Packed {
+            seqs,
+            observations,
+            lstm_inputs,
+            rows,
+        }
+    }
+}
+
+/// How a decision enters the loss.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DecisionKind {
+    /// Sampled from `q`: analytic KL plus the score-function term.
+    Sampled,
+    /// Given by the teacher's annotation: `−log p(z) − log q(z)`.
+    Annotated,
+}
+
+/// Every decision of a batch, in execution order per trace.
+pub struct BatchDecisions {
+    /// `(trace, row, kind, decision)`.
+    pub decisions: Vec<(usize, usize, DecisionKind, Recorded)>,
+}
+
+/// Samples call stacks for the batch from the posterior (annotated traces replay their
+/// annotation instead). No gradient: plain Rust on `cpu`'s weights.
+pub fn sample_batch(
+    model: &HvilModel,
+    cpu: &CpuHvil,
+    traces: &[&Trace],
+    packed: &Packed,
+    rng: &mut rand::rngs::StdRng,
+    annotations: &[Option<Vec<Vec<Choice>>>],
+) -> anyhow::Result<BatchDecisions> {
+    let h = &model.hierarchy;
+    let ctx = cpu.context(&packed.lstm_inputs, &packed.seqs);
+    let cw = 2 * model.cfg.lstm_hidden;
+    let mut decisions = Vec::new();
+    for (i, trace) in traces.iter().enumerate() {
+        let seq = packed.seqs[i];
+        let mut stack = CallStack::new(h, trace.task(), trace.len());
+        for t in 0..trace.len() {
+            let row = seq.start + t;
+            let mut rec = Vec::new();
+            let guide = Guide::Observed(trace.action(t));
+            let kind = match &annotations[i] {
+                None => {
+                    let mut d = PhpDecider::new(h, &cpu.posterior, &ctx[row * cw..(row + 1) * cw]);
+                    d.rng = Some(rng);
+                    d.record = Some(&mut rec);
+                    stack.run_step(h, guide, &mut d)?;
+                    DecisionKind::Sampled
+                }
+                Some(choices) => {
+                    let mut d = Replayed {
+                        h,
+                        choices: &choices[t],
+                        next: 0,
+                        record: &mut rec,
+                    };
+                    stack.run_step(h, guide, &mut d)?;
+                    DecisionKind::Annotated
+                }
+            };
+            decisions.extend(rec.into_iter().map(|r| (i, row, kind, r)));
+        }
+    }
+    Ok(BatchDecisions { decisions })
+}
+
+/// Replays known choices, recording them like sampled ones.
+struct Replayed<'a> {
+    h: &'a Hierarchy,
+    choices: &'a [Choice],
+    next: usize,
+    record: &'a mut Vec<Recorded>,
+}
+
+impl Decider for Replayed<'_> {
+    fn decide(&mut self, _: &CallStack, f: &Frame, mask: &[bool]) -> anyhow::Result<Choice> {
+        let c = *self
+            .choices
+            .get(self.next)
+            .ok_or_else(|| anyhow::anyhow!("annotation ran out of decisions"))?;
+        self.next += 1;
+        let mut features = Vec::new();
+        executor::push_frame_features(self.h, f, &mut features);
+        self.record.push(Recorded {
+            proc: f.proc,
+            fresh: f.tau == 0,
+            features,
+            choice: c.index(),
+            mask_q: mask.to_vec(),
+        });
+        Ok(c)
+    }
+}
+
+/// The loss of a batch, and what to report of it.
+pub struct BatchLoss {
+    /// The surrogate whose gradient is the estimator of eq. 6 (a sum over traces).
+    pub loss: Tensor,
+    /// Σ of the analytic KLs over sampled decisions (the negative ELBO estimate), plus
+    /// `−log p(z)` over annotated ones.
+    pub kl_sum: f64,
+}
+
+/// Everything the per-procedure evaluation needs, grouped by procedure.
+struct Group {
+    /// Positions in `BatchDecisions::decisions`.
+    ids: Vec<usize>,
+    rows: Vec<u32>,
+    features: Vec<f32>,
+    mask_p: Vec<f32>,
+    mask_q: Vec<f32>,
+    choices: Vec<u32>,
+}
+
+fn mask_add(allowed: &[bool]) -> impl Iterator<Item = f32> + '_ {
+    allowed.iter().map(|&a| if a { 0.0 } else { MASKED })
+}
+
+/// Generator mask for a recorded decision: no termination at τ = 0.
+fn generator_allowed(model: &HvilModel, r: &Recorded) -> Vec<bool> {
+    let mut m = vec![true; model.hierarchy.procedure(r.proc).num_choices()];
+    m[0] = !r.fresh;
+    m
+}
+
+/// The analytic one-step `KL(q‖p) = Σ_c q(c)(log q(c) − log p(c))` per row, from log-probs
+/// (`n × choices` → `n`).
+pub fn analytic_kl(logq: &Tensor, logp: &Tensor) -> Result<Tensor> {
+    (logq.exp()? * (logq - logp)?)?.sum(D::Minus1)
+}
+
+/// Computes the batched loss on sampled (or annotated) call stacks.
+///
+/// `frozen_weights`, when given, replaces the score-function weights `Σ_{i>j} KL_i` (used by
+/// the finite-difference test, which must hold them fixed).
+pub fn batch_loss(
+    model: &HvilModel,
+    packed: &Packed,
+    batch: &BatchDecisions,
+    frozen_weights: Option<&[f32]>,
+) -> Result<BatchLoss> {
+    let dev = Device::Cpu;
+    let h = &model.hierarchy;
+    let n_rows = packed.rows;
+    let obs = Tensor::from_slice(&packed.observations, (n_rows, model.observation_dim), &dev)?;
+    let lin = packed.lstm_inputs.len() / n_rows;
+    let x = Tensor::from_slice(&packed.lstm_inputs, (n_rows, lin), &dev)?;
+    let ctx = model.context(&x, &packed.seqs)?;
+
+    let mut groups: Vec<Group> = (0..h.procedures().len())
+        .map(|_| Group {
+            ids: Vec::new(),
+            rows: Vec::new(),
+            features: Vec::new(),
+            mask_p: Vec::new(),
+            mask_q: Vec::new(),
+            choices: Vec::new(),
+        })
+        .collect();
+    for (id, (_, row, _, r)) in batch.decisions.iter().enumerate() {
+        let g = &mut groups[r.proc];
+        g.ids.push(id);
+        g.rows.push(*row as u32);
+        g.features.extend_from_slice(&r.features);
+        g.mask_p.extend(mask_add(&generator_allowed(model, r)));
+        g.mask_q.extend(mask_add(&r.mask_q));
+        g.choices.push(r.choice as u32);
+    }
+
+    let mut kls = Vec::new();
+    let mut logq_zs = Vec::new();
+    let mut logp_zs = Vec::new();
+    let mut order = Vec::new();
+    for (k, g) in groups.iter().enumerate() {
+        let n = g.ids.len();
+        if n == 0 {
+            continue;
+        }
+        let c = h.procedure(k).num_choices();
+        let fdim = g.features.len() / n;
+        let rows = Tensor::from_slice(&g.rows, n, &dev)?;
+        let feats = Tensor::from_slice(&g.features, (n, fdim), &dev)?;
+        let xp = Tensor::cat(&[&feats, &obs.index_select(&rows, 0)?], 1)?;
+        let xq = Tensor::cat(&[&feats, &ctx.index_select(&rows, 0)?], 1)?;
+        let lp = (model.generator[k].forward(&xp)? + Tensor::from_slice(&g.mask_p, (n, c), &dev)?)?;
+        let lq = (model.posterior[k].forward(&xq)? + Tensor::from_slice(&g.mask_q, (n, c), &dev)?)?;
+        let logp = candle_nn::ops::log_softmax(&lp, D::Minus1)?;
+        let logq = candle_nn::ops::log_softmax(&lq, D::Minus1)?;
+        let kl = analytic_kl(&logq, &logp)?;
+        let idx = Tensor::from_slice(&g.choices, (n, 1), &dev)?;
+        logq_zs.push(logq.gather(&idx, 1)?.squeeze(1)?);
+        logp_zs.push(logp.gather(&idx, 1)?.squeeze(1)?);
+        kls.push(kl);
+        order.extend_from_slice(&g.ids);
+    }
+    let kl = Tensor::cat(&kls, 0)?;
+    let logq_z = Tensor::cat(&logq_zs, 0)?;
+    let logp_z = Tensor::cat(&logp_zs, 0)?;
+    let kl_vals = kl.to_vec1::<f32>()?;
+    let logp_vals = logp_z.to_vec1::<f32>()?;
+
+    // Coefficients per decision (in grouped order): which terms it contributes to.
+    let total = batch.decisions.len();
+    let mut pos = vec![0usize; total];
+    for (j, &id) in order.iter().enumerate() {
+        pos[id] = j;
+    }
+    let mut a_kl = vec![0.0f32; total];
+    let mut c_sup = vec![0.0f32; total];
+    let mut w_sf = vec![0.0f32; total];
+    let mut kl_sum = 0.0f64;
+    // Score-function weights: Σ of the KLs of the *later* decisions of the same trace.
+    let mut future = 0.0f32;
+    let mut current_trace = usize::MAX;
+    for id in (0..total).rev() {
+        let (trace, _, kind, _) = &batch.decisions[id];
+        let j = pos[id];
+        if *trace != current_trace {
+            current_trace = *trace;
+            future = 0.0;
+        }
+        match kind {
+            DecisionKind::Sampled => {
+                a_kl[j] = 1.0;
+                w_sf[j] = future;
+                future += kl_vals[j];
+                kl_sum += f64::from(kl_vals[j]);
+            }
+            DecisionKind::Annotated => {
+                c_sup[j] = 1.0;
+                kl_sum -= f64::from(logp_vals[j]);
+            }
+        }
+    }
+    if let Some(w) = frozen_weights {
+        for (id, &v) in w.iter().enumerate() {
+            w_sf[pos[id]] = v;
+        }
+    }
+    let t = |v: Vec<f32>| Tensor::from_vec(v, total, &dev);
+    let loss = ((kl * t(a_kl)?)?.sum_all()?
+        + (&logq_z * t(w_sf)?)?.sum_all()?
+        - ((logp_z + logq_z)? * t(c_sup)?)?.sum_all()?)?;
+    Ok(BatchLoss { loss, kl_sum })
+}
+
+/// Score-function weights in decision order (for tests that hold them fixed).
+pub fn score_weights(batch: &BatchDecisions, kl_in_decision_order: &[f32]) -> Vec<f32> {
+    let mut w = vec![0.0; batch.decisions.len()];
+    let mut future = 0.0;
+    let mut current = usize::MAX;
+    for id in (0..batch.decisions.len()).rev() {
+        let (trace, _, kind, _) = &batch.decisions[id];
+        if *trace != current {
+            current = *trace;
+            future = 0.0;
+        }
+        if *kind == DecisionKind::Sampled {
+            w[id] = future;
+            future += kl_in_decision_order[id];
+        }
+    }
+    w
+}
+
+/// The same loss computed decision by decision, as the authors' code walks it (slow; the
+/// reference the batched loss is tested against).
+pub fn sequential_loss(
+    model: &HvilModel,
+    packed: &Packed,
+    batch: &BatchDecisions,
+) -> Result<(Tensor, Vec<f32>)> {
+    let dev = Device::Cpu;
+    let n_rows = packed.rows;
+    let lin = packed.lstm_inputs.len() / n_rows;
+    let x = Tensor::from_slice(&packed.lstm_inputs, (n_rows, lin), &dev)?;
+    let ctx = model.context(&x, &packed.seqs)?;
+    let obs = Tensor::from_slice(&packed.observations, (n_rows, model.observation_dim), &dev)?;
+    let mut kls = Vec::new();
+    let mut terms = Vec::new();
+    let mut logqs: Vec<Tensor> = Vec::new();
+    for (trace, row, kind, r) in &batch.decisions {
+        let c = model.hierarchy.procedure(r.proc).num_choices();
+        let f = Tensor::from_slice(&r.features, (1, r.features.len()), &dev)?;
+        let xp = Tensor::cat(&[&f, &obs.narrow(0, *row, 1)?], 1)?;
+        let xq = Tensor::cat(&[&f, &ctx.narrow(0, *row, 1)?], 1)?;
+        let mp: Vec<f32> = mask_add(&generator_allowed(model, r)).collect();
+        let mq: Vec<f32> = mask_add(&r.mask_q).collect();
+        let lp = (model.generator[r.proc].forward(&xp)? + Tensor::from_vec(mp, (1, c), &dev)?)?;
+        let lq = (model.posterior[r.proc].forward(&xq)? + Tensor::from_vec(mq, (1, c), &dev)?)?;
+        let logp = candle_nn::ops::log_softmax(&lp, D::Minus1)?;
+        let logq = candle_nn::ops::log_softmax(&lq, D::Minus1)?;
+        let logq_z = logq.narrow(1, r.choice, 1)?.sum_all()?;
+        let logp_z = logp.narrow(1, r.choice, 1)?.sum_all()?;
+        match kind {
+            DecisionKind::Sampled => {
+                let kl = analytic_kl(&logq, &logp)?.sum_all()?;
+                let kl_v = kl.to_scalar::<f32>()?;
+                kls.push(kl_v);
+                // KL_i.detach() · Σ_{j<i, same trace} log q(z_j)
+                let earlier: Vec<&Tensor> = logqs
+                    .iter()
+                    .zip(&batch.decisions)
+                    .filter(|(_, d)| d.0 == *trace && d.2 == DecisionKind::Sampled)
+                    .map(|(t, _)| t)
+                    .collect();
+                if !earlier.is_empty() {
+                    let s = Tensor::stack(&earlier, 0)?.sum_all()?;
+                    terms.push((s * f64::from(kl_v))?);
+                }
+                terms.push(kl);
+            }
+            DecisionKind::Annotated => {
+                kls.push(0.0);
+                terms.push((logp_z + &logq_z)?.neg()?);
+            }
+        }
+        logqs.push(logq_z);
+    }
+    let loss = Tensor::stack(&terms, 0)?.sum_all()?;
+    Ok((loss, kls))
+}
+

@@ -1,0 +1,301 @@
+//! Small dense kernels in plain Rust for the hot loops candle would run op by op: the LSTM
+//! recurrence (forward and backward over a whole sequence) and the tiny MLPs evaluated once per
+//! decision while sampling and serving.
+//!
+//! Each kernel body is written once, `#[inline(always)]`, and compiled twice: for the baseline
+//! target and with AVX2+FMA, picked at run time. The transcendental functions are polynomial
+//! approximations written in plain arithmetic so that the loops vectorise (libm's `expf` does not).
+
+use std::sync::OnceLock;
+
+fn has_avx2() -> bool {
+    static HAS: OnceLock<bool> = OnceLock::new();
+    *HAS.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    })
+}
+
+/// Sets flush-to-zero and denormals-are-zero on this thread: saturated gates of trained models
+/// otherwise produce denormal floats that make every later multiply ~100× slower.
+pub fn flush_denormals() {
+    #[cfg(target_arch = "x86_64")]
+    unsafe {
+        let mut csr: u32 = 0;
+        std::arch::asm!("stmxcsr [{}]", in(reg) &mut csr, options(nostack));
+        csr |= 0x8040;
+        std::arch::asm!("ldmxcsr [{}]", in(reg) &csr, options(nostack));
+    }
+}
+
+/// `e^x`, relative error below 2e-7 on the range that matters, vectorisable.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 88.0);
+    let k = (x * std::f32::consts::LOG2_E + 0.5).floor();
+    let r = x - k * 0.693_145_75 - k * 1.428_606_8e-6;
+    // Minimax polynomial for e^r on [-ln2/2, ln2/2] (Cephes expf).
+    let mut p = 1.987_569_1e-4_f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 5e-1;
+    let y = p * r * r + r + 1.0;
+    y * f32::from_bits(((k as i32 + 127) as u32) << 23)
+}
+
+#[inline(always)]
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + exp(-x))
+}
+
+#[inline(always)]
+pub fn tanh(x: f32) -> f32 {
+    // tanh(x) = 1 − 2 / (e^{2x} + 1): exact at 0 and saturating cleanly.
+    1.0 - 2.0 / (exp(2.0 * x) + 1.0)
+}
+
+/// Geometry of one sequence inside a packed `(rows, width)` buffer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Seq {
+    pub start: usize,
+    pub len: usize,
+}
+
+/// Row `k` of the processing order of a sequence (reversed sequences run from the end).
+#[inline(always)]
+fn row(seq: Seq, reverse: bool, k: usize) -> usize {
+    if reverse {
+        seq.start + seq.len - 1 - k
+    } else {
+        seq.start + k
+    }
+}
+
+/// Width of one row of [`lstm_forward`]'s output: `h, c, i, f, g, o`.
+pub fn lstm_out_width(hidden: usize) -> usize {
+    6 * hidden
+}
+
+/// LSTM recurrence over one sequence. `gx` holds the input projections `x_t·W_ih + b`
+/// (`rows × 4H`, gate order i, f, g, o), `w` the recurrent weights (`H × 4H`, row k is what
+/// `h[k]` adds to the gates). Writes `h, c` and the activated gates `i, f, g, o` of every
+/// step to `out` (`rows × 6H`).
+pub fn lstm_forward(gx: &[f32], w: &[f32], hidden: usize, seq: Seq, reverse: bool, out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        // SAFETY: AVX2 and FMA were detected at run time.
+        unsafe { lstm_forward_avx2(gx, w, hidden, seq, reverse, out) };
+        return;
+    }
+    lstm_forward_impl(gx, w, hidden, seq, reverse, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn lstm_forward_avx2(gx: &[f32], w: &[f32], hidden: usize, seq: Seq, reverse: bool, out: &mut [f32]) {
+    lstm_forward_impl(gx, w, hidden, seq, reverse, out)
+}
+
+#[inline(always)]
+fn lstm_forward_impl(gx: &[f32], w: &[f32], hd: usize, seq: Seq, reverse: bool, out: &mut [f32]) {
+    let g4 = 4 * hd;
+    let ow = 6 * hd;
+    let mut gates = vec![0.0f32; g4];
+    let mut h = vec![0.0f32; hd];
+    let mut c = vec![0.0f32; hd];
+    for k in 0..seq.len {
+        let r = row(seq, reverse, k);
+        gates.copy_from_slice(&gx[r * g4..(r + 1) * g4]);
+        for (j, &hj) in h.iter().enumerate() {
+            let wr = &w[j * g4..(j + 1) * g4];
+            for (g, &wv) in gates.iter_mut().zip(wr) {
+                *g += hj * wv;
+            }
+        }
+        let o_row = &mut out[r * ow..(r + 1) * ow];
+        let (oh, rest) = o_row.split_at_mut(hd);
+        let (oc, og) = rest.split_at_mut(hd);
+        for u in 0..hd {
+            let i = sigmoid(gates[u]);
+            let f = sigmoid(gates[hd + u]);
+            let g = tanh(gates[2 * hd + u]);
+            let o = sigmoid(gates[3 * hd + u]);
+            let cn = f * c[u] + i * g;
+            let hn = o * tanh(cn);
+            c[u] = cn;
+            h[u] = hn;
+            oh[u] = hn;
+            oc[u] = cn;
+            og[u] = i;
+            og[hd + u] = f;
+            og[2 * hd + u] = g;
+            og[3 * hd + u] = o;
+        }
+    }
+}
+
+/// Backward pass of [`lstm_forward`] over one sequence: given `dh` (`rows × H`, the loss
+/// gradient with respect to each step's `h`) and the forward output, writes the gradient with
+/// respect to `gx` into `dgx` (`rows × 4H`) and adds the one for `w` into `dw` (`H × 4H`).
+#[allow(clippy::too_many_arguments)]
+pub fn lstm_backward(
+    w: &[f32],
+    hidden: usize,
+    seq: Seq,
+    reverse: bool,
+    out: &[f32],
+    dh: &[f32],
+    dgx: &mut [f32],
+    dw: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        // SAFETY: AVX2 and FMA were detected at run time.
+        unsafe { lstm_backward_avx2(w, hidden, seq, reverse, out, dh, dgx, dw) };
+        return;
+    }
+    lstm_backward_impl(w, hidden, seq, reverse, out, dh, dgx, dw)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn lstm_backward_avx2(
+    w: &[f32],
+    hidden: usize,
+    seq: Seq,
+    reverse: bool,
+    out: &[f32],
+    dh: &[f32],
+    dgx: &mut [f32],
+    dw: &mut [f32],
+) {
+    lstm_backward_impl(w, hidden, seq, reverse, out, dh, dgx, dw)
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn lstm_backward_impl(
+    w: &[f32],
+    hd: usize,
+    seq: Seq,
+    reverse: bool,
+    out: &[f32],
+    dh_in: &[f32],
+    dgx: &mut [f32],
+    dw: &mut [f32],
+) {
+    let g4 = 4 * hd;
+    let ow = 6 * hd;
+    let zeros = vec![0.0f32; hd];
+    let mut dh_next = vec![0.0f32; hd];
+    let mut dc_next = vec![0.0f32; hd];
+    for k in (0..seq.len).rev() {
+        let r = row(seq, reverse, k);
+        let o_row = &out[r * ow..(r + 1) * ow];
+        let c = &o_row[hd..2 * hd];
+        let gates = &o_row[2 * hd..];
+        let (h_prev, c_prev) = if k == 0 {
+            (&zeros[..], &zeros[..])
+        } else {
+            let p = row(seq, reverse, k - 1);
+            (&out[p * ow..p * ow + hd], &out[p * ow + hd..p * ow + 2 * hd])
+        };
+        let dgr = &mut dgx[r * g4..(r + 1) * g4];
+        for u in 0..hd {
+            let (i, f, g, o) = (gates[u], gates[hd + u], gates[2 * hd + u], gates[3 * hd + u]);
+            let dh = dh_in[r * hd + u] + dh_next[u];
+            let tc = tanh(c[u]);
+            let d_o = dh * tc;
+            let dc = dh * o * (1.0 - tc * tc) + dc_next[u];
+            let di = dc * g;
+            let df = dc * c_prev[u];
+            let dg = dc * i;
+            dc_next[u] = dc * f;
+            dgr[u] = di * i * (1.0 - i);
+            dgr[hd + u] = df * f * (1.0 - f);
+            dgr[2 * hd + u] = dg * (1.0 - g * g);
+            dgr[3 * hd + u] = d_o * o * (1.0 - o);
+        }
+        for (j, dn) in dh_next.iter_mut().enumerate() {
+            let wr = &w[j * g4..(j + 1) * g4];
+            let dwr = &mut dw[j * g4..(j + 1) * g4];
+            let hj = h_prev[j];
+            let mut acc = 0.0f32;
+            for ((&wv, dwv), &dg) in wr.iter().zip(dwr.iter_mut()).zip(dgr.iter()) {
+                acc += wv * dg;
+                *dwv += hj * dg;
+            }
+            *dn = acc;
+        }
+    }
+}
+
+/// One LSTM step for inference: `gates` holds `x·W_ih + b` on entry (clobbered); updates `h`, `c`.
+pub fn lstm_step(gates: &mut [f32], w: &[f32], h: &mut [f32], c: &mut [f32]) {
+    let hd = h.len();
+    let g4 = 4 * hd;
+    for (j, &hj) in h.iter().enumerate() {
+        for (g, &wv) in gates.iter_mut().zip(&w[j * g4..(j + 1) * g4]) {
+            *g += hj * wv;
+        }
+    }
+    for u in 0..hd {
+        let i = sigmoid(gates[u]);
+        let f = sigmoid(gates[hd + u]);
+        let g = tanh(gates[2 * hd + u]);
+        let o = sigmoid(gates[3 * hd + u]);
+        c[u] = f * c[u] + i * g;
+        h[u] = o * tanh(c[u]);
+    }
+}
+
+/// `y = x·W + b` for one row: `w` is `in × out` row-major (`x[k]` scales row k).
+pub fn affine(x: &[f32], w: &[f32], b: &[f32], y: &mut [f32]) {
+    let n = b.len();
+    y.copy_from_slice(b);
+    for (k, &xk) in x.iter().enumerate() {
+        if xk != 0.0 {
+            for (yv, &wv) in y.iter_mut().zip(&w[k * n..(k + 1) * n]) {
+                *yv += xk * wv;
+            }
+        }
+    }
+}
+
+/// Index of the largest allowed logit (first on ties).
+pub fn argmax_masked(logits: &[f32], mask: &[bool]) -> usize {
+    let mut best = usize::MAX;
+    for (i, (&l, &m)) in logits.iter().zip(mask).enumerate() {
+        if m && (best == usize::MAX || l > logits[best]) {
+            best = i;
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_exp_and_tanh_match_the_standard_library() {
+        for i in -2000..2000 {
+            let x = i as f32 * 0.01;
+            let e = exp(x);
+            assert!(((e - x.exp()) / x.exp()).abs() < 1e-6, "exp({x}) = {e} vs {}", x.exp());
+            assert!((tanh(x) - x.tanh()).abs() < 1e-6, "tanh({x})");
+            assert!((sigmoid(x) - 1.0 / (1.0 + (-x).exp())).abs() < 1e-6);
+        }
+        assert_eq!(exp(-1000.0).is_finite(), true);
+        assert!(exp(1000.0).is_finite());
+    }
+}

@@ -1,0 +1,402 @@
+//! The training loop shared by every algorithm: batches drawn with replacement, Adam with
+//! coupled weight decay, validation at intervals with the best model kept, early stopping,
+//! checkpoints, progress and cooperative cancel.
+
+use std::collections::HashMap;
+use std::time::Instant;
+
+use anyhow::{bail, ensure, Context, Result};
+use candle_core::Tensor;
+use rand::{Rng, SeedableRng};
+
+use super::api::*;
+use super::baselines::{BcLstm, BcLstmConfig, BcMlp, BcMlpConfig};
+use super::hvil::{self, HvilConfig, HvilModel};
+use super::kernels;
+use super::params::{self, Adam, Params};
+use super::trained::{evaluate, Policy};
+use crate::domain::{Hierarchy, Schema, Trace};
+use crate::policy::executor::Choice;
+
+/// One algorithm's model and loss, as the loop sees it.
+trait Learner: Sync {
+    fn params(&self) -> &Params;
+    /// Summed loss of the training traces `batch` (indices), and the reported figure
+    /// (HVIL: Σ KL, the negative ELBO estimate; BC: Σ cross-entropy).
+    fn loss(&self, batch: &[usize], rng: &mut rand::rngs::StdRng) -> Result<(Tensor, f64)>;
+    fn model_config(&self) -> serde_json::Value;
+}
+
+struct HvilLearner<'a> {
+    model: HvilModel,
+    params: Params,
+    traces: Vec<&'a Trace>,
+    /// The teacher's decisions of annotated traces.
+    annotations: Vec<Option<Vec<Vec<Choice>>>>,
+}
+
+impl Learner for HvilLearner<'_> {
+    fn params(&self) -> &Params {
+        &self.params
+    }
+    fn loss(&self, batch: &[usize], rng: &mut rand::rngs::StdRng) -> Result<(Tensor, f64)> {
+        let cpu = self.model.to_cpu()?;
+        let traces: Vec<&Trace> = batch.iter().map(|&i| self.traces[i]).collect();
+        let ann: Vec<_> = batch.iter().map(|&i| self.annotations[i].clone()).collect();
+        let packed = hvil::Packed::new(&traces, self.model.hierarchy.num_actions());
+        let decisions = hvil::sample_batch(&self.model, &cpu, &traces, &packed, rng, &ann)?;
+        let l = hvil::batch_loss(&self.model, &packed, &decisions, None)?;
+        Ok((l.loss, l.kl_sum))
+    }
+    fn model_config(&self) -> serde_json::Value {
+        serde_json::to_value(&self.model.cfg).expect("config serialises")
+    }
+}
+
+struct LstmLearner<'a> {
+    model: BcLstm,
+    params: Params,
+    traces: Vec<&'a Trace>,
+}
+
+impl Learner for LstmLearner<'_> {
+    fn params(&self) -> &Params {
+        &self.params
+    }
+    fn loss(&self, batch: &[usize], _: &mut rand::rngs::StdRng) -> Result<(Tensor, f64)> {
+        let traces: Vec<&Trace> = batch.iter().map(|&i| self.traces[i]).collect();
+        let loss = self.model.loss(&traces)?;
+        let v = f64::from(loss.to_scalar::<f32>()?);
+        Ok((loss, v))
+    }
+    fn model_config(&self) -> serde_json::Value {
+        serde_json::to_value(&self.model.cfg).expect("config serialises")
+    }
+}
+
+struct MlpLearner<'a> {
+    model: BcMlp,
+    params: Params,
+    traces: Vec<&'a Trace>,
+}
+
+impl Learner for MlpLearner<'_> {
+    fn params(&self) -> &Params {
+        &self.params
+    }
+    fn loss(&self, batch: &[usize], _: &mut rand::rngs::StdRng) -> Result<(Tensor, f64)> {
+        let traces: Vec<&Trace> = batch.iter().map(|&i| self.traces[i]).collect();
+        let loss = self.model.loss(&traces)?;
+        let v = f64::from(loss.to_scalar::<f32>()?);
+        Ok((loss, v))
+    }
+    fn model_config(&self) -> serde_json::Value {
+        serde_json::to_value(&self.model.cfg).expect("config serialises")
+    }
+}
+
+fn model_cfg<T: serde::de::DeserializeOwned + Default>(v: &Option<serde_json::Value>) -> Result<T> {
+    match v {
+        None => Ok(T::default()),
+        Some(v) => serde_json::from_value(v.clone()).context("config.model"),
+    }
+}
+
+fn build<'a>(
+    algorithm: Algorithm,
+    schema: &Schema,
+    hierarchy: Option<&Hierarchy>,
+    traces: Vec<&'a Trace>,
+    config: &TrainConfig,
+) -> Result<Box<dyn Learner + 'a>> {
+    let (params, vb) = Params::seeded(config.seed);
+    let (td, od, na) = (schema.task_dim(), schema.observation_dim(), schema.num_actions());
+    Ok(match algorithm {
+        Algorithm::Hvil => {
+            let h = hierarchy.context("HVIL needs a hierarchy")?.clone();
+            let annotations = traces
+                .iter()
+                .enumerate()
+                .map(|(i, t)| {
+                    t.annotation()
+                        .map(|_| crate::policy::replay_annotation(&h, t))
+                        .transpose()
+                        .map_err(|e| anyhow::anyhow!("trace {i}: {e}"))
+                })
+                .collect::<Result<_>>()?;
+            let model = HvilModel::new(model_cfg::<HvilConfig>(&config.model)?, h, od, vb)?;
+            Box::new(HvilLearner { model, params, traces, annotations })
+        }
+        Algorithm::BcLstm => {
+            let model = BcLstm::new(model_cfg::<BcLstmConfig>(&config.model)?, td, od, na, vb)?;
+            Box::new(LstmLearner { model, params, traces })
+        }
+        Algorithm::BcMlp => {
+            let model = BcMlp::new(model_cfg::<BcMlpConfig>(&config.model)?, td, od, na, vb)?;
+            Box::new(MlpLearner { model, params, traces })
+        }
+    })
+}
+
+/// A deterministic RNG per batch, so that a resumed run draws what the original would have.
+fn batch_rng(seed: u64, batch: u64, part: u64) -> rand::rngs::StdRng {
+    // SplitMix64 over the three numbers.
+    let mut z = seed
+        .wrapping_add(batch.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+        .wrapping_add(part.wrapping_mul(0xD1B5_4A32_D192_ED03));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    rand::rngs::StdRng::seed_from_u64(z ^ (z >> 31))
+}
+
+type Grads = Vec<Option<Vec<f32>>>;
+
+/// Gradients of the summed loss of `batch`, split over `threads` threads.
+fn gradients(learner: &dyn Learner, adam: &Adam, batch: &[usize], threads: usize, seed: u64, batch_no: u64) -> Result<(Grads, f64, f64)> {
+    let run = |part: &[usize], k: u64| -> Result<(Grads, f64, f64)> {
+        kernels::flush_denormals();
+        let mut rng = batch_rng(seed, batch_no, k);
+        let (loss, kl) = learner.loss(part, &mut rng)?;
+        let value = f64::from(loss.to_scalar::<f32>()?);
+        let grads = loss.backward()?;
+        Ok((adam.collect(&grads)?, value, kl))
+    };
+    let threads = threads.clamp(1, batch.len());
+    if threads == 1 {
+        return run(batch, 0);
+    }
+    let chunk = batch.len().div_ceil(threads);
+    let parts: Vec<Result<(Grads, f64, f64)>> = std::thread::scope(|s| {
+        let handles: Vec<_> = batch
+            .chunks(chunk)
+            .enumerate()
+            .map(|(k, part)| s.spawn(move || run(part, k as u64)))
+            .collect();
+        handles.into_iter().map(|h| h.join().expect("a training thread panicked")).collect()
+    });
+    let mut iter = parts.into_iter();
+    let (mut grads, mut loss, mut kl) = iter.next().expect("at least one part")?;
+    for part in iter {
+        let (g, l, k) = part?;
+        loss += l;
+        kl += k;
+        for (acc, g) in grads.iter_mut().zip(g) {
+            match (acc.as_mut(), g) {
+                (Some(a), Some(g)) => a.iter_mut().zip(g).for_each(|(x, y)| *x += y),
+                (None, Some(g)) => *acc = Some(g),
+                (_, None) => {}
+            }
+        }
+    }
+    Ok((grads, loss, kl))
+}
+
+/// Where the loop stands; all of it goes into checkpoints.
+struct LoopState {
+    step: usize,
+    batches: u64,
+    best: Option<HashMap<String, Tensor>>,
+    best_score: Option<f64>,
+    best_step: usize,
+    last_validation: Option<f64>,
+    stale_validations: usize,
+}
+
+const META_KEYS: [&str; 7] = ["step", "batches", "adam_t", "best_score", "best_step", "last_validation", "stale_validations"];
+
+fn save_checkpoint(st: &LoopState, params: &Params, adam: &Adam) -> Result<Checkpoint> {
+    let mut tensors: HashMap<String, Tensor> =
+        params.tensors().into_iter().map(|(k, v)| (format!("param.{k}"), v)).collect();
+    tensors.extend(adam.state()?);
+    if let Some(best) = &st.best {
+        tensors.extend(best.iter().map(|(k, v)| (format!("best.{k}"), v.clone())));
+    }
+    let opt = |v: Option<f64>| v.map_or(String::new(), |v| v.to_string());
+    let values = [
+        st.step.to_string(),
+        st.batches.to_string(),
+        adam.t.to_string(),
+        opt(st.best_score),
+        st.best_step.to_string(),
+        opt(st.last_validation),
+        st.stale_validations.to_string(),
+    ];
+    let meta = META_KEYS.iter().map(|k| k.to_string()).zip(values).collect();
+    Ok(Checkpoint { step: st.step, bytes: params::to_safetensors(&tensors, Some(meta))? })
+}
+
+fn load_checkpoint(ckpt: &Checkpoint, params: &Params, adam: &mut Adam) -> Result<LoopState> {
+    let (tensors, meta) = params::from_safetensors(&ckpt.bytes).context("reading the checkpoint")?;
+    let get = |k: &str| meta.get(k).with_context(|| format!("the checkpoint lacks {k}"));
+    let opt = |k: &str| -> Result<Option<f64>> {
+        let v = get(k)?;
+        Ok(if v.is_empty() { None } else { Some(v.parse()?) })
+    };
+    let strip = |prefix: &str| -> HashMap<String, Tensor> {
+        tensors
+            .iter()
+            .filter_map(|(k, v)| k.strip_prefix(prefix).map(|n| (n.to_string(), v.clone())))
+            .collect()
+    };
+    params.load(&strip("param."))?;
+    adam.load_state(&tensors, get("adam_t")?.parse()?)?;
+    let best = strip("best.");
+    Ok(LoopState {
+        step: get("step")?.parse()?,
+        batches: get("batches")?.parse()?,
+        best: (!best.is_empty()).then_some(best),
+        best_score: opt("best_score")?,
+        best_step: get("best_step")?.parse()?,
+        last_validation: opt("last_validation")?,
+        stale_validations: get("stale_validations")?.parse()?,
+    })
+}
+
+fn check_config(c: &TrainConfig) -> Result<()> {
+    ensure!(c.steps >= 1, "config.steps must be at least 1");
+    ensure!((1..=1024).contains(&c.batch_size), "config.batch_size must be between 1 and 1024");
+    ensure!((0.0..=0.9).contains(&c.validation_split), "config.validation_split must be between 0 and 0.9");
+    ensure!(c.eval_every >= 1, "config.eval_every must be at least 1");
+    ensure!(c.checkpoint_every >= 1, "config.checkpoint_every must be at least 1");
+    ensure!(c.learning_rate > 0.0 && c.learning_rate.is_finite(), "config.learning_rate must be positive");
+    ensure!(c.weight_decay >= 0.0 && c.weight_decay.is_finite(), "config.weight_decay must be non-negative");
+    ensure!((1..=64).contains(&c.threads), "config.threads must be between 1 and 64");
+    Ok(())
+}
+
+/// Splits the traces into training and validation sets, deterministically from the seed.
+fn split<'a>(traces: &'a [Trace], c: &TrainConfig) -> Result<(Vec<&'a Trace>, Vec<Trace>)> {
+    let take = c.max_traces.unwrap_or(usize::MAX).min(traces.len());
+    let mut all: Vec<&Trace> = traces[..take].iter().collect();
+    if all.is_empty() {
+        bail!("there are no traces to train on");
+    }
+    let mut n_val = (c.validation_split * all.len() as f64).round() as usize;
+    if c.validation_split > 0.0 && all.len() >= 2 {
+        n_val = n_val.clamp(1, all.len() - 1);
+    } else {
+        n_val = 0;
+    }
+    let mut rng = batch_rng(c.seed, u64::MAX, 7);
+    for i in (1..all.len()).rev() {
+        all.swap(i, rng.random_range(0..=i));
+    }
+    let val = all.split_off(all.len() - n_val).into_iter().cloned().collect();
+    Ok((all, val))
+}
+
+/// Trains a policy. Blocking and CPU-bound: run it on its own thread.
+pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<TrainResult> {
+    kernels::flush_denormals();
+    let c = req.config;
+    check_config(c)?;
+    let (train_set, validation) = split(req.traces, c)?;
+    let n_train = train_set.len();
+    let learner = build(req.algorithm, req.schema, req.hierarchy, train_set, c)?;
+    let mut adam = Adam::new(learner.params(), c.learning_rate, c.weight_decay);
+    let mut st = match req.resume {
+        Some(ckpt) => load_checkpoint(ckpt, learner.params(), &mut adam)?,
+        None => LoopState {
+            step: 0,
+            batches: 0,
+            best: None,
+            best_score: None,
+            best_step: 0,
+            last_validation: None,
+            stale_validations: 0,
+        },
+    };
+    let config_of = |model: serde_json::Value| PolicyConfig {
+        algorithm: req.algorithm,
+        schema: req.schema.clone(),
+        hierarchy: req.hierarchy.map(|h| h.spec().clone()),
+        model,
+    };
+    let artifact = |tensors: &HashMap<String, Tensor>| -> Result<PolicyArtifact> {
+        Ok(PolicyArtifact {
+            config: config_of(learner.model_config()),
+            weights: params::to_safetensors(tensors, None)?,
+        })
+    };
+    let started = Instant::now();
+    let start_step = st.step;
+    let (mut loss, mut kl) = (f64::NAN, f64::NAN);
+    let mut stop = StopReason::Completed;
+    while st.step < c.steps {
+        let b = c.batch_size.min(c.steps - st.step);
+        let mut rng = batch_rng(c.seed, st.batches, u64::MAX);
+        let batch: Vec<usize> = (0..b).map(|_| rng.random_range(0..n_train)).collect();
+        let (grads, l, k) = gradients(learner.as_ref(), &adam, &batch, c.threads, c.seed, st.batches)?;
+        ensure!(l.is_finite(), "the loss diverged (not finite) at step {}", st.step);
+        adam.step_with(&grads)?;
+        let before = st.step;
+        st.step += b;
+        st.batches += 1;
+        (loss, kl) = (l / b as f64, k / b as f64);
+
+        let crossed = |every: usize| before / every != st.step / every || st.step == c.steps;
+        if !validation.is_empty() && crossed(c.eval_every) {
+            let now = learner.params().tensors();
+            let policy = Policy::load(&artifact(&now)?)?;
+            let score = evaluate(&policy, &validation)?.exact_match;
+            st.last_validation = Some(score);
+            if st.best_score.is_none_or(|b| score > b) {
+                st.best_score = Some(score);
+                st.best = Some(now);
+                st.best_step = st.step;
+                st.stale_validations = 0;
+            } else {
+                st.stale_validations += 1;
+            }
+            if score >= 1.0 {
+                stop = StopReason::PerfectValidation;
+            } else if c.patience > 0 && st.stale_validations >= c.patience {
+                stop = StopReason::Plateau;
+            }
+        }
+        let elapsed = started.elapsed().as_secs_f64().max(1e-9);
+        let rate = (st.step - start_step) as f64 / elapsed;
+        let progress = Progress {
+            step: st.step,
+            total_steps: c.steps,
+            loss,
+            kl,
+            validation_exact_match: st.last_validation,
+            best_validation_exact_match: st.best_score,
+            traces_per_second: rate,
+            eta_seconds: (c.steps - st.step) as f64 / rate.max(1e-9),
+        };
+        if observer.progress(&progress) == Control::Cancel {
+            return Ok(TrainResult::Cancelled { step: st.step });
+        }
+        if stop != StopReason::Completed {
+            break;
+        }
+        if crossed(c.checkpoint_every) && st.step < c.steps {
+            observer.checkpoint(&save_checkpoint(&st, learner.params(), &adam)?)?;
+        }
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    let kept = match &st.best {
+        Some(best) => best.clone(),
+        None => {
+            st.best_step = st.step;
+            learner.params().tensors()
+        }
+    };
+    Ok(TrainResult::Finished {
+        policy: artifact(&kept)?,
+        metrics: TrainMetrics {
+            steps: st.step,
+            stop_reason: stop,
+            train_traces: n_train,
+            validation_traces: validation.len(),
+            validation_exact_match: st.best_score,
+            best_step: st.best_step,
+            final_loss: loss,
+            final_kl: kl,
+            seconds,
+            traces_per_second: (st.step - start_step) as f64 / seconds.max(1e-9),
+        },
+    })
+}
