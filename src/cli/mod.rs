@@ -1,6 +1,11 @@
 //! The `hilt` command line: one binary for the service, its client and the learning tools.
 
+mod bench_serve;
+mod bench_train;
+mod experiment;
 mod gen;
+mod serve;
+mod token;
 
 use clap::{Parser, Subcommand};
 
@@ -15,11 +20,34 @@ pub struct Cli {
 pub enum Command {
     /// Generate demonstrations from a built-in teacher, as NDJSON (one trace a line).
     Gen(gen::GenArgs),
+    /// Reproduce the HVIL paper's Figure 1: exact match against the number of demos.
+    Experiment(experiment::ExperimentArgs),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(Bench),
+    /// Run the HTTP service: datasets, training jobs, policies and rollouts on SQLite.
+    Serve(crate::config::ServeArgs),
+    /// Make, list and revoke API tokens.
+    Token(token::TokenArgs),
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Bench {
+    /// Training throughput of each algorithm on BubbleSort at batch 4.
+    Train(bench_train::BenchTrainArgs),
+    /// Rollout step latency and throughput at 1, 16 and 64 sessions, beside a bare route,
+    /// and the upload rate of 1,000 traces, on a server on loopback.
+    Serve(bench_serve::BenchServeArgs),
 }
 
 /// Runs the parsed command line.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Gen(args) => gen::run(args),
+        Command::Experiment(args) => experiment::run(args),
+        Command::Bench(Bench::Train(args)) => bench_train::run(args),
+        Command::Bench(Bench::Serve(args)) => bench_serve::run(args),
+        Command::Serve(args) => serve::run(args),
+        Command::Token(args) => token::run(args),
     }
 }

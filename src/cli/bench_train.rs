@@ -1,0 +1,67 @@
+//! `hilt bench train`: training throughput on BubbleSort at batch 4.
+
+use anyhow::Result;
+use clap::Args;
+
+use crate::envs::bubblesort;
+use crate::learn::{self, Algorithm, NoObserver, TrainConfig, TrainRequest, TrainResult};
+
+#[derive(Args, Debug)]
+pub struct BenchTrainArgs {
+    #[arg(long, value_delimiter = ',', default_value = "hvil,bc-lstm")]
+    pub algorithms: Vec<Algorithm>,
+    /// Training traces per measurement.
+    #[arg(long, default_value_t = 4_000)]
+    pub steps: usize,
+    /// Demonstrations to draw batches from.
+    #[arg(long, default_value_t = 40)]
+    pub demos: usize,
+    /// Thread counts to measure (data-parallel over the batch), comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    pub threads: Vec<usize>,
+}
+
+pub fn run(args: BenchTrainArgs) -> Result<()> {
+    let schema = bubblesort::schema();
+    let hierarchy = bubblesort::hierarchy();
+    let demos: Vec<_> = bubblesort::generate(args.demos, 77).into_iter().collect();
+    // Decisions per trace (the teacher's), and steps per trace, to express µs per decision.
+    let decisions: usize = demos.iter().map(|t| t.annotation().map_or(0, |a| a.steps.iter().map(Vec::len).sum())).sum();
+    let steps: usize = demos.iter().map(|t| t.len()).sum();
+    let demos: Vec<_> = demos.into_iter().map(|t| t.without_annotation()).collect();
+    println!(
+        "BubbleSort, {} demos ({:.0} steps and {:.0} call-stack decisions per trace), batch 4, {} traces per run",
+        args.demos,
+        steps as f64 / args.demos as f64,
+        decisions as f64 / args.demos as f64,
+        args.steps
+    );
+    for &threads in &args.threads {
+        for &algorithm in &args.algorithms {
+            let config = TrainConfig { steps: args.steps, threads, seed: 1, ..TrainConfig::default() };
+            let r = learn::train(
+                TrainRequest {
+                    algorithm,
+                    schema: &schema,
+                    hierarchy: Some(&hierarchy),
+                    traces: &demos,
+                    config: &config,
+                    resume: None,
+                },
+                &mut NoObserver,
+            )?;
+            let TrainResult::Finished { metrics, .. } = r else { anyhow::bail!("cancelled") };
+            let per_trace = if algorithm == Algorithm::Hvil { decisions } else { steps } as f64 / args.demos as f64;
+            let unit = if algorithm == Algorithm::Hvil { "decision" } else { "step" };
+            println!(
+                "{}: {:.1} traces/s ({} thread{}, {:.2} µs per {unit})",
+                algorithm.name(),
+                metrics.traces_per_second,
+                threads,
+                if threads == 1 { "" } else { "s" },
+                1e6 / (metrics.traces_per_second * per_trace)
+            );
+        }
+    }
+    Ok(())
+}
