@@ -10,3 +10,8 @@ pub mod envs;
 pub mod policy;
 pub mod learn;
 pub mod cli;
+pub mod config;
+pub mod error;
+pub mod http;
+pub mod jobs;
+pub mod store;

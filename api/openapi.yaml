@@ -1,0 +1,932 @@
+openapi: 3.1.0
+info:
+  title: hilt
+  version: "1"
+  summary: Training service for hierarchical imitation learning.
+  description: |
+    Upload demonstration traces, train hierarchical (HVIL) and flat policies on them, and roll the
+    trained policies out step by step.
+
+    Every error is `application/problem+json` (RFC 9457); a problem about a field of the request
+    carries a JSON `pointer` to it (e.g. `/traces/3/steps/17/observation`).
+
+    Every route but `/healthz`, `/readyz`, `/metrics` and `/openapi.json` needs
+    `Authorization: Bearer <token>`. Scopes nest: `read` < `write` < `admin`. Each operation
+    names the scope it needs in `x-scope`.
+
+    Listings are paginated with `?limit=` (1–500, default 50) and `?cursor=` (the `next_cursor`
+    of the previous page; `null` on the last page).
+  license:
+    name: Apache-2.0
+    identifier: Apache-2.0
+servers:
+  - url: http://127.0.0.1:8080
+security:
+  - bearer: []
+tags:
+  - name: health
+  - name: datasets
+  - name: jobs
+  - name: policies
+  - name: rollout
+  - name: tokens
+
+paths:
+  /healthz:
+    get:
+      tags: [health]
+      operationId: healthz
+      summary: The process is up.
+      security: []
+      x-scope: none
+      responses:
+        "200":
+          description: Up.
+          content:
+            application/json:
+              schema: {type: object, properties: {status: {const: ok}}}
+  /readyz:
+    get:
+      tags: [health]
+      operationId: readyz
+      summary: The process can serve (its database answers).
+      security: []
+      x-scope: none
+      responses:
+        "200":
+          description: Ready.
+          content:
+            application/json:
+              schema: {type: object, properties: {status: {const: ready}}}
+        "503": {$ref: "#/components/responses/Problem"}
+  /metrics:
+    get:
+      tags: [health]
+      operationId: metrics
+      summary: Prometheus metrics (text exposition format).
+      security: []
+      x-scope: none
+      responses:
+        "200":
+          description: Metrics.
+          content:
+            text/plain:
+              schema: {type: string}
+  /openapi.json:
+    get:
+      tags: [health]
+      operationId: openapi
+      summary: This specification, as JSON.
+      security: []
+      x-scope: none
+      responses:
+        "200":
+          description: The spec.
+          content:
+            application/json:
+              schema: {type: object}
+
+  /v1/datasets:
+    get:
+      tags: [datasets]
+      operationId: listDatasets
+      x-scope: read
+      parameters:
+        - $ref: "#/components/parameters/limit"
+        - $ref: "#/components/parameters/cursor"
+      responses:
+        "200":
+          description: A page of datasets, oldest first.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/DatasetPage"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "401": {$ref: "#/components/responses/Problem"}
+    post:
+      tags: [datasets]
+      operationId: createDataset
+      summary: Create a dataset with its schema (or the BubbleSort preset).
+      x-scope: write
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              oneOf:
+                - allOf:
+                    - {$ref: "#/components/schemas/Schema"}
+                    - type: object
+                      required: [name]
+                      properties:
+                        name: {type: string, minLength: 1, maxLength: 200}
+                - type: object
+                  required: [name, preset]
+                  additionalProperties: false
+                  properties:
+                    name: {type: string, minLength: 1, maxLength: 200}
+                    preset: {const: bubblesort}
+      responses:
+        "201":
+          description: Created.
+          headers:
+            Location: {schema: {type: string}}
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Dataset"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "403": {$ref: "#/components/responses/Problem"}
+        "413": {$ref: "#/components/responses/Problem"}
+        "415": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /v1/datasets/{id}:
+    get:
+      tags: [datasets]
+      operationId: getDataset
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}]
+      responses:
+        "200":
+          description: The dataset with its trace and step counts.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Dataset"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+  /v1/datasets/{id}/traces:
+    get:
+      tags: [datasets]
+      operationId: listTraces
+      x-scope: read
+      parameters:
+        - $ref: "#/components/parameters/id"
+        - $ref: "#/components/parameters/limit"
+        - $ref: "#/components/parameters/cursor"
+      responses:
+        "200":
+          description: A page of trace summaries, in upload order.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  items:
+                    type: array
+                    items:
+                      type: object
+                      properties:
+                        id: {type: integer}
+                        steps: {type: integer}
+                        annotated: {type: boolean}
+                        created_at: {type: string, format: date-time}
+                  next_cursor: {type: [string, "null"]}
+        "400": {$ref: "#/components/responses/Problem"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+    post:
+      tags: [datasets]
+      operationId: uploadTraces
+      summary: Upload traces, all or nothing.
+      description: |
+        `application/json` with `{"traces": [...]}`, or `application/x-ndjson` with one trace a
+        line (`application/ndjson` and `application/jsonl` are taken too). The body streams; its
+        limit is the server's `--max-upload-bytes` (256 MiB by default). Every trace is validated
+        against the dataset's schema; one invalid trace rejects the whole upload with a pointer
+        under `/traces/{index}` (for NDJSON, `index` counts the non-empty lines from 0, and
+        `line` gives the 1-based line number).
+      x-scope: write
+      parameters: [{$ref: "#/components/parameters/id"}]
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              required: [traces]
+              additionalProperties: false
+              properties:
+                traces:
+                  type: array
+                  items: {$ref: "#/components/schemas/Trace"}
+          application/x-ndjson:
+            schema: {type: string, description: "One Trace object a line."}
+      responses:
+        "201":
+          description: Stored.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  inserted: {type: integer}
+                  steps: {type: integer}
+                  trace_ids: {type: array, items: {type: integer}}
+        "400": {$ref: "#/components/responses/Problem"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "403": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "413": {$ref: "#/components/responses/Problem"}
+        "415": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /v1/datasets/{id}/traces.ndjson:
+    get:
+      tags: [datasets]
+      operationId: downloadTraces
+      summary: The whole dataset as NDJSON, in upload order; it round-trips exactly.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}]
+      responses:
+        "200":
+          description: One Trace a line.
+          content:
+            application/x-ndjson:
+              schema: {type: string}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+  /v1/datasets/{id}/policies:
+    get:
+      tags: [policies]
+      operationId: listDatasetPolicies
+      summary: Policies trained on this dataset.
+      x-scope: read
+      parameters:
+        - $ref: "#/components/parameters/id"
+        - $ref: "#/components/parameters/limit"
+        - $ref: "#/components/parameters/cursor"
+      responses:
+        "200":
+          description: A page of policies.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/PolicyPage"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+
+  /v1/jobs:
+    get:
+      tags: [jobs]
+      operationId: listJobs
+      x-scope: read
+      parameters:
+        - $ref: "#/components/parameters/limit"
+        - $ref: "#/components/parameters/cursor"
+        - {name: dataset_id, in: query, schema: {type: integer}}
+        - {name: status, in: query, schema: {$ref: "#/components/schemas/JobStatus"}}
+      responses:
+        "200":
+          description: A page of jobs, oldest first.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  items: {type: array, items: {$ref: "#/components/schemas/Job"}}
+                  next_cursor: {type: [string, "null"]}
+        "400": {$ref: "#/components/responses/Problem"}
+        "401": {$ref: "#/components/responses/Problem"}
+    post:
+      tags: [jobs]
+      operationId: createJob
+      summary: Queue a training job.
+      description: |
+        The hierarchy is validated against the dataset's schema, and every annotated trace the
+        job will train on is replayed through it; a misfit is a 422 naming the field
+        (`/hierarchy/...`, or `/hierarchy` with `trace_id` and `trace_pointer` for an annotation).
+        `hvil` needs a hierarchy; the flat algorithms ignore it.
+      x-scope: write
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              required: [dataset_id, algorithm]
+              additionalProperties: false
+              properties:
+                dataset_id: {type: integer}
+                algorithm: {enum: [hvil, bc-lstm, bc-mlp]}
+                hierarchy: {$ref: "#/components/schemas/Hierarchy"}
+                preset: {const: bubblesort}
+                config: {$ref: "#/components/schemas/TrainConfig"}
+      responses:
+        "202":
+          description: Queued.
+          headers:
+            Location: {schema: {type: string}}
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Job"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "403": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+        "415": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /v1/jobs/{id}:
+    get:
+      tags: [jobs]
+      operationId: getJob
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}]
+      responses:
+        "200":
+          description: The job with its live progress.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Job"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+  /v1/jobs/{id}/cancel:
+    post:
+      tags: [jobs]
+      operationId: cancelJob
+      summary: Cancel a job.
+      description: A queued job is cancelled at once (200); a running one stops at its next step (202).
+      x-scope: write
+      parameters: [{$ref: "#/components/parameters/id"}]
+      responses:
+        "200":
+          description: Cancelled.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Job"}
+        "202":
+          description: The running job will stop at its next step.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Job"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "403": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+  /v1/jobs/{id}/events:
+    get:
+      tags: [jobs]
+      operationId: jobEvents
+      summary: Server-sent events of a job's metrics.
+      description: |
+        `status` (the Job) when its status changes, `progress` (the Progress) on every report while
+        it runs, and a last `end` (the final Job) once it has ended; then the stream closes.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}]
+      responses:
+        "200":
+          description: An event stream.
+          content:
+            text/event-stream:
+              schema: {type: string}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+
+  /v1/policies:
+    get:
+      tags: [policies]
+      operationId: listPolicies
+      x-scope: read
+      parameters:
+        - $ref: "#/components/parameters/limit"
+        - $ref: "#/components/parameters/cursor"
+        - {name: dataset_id, in: query, schema: {type: integer}}
+      responses:
+        "200":
+          description: A page of policies, oldest first.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/PolicyPage"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "401": {$ref: "#/components/responses/Problem"}
+  /v1/policies/{id}:
+    get:
+      tags: [policies]
+      operationId: getPolicy
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}]
+      responses:
+        "200":
+          description: Metadata and metrics.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Policy"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+  /v1/policies/{id}/weights:
+    get:
+      tags: [policies]
+      operationId: getPolicyWeights
+      summary: The weights, as safetensors.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}]
+      responses:
+        "200":
+          description: safetensors bytes.
+          content:
+            application/octet-stream:
+              schema: {type: string, contentEncoding: binary}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+  /v1/policies/{id}/config.json:
+    get:
+      tags: [policies]
+      operationId: getPolicyConfig
+      summary: config.json, which rebuilds the models beside the weights.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}]
+      responses:
+        "200":
+          description: The policy config (algorithm, schema, hierarchy, model sizes).
+          content:
+            application/json:
+              schema: {type: object}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+  /v1/policies/{id}/sessions:
+    post:
+      tags: [rollout]
+      operationId: createSession
+      summary: Start a rollout session.
+      description: Sessions idle longer than the server's timeout are closed; the number open at once is capped (429).
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}]
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              additionalProperties: false
+              properties:
+                task: {type: array, items: {type: number}}
+      responses:
+        "201":
+          description: Opened.
+          headers:
+            Location: {schema: {type: string}}
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  id: {type: string}
+                  policy_id: {type: integer}
+                  idle_timeout_seconds: {type: integer}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "415": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
+  /v1/policies/{id}/act:
+    post:
+      tags: [rollout]
+      operationId: act
+      summary: Stateless rollout step.
+      description: |
+        Start with `{task, observation}`; go on with `{state, observation}`, passing the `state`
+        of the previous answer. The state is opaque and signed: it works only with this policy.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}]
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              required: [observation]
+              additionalProperties: false
+              properties:
+                state: {type: string}
+                task: {type: array, items: {type: number}}
+                observation: {type: array, items: {type: number}}
+      responses:
+        "200":
+          description: The action and the next state.
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - {$ref: "#/components/schemas/StepAnswer"}
+                  - type: object
+                    properties:
+                      state: {type: string}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+        "415": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /v1/policies/{id}/evaluate:
+    post:
+      tags: [policies]
+      operationId: evaluatePolicy
+      summary: Exact match, per-step accuracy and structure recovery on a dataset or on given traces.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}]
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              additionalProperties: false
+              properties:
+                dataset_id: {type: integer}
+                max_traces: {type: integer, minimum: 1}
+                traces: {type: array, items: {$ref: "#/components/schemas/Trace"}}
+      responses:
+        "200":
+          description: The evaluation.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  policy_id: {type: integer}
+                  traces: {type: integer}
+                  exact_match: {type: number}
+                  per_step_accuracy: {type: number}
+                  structure_recovery: {type: [number, "null"]}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "415": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+
+  /v1/sessions/{id}:
+    get:
+      tags: [rollout]
+      operationId: getSession
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/key"}]
+      responses:
+        "200":
+          description: The session.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  id: {type: string}
+                  policy_id: {type: integer}
+                  steps: {type: integer}
+                  done: {type: boolean}
+                  age_seconds: {type: number}
+                  idle_seconds: {type: number}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+    delete:
+      tags: [rollout]
+      operationId: deleteSession
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/key"}]
+      responses:
+        "204": {description: Ended.}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+  /v1/sessions/{id}/step:
+    post:
+      tags: [rollout]
+      operationId: step
+      summary: Feed one observation; get the policy's action.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/key"}]
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              required: [observation]
+              additionalProperties: false
+              properties:
+                observation: {type: array, items: {type: number}}
+      responses:
+        "200":
+          description: The action (`null` for termination), whether the episode is over, and the call stack.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/StepAnswer"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+        "415": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /v1/sessions/batch:
+    post:
+      tags: [rollout]
+      operationId: batchStep
+      summary: Step many sessions in one request (at most 1,024); each item succeeds or fails on its own.
+      x-scope: read
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              required: [steps]
+              additionalProperties: false
+              properties:
+                steps:
+                  type: array
+                  maxItems: 1024
+                  items:
+                    type: object
+                    required: [session_id, observation]
+                    properties:
+                      session_id: {type: string}
+                      observation: {type: array, items: {type: number}}
+      responses:
+        "200":
+          description: One result per item, in order.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  results:
+                    type: array
+                    items:
+                      type: object
+                      properties:
+                        session_id: {type: string}
+                        ok: {type: boolean}
+                        result: {$ref: "#/components/schemas/StepAnswer"}
+                        error: {$ref: "#/components/schemas/Problem"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "415": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+
+  /v1/tokens:
+    get:
+      tags: [tokens]
+      operationId: listTokens
+      x-scope: admin
+      responses:
+        "200":
+          description: Tokens (never their secrets).
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  items:
+                    type: array
+                    items:
+                      type: object
+                      properties:
+                        id: {type: string}
+                        scope: {$ref: "#/components/schemas/Scope"}
+                        name: {type: string}
+                        created_at: {type: string, format: date-time}
+                        revoked: {type: boolean}
+                  next_cursor: {type: "null"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "403": {$ref: "#/components/responses/Problem"}
+    post:
+      tags: [tokens]
+      operationId: createToken
+      summary: Make a token; the answer is the only time its secret is shown.
+      x-scope: admin
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              required: [scope]
+              additionalProperties: false
+              properties:
+                scope: {$ref: "#/components/schemas/Scope"}
+                name: {type: string, maxLength: 200}
+      responses:
+        "201":
+          description: Made.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  id: {type: string}
+                  token: {type: string}
+                  scope: {$ref: "#/components/schemas/Scope"}
+                  name: {type: string}
+        "401": {$ref: "#/components/responses/Problem"}
+        "403": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /v1/tokens/{id}:
+    delete:
+      tags: [tokens]
+      operationId: revokeToken
+      summary: Revoke a token (servers stop honouring it within 30 s).
+      x-scope: admin
+      parameters: [{$ref: "#/components/parameters/key"}]
+      responses:
+        "204": {description: Revoked.}
+        "401": {$ref: "#/components/responses/Problem"}
+        "403": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+
+components:
+  securitySchemes:
+    bearer:
+      type: http
+      scheme: bearer
+      description: "`hilt_<id>_<secret>` tokens, or the bootstrap token from HILT_ADMIN_TOKEN."
+  parameters:
+    id:
+      name: id
+      in: path
+      required: true
+      schema: {type: integer, minimum: 1}
+    key:
+      name: id
+      in: path
+      required: true
+      schema: {type: string}
+    limit:
+      name: limit
+      in: query
+      schema: {type: integer, minimum: 1, maximum: 500, default: 50}
+    cursor:
+      name: cursor
+      in: query
+      schema: {type: string}
+  responses:
+    Problem:
+      description: A problem (RFC 9457).
+      content:
+        application/problem+json:
+          schema: {$ref: "#/components/schemas/Problem"}
+  schemas:
+    Problem:
+      type: object
+      required: [type, title, status, detail]
+      properties:
+        type: {type: string, examples: ["urn:hilt:problem:invalid-field"]}
+        title: {type: string}
+        status: {type: integer}
+        detail: {type: string}
+        pointer: {type: string, description: "JSON pointer to the offending field of the request."}
+        errors:
+          type: array
+          items:
+            type: object
+            properties:
+              pointer: {type: string}
+              detail: {type: string}
+    Scope: {enum: [read, write, admin]}
+    Schema:
+      type: object
+      required: [observation_dim, actions]
+      properties:
+        observation_dim: {type: integer, minimum: 1}
+        actions:
+          type: array
+          minItems: 1
+          items:
+            oneOf:
+              - {type: string}
+              - type: object
+                required: [name]
+                properties:
+                  name: {type: string}
+                  arg_choices: {type: integer, minimum: 0}
+        task_dim: {type: integer, minimum: 0, default: 0}
+    Dataset:
+      allOf:
+        - {$ref: "#/components/schemas/Schema"}
+        - type: object
+          properties:
+            id: {type: integer}
+            name: {type: string}
+            trace_count: {type: integer}
+            step_count: {type: integer}
+            annotated_count: {type: integer}
+            created_at: {type: string, format: date-time}
+    DatasetPage:
+      type: object
+      properties:
+        items: {type: array, items: {$ref: "#/components/schemas/Dataset"}}
+        next_cursor: {type: [string, "null"]}
+    Trace:
+      type: object
+      required: [steps]
+      additionalProperties: false
+      properties:
+        task: {type: array, items: {type: number}}
+        steps:
+          type: array
+          minItems: 2
+          description: The last step's action is null (termination).
+          items:
+            type: object
+            required: [observation, action]
+            additionalProperties: false
+            properties:
+              observation: {type: array, items: {type: number}}
+              action: {type: [string, "null"]}
+              arg: {type: integer, minimum: 0}
+        annotation:
+          type: array
+          description: |
+            The teacher's call-stack decisions, one list per step: a procedure or action name,
+            `[name, arg]`, or null (the top procedure returns). Each step's list ends with its
+            action; the final step's holds only returns.
+          items:
+            type: array
+            items:
+              oneOf:
+                - {type: "null"}
+                - {type: string}
+                - {type: array, prefixItems: [{type: string}, {type: integer}]}
+    Hierarchy:
+      type: object
+      required: [root, procedures]
+      additionalProperties: false
+      properties:
+        root: {type: string}
+        procedures:
+          type: array
+          items:
+            type: object
+            required: [name, calls]
+            additionalProperties: false
+            properties:
+              name: {type: string}
+              calls: {type: array, items: {type: string}}
+              clocked: {type: boolean, default: false}
+              arg_size: {type: integer, minimum: 0}
+    TrainConfig:
+      type: object
+      additionalProperties: false
+      description: Every field has a default.
+      properties:
+        steps: {type: integer, minimum: 1, default: 50000, description: Training traces to see in all.}
+        batch_size: {type: integer, minimum: 1, default: 4}
+        seed: {type: integer, default: 0}
+        max_traces: {type: [integer, "null"], minimum: 1, description: Use at most this many traces (the first ones).}
+        validation_split: {type: number, minimum: 0, exclusiveMaximum: 1, default: 0}
+        eval_every: {type: integer, minimum: 1, default: 2000}
+        patience: {type: integer, minimum: 0, default: 0}
+        checkpoint_every: {type: integer, minimum: 1, default: 5000}
+        learning_rate: {type: number, default: 0.001}
+        weight_decay: {type: number, default: 0.001}
+        threads: {type: integer, minimum: 1, default: 1}
+    Progress:
+      type: object
+      properties:
+        step: {type: integer}
+        total_steps: {type: integer}
+        loss: {type: [number, "null"]}
+        kl: {type: [number, "null"]}
+        validation_exact_match: {type: [number, "null"]}
+        best_validation_exact_match: {type: [number, "null"]}
+        traces_per_second: {type: [number, "null"]}
+        eta_seconds: {type: [number, "null"]}
+    JobStatus: {enum: [queued, running, succeeded, failed, cancelled]}
+    Job:
+      type: object
+      properties:
+        id: {type: integer}
+        dataset_id: {type: integer}
+        algorithm: {type: string}
+        status: {$ref: "#/components/schemas/JobStatus"}
+        progress: {$ref: "#/components/schemas/Progress"}
+        policy_id: {type: [integer, "null"]}
+        error: {type: [string, "null"]}
+        attempt: {type: integer}
+        max_attempts: {type: integer}
+        cancel_requested: {type: boolean}
+        config: {$ref: "#/components/schemas/TrainConfig"}
+        hierarchy: {oneOf: [{$ref: "#/components/schemas/Hierarchy"}, {type: "null"}]}
+        created_at: {type: string, format: date-time}
+        started_at: {type: [string, "null"], format: date-time}
+        finished_at: {type: [string, "null"], format: date-time}
+        heartbeat_at: {type: [string, "null"], format: date-time}
+    Policy:
+      type: object
+      properties:
+        id: {type: integer}
+        job_id: {type: integer}
+        dataset_id: {type: integer}
+        algorithm: {type: string}
+        config: {type: object}
+        train_config: {$ref: "#/components/schemas/TrainConfig"}
+        metrics: {type: object}
+        weights_bytes: {type: integer}
+        created_at: {type: string, format: date-time}
+        links:
+          type: object
+          properties:
+            weights: {type: string}
+            config: {type: string}
+    PolicyPage:
+      type: object
+      properties:
+        items: {type: array, items: {$ref: "#/components/schemas/Policy"}}
+        next_cursor: {type: [string, "null"]}
+    StepAnswer:
+      type: object
+      required: [action, done, stack]
+      properties:
+        action: {type: [string, "null"], description: "The action's name; null for termination."}
+        arg: {type: integer}
+        done: {type: boolean}
+        stack: {type: array, items: {type: string}, description: "Procedure names, root first."}

@@ -1,0 +1,416 @@
+//! `hilt bench serve`: rollout step latency and throughput at several concurrency levels beside
+//! a bare route (`GET /healthz`) of the same server under the same load, and the upload rate of
+//! a 1,000-trace upload. Everything runs on loopback, in this process, bounded in requests and
+//! in time.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use serde_json::{json, Value};
+
+use crate::config::Config;
+use crate::envs::bubblesort::{self, Env};
+use crate::http::server;
+
+#[derive(Args, Debug)]
+pub struct BenchServeArgs {
+    /// Use this policy instead of training one (it must be in --data-dir).
+    #[arg(long, requires = "data_dir")]
+    pub policy: Option<i64>,
+    /// Serve this data directory (default: a fresh temporary one, removed afterwards).
+    #[arg(long)]
+    pub data_dir: Option<PathBuf>,
+    /// Concurrent sessions (and concurrent bare requests) to measure at.
+    #[arg(long, value_delimiter = ',', default_value = "1,16,64")]
+    pub concurrency: Vec<usize>,
+    /// Most requests per measurement.
+    #[arg(long, default_value_t = 20_000)]
+    pub requests: usize,
+    /// Most seconds per measurement.
+    #[arg(long, default_value_t = 5.0)]
+    pub seconds: f64,
+    /// Traces in the upload measured.
+    #[arg(long, default_value_t = 1_000)]
+    pub upload_traces: usize,
+    /// Training traces of the small HVIL job trained when no --policy is given.
+    #[arg(long, default_value_t = 400)]
+    pub train_steps: usize,
+}
+
+/// Latency figures of one measurement.
+#[derive(Debug, Clone)]
+pub struct Figures {
+    pub requests: usize,
+    pub errors: usize,
+    pub p50_us: f64,
+    pub p99_us: f64,
+    pub per_second: f64,
+}
+
+fn figures(mut lat_us: Vec<u32>, errors: usize, elapsed: Duration) -> Figures {
+    lat_us.sort_unstable();
+    let pct = |q: f64| {
+        if lat_us.is_empty() {
+            f64::NAN
+        } else {
+            lat_us[((lat_us.len() as f64 * q) as usize).min(lat_us.len() - 1)] as f64
+        }
+    };
+    Figures {
+        requests: lat_us.len(),
+        errors,
+        p50_us: pct(0.50),
+        p99_us: pct(0.99),
+        per_second: lat_us.len() as f64 / elapsed.as_secs_f64(),
+    }
+}
+
+struct Client {
+    http: reqwest::Client,
+    base: String,
+    auth: String,
+}
+
+impl Client {
+    async fn post(&self, path: &str, body: &Value) -> Result<reqwest::Response> {
+        Ok(self
+            .http
+            .post(format!("{}{path}", self.base))
+            .header("authorization", &self.auth)
+            .json(body)
+            .send()
+            .await?)
+    }
+    async fn get_json(&self, path: &str) -> Result<Value> {
+        let r = self
+            .http
+            .get(format!("{}{path}", self.base))
+            .header("authorization", &self.auth)
+            .send()
+            .await?;
+        let status = r.status();
+        let v: Value = r.json().await?;
+        anyhow::ensure!(status.is_success(), "GET {path}: {status} {v}");
+        Ok(v)
+    }
+}
+
+pub fn run(args: BenchServeArgs) -> Result<()> {
+    let (dir, temporary) = match &args.data_dir {
+        Some(d) => (d.clone(), false),
+        None => {
+            let mut r = [0u8; 6];
+            rand::RngCore::fill_bytes(&mut rand::rng(), &mut r);
+            let name: String = r.iter().map(|b| format!("{b:02x}")).collect();
+            (
+                std::env::temp_dir().join(format!("hilt-bench-{name}")),
+                true,
+            )
+        }
+    };
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    let result = rt.block_on(bench(&args, dir.clone()));
+    drop(rt);
+    if temporary {
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    result
+}
+
+async fn bench(args: &BenchServeArgs, dir: PathBuf) -> Result<()> {
+    let (token, _, _) = crate::store::tokens::generate();
+    let mut config = Config::for_data_dir(&dir);
+    config.admin_token = Some(token.clone());
+    // An existing data dir may hold queued jobs of its own: leave them alone.
+    config.workers = usize::from(args.policy.is_none());
+    let server = server::start(config).await?;
+    let client = Arc::new(Client {
+        http: reqwest::Client::builder()
+            .tcp_nodelay(true)
+            .pool_max_idle_per_host(256)
+            .build()?,
+        base: server.url(),
+        auth: format!("Bearer {token}"),
+    });
+    println!(
+        "hilt bench serve: server on {} (loopback, in this process, {} cores)",
+        server.addr,
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    );
+
+    // Upload.
+    let schema = bubblesort::schema();
+    let traces = bubblesort::generate(args.upload_traces, 1);
+    let steps: usize = traces.iter().map(|t| t.len()).sum();
+    let body = serde_json::to_vec(&json!({
+        "traces": traces.iter().map(|t| t.to_spec(&schema)).collect::<Vec<_>>()
+    }))?;
+    let mut rates = Vec::new();
+    let mut first_dataset = None;
+    for _ in 0..3 {
+        let ds = client
+            .post(
+                "/v1/datasets",
+                &json!({"name": "bench", "preset": "bubblesort"}),
+            )
+            .await?
+            .json::<Value>()
+            .await?;
+        let ds_id = ds["id"].as_i64().context("dataset id")?;
+        first_dataset.get_or_insert(ds_id);
+        let start = Instant::now();
+        let r = client
+            .http
+            .post(format!("{}/v1/datasets/{ds_id}/traces", client.base))
+            .header("authorization", &client.auth)
+            .header("content-type", "application/json")
+            .body(body.clone())
+            .send()
+            .await?;
+        let status = r.status();
+        let answer: Value = r.json().await?;
+        let secs = start.elapsed().as_secs_f64();
+        anyhow::ensure!(status.as_u16() == 201, "upload failed: {status} {answer}");
+        rates.push(steps as f64 / secs);
+    }
+    rates.sort_by(f64::total_cmp);
+    println!(
+        "upload: {} traces, {} steps, {:.1} MB JSON in one request: median {:.0} steps/s, best {:.0} steps/s (target >= 100000)",
+        args.upload_traces,
+        steps,
+        body.len() as f64 / 1e6,
+        rates[rates.len() / 2],
+        rates[rates.len() - 1]
+    );
+
+    let policy_id = match args.policy {
+        Some(p) => p,
+        None => train_policy(&client, first_dataset.expect("a dataset"), args.train_steps).await?,
+    };
+    // Load it once before measuring.
+    let warm = client
+        .post(
+            &format!("/v1/policies/{policy_id}/sessions"),
+            &json!({"task": [3.0]}),
+        )
+        .await?;
+    anyhow::ensure!(
+        warm.status().as_u16() == 201,
+        "policy {policy_id}: {}",
+        warm.text().await?
+    );
+
+    println!(
+        "{:>5} {:<24} {:>8} {:>7} {:>9} {:>9} {:>10} {:>7}",
+        "conc", "route", "requests", "errors", "p50 µs", "p99 µs", "req/s", "× bare"
+    );
+    for &c in &args.concurrency {
+        let bare = measure_bare(&client, c, args.requests, args.seconds).await;
+        let step = measure_steps(&client, policy_id, c, args.requests, args.seconds).await;
+        let row = |name: &str, f: &Figures, ratio: Option<f64>| {
+            println!(
+                "{:>5} {:<24} {:>8} {:>7} {:>9.0} {:>9.0} {:>10.0} {:>7}",
+                c,
+                name,
+                f.requests,
+                f.errors,
+                f.p50_us,
+                f.p99_us,
+                f.per_second,
+                ratio.map(|r| format!("{r:.2}")).unwrap_or_default()
+            )
+        };
+        row("GET /healthz (bare)", &bare, None);
+        row(
+            "POST /v1/sessions/…/step",
+            &step,
+            Some(step.per_second / bare.per_second),
+        );
+    }
+    println!("targets: step p50 <= 200 µs, p99 <= 1000 µs, throughput >= 0.70 x bare");
+    server.shutdown().await
+}
+
+async fn train_policy(client: &Client, dataset_id: i64, steps: usize) -> Result<i64> {
+    let job = client
+        .post(
+            "/v1/jobs",
+            &json!({"dataset_id": dataset_id, "algorithm": "hvil", "preset": "bubblesort",
+                    "config": {"steps": steps, "max_traces": 40, "seed": 1}}),
+        )
+        .await?
+        .json::<Value>()
+        .await?;
+    let id = job["id"]
+        .as_i64()
+        .with_context(|| format!("job not created: {job}"))?;
+    let start = Instant::now();
+    println!("training a small HVIL policy for the rollouts (job {id}, {steps} traces) ...");
+    loop {
+        let j = client.get_json(&format!("/v1/jobs/{id}")).await?;
+        match j["status"].as_str() {
+            Some("succeeded") => {
+                println!("  trained in {:.1} s", start.elapsed().as_secs_f64());
+                return j["policy_id"].as_i64().context("policy id");
+            }
+            Some("failed") | Some("cancelled") => bail!("the training job ended: {j}"),
+            _ if start.elapsed() > Duration::from_secs(600) => {
+                bail!("training took over 10 minutes")
+            }
+            _ => tokio::time::sleep(Duration::from_millis(200)).await,
+        }
+    }
+}
+
+/// `c` tasks request `GET /healthz` until `max` requests or `seconds` are done.
+async fn measure_bare(client: &Arc<Client>, c: usize, max: usize, seconds: f64) -> Figures {
+    let issued = Arc::new(AtomicUsize::new(0));
+    let deadline = Instant::now() + Duration::from_secs_f64(seconds);
+    let start = Instant::now();
+    let tasks: Vec<_> = (0..c)
+        .map(|_| {
+            let client = client.clone();
+            let issued = issued.clone();
+            tokio::spawn(async move {
+                let (mut lat, mut errors) = (Vec::new(), 0usize);
+                let url = format!("{}/healthz", client.base);
+                while issued.fetch_add(1, Ordering::Relaxed) < max && Instant::now() < deadline {
+                    let t = Instant::now();
+                    let ok = match client
+                        .http
+                        .get(&url)
+                        .header("authorization", &client.auth)
+                        .send()
+                        .await
+                    {
+                        Ok(r) => r.status().is_success() && r.bytes().await.is_ok(),
+                        Err(_) => false,
+                    };
+                    if ok {
+                        lat.push(t.elapsed().as_micros() as u32);
+                    } else {
+                        errors += 1;
+                    }
+                }
+                (lat, errors)
+            })
+        })
+        .collect();
+    collect(tasks, start).await
+}
+
+async fn collect(
+    tasks: Vec<tokio::task::JoinHandle<(Vec<u32>, usize)>>,
+    start: Instant,
+) -> Figures {
+    let mut all = Vec::new();
+    let mut errors = 0;
+    for t in tasks {
+        if let Ok((lat, e)) = t.await {
+            all.extend(lat);
+            errors += e;
+        }
+    }
+    figures(all, errors, start.elapsed())
+}
+
+/// `c` sessions step through BubbleSort episodes (the environment runs here, fed the policy's
+/// actions) until `max` steps or `seconds` are done. Only the step requests are timed.
+async fn measure_steps(
+    client: &Arc<Client>,
+    policy: i64,
+    c: usize,
+    max: usize,
+    seconds: f64,
+) -> Figures {
+    let issued = Arc::new(AtomicUsize::new(0));
+    let deadline = Instant::now() + Duration::from_secs_f64(seconds);
+    let start = Instant::now();
+    let tasks: Vec<_> = (0..c)
+        .map(|worker| {
+            let client = client.clone();
+            let issued = issued.clone();
+            tokio::spawn(async move {
+                let (mut lat, mut errors) = (Vec::new(), 0usize);
+                let mut rng =
+                    <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(worker as u64);
+                'episodes: while Instant::now() < deadline && issued.load(Ordering::Relaxed) < max {
+                    let mut env = Env::random(&mut rng);
+                    let Ok(r) = client
+                        .post(
+                            &format!("/v1/policies/{policy}/sessions"),
+                            &json!({"task": env.task()}),
+                        )
+                        .await
+                    else {
+                        errors += 1;
+                        continue;
+                    };
+                    let Ok(s) = r.json::<Value>().await else {
+                        errors += 1;
+                        continue;
+                    };
+                    let Some(sid) = s["id"].as_str().map(str::to_owned) else {
+                        errors += 1;
+                        continue;
+                    };
+                    let url = format!("{}/v1/sessions/{sid}/step", client.base);
+                    for _ in 0..400 {
+                        if issued.fetch_add(1, Ordering::Relaxed) >= max
+                            || Instant::now() >= deadline
+                        {
+                            break;
+                        }
+                        let body = json!({"observation": env.observation().to_vec()});
+                        let t = Instant::now();
+                        let res = client
+                            .http
+                            .post(&url)
+                            .header("authorization", &client.auth)
+                            .json(&body)
+                            .send()
+                            .await;
+                        let answer = match res {
+                            Ok(r) if r.status().is_success() => r.json::<Value>().await.ok(),
+                            _ => None,
+                        };
+                        let Some(answer) = answer else {
+                            errors += 1;
+                            break;
+                        };
+                        lat.push(t.elapsed().as_micros() as u32);
+                        if answer["done"].as_bool() == Some(true) {
+                            break;
+                        }
+                        match answer["action"]
+                            .as_str()
+                            .and_then(|a| bubblesort::ACTIONS.iter().position(|x| *x == a))
+                        {
+                            Some(a) => env.act(a),
+                            None => break,
+                        }
+                    }
+                    let _ = client
+                        .http
+                        .delete(format!("{}/v1/sessions/{sid}", client.base))
+                        .header("authorization", &client.auth)
+                        .send()
+                        .await;
+                    if Instant::now() >= deadline {
+                        break 'episodes;
+                    }
+                }
+                (lat, errors)
+            })
+        })
+        .collect();
+    collect(tasks, start).await
+}

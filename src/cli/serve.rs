@@ -1,0 +1,70 @@
+//! `hilt serve`: the HTTP service with its in-process training workers.
+
+use anyhow::Context;
+
+use crate::config::{Config, ServeArgs};
+use crate::http::auth::Bootstrap;
+use crate::http::server;
+
+/// Logs go to stderr: `RUST_LOG` filters them (default `info`), `HILT_LOG_FORMAT=json` makes
+/// them JSON lines.
+pub fn init_tracing() {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    let json = std::env::var("HILT_LOG_FORMAT").is_ok_and(|v| v == "json");
+    let _ = if json {
+        builder.json().try_init()
+    } else {
+        builder.try_init()
+    };
+}
+
+pub fn run(args: ServeArgs) -> anyhow::Result<()> {
+    init_tracing();
+    let config = Config::from_args(args)?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    rt.block_on(async move {
+        let server = server::start(config).await?;
+        match &server.bootstrap {
+            Bootstrap::Generated { token, path } => {
+                println!(
+                    "admin token (shown once; also saved to {}): {token}",
+                    path.display()
+                );
+            }
+            Bootstrap::FromEnv => println!("admin token: the one in HILT_ADMIN_TOKEN"),
+            Bootstrap::Existing => {}
+        }
+        println!("hilt listening on {}", server.url());
+        shutdown_signal().await;
+        tracing::info!("shutting down: stopping jobs and draining requests");
+        server.shutdown().await
+    })
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = term => {}
+    }
+}

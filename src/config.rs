@@ -1,0 +1,104 @@
+//! The service's configuration, read once at start (flags, with `HILT_*` environment variables
+//! as fallbacks) and shared read-only from then on.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::Args;
+
+/// `hilt serve` flags; every one can also be set through the environment variable shown.
+#[derive(Args, Debug, Clone)]
+pub struct ServeArgs {
+    /// Directory holding the SQLite database and the generated admin token.
+    #[arg(long, env = "HILT_DATA_DIR", default_value = "./hilt-data")]
+    pub data_dir: PathBuf,
+    /// Address to listen on.
+    #[arg(long, env = "HILT_ADDR", default_value = "127.0.0.1:8080")]
+    pub addr: SocketAddr,
+    /// Training jobs run at once (each on its own thread).
+    #[arg(long, env = "HILT_WORKERS", default_value_t = 1)]
+    pub workers: usize,
+    /// Largest trace upload, in bytes.
+    #[arg(long, env = "HILT_MAX_UPLOAD_BYTES", default_value_t = 256 * 1024 * 1024)]
+    pub max_upload_bytes: usize,
+    /// Largest JSON body of any other request, in bytes.
+    #[arg(long, env = "HILT_MAX_JSON_BYTES", default_value_t = 16 * 1024 * 1024)]
+    pub max_json_bytes: usize,
+    /// Most rollout sessions open at once.
+    #[arg(long, env = "HILT_MAX_SESSIONS", default_value_t = 10_000)]
+    pub max_sessions: usize,
+    /// A session unused for this many seconds is closed.
+    #[arg(long, env = "HILT_SESSION_IDLE_SECS", default_value_t = 900)]
+    pub session_idle_secs: u64,
+    /// Seconds a job's lease lasts without a heartbeat.
+    #[arg(long, env = "HILT_LEASE_SECS", default_value_t = 30)]
+    pub lease_secs: u64,
+    /// Attempts a job gets before a lost lease fails it.
+    #[arg(long, env = "HILT_MAX_ATTEMPTS", default_value_t = 3)]
+    pub max_attempts: u32,
+}
+
+/// The configuration in force, derived once from [`ServeArgs`].
+#[derive(Debug, Clone)]
+pub struct Config {
+    pub data_dir: PathBuf,
+    pub addr: SocketAddr,
+    pub workers: usize,
+    pub max_upload_bytes: usize,
+    pub max_json_bytes: usize,
+    pub max_sessions: usize,
+    pub session_idle: Duration,
+    pub lease: Duration,
+    /// How often a running job renews its lease and records its progress.
+    pub heartbeat: Duration,
+    pub max_attempts: u32,
+    /// Policies kept loaded in memory.
+    pub policy_cache: usize,
+    /// The bootstrap admin token, from `HILT_ADMIN_TOKEN`.
+    pub admin_token: Option<String>,
+}
+
+impl Config {
+    pub fn from_args(args: ServeArgs) -> anyhow::Result<Config> {
+        anyhow::ensure!(args.lease_secs >= 2, "--lease-secs must be at least 2");
+        anyhow::ensure!(args.max_attempts >= 1, "--max-attempts must be at least 1");
+        anyhow::ensure!(args.max_sessions >= 1, "--max-sessions must be at least 1");
+        let lease = Duration::from_secs(args.lease_secs);
+        let admin_token = std::env::var("HILT_ADMIN_TOKEN")
+            .ok()
+            .filter(|t| !t.is_empty());
+        Ok(Config {
+            data_dir: args.data_dir,
+            addr: args.addr,
+            workers: args.workers,
+            max_upload_bytes: args.max_upload_bytes,
+            max_json_bytes: args.max_json_bytes,
+            max_sessions: args.max_sessions,
+            session_idle: Duration::from_secs(args.session_idle_secs.max(1)),
+            heartbeat: (lease / 5).clamp(Duration::from_millis(200), Duration::from_secs(1)),
+            lease,
+            max_attempts: args.max_attempts,
+            policy_cache: 32,
+            admin_token,
+        })
+    }
+
+    /// A configuration for tests and benchmarks: a data dir, port 0, defaults otherwise.
+    pub fn for_data_dir(data_dir: impl Into<PathBuf>) -> Config {
+        Config {
+            data_dir: data_dir.into(),
+            addr: SocketAddr::from(([127, 0, 0, 1], 0)),
+            workers: 1,
+            max_upload_bytes: 256 * 1024 * 1024,
+            max_json_bytes: 16 * 1024 * 1024,
+            max_sessions: 10_000,
+            session_idle: Duration::from_secs(900),
+            lease: Duration::from_secs(30),
+            heartbeat: Duration::from_secs(1),
+            max_attempts: 3,
+            policy_cache: 32,
+            admin_token: None,
+        }
+    }
+}

@@ -1,0 +1,287 @@
+//! One error type for the HTTP API, answered as `application/problem+json` (RFC 9457).
+//!
+//! Client errors name what is wrong and, for a bad field, point at it with a JSON pointer
+//! (`"pointer": "/traces/3/steps/17/observation"`). Server errors are logged in full and answered
+//! with a generic detail.
+
+use axum::http::{header, HeaderName, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use serde_json::{json, Map, Value};
+
+use crate::domain::FieldError;
+
+pub const PROBLEM_JSON: &str = "application/problem+json";
+
+#[derive(Debug, Clone)]
+pub struct ApiError {
+    pub status: StatusCode,
+    /// Short slug, the last part of the problem `type` URI.
+    pub kind: &'static str,
+    pub detail: String,
+    pub pointer: Option<String>,
+    /// Extension members of the problem object.
+    pub extensions: Map<String, Value>,
+    headers: Vec<(HeaderName, HeaderValue)>,
+}
+
+pub type ApiResult<T> = Result<T, ApiError>;
+
+impl ApiError {
+    pub fn new(status: StatusCode, kind: &'static str, detail: impl Into<String>) -> Self {
+        ApiError {
+            status,
+            kind,
+            detail: detail.into(),
+            pointer: None,
+            extensions: Map::new(),
+            headers: Vec::new(),
+        }
+    }
+
+    /// 400: the request cannot be read (bad syntax, bad query parameter).
+    pub fn bad_request(detail: impl Into<String>) -> Self {
+        Self::new(StatusCode::BAD_REQUEST, "bad-request", detail)
+    }
+    /// 401, with `WWW-Authenticate: Bearer`.
+    pub fn unauthorized(detail: impl Into<String>) -> Self {
+        Self::new(StatusCode::UNAUTHORIZED, "unauthorized", detail).with_header(
+            header::WWW_AUTHENTICATE,
+            HeaderValue::from_static("Bearer realm=\"hilt\""),
+        )
+    }
+    /// 403: the token is valid but its scope is too small.
+    pub fn forbidden(detail: impl Into<String>) -> Self {
+        Self::new(StatusCode::FORBIDDEN, "forbidden", detail)
+    }
+    pub fn not_found(detail: impl Into<String>) -> Self {
+        Self::new(StatusCode::NOT_FOUND, "not-found", detail)
+    }
+    pub fn method_not_allowed() -> Self {
+        Self::new(
+            StatusCode::METHOD_NOT_ALLOWED,
+            "method-not-allowed",
+            "this route does not take that method",
+        )
+    }
+    /// 409: the request fits, but not the resource's current state.
+    pub fn conflict(detail: impl Into<String>) -> Self {
+        Self::new(StatusCode::CONFLICT, "conflict", detail)
+    }
+    pub fn payload_too_large(limit: usize) -> Self {
+        Self::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "payload-too-large",
+            format!("the request body exceeds the limit of {limit} bytes"),
+        )
+        .with_extension("limit_bytes", json!(limit))
+    }
+    pub fn unsupported_media_type(detail: impl Into<String>) -> Self {
+        Self::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported-media-type",
+            detail,
+        )
+    }
+    /// 422 at a field.
+    pub fn invalid(pointer: impl Into<String>, detail: impl Into<String>) -> Self {
+        Self::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid-field", detail).at(pointer)
+    }
+    /// 429: a capacity limit (e.g. open sessions) is reached.
+    pub fn too_many(detail: impl Into<String>, retry_after_secs: u64) -> Self {
+        Self::new(StatusCode::TOO_MANY_REQUESTS, "capacity-reached", detail).with_header(
+            header::RETRY_AFTER,
+            HeaderValue::from_str(&retry_after_secs.to_string()).expect("digits are a header"),
+        )
+    }
+    pub fn unavailable(detail: impl Into<String>) -> Self {
+        Self::new(StatusCode::SERVICE_UNAVAILABLE, "unavailable", detail)
+    }
+    /// 500: logged in full, answered generically.
+    pub fn internal(err: impl std::fmt::Display) -> Self {
+        tracing::error!(error = %err, "internal error");
+        Self::new(
+            StatusCode::INTERNAL_SERVER_ERROR,
+            "internal",
+            "the server failed to handle the request; the error is in its log",
+        )
+    }
+
+    pub fn at(mut self, pointer: impl Into<String>) -> Self {
+        self.pointer = Some(pointer.into());
+        self
+    }
+    pub fn with_extension(mut self, key: &str, value: Value) -> Self {
+        self.extensions.insert(key.to_string(), value);
+        self
+    }
+    pub fn with_header(mut self, name: HeaderName, value: HeaderValue) -> Self {
+        self.headers.push((name, value));
+        self
+    }
+
+    pub fn title(&self) -> &'static str {
+        self.status.canonical_reason().unwrap_or("Error")
+    }
+
+    /// The problem object.
+    pub fn body(&self) -> Value {
+        let mut body = Map::new();
+        body.insert(
+            "type".into(),
+            json!(format!("urn:hilt:problem:{}", self.kind)),
+        );
+        body.insert("title".into(), json!(self.title()));
+        body.insert("status".into(), json!(self.status.as_u16()));
+        body.insert("detail".into(), json!(self.detail));
+        if let Some(p) = &self.pointer {
+            body.insert("pointer".into(), json!(p));
+            body.insert(
+                "errors".into(),
+                json!([{ "pointer": p, "detail": self.detail }]),
+            );
+        }
+        for (k, v) in &self.extensions {
+            body.insert(k.clone(), v.clone());
+        }
+        Value::Object(body)
+    }
+}
+
+impl std::fmt::Display for ApiError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match &self.pointer {
+            Some(p) => write!(f, "{} {}: {}", self.status.as_u16(), p, self.detail),
+            None => write!(f, "{} {}", self.status.as_u16(), self.detail),
+        }
+    }
+}
+
+impl std::error::Error for ApiError {}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let body = serde_json::to_vec(&self.body()).expect("a problem serialises");
+        let mut res = (self.status, body).into_response();
+        let h = res.headers_mut();
+        h.insert(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));
+        for (k, v) in self.headers {
+            h.insert(k, v);
+        }
+        res
+    }
+}
+
+impl From<FieldError> for ApiError {
+    fn from(e: FieldError) -> Self {
+        ApiError::invalid(e.pointer, e.message)
+    }
+}
+
+impl From<sqlx::Error> for ApiError {
+    fn from(e: sqlx::Error) -> Self {
+        ApiError::internal(format!("database: {e}"))
+    }
+}
+
+impl From<anyhow::Error> for ApiError {
+    fn from(e: anyhow::Error) -> Self {
+        match e.downcast::<ApiError>() {
+            Ok(api) => api,
+            Err(e) => ApiError::internal(format!("{e:#}")),
+        }
+    }
+}
+
+/// A JSON pointer (RFC 6901) from a serde path, e.g. `traces[3].steps[17]` → `/traces/3/steps/17`.
+pub fn pointer_of(path: &serde_path_to_error::Path) -> String {
+    use serde_path_to_error::Segment;
+    let mut out = String::new();
+    for seg in path.iter() {
+        match seg {
+            Segment::Seq { index } => {
+                out.push('/');
+                out.push_str(&index.to_string());
+            }
+            Segment::Map { key } | Segment::Enum { variant: key } => {
+                out.push('/');
+                out.push_str(&key.replace('~', "~0").replace('/', "~1"));
+            }
+            Segment::Unknown => {}
+        }
+    }
+    out
+}
+
+/// Deserializes JSON, turning syntax errors into 400 and type errors into 422 at the field.
+pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
+    let de = &mut serde_json::Deserializer::from_slice(bytes);
+    match serde_path_to_error::deserialize::<_, T>(de) {
+        Ok(v) => Ok(v),
+        Err(e) => {
+            let pointer = pointer_of(e.path());
+            let inner = e.into_inner();
+            Err(json_error(&inner, pointer))
+        }
+    }
+}
+
+/// The problem for a serde_json error found at `pointer`.
+pub fn json_error(e: &serde_json::Error, pointer: String) -> ApiError {
+    use serde_json::error::Category;
+    match e.classify() {
+        Category::Data => ApiError::invalid(pointer, strip_position(&e.to_string())),
+        Category::Syntax | Category::Eof | Category::Io => {
+            ApiError::bad_request(format!("the body is not valid JSON: {e}"))
+                .with_extension("line", json!(e.line()))
+                .with_extension("column", json!(e.column()))
+        }
+    }
+}
+
+fn strip_position(msg: &str) -> String {
+    match msg.rfind(" at line ") {
+        Some(i) => msg[..i].to_string(),
+        None => msg.to_string(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(serde::Deserialize, Debug)]
+    #[allow(dead_code)]
+    struct Body {
+        traces: Vec<Inner>,
+    }
+    #[derive(serde::Deserialize, Debug)]
+    #[allow(dead_code)]
+    struct Inner {
+        steps: Vec<Vec<f32>>,
+    }
+
+    #[test]
+    fn a_type_error_points_at_its_field() {
+        let e =
+            parse_json::<Body>(br#"{"traces":[{"steps":[[1]]},{"steps":[[1,"x"]]}]}"#).unwrap_err();
+        assert_eq!(e.status, StatusCode::UNPROCESSABLE_ENTITY);
+        assert_eq!(e.pointer.as_deref(), Some("/traces/1/steps/0/1"));
+        let body = e.body();
+        assert_eq!(body["pointer"], "/traces/1/steps/0/1");
+        assert_eq!(body["status"], 422);
+    }
+
+    #[test]
+    fn broken_json_is_a_bad_request() {
+        let e = parse_json::<Body>(br#"{"traces":[}"#).unwrap_err();
+        assert_eq!(e.status, StatusCode::BAD_REQUEST);
+        assert!(e.pointer.is_none());
+    }
+
+    #[test]
+    fn pointers_escape_slashes_and_tildes() {
+        let e =
+            parse_json::<std::collections::HashMap<String, u8>>(br#"{"a/b~c": "x"}"#).unwrap_err();
+        assert_eq!(e.pointer.as_deref(), Some("/a~1b~0c"));
+    }
+}

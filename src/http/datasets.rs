@@ -1,0 +1,137 @@
+//! `/v1/datasets`: create, list, get.
+
+use axum::extract::State;
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde_json::{json, Value};
+
+use super::extract::{JsonBody, Pagination, PathId, Query};
+use super::{AppState, Page};
+use crate::domain::{Schema, SchemaSpec};
+use crate::envs::bubblesort;
+use crate::error::{pointer_of, ApiError, ApiResult};
+use crate::store::datasets::{self, DatasetRow};
+use crate::store::rfc3339;
+
+pub const MAX_NAME_CHARS: usize = 200;
+
+pub fn to_json(d: &DatasetRow) -> Value {
+    let mut v = serde_json::to_value(&d.schema).expect("a schema serialises");
+    let o = v.as_object_mut().expect("a schema is an object");
+    o.insert("id".into(), json!(d.id));
+    o.insert("name".into(), json!(d.name));
+    o.insert("trace_count".into(), json!(d.trace_count));
+    o.insert("step_count".into(), json!(d.step_count));
+    o.insert("annotated_count".into(), json!(d.annotated_count));
+    o.insert("created_at".into(), json!(rfc3339(d.created_at)));
+    v
+}
+
+/// Reads `{name, observation_dim, actions, task_dim}` or `{name, preset: "bubblesort"}`.
+fn parse_create(body: Value) -> ApiResult<(String, Schema)> {
+    let Value::Object(mut o) = body else {
+        return Err(ApiError::invalid("", "the body must be a JSON object"));
+    };
+    let name = match o.remove("name") {
+        Some(Value::String(s)) => s,
+        Some(_) => return Err(ApiError::invalid("/name", "must be a string")),
+        None => return Err(ApiError::invalid("/name", "a dataset needs a name")),
+    };
+    let trimmed = name.trim();
+    if trimmed.is_empty() || trimmed.chars().count() > MAX_NAME_CHARS {
+        return Err(ApiError::invalid(
+            "/name",
+            format!("must have 1 to {MAX_NAME_CHARS} characters"),
+        ));
+    }
+    let schema = match o.remove("preset") {
+        Some(Value::String(p)) if p == "bubblesort" => {
+            if let Some(k) = o.keys().next() {
+                return Err(ApiError::invalid(
+                    format!("/{k}"),
+                    "a preset gives the whole schema: leave this field out",
+                ));
+            }
+            bubblesort::schema()
+        }
+        Some(_) => {
+            return Err(ApiError::invalid(
+                "/preset",
+                "the only preset is \"bubblesort\"",
+            ))
+        }
+        None => {
+            let spec: SchemaSpec = serde_path_to_error::deserialize(Value::Object(o))
+                .map_err(|e| ApiError::invalid(pointer_of(e.path()), e.inner().to_string()))?;
+            Schema::try_from(spec)?
+        }
+    };
+    Ok((trimmed.to_string(), schema))
+}
+
+pub async fn create(
+    State(state): State<AppState>,
+    JsonBody(body): JsonBody<Value>,
+) -> ApiResult<Response> {
+    let (name, schema) = parse_create(body)?;
+    let row = datasets::insert(&state.db.writer, &name, &schema).await?;
+    Ok((
+        StatusCode::CREATED,
+        [(header::LOCATION, format!("/v1/datasets/{}", row.id))],
+        Json(to_json(&row)),
+    )
+        .into_response())
+}
+
+pub async fn list(
+    State(state): State<AppState>,
+    Query(p): Query<Pagination>,
+) -> ApiResult<Json<Page<Value>>> {
+    let (after, limit) = p.bounds()?;
+    let rows = datasets::list(&state.db.reader, after, limit + 1).await?;
+    let rows: Vec<Value> = rows.iter().map(to_json).collect();
+    Ok(Json(Page::from_rows(rows, limit, |v| {
+        v["id"].as_i64().unwrap_or(0)
+    })))
+}
+
+pub async fn get_one(State(state): State<AppState>, PathId(id): PathId) -> ApiResult<Json<Value>> {
+    let row = fetch(&state, id).await?;
+    Ok(Json(to_json(&row)))
+}
+
+/// The dataset, or 404.
+pub async fn fetch(state: &AppState, id: i64) -> ApiResult<DatasetRow> {
+    datasets::get(&state.db.reader, id)
+        .await?
+        .ok_or_else(|| ApiError::not_found(format!("no dataset {id}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_schema_error_points_at_the_top_level_field() {
+        let e =
+            parse_create(json!({"name": "x", "observation_dim": 0, "actions": ["a"]})).unwrap_err();
+        assert_eq!(e.pointer.as_deref(), Some("/observation_dim"));
+        let e = parse_create(json!({"name": "x", "observation_dim": 2, "actions": ["a", 3]}))
+            .unwrap_err();
+        assert_eq!(e.status, StatusCode::UNPROCESSABLE_ENTITY);
+        let e = parse_create(json!({"observation_dim": 2, "actions": ["a"]})).unwrap_err();
+        assert_eq!(e.pointer.as_deref(), Some("/name"));
+        let e =
+            parse_create(json!({"name": "x", "observation_dim": 2, "actions": ["a"], "extra": 1}))
+                .unwrap_err();
+        assert_eq!(e.status, StatusCode::UNPROCESSABLE_ENTITY);
+    }
+
+    #[test]
+    fn the_bubblesort_preset_gives_its_schema() {
+        let (name, schema) = parse_create(json!({"name": " bs ", "preset": "bubblesort"})).unwrap();
+        assert_eq!(name, "bs");
+        assert_eq!(schema, bubblesort::schema());
+    }
+}

@@ -1,0 +1,430 @@
+//! `/v1/jobs`: queue a training job, follow it (get, list, SSE events) and cancel it.
+
+use std::convert::Infallible;
+use std::time::Duration;
+
+use axum::extract::State;
+use axum::http::{header, StatusCode};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::Deserialize;
+use serde_json::{json, Value};
+
+use super::extract::{JsonBody, Pagination, PathId, Query};
+use super::{AppState, Page};
+use crate::domain::{Hierarchy, HierarchySpec};
+use crate::envs::bubblesort;
+use crate::error::{pointer_of, ApiError, ApiResult};
+use crate::learn::{Algorithm, Progress, TrainConfig};
+use crate::store::jobs::{self as q, CancelOutcome, JobRow, JobStatus};
+use crate::store::{from_json, rfc3339};
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CreateJob {
+    pub dataset_id: i64,
+    pub algorithm: String,
+    pub hierarchy: Option<Value>,
+    pub preset: Option<String>,
+    pub config: Option<Value>,
+}
+
+/// Checks the parts of a training config that the type does not.
+fn check_config(c: &TrainConfig) -> ApiResult<()> {
+    let bad = |field: &str, msg: &str| Err(ApiError::invalid(format!("/config/{field}"), msg));
+    if c.steps == 0 {
+        return bad("steps", "must be at least 1");
+    }
+    if !(1..=4096).contains(&c.batch_size) {
+        return bad("batch_size", "must be between 1 and 4096");
+    }
+    if c.max_traces == Some(0) {
+        return bad("max_traces", "must be at least 1");
+    }
+    if !(0.0..1.0).contains(&c.validation_split) {
+        return bad("validation_split", "must be at least 0 and below 1");
+    }
+    if c.eval_every == 0 {
+        return bad("eval_every", "must be at least 1");
+    }
+    if c.checkpoint_every == 0 {
+        return bad("checkpoint_every", "must be at least 1");
+    }
+    if !(c.learning_rate.is_finite() && c.learning_rate > 0.0) {
+        return bad("learning_rate", "must be a positive number");
+    }
+    if !(c.weight_decay.is_finite() && c.weight_decay >= 0.0) {
+        return bad("weight_decay", "must be zero or positive");
+    }
+    if !(1..=64).contains(&c.threads) {
+        return bad("threads", "must be between 1 and 64");
+    }
+    Ok(())
+}
+
+/// The job's progress object: the last reported one, or zeros before the first report.
+fn progress_json(job: &JobRow, live: Option<Progress>) -> Value {
+    let stored = job
+        .progress_json
+        .as_deref()
+        .and_then(|t| serde_json::from_str::<Progress>(t).ok());
+    match live.or(stored) {
+        Some(p) => serde_json::to_value(p).expect("progress serialises"),
+        None => {
+            let total = serde_json::from_str::<TrainConfig>(&job.config_json)
+                .map(|c| c.steps)
+                .unwrap_or(0);
+            json!({
+                "step": 0, "total_steps": total, "loss": null, "kl": null,
+                "validation_exact_match": null, "best_validation_exact_match": null,
+                "traces_per_second": null, "eta_seconds": null,
+            })
+        }
+    }
+}
+
+pub fn to_json(job: &JobRow, live: Option<Progress>) -> ApiResult<Value> {
+    let config: Value = from_json(&job.config_json, "job config")?;
+    let hierarchy: Option<Value> = job
+        .hierarchy_json
+        .as_deref()
+        .map(|t| from_json(t, "job hierarchy"))
+        .transpose()?;
+    Ok(json!({
+        "id": job.id,
+        "dataset_id": job.dataset_id,
+        "algorithm": job.algorithm,
+        "status": job.status,
+        "progress": progress_json(job, live),
+        "policy_id": job.policy_id,
+        "error": job.error,
+        "attempt": job.attempt,
+        "max_attempts": job.max_attempts,
+        "cancel_requested": job.cancel_requested,
+        "config": config,
+        "hierarchy": hierarchy,
+        "created_at": rfc3339(job.created_at),
+        "started_at": job.started_at.map(rfc3339),
+        "finished_at": job.finished_at.map(rfc3339),
+        "heartbeat_at": job.heartbeat_at.map(rfc3339),
+    }))
+}
+
+pub async fn create(
+    State(state): State<AppState>,
+    JsonBody(body): JsonBody<CreateJob>,
+) -> ApiResult<Response> {
+    let algorithm: Algorithm = body
+        .algorithm
+        .parse()
+        .map_err(|e: String| ApiError::invalid("/algorithm", e))?;
+    let config: TrainConfig = match body.config {
+        None => TrainConfig::default(),
+        Some(v) => serde_path_to_error::deserialize(v).map_err(|e| {
+            ApiError::invalid(
+                format!("/config{}", pointer_of(e.path())),
+                e.inner().to_string(),
+            )
+        })?,
+    };
+    check_config(&config)?;
+    let dataset = crate::store::datasets::get(&state.db.reader, body.dataset_id)
+        .await?
+        .ok_or_else(|| {
+            ApiError::invalid("/dataset_id", format!("no dataset {}", body.dataset_id))
+        })?;
+    if dataset.trace_count == 0 {
+        return Err(ApiError::conflict(format!(
+            "dataset {} has no traces yet: upload some first",
+            dataset.id
+        )));
+    }
+    let spec: Option<HierarchySpec> = match (body.hierarchy, body.preset) {
+        (Some(_), Some(_)) => {
+            return Err(ApiError::invalid(
+                "/preset",
+                "give either a hierarchy or a preset, not both",
+            ))
+        }
+        (None, Some(p)) if p == "bubblesort" => Some(bubblesort::hierarchy_spec()),
+        (None, Some(_)) => {
+            return Err(ApiError::invalid(
+                "/preset",
+                "the only preset is \"bubblesort\"",
+            ))
+        }
+        (Some(v), None) => Some(serde_path_to_error::deserialize(v).map_err(|e| {
+            ApiError::invalid(
+                format!("/hierarchy{}", pointer_of(e.path())),
+                e.inner().to_string(),
+            )
+        })?),
+        (None, None) => None,
+    };
+    let hierarchy = match spec.clone() {
+        Some(spec) => Some(
+            Hierarchy::new(spec, &dataset.schema)
+                .map_err(|e| ApiError::from(e.under("/hierarchy")))?,
+        ),
+        None if algorithm.needs_hierarchy() => {
+            return Err(ApiError::invalid(
+                "/hierarchy",
+                format!(
+                    "{} needs a hierarchy: give one, or preset \"bubblesort\"",
+                    algorithm.name()
+                ),
+            ))
+        }
+        None => None,
+    };
+    // Annotated traces the job will train on must fit the hierarchy.
+    if let Some(h) = hierarchy {
+        if dataset.annotated_count > 0 {
+            check_annotations(&state, dataset.id, &dataset.schema, h, config.max_traces).await?;
+        }
+    }
+
+    let config_json = serde_json::to_string(&config).expect("a config serialises");
+    let hierarchy_json = spec.map(|s| serde_json::to_string(&s).expect("a hierarchy serialises"));
+    let job = q::insert(
+        &state.db.writer,
+        &q::NewJob {
+            dataset_id: dataset.id,
+            algorithm: algorithm.name(),
+            hierarchy_json: hierarchy_json.as_deref(),
+            config_json: &config_json,
+            max_attempts: i64::from(state.config.max_attempts),
+        },
+    )
+    .await?;
+    state.jobs.notify_queued();
+    Ok((
+        StatusCode::ACCEPTED,
+        [(header::LOCATION, format!("/v1/jobs/{}", job.id))],
+        Json(to_json(&job, None)?),
+    )
+        .into_response())
+}
+
+async fn check_annotations(
+    state: &AppState,
+    dataset_id: i64,
+    schema: &crate::domain::Schema,
+    h: Hierarchy,
+    max_traces: Option<usize>,
+) -> ApiResult<()> {
+    let rows = crate::store::traces::fetch_packed(
+        &state.db.reader,
+        dataset_id,
+        0,
+        max_traces.map(|m| m as i64).unwrap_or(i64::MAX),
+    )
+    .await?;
+    let schema = schema.clone();
+    tokio::task::spawn_blocking(move || {
+        for (index, (trace_id, packed)) in rows.iter().enumerate() {
+            if packed.annotation.is_none() {
+                continue;
+            }
+            let trace = packed.to_trace(&schema)?;
+            if let Err(e) = crate::policy::replay_annotation(&h, &trace) {
+                return Err(ApiError::invalid(
+                    "/hierarchy",
+                    format!(
+                        "trace {trace_id} (number {index} of the dataset) has an annotation the \
+                         hierarchy cannot replay: {}: {}",
+                        e.pointer, e.message
+                    ),
+                )
+                .with_extension("trace_id", json!(trace_id))
+                .with_extension("trace_pointer", json!(e.pointer)));
+            }
+        }
+        Ok(())
+    })
+    .await
+    .map_err(ApiError::internal)?
+}
+
+pub async fn list(
+    State(state): State<AppState>,
+    Query(p): Query<Pagination>,
+) -> ApiResult<Json<Page<Value>>> {
+    let (after, limit) = p.bounds()?;
+    let status = match p.status.as_deref() {
+        None => None,
+        Some(s) => Some(JobStatus::parse(s).ok_or_else(|| {
+            ApiError::bad_request(format!(
+                "status must be queued, running, succeeded, failed or cancelled, not {s:?}"
+            ))
+            .with_extension("parameter", json!("status"))
+        })?),
+    };
+    let rows = q::list(&state.db.reader, after, limit + 1, p.dataset_id, status).await?;
+    let rows = rows
+        .iter()
+        .map(|j| to_json(j, state.jobs.live_progress(j.id)))
+        .collect::<ApiResult<Vec<_>>>()?;
+    Ok(Json(Page::from_rows(rows, limit, |v| {
+        v["id"].as_i64().unwrap_or(0)
+    })))
+}
+
+async fn fetch(state: &AppState, id: i64) -> ApiResult<JobRow> {
+    q::get(&state.db.reader, id)
+        .await?
+        .ok_or_else(|| ApiError::not_found(format!("no job {id}")))
+}
+
+pub async fn get_one(State(state): State<AppState>, PathId(id): PathId) -> ApiResult<Json<Value>> {
+    let job = fetch(&state, id).await?;
+    Ok(Json(to_json(&job, live_if_running(&state, &job))?))
+}
+
+fn live_if_running(state: &AppState, job: &JobRow) -> Option<Progress> {
+    (job.status == JobStatus::Running)
+        .then(|| state.jobs.live_progress(job.id))
+        .flatten()
+}
+
+/// Cancels a queued job at once, or asks a running one to stop at its next step (202).
+/// A job that has ended is a 409.
+pub async fn cancel(State(state): State<AppState>, PathId(id): PathId) -> ApiResult<Response> {
+    let mut tx = state.db.write().await?;
+    let outcome = q::request_cancel(&mut tx, id).await?;
+    tx.commit().await?;
+    let code = match outcome {
+        CancelOutcome::NotFound => return Err(ApiError::not_found(format!("no job {id}"))),
+        CancelOutcome::AlreadyEnded(s) => {
+            return Err(
+                ApiError::conflict(format!("job {id} has already {}", s.as_str()))
+                    .with_extension("job_status", json!(s)),
+            )
+        }
+        CancelOutcome::Cancelled => StatusCode::OK,
+        CancelOutcome::Requested => {
+            state.jobs.cancel_running(id);
+            StatusCode::ACCEPTED
+        }
+    };
+    let job = fetch(&state, id).await?;
+    Ok((code, Json(to_json(&job, None)?)).into_response())
+}
+
+/// How often a stream re-reads the job when nothing wakes it.
+const EVENTS_POLL: Duration = Duration::from_secs(1);
+
+/// Server-sent events: `status` when the status changes, `progress` on every report while
+/// running, and a last `end` event with the final job when it has ended.
+pub async fn events(State(state): State<AppState>, PathId(id): PathId) -> ApiResult<Response> {
+    let job = fetch(&state, id).await?;
+    let rx = state.jobs.subscribe(id);
+    struct S {
+        state: AppState,
+        id: i64,
+        rx: tokio::sync::watch::Receiver<u64>,
+        first: Option<JobRow>,
+        last_status: Option<JobStatus>,
+        last_step: Option<usize>,
+        ended: bool,
+        live: bool,
+    }
+    let init = S {
+        state,
+        id,
+        rx,
+        first: Some(job),
+        last_status: None,
+        last_step: None,
+        ended: false,
+        live: true,
+    };
+    let stream = futures::stream::unfold(init, |mut s| async move {
+        if s.ended {
+            return None;
+        }
+        loop {
+            let job = match s.first.take() {
+                Some(j) => j,
+                None => {
+                    if s.live {
+                        if let Ok(Err(_)) = tokio::time::timeout(EVENTS_POLL, s.rx.changed()).await {
+                            s.live = false;
+                        }
+                    } else {
+                        tokio::time::sleep(EVENTS_POLL).await;
+                    }
+                    match q::get(&s.state.db.reader, s.id).await {
+                        Ok(Some(j)) => j,
+                        Ok(None) | Err(_) => {
+                            s.ended = true;
+                            let ev = Event::default()
+                                .event("error")
+                                .data("the job can no longer be read");
+                            return Some((Ok::<_, Infallible>(ev), s));
+                        }
+                    }
+                }
+            };
+            let live = live_if_running(&s.state, &job);
+            let step = live.as_ref().map(|p| p.step).or_else(|| {
+                job.progress_json
+                    .as_deref()
+                    .and_then(|t| serde_json::from_str::<Progress>(t).ok())
+                    .map(|p| p.step)
+            });
+            let body = match to_json(&job, live) {
+                Ok(v) => v,
+                Err(_) => continue,
+            };
+            if job.status.is_terminal() {
+                s.ended = true;
+                let ev = Event::default().event("end").data(body.to_string());
+                return Some((Ok(ev), s));
+            }
+            if s.last_status != Some(job.status) {
+                s.last_status = Some(job.status);
+                s.last_step = step;
+                let ev = Event::default().event("status").data(body.to_string());
+                return Some((Ok(ev), s));
+            }
+            if step.is_some() && step != s.last_step {
+                s.last_step = step;
+                let ev = Event::default()
+                    .event("progress")
+                    .data(body["progress"].to_string());
+                return Some((Ok(ev), s));
+            }
+        }
+    });
+    Ok((
+        [(header::CACHE_CONTROL, "no-cache")],
+        Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))),
+    )
+        .into_response())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn config_checks_name_the_field() {
+        let mut c = TrainConfig::default();
+        assert!(check_config(&c).is_ok());
+        c.validation_split = 1.0;
+        assert_eq!(
+            check_config(&c).unwrap_err().pointer.as_deref(),
+            Some("/config/validation_split")
+        );
+        let c = TrainConfig {
+            batch_size: 0,
+            ..TrainConfig::default()
+        };
+        assert_eq!(
+            check_config(&c).unwrap_err().pointer.as_deref(),
+            Some("/config/batch_size")
+        );
+    }
+}

@@ -1,0 +1,257 @@
+//! The HTTP API v1 (axum): one module per resource, one [`AppState`].
+//!
+//! Every error is `application/problem+json` ([`crate::error::ApiError`]). Every route except
+//! the health, metrics and spec routes needs `Authorization: Bearer <token>` with a scope that
+//! covers it ([`required_scope`]).
+
+pub mod auth;
+pub mod datasets;
+pub mod extract;
+pub mod health;
+pub mod jobs;
+pub mod metrics;
+pub mod policies;
+pub mod server;
+pub mod serving;
+pub mod sessions;
+pub mod tokens;
+pub mod traces;
+
+use std::sync::Arc;
+
+use axum::extract::{MatchedPath, Request, State};
+use axum::http::Method;
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{delete, get, post, MethodRouter};
+use axum::Router;
+use serde::Serialize;
+
+use crate::config::Config;
+use crate::error::ApiError;
+use crate::jobs::Jobs;
+use crate::store::tokens::Scope;
+use crate::store::Db;
+
+/// Shared by every handler.
+#[derive(Clone)]
+pub struct AppState {
+    pub config: Arc<Config>,
+    pub db: Db,
+    pub jobs: Arc<Jobs>,
+    pub auth: Arc<auth::Auth>,
+    pub metrics: Arc<metrics::Metrics>,
+    pub policies: Arc<serving::PolicyCache>,
+    pub sessions: Arc<serving::Sessions>,
+    /// Signs the opaque rollout states of `/act`.
+    pub state_key: Arc<serving::StateKey>,
+    /// `api/openapi.yaml` as JSON.
+    pub openapi: Arc<bytes::Bytes>,
+}
+
+impl AppState {
+    pub fn new(
+        config: Arc<Config>,
+        db: Db,
+        jobs: Arc<Jobs>,
+        state_key: serving::StateKey,
+    ) -> AppState {
+        AppState {
+            auth: Arc::new(auth::Auth::new(db.reader.clone())),
+            metrics: Arc::new(metrics::Metrics::default()),
+            policies: Arc::new(serving::PolicyCache::new(config.policy_cache)),
+            sessions: Arc::new(serving::Sessions::new(
+                config.max_sessions,
+                config.session_idle,
+            )),
+            state_key: Arc::new(state_key),
+            openapi: Arc::new(health::openapi_json().expect("api/openapi.yaml is valid")),
+            config,
+            db,
+            jobs,
+        }
+    }
+}
+
+/// The scope a route needs; `None` for the public routes.
+pub fn required_scope(method: &Method, path: &str) -> Option<Scope> {
+    const PUBLIC: [&str; 4] = ["/healthz", "/readyz", "/metrics", "/openapi.json"];
+    // Rollouts and evaluations change no stored data: a read token may run them.
+    const ROLLOUT: [&str; 6] = [
+        "/v1/policies/{id}/sessions",
+        "/v1/policies/{id}/act",
+        "/v1/policies/{id}/evaluate",
+        "/v1/sessions/{id}/step",
+        "/v1/sessions/{id}",
+        "/v1/sessions/batch",
+    ];
+    if PUBLIC.contains(&path) {
+        None
+    } else if path.starts_with("/v1/tokens") {
+        Some(Scope::Admin)
+    } else if method == Method::GET || method == Method::HEAD || ROLLOUT.contains(&path) {
+        Some(Scope::Read)
+    } else {
+        Some(Scope::Write)
+    }
+}
+
+/// Builds the router and the list of `(method, path)` it serves (the spec test compares them).
+pub struct Routes {
+    router: Router<AppState>,
+    served: Vec<(Method, &'static str)>,
+}
+
+impl Routes {
+    fn new() -> Self {
+        Routes {
+            router: Router::new(),
+            served: Vec::new(),
+        }
+    }
+    fn at(mut self, path: &'static str, methods: &[Method], mr: MethodRouter<AppState>) -> Self {
+        for m in methods {
+            self.served.push((m.clone(), path));
+        }
+        self.router = self.router.route(path, mr);
+        self
+    }
+}
+
+/// Every `(method, path)` the API serves, in axum's `{param}` syntax.
+pub fn served_routes() -> Vec<(Method, &'static str)> {
+    routes().served
+}
+
+fn routes() -> Routes {
+    use Method as M;
+    Routes::new()
+        .at("/healthz", &[M::GET], get(health::healthz))
+        .at("/readyz", &[M::GET], get(health::readyz))
+        .at("/metrics", &[M::GET], get(health::metrics))
+        .at("/openapi.json", &[M::GET], get(health::openapi))
+        .at(
+            "/v1/datasets",
+            &[M::GET, M::POST],
+            get(datasets::list).post(datasets::create),
+        )
+        .at("/v1/datasets/{id}", &[M::GET], get(datasets::get_one))
+        .at(
+            "/v1/datasets/{id}/traces",
+            &[M::GET, M::POST],
+            get(traces::list).post(traces::upload),
+        )
+        .at(
+            "/v1/datasets/{id}/traces.ndjson",
+            &[M::GET],
+            get(traces::download),
+        )
+        .at(
+            "/v1/datasets/{id}/policies",
+            &[M::GET],
+            get(policies::list_for_dataset),
+        )
+        .at(
+            "/v1/jobs",
+            &[M::GET, M::POST],
+            get(jobs::list).post(jobs::create),
+        )
+        .at("/v1/jobs/{id}", &[M::GET], get(jobs::get_one))
+        .at("/v1/jobs/{id}/cancel", &[M::POST], post(jobs::cancel))
+        .at("/v1/jobs/{id}/events", &[M::GET], get(jobs::events))
+        .at("/v1/policies", &[M::GET], get(policies::list))
+        .at("/v1/policies/{id}", &[M::GET], get(policies::get_one))
+        .at(
+            "/v1/policies/{id}/weights",
+            &[M::GET],
+            get(policies::weights),
+        )
+        .at(
+            "/v1/policies/{id}/config.json",
+            &[M::GET],
+            get(policies::config_json),
+        )
+        .at(
+            "/v1/policies/{id}/sessions",
+            &[M::POST],
+            post(sessions::create),
+        )
+        .at("/v1/policies/{id}/act", &[M::POST], post(sessions::act))
+        .at(
+            "/v1/policies/{id}/evaluate",
+            &[M::POST],
+            post(policies::evaluate),
+        )
+        .at(
+            "/v1/sessions/{id}",
+            &[M::GET, M::DELETE],
+            get(sessions::get_one).delete(sessions::remove),
+        )
+        .at("/v1/sessions/{id}/step", &[M::POST], post(sessions::step))
+        .at("/v1/sessions/batch", &[M::POST], post(sessions::batch_step))
+        .at(
+            "/v1/tokens",
+            &[M::GET, M::POST],
+            get(tokens::list).post(tokens::create),
+        )
+        .at("/v1/tokens/{id}", &[M::DELETE], delete(tokens::revoke))
+}
+
+/// The whole application.
+pub fn router(state: AppState) -> Router {
+    routes()
+        .router
+        .fallback(|| async { ApiError::not_found("no such route").into_response() })
+        .method_not_allowed_fallback(|| async { ApiError::method_not_allowed().into_response() })
+        .layer(middleware::from_fn_with_state(state.clone(), authenticate))
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
+            metrics::record,
+        ))
+        .with_state(state)
+}
+
+/// Checks the bearer token against the scope the matched route needs.
+async fn authenticate(State(state): State<AppState>, mut req: Request, next: Next) -> Response {
+    let Some(path) = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|p| p.as_str().to_owned())
+    else {
+        return next.run(req).await;
+    };
+    let Some(needed) = required_scope(req.method(), &path) else {
+        return next.run(req).await;
+    };
+    match state.auth.authorize(req.headers(), needed).await {
+        Ok(principal) => {
+            req.extensions_mut().insert(principal);
+            next.run(req).await
+        }
+        Err(e) => e.into_response(),
+    }
+}
+
+/// A page of a listing with the cursor of the next page (`null` on the last page).
+#[derive(Debug, Serialize)]
+pub struct Page<T: Serialize> {
+    pub items: Vec<T>,
+    pub next_cursor: Option<String>,
+}
+
+impl<T: Serialize> Page<T> {
+    /// Builds a page from up to `limit + 1` rows fetched (the extra row says there is more).
+    pub fn from_rows(mut rows: Vec<T>, limit: i64, cursor_of: impl Fn(&T) -> i64) -> Page<T> {
+        let more = rows.len() as i64 > limit;
+        rows.truncate(limit as usize);
+        let next_cursor = if more {
+            rows.last().map(|r| cursor_of(r).to_string())
+        } else {
+            None
+        };
+        Page {
+            items: rows,
+            next_cursor,
+        }
+    }
+}

@@ -1,0 +1,72 @@
+//! `/v1/tokens` (admin): make, list and revoke bearer tokens.
+
+use axum::extract::State;
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::Deserialize;
+use serde_json::{json, Value};
+
+use super::extract::{JsonBody, PathKey};
+use super::AppState;
+use crate::error::{ApiError, ApiResult};
+use crate::store::rfc3339;
+use crate::store::tokens::{self, Scope, TokenParts};
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CreateToken {
+    pub scope: Scope,
+    #[serde(default)]
+    pub name: String,
+}
+
+/// Makes a token; the answer is the only time its secret is shown.
+pub async fn create(
+    State(state): State<AppState>,
+    JsonBody(body): JsonBody<CreateToken>,
+) -> ApiResult<Response> {
+    if body.name.chars().count() > 200 {
+        return Err(ApiError::invalid(
+            "/name",
+            "must have at most 200 characters",
+        ));
+    }
+    let (token, id, secret) = tokens::generate();
+    tokens::insert(
+        &state.db.writer,
+        &TokenParts {
+            id: &id,
+            secret: &secret,
+        },
+        body.scope,
+        &body.name,
+    )
+    .await?;
+    Ok((
+        StatusCode::CREATED,
+        Json(json!({"id": id, "token": token, "scope": body.scope, "name": body.name})),
+    )
+        .into_response())
+}
+
+pub async fn list(State(state): State<AppState>) -> ApiResult<Json<Value>> {
+    let rows = tokens::list(&state.db.reader).await?;
+    let items: Vec<Value> = rows
+        .iter()
+        .map(|t| {
+            json!({"id": t.id, "scope": t.scope, "name": t.name,
+                   "created_at": rfc3339(t.created_at), "revoked": t.revoked})
+        })
+        .collect();
+    Ok(Json(json!({ "items": items, "next_cursor": null })))
+}
+
+pub async fn revoke(State(state): State<AppState>, PathKey(id): PathKey) -> ApiResult<StatusCode> {
+    if tokens::revoke(&state.db.writer, &id).await? {
+        state.auth.forget(&id);
+        Ok(StatusCode::NO_CONTENT)
+    } else {
+        Err(ApiError::not_found(format!("no live token {id:?}")))
+    }
+}

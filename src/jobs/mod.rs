@@ -1,0 +1,135 @@
+//! Training jobs: the in-process worker pool over the SQLite queue, and the live view of
+//! running jobs that the SSE stream and cancel use.
+//!
+//! Training itself runs on a blocking thread (`spawn_blocking`), never on the async runtime.
+
+mod worker;
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+use tokio::sync::{watch, Notify};
+
+use crate::config::Config;
+use crate::learn::Progress;
+use crate::store::Db;
+
+/// What a running job shares with the outside: its latest progress and the flags that stop it.
+#[derive(Debug, Default)]
+pub struct RunState {
+    pub latest: Mutex<Option<Progress>>,
+    /// Cancel was asked for: the trainer stops at its next report.
+    pub cancel: AtomicBool,
+    /// The lease was lost (another attempt owns the job): stop and write nothing.
+    pub lost: AtomicBool,
+}
+
+impl RunState {
+    pub fn should_stop(&self) -> bool {
+        self.cancel.load(Ordering::Relaxed) || self.lost.load(Ordering::Relaxed)
+    }
+}
+
+/// Counters for `/metrics`.
+#[derive(Debug, Default)]
+pub struct JobCounters {
+    pub claimed: AtomicU64,
+    pub succeeded: AtomicU64,
+    pub failed: AtomicU64,
+    pub cancelled: AtomicU64,
+    pub lost: AtomicU64,
+    pub checkpoints: AtomicU64,
+}
+
+/// The job system: wakes workers, tracks running jobs, publishes live progress.
+pub struct Jobs {
+    db: Db,
+    config: Arc<Config>,
+    wake: Notify,
+    running: Mutex<HashMap<i64, Arc<RunState>>>,
+    /// Bumped on every progress report or status change of a job, to wake SSE streams.
+    live: Mutex<HashMap<i64, watch::Sender<u64>>>,
+    pub counters: JobCounters,
+}
+
+impl Jobs {
+    pub fn new(db: Db, config: Arc<Config>) -> Arc<Jobs> {
+        Arc::new(Jobs {
+            db,
+            config,
+            wake: Notify::new(),
+            running: Mutex::new(HashMap::new()),
+            live: Mutex::new(HashMap::new()),
+            counters: JobCounters::default(),
+        })
+    }
+
+    /// Starts `config.workers` workers; they stop when `shutdown` turns true, after their
+    /// current job has been stopped cooperatively.
+    pub fn spawn_workers(
+        self: &Arc<Self>,
+        shutdown: watch::Receiver<bool>,
+    ) -> Vec<tokio::task::JoinHandle<()>> {
+        (0..self.config.workers)
+            .map(|i| {
+                let jobs = self.clone();
+                let shutdown = shutdown.clone();
+                tokio::spawn(async move { worker::run(jobs, i, shutdown).await })
+            })
+            .collect()
+    }
+
+    /// Tells an idle worker that a job was queued.
+    pub fn notify_queued(&self) {
+        self.wake.notify_one();
+    }
+
+    /// Latest in-memory progress of a job running in this process.
+    pub fn live_progress(&self, id: i64) -> Option<Progress> {
+        let run = self.running.lock().unwrap().get(&id).cloned()?;
+        let p = run.latest.lock().unwrap().clone();
+        p
+    }
+
+    /// Asks a job running in this process to stop now (the database flag reaches it too,
+    /// through the heartbeat, when it runs elsewhere).
+    pub fn cancel_running(&self, id: i64) {
+        if let Some(run) = self.running.lock().unwrap().get(&id) {
+            run.cancel.store(true, Ordering::Relaxed);
+        }
+        self.bump(id);
+    }
+
+    /// A receiver that changes whenever job `id` reports progress or changes status here.
+    pub fn subscribe(&self, id: i64) -> watch::Receiver<u64> {
+        self.live
+            .lock()
+            .unwrap()
+            .entry(id)
+            .or_insert_with(|| watch::channel(0).0)
+            .subscribe()
+    }
+
+    fn bump(&self, id: i64) {
+        let live = self.live.lock().unwrap();
+        if let Some(tx) = live.get(&id) {
+            tx.send_modify(|v| *v += 1);
+        }
+    }
+
+    /// Wakes the job's streams one last time and forgets its channel.
+    fn close_live(&self, id: i64) {
+        if let Some(tx) = self.live.lock().unwrap().remove(&id) {
+            tx.send_modify(|v| *v += 1);
+        }
+    }
+
+    pub fn running_count(&self) -> usize {
+        self.running.lock().unwrap().len()
+    }
+
+    pub fn db(&self) -> &Db {
+        &self.db
+    }
+}

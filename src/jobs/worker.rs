@@ -1,0 +1,435 @@
+//! One worker: claim a job, train it on a blocking thread while an async heartbeat renews the
+//! lease and records progress, then write the outcome, every write fenced by the attempt.
+
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use tokio::sync::watch;
+
+use super::{Jobs, RunState};
+use crate::domain::{Hierarchy, HierarchySpec};
+use crate::learn::{
+    self, Algorithm, Checkpoint, Control, Progress, TrainConfig, TrainObserver, TrainRequest,
+    TrainResult,
+};
+use crate::store::jobs::{self as q, JobRow, JobStatus};
+use crate::store::{datasets, policies, traces};
+
+/// How long an idle worker sleeps before polling the queue again (it is woken sooner when a
+/// job is queued in this process).
+const IDLE_POLL: Duration = Duration::from_secs(2);
+
+pub(super) async fn run(jobs: Arc<Jobs>, index: usize, mut shutdown: watch::Receiver<bool>) {
+    let worker_id = format!("{}:{}:{index}", hostname(), std::process::id());
+    tracing::info!(worker = %worker_id, "worker started");
+    loop {
+        if *shutdown.borrow() {
+            break;
+        }
+        match next_job(&jobs, &worker_id).await {
+            Ok(Some(job)) => {
+                jobs.counters.claimed.fetch_add(1, Ordering::Relaxed);
+                let id = job.id;
+                tracing::info!(job = id, attempt = job.attempt, "job claimed");
+                if let Err(e) = run_job(&jobs, job, &mut shutdown).await {
+                    tracing::error!(job = id, error = %format!("{e:#}"), "job bookkeeping failed");
+                }
+            }
+            Ok(None) => {
+                tokio::select! {
+                    _ = jobs.wake.notified() => {}
+                    _ = tokio::time::sleep(IDLE_POLL) => {}
+                    _ = shutdown.changed() => {}
+                }
+            }
+            Err(e) => {
+                tracing::error!(error = %format!("{e:#}"), "claiming a job failed");
+                tokio::time::sleep(IDLE_POLL).await;
+            }
+        }
+    }
+    tracing::info!(worker = %worker_id, "worker stopped");
+}
+
+fn hostname() -> String {
+    std::fs::read_to_string("/etc/hostname")
+        .map(|s| s.trim().to_string())
+        .ok()
+        .filter(|s| !s.is_empty())
+        .unwrap_or_else(|| "localhost".into())
+}
+
+async fn next_job(jobs: &Jobs, worker_id: &str) -> anyhow::Result<Option<JobRow>> {
+    let mut tx = jobs.db.write().await?;
+    let reaped = q::reap_expired(&mut *tx).await?;
+    let lease_ms = jobs.config.lease.as_millis() as i64;
+    let job = q::claim(&mut *tx, worker_id, lease_ms).await?;
+    tx.commit().await?;
+    if reaped > 0 {
+        tracing::warn!(
+            count = reaped,
+            "ended jobs whose lease expired on their last attempt"
+        );
+    }
+    Ok(job)
+}
+
+/// Everything training needs, read before the blocking thread starts.
+struct Prepared {
+    algorithm: Algorithm,
+    config: TrainConfig,
+    schema: crate::domain::Schema,
+    hierarchy: Option<Hierarchy>,
+    traces: Vec<crate::domain::Trace>,
+    resume: Option<Checkpoint>,
+}
+
+async fn prepare(jobs: &Jobs, job: &JobRow) -> anyhow::Result<Prepared> {
+    let algorithm: Algorithm = job.algorithm.parse().map_err(anyhow::Error::msg)?;
+    let config: TrainConfig =
+        serde_json::from_str(&job.config_json).context("decoding the job's config")?;
+    let ds = datasets::get(&jobs.db.reader, job.dataset_id)
+        .await?
+        .with_context(|| format!("dataset {} is gone", job.dataset_id))?;
+    let hierarchy = match &job.hierarchy_json {
+        Some(text) => {
+            let spec: HierarchySpec =
+                serde_json::from_str(text).context("decoding the job's hierarchy")?;
+            Some(Hierarchy::new(spec, &ds.schema).map_err(|e| anyhow::anyhow!("hierarchy{e}"))?)
+        }
+        None => None,
+    };
+    let schema = ds.schema.clone();
+    let packed = traces::fetch_packed(
+        &jobs.db.reader,
+        job.dataset_id,
+        0,
+        config.max_traces.map(|m| m as i64).unwrap_or(i64::MAX),
+    )
+    .await?;
+    let traces = tokio::task::spawn_blocking({
+        let schema = schema.clone();
+        move || {
+            packed
+                .iter()
+                .map(|(_, p)| p.to_trace(&schema))
+                .collect::<anyhow::Result<Vec<_>>>()
+        }
+    })
+    .await??;
+    anyhow::ensure!(!traces.is_empty(), "the dataset has no traces");
+    let resume = q::load_checkpoint(&jobs.db.reader, job.id)
+        .await?
+        .map(|(step, bytes)| Checkpoint {
+            step: step as usize,
+            bytes,
+        });
+    if let Some(c) = &resume {
+        tracing::info!(job = job.id, step = c.step, "resuming from checkpoint");
+    }
+    Ok(Prepared {
+        algorithm,
+        config,
+        schema,
+        hierarchy,
+        traces,
+        resume,
+    })
+}
+
+/// The observer handed to `train`: runs on the training thread.
+struct Observer {
+    run: Arc<RunState>,
+    jobs: Arc<Jobs>,
+    job_id: i64,
+    attempt: i64,
+    rt: tokio::runtime::Handle,
+}
+
+impl TrainObserver for Observer {
+    fn progress(&mut self, progress: &Progress) -> Control {
+        *self.run.latest.lock().unwrap() = Some(progress.clone());
+        self.jobs.bump(self.job_id);
+        if self.run.should_stop() {
+            Control::Cancel
+        } else {
+            Control::Continue
+        }
+    }
+
+    fn checkpoint(&mut self, checkpoint: &Checkpoint) -> anyhow::Result<()> {
+        let writer = self.jobs.db.writer.clone();
+        let (id, attempt) = (self.job_id, self.attempt);
+        let saved = self.rt.block_on(async {
+            q::save_checkpoint(
+                &writer,
+                id,
+                attempt,
+                checkpoint.step as i64,
+                &checkpoint.bytes,
+            )
+            .await
+        })?;
+        if !saved {
+            self.run.lost.store(true, Ordering::Relaxed);
+            anyhow::bail!("the job's lease was lost; another attempt owns it");
+        }
+        self.jobs
+            .counters
+            .checkpoints
+            .fetch_add(1, Ordering::Relaxed);
+        Ok(())
+    }
+}
+
+async fn run_job(
+    jobs: &Arc<Jobs>,
+    job: JobRow,
+    shutdown: &mut watch::Receiver<bool>,
+) -> anyhow::Result<()> {
+    let (id, attempt) = (job.id, job.attempt);
+    jobs.bump(id);
+    let prepared = match prepare(jobs, &job).await {
+        Ok(p) => p,
+        Err(e) => {
+            let msg = format!("{e:#}");
+            tracing::warn!(job = id, error = %msg, "job cannot start");
+            end(jobs, id, attempt, JobStatus::Failed, Some(&msg), None, None).await?;
+            return Ok(());
+        }
+    };
+    let run = Arc::new(RunState::default());
+    if job.cancel_requested {
+        run.cancel.store(true, Ordering::Relaxed);
+    }
+    jobs.running.lock().unwrap().insert(id, run.clone());
+
+    let observer = Observer {
+        run: run.clone(),
+        jobs: jobs.clone(),
+        job_id: id,
+        attempt,
+        rt: tokio::runtime::Handle::current(),
+    };
+    let training = tokio::task::spawn_blocking(move || {
+        let mut observer = observer;
+        let p = prepared;
+        let req = TrainRequest {
+            algorithm: p.algorithm,
+            schema: &p.schema,
+            hierarchy: p.hierarchy.as_ref(),
+            traces: &p.traces,
+            config: &p.config,
+            resume: p.resume.as_ref(),
+        };
+        learn::train(req, &mut observer)
+    });
+
+    // Heartbeat until training returns.
+    let outcome = {
+        tokio::pin!(training);
+        let mut beat = tokio::time::interval(jobs.config.heartbeat);
+        beat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tokio::select! {
+                res = &mut training => break res,
+                _ = beat.tick() => heartbeat(jobs, &run, id, attempt).await,
+                _ = shutdown.changed() => {
+                    // Stop cooperatively; the job goes back to the queue below.
+                    run.cancel.store(true, Ordering::Relaxed);
+                }
+            }
+        }
+    };
+    jobs.running.lock().unwrap().remove(&id);
+    let progress_json = run
+        .latest
+        .lock()
+        .unwrap()
+        .as_ref()
+        .map(|p| serde_json::to_string(p).expect("progress serialises"));
+    let progress_json = progress_json.as_deref();
+
+    if run.lost.load(Ordering::Relaxed) {
+        jobs.counters.lost.fetch_add(1, Ordering::Relaxed);
+        tracing::warn!(
+            job = id,
+            attempt,
+            "lease lost; dropping this attempt's result"
+        );
+        jobs.close_live(id);
+        return Ok(());
+    }
+    let shutting_down = *shutdown.borrow();
+    match outcome {
+        Ok(Ok(TrainResult::Finished { policy, metrics })) => {
+            let config_json = serde_json::to_string(&policy.config)?;
+            let metrics_json = serde_json::to_string(&metrics)?;
+            let mut tx = jobs.db.write().await?;
+            let policy_id = policies::insert(
+                &mut *tx,
+                &policies::NewPolicy {
+                    job_id: id,
+                    dataset_id: job.dataset_id,
+                    algorithm: policy.config.algorithm.name(),
+                    config_json: &config_json,
+                    train_config_json: &job.config_json,
+                    metrics_json: &metrics_json,
+                    weights: &policy.weights,
+                },
+            )
+            .await?;
+            let ok = q::finish(
+                &mut *tx,
+                id,
+                attempt,
+                JobStatus::Succeeded,
+                None,
+                Some(policy_id),
+                progress_json,
+            )
+            .await?;
+            if ok {
+                tx.commit().await?;
+                jobs.counters.succeeded.fetch_add(1, Ordering::Relaxed);
+                tracing::info!(job = id, policy = policy_id, "job succeeded");
+            } else {
+                tx.rollback().await?;
+                jobs.counters.lost.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(job = id, attempt, "lease lost before the policy was saved");
+            }
+            jobs.close_live(id);
+        }
+        Ok(Ok(TrainResult::Cancelled { step }))
+            if shutting_down && !job_cancel_requested(jobs, id).await =>
+        {
+            // Shutdown, not a user's cancel: give the job back to the queue (its checkpoint stays).
+            requeue(jobs, id, attempt).await?;
+            tracing::info!(job = id, step, "job handed back to the queue at shutdown");
+        }
+        Ok(Ok(TrainResult::Cancelled { step })) => {
+            end(
+                jobs,
+                id,
+                attempt,
+                JobStatus::Cancelled,
+                None,
+                None,
+                progress_json,
+            )
+            .await?;
+            tracing::info!(job = id, step, "job cancelled");
+        }
+        Ok(Err(e)) => {
+            let msg = format!("{e:#}");
+            tracing::warn!(job = id, error = %msg, "training failed");
+            end(
+                jobs,
+                id,
+                attempt,
+                JobStatus::Failed,
+                Some(&msg),
+                None,
+                progress_json,
+            )
+            .await?;
+        }
+        Err(join) => {
+            let msg = format!("training panicked: {join}");
+            tracing::error!(job = id, error = %msg);
+            end(
+                jobs,
+                id,
+                attempt,
+                JobStatus::Failed,
+                Some(&msg),
+                None,
+                progress_json,
+            )
+            .await?;
+        }
+    }
+    Ok(())
+}
+
+async fn job_cancel_requested(jobs: &Jobs, id: i64) -> bool {
+    matches!(q::get(&jobs.db.reader, id).await, Ok(Some(j)) if j.cancel_requested)
+}
+
+async fn requeue(jobs: &Jobs, id: i64, attempt: i64) -> anyhow::Result<()> {
+    sqlx::query(
+        "UPDATE jobs SET status = 'queued', attempt = attempt - 1, lease_expires_at = NULL,
+             worker_id = NULL, updated_at = ?1
+         WHERE id = ?2 AND attempt = ?3 AND status = 'running'",
+    )
+    .bind(crate::store::now_ms())
+    .bind(id)
+    .bind(attempt)
+    .execute(&jobs.db.writer)
+    .await?;
+    jobs.close_live(id);
+    Ok(())
+}
+
+async fn end(
+    jobs: &Jobs,
+    id: i64,
+    attempt: i64,
+    status: JobStatus,
+    error: Option<&str>,
+    policy_id: Option<i64>,
+    progress_json: Option<&str>,
+) -> anyhow::Result<()> {
+    let ok = q::finish(
+        &jobs.db.writer,
+        id,
+        attempt,
+        status,
+        error,
+        policy_id,
+        progress_json,
+    )
+    .await?;
+    if ok {
+        let c = match status {
+            JobStatus::Failed => &jobs.counters.failed,
+            JobStatus::Cancelled => &jobs.counters.cancelled,
+            _ => &jobs.counters.succeeded,
+        };
+        c.fetch_add(1, Ordering::Relaxed);
+    } else {
+        jobs.counters.lost.fetch_add(1, Ordering::Relaxed);
+        tracing::warn!(
+            job = id,
+            attempt,
+            "lease lost before the outcome was written"
+        );
+    }
+    jobs.close_live(id);
+    Ok(())
+}
+
+async fn heartbeat(jobs: &Jobs, run: &RunState, id: i64, attempt: i64) {
+    let progress = run
+        .latest
+        .lock()
+        .unwrap()
+        .as_ref()
+        .map(|p| serde_json::to_string(p).expect("progress serialises"));
+    let lease_ms = jobs.config.lease.as_millis() as i64;
+    match q::heartbeat(&jobs.db.writer, id, attempt, lease_ms, progress.as_deref()).await {
+        Ok(Some(cancel)) => {
+            if cancel {
+                run.cancel.store(true, Ordering::Relaxed);
+            }
+        }
+        Ok(None) => {
+            tracing::warn!(job = id, attempt, "heartbeat fenced off: lease lost");
+            run.lost.store(true, Ordering::Relaxed);
+        }
+        // A failed heartbeat is retried at the next tick; the lease outlives several ticks.
+        Err(e) => tracing::warn!(job = id, error = %e, "heartbeat failed"),
+    }
+}
