@@ -83,7 +83,11 @@ impl TestServer {
         if let Some(ct) = content_type {
             req = req.header("content-type", ct);
         }
-        let res = req.body(body).send().await.expect("the request is answered");
+        let res = req
+            .body(body)
+            .send()
+            .await
+            .expect("the request is answered");
         let status = res.status();
         let headers = res.headers().clone();
         let content_type = headers
@@ -100,7 +104,8 @@ impl TestServer {
     }
 
     pub async fn get(&self, path: &str) -> Answer {
-        self.send(Method::GET, path, Some(ADMIN), None, Vec::new()).await
+        self.send(Method::GET, path, Some(ADMIN), None, Vec::new())
+            .await
     }
 
     pub async fn post(&self, path: &str, body: &Value) -> Answer {
@@ -115,13 +120,17 @@ impl TestServer {
     }
 
     pub async fn delete(&self, path: &str) -> Answer {
-        self.send(Method::DELETE, path, Some(ADMIN), None, Vec::new()).await
+        self.send(Method::DELETE, path, Some(ADMIN), None, Vec::new())
+            .await
     }
 
     /// A BubbleSort dataset; returns its id.
     pub async fn bubblesort_dataset(&self) -> i64 {
         let a = self
-            .post("/v1/datasets", &json!({"name": "bubblesort", "preset": "bubblesort"}))
+            .post(
+                "/v1/datasets",
+                &json!({"name": "bubblesort", "preset": "bubblesort"}),
+            )
             .await;
         assert_eq!(a.status, 201, "{}", String::from_utf8_lossy(&a.body));
         a.json()["id"].as_i64().unwrap()
@@ -153,13 +162,19 @@ impl TestServer {
             if done(&j) {
                 return j;
             }
-            assert!(start.elapsed() < limit, "job {id} did not get there in time: {j}");
+            assert!(
+                start.elapsed() < limit,
+                "job {id} did not get there in time: {j}"
+            );
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
     }
 
     pub async fn stop(self) {
-        self.server.shutdown().await.expect("the server stops cleanly");
+        self.server
+            .shutdown()
+            .await
+            .expect("the server stops cleanly");
     }
 }
 
