@@ -2,15 +2,28 @@
 
 use hilt::envs::bubblesort;
 use hilt::learn::{
-    self, Algorithm, Checkpoint, Control, NoObserver, PolicyArtifact, Progress, TrainConfig, TrainObserver,
-    TrainRequest, TrainResult,
+    self, Algorithm, Checkpoint, Control, NoObserver, PolicyArtifact, Progress, TrainConfig,
+    TrainObserver, TrainRequest, TrainResult,
 };
 
-fn train(algorithm: Algorithm, traces: &[hilt::domain::Trace], config: &TrainConfig, observer: &mut dyn TrainObserver, resume: Option<&Checkpoint>) -> TrainResult {
+fn train(
+    algorithm: Algorithm,
+    traces: &[hilt::domain::Trace],
+    config: &TrainConfig,
+    observer: &mut dyn TrainObserver,
+    resume: Option<&Checkpoint>,
+) -> TrainResult {
     let schema = bubblesort::schema();
     let hierarchy = bubblesort::hierarchy();
     learn::train(
-        TrainRequest { algorithm, schema: &schema, hierarchy: Some(&hierarchy), traces, config, resume },
+        TrainRequest {
+            algorithm,
+            schema: &schema,
+            hierarchy: Some(&hierarchy),
+            traces,
+            config,
+            resume,
+        },
         observer,
     )
     .expect("training runs")
@@ -39,8 +52,19 @@ fn short_demos(count: usize) -> Vec<hilt::domain::Trace> {
 #[test]
 fn hvil_fits_a_tiny_dataset_exactly() {
     let demos = short_demos(4);
-    let config = TrainConfig { steps: 3_000, seed: 1, ..TrainConfig::default() };
-    let policy = learn::Policy::load(&finished(train(Algorithm::Hvil, &demos, &config, &mut NoObserver, None))).unwrap();
+    let config = TrainConfig {
+        steps: 3_000,
+        seed: 1,
+        ..TrainConfig::default()
+    };
+    let policy = learn::Policy::load(&finished(train(
+        Algorithm::Hvil,
+        &demos,
+        &config,
+        &mut NoObserver,
+        None,
+    )))
+    .unwrap();
     let eval = learn::evaluate(&policy, &demos).unwrap();
     assert_eq!(eval.exact_match, 1.0, "{eval:?}");
 }
@@ -48,8 +72,19 @@ fn hvil_fits_a_tiny_dataset_exactly() {
 #[test]
 fn bc_lstm_fits_a_tiny_dataset_exactly() {
     let demos = short_demos(4);
-    let config = TrainConfig { steps: 5_000, seed: 1, ..TrainConfig::default() };
-    let policy = learn::Policy::load(&finished(train(Algorithm::BcLstm, &demos, &config, &mut NoObserver, None))).unwrap();
+    let config = TrainConfig {
+        steps: 5_000,
+        seed: 1,
+        ..TrainConfig::default()
+    };
+    let policy = learn::Policy::load(&finished(train(
+        Algorithm::BcLstm,
+        &demos,
+        &config,
+        &mut NoObserver,
+        None,
+    )))
+    .unwrap();
     let eval = learn::evaluate(&policy, &demos).unwrap();
     assert_eq!(eval.exact_match, 1.0, "{eval:?}");
 }
@@ -57,12 +92,19 @@ fn bc_lstm_fits_a_tiny_dataset_exactly() {
 #[test]
 fn the_same_seed_gives_the_same_weights() {
     let demos = short_demos(3);
-    let config = TrainConfig { steps: 200, seed: 9, ..TrainConfig::default() };
+    let config = TrainConfig {
+        steps: 200,
+        seed: 9,
+        ..TrainConfig::default()
+    };
     for algorithm in [Algorithm::Hvil, Algorithm::BcLstm, Algorithm::BcMlp] {
         let a = finished(train(algorithm, &demos, &config, &mut NoObserver, None));
         let b = finished(train(algorithm, &demos, &config, &mut NoObserver, None));
         assert_eq!(a.weights, b.weights, "{algorithm:?}");
-        let other = TrainConfig { seed: 10, ..config.clone() };
+        let other = TrainConfig {
+            seed: 10,
+            ..config.clone()
+        };
         let c = finished(train(algorithm, &demos, &other, &mut NoObserver, None));
         assert_ne!(a.weights, c.weights, "{algorithm:?}");
     }
@@ -92,12 +134,30 @@ impl TrainObserver for Recorder {
 #[test]
 fn a_run_resumed_from_a_checkpoint_ends_with_the_same_weights() {
     let demos = short_demos(3);
-    let config = TrainConfig { steps: 400, seed: 3, checkpoint_every: 100, ..TrainConfig::default() };
+    let config = TrainConfig {
+        steps: 400,
+        seed: 3,
+        checkpoint_every: 100,
+        ..TrainConfig::default()
+    };
     for algorithm in [Algorithm::Hvil, Algorithm::BcLstm] {
-        let mut rec = Recorder { checkpoints: Vec::new(), cancel_at: None, last: None };
+        let mut rec = Recorder {
+            checkpoints: Vec::new(),
+            cancel_at: None,
+            last: None,
+        };
         let whole = finished(train(algorithm, &demos, &config, &mut rec, None));
-        assert_eq!(rec.checkpoints.iter().map(|c| c.step).collect::<Vec<_>>(), vec![100, 200, 300]);
-        let resumed = finished(train(algorithm, &demos, &config, &mut NoObserver, Some(&rec.checkpoints[1])));
+        assert_eq!(
+            rec.checkpoints.iter().map(|c| c.step).collect::<Vec<_>>(),
+            vec![100, 200, 300]
+        );
+        let resumed = finished(train(
+            algorithm,
+            &demos,
+            &config,
+            &mut NoObserver,
+            Some(&rec.checkpoints[1]),
+        ));
         assert_eq!(whole.weights, resumed.weights, "{algorithm:?}");
     }
 }
@@ -105,8 +165,16 @@ fn a_run_resumed_from_a_checkpoint_ends_with_the_same_weights() {
 #[test]
 fn cancelling_stops_training_at_the_next_batch() {
     let demos = short_demos(2);
-    let config = TrainConfig { steps: 10_000, seed: 3, ..TrainConfig::default() };
-    let mut rec = Recorder { checkpoints: Vec::new(), cancel_at: Some(40), last: None };
+    let config = TrainConfig {
+        steps: 10_000,
+        seed: 3,
+        ..TrainConfig::default()
+    };
+    let mut rec = Recorder {
+        checkpoints: Vec::new(),
+        cancel_at: Some(40),
+        last: None,
+    };
     match train(Algorithm::Hvil, &demos, &config, &mut rec, None) {
         TrainResult::Cancelled { step } => assert_eq!(step, 40),
         TrainResult::Finished { .. } => panic!("should have been cancelled"),
@@ -121,7 +189,13 @@ fn validation_keeps_the_best_model_and_stops_when_perfect() {
     // Three copies each of two demos: whatever the split, validation holds demos seen in training.
     let two = short_demos(2);
     let demos: Vec<_> = (0..3).flat_map(|_| two.clone()).collect();
-    let config = TrainConfig { steps: 20_000, seed: 2, validation_split: 0.34, eval_every: 200, ..TrainConfig::default() };
+    let config = TrainConfig {
+        steps: 20_000,
+        seed: 2,
+        validation_split: 0.34,
+        eval_every: 200,
+        ..TrainConfig::default()
+    };
     match train(Algorithm::Hvil, &demos, &config, &mut NoObserver, None) {
         TrainResult::Finished { metrics, .. } => {
             assert_eq!(metrics.validation_traces, 2);
@@ -137,11 +211,24 @@ fn validation_keeps_the_best_model_and_stops_when_perfect() {
 #[test]
 fn a_loaded_policy_rolls_out_step_by_step_with_its_call_stack() {
     let demos = short_demos(4);
-    let config = TrainConfig { steps: 3_000, seed: 1, ..TrainConfig::default() };
-    let artifact = finished(train(Algorithm::Hvil, &demos, &config, &mut NoObserver, None));
+    let config = TrainConfig {
+        steps: 3_000,
+        seed: 1,
+        ..TrainConfig::default()
+    };
+    let artifact = finished(train(
+        Algorithm::Hvil,
+        &demos,
+        &config,
+        &mut NoObserver,
+        None,
+    ));
     // The artifact survives a trip through JSON and bytes.
     let json = serde_json::to_string(&artifact.config).unwrap();
-    let again = PolicyArtifact { config: serde_json::from_str(&json).unwrap(), weights: artifact.weights.clone() };
+    let again = PolicyArtifact {
+        config: serde_json::from_str(&json).unwrap(),
+        weights: artifact.weights.clone(),
+    };
     let policy = learn::Policy::load(&again).unwrap();
     let trace = &demos[0];
     let mut state = policy.start(trace.task()).unwrap();
@@ -157,5 +244,8 @@ fn a_loaded_policy_rolls_out_step_by_step_with_its_call_stack() {
         state = serde_json::from_str(&s).unwrap();
         policy.check_state(&state).unwrap();
     }
-    assert!(policy.step(&mut state, trace.observation(0)).is_err(), "no steps after termination");
+    assert!(
+        policy.step(&mut state, trace.observation(0)).is_err(),
+        "no steps after termination"
+    );
 }

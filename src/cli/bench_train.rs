@@ -26,7 +26,13 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
     let hierarchy = bubblesort::hierarchy();
     let demos: Vec<_> = bubblesort::generate(args.demos, 77).into_iter().collect();
     // Decisions per trace (the teacher's), and steps per trace, to express µs per decision.
-    let decisions: usize = demos.iter().map(|t| t.annotation().map_or(0, |a| a.steps.iter().map(Vec::len).sum())).sum();
+    let decisions: usize = demos
+        .iter()
+        .map(|t| {
+            t.annotation()
+                .map_or(0, |a| a.steps.iter().map(Vec::len).sum())
+        })
+        .sum();
     let steps: usize = demos.iter().map(|t| t.len()).sum();
     let demos: Vec<_> = demos.into_iter().map(|t| t.without_annotation()).collect();
     println!(
@@ -38,7 +44,12 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
     );
     for &threads in &args.threads {
         for &algorithm in &args.algorithms {
-            let config = TrainConfig { steps: args.steps, threads, seed: 1, ..TrainConfig::default() };
+            let config = TrainConfig {
+                steps: args.steps,
+                threads,
+                seed: 1,
+                ..TrainConfig::default()
+            };
             let r = learn::train(
                 TrainRequest {
                     algorithm,
@@ -50,9 +61,20 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
                 },
                 &mut NoObserver,
             )?;
-            let TrainResult::Finished { metrics, .. } = r else { anyhow::bail!("cancelled") };
-            let per_trace = if algorithm == Algorithm::Hvil { decisions } else { steps } as f64 / args.demos as f64;
-            let unit = if algorithm == Algorithm::Hvil { "decision" } else { "step" };
+            let TrainResult::Finished { metrics, .. } = r else {
+                anyhow::bail!("cancelled")
+            };
+            let per_trace = if algorithm == Algorithm::Hvil {
+                decisions
+            } else {
+                steps
+            } as f64
+                / args.demos as f64;
+            let unit = if algorithm == Algorithm::Hvil {
+                "decision"
+            } else {
+                "step"
+            };
             println!(
                 "{}: {:.1} traces/s ({} thread{}, {:.2} µs per {unit})",
                 algorithm.name(),

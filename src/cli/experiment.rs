@@ -9,7 +9,9 @@ use anyhow::{Context, Result};
 use clap::Args;
 
 use crate::envs::bubblesort;
-use crate::learn::{self, Algorithm, NoObserver, StopReason, TrainConfig, TrainRequest, TrainResult};
+use crate::learn::{
+    self, Algorithm, NoObserver, StopReason, TrainConfig, TrainRequest, TrainResult,
+};
 
 #[derive(Args, Debug)]
 pub struct ExperimentArgs {
@@ -58,7 +60,8 @@ struct Run {
 }
 
 pub fn run(args: ExperimentArgs) -> Result<()> {
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
     let schema = bubblesort::schema();
     let hierarchy = bubblesort::hierarchy();
     // One fixed test set; per seed one pool of demos, so that 20 demos contain the 10.
@@ -85,7 +88,11 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     let total = cells.len();
     println!(
         "{total} runs: {} × demos {:?} × {} seeds, {} traces each, {} at once",
-        args.algorithms.iter().map(|a| a.name()).collect::<Vec<_>>().join(","),
+        args.algorithms
+            .iter()
+            .map(|a| a.name())
+            .collect::<Vec<_>>()
+            .join(","),
         args.demos,
         args.seeds,
         args.steps,
@@ -163,7 +170,10 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     runs.sort_by_key(|r| (r.algorithm.name(), r.demos, r.seed));
     write_csv(&args.out.join("bubblesort.csv"), &runs)?;
     let summary = summarize(&runs, &args.algorithms, &args.demos);
-    println!("\nexact match on {} held-out traces (mean [min, max] over seeds)", args.test);
+    println!(
+        "\nexact match on {} held-out traces (mean [min, max] over seeds)",
+        args.test
+    );
     print!("{:>6}", "demos");
     for a in &args.algorithms {
         print!("  {:>24}", a.name());
@@ -174,7 +184,14 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         for a in &args.algorithms {
             match summary.iter().find(|s| s.0 == *a && s.1 == d) {
                 Some((_, _, mean, min, max, early)) => {
-                    let cell = format!("{mean:.3} [{min:.2}, {max:.2}]{}", if *early > 0 { format!(" {early}↓") } else { String::new() });
+                    let cell = format!(
+                        "{mean:.3} [{min:.2}, {max:.2}]{}",
+                        if *early > 0 {
+                            format!(" {early}↓")
+                        } else {
+                            String::new()
+                        }
+                    );
                     print!("  {cell:>24}")
                 }
                 None => print!("  {:>24}", "-"),
@@ -186,7 +203,11 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         println!("(N↓: N runs of the cell stopped early on validation)");
     }
     plot(&args.out.join("bubblesort.svg"), &summary, &args.algorithms)?;
-    println!("\nwrote {} and {}", args.out.join("bubblesort.csv").display(), args.out.join("bubblesort.svg").display());
+    println!(
+        "\nwrote {} and {}",
+        args.out.join("bubblesort.csv").display(),
+        args.out.join("bubblesort.svg").display()
+    );
     Ok(())
 }
 
@@ -196,7 +217,10 @@ fn summarize(runs: &[Run], algorithms: &[Algorithm], demos: &[usize]) -> Vec<Cel
     let mut out = Vec::new();
     for &a in algorithms {
         for &d in demos {
-            let xs: Vec<&Run> = runs.iter().filter(|r| r.algorithm == a && r.demos == d).collect();
+            let xs: Vec<&Run> = runs
+                .iter()
+                .filter(|r| r.algorithm == a && r.demos == d)
+                .collect();
             if xs.is_empty() {
                 continue;
             }
@@ -204,7 +228,10 @@ fn summarize(runs: &[Run], algorithms: &[Algorithm], demos: &[usize]) -> Vec<Cel
             let mean = v.iter().sum::<f64>() / v.len() as f64;
             let min = v.iter().copied().fold(f64::INFINITY, f64::min);
             let max = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-            let early = xs.iter().filter(|r| r.stop != StopReason::Completed).count();
+            let early = xs
+                .iter()
+                .filter(|r| r.stop != StopReason::Completed)
+                .count();
             out.push((a, d, mean, min, max, early));
         }
     }
@@ -223,7 +250,8 @@ fn write_csv(path: &std::path::Path, runs: &[Run]) -> Result<()> {
             r.seed,
             r.exact_match,
             r.per_step_accuracy,
-            r.structure_recovery.map_or(String::new(), |s| format!("{s:.4}")),
+            r.structure_recovery
+                .map_or(String::new(), |s| format!("{s:.4}")),
             r.stop,
             r.steps,
             r.seconds
@@ -239,7 +267,10 @@ fn plot(path: &std::path::Path, summary: &[Cell], algorithms: &[Algorithm]) -> R
     let root = SVGBackend::new(path, (720, 480)).into_drawing_area();
     root.fill(&WHITE)?;
     let mut chart = ChartBuilder::on(&root)
-        .caption("BubbleSort: exact match on held-out traces", ("sans-serif", 20))
+        .caption(
+            "BubbleSort: exact match on held-out traces",
+            ("sans-serif", 20),
+        )
         .margin(16)
         .x_label_area_size(40)
         .y_label_area_size(50)
@@ -249,20 +280,40 @@ fn plot(path: &std::path::Path, summary: &[Cell], algorithms: &[Algorithm]) -> R
         .x_desc("training demonstrations")
         .y_desc("exact-match rate (mean over seeds; bars: min–max)")
         .draw()?;
-    let colors = [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44), RGBColor(148, 103, 189)];
+    let colors = [
+        RGBColor(31, 119, 180),
+        RGBColor(214, 39, 40),
+        RGBColor(44, 160, 44),
+        RGBColor(148, 103, 189),
+    ];
     for (i, a) in algorithms.iter().enumerate() {
         let color = colors[i % colors.len()];
         let pts: Vec<&Cell> = summary.iter().filter(|s| s.0 == *a).collect();
         chart
-            .draw_series(LineSeries::new(pts.iter().map(|s| (s.1 as f64, s.2)), color.stroke_width(2)))?
+            .draw_series(LineSeries::new(
+                pts.iter().map(|s| (s.1 as f64, s.2)),
+                color.stroke_width(2),
+            ))?
             .label(a.name())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
-        chart.draw_series(pts.iter().map(|s| Circle::new((s.1 as f64, s.2), 4, color.filled())))?;
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+        chart.draw_series(
+            pts.iter()
+                .map(|s| Circle::new((s.1 as f64, s.2), 4, color.filled())),
+        )?;
         chart.draw_series(pts.iter().map(|s| {
-            PathElement::new(vec![(s.1 as f64, s.3), (s.1 as f64, s.4)], color.stroke_width(1))
+            PathElement::new(
+                vec![(s.1 as f64, s.3), (s.1 as f64, s.4)],
+                color.stroke_width(1),
+            )
         }))?;
     }
-    chart.configure_series_labels().border_style(BLACK).background_style(WHITE).draw()?;
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE)
+        .draw()?;
     root.present()?;
     Ok(())
 }

@@ -343,7 +343,10 @@ mod tests {
     use crate::domain::ActionSpec;
 
     fn schema() -> Schema {
-        let a = |n: &str| ActionSpec { name: n.into(), arg_choices: 0 };
+        let a = |n: &str| ActionSpec {
+            name: n.into(),
+            arg_choices: 0,
+        };
         Schema::new(1, vec![a("l"), a("r")], 0).unwrap()
     }
 
@@ -354,8 +357,10 @@ mod tests {
     #[test]
     fn a_two_level_hierarchy_resolves_callees_and_reach() {
         let h = Hierarchy::new(
-            spec(r#"{"root":"top","procedures":[{"name":"top","calls":["left","r"],"clocked":true},
-                {"name":"left","calls":["l"]}]}"#),
+            spec(
+                r#"{"root":"top","procedures":[{"name":"top","calls":["left","r"],"clocked":true},
+                {"name":"left","calls":["l"]}]}"#,
+            ),
             &schema(),
         )
         .unwrap();
@@ -370,8 +375,10 @@ mod tests {
     #[test]
     fn recursion_is_rejected() {
         let e = Hierarchy::new(
-            spec(r#"{"root":"top","procedures":[{"name":"top","calls":["a"]},
-                {"name":"a","calls":["b","l","r"]},{"name":"b","calls":["a"]}]}"#),
+            spec(
+                r#"{"root":"top","procedures":[{"name":"top","calls":["a"]},
+                {"name":"a","calls":["b","l","r"]},{"name":"b","calls":["a"]}]}"#,
+            ),
             &schema(),
         )
         .unwrap_err();

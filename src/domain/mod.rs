@@ -9,7 +9,7 @@ mod trace;
 
 pub use hierarchy::{Callee, Hierarchy, HierarchySpec, ProcId, Procedure, ProcedureSpec};
 pub use schema::{ActionId, ActionSpec, Schema, SchemaSpec};
-pub use trace::{MAX_TRACE_STEPS, Annotation, Decision, DecisionSpec, StepSpec, Trace, TraceSpec};
+pub use trace::{Annotation, Decision, DecisionSpec, StepSpec, Trace, TraceSpec, MAX_TRACE_STEPS};
 
 /// A validation failure that names the field it is about.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -202,8 +202,14 @@ mod tests {
         let e = Schema::new(
             2,
             vec![
-                ActionSpec { name: "x".into(), arg_choices: 0 },
-                ActionSpec { name: "x".into(), arg_choices: 0 },
+                ActionSpec {
+                    name: "x".into(),
+                    arg_choices: 0,
+                },
+                ActionSpec {
+                    name: "x".into(),
+                    arg_choices: 0,
+                },
             ],
             0,
         )
@@ -213,7 +219,15 @@ mod tests {
 
     #[test]
     fn schema_rejects_zero_observation_dim() {
-        let e = Schema::new(0, vec![ActionSpec { name: "x".into(), arg_choices: 0 }], 0).unwrap_err();
+        let e = Schema::new(
+            0,
+            vec![ActionSpec {
+                name: "x".into(),
+                arg_choices: 0,
+            }],
+            0,
+        )
+        .unwrap_err();
         assert_eq!(e.pointer, "/observation_dim");
     }
 }

@@ -63,7 +63,9 @@ impl Annotation {
                 ds.iter()
                     .map(|d| match d {
                         Decision::Return => None,
-                        Decision::Call { name, arg: None } => Some(DecisionSpec::Call(name.clone())),
+                        Decision::Call { name, arg: None } => {
+                            Some(DecisionSpec::Call(name.clone()))
+                        }
                         Decision::Call { name, arg: Some(v) } => {
                             Some(DecisionSpec::CallWithArg(name.clone(), *v))
                         }
@@ -295,7 +297,10 @@ fn parse_annotation(
     for (t, (decisions, step)) in steps.into_iter().zip(trace_steps).enumerate() {
         let pointer = format!("/annotation/{t}");
         if decisions.is_empty() {
-            return Err(FieldError::new(pointer, "a step needs at least one decision"));
+            return Err(FieldError::new(
+                pointer,
+                "a step needs at least one decision",
+            ));
         }
         let decisions: Vec<Decision> = decisions
             .into_iter()
@@ -343,8 +348,14 @@ mod tests {
         Schema::new(
             2,
             vec![
-                ActionSpec { name: "left".into(), arg_choices: 0 },
-                ActionSpec { name: "put".into(), arg_choices: 3 },
+                ActionSpec {
+                    name: "left".into(),
+                    arg_choices: 0,
+                },
+                ActionSpec {
+                    name: "put".into(),
+                    arg_choices: 3,
+                },
             ],
             1,
         )
@@ -377,7 +388,10 @@ mod tests {
         let again = Trace::parse(t.to_spec(&schema()), &schema()).unwrap();
         assert_eq!(again, t);
         let text = serde_json::to_string(&t.to_spec(&schema())).unwrap();
-        assert!(text.contains("0.1,"), "f32 values print in their shortest form: {text}");
+        assert!(
+            text.contains("0.1,"),
+            "f32 values print in their shortest form: {text}"
+        );
     }
 
     #[test]

@@ -288,7 +288,10 @@ mod tests {
     fn the_longest_traces_are_265_to_301_steps() {
         assert_eq!(trace_len(&[0; 9]), 265);
         assert_eq!(trace_len(&[9, 8, 7, 6, 5, 4, 3, 2, 1]), 301);
-        assert_eq!(run_teacher_to_end(vec![9, 8, 7, 6, 5, 4, 3, 2, 1]).0.len(), 301);
+        assert_eq!(
+            run_teacher_to_end(vec![9, 8, 7, 6, 5, 4, 3, 2, 1]).0.len(),
+            301
+        );
     }
 
     #[test]
@@ -306,7 +309,16 @@ mod tests {
         let trace = generate(1, 3).pop().unwrap();
         let ann = trace.annotation().unwrap();
         assert_eq!(ann.steps.len(), trace.len());
-        assert!(ann.steps.last().unwrap().iter().all(|d| *d == Decision::Return));
-        assert_eq!(ann.steps.last().unwrap().len(), 3, "lshift, resetptr and the root return");
+        assert!(ann
+            .steps
+            .last()
+            .unwrap()
+            .iter()
+            .all(|d| *d == Decision::Return));
+        assert_eq!(
+            ann.steps.last().unwrap().len(),
+            3,
+            "lshift, resetptr and the root return"
+        );
     }
 }

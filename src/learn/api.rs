@@ -186,6 +186,9 @@ pub struct TrainMetrics {
     pub traces_per_second: f64,
 }
 
+/// How a training run ended.
+// Returned once per run: the size difference of the variants costs nothing.
+#[allow(clippy::large_enum_variant)]
 pub enum TrainResult {
     Finished {
         policy: PolicyArtifact,

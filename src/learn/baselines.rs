@@ -44,7 +44,13 @@ impl Default for BcMlpConfig {
 
 /// Input row of the recurrent baseline at step `t`: `[task ‖ o_t ‖ onehot(a_{t−1}, with none)]`.
 /// Giving it its own previous action makes it a stronger baseline than observations alone.
-pub fn push_lstm_input(task: &[f32], obs: &[f32], prev: Option<ActionId>, num_actions: usize, out: &mut Vec<f32>) {
+pub fn push_lstm_input(
+    task: &[f32],
+    obs: &[f32],
+    prev: Option<ActionId>,
+    num_actions: usize,
+    out: &mut Vec<f32>,
+) {
     out.extend_from_slice(task);
     out.extend_from_slice(obs);
     let s = out.len();
@@ -80,7 +86,13 @@ pub struct BcLstm {
 }
 
 impl BcLstm {
-    pub fn new(cfg: BcLstmConfig, task_dim: usize, obs_dim: usize, num_actions: usize, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        cfg: BcLstmConfig,
+        task_dim: usize,
+        obs_dim: usize,
+        num_actions: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let in_dim = lstm_input_dim(task_dim, obs_dim, num_actions);
         let layers = (0..cfg.layers)
             .map(|l| {
@@ -106,7 +118,10 @@ impl BcLstm {
         let mut seqs = Vec::new();
         let mut rows = 0;
         for tr in traces {
-            seqs.push(Seq { start: rows, len: tr.len() });
+            seqs.push(Seq {
+                start: rows,
+                len: tr.len(),
+            });
             rows += tr.len();
             for t in 0..tr.len() {
                 let prev = t.checked_sub(1).and_then(|p| tr.action(p));
@@ -126,7 +141,11 @@ impl BcLstm {
     pub fn to_cpu(&self) -> Result<CpuBcLstm> {
         Ok(CpuBcLstm {
             input: self.input.to_cpu()?,
-            layers: self.layers.iter().map(LstmLayer::to_cpu).collect::<Result<_>>()?,
+            layers: self
+                .layers
+                .iter()
+                .map(LstmLayer::to_cpu)
+                .collect::<Result<_>>()?,
             post: self.post.to_cpu()?,
             out: self.out.to_cpu()?,
             num_actions: self.num_actions,
@@ -150,7 +169,14 @@ impl CpuBcLstm {
     }
 
     /// One step: updates the state, returns the logits over actions and termination.
-    pub fn step(&self, task: &[f32], obs: &[f32], prev: Option<ActionId>, h: &mut [f32], c: &mut [f32]) -> Vec<f32> {
+    pub fn step(
+        &self,
+        task: &[f32],
+        obs: &[f32],
+        prev: Option<ActionId>,
+        h: &mut [f32],
+        c: &mut [f32],
+    ) -> Vec<f32> {
         let mut x = Vec::new();
         push_lstm_input(task, obs, prev, self.num_actions, &mut x);
         let mut z = vec![0.0; self.input.out_dim()];
@@ -158,7 +184,10 @@ impl CpuBcLstm {
         z.iter_mut().for_each(|v| *v = v.max(0.0));
         let mut off = 0;
         for layer in &self.layers {
-            let (hs, cs) = (&mut h[off..off + layer.hidden], &mut c[off..off + layer.hidden]);
+            let (hs, cs) = (
+                &mut h[off..off + layer.hidden],
+                &mut c[off..off + layer.hidden],
+            );
             layer.step(&z, hs, cs);
             z = hs.to_vec();
             off += layer.hidden;
@@ -183,7 +212,13 @@ pub struct BcMlp {
 }
 
 impl BcMlp {
-    pub fn new(cfg: BcMlpConfig, task_dim: usize, obs_dim: usize, num_actions: usize, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        cfg: BcMlpConfig,
+        task_dim: usize,
+        obs_dim: usize,
+        num_actions: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let in_dim = task_dim + obs_dim;
         Ok(BcMlp {
             l1: Dense::new(in_dim, cfg.hidden, vb.pp("l1"))?,

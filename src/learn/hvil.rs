@@ -188,8 +188,16 @@ impl HvilModel {
     /// Plain-Rust copies of the weights, for sampling, serving and evaluation.
     pub fn to_cpu(&self) -> Result<CpuHvil> {
         Ok(CpuHvil {
-            generator: self.generator.iter().map(Php::to_cpu).collect::<Result<_>>()?,
-            posterior: self.posterior.iter().map(Php::to_cpu).collect::<Result<_>>()?,
+            generator: self
+                .generator
+                .iter()
+                .map(Php::to_cpu)
+                .collect::<Result<_>>()?,
+            posterior: self
+                .posterior
+                .iter()
+                .map(Php::to_cpu)
+                .collect::<Result<_>>()?,
             lstm_fwd: self.lstm_fwd.to_cpu()?,
             lstm_bwd: self.lstm_bwd.to_cpu()?,
         })
@@ -580,8 +588,7 @@ pub fn batch_loss(
         }
     }
     let t = |v: Vec<f32>| Tensor::from_vec(v, total, &dev);
-    let loss = ((kl * t(a_kl)?)?.sum_all()?
-        + (&logq_z * t(w_sf)?)?.sum_all()?
+    let loss = ((kl * t(a_kl)?)?.sum_all()? + (&logq_z * t(w_sf)?)?.sum_all()?
         - ((logp_z + logq_z)? * t(c_sup)?)?.sum_all()?)?;
     Ok(BatchLoss { loss, kl_sum })
 }
@@ -663,7 +670,6 @@ pub fn sequential_loss(
     Ok((loss, kls))
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -673,7 +679,10 @@ mod tests {
     use rand::SeedableRng;
 
     fn tiny() -> (Schema, Hierarchy, Vec<Trace>) {
-        let a = |n: &str| ActionSpec { name: n.into(), arg_choices: 0 };
+        let a = |n: &str| ActionSpec {
+            name: n.into(),
+            arg_choices: 0,
+        };
         let schema = Schema::new(2, vec![a("l"), a("r")], 1).unwrap();
         let p = |name: &str, calls: &[&str], clocked| ProcedureSpec {
             name: name.into(),
@@ -683,7 +692,10 @@ mod tests {
         };
         let spec = HierarchySpec {
             root: "top".into(),
-            procedures: vec![p("top", &["pair", "r"], true), p("pair", &["l", "r"], false)],
+            procedures: vec![
+                p("top", &["pair", "r"], true),
+                p("pair", &["l", "r"], false),
+            ],
         };
         let h = Hierarchy::new(spec, &schema).unwrap();
         let trace = |acts: &[&str]| {
@@ -696,8 +708,20 @@ mod tests {
                     arg: None,
                 })
                 .collect();
-            steps.push(StepSpec { observation: vec![0.5, 0.5], action: None, arg: None });
-            Trace::parse(TraceSpec { task: vec![acts.len() as f32], steps, annotation: None }, &schema).unwrap()
+            steps.push(StepSpec {
+                observation: vec![0.5, 0.5],
+                action: None,
+                arg: None,
+            });
+            Trace::parse(
+                TraceSpec {
+                    task: vec![acts.len() as f32],
+                    steps,
+                    annotation: None,
+                },
+                &schema,
+            )
+            .unwrap()
         };
         let traces = vec![trace(&["l", "r", "r"]), trace(&["r", "l", "l", "r"])];
         (schema, h, traces)
@@ -719,7 +743,8 @@ mod tests {
         let mut rng = rand::rngs::StdRng::seed_from_u64(3);
         let logits = |rng: &mut rand::rngs::StdRng| {
             let v: Vec<f32> = (0..40).map(|_| rng.random_range(-3.0..3.0)).collect();
-            candle_nn::ops::log_softmax(&Tensor::from_vec(v, (8, 5), &dev).unwrap(), D::Minus1).unwrap()
+            candle_nn::ops::log_softmax(&Tensor::from_vec(v, (8, 5), &dev).unwrap(), D::Minus1)
+                .unwrap()
         };
         let (q, p) = (logits(&mut rng), logits(&mut rng));
         let kl = analytic_kl(&q, &p).unwrap().to_vec1::<f32>().unwrap();
@@ -730,7 +755,11 @@ mod tests {
         // A masked choice (q = 0 there) contributes nothing, not NaN.
         let masked = Tensor::new(&[[0.0f32, MASKED, 0.0]], &dev).unwrap();
         let lq = candle_nn::ops::log_softmax(&masked, D::Minus1).unwrap();
-        let lp = candle_nn::ops::log_softmax(&Tensor::new(&[[0.0f32, 0.0, 0.0]], &dev).unwrap(), D::Minus1).unwrap();
+        let lp = candle_nn::ops::log_softmax(
+            &Tensor::new(&[[0.0f32, 0.0, 0.0]], &dev).unwrap(),
+            D::Minus1,
+        )
+        .unwrap();
         let k = analytic_kl(&lq, &lp).unwrap().to_vec1::<f32>().unwrap()[0];
         assert!((k - (1.5f32).ln()).abs() < 1e-5, "{k}");
     }
@@ -739,8 +768,12 @@ mod tests {
     fn the_batched_loss_equals_the_decision_by_decision_loss() {
         let h = bubblesort::hierarchy();
         let (_, vb) = Params::seeded(5);
-        let model = HvilModel::new(HvilConfig::default(), h, bubblesort::OBSERVATION_DIM, vb).unwrap();
-        let mut traces: Vec<Trace> = bubblesort::generate(4, 8).into_iter().map(|t| t.without_annotation()).collect();
+        let model =
+            HvilModel::new(HvilConfig::default(), h, bubblesort::OBSERVATION_DIM, vb).unwrap();
+        let mut traces: Vec<Trace> = bubblesort::generate(4, 8)
+            .into_iter()
+            .map(|t| t.without_annotation())
+            .collect();
         // One annotated trace, so both kinds of decision are compared.
         traces[1] = bubblesort::generate(2, 9).pop().unwrap();
         let refs: Vec<&Trace> = traces.iter().collect();
@@ -749,40 +782,73 @@ mod tests {
         let cpu = model.to_cpu().unwrap();
         let ann: Vec<_> = traces
             .iter()
-            .map(|t| t.annotation().map(|_| crate::policy::replay_annotation(&model.hierarchy, t).unwrap()))
+            .map(|t| {
+                t.annotation()
+                    .map(|_| crate::policy::replay_annotation(&model.hierarchy, t).unwrap())
+            })
             .collect();
         let d = sample_batch(&model, &cpu, &refs, &packed, &mut rng, &ann).unwrap();
         assert!(d.decisions.iter().any(|x| x.2 == DecisionKind::Annotated));
-        let batched = batch_loss(&model, &packed, &d, None).unwrap().loss.to_scalar::<f32>().unwrap();
+        let batched = batch_loss(&model, &packed, &d, None)
+            .unwrap()
+            .loss
+            .to_scalar::<f32>()
+            .unwrap();
         let (seq, _) = sequential_loss(&model, &packed, &d).unwrap();
         let seq = seq.to_scalar::<f32>().unwrap();
-        assert!(((batched - seq) / seq.abs().max(1.0)).abs() < 1e-5, "batched {batched} vs sequential {seq}");
+        assert!(
+            ((batched - seq) / seq.abs().max(1.0)).abs() < 1e-5,
+            "batched {batched} vs sequential {seq}"
+        );
     }
 
     #[test]
     fn the_loss_gradient_matches_finite_differences_on_a_tiny_hierarchy() {
         let (schema, h, traces) = tiny();
         let (params, vb) = Params::seeded(11);
-        let model = HvilModel::new(HvilConfig { php_hidden: 6, lstm_hidden: 4 }, h, schema.observation_dim(), vb).unwrap();
+        let model = HvilModel::new(
+            HvilConfig {
+                php_hidden: 6,
+                lstm_hidden: 4,
+            },
+            h,
+            schema.observation_dim(),
+            vb,
+        )
+        .unwrap();
         let (packed, d) = sampled(&model, &traces, 2);
         // Hold the score-function weights fixed at their sampled values, as the estimator does.
         let (_, kls) = sequential_loss(&model, &packed, &d).unwrap();
         let w = score_weights(&d, &kls);
         let loss_at = || {
-            f64::from(batch_loss(&model, &packed, &d, Some(&w)).unwrap().loss.to_scalar::<f32>().unwrap())
+            f64::from(
+                batch_loss(&model, &packed, &d, Some(&w))
+                    .unwrap()
+                    .loss
+                    .to_scalar::<f32>()
+                    .unwrap(),
+            )
         };
         let loss = batch_loss(&model, &packed, &d, Some(&w)).unwrap().loss;
         let grads = loss.backward().unwrap();
         let mut checked = 0;
         for (name, var) in params.vars() {
-            let g = grads.get(var.as_tensor()).map(|g| g.flatten_all().unwrap().to_vec1::<f32>().unwrap());
-            let base = var.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let g = grads
+                .get(var.as_tensor())
+                .map(|g| g.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+            let base = var
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
             for j in [0, base.len() / 2, base.len() - 1] {
                 let eps = 1e-2f32;
                 let set = |v: f32| {
                     let mut x = base.clone();
                     x[j] = v;
-                    var.set(&Tensor::from_vec(x, var.shape(), &Device::Cpu).unwrap()).unwrap();
+                    var.set(&Tensor::from_vec(x, var.shape(), &Device::Cpu).unwrap())
+                        .unwrap();
                 };
                 set(base[j] + eps);
                 let up = loss_at();
@@ -813,9 +879,16 @@ mod tests {
             .decisions
             .iter()
             .filter(|(_, _, _, r)| {
-                r.choice > 0 && matches!(model.hierarchy.procedure(r.proc).callees[r.choice - 1], crate::domain::Callee::Action(_))
+                r.choice > 0
+                    && matches!(
+                        model.hierarchy.procedure(r.proc).callees[r.choice - 1],
+                        crate::domain::Callee::Action(_)
+                    )
             })
             .count();
-        assert_eq!(acts, traces.iter().map(|t| t.actions().len()).sum::<usize>());
+        assert_eq!(
+            acts,
+            traces.iter().map(|t| t.actions().len()).sum::<usize>()
+        );
     }
 }

@@ -84,72 +84,117 @@ pub fn lstm_out_width(hidden: usize) -> usize {
     6 * hidden
 }
 
-/// LSTM recurrence over one sequence. `gx` holds the input projections `x_t·W_ih + b`
-/// (`rows × 4H`, gate order i, f, g, o), `w` the recurrent weights (`H × 4H`, row k is what
-/// `h[k]` adds to the gates). Writes `h, c` and the activated gates `i, f, g, o` of every
-/// step to `out` (`rows × 6H`).
-pub fn lstm_forward(gx: &[f32], w: &[f32], hidden: usize, seq: Seq, reverse: bool, out: &mut [f32]) {
+/// Sequences sorted longest first, so that those still running at step `k` are a prefix.
+fn by_length(seqs: &[Seq]) -> Vec<Seq> {
+    let mut s = seqs.to_vec();
+    s.sort_by_key(|q| std::cmp::Reverse(q.len));
+    s
+}
+
+/// LSTM recurrence over packed sequences, all advanced in lockstep so that each row of the
+/// recurrent weights is loaded once per step for all of them. `gx` holds the input projections
+/// `x_t·W_ih + b` (`rows × 4H`, gate order i, f, g, o), `w` the recurrent weights (`H × 4H`,
+/// row k is what `h[k]` adds to the gates). Writes `h, c` and the activated gates `i, f, g, o`
+/// of every step to `out` (`rows × 6H`).
+pub fn lstm_forward(
+    gx: &[f32],
+    w: &[f32],
+    hidden: usize,
+    seqs: &[Seq],
+    reverse: bool,
+    out: &mut [f32],
+) {
     #[cfg(target_arch = "x86_64")]
     if has_avx2() {
         // SAFETY: AVX2 and FMA were detected at run time.
-        unsafe { lstm_forward_avx2(gx, w, hidden, seq, reverse, out) };
+        unsafe { lstm_forward_avx2(gx, w, hidden, seqs, reverse, out) };
         return;
     }
-    lstm_forward_impl(gx, w, hidden, seq, reverse, out)
+    lstm_forward_impl(gx, w, hidden, seqs, reverse, out)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn lstm_forward_avx2(gx: &[f32], w: &[f32], hidden: usize, seq: Seq, reverse: bool, out: &mut [f32]) {
-    lstm_forward_impl(gx, w, hidden, seq, reverse, out)
+unsafe fn lstm_forward_avx2(
+    gx: &[f32],
+    w: &[f32],
+    hidden: usize,
+    seqs: &[Seq],
+    reverse: bool,
+    out: &mut [f32],
+) {
+    lstm_forward_impl(gx, w, hidden, seqs, reverse, out)
 }
 
 #[inline(always)]
-fn lstm_forward_impl(gx: &[f32], w: &[f32], hd: usize, seq: Seq, reverse: bool, out: &mut [f32]) {
+fn lstm_forward_impl(
+    gx: &[f32],
+    w: &[f32],
+    hd: usize,
+    seqs: &[Seq],
+    reverse: bool,
+    out: &mut [f32],
+) {
+    let seqs = by_length(seqs);
+    let n = seqs.len();
     let g4 = 4 * hd;
     let ow = 6 * hd;
-    let mut gates = vec![0.0f32; g4];
-    let mut h = vec![0.0f32; hd];
-    let mut c = vec![0.0f32; hd];
-    for k in 0..seq.len {
-        let r = row(seq, reverse, k);
-        gates.copy_from_slice(&gx[r * g4..(r + 1) * g4]);
-        for (j, &hj) in h.iter().enumerate() {
-            let wr = &w[j * g4..(j + 1) * g4];
-            for (g, &wv) in gates.iter_mut().zip(wr) {
-                *g += hj * wv;
+    let mut gates = vec![0.0f32; n * g4];
+    let mut h = vec![0.0f32; n * hd];
+    let mut c = vec![0.0f32; n * hd];
+    let max_len = seqs.first().map_or(0, |s| s.len);
+    for k in 0..max_len {
+        let active = seqs.iter().take_while(|s| s.len > k).count();
+        for (s, seq) in seqs[..active].iter().enumerate() {
+            let r = row(*seq, reverse, k);
+            gates[s * g4..(s + 1) * g4].copy_from_slice(&gx[r * g4..(r + 1) * g4]);
+        }
+        if k > 0 {
+            for j in 0..hd {
+                let wr = &w[j * g4..(j + 1) * g4];
+                for s in 0..active {
+                    let hj = h[s * hd + j];
+                    for (g, &wv) in gates[s * g4..(s + 1) * g4].iter_mut().zip(wr) {
+                        *g += hj * wv;
+                    }
+                }
             }
         }
-        let o_row = &mut out[r * ow..(r + 1) * ow];
-        let (oh, rest) = o_row.split_at_mut(hd);
-        let (oc, og) = rest.split_at_mut(hd);
-        for u in 0..hd {
-            let i = sigmoid(gates[u]);
-            let f = sigmoid(gates[hd + u]);
-            let g = tanh(gates[2 * hd + u]);
-            let o = sigmoid(gates[3 * hd + u]);
-            let cn = f * c[u] + i * g;
-            let hn = o * tanh(cn);
-            c[u] = cn;
-            h[u] = hn;
-            oh[u] = hn;
-            oc[u] = cn;
-            og[u] = i;
-            og[hd + u] = f;
-            og[2 * hd + u] = g;
-            og[3 * hd + u] = o;
+        for (s, seq) in seqs[..active].iter().enumerate() {
+            let r = row(*seq, reverse, k);
+            let gs = &gates[s * g4..(s + 1) * g4];
+            let (hs, cs) = (&mut h[s * hd..(s + 1) * hd], &mut c[s * hd..(s + 1) * hd]);
+            let o_row = &mut out[r * ow..(r + 1) * ow];
+            let (oh, rest) = o_row.split_at_mut(hd);
+            let (oc, og) = rest.split_at_mut(hd);
+            for u in 0..hd {
+                let i = sigmoid(gs[u]);
+                let f = sigmoid(gs[hd + u]);
+                let g = tanh(gs[2 * hd + u]);
+                let o = sigmoid(gs[3 * hd + u]);
+                let cn = f * cs[u] + i * g;
+                let hn = o * tanh(cn);
+                cs[u] = cn;
+                hs[u] = hn;
+                oh[u] = hn;
+                oc[u] = cn;
+                og[u] = i;
+                og[hd + u] = f;
+                og[2 * hd + u] = g;
+                og[3 * hd + u] = o;
+            }
         }
     }
 }
 
-/// Backward pass of [`lstm_forward`] over one sequence: given `dh` (`rows × H`, the loss
-/// gradient with respect to each step's `h`) and the forward output, writes the gradient with
-/// respect to `gx` into `dgx` (`rows × 4H`) and adds the one for `w` into `dw` (`H × 4H`).
+/// Backward pass of [`lstm_forward`]: given `dh` (`rows × H`, the loss gradient with respect to
+/// each step's `h`) and the forward output, writes the gradient with respect to `gx` into `dgx`
+/// (`rows × 4H`) and adds the one for `w` into `dw` (`H × 4H`).
 #[allow(clippy::too_many_arguments)]
 pub fn lstm_backward(
     w: &[f32],
     hidden: usize,
-    seq: Seq,
+    seqs: &[Seq],
     reverse: bool,
     out: &[f32],
     dh: &[f32],
@@ -159,10 +204,10 @@ pub fn lstm_backward(
     #[cfg(target_arch = "x86_64")]
     if has_avx2() {
         // SAFETY: AVX2 and FMA were detected at run time.
-        unsafe { lstm_backward_avx2(w, hidden, seq, reverse, out, dh, dgx, dw) };
+        unsafe { lstm_backward_avx2(w, hidden, seqs, reverse, out, dh, dgx, dw) };
         return;
     }
-    lstm_backward_impl(w, hidden, seq, reverse, out, dh, dgx, dw)
+    lstm_backward_impl(w, hidden, seqs, reverse, out, dh, dgx, dw)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -171,14 +216,14 @@ pub fn lstm_backward(
 unsafe fn lstm_backward_avx2(
     w: &[f32],
     hidden: usize,
-    seq: Seq,
+    seqs: &[Seq],
     reverse: bool,
     out: &[f32],
     dh: &[f32],
     dgx: &mut [f32],
     dw: &mut [f32],
 ) {
-    lstm_backward_impl(w, hidden, seq, reverse, out, dh, dgx, dw)
+    lstm_backward_impl(w, hidden, seqs, reverse, out, dh, dgx, dw)
 }
 
 #[inline(always)]
@@ -186,57 +231,98 @@ unsafe fn lstm_backward_avx2(
 fn lstm_backward_impl(
     w: &[f32],
     hd: usize,
-    seq: Seq,
+    seqs: &[Seq],
     reverse: bool,
     out: &[f32],
     dh_in: &[f32],
     dgx: &mut [f32],
     dw: &mut [f32],
 ) {
+    let seqs = by_length(seqs);
+    let n = seqs.len();
     let g4 = 4 * hd;
     let ow = 6 * hd;
     let zeros = vec![0.0f32; hd];
-    let mut dh_next = vec![0.0f32; hd];
-    let mut dc_next = vec![0.0f32; hd];
-    for k in (0..seq.len).rev() {
-        let r = row(seq, reverse, k);
-        let o_row = &out[r * ow..(r + 1) * ow];
-        let c = &o_row[hd..2 * hd];
-        let gates = &o_row[2 * hd..];
-        let (h_prev, c_prev) = if k == 0 {
-            (&zeros[..], &zeros[..])
-        } else {
-            let p = row(seq, reverse, k - 1);
-            (&out[p * ow..p * ow + hd], &out[p * ow + hd..p * ow + 2 * hd])
-        };
-        let dgr = &mut dgx[r * g4..(r + 1) * g4];
-        for u in 0..hd {
-            let (i, f, g, o) = (gates[u], gates[hd + u], gates[2 * hd + u], gates[3 * hd + u]);
-            let dh = dh_in[r * hd + u] + dh_next[u];
-            let tc = tanh(c[u]);
-            let d_o = dh * tc;
-            let dc = dh * o * (1.0 - tc * tc) + dc_next[u];
-            let di = dc * g;
-            let df = dc * c_prev[u];
-            let dg = dc * i;
-            dc_next[u] = dc * f;
-            dgr[u] = di * i * (1.0 - i);
-            dgr[hd + u] = df * f * (1.0 - f);
-            dgr[2 * hd + u] = dg * (1.0 - g * g);
-            dgr[3 * hd + u] = d_o * o * (1.0 - o);
+    let mut dh_next = vec![0.0f32; n * hd];
+    let mut dc_next = vec![0.0f32; n * hd];
+    let max_len = seqs.first().map_or(0, |s| s.len);
+    for k in (0..max_len).rev() {
+        let active = seqs.iter().take_while(|s| s.len > k).count();
+        for (s, seq) in seqs[..active].iter().enumerate() {
+            let r = row(*seq, reverse, k);
+            let o_row = &out[r * ow..(r + 1) * ow];
+            let c = &o_row[hd..2 * hd];
+            let gates = &o_row[2 * hd..];
+            let c_prev = if k == 0 {
+                &zeros[..]
+            } else {
+                let p = row(*seq, reverse, k - 1);
+                &out[p * ow + hd..p * ow + 2 * hd]
+            };
+            let dgr = &mut dgx[r * g4..(r + 1) * g4];
+            let (dhn, dcn) = (
+                &dh_next[s * hd..(s + 1) * hd],
+                &mut dc_next[s * hd..(s + 1) * hd],
+            );
+            for u in 0..hd {
+                let (i, f, g, o) = (
+                    gates[u],
+                    gates[hd + u],
+                    gates[2 * hd + u],
+                    gates[3 * hd + u],
+                );
+                let dh = dh_in[r * hd + u] + dhn[u];
+                let tc = tanh(c[u]);
+                let d_o = dh * tc;
+                let dc = dh * o * (1.0 - tc * tc) + dcn[u];
+                let di = dc * g;
+                let df = dc * c_prev[u];
+                let dg = dc * i;
+                dcn[u] = dc * f;
+                dgr[u] = di * i * (1.0 - i);
+                dgr[hd + u] = df * f * (1.0 - f);
+                dgr[2 * hd + u] = dg * (1.0 - g * g);
+                dgr[3 * hd + u] = d_o * o * (1.0 - o);
+            }
         }
-        for (j, dn) in dh_next.iter_mut().enumerate() {
+        // The first step's h_prev is zero: it adds nothing to dw and needs no dh_next.
+        if k == 0 {
+            continue;
+        }
+        for j in 0..hd {
             let wr = &w[j * g4..(j + 1) * g4];
             let dwr = &mut dw[j * g4..(j + 1) * g4];
-            let hj = h_prev[j];
-            let mut acc = 0.0f32;
-            for ((&wv, dwv), &dg) in wr.iter().zip(dwr.iter_mut()).zip(dgr.iter()) {
-                acc += wv * dg;
-                *dwv += hj * dg;
+            for (s, seq) in seqs[..active].iter().enumerate() {
+                let r = row(*seq, reverse, k);
+                let p = row(*seq, reverse, k - 1);
+                let dgr = &dgx[r * g4..(r + 1) * g4];
+                let hj = out[p * ow + j];
+                for (dwv, &dg) in dwr.iter_mut().zip(dgr) {
+                    *dwv += hj * dg;
+                }
+                dh_next[s * hd + j] = dot(wr, dgr);
             }
-            *dn = acc;
         }
     }
+}
+
+/// `Σ a_i b_i` with 32 independent partial sums, so that the loop vectorises (a single
+/// accumulator would serialise on floating-point associativity).
+#[inline(always)]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut lanes = [0.0f32; 32];
+    let (ca, cb) = (a.chunks_exact(32), b.chunks_exact(32));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for k in 0..32 {
+            lanes[k] += x[k] * y[k];
+        }
+    }
+    let mut s: f32 = lanes.iter().sum();
+    for (x, y) in ra.iter().zip(rb) {
+        s += x * y;
+    }
+    s
 }
 
 /// One LSTM step for inference: `gates` holds `x·W_ih + b` on entry (clobbered); updates `h`, `c`.
@@ -291,11 +377,15 @@ mod tests {
         for i in -2000..2000 {
             let x = i as f32 * 0.01;
             let e = exp(x);
-            assert!(((e - x.exp()) / x.exp()).abs() < 1e-6, "exp({x}) = {e} vs {}", x.exp());
+            assert!(
+                ((e - x.exp()) / x.exp()).abs() < 1e-6,
+                "exp({x}) = {e} vs {}",
+                x.exp()
+            );
             assert!((tanh(x) - x.tanh()).abs() < 1e-6, "tanh({x})");
             assert!((sigmoid(x) - 1.0 / (1.0 + (-x).exp())).abs() < 1e-6);
         }
-        assert_eq!(exp(-1000.0).is_finite(), true);
+        assert!(exp(-1000.0).is_finite());
         assert!(exp(1000.0).is_finite());
     }
 }

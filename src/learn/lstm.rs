@@ -45,12 +45,14 @@ impl CustomOp2 for Recurrence {
         let w = contiguous_f32(s2, l2, "w_hh")?;
         let (rows, width) = l1.shape().dims2()?;
         if width != 4 * hd || l2.shape().dims2()? != (hd, 4 * hd) {
-            candle_core::bail!("lstm: shapes {:?} {:?} for hidden {hd}", l1.shape(), l2.shape());
+            candle_core::bail!(
+                "lstm: shapes {:?} {:?} for hidden {hd}",
+                l1.shape(),
+                l2.shape()
+            );
         }
         let mut out = vec![0.0f32; rows * 6 * hd];
-        for &seq in &self.seqs {
-            kernels::lstm_forward(gx, w, hd, seq, self.reverse, &mut out);
-        }
+        kernels::lstm_forward(gx, w, hd, &self.seqs, self.reverse, &mut out);
         Ok((CpuStorage::F32(out), Shape::from((rows, 6 * hd))))
     }
 
@@ -68,9 +70,16 @@ impl CustomOp2 for Recurrence {
         let dh = grad_res.narrow(1, 0, hd)?.flatten_all()?.to_vec1::<f32>()?;
         let mut dgx = vec![0.0f32; rows * 4 * hd];
         let mut dw = vec![0.0f32; hd * 4 * hd];
-        for &seq in &self.seqs {
-            kernels::lstm_backward(&w_v, hd, seq, self.reverse, &out, &dh, &mut dgx, &mut dw);
-        }
+        kernels::lstm_backward(
+            &w_v,
+            hd,
+            &self.seqs,
+            self.reverse,
+            &out,
+            &dh,
+            &mut dgx,
+            &mut dw,
+        );
         let dev = gx.device();
         Ok((
             Some(Tensor::from_vec(dgx, (rows, 4 * hd), dev)?),
@@ -172,9 +181,7 @@ impl CpuLstm {
             );
         }
         let mut out = vec![0.0f32; rows * 6 * hd];
-        for &seq in seqs {
-            kernels::lstm_forward(&gx, &self.w_hh, hd, seq, reverse, &mut out);
-        }
+        kernels::lstm_forward(&gx, &self.w_hh, hd, seqs, reverse, &mut out);
         (0..rows)
             .flat_map(|r| out[r * 6 * hd..r * 6 * hd + hd].iter().copied())
             .collect()
@@ -250,7 +257,11 @@ mod tests {
             let mut h = Tensor::zeros((1, hd), DType::F32, &Device::Cpu).unwrap();
             let mut c = h.clone();
             for k in 0..s.len {
-                let r = if reverse { s.start + s.len - 1 - k } else { s.start + k };
+                let r = if reverse {
+                    s.start + s.len - 1 - k
+                } else {
+                    s.start + k
+                };
                 let g = (gx.narrow(0, r, 1).unwrap() + h.matmul(w).unwrap()).unwrap();
                 let i = candle_nn::ops::sigmoid(&g.narrow(1, 0, hd).unwrap()).unwrap();
                 let f = candle_nn::ops::sigmoid(&g.narrow(1, hd, hd).unwrap()).unwrap();
@@ -306,7 +317,11 @@ mod tests {
             hidden: hd,
         };
         let seqs = [Seq { start: 0, len: 6 }];
-        let full = layer.forward(x.as_tensor(), &seqs, false).unwrap().to_vec2::<f32>().unwrap();
+        let full = layer
+            .forward(x.as_tensor(), &seqs, false)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
         let cpu = layer.to_cpu().unwrap();
         let (mut h, mut c) = (vec![0.0; hd], vec![0.0; hd]);
         let xs = x.as_tensor().to_vec2::<f32>().unwrap();

@@ -5,11 +5,11 @@
 //! async runtime), [`Policy::load`] and [`evaluate`].
 
 mod api;
+pub mod baselines;
+pub mod hvil;
 pub mod kernels;
 pub mod lstm;
 pub mod params;
-pub mod hvil;
-pub mod baselines;
 mod train;
 mod trained;
 

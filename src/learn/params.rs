@@ -78,8 +78,7 @@ fn draw(rng: &mut impl Rng, shape: &Shape, init: Init) -> Vec<f32> {
                 // Box–Muller.
                 let u1: f64 = rng.random_range(f64::EPSILON..1.0);
                 let u2: f64 = rng.random();
-                (mean + stdev * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos())
-                    as f32
+                (mean + stdev * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
             })
             .collect(),
         Init::Kaiming { .. } => {
@@ -149,8 +148,14 @@ impl Adam {
             beta2: 0.999,
             eps: 1e-8,
             t: 0,
-            m: vars.iter().map(|(_, v)| vec![0.0; v.elem_count()]).collect(),
-            v: vars.iter().map(|(_, v)| vec![0.0; v.elem_count()]).collect(),
+            m: vars
+                .iter()
+                .map(|(_, v)| vec![0.0; v.elem_count()])
+                .collect(),
+            v: vars
+                .iter()
+                .map(|(_, v)| vec![0.0; v.elem_count()])
+                .collect(),
             vars,
         }
     }
@@ -256,7 +261,11 @@ mod tests {
         let build = |seed| {
             let (p, vb) = Params::seeded(seed);
             crate::learn::lstm::Dense::new(7, 3, vb.pp("a")).unwrap();
-            p.tensors()["a.w"].flatten_all().unwrap().to_vec1::<f32>().unwrap()
+            p.tensors()["a.w"]
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
         };
         assert_eq!(build(4), build(4));
         assert_ne!(build(4), build(5));
@@ -271,13 +280,19 @@ mod tests {
         adam.step_with(&[Some(vec![2.0, -1.0])]).unwrap();
         // First step: m̂ = g, v̂ = g², so θ -= lr·sign(g + λθ).
         let after = p.tensors()["w"].to_vec1::<f32>().unwrap();
-        assert!((after[0] - 0.9).abs() < 1e-6 && (after[1] - 1.1).abs() < 1e-6, "{after:?}");
+        assert!(
+            (after[0] - 0.9).abs() < 1e-6 && (after[1] - 1.1).abs() < 1e-6,
+            "{after:?}"
+        );
     }
 
     #[test]
     fn safetensors_round_trip_keeps_tensors_and_metadata() {
         let mut t = HashMap::new();
-        t.insert("x".to_string(), Tensor::new(&[1.0f32, 2.0], &Device::Cpu).unwrap());
+        t.insert(
+            "x".to_string(),
+            Tensor::new(&[1.0f32, 2.0], &Device::Cpu).unwrap(),
+        );
         let meta = HashMap::from([("step".to_string(), "12".to_string())]);
         let bytes = to_safetensors(&t, Some(meta)).unwrap();
         let (back, meta) = from_safetensors(&bytes).unwrap();

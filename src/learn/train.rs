@@ -110,7 +110,11 @@ fn build<'a>(
     config: &TrainConfig,
 ) -> Result<Box<dyn Learner + 'a>> {
     let (params, vb) = Params::seeded(config.seed);
-    let (td, od, na) = (schema.task_dim(), schema.observation_dim(), schema.num_actions());
+    let (td, od, na) = (
+        schema.task_dim(),
+        schema.observation_dim(),
+        schema.num_actions(),
+    );
     Ok(match algorithm {
         Algorithm::Hvil => {
             let h = hierarchy.context("HVIL needs a hierarchy")?.clone();
@@ -125,15 +129,28 @@ fn build<'a>(
                 })
                 .collect::<Result<_>>()?;
             let model = HvilModel::new(model_cfg::<HvilConfig>(&config.model)?, h, od, vb)?;
-            Box::new(HvilLearner { model, params, traces, annotations })
+            Box::new(HvilLearner {
+                model,
+                params,
+                traces,
+                annotations,
+            })
         }
         Algorithm::BcLstm => {
             let model = BcLstm::new(model_cfg::<BcLstmConfig>(&config.model)?, td, od, na, vb)?;
-            Box::new(LstmLearner { model, params, traces })
+            Box::new(LstmLearner {
+                model,
+                params,
+                traces,
+            })
         }
         Algorithm::BcMlp => {
             let model = BcMlp::new(model_cfg::<BcMlpConfig>(&config.model)?, td, od, na, vb)?;
-            Box::new(MlpLearner { model, params, traces })
+            Box::new(MlpLearner {
+                model,
+                params,
+                traces,
+            })
         }
     })
 }
@@ -152,7 +169,14 @@ fn batch_rng(seed: u64, batch: u64, part: u64) -> rand::rngs::StdRng {
 type Grads = Vec<Option<Vec<f32>>>;
 
 /// Gradients of the summed loss of `batch`, split over `threads` threads.
-fn gradients(learner: &dyn Learner, adam: &Adam, batch: &[usize], threads: usize, seed: u64, batch_no: u64) -> Result<(Grads, f64, f64)> {
+fn gradients(
+    learner: &dyn Learner,
+    adam: &Adam,
+    batch: &[usize],
+    threads: usize,
+    seed: u64,
+    batch_no: u64,
+) -> Result<(Grads, f64, f64)> {
     let run = |part: &[usize], k: u64| -> Result<(Grads, f64, f64)> {
         kernels::flush_denormals();
         let mut rng = batch_rng(seed, batch_no, k);
@@ -172,7 +196,10 @@ fn gradients(learner: &dyn Learner, adam: &Adam, batch: &[usize], threads: usize
             .enumerate()
             .map(|(k, part)| s.spawn(move || run(part, k as u64)))
             .collect();
-        handles.into_iter().map(|h| h.join().expect("a training thread panicked")).collect()
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("a training thread panicked"))
+            .collect()
     });
     let mut iter = parts.into_iter();
     let (mut grads, mut loss, mut kl) = iter.next().expect("at least one part")?;
@@ -202,11 +229,22 @@ struct LoopState {
     stale_validations: usize,
 }
 
-const META_KEYS: [&str; 7] = ["step", "batches", "adam_t", "best_score", "best_step", "last_validation", "stale_validations"];
+const META_KEYS: [&str; 7] = [
+    "step",
+    "batches",
+    "adam_t",
+    "best_score",
+    "best_step",
+    "last_validation",
+    "stale_validations",
+];
 
 fn save_checkpoint(st: &LoopState, params: &Params, adam: &Adam) -> Result<Checkpoint> {
-    let mut tensors: HashMap<String, Tensor> =
-        params.tensors().into_iter().map(|(k, v)| (format!("param.{k}"), v)).collect();
+    let mut tensors: HashMap<String, Tensor> = params
+        .tensors()
+        .into_iter()
+        .map(|(k, v)| (format!("param.{k}"), v))
+        .collect();
     tensors.extend(adam.state()?);
     if let Some(best) = &st.best {
         tensors.extend(best.iter().map(|(k, v)| (format!("best.{k}"), v.clone())));
@@ -221,13 +259,24 @@ fn save_checkpoint(st: &LoopState, params: &Params, adam: &Adam) -> Result<Check
         opt(st.last_validation),
         st.stale_validations.to_string(),
     ];
-    let meta = META_KEYS.iter().map(|k| k.to_string()).zip(values).collect();
-    Ok(Checkpoint { step: st.step, bytes: params::to_safetensors(&tensors, Some(meta))? })
+    let meta = META_KEYS
+        .iter()
+        .map(|k| k.to_string())
+        .zip(values)
+        .collect();
+    Ok(Checkpoint {
+        step: st.step,
+        bytes: params::to_safetensors(&tensors, Some(meta))?,
+    })
 }
 
 fn load_checkpoint(ckpt: &Checkpoint, params: &Params, adam: &mut Adam) -> Result<LoopState> {
-    let (tensors, meta) = params::from_safetensors(&ckpt.bytes).context("reading the checkpoint")?;
-    let get = |k: &str| meta.get(k).with_context(|| format!("the checkpoint lacks {k}"));
+    let (tensors, meta) =
+        params::from_safetensors(&ckpt.bytes).context("reading the checkpoint")?;
+    let get = |k: &str| {
+        meta.get(k)
+            .with_context(|| format!("the checkpoint lacks {k}"))
+    };
     let opt = |k: &str| -> Result<Option<f64>> {
         let v = get(k)?;
         Ok(if v.is_empty() { None } else { Some(v.parse()?) })
@@ -254,13 +303,31 @@ fn load_checkpoint(ckpt: &Checkpoint, params: &Params, adam: &mut Adam) -> Resul
 
 fn check_config(c: &TrainConfig) -> Result<()> {
     ensure!(c.steps >= 1, "config.steps must be at least 1");
-    ensure!((1..=1024).contains(&c.batch_size), "config.batch_size must be between 1 and 1024");
-    ensure!((0.0..=0.9).contains(&c.validation_split), "config.validation_split must be between 0 and 0.9");
+    ensure!(
+        (1..=1024).contains(&c.batch_size),
+        "config.batch_size must be between 1 and 1024"
+    );
+    ensure!(
+        (0.0..=0.9).contains(&c.validation_split),
+        "config.validation_split must be between 0 and 0.9"
+    );
     ensure!(c.eval_every >= 1, "config.eval_every must be at least 1");
-    ensure!(c.checkpoint_every >= 1, "config.checkpoint_every must be at least 1");
-    ensure!(c.learning_rate > 0.0 && c.learning_rate.is_finite(), "config.learning_rate must be positive");
-    ensure!(c.weight_decay >= 0.0 && c.weight_decay.is_finite(), "config.weight_decay must be non-negative");
-    ensure!((1..=64).contains(&c.threads), "config.threads must be between 1 and 64");
+    ensure!(
+        c.checkpoint_every >= 1,
+        "config.checkpoint_every must be at least 1"
+    );
+    ensure!(
+        c.learning_rate > 0.0 && c.learning_rate.is_finite(),
+        "config.learning_rate must be positive"
+    );
+    ensure!(
+        c.weight_decay >= 0.0 && c.weight_decay.is_finite(),
+        "config.weight_decay must be non-negative"
+    );
+    ensure!(
+        (1..=64).contains(&c.threads),
+        "config.threads must be between 1 and 64"
+    );
     Ok(())
 }
 
@@ -281,7 +348,11 @@ fn split<'a>(traces: &'a [Trace], c: &TrainConfig) -> Result<(Vec<&'a Trace>, Ve
     for i in (1..all.len()).rev() {
         all.swap(i, rng.random_range(0..=i));
     }
-    let val = all.split_off(all.len() - n_val).into_iter().cloned().collect();
+    let val = all
+        .split_off(all.len() - n_val)
+        .into_iter()
+        .cloned()
+        .collect();
     Ok((all, val))
 }
 
@@ -326,8 +397,19 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
         let b = c.batch_size.min(c.steps - st.step);
         let mut rng = batch_rng(c.seed, st.batches, u64::MAX);
         let batch: Vec<usize> = (0..b).map(|_| rng.random_range(0..n_train)).collect();
-        let (grads, l, k) = gradients(learner.as_ref(), &adam, &batch, c.threads, c.seed, st.batches)?;
-        ensure!(l.is_finite(), "the loss diverged (not finite) at step {}", st.step);
+        let (grads, l, k) = gradients(
+            learner.as_ref(),
+            &adam,
+            &batch,
+            c.threads,
+            c.seed,
+            st.batches,
+        )?;
+        ensure!(
+            l.is_finite(),
+            "the loss diverged (not finite) at step {}",
+            st.step
+        );
         adam.step_with(&grads)?;
         let before = st.step;
         st.step += b;

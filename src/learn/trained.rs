@@ -29,26 +29,46 @@ pub struct Policy {
 impl Policy {
     /// Rebuilds the policy's models from its artifact.
     pub fn load(artifact: &PolicyArtifact) -> Result<Policy> {
-        let (tensors, _) = params::from_safetensors(&artifact.weights).context("reading the weights")?;
+        let (tensors, _) =
+            params::from_safetensors(&artifact.weights).context("reading the weights")?;
         let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
         let cfg = &artifact.config;
         let schema = &cfg.schema;
         let model = match cfg.algorithm {
             Algorithm::Hvil => {
-                let spec = cfg.hierarchy.clone().context("an HVIL policy needs its hierarchy")?;
-                let hierarchy = Hierarchy::new(spec, schema).map_err(|e| anyhow::anyhow!("hierarchy: {e}"))?;
+                let spec = cfg
+                    .hierarchy
+                    .clone()
+                    .context("an HVIL policy needs its hierarchy")?;
+                let hierarchy =
+                    Hierarchy::new(spec, schema).map_err(|e| anyhow::anyhow!("hierarchy: {e}"))?;
                 let mc: HvilConfig = serde_json::from_value(cfg.model.clone())?;
                 let m = HvilModel::new(mc, hierarchy.clone(), schema.observation_dim(), vb)?;
-                Model::Hvil { cpu: m.to_cpu()?, hierarchy }
+                Model::Hvil {
+                    cpu: m.to_cpu()?,
+                    hierarchy,
+                }
             }
             Algorithm::BcLstm => {
                 let mc: BcLstmConfig = serde_json::from_value(cfg.model.clone())?;
-                let m = BcLstm::new(mc, schema.task_dim(), schema.observation_dim(), schema.num_actions(), vb)?;
+                let m = BcLstm::new(
+                    mc,
+                    schema.task_dim(),
+                    schema.observation_dim(),
+                    schema.num_actions(),
+                    vb,
+                )?;
                 Model::Lstm { cpu: m.to_cpu()? }
             }
             Algorithm::BcMlp => {
                 let mc: BcMlpConfig = serde_json::from_value(cfg.model.clone())?;
-                let m = BcMlp::new(mc, schema.task_dim(), schema.observation_dim(), schema.num_actions(), vb)?;
+                let m = BcMlp::new(
+                    mc,
+                    schema.task_dim(),
+                    schema.observation_dim(),
+                    schema.num_actions(),
+                    vb,
+                )?;
                 Model::Mlp { cpu: m.to_cpu()? }
             }
         };
@@ -74,7 +94,10 @@ impl Policy {
     pub fn start(&self, task: &[f32]) -> Result<RolloutState> {
         let want = self.config.schema.task_dim();
         if task.len() != want {
-            bail!("the task has {} values, the policy's task_dim is {want}", task.len());
+            bail!(
+                "the task has {} values, the policy's task_dim is {want}",
+                task.len()
+            );
         }
         if let Some(i) = task.iter().position(|v| !v.is_finite()) {
             bail!("task value {i} is not a finite number");
@@ -102,8 +125,19 @@ impl Policy {
     /// Checks that a state handed back by a client fits this policy.
     pub fn check_state(&self, state: &RolloutState) -> Result<()> {
         match (&self.model, state) {
-            (Model::Hvil { hierarchy, .. }, RolloutState::Stack { stack }) => stack.validate(hierarchy),
-            (Model::Lstm { cpu }, RolloutState::Recurrent { task, h, c, prev_action, .. }) => {
+            (Model::Hvil { hierarchy, .. }, RolloutState::Stack { stack }) => {
+                stack.validate(hierarchy)
+            }
+            (
+                Model::Lstm { cpu },
+                RolloutState::Recurrent {
+                    task,
+                    h,
+                    c,
+                    prev_action,
+                    ..
+                },
+            ) => {
                 let n = cpu.state_size();
                 if h.len() != n || c.len() != n {
                     bail!("the recurrent state must have {n} values in h and c");
@@ -120,7 +154,9 @@ impl Policy {
                 Ok(())
             }
             (Model::Mlp { .. }, RolloutState::Reactive { task, .. }) => {
-                if task.len() != self.config.schema.task_dim() || task.iter().any(|v| !v.is_finite()) {
+                if task.len() != self.config.schema.task_dim()
+                    || task.iter().any(|v| !v.is_finite())
+                {
                     bail!("the state's task does not fit the policy");
                 }
                 Ok(())
@@ -133,7 +169,10 @@ impl Policy {
     pub fn step(&self, state: &mut RolloutState, observation: &[f32]) -> Result<StepResult> {
         let want = self.config.schema.observation_dim();
         if observation.len() != want {
-            bail!("the observation has {} values, the policy's observation_dim is {want}", observation.len());
+            bail!(
+                "the observation has {} values, the policy's observation_dim is {want}",
+                observation.len()
+            );
         }
         if let Some(i) = observation.iter().position(|v| !v.is_finite()) {
             bail!("observation value {i} is not a finite number");
@@ -156,7 +195,17 @@ impl Policy {
                     stack: stack.names(hierarchy),
                 })
             }
-            (Model::Lstm { cpu }, RolloutState::Recurrent { task, h, c, prev_action, steps, done }) => {
+            (
+                Model::Lstm { cpu },
+                RolloutState::Recurrent {
+                    task,
+                    h,
+                    c,
+                    prev_action,
+                    steps,
+                    done,
+                },
+            ) => {
                 if *done {
                     bail!("the episode is over: the policy has terminated");
                 }
@@ -168,7 +217,12 @@ impl Policy {
                 *prev_action = action;
                 *steps += 1;
                 *done = action.is_none();
-                Ok(StepResult { action, arg: None, done: *done, stack: Vec::new() })
+                Ok(StepResult {
+                    action,
+                    arg: None,
+                    done: *done,
+                    stack: Vec::new(),
+                })
             }
             (Model::Mlp { cpu }, RolloutState::Reactive { task, steps, done }) => {
                 if *done {
@@ -181,7 +235,12 @@ impl Policy {
                 let action = baselines::greedy(&logits, self.config.schema.num_actions());
                 *steps += 1;
                 *done = action.is_none();
-                Ok(StepResult { action, arg: None, done: *done, stack: Vec::new() })
+                Ok(StepResult {
+                    action,
+                    arg: None,
+                    done: *done,
+                    stack: Vec::new(),
+                })
             }
             _ => bail!("the state is of another kind of policy"),
         }
@@ -254,12 +313,16 @@ fn structure_recovery(h: &Hierarchy, cpu: &CpuHvil, traces: &[Trace]) -> Result<
     impl Decider for Fixed<'_> {
         fn decide(&mut self, _: &CallStack, _: &Frame, _: &[bool]) -> Result<Choice> {
             self.1 += 1;
-            self.0.get(self.1 - 1).copied().context("annotation ran out of decisions")
+            self.0
+                .get(self.1 - 1)
+                .copied()
+                .context("annotation ran out of decisions")
         }
     }
     let (mut same, mut total) = (0usize, 0usize);
     for trace in traces.iter().filter(|t| t.annotation().is_some()) {
-        let choices = crate::policy::replay_annotation(h, trace).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let choices =
+            crate::policy::replay_annotation(h, trace).map_err(|e| anyhow::anyhow!("{e}"))?;
         let packed = hvil::Packed::new(&[trace], h.num_actions());
         let ctx = cpu.context(&packed.lstm_inputs, &packed.seqs);
         let cw = ctx.len() / trace.len();

@@ -114,7 +114,8 @@ pub enum ExecError {
 pub trait Decider {
     /// Chooses a decision for `frame`, the top of `stack`, among the choices `mask` allows
     /// (`mask[choice.index()]`; at least one is allowed).
-    fn decide(&mut self, stack: &CallStack, frame: &Frame, mask: &[bool]) -> anyhow::Result<Choice>;
+    fn decide(&mut self, stack: &CallStack, frame: &Frame, mask: &[bool])
+        -> anyhow::Result<Choice>;
 }
 
 /// The call stack of one episode, with its step count.
@@ -169,16 +170,31 @@ impl CallStack {
         for (i, f) in self.frames.iter().enumerate() {
             anyhow::ensure!(f.proc < n, "frame {i}: no procedure #{}", f.proc);
             let p = h.procedure(f.proc);
-            anyhow::ensure!(f.arg.len() == p.arg_dim, "frame {i}: argument of the wrong size");
-            anyhow::ensure!(f.arg.iter().all(|v| v.is_finite()), "frame {i}: non-finite argument");
-            anyhow::ensure!(f.last.is_none_or(|c| c < p.callees.len()), "frame {i}: bad last callee");
-            anyhow::ensure!((f.tau == 0) == f.last.is_none(), "frame {i}: step counter and last callee disagree");
+            anyhow::ensure!(
+                f.arg.len() == p.arg_dim,
+                "frame {i}: argument of the wrong size"
+            );
+            anyhow::ensure!(
+                f.arg.iter().all(|v| v.is_finite()),
+                "frame {i}: non-finite argument"
+            );
+            anyhow::ensure!(
+                f.last.is_none_or(|c| c < p.callees.len()),
+                "frame {i}: bad last callee"
+            );
+            anyhow::ensure!(
+                (f.tau == 0) == f.last.is_none(),
+                "frame {i}: step counter and last callee disagree"
+            );
             if i == 0 {
                 anyhow::ensure!(f.proc == h.root(), "the first frame must be the root");
             } else {
                 let caller = &self.frames[i - 1];
                 let called = caller.last.map(|c| h.procedure(caller.proc).callees[c]);
-                anyhow::ensure!(called == Some(Callee::Proc(f.proc)), "frame {i} was not called by the frame below it");
+                anyhow::ensure!(
+                    called == Some(Callee::Proc(f.proc)),
+                    "frame {i} was not called by the frame below it"
+                );
             }
         }
         anyhow::ensure!(self.steps <= self.max_steps, "step count beyond its limit");

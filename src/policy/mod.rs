@@ -52,7 +52,10 @@ pub fn replay_annotation(h: &Hierarchy, trace: &Trace) -> Result<Vec<Vec<Choice>
             if !mask[choice.index()] {
                 anyhow::bail!(FieldError::new(
                     format!("/annotation/{}/{i}", self.t),
-                    format!("decision {d:?} of procedure {:?} is not allowed here", p.name),
+                    format!(
+                        "decision {d:?} of procedure {:?} is not allowed here",
+                        p.name
+                    ),
                 ));
             }
             self.next += 1;
@@ -114,7 +117,9 @@ mod tests {
         for trace in bubblesort::generate(20, 11) {
             let choices = replay_annotation(&h, &trace).unwrap();
             assert_eq!(choices.len(), trace.len());
-            assert!(choices.iter().all(|c| c.len() <= h.max_decisions_per_step()));
+            assert!(choices
+                .iter()
+                .all(|c| c.len() <= h.max_decisions_per_step()));
         }
     }
 
