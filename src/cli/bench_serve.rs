@@ -46,27 +46,48 @@ pub struct BenchServeArgs {
 pub struct Figures {
     pub requests: usize,
     pub errors: usize,
+    /// Round trip seen by the client.
     pub p50_us: f64,
     pub p99_us: f64,
+    /// Time spent in the server (its `Server-Timing` header).
+    pub server_p50_us: f64,
+    pub server_p99_us: f64,
     pub per_second: f64,
 }
 
-fn figures(mut lat_us: Vec<u32>, errors: usize, elapsed: Duration) -> Figures {
-    lat_us.sort_unstable();
-    let pct = |q: f64| {
-        if lat_us.is_empty() {
-            f64::NAN
-        } else {
-            lat_us[((lat_us.len() as f64 * q) as usize).min(lat_us.len() - 1)] as f64
-        }
-    };
-    Figures {
-        requests: lat_us.len(),
-        errors,
-        p50_us: pct(0.50),
-        p99_us: pct(0.99),
-        per_second: lat_us.len() as f64 / elapsed.as_secs_f64(),
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        f64::NAN
+    } else {
+        sorted[((sorted.len() as f64 * q) as usize).min(sorted.len() - 1)]
     }
+}
+
+fn figures(mut lat: Vec<(f64, f64)>, errors: usize, elapsed: Duration) -> Figures {
+    let mut round: Vec<f64> = lat.iter().map(|l| l.0).collect();
+    lat.retain(|l| l.1.is_finite());
+    let mut server: Vec<f64> = lat.iter().map(|l| l.1).collect();
+    round.sort_by(f64::total_cmp);
+    server.sort_by(f64::total_cmp);
+    Figures {
+        requests: round.len(),
+        errors,
+        p50_us: percentile(&round, 0.50),
+        p99_us: percentile(&round, 0.99),
+        server_p50_us: percentile(&server, 0.50),
+        server_p99_us: percentile(&server, 0.99),
+        per_second: round.len() as f64 / elapsed.as_secs_f64(),
+    }
+}
+
+/// The `Server-Timing: app;dur=<ms>` of a response, in µs (NaN without one).
+fn server_us(r: &reqwest::Response) -> f64 {
+    r.headers()
+        .get("server-timing")
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("app;dur="))
+        .and_then(|v| v.parse::<f64>().ok())
+        .map_or(f64::NAN, |ms| ms * 1e3)
 }
 
 struct Client {
@@ -209,21 +230,32 @@ async fn bench(args: &BenchServeArgs, dir: PathBuf) -> Result<()> {
     );
 
     println!(
-        "{:>5} {:<24} {:>8} {:>7} {:>9} {:>9} {:>10} {:>7}",
-        "conc", "route", "requests", "errors", "p50 µs", "p99 µs", "req/s", "× bare"
+        "{:>5} {:<24} {:>8} {:>6} {:>10} {:>10} {:>10} {:>10} {:>8} {:>7}",
+        "conc",
+        "route",
+        "requests",
+        "errors",
+        "p50 µs",
+        "p99 µs",
+        "srv p50",
+        "srv p99",
+        "req/s",
+        "x bare"
     );
     for &c in &args.concurrency {
         let bare = measure_bare(&client, c, args.requests, args.seconds).await;
         let step = measure_steps(&client, policy_id, c, args.requests, args.seconds).await;
         let row = |name: &str, f: &Figures, ratio: Option<f64>| {
             println!(
-                "{:>5} {:<24} {:>8} {:>7} {:>9.0} {:>9.0} {:>10.0} {:>7}",
+                "{:>5} {:<24} {:>8} {:>6} {:>10.0} {:>10.0} {:>10.0} {:>10.0} {:>8.0} {:>7}",
                 c,
                 name,
                 f.requests,
                 f.errors,
                 f.p50_us,
                 f.p99_us,
+                f.server_p50_us,
+                f.server_p99_us,
                 f.per_second,
                 ratio.map(|r| format!("{r:.2}")).unwrap_or_default()
             )
@@ -235,6 +267,10 @@ async fn bench(args: &BenchServeArgs, dir: PathBuf) -> Result<()> {
             Some(step.per_second / bare.per_second),
         );
     }
+    println!(
+        "p50/p99: round trip at the client; srv: time inside the server (Server-Timing), without \
+         the client's and the kernel's share of the 2 cores"
+    );
     println!("targets: step p50 <= 200 µs, p99 <= 1000 µs, throughput >= 0.70 x bare");
     server.shutdown().await
 }
@@ -291,13 +327,15 @@ async fn measure_bare(client: &Arc<Client>, c: usize, max: usize, seconds: f64) 
                         .send()
                         .await
                     {
-                        Ok(r) => r.status().is_success() && r.bytes().await.is_ok(),
-                        Err(_) => false,
+                        Ok(r) if r.status().is_success() => {
+                            let server = server_us(&r);
+                            r.bytes().await.ok().map(|_| server)
+                        }
+                        _ => None,
                     };
-                    if ok {
-                        lat.push(t.elapsed().as_micros() as u32);
-                    } else {
-                        errors += 1;
+                    match ok {
+                        Some(server) => lat.push((t.elapsed().as_secs_f64() * 1e6, server)),
+                        None => errors += 1,
                     }
                 }
                 (lat, errors)
@@ -308,7 +346,7 @@ async fn measure_bare(client: &Arc<Client>, c: usize, max: usize, seconds: f64) 
 }
 
 async fn collect(
-    tasks: Vec<tokio::task::JoinHandle<(Vec<u32>, usize)>>,
+    tasks: Vec<tokio::task::JoinHandle<(Vec<(f64, f64)>, usize)>>,
     start: Instant,
 ) -> Figures {
     let mut all = Vec::new();
@@ -379,14 +417,17 @@ async fn measure_steps(
                             .send()
                             .await;
                         let answer = match res {
-                            Ok(r) if r.status().is_success() => r.json::<Value>().await.ok(),
+                            Ok(r) if r.status().is_success() => {
+                                let server = server_us(&r);
+                                r.json::<Value>().await.ok().map(|a| (a, server))
+                            }
                             _ => None,
                         };
-                        let Some(answer) = answer else {
+                        let Some((answer, server)) = answer else {
                             errors += 1;
                             break;
                         };
-                        lat.push(t.elapsed().as_micros() as u32);
+                        lat.push((t.elapsed().as_secs_f64() * 1e6, server));
                         if answer["done"].as_bool() == Some(true) {
                             break;
                         }

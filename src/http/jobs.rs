@@ -349,7 +349,8 @@ pub async fn events(State(state): State<AppState>, PathId(id): PathId) -> ApiRes
                 Some(j) => j,
                 None => {
                     if s.live {
-                        if let Ok(Err(_)) = tokio::time::timeout(EVENTS_POLL, s.rx.changed()).await {
+                        if let Ok(Err(_)) = tokio::time::timeout(EVENTS_POLL, s.rx.changed()).await
+                        {
                             s.live = false;
                         }
                     } else {
