@@ -41,6 +41,9 @@ pub struct BenchServeArgs {
     pub train_steps: usize,
 }
 
+/// What one load task measured: `(round trip µs, server µs)` per request, and its errors.
+type Measured = (Vec<(f64, f64)>, usize);
+
 /// Latency figures of one measurement.
 #[derive(Debug, Clone)]
 pub struct Figures {
@@ -346,7 +349,7 @@ async fn measure_bare(client: &Arc<Client>, c: usize, max: usize, seconds: f64) 
 }
 
 async fn collect(
-    tasks: Vec<tokio::task::JoinHandle<(Vec<(f64, f64)>, usize)>>,
+    tasks: Vec<tokio::task::JoinHandle<Measured>>,
     start: Instant,
 ) -> Figures {
     let mut all = Vec::new();
