@@ -348,10 +348,7 @@ async fn measure_bare(client: &Arc<Client>, c: usize, max: usize, seconds: f64) 
     collect(tasks, start).await
 }
 
-async fn collect(
-    tasks: Vec<tokio::task::JoinHandle<Measured>>,
-    start: Instant,
-) -> Figures {
+async fn collect(tasks: Vec<tokio::task::JoinHandle<Measured>>, start: Instant) -> Figures {
     let mut all = Vec::new();
     let mut errors = 0;
     for t in tasks {
