@@ -869,6 +869,9 @@ components:
         learning_rate: {type: number, default: 0.001}
         weight_decay: {type: number, default: 0.001}
         threads: {type: integer, minimum: 1, default: 1}
+        model:
+          type: [object, "null"]
+          description: "Model sizes, algorithm-specific (e.g. php_hidden and lstm_hidden for hvil); omitted fields take the paper's values."
     Progress:
       type: object
       properties:
