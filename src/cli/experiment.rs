@@ -41,9 +41,16 @@ pub struct ExperimentArgs {
     /// Train on the teacher's annotated demos (hierarchical behaviour cloning) instead of plain ones.
     #[arg(long)]
     pub annotated: bool,
+    /// Model settings as JSON, passed to every run (e.g. `{"score_baseline": true}`).
+    #[arg(long, value_parser = parse_json)]
+    pub model: Option<serde_json::Value>,
     /// Where the CSV and the plot go.
     #[arg(long, default_value = "results")]
     pub out: PathBuf,
+}
+
+fn parse_json(s: &str) -> Result<serde_json::Value, String> {
+    serde_json::from_str(s).map_err(|e| e.to_string())
 }
 
 #[derive(Debug, Clone)]
@@ -111,6 +118,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                     seed,
                     validation_split: args.validation,
                     patience: if args.validation > 0.0 { 5 } else { 0 },
+                    model: args.model.clone(),
                     ..TrainConfig::default()
                 };
                 let traces = &pools[seed as usize][..demos];

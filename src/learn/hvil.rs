@@ -33,6 +33,11 @@ pub struct HvilConfig {
     pub php_hidden: usize,
     /// Units of each direction of the posterior's LSTM (the paper: 32).
     pub lstm_hidden: usize,
+    /// Subtract a control variate from the score-function weights: per trace and time step, a
+    /// running mean of the KL still to come after that step. It does not depend on the current
+    /// sample, so the gradient stays unbiased; it cuts the variance of the long sums of future
+    /// KLs. Off in the authors' method.
+    pub score_baseline: bool,
 }
 
 impl Default for HvilConfig {
@@ -40,6 +45,7 @@ impl Default for HvilConfig {
         HvilConfig {
             php_hidden: 16,
             lstm_hidden: 32,
+            score_baseline: false,
         }
     }
 }
@@ -449,6 +455,39 @@ pub struct BatchLoss {
     /// Σ of the analytic KLs over sampled decisions (the negative ELBO estimate), plus
     /// `−log p(z)` over annotated ones.
     pub kl_sum: f64,
+    /// Per batch trace and time step `t`: the KL of the sampled decisions after step `t`
+    /// (what the score-function baseline estimates).
+    pub future_kl: Vec<Vec<f32>>,
+}
+
+/// Running means of the KL still to come after each time step, per training trace: the
+/// control variate of [`HvilConfig::score_baseline`].
+#[derive(Debug, Clone, Default)]
+pub struct ScoreBaselines {
+    /// Per training trace: `None` until first seen, then one value per time step.
+    pub means: Vec<Option<Vec<f32>>>,
+}
+
+impl ScoreBaselines {
+    /// Weight of the newest observation in the running mean.
+    pub const RATE: f32 = 0.2;
+
+    pub fn new(traces: usize) -> Self {
+        ScoreBaselines {
+            means: vec![None; traces],
+        }
+    }
+
+    /// Folds one observed `future_kl` of training trace `i` into its running mean.
+    pub fn update(&mut self, i: usize, observed: &[f32]) {
+        match &mut self.means[i] {
+            Some(m) => m
+                .iter_mut()
+                .zip(observed)
+                .for_each(|(m, &o)| *m += Self::RATE * (o - *m)),
+            slot @ None => *slot = Some(observed.to_vec()),
+        }
+    }
 }
 
 /// Everything the per-procedure evaluation needs, grouped by procedure.
@@ -482,12 +521,14 @@ pub fn analytic_kl(logq: &Tensor, logp: &Tensor) -> Result<Tensor> {
 /// Computes the batched loss on sampled (or annotated) call stacks.
 ///
 /// `frozen_weights`, when given, replaces the score-function weights `Σ_{i>j} KL_i` (used by
-/// the finite-difference test, which must hold them fixed).
+/// the finite-difference test, which must hold them fixed). `baselines`, per batch trace, are
+/// subtracted from them (see [`HvilConfig::score_baseline`]).
 pub fn batch_loss(
     model: &HvilModel,
     packed: &Packed,
     batch: &BatchDecisions,
     frozen_weights: Option<&[f32]>,
+    baselines: Option<&[Option<Vec<f32>>]>,
 ) -> Result<BatchLoss> {
     let dev = Device::Cpu;
     let h = &model.hierarchy;
@@ -559,20 +600,37 @@ pub fn batch_loss(
     let mut c_sup = vec![0.0f32; total];
     let mut w_sf = vec![0.0f32; total];
     let mut kl_sum = 0.0f64;
-    // Score-function weights: Σ of the KLs of the *later* decisions of the same trace.
+    // Score-function weights: Σ of the KLs of the *later* decisions of the same trace, less
+    // the baseline of the decision's time step when there is one.
+    let mut future_kl: Vec<Vec<f32>> = packed.seqs.iter().map(|q| vec![0.0; q.len]).collect();
     let mut future = 0.0f32;
     let mut current_trace = usize::MAX;
+    let mut current_step = usize::MAX;
     for id in (0..total).rev() {
-        let (trace, _, kind, _) = &batch.decisions[id];
+        let (trace, row, kind, _) = &batch.decisions[id];
         let j = pos[id];
+        let t = row - packed.seqs[*trace].start;
         if *trace != current_trace {
             current_trace = *trace;
             future = 0.0;
+            current_step = usize::MAX;
+        }
+        if t != current_step {
+            // Entering step t (walking backwards): `future` is the KL of the steps after it.
+            let steps = &mut future_kl[*trace];
+            let upto = current_step.min(steps.len());
+            for v in &mut steps[t..upto] {
+                *v = future;
+            }
+            current_step = t;
         }
         match kind {
             DecisionKind::Sampled => {
                 a_kl[j] = 1.0;
-                w_sf[j] = future;
+                let b = baselines
+                    .and_then(|b| b[*trace].as_ref())
+                    .map_or(0.0, |m| m[t]);
+                w_sf[j] = future - b;
                 future += kl_vals[j];
                 kl_sum += f64::from(kl_vals[j]);
             }
@@ -590,7 +648,11 @@ pub fn batch_loss(
     let t = |v: Vec<f32>| Tensor::from_vec(v, total, &dev);
     let loss = ((kl * t(a_kl)?)?.sum_all()? + (&logq_z * t(w_sf)?)?.sum_all()?
         - ((logp_z + logq_z)? * t(c_sup)?)?.sum_all()?)?;
-    Ok(BatchLoss { loss, kl_sum })
+    Ok(BatchLoss {
+        loss,
+        kl_sum,
+        future_kl,
+    })
 }
 
 /// Score-function weights in decision order (for tests that hold them fixed).
@@ -789,7 +851,7 @@ mod tests {
             .collect();
         let d = sample_batch(&model, &cpu, &refs, &packed, &mut rng, &ann).unwrap();
         assert!(d.decisions.iter().any(|x| x.2 == DecisionKind::Annotated));
-        let batched = batch_loss(&model, &packed, &d, None)
+        let batched = batch_loss(&model, &packed, &d, None, None)
             .unwrap()
             .loss
             .to_scalar::<f32>()
@@ -810,6 +872,7 @@ mod tests {
             HvilConfig {
                 php_hidden: 6,
                 lstm_hidden: 4,
+                score_baseline: false,
             },
             h,
             schema.observation_dim(),
@@ -822,14 +885,16 @@ mod tests {
         let w = score_weights(&d, &kls);
         let loss_at = || {
             f64::from(
-                batch_loss(&model, &packed, &d, Some(&w))
+                batch_loss(&model, &packed, &d, Some(&w), None)
                     .unwrap()
                     .loss
                     .to_scalar::<f32>()
                     .unwrap(),
             )
         };
-        let loss = batch_loss(&model, &packed, &d, Some(&w)).unwrap().loss;
+        let loss = batch_loss(&model, &packed, &d, Some(&w), None)
+            .unwrap()
+            .loss;
         let grads = loss.backward().unwrap();
         let mut checked = 0;
         for (name, var) in params.vars() {

@@ -245,6 +245,13 @@ fn lstm_backward_impl(
     let zeros = vec![0.0f32; hd];
     let mut dh_next = vec![0.0f32; n * hd];
     let mut dc_next = vec![0.0f32; n * hd];
+    // Wᵀ (4H × H), so that dh_{t−1} is a sum of contiguous rows.
+    let mut wt = vec![0.0f32; g4 * hd];
+    for j in 0..hd {
+        for g in 0..g4 {
+            wt[g * hd + j] = w[j * g4 + g];
+        }
+    }
     let max_len = seqs.first().map_or(0, |s| s.len);
     for k in (0..max_len).rev() {
         let active = seqs.iter().take_while(|s| s.len > k).count();
@@ -290,39 +297,28 @@ fn lstm_backward_impl(
             continue;
         }
         for j in 0..hd {
-            let wr = &w[j * g4..(j + 1) * g4];
             let dwr = &mut dw[j * g4..(j + 1) * g4];
-            for (s, seq) in seqs[..active].iter().enumerate() {
+            for seq in &seqs[..active] {
                 let r = row(*seq, reverse, k);
                 let p = row(*seq, reverse, k - 1);
-                let dgr = &dgx[r * g4..(r + 1) * g4];
                 let hj = out[p * ow + j];
-                for (dwv, &dg) in dwr.iter_mut().zip(dgr) {
+                for (dwv, &dg) in dwr.iter_mut().zip(&dgx[r * g4..(r + 1) * g4]) {
                     *dwv += hj * dg;
                 }
-                dh_next[s * hd + j] = dot(wr, dgr);
+            }
+        }
+        // dh_{t−1} = dG · Wᵀ, as axpys over the rows of Wᵀ (no horizontal sums).
+        for (s, seq) in seqs[..active].iter().enumerate() {
+            let r = row(*seq, reverse, k);
+            let dhn = &mut dh_next[s * hd..(s + 1) * hd];
+            dhn.iter_mut().for_each(|v| *v = 0.0);
+            for (g, &dg) in dgx[r * g4..(r + 1) * g4].iter().enumerate() {
+                for (v, &wv) in dhn.iter_mut().zip(&wt[g * hd..(g + 1) * hd]) {
+                    *v += dg * wv;
+                }
             }
         }
     }
-}
-
-/// `Σ a_i b_i` with 32 independent partial sums, so that the loop vectorises (a single
-/// accumulator would serialise on floating-point associativity).
-#[inline(always)]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    let mut lanes = [0.0f32; 32];
-    let (ca, cb) = (a.chunks_exact(32), b.chunks_exact(32));
-    let (ra, rb) = (ca.remainder(), cb.remainder());
-    for (x, y) in ca.zip(cb) {
-        for k in 0..32 {
-            lanes[k] += x[k] * y[k];
-        }
-    }
-    let mut s: f32 = lanes.iter().sum();
-    for (x, y) in ra.iter().zip(rb) {
-        s += x * y;
-    }
-    s
 }
 
 /// One LSTM step for inference: `gates` holds `x·W_ih + b` on entry (clobbered); updates `h`, `c`.

@@ -102,6 +102,15 @@ pub fn recurrence(gx: &Tensor, w_hh: &Tensor, seqs: &[Seq], reverse: bool) -> Re
     out.narrow(1, 0, hidden)
 }
 
+/// `x·w + b` for `x`: `rows × in`, `w`: `in × out`, `b`: `out`. The bias goes in as a rank-1
+/// matmul (`1·bᵀ`) rather than a broadcast add: its gradient is then a matmul too, where
+/// candle's backward of a broadcast add is a slow strided column sum.
+pub fn affine(x: &Tensor, w: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let rows = x.dim(0)?;
+    let ones = Tensor::ones((rows, 1), x.dtype(), x.device())?;
+    x.matmul(w)? + ones.matmul(&b.unsqueeze(0)?)?
+}
+
 /// One LSTM layer over packed sequences, PyTorch's initialisation (`U(±1/√H)`).
 #[derive(Debug, Clone)]
 pub struct LstmLayer {
@@ -132,7 +141,7 @@ impl LstmLayer {
 
     /// `x`: `rows × in` packed sequences → `h`: `rows × H`.
     pub fn forward(&self, x: &Tensor, seqs: &[Seq], reverse: bool) -> Result<Tensor> {
-        let gx = x.matmul(&self.w_ih)?.broadcast_add(&self.b)?;
+        let gx = affine(x, &self.w_ih, &self.b)?;
         recurrence(&gx, &self.w_hh, seqs, reverse)
     }
 
@@ -216,7 +225,7 @@ impl Dense {
 impl Module for Dense {
     /// `x`: `rows × in` → `rows × out`.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        x.matmul(&self.w)?.broadcast_add(&self.b)
+        affine(x, &self.w, &self.b)
     }
 }
 

@@ -23,8 +23,25 @@ trait Learner: Sync {
     fn params(&self) -> &Params;
     /// Summed loss of the training traces `batch` (indices), and the reported figure
     /// (HVIL: Σ KL, the negative ELBO estimate; BC: Σ cross-entropy).
-    fn loss(&self, batch: &[usize], rng: &mut rand::rngs::StdRng) -> Result<(Tensor, f64)>;
+    fn loss(&self, batch: &[usize], rng: &mut rand::rngs::StdRng) -> Result<LossOut>;
     fn model_config(&self) -> serde_json::Value;
+    /// Folds the per-trace statistics of a finished batch into the learner's running state.
+    fn apply(&self, _updates: Vec<(usize, Vec<f32>)>) {}
+    /// Running state beyond the weights, for checkpoints.
+    fn state(&self) -> Result<HashMap<String, Tensor>> {
+        Ok(HashMap::new())
+    }
+    fn load_state(&self, _tensors: &HashMap<String, Tensor>) -> Result<()> {
+        Ok(())
+    }
+}
+
+struct LossOut {
+    loss: Tensor,
+    report: f64,
+    /// Per training trace, statistics to fold into the learner's state once the batch is done
+    /// (so that every thread of a batch sees the same state).
+    updates: Vec<(usize, Vec<f32>)>,
 }
 
 struct HvilLearner<'a> {
@@ -33,23 +50,66 @@ struct HvilLearner<'a> {
     traces: Vec<&'a Trace>,
     /// The teacher's decisions of annotated traces.
     annotations: Vec<Option<Vec<Vec<Choice>>>>,
+    baselines: std::sync::Mutex<hvil::ScoreBaselines>,
 }
 
 impl Learner for HvilLearner<'_> {
     fn params(&self) -> &Params {
         &self.params
     }
-    fn loss(&self, batch: &[usize], rng: &mut rand::rngs::StdRng) -> Result<(Tensor, f64)> {
+    fn loss(&self, batch: &[usize], rng: &mut rand::rngs::StdRng) -> Result<LossOut> {
         let cpu = self.model.to_cpu()?;
         let traces: Vec<&Trace> = batch.iter().map(|&i| self.traces[i]).collect();
         let ann: Vec<_> = batch.iter().map(|&i| self.annotations[i].clone()).collect();
         let packed = hvil::Packed::new(&traces, self.model.hierarchy.num_actions());
         let decisions = hvil::sample_batch(&self.model, &cpu, &traces, &packed, rng, &ann)?;
-        let l = hvil::batch_loss(&self.model, &packed, &decisions, None)?;
-        Ok((l.loss, l.kl_sum))
+        let baselines: Option<Vec<Option<Vec<f32>>>> = self.model.cfg.score_baseline.then(|| {
+            let b = self.baselines.lock().expect("baselines");
+            batch.iter().map(|&i| b.means[i].clone()).collect()
+        });
+        let l = hvil::batch_loss(&self.model, &packed, &decisions, None, baselines.as_deref())?;
+        let updates = if self.model.cfg.score_baseline {
+            batch.iter().copied().zip(l.future_kl).collect()
+        } else {
+            Vec::new()
+        };
+        Ok(LossOut {
+            loss: l.loss,
+            report: l.kl_sum,
+            updates,
+        })
     }
     fn model_config(&self) -> serde_json::Value {
         serde_json::to_value(&self.model.cfg).expect("config serialises")
+    }
+    fn apply(&self, updates: Vec<(usize, Vec<f32>)>) {
+        let mut b = self.baselines.lock().expect("baselines");
+        for (i, f) in updates {
+            b.update(i, &f);
+        }
+    }
+    fn state(&self) -> Result<HashMap<String, Tensor>> {
+        let b = self.baselines.lock().expect("baselines");
+        let mut out = HashMap::new();
+        for (i, m) in b.means.iter().enumerate() {
+            if let Some(m) = m {
+                out.insert(
+                    format!("baseline.{i}"),
+                    Tensor::new(m.as_slice(), &candle_core::Device::Cpu)?,
+                );
+            }
+        }
+        Ok(out)
+    }
+    fn load_state(&self, tensors: &HashMap<String, Tensor>) -> Result<()> {
+        let mut b = self.baselines.lock().expect("baselines");
+        for (i, m) in b.means.iter_mut().enumerate() {
+            *m = tensors
+                .get(&format!("baseline.{i}"))
+                .map(|t| t.to_vec1())
+                .transpose()?;
+        }
+        Ok(())
     }
 }
 
@@ -63,11 +123,15 @@ impl Learner for LstmLearner<'_> {
     fn params(&self) -> &Params {
         &self.params
     }
-    fn loss(&self, batch: &[usize], _: &mut rand::rngs::StdRng) -> Result<(Tensor, f64)> {
+    fn loss(&self, batch: &[usize], _: &mut rand::rngs::StdRng) -> Result<LossOut> {
         let traces: Vec<&Trace> = batch.iter().map(|&i| self.traces[i]).collect();
         let loss = self.model.loss(&traces)?;
-        let v = f64::from(loss.to_scalar::<f32>()?);
-        Ok((loss, v))
+        let report = f64::from(loss.to_scalar::<f32>()?);
+        Ok(LossOut {
+            loss,
+            report,
+            updates: Vec::new(),
+        })
     }
     fn model_config(&self) -> serde_json::Value {
         serde_json::to_value(&self.model.cfg).expect("config serialises")
@@ -84,11 +148,15 @@ impl Learner for MlpLearner<'_> {
     fn params(&self) -> &Params {
         &self.params
     }
-    fn loss(&self, batch: &[usize], _: &mut rand::rngs::StdRng) -> Result<(Tensor, f64)> {
+    fn loss(&self, batch: &[usize], _: &mut rand::rngs::StdRng) -> Result<LossOut> {
         let traces: Vec<&Trace> = batch.iter().map(|&i| self.traces[i]).collect();
         let loss = self.model.loss(&traces)?;
-        let v = f64::from(loss.to_scalar::<f32>()?);
-        Ok((loss, v))
+        let report = f64::from(loss.to_scalar::<f32>()?);
+        Ok(LossOut {
+            loss,
+            report,
+            updates: Vec::new(),
+        })
     }
     fn model_config(&self) -> serde_json::Value {
         serde_json::to_value(&self.model.cfg).expect("config serialises")
@@ -129,11 +197,13 @@ fn build<'a>(
                 })
                 .collect::<Result<_>>()?;
             let model = HvilModel::new(model_cfg::<HvilConfig>(&config.model)?, h, od, vb)?;
+            let baselines = std::sync::Mutex::new(hvil::ScoreBaselines::new(traces.len()));
             Box::new(HvilLearner {
                 model,
                 params,
                 traces,
                 annotations,
+                baselines,
             })
         }
         Algorithm::BcLstm => {
@@ -168,6 +238,14 @@ fn batch_rng(seed: u64, batch: u64, part: u64) -> rand::rngs::StdRng {
 
 type Grads = Vec<Option<Vec<f32>>>;
 
+/// Summed gradients of a batch, its loss and report figure, and the learner's updates.
+struct BatchGrads {
+    grads: Grads,
+    loss: f64,
+    report: f64,
+    updates: Vec<(usize, Vec<f32>)>,
+}
+
 /// Gradients of the summed loss of `batch`, split over `threads` threads.
 fn gradients(
     learner: &dyn Learner,
@@ -176,21 +254,26 @@ fn gradients(
     threads: usize,
     seed: u64,
     batch_no: u64,
-) -> Result<(Grads, f64, f64)> {
-    let run = |part: &[usize], k: u64| -> Result<(Grads, f64, f64)> {
+) -> Result<BatchGrads> {
+    let run = |part: &[usize], k: u64| -> Result<BatchGrads> {
         kernels::flush_denormals();
         let mut rng = batch_rng(seed, batch_no, k);
-        let (loss, kl) = learner.loss(part, &mut rng)?;
-        let value = f64::from(loss.to_scalar::<f32>()?);
-        let grads = loss.backward()?;
-        Ok((adam.collect(&grads)?, value, kl))
+        let out = learner.loss(part, &mut rng)?;
+        let loss = f64::from(out.loss.to_scalar::<f32>()?);
+        let grads = out.loss.backward()?;
+        Ok(BatchGrads {
+            grads: adam.collect(&grads)?,
+            loss,
+            report: out.report,
+            updates: out.updates,
+        })
     };
     let threads = threads.clamp(1, batch.len());
     if threads == 1 {
         return run(batch, 0);
     }
     let chunk = batch.len().div_ceil(threads);
-    let parts: Vec<Result<(Grads, f64, f64)>> = std::thread::scope(|s| {
+    let parts: Vec<Result<BatchGrads>> = std::thread::scope(|s| {
         let handles: Vec<_> = batch
             .chunks(chunk)
             .enumerate()
@@ -202,12 +285,13 @@ fn gradients(
             .collect()
     });
     let mut iter = parts.into_iter();
-    let (mut grads, mut loss, mut kl) = iter.next().expect("at least one part")?;
+    let mut total = iter.next().expect("at least one part")?;
     for part in iter {
-        let (g, l, k) = part?;
-        loss += l;
-        kl += k;
-        for (acc, g) in grads.iter_mut().zip(g) {
+        let part = part?;
+        total.loss += part.loss;
+        total.report += part.report;
+        total.updates.extend(part.updates);
+        for (acc, g) in total.grads.iter_mut().zip(part.grads) {
             match (acc.as_mut(), g) {
                 (Some(a), Some(g)) => a.iter_mut().zip(g).for_each(|(x, y)| *x += y),
                 (None, Some(g)) => *acc = Some(g),
@@ -215,7 +299,7 @@ fn gradients(
             }
         }
     }
-    Ok((grads, loss, kl))
+    Ok(total)
 }
 
 /// Where the loop stands; all of it goes into checkpoints.
@@ -239,13 +323,16 @@ const META_KEYS: [&str; 7] = [
     "stale_validations",
 ];
 
-fn save_checkpoint(st: &LoopState, params: &Params, adam: &Adam) -> Result<Checkpoint> {
-    let mut tensors: HashMap<String, Tensor> = params
+fn save_checkpoint(st: &LoopState, learner: &dyn Learner, adam: &Adam) -> Result<Checkpoint> {
+    let mut tensors: HashMap<String, Tensor> = learner
+        .params()
         .tensors()
         .into_iter()
         .map(|(k, v)| (format!("param.{k}"), v))
         .collect();
     tensors.extend(adam.state()?);
+    let state = learner.state()?;
+    tensors.extend(state.into_iter().map(|(k, v)| (format!("learner.{k}"), v)));
     if let Some(best) = &st.best {
         tensors.extend(best.iter().map(|(k, v)| (format!("best.{k}"), v.clone())));
     }
@@ -270,7 +357,7 @@ fn save_checkpoint(st: &LoopState, params: &Params, adam: &Adam) -> Result<Check
     })
 }
 
-fn load_checkpoint(ckpt: &Checkpoint, params: &Params, adam: &mut Adam) -> Result<LoopState> {
+fn load_checkpoint(ckpt: &Checkpoint, learner: &dyn Learner, adam: &mut Adam) -> Result<LoopState> {
     let (tensors, meta) =
         params::from_safetensors(&ckpt.bytes).context("reading the checkpoint")?;
     let get = |k: &str| {
@@ -287,7 +374,8 @@ fn load_checkpoint(ckpt: &Checkpoint, params: &Params, adam: &mut Adam) -> Resul
             .filter_map(|(k, v)| k.strip_prefix(prefix).map(|n| (n.to_string(), v.clone())))
             .collect()
     };
-    params.load(&strip("param."))?;
+    learner.params().load(&strip("param."))?;
+    learner.load_state(&strip("learner."))?;
     adam.load_state(&tensors, get("adam_t")?.parse()?)?;
     let best = strip("best.");
     Ok(LoopState {
@@ -366,7 +454,7 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
     let learner = build(req.algorithm, req.schema, req.hierarchy, train_set, c)?;
     let mut adam = Adam::new(learner.params(), c.learning_rate, c.weight_decay);
     let mut st = match req.resume {
-        Some(ckpt) => load_checkpoint(ckpt, learner.params(), &mut adam)?,
+        Some(ckpt) => load_checkpoint(ckpt, learner.as_ref(), &mut adam)?,
         None => LoopState {
             step: 0,
             batches: 0,
@@ -397,7 +485,7 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
         let b = c.batch_size.min(c.steps - st.step);
         let mut rng = batch_rng(c.seed, st.batches, u64::MAX);
         let batch: Vec<usize> = (0..b).map(|_| rng.random_range(0..n_train)).collect();
-        let (grads, l, k) = gradients(
+        let g = gradients(
             learner.as_ref(),
             &adam,
             &batch,
@@ -405,12 +493,14 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
             c.seed,
             st.batches,
         )?;
+        let (l, k) = (g.loss, g.report);
         ensure!(
             l.is_finite(),
             "the loss diverged (not finite) at step {}",
             st.step
         );
-        adam.step_with(&grads)?;
+        adam.step_with(&g.grads)?;
+        learner.apply(g.updates);
         let before = st.step;
         st.step += b;
         st.batches += 1;
@@ -455,7 +545,7 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
             break;
         }
         if crossed(c.checkpoint_every) && st.step < c.steps {
-            observer.checkpoint(&save_checkpoint(&st, learner.params(), &adam)?)?;
+            observer.checkpoint(&save_checkpoint(&st, learner.as_ref(), &adam)?)?;
         }
     }
     let seconds = started.elapsed().as_secs_f64();
