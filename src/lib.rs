@@ -5,13 +5,13 @@
 //! - [`policy`]: the call-stack executor shared by training, evaluation and serving.
 //! - [`learn`]: candle models, losses and the training loop.
 
-pub mod domain;
-pub mod envs;
-pub mod policy;
-pub mod learn;
 pub mod cli;
 pub mod config;
+pub mod domain;
+pub mod envs;
 pub mod error;
 pub mod http;
 pub mod jobs;
+pub mod learn;
+pub mod policy;
 pub mod store;

@@ -10,7 +10,11 @@ mod token;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser, Debug)]
-#[command(name = "hilt", version, about = "Hierarchical imitation learning: train and serve policies from demonstrations")]
+#[command(
+    name = "hilt",
+    version,
+    about = "Hierarchical imitation learning: train and serve policies from demonstrations"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
