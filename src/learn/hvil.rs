@@ -956,4 +956,34 @@ mod tests {
             traces.iter().map(|t| t.actions().len()).sum::<usize>()
         );
     }
+
+    #[test]
+    fn future_kl_sums_the_kl_of_every_later_step_of_its_trace() {
+        let (schema, h, traces) = tiny();
+        let (_, vb) = Params::seeded(3);
+        let model = HvilModel::new(HvilConfig::default(), h, schema.observation_dim(), vb).unwrap();
+        let (packed, d) = sampled(&model, &traces, 6);
+        let (_, kls) = sequential_loss(&model, &packed, &d).unwrap();
+        let out = batch_loss(&model, &packed, &d, None, None).unwrap();
+        for (i, seq) in packed.seqs.iter().enumerate() {
+            for t in 0..seq.len {
+                let expected: f32 = d
+                    .decisions
+                    .iter()
+                    .zip(&kls)
+                    .filter(|((tr, row, _, _), _)| *tr == i && *row > seq.start + t)
+                    .map(|(_, k)| k)
+                    .sum();
+                let got = out.future_kl[i][t];
+                assert!(
+                    (got - expected).abs() < 1e-4,
+                    "trace {i} step {t}: {got} vs {expected}"
+                );
+            }
+        }
+        // A baseline shifts the loss (through the score-function weights) but not the KL report.
+        let base: Vec<Option<Vec<f32>>> = out.future_kl.iter().map(|f| Some(f.clone())).collect();
+        let with = batch_loss(&model, &packed, &d, None, Some(&base)).unwrap();
+        assert_eq!(with.kl_sum, out.kl_sum);
+    }
 }
