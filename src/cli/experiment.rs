@@ -44,9 +44,43 @@ pub struct ExperimentArgs {
     /// Model settings as JSON, passed to every run (e.g. `{"score_baseline": true}`).
     #[arg(long, value_parser = parse_json)]
     pub model: Option<serde_json::Value>,
+    /// After each run, list where the policy first departs from the failed test traces.
+    #[arg(long)]
+    pub explain: bool,
     /// Where the CSV and the plot go.
     #[arg(long, default_value = "results")]
     pub out: PathBuf,
+}
+
+/// The commonest first departures from the test traces: (stack, teacher's action, policy's).
+fn explain(policy: &learn::Policy, test: &[crate::domain::Trace]) -> Result<String> {
+    let schema = bubblesort::schema();
+    let name = |a: Option<usize>| {
+        a.map_or("terminate".to_string(), |a| {
+            schema.action_name(a).to_string()
+        })
+    };
+    let mut counts: std::collections::BTreeMap<String, usize> = Default::default();
+    for t in test {
+        if let Some(d) = learn::score_trace(policy, t)?.divergence {
+            let key = format!(
+                "  [{}] teacher {} / policy {}{}",
+                d.stack.join(" > "),
+                name(d.expected),
+                name(d.got),
+                d.error.map_or(String::new(), |e| format!(" ({e})"))
+            );
+            *counts.entry(key).or_default() += 1;
+        }
+    }
+    let mut rows: Vec<_> = counts.into_iter().collect();
+    rows.sort_by(|a, b| b.1.cmp(&a.1));
+    Ok(rows
+        .iter()
+        .take(6)
+        .map(|(k, n)| format!("{n:>4}× {k}"))
+        .collect::<Vec<_>>()
+        .join("\n"))
 }
 
 fn parse_json(s: &str) -> Result<serde_json::Value, String> {
@@ -136,12 +170,13 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                 .and_then(|r| match r {
                     TrainResult::Finished { policy, metrics } => {
                         let p = learn::Policy::load(&policy)?;
-                        Ok((learn::evaluate(&p, &test)?, metrics))
+                        let why = if args.explain { explain(&p, &test)? } else { String::new() };
+                        Ok((learn::evaluate(&p, &test)?, metrics, why))
                     }
                     TrainResult::Cancelled { .. } => anyhow::bail!("cancelled"),
                 });
                 match outcome {
-                    Ok((eval, metrics)) => {
+                    Ok((eval, metrics, why)) => {
                         let run = Run {
                             algorithm,
                             demos,
@@ -168,6 +203,9 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                             run.seconds,
                             if run.stop == StopReason::Completed { String::new() } else { format!(" (stopped early: {:?})", run.stop) }
                         );
+                        if !why.is_empty() {
+                            println!("{why}");
+                        }
                     }
                     Err(e) => eprintln!("{} demos={demos} seed={seed} failed: {e:#}", algorithm.name()),
                 }

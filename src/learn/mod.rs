@@ -15,4 +15,4 @@ mod trained;
 
 pub use api::*;
 pub use train::train;
-pub use trained::{evaluate, score_trace, Policy, MAX_ROLLOUT_STEPS};
+pub use trained::{evaluate, score_trace, Divergence, Policy, TraceScore, MAX_ROLLOUT_STEPS};

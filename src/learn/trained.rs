@@ -247,6 +247,13 @@ impl Policy {
     }
 }
 
+fn stack_names(policy: &Policy, state: &RolloutState) -> Vec<String> {
+    match (state, policy.hierarchy()) {
+        (RolloutState::Stack { stack }, Some(h)) => stack.names(h),
+        _ => Vec::new(),
+    }
+}
+
 fn is_done(state: &RolloutState) -> bool {
     match state {
         RolloutState::Stack { stack } => stack.is_finished(),
@@ -258,26 +265,71 @@ fn is_done(state: &RolloutState) -> bool {
 pub struct TraceScore {
     pub exact: bool,
     pub correct_steps: usize,
+    /// The first step at which the policy left the trace, if it did.
+    pub divergence: Option<Divergence>,
+}
+
+/// Where a rollout first departed from a trace: what the teacher did, what the policy did,
+/// and the policy's call stack as it acted (before any returns).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Divergence {
+    pub step: usize,
+    pub expected: Option<crate::domain::ActionId>,
+    /// `None` with `error` unset: the policy terminated.
+    pub got: Option<crate::domain::ActionId>,
+    pub stack: Vec<String>,
+    /// Set when the rollout broke a limit instead of acting.
+    pub error: Option<String>,
 }
 
 /// Runs the policy greedily with its own memory on the trace's observations.
 pub fn score_trace(policy: &Policy, trace: &Trace) -> Result<TraceScore> {
     let mut state = policy.start(trace.task())?;
     let mut correct = 0;
+    let mut divergence = None;
     for t in 0..trace.len() {
         if is_done(&state) {
             break;
         }
+        let before = stack_names(policy, &state);
         match policy.step(&mut state, trace.observation(t)) {
             Ok(r) if r.action == trace.action(t) && r.arg == trace.action_arg(t) => correct += 1,
-            Ok(_) => {}
+            Ok(r) => {
+                divergence.get_or_insert(Divergence {
+                    step: t,
+                    expected: trace.action(t),
+                    got: r.action,
+                    stack: if r.action.is_some() { r.stack } else { before },
+                    error: None,
+                });
+            }
             // A rollout that breaks a limit has failed this trace from here on.
-            Err(_) => break,
+            Err(e) => {
+                divergence.get_or_insert(Divergence {
+                    step: t,
+                    expected: trace.action(t),
+                    got: None,
+                    stack: before,
+                    error: Some(e.to_string()),
+                });
+                break;
+            }
         }
+    }
+    if divergence.is_none() && correct < trace.len() {
+        // The policy terminated early.
+        divergence = Some(Divergence {
+            step: correct,
+            expected: trace.action(correct),
+            got: None,
+            stack: Vec::new(),
+            error: None,
+        });
     }
     Ok(TraceScore {
         exact: correct == trace.len(),
         correct_steps: correct,
+        divergence,
     })
 }
 
