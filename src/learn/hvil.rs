@@ -191,6 +191,14 @@ impl HvilModel {
         Tensor::cat(&[f, b], 1)
     }
 
+    /// Posterior context of a packed batch, with gradient: computed once, read (as values) by
+    /// the sampler and (as a tensor) by the loss.
+    pub fn packed_context(&self, packed: &Packed) -> Result<Tensor> {
+        let lin = packed.lstm_inputs.len() / packed.rows;
+        let x = Tensor::from_slice(&packed.lstm_inputs, (packed.rows, lin), &Device::Cpu)?;
+        self.context(&x, &packed.seqs)
+    }
+
     /// Plain-Rust copies of the weights, for sampling, serving and evaluation.
     pub fn to_cpu(&self) -> Result<CpuHvil> {
         Ok(CpuHvil {
@@ -375,17 +383,18 @@ pub struct BatchDecisions {
 }
 
 /// Samples call stacks for the batch from the posterior (annotated traces replay their
-/// annotation instead). No gradient: plain Rust on `cpu`'s weights.
+/// annotation instead). No gradient: plain Rust on `cpu`'s weights, reading the posterior
+/// context `ctx` (`rows × 2H`, the values of [`HvilModel::packed_context`]).
 pub fn sample_batch(
     model: &HvilModel,
     cpu: &CpuHvil,
     traces: &[&Trace],
     packed: &Packed,
+    ctx: &[f32],
     rng: &mut rand::rngs::StdRng,
     annotations: &[Option<Vec<Vec<Choice>>>],
 ) -> anyhow::Result<BatchDecisions> {
     let h = &model.hierarchy;
-    let ctx = cpu.context(&packed.lstm_inputs, &packed.seqs);
     let cw = 2 * model.cfg.lstm_hidden;
     let mut decisions = Vec::new();
     for (i, trace) in traces.iter().enumerate() {
@@ -526,6 +535,7 @@ pub fn analytic_kl(logq: &Tensor, logp: &Tensor) -> Result<Tensor> {
 pub fn batch_loss(
     model: &HvilModel,
     packed: &Packed,
+    ctx: &Tensor,
     batch: &BatchDecisions,
     frozen_weights: Option<&[f32]>,
     baselines: Option<&[Option<Vec<f32>>]>,
@@ -534,9 +544,6 @@ pub fn batch_loss(
     let h = &model.hierarchy;
     let n_rows = packed.rows;
     let obs = Tensor::from_slice(&packed.observations, (n_rows, model.observation_dim), &dev)?;
-    let lin = packed.lstm_inputs.len() / n_rows;
-    let x = Tensor::from_slice(&packed.lstm_inputs, (n_rows, lin), &dev)?;
-    let ctx = model.context(&x, &packed.seqs)?;
 
     let mut groups: Vec<Group> = (0..h.procedures().len())
         .map(|_| Group {
@@ -795,7 +802,9 @@ mod tests {
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
         let cpu = model.to_cpu().unwrap();
         let none = vec![None; refs.len()];
-        let d = sample_batch(model, &cpu, &refs, &packed, &mut rng, &none).unwrap();
+        let ctx = model.packed_context(&packed).unwrap();
+        let ctx = ctx.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let d = sample_batch(model, &cpu, &refs, &packed, &ctx, &mut rng, &none).unwrap();
         (packed, d)
     }
 
@@ -849,13 +858,22 @@ mod tests {
                     .map(|_| crate::policy::replay_annotation(&model.hierarchy, t).unwrap())
             })
             .collect();
-        let d = sample_batch(&model, &cpu, &refs, &packed, &mut rng, &ann).unwrap();
+        let ctx_t = model.packed_context(&packed).unwrap();
+        let ctx = ctx_t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let d = sample_batch(&model, &cpu, &refs, &packed, &ctx, &mut rng, &ann).unwrap();
         assert!(d.decisions.iter().any(|x| x.2 == DecisionKind::Annotated));
-        let batched = batch_loss(&model, &packed, &d, None, None)
-            .unwrap()
-            .loss
-            .to_scalar::<f32>()
-            .unwrap();
+        let batched = batch_loss(
+            &model,
+            &packed,
+            &model.packed_context(&packed).unwrap(),
+            &d,
+            None,
+            None,
+        )
+        .unwrap()
+        .loss
+        .to_scalar::<f32>()
+        .unwrap();
         let (seq, _) = sequential_loss(&model, &packed, &d).unwrap();
         let seq = seq.to_scalar::<f32>().unwrap();
         assert!(
@@ -885,16 +903,30 @@ mod tests {
         let w = score_weights(&d, &kls);
         let loss_at = || {
             f64::from(
-                batch_loss(&model, &packed, &d, Some(&w), None)
-                    .unwrap()
-                    .loss
-                    .to_scalar::<f32>()
-                    .unwrap(),
+                batch_loss(
+                    &model,
+                    &packed,
+                    &model.packed_context(&packed).unwrap(),
+                    &d,
+                    Some(&w),
+                    None,
+                )
+                .unwrap()
+                .loss
+                .to_scalar::<f32>()
+                .unwrap(),
             )
         };
-        let loss = batch_loss(&model, &packed, &d, Some(&w), None)
-            .unwrap()
-            .loss;
+        let loss = batch_loss(
+            &model,
+            &packed,
+            &model.packed_context(&packed).unwrap(),
+            &d,
+            Some(&w),
+            None,
+        )
+        .unwrap()
+        .loss;
         let grads = loss.backward().unwrap();
         let mut checked = 0;
         for (name, var) in params.vars() {
@@ -964,7 +996,15 @@ mod tests {
         let model = HvilModel::new(HvilConfig::default(), h, schema.observation_dim(), vb).unwrap();
         let (packed, d) = sampled(&model, &traces, 6);
         let (_, kls) = sequential_loss(&model, &packed, &d).unwrap();
-        let out = batch_loss(&model, &packed, &d, None, None).unwrap();
+        let out = batch_loss(
+            &model,
+            &packed,
+            &model.packed_context(&packed).unwrap(),
+            &d,
+            None,
+            None,
+        )
+        .unwrap();
         for (i, seq) in packed.seqs.iter().enumerate() {
             for t in 0..seq.len {
                 let expected: f32 = d
@@ -983,7 +1023,15 @@ mod tests {
         }
         // A baseline shifts the loss (through the score-function weights) but not the KL report.
         let base: Vec<Option<Vec<f32>>> = out.future_kl.iter().map(|f| Some(f.clone())).collect();
-        let with = batch_loss(&model, &packed, &d, None, Some(&base)).unwrap();
+        let with = batch_loss(
+            &model,
+            &packed,
+            &model.packed_context(&packed).unwrap(),
+            &d,
+            None,
+            Some(&base),
+        )
+        .unwrap();
         assert_eq!(with.kl_sum, out.kl_sum);
     }
 }

@@ -62,12 +62,22 @@ impl Learner for HvilLearner<'_> {
         let traces: Vec<&Trace> = batch.iter().map(|&i| self.traces[i]).collect();
         let ann: Vec<_> = batch.iter().map(|&i| self.annotations[i].clone()).collect();
         let packed = hvil::Packed::new(&traces, self.model.hierarchy.num_actions());
-        let decisions = hvil::sample_batch(&self.model, &cpu, &traces, &packed, rng, &ann)?;
+        let ctx = self.model.packed_context(&packed)?;
+        let ctx_values = ctx.flatten_all()?.to_vec1::<f32>()?;
+        let decisions =
+            hvil::sample_batch(&self.model, &cpu, &traces, &packed, &ctx_values, rng, &ann)?;
         let baselines: Option<Vec<Option<Vec<f32>>>> = self.model.cfg.score_baseline.then(|| {
             let b = self.baselines.lock().expect("baselines");
             batch.iter().map(|&i| b.means[i].clone()).collect()
         });
-        let l = hvil::batch_loss(&self.model, &packed, &decisions, None, baselines.as_deref())?;
+        let l = hvil::batch_loss(
+            &self.model,
+            &packed,
+            &ctx,
+            &decisions,
+            None,
+            baselines.as_deref(),
+        )?;
         let updates = if self.model.cfg.score_baseline {
             batch.iter().copied().zip(l.future_kl).collect()
         } else {
