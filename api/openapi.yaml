@@ -894,8 +894,27 @@ components:
         progress: {$ref: "#/components/schemas/Progress"}
         policy_id: {type: [integer, "null"]}
         error: {type: [string, "null"]}
-        attempt: {type: integer}
+        attempt:
+          type: integer
+          description: "The fencing token: bumped by every claim, never reused."
         max_attempts: {type: integer}
+        failed_attempts:
+          type: integer
+          description: "Attempts that ended abnormally (lease expired, training error); at max_attempts the job fails."
+        retry_at:
+          type: [string, "null"]
+          format: date-time
+          description: "A queued job waiting out its retry backoff is not started before this time."
+        resumed_from_step:
+          type: [integer, "null"]
+          description: "The checkpoint step the current (or last) attempt resumed from; null when it started at step 0."
+        checkpoint_step:
+          type: [integer, "null"]
+          description: "The step of the job's latest checkpoint."
+        attempts:
+          type: array
+          description: "Only in GET /v1/jobs/{id}: every attempt, oldest first."
+          items: {$ref: "#/components/schemas/JobAttempt"}
         cancel_requested: {type: boolean}
         config: {$ref: "#/components/schemas/TrainConfig"}
         hierarchy: {oneOf: [{$ref: "#/components/schemas/Hierarchy"}, {type: "null"}]}
@@ -903,6 +922,19 @@ components:
         started_at: {type: [string, "null"], format: date-time}
         finished_at: {type: [string, "null"], format: date-time}
         heartbeat_at: {type: [string, "null"], format: date-time}
+    JobAttempt:
+      type: object
+      required: [attempt, started_at, outcome]
+      properties:
+        attempt: {type: integer}
+        worker_id: {type: [string, "null"]}
+        started_at: {type: string, format: date-time}
+        resumed_from_step: {type: [integer, "null"]}
+        ended_at: {type: [string, "null"], format: date-time}
+        outcome:
+          description: "null while the attempt runs; retried: it failed and another attempt follows; released: handed back at shutdown."
+          enum: [succeeded, failed, cancelled, retried, released, null]
+        error: {type: [string, "null"]}
     Policy:
       type: object
       properties:

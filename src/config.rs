@@ -34,9 +34,24 @@ pub struct ServeArgs {
     /// Seconds a job's lease lasts without a heartbeat.
     #[arg(long, env = "HILT_LEASE_SECS", default_value_t = 30)]
     pub lease_secs: u64,
-    /// Attempts a job gets before a lost lease fails it.
+    /// Failed attempts (lost lease or training error) after which a job fails for good.
     #[arg(long, env = "HILT_MAX_ATTEMPTS", default_value_t = 3)]
     pub max_attempts: u32,
+    /// Milliseconds a failed job waits before its first retry; doubled at every further
+    /// failure, at most five minutes.
+    #[arg(long, env = "HILT_RETRY_BACKOFF_MS", default_value_t = 2_000)]
+    pub retry_backoff_ms: u64,
+    /// Seconds a graceful shutdown (SIGTERM, Ctrl-C) waits for in-flight requests and
+    /// streams before closing them.
+    #[arg(long, env = "HILT_SHUTDOWN_TIMEOUT_SECS", default_value_t = 15)]
+    pub shutdown_timeout_secs: u64,
+    /// Seconds a request may take (reading its body included) before it is answered 503.
+    #[arg(long, env = "HILT_REQUEST_TIMEOUT_SECS", default_value_t = 300)]
+    pub request_timeout_secs: u64,
+    /// Requests handled at once; past it a request is answered 429 with Retry-After
+    /// (health, metrics and the spec are exempt).
+    #[arg(long, env = "HILT_MAX_IN_FLIGHT", default_value_t = 1024)]
+    pub max_in_flight: usize,
 }
 
 /// The configuration in force, derived once from [`ServeArgs`].
@@ -53,6 +68,14 @@ pub struct Config {
     /// How often a running job renews its lease and records its progress.
     pub heartbeat: Duration,
     pub max_attempts: u32,
+    /// First retry delay of a failed job (doubled per failure, capped at five minutes).
+    pub retry_backoff: Duration,
+    pub shutdown_timeout: Duration,
+    pub request_timeout: Duration,
+    pub max_in_flight: usize,
+    /// Fault injection for the crash tests (`HILT_FAULT_CHECKPOINT_PAUSE_MS`): hold every
+    /// checkpoint's write transaction open this long before committing.
+    pub fault_checkpoint_pause: Option<Duration>,
     /// Policies kept loaded in memory.
     pub policy_cache: usize,
     /// The bootstrap admin token, from `HILT_ADMIN_TOKEN`.
@@ -64,6 +87,19 @@ impl Config {
         anyhow::ensure!(args.lease_secs >= 2, "--lease-secs must be at least 2");
         anyhow::ensure!(args.max_attempts >= 1, "--max-attempts must be at least 1");
         anyhow::ensure!(args.max_sessions >= 1, "--max-sessions must be at least 1");
+        anyhow::ensure!(
+            args.max_in_flight >= 1,
+            "--max-in-flight must be at least 1"
+        );
+        anyhow::ensure!(
+            args.request_timeout_secs >= 1,
+            "--request-timeout-secs must be at least 1"
+        );
+        let fault_checkpoint_pause = std::env::var("HILT_FAULT_CHECKPOINT_PAUSE_MS")
+            .ok()
+            .and_then(|v| v.parse::<u64>().ok())
+            .filter(|ms| *ms > 0)
+            .map(Duration::from_millis);
         let lease = Duration::from_secs(args.lease_secs);
         let admin_token = std::env::var("HILT_ADMIN_TOKEN")
             .ok()
@@ -79,6 +115,11 @@ impl Config {
             heartbeat: (lease / 5).clamp(Duration::from_millis(200), Duration::from_secs(1)),
             lease,
             max_attempts: args.max_attempts,
+            retry_backoff: Duration::from_millis(args.retry_backoff_ms),
+            shutdown_timeout: Duration::from_secs(args.shutdown_timeout_secs),
+            request_timeout: Duration::from_secs(args.request_timeout_secs),
+            max_in_flight: args.max_in_flight,
+            fault_checkpoint_pause,
             policy_cache: 32,
             admin_token,
         })
@@ -97,6 +138,11 @@ impl Config {
             lease: Duration::from_secs(30),
             heartbeat: Duration::from_secs(1),
             max_attempts: 3,
+            retry_backoff: Duration::from_millis(200),
+            shutdown_timeout: Duration::from_secs(15),
+            request_timeout: Duration::from_secs(300),
+            max_in_flight: 1024,
+            fault_checkpoint_pause: None,
             policy_cache: 32,
             admin_token: None,
         }

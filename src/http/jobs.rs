@@ -101,6 +101,10 @@ pub fn to_json(job: &JobRow, live: Option<Progress>) -> ApiResult<Value> {
         "error": job.error,
         "attempt": job.attempt,
         "max_attempts": job.max_attempts,
+        "failed_attempts": job.failed_attempts,
+        "retry_at": job.run_after.map(rfc3339),
+        "resumed_from_step": job.resumed_from_step,
+        "checkpoint_step": job.checkpoint_step,
         "cancel_requested": job.cancel_requested,
         "config": config,
         "hierarchy": hierarchy,
@@ -277,9 +281,26 @@ async fn fetch(state: &AppState, id: i64) -> ApiResult<JobRow> {
         .ok_or_else(|| ApiError::not_found(format!("no job {id}")))
 }
 
+/// One job, with the history of its attempts (where each resumed from and how it ended).
 pub async fn get_one(State(state): State<AppState>, PathId(id): PathId) -> ApiResult<Json<Value>> {
     let job = fetch(&state, id).await?;
-    Ok(Json(to_json(&job, live_if_running(&state, &job))?))
+    let attempts = q::attempts(&state.db.reader, id).await?;
+    let mut body = to_json(&job, live_if_running(&state, &job))?;
+    body["attempts"] = attempts
+        .iter()
+        .map(|a| {
+            json!({
+                "attempt": a.attempt,
+                "worker_id": a.worker_id,
+                "started_at": rfc3339(a.started_at),
+                "resumed_from_step": a.resumed_from_step,
+                "ended_at": a.ended_at.map(rfc3339),
+                "outcome": a.outcome,
+                "error": a.error,
+            })
+        })
+        .collect();
+    Ok(Json(body))
 }
 
 fn live_if_running(state: &AppState, job: &JobRow) -> Option<Progress> {

@@ -47,6 +47,8 @@ pub struct AppState {
     pub state_key: Arc<serving::StateKey>,
     /// `api/openapi.yaml` as JSON.
     pub openapi: Arc<bytes::Bytes>,
+    /// Permits for requests in flight (`config.max_in_flight`); none left: 429.
+    pub in_flight: Arc<tokio::sync::Semaphore>,
 }
 
 impl AppState {
@@ -66,6 +68,7 @@ impl AppState {
             )),
             state_key: Arc::new(state_key),
             openapi: Arc::new(health::openapi_json().expect("api/openapi.yaml is valid")),
+            in_flight: Arc::new(tokio::sync::Semaphore::new(config.max_in_flight)),
             config,
             db,
             jobs,
@@ -73,9 +76,11 @@ impl AppState {
     }
 }
 
+/// Routes that need no token and are never refused for load (probes, scrapes, the spec).
+pub const PUBLIC: [&str; 4] = ["/healthz", "/readyz", "/metrics", "/openapi.json"];
+
 /// The scope a route needs; `None` for the public routes.
 pub fn required_scope(method: &Method, path: &str) -> Option<Scope> {
-    const PUBLIC: [&str; 4] = ["/healthz", "/readyz", "/metrics", "/openapi.json"];
     // Rollouts and evaluations change no stored data: a read token may run them.
     const ROLLOUT: [&str; 6] = [
         "/v1/policies/{id}/sessions",
@@ -204,11 +209,49 @@ pub fn router(state: AppState) -> Router {
         .fallback(|| async { ApiError::not_found("no such route").into_response() })
         .method_not_allowed_fallback(|| async { ApiError::method_not_allowed().into_response() })
         .layer(middleware::from_fn_with_state(state.clone(), authenticate))
+        .layer(middleware::from_fn_with_state(state.clone(), guard))
         .layer(middleware::from_fn_with_state(
             state.clone(),
             metrics::record,
         ))
         .with_state(state)
+}
+
+/// Load and time limits: past `max_in_flight` requests at once a request is answered 429 with
+/// `Retry-After` (the public routes are exempt); a request whose handler (reading its body
+/// included) takes longer than `request_timeout` is answered 503. A streamed response body
+/// (SSE, downloads) is not timed.
+async fn guard(State(state): State<AppState>, req: Request, next: Next) -> Response {
+    let public = req
+        .extensions()
+        .get::<MatchedPath>()
+        .is_some_and(|p| PUBLIC.contains(&p.as_str()));
+    let _permit = if public {
+        None
+    } else {
+        match state.in_flight.clone().try_acquire_owned() {
+            Ok(p) => Some(p),
+            Err(_) => {
+                return ApiError::too_many(
+                    format!(
+                        "the server is handling its limit of {} requests; retry shortly",
+                        state.config.max_in_flight
+                    ),
+                    1,
+                )
+                .into_response()
+            }
+        }
+    };
+    let limit = state.config.request_timeout;
+    match tokio::time::timeout(limit, next.run(req)).await {
+        Ok(res) => res,
+        Err(_) => ApiError::unavailable(format!(
+            "the request took longer than the limit of {} s",
+            limit.as_secs()
+        ))
+        .into_response(),
+    }
 }
 
 /// Checks the bearer token against the scope the matched route needs.

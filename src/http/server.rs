@@ -96,14 +96,27 @@ impl Server {
         format!("http://{}", self.addr)
     }
 
-    /// Stops accepting requests, stops running jobs cooperatively (they go back to the
-    /// queue with their checkpoint), waits for both, and closes the database.
+    /// Graceful shutdown: stops accepting connections and claiming jobs, stops running jobs
+    /// cooperatively at their next batch (they go back to the queue, lease released, and
+    /// resume from their last checkpoint), lets in-flight requests finish for at most
+    /// `shutdown_timeout` (then closes what is left, e.g. SSE streams), and closes the database.
     pub async fn shutdown(self) -> anyhow::Result<()> {
         let _ = self.shutdown.send(true);
         for w in self.workers {
             let _ = w.await;
         }
-        self.http.await??;
+        let limit = self.state.config.shutdown_timeout;
+        let mut http = self.http;
+        match tokio::time::timeout(limit, &mut http).await {
+            Ok(joined) => joined??,
+            Err(_) => {
+                tracing::warn!(
+                    timeout_secs = limit.as_secs(),
+                    "requests still open at the shutdown timeout were closed"
+                );
+                http.abort();
+            }
+        }
         self.state.db.close().await;
         Ok(())
     }

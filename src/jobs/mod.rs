@@ -125,6 +125,14 @@ impl Jobs {
         }
     }
 
+    /// The queue's retry policy, from the configuration.
+    pub fn backoff(&self) -> crate::store::jobs::Backoff {
+        crate::store::jobs::Backoff {
+            base_ms: self.config.retry_backoff.as_millis() as i64,
+            max_ms: 300_000,
+        }
+    }
+
     pub fn running_count(&self) -> usize {
         self.running.lock().unwrap().len()
     }

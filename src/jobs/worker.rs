@@ -63,14 +63,14 @@ fn hostname() -> String {
 
 async fn next_job(jobs: &Jobs, worker_id: &str) -> anyhow::Result<Option<JobRow>> {
     let mut tx = jobs.db.write().await?;
-    let reaped = q::reap_expired(&mut *tx).await?;
+    let reaped = q::reap_expired(&mut *tx, jobs.backoff()).await?;
     let lease_ms = jobs.config.lease.as_millis() as i64;
     let job = q::claim(&mut *tx, worker_id, lease_ms).await?;
     tx.commit().await?;
     if reaped > 0 {
         tracing::warn!(
             count = reaped,
-            "ended jobs whose lease expired on their last attempt"
+            "jobs whose lease expired were put back in the queue or ended"
         );
     }
     Ok(job)
@@ -160,17 +160,29 @@ impl TrainObserver for Observer {
     }
 
     fn checkpoint(&mut self, checkpoint: &Checkpoint) -> anyhow::Result<()> {
-        let writer = self.jobs.db.writer.clone();
         let (id, attempt) = (self.job_id, self.attempt);
+        let db = self.jobs.db.clone();
+        let pause = self.jobs.config.fault_checkpoint_pause;
         let saved = self.rt.block_on(async {
-            q::save_checkpoint(
-                &writer,
+            let mut tx = db.write().await?;
+            let saved = q::save_checkpoint(
+                &mut *tx,
                 id,
                 attempt,
                 checkpoint.step as i64,
                 &checkpoint.bytes,
             )
-            .await
+            .await?;
+            if let Some(pause) = pause {
+                tracing::warn!(
+                    job = id,
+                    step = checkpoint.step,
+                    "fault injection: checkpoint write paused before commit"
+                );
+                tokio::time::sleep(pause).await;
+            }
+            tx.commit().await?;
+            anyhow::Ok(saved)
         })?;
         if !saved {
             self.run.lost.store(true, Ordering::Relaxed);
@@ -200,6 +212,14 @@ async fn run_job(
             return Ok(());
         }
     };
+    if let Some(c) = &prepared.resume {
+        if !q::record_resume(&jobs.db.writer, id, attempt, c.step as i64).await? {
+            jobs.counters.lost.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(job = id, attempt, "lease lost before training started");
+            jobs.close_live(id);
+            return Ok(());
+        }
+    }
     let run = Arc::new(RunState::default());
     if job.cancel_requested {
         run.cancel.store(true, Ordering::Relaxed);
@@ -306,7 +326,10 @@ async fn run_job(
             if shutting_down && !job_cancel_requested(jobs, id).await =>
         {
             // Shutdown, not a user's cancel: give the job back to the queue (its checkpoint stays).
-            requeue(jobs, id, attempt).await?;
+            if !q::release(&jobs.db.writer, id, attempt, progress_json).await? {
+                jobs.counters.lost.fetch_add(1, Ordering::Relaxed);
+            }
+            jobs.close_live(id);
             tracing::info!(job = id, step, "job handed back to the queue at shutdown");
         }
         Ok(Ok(TrainResult::Cancelled { step })) => {
@@ -323,54 +346,57 @@ async fn run_job(
             tracing::info!(job = id, step, "job cancelled");
         }
         Ok(Err(e)) => {
-            let msg = format!("{e:#}");
+            let msg = format!("attempt {attempt}: training failed: {e:#}");
             tracing::warn!(job = id, error = %msg, "training failed");
-            end(
-                jobs,
-                id,
-                attempt,
-                JobStatus::Failed,
-                Some(&msg),
-                None,
-                progress_json,
-            )
-            .await?;
+            fail_attempt(jobs, id, attempt, &msg, progress_json).await?;
         }
         Err(join) => {
-            let msg = format!("training panicked: {join}");
+            let msg = format!("attempt {attempt}: training panicked: {join}");
             tracing::error!(job = id, error = %msg);
-            end(
-                jobs,
-                id,
-                attempt,
-                JobStatus::Failed,
-                Some(&msg),
-                None,
-                progress_json,
-            )
-            .await?;
+            fail_attempt(jobs, id, attempt, &msg, progress_json).await?;
         }
     }
     Ok(())
 }
 
-async fn job_cancel_requested(jobs: &Jobs, id: i64) -> bool {
-    matches!(q::get(&jobs.db.reader, id).await, Ok(Some(j)) if j.cancel_requested)
-}
-
-async fn requeue(jobs: &Jobs, id: i64, attempt: i64) -> anyhow::Result<()> {
-    sqlx::query(
-        "UPDATE jobs SET status = 'queued', attempt = attempt - 1, lease_expires_at = NULL,
-             worker_id = NULL, updated_at = ?1
-         WHERE id = ?2 AND attempt = ?3 AND status = 'running'",
+/// A failed attempt: retried after a backoff while attempts are left, else the job fails.
+async fn fail_attempt(
+    jobs: &Jobs,
+    id: i64,
+    attempt: i64,
+    msg: &str,
+    progress_json: Option<&str>,
+) -> anyhow::Result<()> {
+    match q::fail_attempt(
+        &jobs.db.writer,
+        id,
+        attempt,
+        msg,
+        jobs.backoff(),
+        progress_json,
     )
-    .bind(crate::store::now_ms())
-    .bind(id)
-    .bind(attempt)
-    .execute(&jobs.db.writer)
-    .await?;
+    .await?
+    {
+        Some(true) => tracing::info!(job = id, attempt, "job will be retried after a backoff"),
+        Some(false) => {
+            jobs.counters.failed.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(job = id, attempt, "job failed: no attempts left");
+        }
+        None => {
+            jobs.counters.lost.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(
+                job = id,
+                attempt,
+                "lease lost before the failure was written"
+            );
+        }
+    }
     jobs.close_live(id);
     Ok(())
+}
+
+async fn job_cancel_requested(jobs: &Jobs, id: i64) -> bool {
+    matches!(q::get(&jobs.db.reader, id).await, Ok(Some(j)) if j.cancel_requested)
 }
 
 async fn end(

@@ -68,11 +68,20 @@ pub struct JobRow {
     pub updated_at: i64,
     pub lease_expires_at: Option<i64>,
     pub heartbeat_at: Option<i64>,
+    /// Attempts that ended abnormally; retries stop when it reaches `max_attempts`.
+    pub failed_attempts: i64,
+    /// A job waiting out its retry backoff is not claimed before this time.
+    pub run_after: Option<i64>,
+    /// The checkpoint step the current (or last) attempt resumed from.
+    pub resumed_from_step: Option<i64>,
+    /// The step of the latest saved checkpoint.
+    pub checkpoint_step: Option<i64>,
 }
 
 const COLUMNS: &str = "id, dataset_id, algorithm, hierarchy_json, config_json, status, attempt,
     max_attempts, cancel_requested, progress_json, error, policy_id, created_at, started_at,
-    finished_at, updated_at, lease_expires_at, heartbeat_at";
+    finished_at, updated_at, lease_expires_at, heartbeat_at, failed_attempts, run_after,
+    resumed_from_step, checkpoint_step";
 
 fn decode(r: sqlx::sqlite::SqliteRow) -> sqlx::Result<JobRow> {
     let status: String = r.get(5);
@@ -96,6 +105,10 @@ fn decode(r: sqlx::sqlite::SqliteRow) -> sqlx::Result<JobRow> {
         updated_at: r.get(15),
         lease_expires_at: r.get(16),
         heartbeat_at: r.get(17),
+        failed_attempts: r.get(18),
+        run_after: r.get(19),
+        resumed_from_step: r.get(20),
+        checkpoint_step: r.get(21),
     })
 }
 
@@ -165,8 +178,11 @@ pub async fn list<'e, E: Executor<'e, Database = Sqlite>>(
     rows.into_iter().map(decode).collect()
 }
 
-/// Claims the oldest runnable job: a queued one, or a running one whose lease has expired and
-/// that has attempts left (its worker died). Bumps `attempt`, the fencing token.
+/// Claims the oldest runnable job: a queued one whose retry backoff (if any) is over. Bumps
+/// `attempt`, the fencing token (a trigger records the new attempt in `job_attempts`).
+///
+/// A running job whose worker died is not claimed here: [`reap_expired`] first puts it back in
+/// the queue (with a backoff) or ends it.
 pub async fn claim<'e, E: Executor<'e, Database = Sqlite>>(
     ex: E,
     worker_id: &str,
@@ -176,12 +192,10 @@ pub async fn claim<'e, E: Executor<'e, Database = Sqlite>>(
     let row = sqlx::query(&format!(
         "UPDATE jobs SET status = 'running', attempt = attempt + 1, worker_id = ?1,
              lease_expires_at = ?2 + ?3, heartbeat_at = ?2, started_at = coalesce(started_at, ?2),
-             updated_at = ?2, error = NULL
+             updated_at = ?2, error = NULL, run_after = NULL, resumed_from_step = NULL
          WHERE id = (
              SELECT id FROM jobs
-             WHERE status = 'queued'
-                OR (status = 'running' AND lease_expires_at < ?2 AND attempt < max_attempts
-                    AND cancel_requested = 0)
+             WHERE status = 'queued' AND (run_after IS NULL OR run_after <= ?2)
              ORDER BY id LIMIT 1)
          RETURNING {COLUMNS}"
     ))
@@ -193,23 +207,171 @@ pub async fn claim<'e, E: Executor<'e, Database = Sqlite>>(
     row.map(decode).transpose()
 }
 
-/// Ends running jobs whose lease expired and that will not be claimed again: cancelled if a
-/// cancel was asked for, failed once their attempts are used up. Returns how many it ended.
-pub async fn reap_expired<'e, E: Executor<'e, Database = Sqlite>>(ex: E) -> sqlx::Result<u64> {
+/// How long a job waits before its next attempt after `failed` failed attempts:
+/// `base · 2^(failed − 1)`, at most `max`.
+pub fn backoff_ms(base_ms: i64, max_ms: i64, failed: i64) -> i64 {
+    let doublings = (failed - 1).clamp(0, 20) as u32;
+    base_ms.saturating_mul(1i64 << doublings).min(max_ms)
+}
+
+/// Retry policy of the queue.
+#[derive(Debug, Clone, Copy)]
+pub struct Backoff {
+    pub base_ms: i64,
+    pub max_ms: i64,
+}
+
+/// Deals with running jobs whose lease expired (their worker died or hung): cancelled if a
+/// cancel was asked for, failed once `max_attempts` attempts have failed, otherwise back in the
+/// queue after a backoff, with the reason recorded. Returns how many jobs it touched.
+pub async fn reap_expired<'e, E: Executor<'e, Database = Sqlite>>(
+    ex: E,
+    backoff: Backoff,
+) -> sqlx::Result<u64> {
     let now = now_ms();
+    // In SET, every column reads its value from before the update.
     let r = sqlx::query(
         "UPDATE jobs SET
-             status = CASE WHEN cancel_requested = 1 THEN 'cancelled' ELSE 'failed' END,
+             failed_attempts = failed_attempts + 1,
+             status = CASE WHEN cancel_requested = 1 THEN 'cancelled'
+                           WHEN failed_attempts + 1 >= max_attempts THEN 'failed'
+                           ELSE 'queued' END,
              error = CASE WHEN cancel_requested = 1 THEN NULL
-                     ELSE 'the worker stopped answering (lease expired) on its last attempt' END,
-             finished_at = ?1, updated_at = ?1, lease_expires_at = NULL
-         WHERE status = 'running' AND lease_expires_at < ?1
-           AND (cancel_requested = 1 OR attempt >= max_attempts)",
+                     ELSE 'the worker stopped answering (lease expired) on attempt ' || attempt ||
+                          CASE WHEN failed_attempts + 1 >= max_attempts
+                               THEN ', its last' ELSE '; retrying' END END,
+             run_after = CASE WHEN cancel_requested = 0 AND failed_attempts + 1 < max_attempts
+                              THEN ?1 + min(?3, ?2 * (1 << min(failed_attempts, 20))) END,
+             finished_at = CASE WHEN cancel_requested = 1 OR failed_attempts + 1 >= max_attempts
+                                THEN ?1 END,
+             updated_at = ?1, lease_expires_at = NULL, worker_id = NULL
+         WHERE status = 'running' AND lease_expires_at < ?1",
     )
     .bind(now)
+    .bind(backoff.base_ms)
+    .bind(backoff.max_ms)
     .execute(ex)
     .await?;
     Ok(r.rows_affected())
+}
+
+/// Ends an attempt that failed (training error), fenced: back in the queue after a backoff
+/// while attempts are left, otherwise failed. `Ok(None)`: the fence failed; `Ok(Some(true))`:
+/// it will be retried.
+pub async fn fail_attempt<'e, E: Executor<'e, Database = Sqlite>>(
+    ex: E,
+    id: i64,
+    attempt: i64,
+    error: &str,
+    backoff: Backoff,
+    progress_json: Option<&str>,
+) -> sqlx::Result<Option<bool>> {
+    let now = now_ms();
+    let row = sqlx::query(
+        "UPDATE jobs SET
+             failed_attempts = failed_attempts + 1,
+             status = CASE WHEN failed_attempts + 1 >= max_attempts THEN 'failed'
+                           ELSE 'queued' END,
+             error = ?2,
+             run_after = CASE WHEN failed_attempts + 1 < max_attempts
+                              THEN ?1 + min(?4, ?3 * (1 << min(failed_attempts, 20))) END,
+             finished_at = CASE WHEN failed_attempts + 1 >= max_attempts THEN ?1 END,
+             progress_json = coalesce(?5, progress_json),
+             updated_at = ?1, lease_expires_at = NULL, worker_id = NULL
+         WHERE id = ?6 AND attempt = ?7 AND status = 'running'
+         RETURNING status",
+    )
+    .bind(now)
+    .bind(error)
+    .bind(backoff.base_ms)
+    .bind(backoff.max_ms)
+    .bind(progress_json)
+    .bind(id)
+    .bind(attempt)
+    .fetch_optional(ex)
+    .await?;
+    Ok(row.map(|r| r.get::<String, _>(0) == "queued"))
+}
+
+/// Hands a running job back to the queue (graceful shutdown), fenced: no failure is counted
+/// and no backoff applies; the checkpoint stays. False if the fence failed.
+pub async fn release<'e, E: Executor<'e, Database = Sqlite>>(
+    ex: E,
+    id: i64,
+    attempt: i64,
+    progress_json: Option<&str>,
+) -> sqlx::Result<bool> {
+    let r = sqlx::query(
+        "UPDATE jobs SET status = 'queued', lease_expires_at = NULL, worker_id = NULL,
+             error = NULL, run_after = NULL, progress_json = coalesce(?1, progress_json),
+             updated_at = ?2
+         WHERE id = ?3 AND attempt = ?4 AND status = 'running'",
+    )
+    .bind(progress_json)
+    .bind(now_ms())
+    .bind(id)
+    .bind(attempt)
+    .execute(ex)
+    .await?;
+    Ok(r.rows_affected() == 1)
+}
+
+/// Records that this attempt resumed from the checkpoint at `step`, fenced.
+pub async fn record_resume<'e, E: Executor<'e, Database = Sqlite>>(
+    ex: E,
+    id: i64,
+    attempt: i64,
+    step: i64,
+) -> sqlx::Result<bool> {
+    let r = sqlx::query(
+        "UPDATE jobs SET resumed_from_step = ?1, updated_at = ?2
+         WHERE id = ?3 AND attempt = ?4 AND status = 'running'",
+    )
+    .bind(step)
+    .bind(now_ms())
+    .bind(id)
+    .bind(attempt)
+    .execute(ex)
+    .await?;
+    Ok(r.rows_affected() == 1)
+}
+
+/// One attempt of a job, from `job_attempts`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AttemptRow {
+    pub attempt: i64,
+    pub worker_id: Option<String>,
+    pub started_at: i64,
+    pub resumed_from_step: Option<i64>,
+    pub ended_at: Option<i64>,
+    pub outcome: Option<String>,
+    pub error: Option<String>,
+}
+
+/// The job's attempts, oldest first.
+pub async fn attempts<'e, E: Executor<'e, Database = Sqlite>>(
+    ex: E,
+    id: i64,
+) -> sqlx::Result<Vec<AttemptRow>> {
+    let rows = sqlx::query(
+        "SELECT attempt, worker_id, started_at, resumed_from_step, ended_at, outcome, error
+         FROM job_attempts WHERE job_id = ? ORDER BY attempt",
+    )
+    .bind(id)
+    .fetch_all(ex)
+    .await?;
+    Ok(rows
+        .into_iter()
+        .map(|r| AttemptRow {
+            attempt: r.get(0),
+            worker_id: r.get(1),
+            started_at: r.get(2),
+            resumed_from_step: r.get(3),
+            ended_at: r.get(4),
+            outcome: r.get(5),
+            error: r.get(6),
+        })
+        .collect())
 }
 
 /// Renews the lease and records progress. `Ok(None)`: the fence failed (the job is no longer
@@ -238,18 +400,35 @@ pub async fn heartbeat<'e, E: Executor<'e, Database = Sqlite>>(
     Ok(row.map(|r| r.get::<bool, _>(0)))
 }
 
-/// Saves the job's checkpoint (replacing the previous one), fenced; false if the fence failed.
-pub async fn save_checkpoint<'e, E: Executor<'e, Database = Sqlite>>(
-    ex: E,
+/// Saves the job's checkpoint (replacing the previous one) and its step on the job row, fenced;
+/// false if the fence failed (then nothing is written). Both statements run in one transaction
+/// (a savepoint when `conn` is already in one).
+pub async fn save_checkpoint<'a, A: sqlx::Acquire<'a, Database = Sqlite>>(
+    conn: A,
     id: i64,
     attempt: i64,
     step: i64,
     bytes: &[u8],
 ) -> sqlx::Result<bool> {
-    let r = sqlx::query(
+    let mut conn = conn.begin().await?;
+    let now = now_ms();
+    let fenced = sqlx::query(
+        "UPDATE jobs SET checkpoint_step = ?1, updated_at = ?2
+         WHERE id = ?3 AND attempt = ?4 AND status = 'running'",
+    )
+    .bind(step)
+    .bind(now)
+    .bind(id)
+    .bind(attempt)
+    .execute(&mut *conn)
+    .await?;
+    if fenced.rows_affected() != 1 {
+        conn.rollback().await?;
+        return Ok(false);
+    }
+    sqlx::query(
         "INSERT INTO job_checkpoints (job_id, attempt, step, bytes, created_at)
-         SELECT ?1, ?2, ?3, ?4, ?5
-         WHERE EXISTS (SELECT 1 FROM jobs WHERE id = ?1 AND attempt = ?2 AND status = 'running')
+         VALUES (?1, ?2, ?3, ?4, ?5)
          ON CONFLICT (job_id) DO UPDATE SET attempt = excluded.attempt, step = excluded.step,
              bytes = excluded.bytes, created_at = excluded.created_at",
     )
@@ -257,10 +436,11 @@ pub async fn save_checkpoint<'e, E: Executor<'e, Database = Sqlite>>(
     .bind(attempt)
     .bind(step)
     .bind(bytes)
-    .bind(now_ms())
-    .execute(ex)
+    .bind(now)
+    .execute(&mut *conn)
     .await?;
-    Ok(r.rows_affected() == 1)
+    conn.commit().await?;
+    Ok(true)
 }
 
 /// The job's latest checkpoint: `(step, bytes)`.

@@ -41,7 +41,8 @@ fn options(path: &Path) -> SqliteConnectOptions {
     SqliteConnectOptions::new()
         .filename(path)
         .journal_mode(SqliteJournalMode::Wal)
-        .synchronous(SqliteSynchronous::Normal)
+        // FULL: a write acknowledged to a client survives a power cut, not only a crash.
+        .synchronous(SqliteSynchronous::Full)
         .foreign_keys(true)
         .busy_timeout(Duration::from_secs(10))
         .pragma("temp_store", "memory")
@@ -54,6 +55,7 @@ impl Db {
     pub async fn open(data_dir: &Path, readers: u32) -> anyhow::Result<Db> {
         std::fs::create_dir_all(data_dir)
             .with_context(|| format!("creating the data directory {}", data_dir.display()))?;
+        restrict(data_dir, 0o700);
         let path = data_dir.join(DB_FILE);
         let writer = SqlitePoolOptions::new()
             .max_connections(1)
@@ -66,6 +68,15 @@ impl Db {
             .run(&writer)
             .await
             .context("applying the database migrations")?;
+        // The database holds token hashes and the users' traces: owner only.
+        for suffix in ["", "-wal", "-shm"] {
+            let mut p = path.clone().into_os_string();
+            p.push(suffix);
+            let p = std::path::PathBuf::from(p);
+            if p.exists() {
+                restrict(&p, 0o600);
+            }
+        }
         let reader = SqlitePoolOptions::new()
             .max_connections(readers.max(1))
             .acquire_timeout(Duration::from_secs(30))
@@ -92,6 +103,20 @@ impl Db {
         self.reader.close().await;
         self.writer.close().await;
     }
+}
+
+/// Sets the mode of a path the service owns; a failure (e.g. a mounted volume owned by
+/// someone else) is logged, not fatal.
+fn restrict(path: &Path, mode: u32) {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        if let Err(e) = std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode)) {
+            tracing::warn!(path = %path.display(), error = %e, "could not tighten permissions");
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = (path, mode);
 }
 
 /// Now as Unix milliseconds, the unit of every time column.

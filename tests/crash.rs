@@ -1,0 +1,590 @@
+//! Crash tests: the real `hilt` binary as a child process on a temporary data directory,
+//! killed with SIGKILL (or stopped with SIGTERM) at chosen points, then started again on the
+//! same directory. What was acknowledged must be there; jobs must resume from their checkpoint
+//! and finish exactly once.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use hilt::envs::bubblesort;
+use reqwest::StatusCode;
+use serde_json::{json, Value};
+
+const ADMIN: &str = "crash-test-admin-token";
+/// Short leases and backoffs so a restarted server picks a dead worker's job up quickly.
+const LEASE_SECS: &str = "2";
+const BACKOFF_MS: &str = "200";
+
+/// A `hilt serve` child process.
+struct Hilt {
+    child: Child,
+    api: Api,
+    /// Everything it wrote to stderr (its log), line by line.
+    log: Arc<Mutex<Vec<String>>>,
+}
+
+/// A client of one server.
+#[derive(Clone)]
+struct Api {
+    url: String,
+    http: reqwest::Client,
+}
+
+impl std::ops::Deref for Hilt {
+    type Target = Api;
+    fn deref(&self) -> &Api {
+        &self.api
+    }
+}
+
+impl Hilt {
+    fn start(dir: &Path, workers: usize, env: &[(&str, &str)]) -> Hilt {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_hilt"));
+        cmd.args(["serve", "--addr", "127.0.0.1:0", "--lease-secs", LEASE_SECS])
+            .arg("--data-dir")
+            .arg(dir)
+            .args(["--workers", &workers.to_string()])
+            .args(["--retry-backoff-ms", BACKOFF_MS])
+            .args(["--shutdown-timeout-secs", "5"])
+            .env("HILT_ADMIN_TOKEN", ADMIN)
+            .env("RAYON_NUM_THREADS", "1")
+            .env("RUST_LOG", "info")
+            .env("NO_COLOR", "1")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        for (k, v) in env {
+            cmd.env(k, v);
+        }
+        let mut child = cmd.spawn().expect("the hilt binary starts");
+        let log = Arc::new(Mutex::new(Vec::new()));
+        {
+            let stderr = child.stderr.take().unwrap();
+            let log = log.clone();
+            std::thread::spawn(move || {
+                for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                    log.lock().unwrap().push(line);
+                }
+            });
+        }
+        let stdout = child.stdout.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if let Some(url) = line.strip_prefix("hilt listening on ") {
+                    let _ = tx.send(url.trim().to_string());
+                }
+            }
+        });
+        let url = rx
+            .recv_timeout(Duration::from_secs(60))
+            .unwrap_or_else(|_| panic!("hilt did not start: {:?}", log.lock().unwrap()));
+        Hilt {
+            child,
+            api: Api {
+                url,
+                http: reqwest::Client::new(),
+            },
+            log,
+        }
+    }
+
+    fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// SIGKILL: no shutdown code runs.
+    fn kill(mut self) {
+        self.child.kill().expect("SIGKILL is delivered");
+        self.child.wait().unwrap();
+    }
+
+    /// SIGTERM, then waits for the process to exit; returns its exit status and how long it took.
+    fn terminate(mut self) -> (std::process::ExitStatus, Duration) {
+        let start = Instant::now();
+        let sent = Command::new("kill")
+            .args(["-TERM", &self.pid().to_string()])
+            .status()
+            .unwrap();
+        assert!(sent.success());
+        loop {
+            if let Some(status) = self.child.try_wait().unwrap() {
+                return (status, start.elapsed());
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(30),
+                "hilt did not exit within 30 s of SIGTERM"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    fn logged(&self, needle: &str) -> usize {
+        self.log
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|l| l.contains(needle))
+            .count()
+    }
+}
+
+impl Api {
+    async fn call(
+        &self,
+        method: reqwest::Method,
+        path: &str,
+        body: Option<Value>,
+    ) -> (StatusCode, Value) {
+        let mut req = self
+            .http
+            .request(method, format!("{}{path}", self.url))
+            .bearer_auth(ADMIN);
+        if let Some(b) = body {
+            req = req.json(&b);
+        }
+        let res = req.send().await.expect("the request is answered");
+        let status = res.status();
+        let bytes = res.bytes().await.unwrap();
+        let value = serde_json::from_slice(&bytes).unwrap_or(Value::Null);
+        (status, value)
+    }
+
+    async fn get(&self, path: &str) -> Value {
+        let (status, v) = self.call(reqwest::Method::GET, path, None).await;
+        assert_eq!(status, 200, "GET {path}: {v}");
+        v
+    }
+
+    async fn post(&self, path: &str, body: Value) -> (StatusCode, Value) {
+        self.call(reqwest::Method::POST, path, Some(body)).await
+    }
+
+    async fn dataset(&self) -> i64 {
+        let (status, v) = self
+            .post(
+                "/v1/datasets",
+                json!({"name": "crash", "preset": "bubblesort"}),
+            )
+            .await;
+        assert_eq!(status, 201, "{v}");
+        v["id"].as_i64().unwrap()
+    }
+
+    /// Uploads NDJSON text; `Ok(trace ids)` on 201, `Err` when the connection broke.
+    async fn upload(&self, dataset: i64, body: String) -> Result<Vec<i64>, String> {
+        let res = self
+            .http
+            .post(format!("{}/v1/datasets/{dataset}/traces", self.url))
+            .bearer_auth(ADMIN)
+            .header("content-type", "application/x-ndjson")
+            .body(body)
+            .send()
+            .await
+            .map_err(|e| e.to_string())?;
+        let status = res.status();
+        let bytes = res.bytes().await.map_err(|e| e.to_string())?;
+        assert_eq!(status, 201, "{}", String::from_utf8_lossy(&bytes));
+        let v: Value = serde_json::from_slice(&bytes).unwrap();
+        Ok(v["trace_ids"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|i| i.as_i64().unwrap())
+            .collect())
+    }
+
+    async fn job(&self, dataset: i64, config: Value) -> i64 {
+        let (status, v) = self
+            .post(
+                "/v1/jobs",
+                json!({"dataset_id": dataset, "algorithm": "hvil", "preset": "bubblesort",
+                       "config": config}),
+            )
+            .await;
+        assert_eq!(status, 202, "{v}");
+        v["id"].as_i64().unwrap()
+    }
+
+    /// Polls a job until `done` holds; panics after `limit` or if it ends first (unless
+    /// `done` accepts that).
+    async fn wait_job(&self, id: i64, limit: Duration, done: impl Fn(&Value) -> bool) -> Value {
+        let start = Instant::now();
+        loop {
+            let j = self.get(&format!("/v1/jobs/{id}")).await;
+            if done(&j) {
+                return j;
+            }
+            assert!(
+                !matches!(
+                    j["status"].as_str(),
+                    Some("succeeded" | "failed" | "cancelled")
+                ),
+                "job {id} ended before the awaited point: {j}"
+            );
+            assert!(
+                start.elapsed() < limit,
+                "job {id} did not get there in time: {j}"
+            );
+            tokio::time::sleep(Duration::from_millis(25)).await;
+        }
+    }
+
+    async fn wait_ended(&self, id: i64, limit: Duration) -> Value {
+        let start = Instant::now();
+        loop {
+            let j = self.get(&format!("/v1/jobs/{id}")).await;
+            if matches!(
+                j["status"].as_str(),
+                Some("succeeded" | "failed" | "cancelled")
+            ) {
+                return j;
+            }
+            assert!(start.elapsed() < limit, "job {id} did not end in time: {j}");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
+    async fn weights(&self, policy: i64) -> Vec<u8> {
+        let res = self
+            .http
+            .get(format!("{}/v1/policies/{policy}/weights", self.url))
+            .bearer_auth(ADMIN)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(res.status(), 200);
+        res.bytes().await.unwrap().to_vec()
+    }
+
+    async fn policies_of(&self, dataset: i64) -> Vec<Value> {
+        self.get(&format!("/v1/datasets/{dataset}/policies?limit=500"))
+            .await["items"]
+            .as_array()
+            .unwrap()
+            .clone()
+    }
+}
+
+impl Drop for Hilt {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// An acknowledged upload: the trace ids the server answered and the NDJSON lines sent.
+type Acked = (Vec<i64>, Vec<String>);
+
+/// NDJSON lines, exactly as `hilt gen` and the download write them.
+fn ndjson_lines(traces: &[hilt::domain::Trace]) -> Vec<String> {
+    let schema = bubblesort::schema();
+    traces
+        .iter()
+        .map(|t| serde_json::to_string(&t.to_spec(&schema)).unwrap())
+        .collect()
+}
+
+/// Short BubbleSort demos (arrays of 2 and 3 values).
+fn short_demos(count: usize, seed: u64) -> Vec<hilt::domain::Trace> {
+    use rand::Rng;
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed);
+    (0..count)
+        .map(|_| {
+            let n = rng.random_range(2..=3);
+            let values = (0..n).map(|_| rng.random_range(0..10u8)).collect();
+            bubblesort::demonstrate(bubblesort::Env::new(values)).without_annotation()
+        })
+        .collect()
+}
+
+/// The job config of the crash tests: long enough to be killed mid-way, several checkpoints.
+fn crash_job_config() -> Value {
+    json!({"steps": 6000, "seed": 11, "checkpoint_every": 1000, "batch_size": 4,
+           "validation_split": 0.25, "eval_every": 2000})
+}
+
+/// A dataset of short demos on a running server.
+async fn dataset_with_demos(h: &Hilt) -> i64 {
+    let ds = h.dataset().await;
+    h.upload(ds, ndjson_lines(&short_demos(12, 5)).join("\n"))
+        .await
+        .expect("the upload is answered");
+    ds
+}
+
+/// Reads the job row straight from the database of a stopped server.
+async fn job_row(dir: &Path, id: i64) -> hilt::store::jobs::JobRow {
+    let db = hilt::store::Db::open(dir, 1).await.unwrap();
+    let row = hilt::store::jobs::get(&db.reader, id)
+        .await
+        .unwrap()
+        .unwrap();
+    db.close().await;
+    row
+}
+
+/// Checks the end of a job that was interrupted once: succeeded on attempt 2 after attempt 1
+/// ended as `first_outcome`, resumed from `from_step`, one policy.
+async fn assert_finished_once_from(
+    h: &Hilt,
+    dataset: i64,
+    done: &Value,
+    first_outcome: &str,
+    from_step: i64,
+) -> i64 {
+    assert_eq!(done["status"], "succeeded", "{done}");
+    assert_eq!(done["resumed_from_step"], from_step, "{done}");
+    let attempts = done["attempts"].as_array().unwrap();
+    assert_eq!(attempts.len(), 2, "{done}");
+    assert_eq!(attempts[0]["outcome"], first_outcome, "{done}");
+    assert!(attempts[0]["resumed_from_step"].is_null(), "{done}");
+    assert_eq!(attempts[1]["outcome"], "succeeded", "{done}");
+    assert_eq!(attempts[1]["resumed_from_step"], from_step, "{done}");
+    assert_eq!(done["progress"]["step"], done["progress"]["total_steps"]);
+    let policy = done["policy_id"].as_i64().expect("a policy");
+    let of_job: Vec<_> = h
+        .policies_of(dataset)
+        .await
+        .into_iter()
+        .filter(|p| p["job_id"] == done["id"])
+        .collect();
+    assert_eq!(of_job.len(), 1, "exactly one policy: {of_job:?}");
+    assert_eq!(of_job[0]["id"], policy);
+    policy
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_training_job_killed_after_a_checkpoint_resumes_from_it_and_ends_as_an_uninterrupted_run_would(
+) {
+    let dir = tempfile::tempdir().unwrap();
+    let first = Hilt::start(dir.path(), 1, &[]);
+    let ds = dataset_with_demos(&first).await;
+    let job = first.job(ds, crash_job_config()).await;
+    first
+        .wait_job(job, Duration::from_secs(300), |j| {
+            j["checkpoint_step"].as_i64().is_some_and(|s| s >= 1000)
+        })
+        .await;
+    first.kill();
+
+    let at_kill = job_row(dir.path(), job).await;
+    assert_eq!(at_kill.status, hilt::store::jobs::JobStatus::Running);
+    let checkpoint = at_kill.checkpoint_step.expect("a checkpoint was saved");
+    assert!((1000..6000).contains(&checkpoint), "{checkpoint}");
+
+    // Two workers: the same job again, never interrupted, trains beside the rescued one.
+    let second = Hilt::start(dir.path(), 2, &[]);
+    let reference = second.job(ds, crash_job_config()).await;
+    let done = second.wait_ended(job, Duration::from_secs(600)).await;
+    let policy = assert_finished_once_from(&second, ds, &done, "retried", checkpoint).await;
+    assert!(
+        done["attempts"][0]["error"]
+            .as_str()
+            .unwrap()
+            .contains("lease expired"),
+        "{done}"
+    );
+    assert_eq!(done["failed_attempts"], 1);
+    let reference = second.wait_ended(reference, Duration::from_secs(600)).await;
+    assert_eq!(reference["status"], "succeeded", "{reference}");
+    assert!(reference["resumed_from_step"].is_null());
+    let reference_policy = reference["policy_id"].as_i64().unwrap();
+    assert_eq!(
+        second.weights(policy).await,
+        second.weights(reference_policy).await,
+        "the resumed run's weights equal the uninterrupted run's, bit for bit"
+    );
+    assert_eq!(second.policies_of(ds).await.len(), 2);
+    eprintln!(
+        "crash/training: SIGKILL at checkpoint {checkpoint}; attempt 2 resumed from step \
+         {checkpoint}; one policy, weights identical to the uninterrupted run"
+    );
+    second.kill();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_kill_in_the_middle_of_a_checkpoint_write_loses_only_that_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    // Every checkpoint's write transaction is held open for 1.5 s before it commits.
+    let first = Hilt::start(dir.path(), 1, &[("HILT_FAULT_CHECKPOINT_PAUSE_MS", "1500")]);
+    let ds = dataset_with_demos(&first).await;
+    let job = first.job(ds, crash_job_config()).await;
+    let start = Instant::now();
+    // Kill while the second checkpoint is written but not committed.
+    while first.logged("checkpoint write paused before commit") < 2 {
+        assert!(
+            start.elapsed() < Duration::from_secs(300),
+            "no second checkpoint: {:#?}",
+            first.log.lock().unwrap()
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    first.kill();
+
+    let at_kill = job_row(dir.path(), job).await;
+    assert_eq!(
+        at_kill.checkpoint_step,
+        Some(1000),
+        "the first checkpoint stands, the half-written second is gone"
+    );
+    let second = Hilt::start(dir.path(), 1, &[]);
+    let done = second.wait_ended(job, Duration::from_secs(600)).await;
+    assert_finished_once_from(&second, ds, &done, "retried", 1000).await;
+    eprintln!("crash/mid-checkpoint: SIGKILL inside the step-2000 checkpoint transaction; resumed from step 1000");
+    second.kill();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_hands_a_running_job_back_with_its_lease_released_and_the_next_start_resumes_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let first = Hilt::start(dir.path(), 1, &[]);
+    let ds = dataset_with_demos(&first).await;
+    let job = first.job(ds, crash_job_config()).await;
+    first
+        .wait_job(job, Duration::from_secs(300), |j| {
+            j["checkpoint_step"].as_i64().is_some_and(|s| s >= 1000)
+        })
+        .await;
+    let (status, took) = first.terminate();
+    assert!(status.success(), "a graceful exit: {status:?}");
+    assert!(took < Duration::from_secs(10), "shutdown took {took:?}");
+
+    let handed_back = job_row(dir.path(), job).await;
+    assert_eq!(handed_back.status, hilt::store::jobs::JobStatus::Queued);
+    assert_eq!(handed_back.lease_expires_at, None, "the lease is released");
+    assert_eq!(handed_back.failed_attempts, 0, "a shutdown is no failure");
+    let checkpoint = handed_back.checkpoint_step.unwrap();
+
+    let second = Hilt::start(dir.path(), 1, &[]);
+    let done = second.wait_ended(job, Duration::from_secs(600)).await;
+    assert_finished_once_from(&second, ds, &done, "released", checkpoint).await;
+    assert_eq!(done["failed_attempts"], 0);
+    eprintln!(
+        "crash/sigterm: graceful exit in {took:?}; lease released; resumed from step {checkpoint}"
+    );
+    second.kill();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_upload_acknowledged_before_a_kill_is_present_and_intact_after_restart() {
+    const UPLOADERS: usize = 4;
+    const BATCH: usize = 25;
+    let dir = tempfile::tempdir().unwrap();
+    let first = Hilt::start(dir.path(), 1, &[]);
+    let ds = first.dataset().await;
+
+    // Acknowledged uploads: (trace ids, the NDJSON lines sent).
+    let acked: Arc<Mutex<Vec<Acked>>> = Arc::default();
+    let stop = Arc::new(AtomicBool::new(false));
+    let broken = Arc::new(AtomicUsize::new(0));
+    let mut tasks = Vec::new();
+    for u in 0..UPLOADERS {
+        let (h, acked, stop, broken) = (
+            first.api.clone(),
+            acked.clone(),
+            stop.clone(),
+            broken.clone(),
+        );
+        tasks.push(tokio::spawn(async move {
+            for round in 0..10_000u64 {
+                if stop.load(Ordering::Relaxed) {
+                    break;
+                }
+                let lines = ndjson_lines(&short_demos(BATCH, 1000 * u as u64 + round));
+                match h.upload(ds, lines.join("\n")).await {
+                    Ok(ids) => acked.lock().unwrap().push((ids, lines)),
+                    Err(_) => {
+                        broken.fetch_add(1, Ordering::Relaxed);
+                        break;
+                    }
+                }
+            }
+        }));
+    }
+    // Kill once a good number of uploads are in, with more in flight.
+    let start = Instant::now();
+    while acked.lock().unwrap().len() < 40 {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "uploads too slow"
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    // SIGKILL with uploads in flight.
+    first.kill();
+    stop.store(true, Ordering::Relaxed);
+    for t in tasks {
+        t.await.unwrap();
+    }
+    let acked = acked.lock().unwrap().clone();
+    assert!(
+        broken.load(Ordering::Relaxed) >= 1,
+        "the kill cut uploads short"
+    );
+
+    let second = Hilt::start(dir.path(), 1, &[]);
+    // Every stored trace: ids from the listing, text from the download, both in id order.
+    let mut ids = Vec::new();
+    let mut cursor = String::new();
+    loop {
+        let page = second
+            .get(&format!("/v1/datasets/{ds}/traces?limit=500{cursor}"))
+            .await;
+        ids.extend(
+            page["items"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|t| t["id"].as_i64().unwrap()),
+        );
+        match page["next_cursor"].as_str() {
+            Some(c) => cursor = format!("&cursor={c}"),
+            None => break,
+        }
+    }
+    let res = second
+        .http
+        .get(format!("{}/v1/datasets/{ds}/traces.ndjson", second.url))
+        .bearer_auth(ADMIN)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), 200);
+    let text = res.text().await.unwrap();
+    let stored: Vec<&str> = text.lines().collect();
+    assert_eq!(stored.len(), ids.len());
+    let by_id: std::collections::HashMap<i64, &str> =
+        ids.iter().copied().zip(stored.iter().copied()).collect();
+
+    let mut checked = 0;
+    for (trace_ids, sent) in &acked {
+        assert_eq!(trace_ids.len(), sent.len());
+        for (id, line) in trace_ids.iter().zip(sent) {
+            let got = by_id
+                .get(id)
+                .unwrap_or_else(|| panic!("acknowledged trace {id} is missing"));
+            assert_eq!(got, line, "trace {id} came back changed");
+            checked += 1;
+        }
+    }
+    assert!(checked >= 40 * BATCH);
+    // An upload the kill cut short is all there or not at all.
+    let extra = ids.len() - checked;
+    assert!(
+        extra % BATCH == 0 && extra / BATCH <= UPLOADERS,
+        "{extra} traces beyond the acknowledged ones"
+    );
+    let dataset = second.get(&format!("/v1/datasets/{ds}")).await;
+    assert_eq!(dataset["trace_count"], ids.len());
+    eprintln!(
+        "crash/uploads: {} acknowledged uploads, {checked} acknowledged traces checked intact, \
+         {extra} unacknowledged traces committed",
+        acked.len()
+    );
+    second.kill();
+}
