@@ -163,6 +163,51 @@ fn a_run_resumed_from_a_checkpoint_ends_with_the_same_weights() {
 }
 
 #[test]
+fn restarts_keep_the_model_with_the_lowest_training_objective_and_resume_exactly() {
+    let demos = short_demos(3);
+    let config = TrainConfig {
+        steps: 300,
+        seed: 5,
+        restarts: 2,
+        checkpoint_every: 100,
+        ..TrainConfig::default()
+    };
+    let mut rec = Recorder {
+        checkpoints: Vec::new(),
+        cancel_at: None,
+        last: None,
+    };
+    let both = finished(train(Algorithm::Hvil, &demos, &config, &mut rec, None));
+    // Progress and checkpoints count steps over both restarts.
+    assert_eq!(rec.last.as_ref().unwrap().total_steps, 600);
+    assert_eq!(
+        rec.checkpoints.iter().map(|c| c.step).collect::<Vec<_>>(),
+        vec![100, 200, 400, 500]
+    );
+    // The kept model is one of the two single runs: the first restart uses the seed itself.
+    let one = |seed| {
+        let c = TrainConfig {
+            steps: 300,
+            seed,
+            ..TrainConfig::default()
+        };
+        finished(train(Algorithm::Hvil, &demos, &c, &mut NoObserver, None))
+    };
+    let first = one(5);
+    let second = one(5u64.wrapping_add(0x9E37_79B9_7F4A_7C15));
+    assert!(both.weights == first.weights || both.weights == second.weights);
+    // Resuming inside the second restart ends with the same choice.
+    let resumed = finished(train(
+        Algorithm::Hvil,
+        &demos,
+        &config,
+        &mut NoObserver,
+        Some(&rec.checkpoints[3]),
+    ));
+    assert_eq!(resumed.weights, both.weights);
+}
+
+#[test]
 fn cancelling_stops_training_at_the_next_batch() {
     let demos = short_demos(2);
     let config = TrainConfig {

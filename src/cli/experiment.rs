@@ -41,6 +41,10 @@ pub struct ExperimentArgs {
     /// Train on the teacher's annotated demos (hierarchical behaviour cloning) instead of plain ones.
     #[arg(long)]
     pub annotated: bool,
+    /// Models trained per run from different seeds; the one with the lowest training objective
+    /// (or best validation) is kept. Steps count per restart.
+    #[arg(long, default_value_t = 1)]
+    pub restarts: usize,
     /// Model settings as JSON, passed to every run (e.g. `{"score_baseline": true}`).
     #[arg(long, value_parser = parse_json)]
     pub model: Option<serde_json::Value>,
@@ -153,6 +157,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                     validation_split: args.validation,
                     patience: if args.validation > 0.0 { 5 } else { 0 },
                     model: args.model.clone(),
+                    restarts: args.restarts,
                     ..TrainConfig::default()
                 };
                 let traces = &pools[seed as usize][..demos];

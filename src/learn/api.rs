@@ -68,6 +68,10 @@ pub struct TrainConfig {
     pub weight_decay: f64,
     /// Worker threads for one job (data-parallel over the batch).
     pub threads: usize,
+    /// Models trained from different seeds, one after the other; the one with the best
+    /// validation score (or, without validation, the lowest training objective) is kept.
+    /// `steps` counts per restart.
+    pub restarts: usize,
     /// Model sizes, algorithm-specific (e.g. `{"php_hidden": 16, "lstm_hidden": 32}` for
     /// HVIL); omitted fields take the paper's values.
     pub model: Option<serde_json::Value>,
@@ -87,6 +91,7 @@ impl Default for TrainConfig {
             learning_rate: 1e-3,
             weight_decay: 1e-3,
             threads: 1,
+            restarts: 1,
             model: None,
         }
     }

@@ -34,6 +34,24 @@ trait Learner: Sync {
     fn load_state(&self, _tensors: &HashMap<String, Tensor>) -> Result<()> {
         Ok(())
     }
+    /// Samples of the loss per trace that the restart objective averages (1: deterministic).
+    fn objective_samples(&self) -> usize {
+        1
+    }
+    /// The training objective over all `n` training traces, per trace (HVIL: the negative
+    /// ELBO estimate; BC: the cross-entropy). Restarts are ranked by it.
+    fn objective(&self, n: usize) -> Result<f64> {
+        let mut rng = batch_rng(0x0B1E_C71E, 0, 0);
+        let samples = self.objective_samples();
+        let all: Vec<usize> = (0..n).collect();
+        let mut total = 0.0;
+        for _ in 0..samples {
+            for chunk in all.chunks(8) {
+                total += self.loss(chunk, &mut rng)?.report;
+            }
+        }
+        Ok(total / (n * samples) as f64)
+    }
 }
 
 struct LossOut {
@@ -91,6 +109,9 @@ impl Learner for HvilLearner<'_> {
     }
     fn model_config(&self) -> serde_json::Value {
         serde_json::to_value(&self.model.cfg).expect("config serialises")
+    }
+    fn objective_samples(&self) -> usize {
+        4
     }
     fn apply(&self, updates: Vec<(usize, Vec<f32>)>) {
         let mut b = self.baselines.lock().expect("baselines");
@@ -312,7 +333,8 @@ fn gradients(
     Ok(total)
 }
 
-/// Where the loop stands; all of it goes into checkpoints.
+/// Where the loop of one restart stands; all of it goes into checkpoints.
+#[derive(Default)]
 struct LoopState {
     step: usize,
     batches: u64,
@@ -323,7 +345,7 @@ struct LoopState {
     stale_validations: usize,
 }
 
-const META_KEYS: [&str; 7] = [
+const META_KEYS: [&str; 8] = [
     "step",
     "batches",
     "adam_t",
@@ -331,9 +353,21 @@ const META_KEYS: [&str; 7] = [
     "best_step",
     "last_validation",
     "stale_validations",
+    "restart",
 ];
 
-fn save_checkpoint(st: &LoopState, learner: &dyn Learner, adam: &Adam) -> Result<Checkpoint> {
+fn opt_str(v: Option<f64>) -> String {
+    v.map_or(String::new(), |v| v.to_string())
+}
+
+fn save_checkpoint(
+    restart: usize,
+    st: &LoopState,
+    learner: &dyn Learner,
+    adam: &Adam,
+    chosen: Option<&Candidate>,
+    steps_per_restart: usize,
+) -> Result<Checkpoint> {
     let mut tensors: HashMap<String, Tensor> = learner
         .params()
         .tensors()
@@ -346,57 +380,118 @@ fn save_checkpoint(st: &LoopState, learner: &dyn Learner, adam: &Adam) -> Result
     if let Some(best) = &st.best {
         tensors.extend(best.iter().map(|(k, v)| (format!("best.{k}"), v.clone())));
     }
-    let opt = |v: Option<f64>| v.map_or(String::new(), |v| v.to_string());
     let values = [
         st.step.to_string(),
         st.batches.to_string(),
         adam.t.to_string(),
-        opt(st.best_score),
+        opt_str(st.best_score),
         st.best_step.to_string(),
-        opt(st.last_validation),
+        opt_str(st.last_validation),
         st.stale_validations.to_string(),
+        restart.to_string(),
     ];
-    let meta = META_KEYS
+    let mut meta: HashMap<String, String> = META_KEYS
         .iter()
         .map(|k| k.to_string())
         .zip(values)
         .collect();
+    if let Some(ch) = chosen {
+        tensors.extend(
+            ch.tensors
+                .iter()
+                .map(|(k, v)| (format!("cand.{k}"), v.clone())),
+        );
+        meta.insert("cand_objective".into(), ch.objective.to_string());
+        meta.insert("cand_validation".into(), opt_str(ch.validation));
+        meta.insert("cand_best_step".into(), ch.best_step.to_string());
+    }
     Ok(Checkpoint {
-        step: st.step,
+        step: restart * steps_per_restart + st.step,
         bytes: params::to_safetensors(&tensors, Some(meta))?,
     })
 }
 
-fn load_checkpoint(ckpt: &Checkpoint, learner: &dyn Learner, adam: &mut Adam) -> Result<LoopState> {
+/// A checkpoint read back: where to resume and what the earlier restarts left.
+struct SavedRun {
+    restart: usize,
+    candidate: Option<Candidate>,
+    tensors: HashMap<String, Tensor>,
+    meta: HashMap<String, String>,
+}
+
+fn read_checkpoint(ckpt: &Checkpoint) -> Result<SavedRun> {
     let (tensors, meta) =
         params::from_safetensors(&ckpt.bytes).context("reading the checkpoint")?;
-    let get = |k: &str| {
-        meta.get(k)
-            .with_context(|| format!("the checkpoint lacks {k}"))
-    };
-    let opt = |k: &str| -> Result<Option<f64>> {
-        let v = get(k)?;
-        Ok(if v.is_empty() { None } else { Some(v.parse()?) })
-    };
     let strip = |prefix: &str| -> HashMap<String, Tensor> {
         tensors
             .iter()
             .filter_map(|(k, v)| k.strip_prefix(prefix).map(|n| (n.to_string(), v.clone())))
             .collect()
     };
-    learner.params().load(&strip("param."))?;
-    learner.load_state(&strip("learner."))?;
-    adam.load_state(&tensors, get("adam_t")?.parse()?)?;
-    let best = strip("best.");
-    Ok(LoopState {
-        step: get("step")?.parse()?,
-        batches: get("batches")?.parse()?,
-        best: (!best.is_empty()).then_some(best),
-        best_score: opt("best_score")?,
-        best_step: get("best_step")?.parse()?,
-        last_validation: opt("last_validation")?,
-        stale_validations: get("stale_validations")?.parse()?,
+    let get = |k: &str| {
+        meta.get(k)
+            .with_context(|| format!("the checkpoint lacks {k}"))
+    };
+    let restart = get("restart")?.parse()?;
+    let cand = strip("cand.");
+    let candidate = if cand.is_empty() {
+        None
+    } else {
+        let v = get("cand_validation")?;
+        Some(Candidate {
+            tensors: cand,
+            objective: get("cand_objective")?.parse()?,
+            validation: if v.is_empty() { None } else { Some(v.parse()?) },
+            best_step: get("cand_best_step")?.parse()?,
+        })
+    };
+    Ok(SavedRun {
+        restart,
+        candidate,
+        tensors,
+        meta,
     })
+}
+
+impl SavedRun {
+    fn state_step(&self) -> usize {
+        self.meta
+            .get("step")
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(0)
+    }
+
+    /// Loads the weights, optimizer and learner state, and returns the loop state.
+    fn restore(self, learner: &dyn Learner, adam: &mut Adam) -> Result<LoopState> {
+        let strip = |prefix: &str| -> HashMap<String, Tensor> {
+            self.tensors
+                .iter()
+                .filter_map(|(k, v)| k.strip_prefix(prefix).map(|n| (n.to_string(), v.clone())))
+                .collect()
+        };
+        let get = |k: &str| {
+            self.meta
+                .get(k)
+                .with_context(|| format!("the checkpoint lacks {k}"))
+        };
+        let opt = |k: &str| -> Result<Option<f64>> {
+            let v = get(k)?;
+            Ok(if v.is_empty() { None } else { Some(v.parse()?) })
+        };
+        learner.params().load(&strip("param."))?;
+        learner.load_state(&strip("learner."))?;
+        adam.load_state(&self.tensors, get("adam_t")?.parse()?)?;
+        let best = strip("best.");
+        Ok(LoopState {
+            step: get("step")?.parse()?,
+            batches: get("batches")?.parse()?,
+            best: (!best.is_empty()).then_some(best),
+            best_score: opt("best_score")?,
+            best_step: get("best_step")?.parse()?,
+            last_validation: opt("last_validation")?,
+            stale_validations: get("stale_validations")?.parse()?,
+        })
+    }
 }
 
 fn check_config(c: &TrainConfig) -> Result<()> {
@@ -454,131 +549,207 @@ fn split<'a>(traces: &'a [Trace], c: &TrainConfig) -> Result<(Vec<&'a Trace>, Ve
     Ok((all, val))
 }
 
+/// The seed of restart `r` (restart 0 uses the configured seed itself).
+fn restart_seed(seed: u64, r: usize) -> u64 {
+    seed.wrapping_add((r as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15))
+}
+
+/// The kept model of a finished restart.
+struct Candidate {
+    tensors: HashMap<String, Tensor>,
+    /// Training objective per trace (lower is better).
+    objective: f64,
+    validation: Option<f64>,
+    best_step: usize,
+}
+
+impl Candidate {
+    /// Whether `self` beats `other`: better validation if there is one, else a lower objective.
+    fn beats(&self, other: &Candidate) -> bool {
+        match (self.validation, other.validation) {
+            (Some(a), Some(b)) if a != b => a > b,
+            _ => self.objective < other.objective,
+        }
+    }
+}
+
 /// Trains a policy. Blocking and CPU-bound: run it on its own thread.
+///
+/// With `config.restarts > 1` it trains that many models from different seeds, one after the
+/// other, and keeps the one with the best validation score, or, without a validation split,
+/// the lowest training objective (the negative ELBO for HVIL): latent-structure models have
+/// local optima, and the objective on the training demos alone tells them apart.
 pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<TrainResult> {
     kernels::flush_denormals();
     let c = req.config;
     check_config(c)?;
     let (train_set, validation) = split(req.traces, c)?;
     let n_train = train_set.len();
-    let learner = build(req.algorithm, req.schema, req.hierarchy, train_set, c)?;
-    let mut adam = Adam::new(learner.params(), c.learning_rate, c.weight_decay);
-    let mut st = match req.resume {
-        Some(ckpt) => load_checkpoint(ckpt, learner.as_ref(), &mut adam)?,
-        None => LoopState {
-            step: 0,
-            batches: 0,
-            best: None,
-            best_score: None,
-            best_step: 0,
-            last_validation: None,
-            stale_validations: 0,
-        },
+    let total_steps = c.steps * c.restarts;
+    let mut resume = match req.resume {
+        Some(ckpt) => Some(read_checkpoint(ckpt)?),
+        None => None,
     };
-    let config_of = |model: serde_json::Value| PolicyConfig {
-        algorithm: req.algorithm,
-        schema: req.schema.clone(),
-        hierarchy: req.hierarchy.map(|h| h.spec().clone()),
-        model,
-    };
-    let artifact = |tensors: &HashMap<String, Tensor>| -> Result<PolicyArtifact> {
-        Ok(PolicyArtifact {
-            config: config_of(learner.model_config()),
-            weights: params::to_safetensors(tensors, None)?,
-        })
-    };
+    let first = resume.as_ref().map_or(0, |r| r.restart);
+    let mut chosen: Option<Candidate> = resume.as_mut().and_then(|r| r.candidate.take());
     let started = Instant::now();
-    let start_step = st.step;
-    let (mut loss, mut kl) = (f64::NAN, f64::NAN);
+    let start_step = first * c.steps + resume.as_ref().map_or(0, |r| r.state_step());
     let mut stop = StopReason::Completed;
-    while st.step < c.steps {
-        let b = c.batch_size.min(c.steps - st.step);
-        let mut rng = batch_rng(c.seed, st.batches, u64::MAX);
-        let batch: Vec<usize> = (0..b).map(|_| rng.random_range(0..n_train)).collect();
-        let g = gradients(
-            learner.as_ref(),
-            &adam,
-            &batch,
-            c.threads,
-            c.seed,
-            st.batches,
-        )?;
-        let (l, k) = (g.loss, g.report);
-        ensure!(
-            l.is_finite(),
-            "the loss diverged (not finite) at step {}",
-            st.step
-        );
-        adam.step_with(&g.grads)?;
-        learner.apply(g.updates);
-        let before = st.step;
-        st.step += b;
-        st.batches += 1;
-        (loss, kl) = (l / b as f64, k / b as f64);
-
-        let crossed = |every: usize| before / every != st.step / every || st.step == c.steps;
-        if !validation.is_empty() && crossed(c.eval_every) {
-            let now = learner.params().tensors();
-            let policy = Policy::load(&artifact(&now)?)?;
-            let score = evaluate(&policy, &validation)?.exact_match;
-            st.last_validation = Some(score);
-            if st.best_score.is_none_or(|b| score > b) {
-                st.best_score = Some(score);
-                st.best = Some(now);
-                st.best_step = st.step;
-                st.stale_validations = 0;
-            } else {
-                st.stale_validations += 1;
-            }
-            if score >= 1.0 {
-                stop = StopReason::PerfectValidation;
-            } else if c.patience > 0 && st.stale_validations >= c.patience {
-                stop = StopReason::Plateau;
-            }
-        }
-        let elapsed = started.elapsed().as_secs_f64().max(1e-9);
-        let rate = (st.step - start_step) as f64 / elapsed;
-        let progress = Progress {
-            step: st.step,
-            total_steps: c.steps,
-            loss,
-            kl,
-            validation_exact_match: st.last_validation,
-            best_validation_exact_match: st.best_score,
-            traces_per_second: rate,
-            eta_seconds: (c.steps - st.step) as f64 / rate.max(1e-9),
+    let (mut loss, mut kl) = (f64::NAN, f64::NAN);
+    let mut steps_done = 0;
+    let mut model_config = serde_json::Value::Null;
+    for r in first..c.restarts {
+        let cfg = TrainConfig {
+            seed: restart_seed(c.seed, r),
+            ..c.clone()
         };
-        if observer.progress(&progress) == Control::Cancel {
-            return Ok(TrainResult::Cancelled { step: st.step });
+        let learner = build(
+            req.algorithm,
+            req.schema,
+            req.hierarchy,
+            train_set.clone(),
+            &cfg,
+        )?;
+        model_config = learner.model_config();
+        let mut adam = Adam::new(learner.params(), c.learning_rate, c.weight_decay);
+        let mut st = match resume.take() {
+            Some(saved) => saved.restore(learner.as_ref(), &mut adam)?,
+            None => LoopState::default(),
+        };
+        let artifact = |tensors: &HashMap<String, Tensor>| -> Result<PolicyArtifact> {
+            Ok(PolicyArtifact {
+                config: PolicyConfig {
+                    algorithm: req.algorithm,
+                    schema: req.schema.clone(),
+                    hierarchy: req.hierarchy.map(|h| h.spec().clone()),
+                    model: learner.model_config(),
+                },
+                weights: params::to_safetensors(tensors, None)?,
+            })
+        };
+        let offset = r * c.steps;
+        while st.step < c.steps {
+            let b = c.batch_size.min(c.steps - st.step);
+            let mut rng = batch_rng(cfg.seed, st.batches, u64::MAX);
+            let batch: Vec<usize> = (0..b).map(|_| rng.random_range(0..n_train)).collect();
+            let g = gradients(
+                learner.as_ref(),
+                &adam,
+                &batch,
+                c.threads,
+                cfg.seed,
+                st.batches,
+            )?;
+            ensure!(
+                g.loss.is_finite(),
+                "the loss diverged (not finite) at step {}",
+                st.step
+            );
+            adam.step_with(&g.grads)?;
+            learner.apply(g.updates);
+            let before = st.step;
+            st.step += b;
+            st.batches += 1;
+            (loss, kl) = (g.loss / b as f64, g.report / b as f64);
+
+            let crossed = |every: usize| before / every != st.step / every || st.step == c.steps;
+            if !validation.is_empty() && crossed(c.eval_every) {
+                let now = learner.params().tensors();
+                let policy = Policy::load(&artifact(&now)?)?;
+                let score = evaluate(&policy, &validation)?.exact_match;
+                st.last_validation = Some(score);
+                if st.best_score.is_none_or(|b| score > b) {
+                    st.best_score = Some(score);
+                    st.best = Some(now);
+                    st.best_step = offset + st.step;
+                    st.stale_validations = 0;
+                } else {
+                    st.stale_validations += 1;
+                }
+                if score >= 1.0 {
+                    stop = StopReason::PerfectValidation;
+                } else if c.patience > 0 && st.stale_validations >= c.patience {
+                    stop = StopReason::Plateau;
+                }
+            }
+            let global = offset + st.step;
+            let elapsed = started.elapsed().as_secs_f64().max(1e-9);
+            let rate = (global - start_step) as f64 / elapsed;
+            let best_validation = match (&chosen, st.best_score) {
+                (Some(ch), Some(s)) => Some(ch.validation.unwrap_or(0.0).max(s)),
+                (Some(ch), None) => ch.validation,
+                (None, s) => s,
+            };
+            let progress = Progress {
+                step: global,
+                total_steps,
+                loss,
+                kl,
+                validation_exact_match: st.last_validation,
+                best_validation_exact_match: best_validation,
+                traces_per_second: rate,
+                eta_seconds: (total_steps - global) as f64 / rate.max(1e-9),
+            };
+            if observer.progress(&progress) == Control::Cancel {
+                return Ok(TrainResult::Cancelled { step: global });
+            }
+            if stop != StopReason::Completed {
+                break;
+            }
+            if crossed(c.checkpoint_every) && st.step < c.steps {
+                let ckpt =
+                    save_checkpoint(r, &st, learner.as_ref(), &adam, chosen.as_ref(), c.steps)?;
+                observer.checkpoint(&ckpt)?;
+            }
         }
-        if stop != StopReason::Completed {
+        steps_done = offset + st.step;
+        let candidate = Candidate {
+            objective: if c.restarts > 1 {
+                learner.objective(n_train)?
+            } else {
+                0.0
+            },
+            validation: st.best_score,
+            best_step: if st.best.is_some() {
+                st.best_step
+            } else {
+                offset + st.step
+            },
+            tensors: st.best.take().unwrap_or_else(|| learner.params().tensors()),
+        };
+        if chosen.as_ref().is_none_or(|ch| candidate.beats(ch)) {
+            chosen = Some(candidate);
+        }
+        if stop == StopReason::PerfectValidation {
             break;
         }
-        if crossed(c.checkpoint_every) && st.step < c.steps {
-            observer.checkpoint(&save_checkpoint(&st, learner.as_ref(), &adam)?)?;
+        if stop == StopReason::Plateau && r + 1 < c.restarts {
+            stop = StopReason::Completed;
         }
     }
+    let chosen = chosen.context("no restart ran")?;
     let seconds = started.elapsed().as_secs_f64();
-    let kept = match &st.best {
-        Some(best) => best.clone(),
-        None => {
-            st.best_step = st.step;
-            learner.params().tensors()
-        }
-    };
     Ok(TrainResult::Finished {
-        policy: artifact(&kept)?,
+        policy: PolicyArtifact {
+            config: PolicyConfig {
+                algorithm: req.algorithm,
+                schema: req.schema.clone(),
+                hierarchy: req.hierarchy.map(|h| h.spec().clone()),
+                model: model_config,
+            },
+            weights: params::to_safetensors(&chosen.tensors, None)?,
+        },
         metrics: TrainMetrics {
-            steps: st.step,
+            steps: steps_done,
             stop_reason: stop,
             train_traces: n_train,
             validation_traces: validation.len(),
-            validation_exact_match: st.best_score,
-            best_step: st.best_step,
+            validation_exact_match: chosen.validation,
+            best_step: chosen.best_step,
             final_loss: loss,
             final_kl: kl,
             seconds,
-            traces_per_second: (st.step - start_step) as f64 / seconds.max(1e-9),
+            traces_per_second: (steps_done - start_step) as f64 / seconds.max(1e-9),
         },
     })
 }
