@@ -51,6 +51,10 @@ pub struct ExperimentArgs {
     /// After each run, list where the policy first departs from the failed test traces.
     #[arg(long)]
     pub explain: bool,
+    /// Keep the runs already in `OUT/bubblesort.csv` and train only the missing ones (the CSV is
+    /// rewritten after every run, so an interrupted grid resumes where it stopped).
+    #[arg(long)]
+    pub resume: bool,
     /// Where the CSV and the plot go.
     #[arg(long, default_value = "results")]
     pub out: PathBuf,
@@ -122,15 +126,32 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
             }
         })
         .collect();
+    let csv = args.out.join("bubblesort.csv");
+    let earlier = if args.resume && csv.exists() {
+        read_csv(&csv)?
+    } else {
+        Vec::new()
+    };
     let mut cells = Vec::new();
     for &algorithm in &args.algorithms {
         for &demos in &args.demos {
             for seed in 0..args.seeds {
-                cells.push((algorithm, demos, seed));
+                let done = earlier
+                    .iter()
+                    .any(|r| r.algorithm == algorithm && r.demos == demos && r.seed == seed);
+                if !done {
+                    cells.push((algorithm, demos, seed));
+                }
             }
         }
     }
+    if !earlier.is_empty() {
+        println!("{} runs read from {}", earlier.len(), csv.display());
+    }
     let total = cells.len();
+    if total == 0 {
+        println!("every run is already in {}", csv.display());
+    }
     println!(
         "{total} runs: {} × demos {:?} × {} seeds, {} traces each, {} at once",
         args.algorithms
@@ -144,7 +165,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         args.jobs
     );
     let queue = Mutex::new(cells.into_iter());
-    let results = Mutex::new(Vec::new());
+    let results = Mutex::new(earlier);
     std::thread::scope(|s| {
         for _ in 0..args.jobs.max(1) {
             s.spawn(|| loop {
@@ -195,6 +216,9 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                         };
                         let mut r = results.lock().expect("results");
                         r.push(run.clone());
+                        if let Err(e) = write_csv(&csv, &r) {
+                            eprintln!("writing {}: {e:#}", csv.display());
+                        }
                         println!(
                             "[{}/{total}] {} demos={} seed={}: exact match {:.2}, per-step {:.3}{}, {} traces in {:.0}s{}",
                             r.len(),
@@ -219,7 +243,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     });
     let mut runs = results.into_inner().expect("results");
     runs.sort_by_key(|r| (r.algorithm.name(), r.demos, r.seed));
-    write_csv(&args.out.join("bubblesort.csv"), &runs)?;
+    write_csv(&csv, &runs)?;
     let summary = summarize(&runs, &args.algorithms, &args.demos);
     println!(
         "\nexact match on {} held-out traces (mean [min, max] over seeds)",
@@ -289,8 +313,42 @@ fn summarize(runs: &[Run], algorithms: &[Algorithm], demos: &[usize]) -> Vec<Cel
     out
 }
 
+fn read_csv(path: &std::path::Path) -> Result<Vec<Run>> {
+    let text = std::fs::read_to_string(path)?;
+    let mut runs = Vec::new();
+    for (i, line) in text.lines().enumerate().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        let bad = || anyhow::anyhow!("{}:{}: not a run row", path.display(), i + 1);
+        if f.len() != 9 {
+            return Err(bad());
+        }
+        let num = |k: usize| f[k].parse::<f64>().map_err(|_| bad());
+        runs.push(Run {
+            algorithm: f[0].parse().map_err(|_| bad())?,
+            demos: f[1].parse().map_err(|_| bad())?,
+            seed: f[2].parse().map_err(|_| bad())?,
+            exact_match: num(3)?,
+            per_step_accuracy: num(4)?,
+            structure_recovery: if f[5].is_empty() { None } else { Some(num(5)?) },
+            stop: match f[6] {
+                "Completed" => StopReason::Completed,
+                "PerfectValidation" => StopReason::PerfectValidation,
+                "Plateau" => StopReason::Plateau,
+                _ => return Err(bad()),
+            },
+            steps: f[7].parse().map_err(|_| bad())?,
+            seconds: num(8)?,
+        });
+    }
+    Ok(runs)
+}
+
 fn write_csv(path: &std::path::Path, runs: &[Run]) -> Result<()> {
-    let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);
+    let mut runs = runs.to_vec();
+    runs.sort_by_key(|r| (r.algorithm.name(), r.demos, r.seed));
+    // Written aside and renamed, so that an interrupted grid never leaves half a file.
+    let tmp = path.with_extension("csv.tmp");
+    let mut f = std::io::BufWriter::new(std::fs::File::create(&tmp)?);
     writeln!(f, "algorithm,demos,seed,exact_match,per_step_accuracy,structure_recovery,stop_reason,steps,seconds")?;
     for r in runs {
         writeln!(
@@ -309,6 +367,8 @@ fn write_csv(path: &std::path::Path, runs: &[Run]) -> Result<()> {
         )?;
     }
     f.flush()?;
+    drop(f);
+    std::fs::rename(&tmp, path)?;
     Ok(())
 }
 
