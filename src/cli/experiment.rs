@@ -82,7 +82,7 @@ fn explain(policy: &learn::Policy, test: &[crate::domain::Trace]) -> Result<Stri
         }
     }
     let mut rows: Vec<_> = counts.into_iter().collect();
-    rows.sort_by(|a, b| b.1.cmp(&a.1));
+    rows.sort_by_key(|r| std::cmp::Reverse(r.1));
     Ok(rows
         .iter()
         .take(6)

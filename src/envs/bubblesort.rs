@@ -258,8 +258,9 @@ pub fn generate(count: usize, seed: u64) -> Vec<Trace> {
         .collect()
 }
 
-/// The array the teacher ends with when it sorts `values` (used by tests).
-pub fn run_teacher_to_end(values: Vec<u8>) -> (Trace, Env) {
+/// The array the teacher ends with when it sorts `values`.
+#[cfg(test)]
+fn run_teacher_to_end(values: Vec<u8>) -> (Trace, Env) {
     let trace = demonstrate(Env::new(values.clone()));
     let mut env = Env::new(values);
     for &a in trace.actions() {

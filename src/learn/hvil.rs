@@ -663,7 +663,8 @@ pub fn batch_loss(
 }
 
 /// Score-function weights in decision order (for tests that hold them fixed).
-pub fn score_weights(batch: &BatchDecisions, kl_in_decision_order: &[f32]) -> Vec<f32> {
+#[cfg(test)]
+fn score_weights(batch: &BatchDecisions, kl_in_decision_order: &[f32]) -> Vec<f32> {
     let mut w = vec![0.0; batch.decisions.len()];
     let mut future = 0.0;
     let mut current = usize::MAX;

@@ -79,11 +79,6 @@ fn row(seq: Seq, reverse: bool, k: usize) -> usize {
     }
 }
 
-/// Width of one row of [`lstm_forward`]'s output: `h, c, i, f, g, o`.
-pub fn lstm_out_width(hidden: usize) -> usize {
-    6 * hidden
-}
-
 /// Sequences sorted longest first, so that those still running at step `k` are a prefix.
 fn by_length(seqs: &[Seq]) -> Vec<Seq> {
     let mut s = seqs.to_vec();
