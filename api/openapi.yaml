@@ -146,6 +146,7 @@ paths:
       x-scope: read
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
+        "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: The dataset with its trace and step counts.
           content:
@@ -236,6 +237,7 @@ paths:
       x-scope: read
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
+        "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: One Trace a line.
           content:
@@ -330,6 +332,7 @@ paths:
       x-scope: read
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
+        "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: The job with its live progress.
           content:
@@ -346,6 +349,7 @@ paths:
       x-scope: write
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
+        "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: Cancelled.
           content:
@@ -371,6 +375,7 @@ paths:
       x-scope: read
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
+        "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: An event stream.
           content:
@@ -403,6 +408,7 @@ paths:
       x-scope: read
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
+        "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: Metadata and metrics.
           content:
@@ -418,6 +424,7 @@ paths:
       x-scope: read
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
+        "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: safetensors bytes.
           content:
@@ -433,6 +440,7 @@ paths:
       x-scope: read
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
+        "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: The policy config (algorithm, schema, hierarchy, model sizes).
           content:
@@ -458,6 +466,7 @@ paths:
               properties:
                 task: {type: array, items: {type: number}}
       responses:
+        "400": {$ref: "#/components/responses/Problem"}
         "201":
           description: Opened.
           headers:
@@ -498,6 +507,7 @@ paths:
                 task: {type: array, items: {type: number}}
                 observation: {type: array, items: {type: number}}
       responses:
+        "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: The action and the next state.
           content:
@@ -532,6 +542,7 @@ paths:
                 max_traces: {type: integer, minimum: 1}
                 traces: {type: array, items: {$ref: "#/components/schemas/Trace"}}
       responses:
+        "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: The evaluation.
           content:
@@ -556,6 +567,7 @@ paths:
       x-scope: read
       parameters: [{$ref: "#/components/parameters/key"}]
       responses:
+        "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: The session.
           content:
@@ -577,6 +589,7 @@ paths:
       x-scope: read
       parameters: [{$ref: "#/components/parameters/key"}]
       responses:
+        "400": {$ref: "#/components/responses/Problem"}
         "204": {description: Ended.}
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
@@ -598,6 +611,7 @@ paths:
               properties:
                 observation: {type: array, items: {type: number}}
       responses:
+        "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: The action (`null` for termination), whether the episode is over, and the call stack.
           content:
@@ -633,6 +647,7 @@ paths:
                       session_id: {type: string}
                       observation: {type: array, items: {type: number}}
       responses:
+        "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: One result per item, in order.
           content:
@@ -659,6 +674,7 @@ paths:
       operationId: listTokens
       x-scope: admin
       responses:
+        "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: Tokens (never their secrets).
           content:
@@ -696,6 +712,7 @@ paths:
                 scope: {$ref: "#/components/schemas/Scope"}
                 name: {type: string, maxLength: 200}
       responses:
+        "400": {$ref: "#/components/responses/Problem"}
         "201":
           description: Made.
           content:
@@ -718,6 +735,7 @@ paths:
       x-scope: admin
       parameters: [{$ref: "#/components/parameters/key"}]
       responses:
+        "400": {$ref: "#/components/responses/Problem"}
         "204": {description: Revoked.}
         "401": {$ref: "#/components/responses/Problem"}
         "403": {$ref: "#/components/responses/Problem"}
@@ -747,7 +765,8 @@ components:
     cursor:
       name: cursor
       in: query
-      schema: {type: string}
+      description: "The `next_cursor` of the previous page (empty or absent: the first page)."
+      schema: {type: string, pattern: "^[0-9]*$"}
   responses:
     Problem:
       description: A problem (RFC 9457).
@@ -772,6 +791,10 @@ components:
               pointer: {type: string}
               detail: {type: string}
     Scope: {enum: [read, write, admin]}
+    Name:
+      description: An action or procedure name.
+      type: string
+      pattern: "^[A-Za-z0-9_.-]{1,64}$"
     Schema:
       type: object
       required: [observation_dim, actions]
@@ -782,11 +805,11 @@ components:
           minItems: 1
           items:
             oneOf:
-              - {type: string}
+              - {$ref: "#/components/schemas/Name"}
               - type: object
                 required: [name]
                 properties:
-                  name: {type: string}
+                  name: {$ref: "#/components/schemas/Name"}
                   arg_choices: {type: integer, minimum: 0}
         task_dim: {type: integer, minimum: 0, default: 0}
     Dataset:
@@ -841,7 +864,7 @@ components:
       required: [root, procedures]
       additionalProperties: false
       properties:
-        root: {type: string}
+        root: {$ref: "#/components/schemas/Name"}
         procedures:
           type: array
           items:
@@ -849,8 +872,8 @@ components:
             required: [name, calls]
             additionalProperties: false
             properties:
-              name: {type: string}
-              calls: {type: array, items: {type: string}}
+              name: {$ref: "#/components/schemas/Name"}
+              calls: {type: array, items: {$ref: "#/components/schemas/Name"}}
               clocked: {type: boolean, default: false}
               arg_size: {type: integer, minimum: 0}
     TrainConfig:
@@ -868,7 +891,8 @@ components:
         checkpoint_every: {type: integer, minimum: 1, default: 5000}
         learning_rate: {type: number, default: 0.001}
         weight_decay: {type: number, default: 0.001}
-        threads: {type: integer, minimum: 1, default: 1}
+        threads: {type: integer, minimum: 1, maximum: 64, default: 1, description: Threads for one job (data-parallel over the batch).}
+        restarts: {type: integer, minimum: 1, maximum: 16, default: 1, description: Models trained from different seeds; the best validation score or else the lowest training objective is kept. steps counts per restart.}
         model:
           type: [object, "null"]
           description: "Model sizes, algorithm-specific (e.g. php_hidden and lstm_hidden for hvil); omitted fields take the paper's values."

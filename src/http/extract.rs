@@ -140,7 +140,7 @@ impl Pagination {
                     .with_extension("parameter", serde_json::json!("limit")),
             );
         }
-        let after = match &self.cursor {
+        let after = match self.cursor.as_deref().filter(|c| !c.is_empty()) {
             None => 0,
             Some(c) => c.parse::<i64>().ok().filter(|v| *v >= 0).ok_or_else(|| {
                 ApiError::bad_request("cursor is not one this server returned")

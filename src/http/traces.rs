@@ -49,7 +49,14 @@ fn parse_line(text: &[u8], schema: &Schema, index: usize, line: usize) -> ApiRes
     let de = &mut serde_json::Deserializer::from_slice(text);
     let spec: TraceSpec = serde_path_to_error::deserialize(de).map_err(|e| {
         let pointer = format!("/traces/{index}{}", pointer_of(e.path()));
-        json_error(e.inner(), pointer).with_extension("line", json!(line))
+        let err = json_error(e.inner(), pointer);
+        // A syntax error has no field to point at, but the broken trace is known.
+        let err = if err.pointer.is_none() {
+            err.at(format!("/traces/{index}"))
+        } else {
+            err
+        };
+        err.with_extension("line", json!(line))
     })?;
     validate(spec, schema, index).map_err(|e| e.with_extension("line", json!(line)))
 }

@@ -1,0 +1,66 @@
+#!/usr/bin/env bash
+# Schemathesis (pinned, from PyPI) against a real `hilt serve` with a token and seeded data:
+# every built-in check (no 5xx, status codes, content types, response schemas, negative and
+# positive data, auth...) plus hooks.py's: every 4xx/5xx is problem+json.
+# Bounded: HILT_ST_MAX_EXAMPLES cases per operation and phase, HILT_ST_MAX_TIME seconds at most.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+here=.ci/schemathesis
+venv=${HILT_ST_VENV:-target/schemathesis-venv}
+if [ ! -x "$venv/bin/schemathesis" ] || ! "$venv/bin/schemathesis" --version | grep -q 4.32.5; then
+    python3 -m venv "$venv"
+    "$venv/bin/pip" install -q schemathesis==4.32.5
+fi
+bin=target/release/hilt
+[ -x "$bin" ] || cargo build --release --locked
+
+data=$(mktemp -d)
+token="st-$(od -An -N16 -tx1 /dev/urandom | tr -d ' \n')"
+HILT_ADMIN_TOKEN="$token" RAYON_NUM_THREADS=1 "$bin" serve --data-dir "$data/db" \
+    --addr 127.0.0.1:0 --max-in-flight 4096 >"$data/stdout" 2>"$data/stderr" &
+pid=$!
+cleanup() {
+    kill "$pid" 2>/dev/null || true
+    wait "$pid" 2>/dev/null || true
+    rm -rf "$data"
+}
+trap cleanup EXIT
+url=
+for _ in $(seq 1 300); do
+    url=$(sed -n 's/^hilt listening on //p' "$data/stdout")
+    [ -n "$url" ] && break
+    kill -0 "$pid" 2>/dev/null || { cat "$data/stderr"; exit 1; }
+    sleep 0.1
+done
+[ -n "$url" ] || { echo "hilt did not start"; cat "$data/stderr"; exit 1; }
+
+# Seed a dataset with traces and a trained policy, so the id routes reach their handlers.
+auth=(-H "Authorization: Bearer $token")
+curl -sf "${auth[@]}" -H 'content-type: application/json' \
+    -d '{"name":"seed","preset":"bubblesort"}' "$url/v1/datasets" >/dev/null
+"$bin" gen bubblesort --traces 20 --seed 1 --no-annotation -o "$data/seed.ndjson"
+curl -sf "${auth[@]}" -H 'content-type: application/x-ndjson' \
+    --data-binary "@$data/seed.ndjson" "$url/v1/datasets/1/traces" >/dev/null
+curl -sf "${auth[@]}" -H 'content-type: application/json' \
+    -d '{"dataset_id":1,"algorithm":"bc-mlp","config":{"steps":200,"seed":1}}' "$url/v1/jobs" >/dev/null
+for _ in $(seq 1 600); do
+    curl -sf "${auth[@]}" "$url/v1/jobs/1" | grep -q '"status":"succeeded"' && break
+    sleep 0.1
+done
+
+mkdir -p target
+report=target/schemathesis-report.txt
+set +e
+SCHEMATHESIS_HOOKS=hooks PYTHONPATH="$here" "$venv/bin/schemathesis" \
+    --no-color --config-file "$here/schemathesis.toml" run "$url/openapi.json" \
+    -H "Authorization: Bearer $token" --checks all \
+    --max-examples "${HILT_ST_MAX_EXAMPLES:-20}" --max-time "${HILT_ST_MAX_TIME:-150}" \
+    --workers 2 --seed "${HILT_ST_SEED:-1}" --generation-database none >"$report" 2>&1
+status=$?
+set -e
+if [ "$status" -eq 0 ]; then tail -n 25 "$report"; else cat "$report"; fi
+if grep -q '"status":500\|panicked' "$data/stderr"; then
+    echo "the server logged a 500 or a panic:"; grep '"status":500\|panicked' "$data/stderr" | head
+    exit 1
+fi
+exit "$status"
