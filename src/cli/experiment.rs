@@ -55,6 +55,9 @@ pub struct ExperimentArgs {
     /// rewritten after every run, so an interrupted grid resumes where it stopped).
     #[arg(long)]
     pub resume: bool,
+    /// Train nothing: print the table and draw the plot from the runs already in the CSV.
+    #[arg(long)]
+    pub report_only: bool,
     /// Where the CSV and the plot go.
     #[arg(long, default_value = "results")]
     pub out: PathBuf,
@@ -139,7 +142,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                 let done = earlier
                     .iter()
                     .any(|r| r.algorithm == algorithm && r.demos == demos && r.seed == seed);
-                if !done {
+                if !done && !args.report_only {
                     cells.push((algorithm, demos, seed));
                 }
             }
