@@ -312,6 +312,7 @@ paths:
                 preset: {const: bubblesort}
                 config: {$ref: "#/components/schemas/TrainConfig"}
       responses:
+        "413": {$ref: "#/components/responses/Problem"}
         "202":
           description: Queued.
           headers:
@@ -466,6 +467,7 @@ paths:
               properties:
                 task: {type: array, items: {type: number}}
       responses:
+        "413": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "201":
           description: Opened.
@@ -507,6 +509,7 @@ paths:
                 task: {type: array, items: {type: number}}
                 observation: {type: array, items: {type: number}}
       responses:
+        "413": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: The action and the next state.
@@ -542,6 +545,7 @@ paths:
                 max_traces: {type: integer, minimum: 1}
                 traces: {type: array, items: {$ref: "#/components/schemas/Trace"}}
       responses:
+        "413": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: The evaluation.
@@ -611,6 +615,7 @@ paths:
               properties:
                 observation: {type: array, items: {type: number}}
       responses:
+        "413": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: The action (`null` for termination), whether the episode is over, and the call stack.
@@ -647,6 +652,7 @@ paths:
                       session_id: {type: string}
                       observation: {type: array, items: {type: number}}
       responses:
+        "413": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: One result per item, in order.
@@ -712,6 +718,8 @@ paths:
                 scope: {$ref: "#/components/schemas/Scope"}
                 name: {type: string, maxLength: 200}
       responses:
+        "413": {$ref: "#/components/responses/Problem"}
+        "415": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "201":
           description: Made.

@@ -2,6 +2,8 @@
 # Schemathesis (pinned, from PyPI) against a real `hilt serve` with a token and seeded data:
 # every built-in check (no 5xx, status codes, content types, response schemas, negative and
 # positive data, auth...) plus hooks.py's: every 4xx/5xx is problem+json.
+# Revoking tokens is left out: the stateful phase would revoke the very token it runs with (the
+# listing links to it), and every later answer would be a 401; tests/api.rs covers revocation.
 # Bounded: HILT_ST_MAX_EXAMPLES cases per operation and phase, HILT_ST_MAX_TIME seconds at most.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -53,7 +55,7 @@ report=target/schemathesis-report.txt
 set +e
 SCHEMATHESIS_HOOKS=hooks PYTHONPATH="$here" "$venv/bin/schemathesis" \
     --no-color --config-file "$here/schemathesis.toml" run "$url/openapi.json" \
-    -H "Authorization: Bearer $token" --checks all \
+    -H "Authorization: Bearer $token" --checks all --exclude-operation-id revokeToken \
     --max-examples "${HILT_ST_MAX_EXAMPLES:-20}" --max-time "${HILT_ST_MAX_TIME:-150}" \
     --workers 2 --seed "${HILT_ST_SEED:-1}" --generation-database none >"$report" 2>&1
 status=$?

@@ -1,0 +1,328 @@
+//! `hilt serve` as a child process on a data directory, and a small client for it (shared by
+//! the crash and load tests through `#[path]`).
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use hilt::envs::bubblesort;
+use reqwest::StatusCode;
+use serde_json::{json, Value};
+
+pub const ADMIN: &str = "crash-test-admin-token";
+/// Short leases and backoffs so a restarted server picks a dead worker's job up quickly.
+const LEASE_SECS: &str = "2";
+const BACKOFF_MS: &str = "200";
+
+/// A `hilt serve` child process.
+pub struct Hilt {
+    pub child: Child,
+    pub api: Api,
+    /// Everything it wrote to stderr (its log), line by line.
+    pub log: Arc<Mutex<Vec<String>>>,
+}
+
+/// A client of one server.
+#[derive(Clone)]
+pub struct Api {
+    pub url: String,
+    pub http: reqwest::Client,
+}
+
+impl std::ops::Deref for Hilt {
+    type Target = Api;
+    fn deref(&self) -> &Api {
+        &self.api
+    }
+}
+
+impl Hilt {
+    pub fn start(dir: &Path, workers: usize, env: &[(&str, &str)]) -> Hilt {
+        Hilt::start_with(dir, workers, &[], env)
+    }
+
+    /// Starts `hilt serve` with extra flags.
+    pub fn start_with(dir: &Path, workers: usize, args: &[&str], env: &[(&str, &str)]) -> Hilt {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_hilt"));
+        cmd.args(["serve", "--addr", "127.0.0.1:0", "--lease-secs", LEASE_SECS])
+            .arg("--data-dir")
+            .arg(dir)
+            .args(["--workers", &workers.to_string()])
+            .args(["--retry-backoff-ms", BACKOFF_MS])
+            .args(["--shutdown-timeout-secs", "5"])
+            .env("HILT_ADMIN_TOKEN", ADMIN)
+            .env("RAYON_NUM_THREADS", "1")
+            .env("RUST_LOG", "info")
+            .env("NO_COLOR", "1")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        cmd.args(args);
+        for (k, v) in env {
+            cmd.env(k, v);
+        }
+        let mut child = cmd.spawn().expect("the hilt binary starts");
+        let log = Arc::new(Mutex::new(Vec::new()));
+        {
+            let stderr = child.stderr.take().unwrap();
+            let log = log.clone();
+            std::thread::spawn(move || {
+                for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                    log.lock().unwrap().push(line);
+                }
+            });
+        }
+        let stdout = child.stdout.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if let Some(url) = line.strip_prefix("hilt listening on ") {
+                    let _ = tx.send(url.trim().to_string());
+                }
+            }
+        });
+        let url = rx
+            .recv_timeout(Duration::from_secs(60))
+            .unwrap_or_else(|_| panic!("hilt did not start: {:?}", log.lock().unwrap()));
+        Hilt {
+            child,
+            api: Api {
+                url,
+                http: reqwest::Client::new(),
+            },
+            log,
+        }
+    }
+
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// SIGKILL: no shutdown code runs.
+    pub fn kill(mut self) {
+        self.child.kill().expect("SIGKILL is delivered");
+        self.child.wait().unwrap();
+    }
+
+    /// SIGTERM, then waits for the process to exit; returns its exit status and how long it took.
+    pub fn terminate(mut self) -> (std::process::ExitStatus, Duration) {
+        let start = Instant::now();
+        let sent = Command::new("kill")
+            .args(["-TERM", &self.pid().to_string()])
+            .status()
+            .unwrap();
+        assert!(sent.success());
+        loop {
+            if let Some(status) = self.child.try_wait().unwrap() {
+                return (status, start.elapsed());
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(30),
+                "hilt did not exit within 30 s of SIGTERM"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// Resident memory of the server process, in bytes (from /proc).
+    pub fn rss_bytes(&self) -> u64 {
+        let status = std::fs::read_to_string(format!("/proc/{}/status", self.pid())).unwrap();
+        let kb: u64 = status
+            .lines()
+            .find_map(|l| l.strip_prefix("VmRSS:"))
+            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+            .expect("VmRSS in /proc/<pid>/status");
+        kb * 1024
+    }
+
+    /// SIGTERM, waits for the exit, and returns the exit status and the whole log.
+    pub fn terminate_keep_log(self) -> (std::process::ExitStatus, Vec<String>) {
+        let log = self.log.clone();
+        let (status, _) = self.terminate();
+        // Let the reader thread take the last lines.
+        std::thread::sleep(Duration::from_millis(200));
+        let lines = log.lock().unwrap().clone();
+        (status, lines)
+    }
+
+    pub fn logged(&self, needle: &str) -> usize {
+        self.log
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|l| l.contains(needle))
+            .count()
+    }
+}
+
+impl Api {
+    pub async fn call(
+        &self,
+        method: reqwest::Method,
+        path: &str,
+        body: Option<Value>,
+    ) -> (StatusCode, Value) {
+        let mut req = self
+            .http
+            .request(method, format!("{}{path}", self.url))
+            .bearer_auth(ADMIN);
+        if let Some(b) = body {
+            req = req.json(&b);
+        }
+        let res = req.send().await.expect("the request is answered");
+        let status = res.status();
+        let bytes = res.bytes().await.unwrap();
+        let value = serde_json::from_slice(&bytes).unwrap_or(Value::Null);
+        (status, value)
+    }
+
+    pub async fn get(&self, path: &str) -> Value {
+        let (status, v) = self.call(reqwest::Method::GET, path, None).await;
+        assert_eq!(status, 200, "GET {path}: {v}");
+        v
+    }
+
+    pub async fn post(&self, path: &str, body: Value) -> (StatusCode, Value) {
+        self.call(reqwest::Method::POST, path, Some(body)).await
+    }
+
+    pub async fn dataset(&self) -> i64 {
+        let (status, v) = self
+            .post(
+                "/v1/datasets",
+                json!({"name": "crash", "preset": "bubblesort"}),
+            )
+            .await;
+        assert_eq!(status, 201, "{v}");
+        v["id"].as_i64().unwrap()
+    }
+
+    /// Uploads NDJSON text; `Ok(trace ids)` on 201, `Err` when the connection broke.
+    pub async fn upload(&self, dataset: i64, body: String) -> Result<Vec<i64>, String> {
+        let res = self
+            .http
+            .post(format!("{}/v1/datasets/{dataset}/traces", self.url))
+            .bearer_auth(ADMIN)
+            .header("content-type", "application/x-ndjson")
+            .body(body)
+            .send()
+            .await
+            .map_err(|e| e.to_string())?;
+        let status = res.status();
+        let bytes = res.bytes().await.map_err(|e| e.to_string())?;
+        assert_eq!(status, 201, "{}", String::from_utf8_lossy(&bytes));
+        let v: Value = serde_json::from_slice(&bytes).unwrap();
+        Ok(v["trace_ids"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|i| i.as_i64().unwrap())
+            .collect())
+    }
+
+    pub async fn job(&self, dataset: i64, config: Value) -> i64 {
+        let (status, v) = self
+            .post(
+                "/v1/jobs",
+                json!({"dataset_id": dataset, "algorithm": "hvil", "preset": "bubblesort",
+                       "config": config}),
+            )
+            .await;
+        assert_eq!(status, 202, "{v}");
+        v["id"].as_i64().unwrap()
+    }
+
+    /// Polls a job until `done` holds; panics after `limit` or if it ends first (unless
+    /// `done` accepts that).
+    pub async fn wait_job(&self, id: i64, limit: Duration, done: impl Fn(&Value) -> bool) -> Value {
+        let start = Instant::now();
+        loop {
+            let j = self.get(&format!("/v1/jobs/{id}")).await;
+            if done(&j) {
+                return j;
+            }
+            assert!(
+                !matches!(
+                    j["status"].as_str(),
+                    Some("succeeded" | "failed" | "cancelled")
+                ),
+                "job {id} ended before the awaited point: {j}"
+            );
+            assert!(
+                start.elapsed() < limit,
+                "job {id} did not get there in time: {j}"
+            );
+            tokio::time::sleep(Duration::from_millis(25)).await;
+        }
+    }
+
+    pub async fn wait_ended(&self, id: i64, limit: Duration) -> Value {
+        let start = Instant::now();
+        loop {
+            let j = self.get(&format!("/v1/jobs/{id}")).await;
+            if matches!(
+                j["status"].as_str(),
+                Some("succeeded" | "failed" | "cancelled")
+            ) {
+                return j;
+            }
+            assert!(start.elapsed() < limit, "job {id} did not end in time: {j}");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
+    pub async fn weights(&self, policy: i64) -> Vec<u8> {
+        let res = self
+            .http
+            .get(format!("{}/v1/policies/{policy}/weights", self.url))
+            .bearer_auth(ADMIN)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(res.status(), 200);
+        res.bytes().await.unwrap().to_vec()
+    }
+
+    pub async fn policies_of(&self, dataset: i64) -> Vec<Value> {
+        self.get(&format!("/v1/datasets/{dataset}/policies?limit=500"))
+            .await["items"]
+            .as_array()
+            .unwrap()
+            .clone()
+    }
+}
+
+impl Drop for Hilt {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// An acknowledged upload: the trace ids the server answered and the NDJSON lines sent.
+pub type Acked = (Vec<i64>, Vec<String>);
+
+/// NDJSON lines, exactly as `hilt gen` and the download write them.
+pub fn ndjson_lines(traces: &[hilt::domain::Trace]) -> Vec<String> {
+    let schema = bubblesort::schema();
+    traces
+        .iter()
+        .map(|t| serde_json::to_string(&t.to_spec(&schema)).unwrap())
+        .collect()
+}
+
+/// Short BubbleSort demos (arrays of 2 and 3 values).
+pub fn short_demos(count: usize, seed: u64) -> Vec<hilt::domain::Trace> {
+    use rand::Rng;
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed);
+    (0..count)
+        .map(|_| {
+            let n = rng.random_range(2..=3);
+            let values = (0..n).map(|_| rng.random_range(0..10u8)).collect();
+            bubblesort::demonstrate(bubblesort::Env::new(values)).without_annotation()
+        })
+        .collect()
+}
