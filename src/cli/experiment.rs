@@ -130,7 +130,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         })
         .collect();
     let csv = args.out.join("bubblesort.csv");
-    let earlier = if args.resume && csv.exists() {
+    let earlier = if (args.resume || args.report_only) && csv.exists() {
         read_csv(&csv)?
     } else {
         Vec::new()
@@ -155,18 +155,20 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     if total == 0 {
         println!("every run is already in {}", csv.display());
     }
-    println!(
-        "{total} runs: {} × demos {:?} × {} seeds, {} traces each, {} at once",
-        args.algorithms
-            .iter()
-            .map(|a| a.name())
-            .collect::<Vec<_>>()
-            .join(","),
-        args.demos,
-        args.seeds,
-        args.steps,
-        args.jobs
-    );
+    if total > 0 {
+        println!(
+            "{total} runs: {} × demos {:?} × {} seeds, {} traces each, {} at once",
+            args.algorithms
+                .iter()
+                .map(|a| a.name())
+                .collect::<Vec<_>>()
+                .join(","),
+            args.demos,
+            args.seeds,
+            args.steps,
+            args.jobs
+        );
+    }
     let queue = Mutex::new(cells.into_iter());
     let results = Mutex::new(earlier);
     std::thread::scope(|s| {
@@ -246,7 +248,9 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     });
     let mut runs = results.into_inner().expect("results");
     runs.sort_by_key(|r| (r.algorithm.name(), r.demos, r.seed));
-    write_csv(&csv, &runs)?;
+    if !args.report_only {
+        write_csv(&csv, &runs)?;
+    }
     let summary = summarize(&runs, &args.algorithms, &args.demos);
     println!(
         "\nexact match on {} held-out traces (mean [min, max] over seeds)",
@@ -261,11 +265,16 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         print!("{d:>6}");
         for a in &args.algorithms {
             match summary.iter().find(|s| s.0 == *a && s.1 == d) {
-                Some((_, _, mean, min, max, early)) => {
+                Some((_, _, mean, min, max, early, n)) => {
                     let cell = format!(
-                        "{mean:.3} [{min:.2}, {max:.2}]{}",
+                        "{mean:.3} [{min:.2}, {max:.2}]{}{}",
                         if *early > 0 {
                             format!(" {early}↓")
+                        } else {
+                            String::new()
+                        },
+                        if *n as u64 != args.seeds {
+                            format!(" n={n}")
                         } else {
                             String::new()
                         }
@@ -280,16 +289,24 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     if summary.iter().any(|s| s.5 > 0) {
         println!("(N↓: N runs of the cell stopped early on validation)");
     }
+    if summary.iter().any(|s| s.6 as u64 != args.seeds) {
+        println!("(n=N: the cell has N runs, not {})", args.seeds);
+    }
     plot(&args.out.join("bubblesort.svg"), &summary, &args.algorithms)?;
-    println!(
-        "\nwrote {} and {}",
-        args.out.join("bubblesort.csv").display(),
-        args.out.join("bubblesort.svg").display()
-    );
+    if args.report_only {
+        println!("\nwrote {}", args.out.join("bubblesort.svg").display());
+    } else {
+        println!(
+            "\nwrote {} and {}",
+            csv.display(),
+            args.out.join("bubblesort.svg").display()
+        );
+    }
     Ok(())
 }
 
-type Cell = (Algorithm, usize, f64, f64, f64, usize);
+/// (algorithm, demos, mean, min, max, runs stopped early, runs).
+type Cell = (Algorithm, usize, f64, f64, f64, usize, usize);
 
 fn summarize(runs: &[Run], algorithms: &[Algorithm], demos: &[usize]) -> Vec<Cell> {
     let mut out = Vec::new();
@@ -310,7 +327,7 @@ fn summarize(runs: &[Run], algorithms: &[Algorithm], demos: &[usize]) -> Vec<Cel
                 .iter()
                 .filter(|r| r.stop != StopReason::Completed)
                 .count();
-            out.push((a, d, mean, min, max, early));
+            out.push((a, d, mean, min, max, early, xs.len()));
         }
     }
     out
