@@ -409,6 +409,7 @@ fn plot(path: &std::path::Path, summary: &[Cell], algorithms: &[Algorithm]) -> R
     chart
         .configure_mesh()
         .x_desc("training demonstrations")
+        .x_label_formatter(&|x| format!("{x:.0}"))
         .y_desc("exact-match rate (mean over seeds; bars: min–max)")
         .draw()?;
     let colors = [
