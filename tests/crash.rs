@@ -300,3 +300,77 @@ async fn every_upload_acknowledged_before_a_kill_is_present_and_intact_after_res
     );
     second.kill();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_lets_an_in_flight_upload_finish_and_closes_a_stalled_one_at_the_shutdown_timeout()
+{
+    let dir = tempfile::tempdir().unwrap();
+    let h = Hilt::start(dir.path(), 1, &[]);
+    let ds = h.dataset().await;
+    let lines = ndjson_lines(&short_demos(30, 77));
+    let streamed = |api: &child::Api| {
+        let (tx, rx) = tokio::sync::mpsc::channel::<Result<Vec<u8>, std::io::Error>>(4);
+        let req = api
+            .http
+            .post(format!("{}/v1/datasets/{ds}/traces", api.url))
+            .bearer_auth(ADMIN)
+            .header("content-type", "application/x-ndjson")
+            .body(reqwest::Body::wrap_stream(
+                tokio_stream::wrappers::ReceiverStream::new(rx),
+            ));
+        (tokio::spawn(req.send()), tx)
+    };
+    // One upload is half sent, another will never finish.
+    let (finishing, tx) = streamed(&h.api);
+    let (stalled, stalled_tx) = streamed(&h.api);
+    let half = lines.len() / 2;
+    tx.send(Ok(format!("{}\n", lines[..half].join("\n")).into_bytes()))
+        .await
+        .unwrap();
+    stalled_tx.send(Ok(b"\n".to_vec())).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+
+    let pid = h.pid().to_string();
+    let killer = std::process::Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .unwrap();
+    assert!(killer.success());
+    let signalled = Instant::now();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    // New connections are refused, the in-flight upload is still taken in whole.
+    let fresh = reqwest::Client::new();
+    assert!(fresh
+        .get(format!("{}/healthz", h.url))
+        .send()
+        .await
+        .is_err());
+    tx.send(Ok(lines[half..].join("\n").into_bytes()))
+        .await
+        .unwrap();
+    drop(tx);
+    let res = finishing.await.unwrap().unwrap();
+    assert_eq!(res.status(), 201);
+    let body: Value = res.json().await.unwrap();
+    assert_eq!(body["inserted"], 30);
+    // The stalled one is cut at the 5 s shutdown timeout and the process exits.
+    let (status, _log) = h.terminate_keep_log();
+    let took = signalled.elapsed();
+    assert!(status.success(), "{status:?}");
+    assert!(
+        took >= Duration::from_secs(4) && took < Duration::from_secs(15),
+        "{took:?}"
+    );
+    let cut = stalled.await.unwrap();
+    assert!(
+        cut.as_ref().map_or(true, |r| !r.status().is_success()),
+        "{cut:?}"
+    );
+    drop(stalled_tx);
+    eprintln!("crash/sigterm-drain: in-flight upload finished (201, 30 traces); stalled one closed; exit after {took:?}");
+
+    let again = Hilt::start(dir.path(), 1, &[]);
+    let dataset = again.get(&format!("/v1/datasets/{ds}")).await;
+    assert_eq!(dataset["trace_count"], 30);
+    again.kill();
+}

@@ -7,8 +7,8 @@
 # Bounded: HILT_ST_MAX_EXAMPLES cases per operation and phase, HILT_ST_MAX_TIME seconds at most.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-here=.ci/schemathesis
-venv=${HILT_ST_VENV:-target/schemathesis-venv}
+here=$PWD/.ci/schemathesis
+venv=${HILT_ST_VENV:-$PWD/target/schemathesis-venv}
 if [ ! -x "$venv/bin/schemathesis" ] || ! "$venv/bin/schemathesis" --version | grep -q 4.32.5; then
     python3 -m venv "$venv"
     "$venv/bin/pip" install -q schemathesis==4.32.5
@@ -51,13 +51,14 @@ for _ in $(seq 1 600); do
 done
 
 mkdir -p target
-report=target/schemathesis-report.txt
+report=$PWD/target/schemathesis-report.txt
 set +e
-SCHEMATHESIS_HOOKS=hooks PYTHONPATH="$here" "$venv/bin/schemathesis" \
+# Run from the temporary directory: schemathesis keeps a cache in its working directory.
+(cd "$data" && SCHEMATHESIS_HOOKS=hooks PYTHONPATH="$here" "$venv/bin/schemathesis" \
     --no-color --config-file "$here/schemathesis.toml" run "$url/openapi.json" \
     -H "Authorization: Bearer $token" --checks all --exclude-operation-id revokeToken \
     --max-examples "${HILT_ST_MAX_EXAMPLES:-20}" --max-time "${HILT_ST_MAX_TIME:-150}" \
-    --workers 2 --seed "${HILT_ST_SEED:-1}" --generation-database none >"$report" 2>&1
+    --workers 2 --seed "${HILT_ST_SEED:-1}" --generation-database none) >"$report" 2>&1
 status=$?
 set -e
 if [ "$status" -eq 0 ]; then tail -n 25 "$report"; else cat "$report"; fi
