@@ -308,9 +308,9 @@ paths:
               properties:
                 dataset_id: {type: integer}
                 algorithm: {enum: [hvil, bc-lstm, bc-mlp]}
-                hierarchy: {$ref: "#/components/schemas/Hierarchy"}
-                preset: {const: bubblesort}
-                config: {$ref: "#/components/schemas/TrainConfig"}
+                hierarchy: {oneOf: [{$ref: "#/components/schemas/Hierarchy"}, {type: "null"}]}
+                preset: {enum: [bubblesort, null]}
+                config: {oneOf: [{$ref: "#/components/schemas/TrainConfig"}, {type: "null"}]}
       responses:
         "413": {$ref: "#/components/responses/Problem"}
         "202":
@@ -381,7 +381,14 @@ paths:
           description: An event stream.
           content:
             text/event-stream:
-              schema: {type: string}
+              schema:
+                description: "One server-sent event: `data` holds JSON (the job's progress; the whole job in the last event, `end`)."
+                type: object
+                properties:
+                  event: {type: string}
+                  data: {type: string}
+                  id: {type: string}
+                  retry: {type: integer}
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
 
@@ -505,8 +512,8 @@ paths:
               required: [observation]
               additionalProperties: false
               properties:
-                state: {type: string}
-                task: {type: array, items: {type: number}}
+                state: {type: [string, "null"]}
+                task: {type: [array, "null"], items: {type: number}}
                 observation: {type: array, items: {type: number}}
       responses:
         "413": {$ref: "#/components/responses/Problem"}
@@ -541,9 +548,9 @@ paths:
               type: object
               additionalProperties: false
               properties:
-                dataset_id: {type: integer}
-                max_traces: {type: integer, minimum: 1}
-                traces: {type: array, items: {$ref: "#/components/schemas/Trace"}}
+                dataset_id: {type: [integer, "null"]}
+                max_traces: {type: [integer, "null"], minimum: 1}
+                traces: {type: [array, "null"], items: {$ref: "#/components/schemas/Trace"}}
       responses:
         "413": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
@@ -774,7 +781,7 @@ components:
       name: cursor
       in: query
       description: "The `next_cursor` of the previous page (empty or absent: the first page)."
-      schema: {type: string, pattern: "^[0-9]*$"}
+      schema: {type: string, pattern: "^[0-9]{0,18}$"}
   responses:
     Problem:
       description: A problem (RFC 9457).
@@ -901,6 +908,11 @@ components:
         weight_decay: {type: number, default: 0.001}
         threads: {type: integer, minimum: 1, maximum: 64, default: 1, description: Threads for one job (data-parallel over the batch).}
         restarts: {type: integer, minimum: 1, maximum: 16, default: 1, description: Models trained from different seeds; the best validation score or else the lowest training objective is kept. steps counts per restart.}
+        restarts:
+          type: integer
+          minimum: 1
+          default: 1
+          description: "Models trained from different seeds one after the other; the best is kept. `steps` counts per restart."
         model:
           type: [object, "null"]
           description: "Model sizes, algorithm-specific (e.g. php_hidden and lstm_hidden for hvil); omitted fields take the paper's values."
