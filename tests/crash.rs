@@ -374,3 +374,57 @@ async fn sigterm_lets_an_in_flight_upload_finish_and_closes_a_stalled_one_at_the
     assert_eq!(dataset["trace_count"], 30);
     again.kill();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_killed_twice_resumes_each_time_from_its_latest_checkpoint_and_finishes_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let first = Hilt::start(dir.path(), 1, &[]);
+    let ds = dataset_with_demos(&first).await;
+    let job = first.job(ds, crash_job_config()).await;
+    first
+        .wait_job(job, Duration::from_secs(300), |j| {
+            j["checkpoint_step"].as_i64().is_some_and(|s| s >= 1000)
+        })
+        .await;
+    first.kill();
+    let c1 = job_row(dir.path(), job).await.checkpoint_step.unwrap();
+
+    // The second process resumes from c1, checkpoints further, and is killed too.
+    let second = Hilt::start(dir.path(), 1, &[]);
+    second
+        .wait_job(job, Duration::from_secs(300), |j| {
+            j["attempt"] == 2
+                && j["checkpoint_step"]
+                    .as_i64()
+                    .is_some_and(|s| s >= c1 + 2000)
+        })
+        .await;
+    second.kill();
+    let c2 = job_row(dir.path(), job).await.checkpoint_step.unwrap();
+    assert!(c2 > c1);
+
+    let third = Hilt::start(dir.path(), 1, &[]);
+    let done = third.wait_ended(job, Duration::from_secs(600)).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    let attempts = done["attempts"].as_array().unwrap();
+    let outcomes: Vec<_> = attempts.iter().map(|a| a["outcome"].clone()).collect();
+    assert_eq!(
+        outcomes,
+        [json!("retried"), json!("retried"), json!("succeeded")]
+    );
+    let resumed: Vec<_> = attempts
+        .iter()
+        .map(|a| a["resumed_from_step"].clone())
+        .collect();
+    assert_eq!(resumed, [Value::Null, json!(c1), json!(c2)]);
+    assert_eq!(done["failed_attempts"], 2);
+    let of_job = third
+        .policies_of(ds)
+        .await
+        .into_iter()
+        .filter(|p| p["job_id"] == job)
+        .count();
+    assert_eq!(of_job, 1);
+    eprintln!("crash/twice: SIGKILL at checkpoints {c1} and {c2}; resumed from {c1}, then {c2}; one policy");
+    third.kill();
+}
