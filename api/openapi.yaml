@@ -16,6 +16,10 @@ info:
 
     Listings are paginated with `?limit=` (1–500, default 50) and `?cursor=` (the `next_cursor`
     of the previous page; `null` on the last page).
+
+    Limits: request bodies are capped (413); a server handling `--max-in-flight` requests answers
+    any other request but the health, metrics and spec routes 429 with `Retry-After`; a request
+    that takes longer than `--request-timeout-secs` (reading its body included) is answered 503.
   license:
     name: Apache-2.0
     identifier: Apache-2.0
