@@ -99,6 +99,7 @@ paths:
         - $ref: "#/components/parameters/limit"
         - $ref: "#/components/parameters/cursor"
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "200":
           description: A page of datasets, oldest first.
           content:
@@ -130,6 +131,7 @@ paths:
                     name: {type: string, minLength: 1, maxLength: 200}
                     preset: {const: bubblesort}
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "201":
           description: Created.
           headers:
@@ -150,6 +152,7 @@ paths:
       x-scope: read
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: The dataset with its trace and step counts.
@@ -168,6 +171,7 @@ paths:
         - $ref: "#/components/parameters/limit"
         - $ref: "#/components/parameters/cursor"
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "200":
           description: A page of trace summaries, in upload order.
           content:
@@ -216,6 +220,7 @@ paths:
           application/x-ndjson:
             schema: {type: string, description: "One Trace object a line."}
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "201":
           description: Stored.
           content:
@@ -241,6 +246,7 @@ paths:
       x-scope: read
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: One Trace a line.
@@ -260,6 +266,7 @@ paths:
         - $ref: "#/components/parameters/limit"
         - $ref: "#/components/parameters/cursor"
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "200":
           description: A page of policies.
           content:
@@ -277,9 +284,10 @@ paths:
       parameters:
         - $ref: "#/components/parameters/limit"
         - $ref: "#/components/parameters/cursor"
-        - {name: dataset_id, in: query, schema: {type: integer}}
+        - {name: dataset_id, in: query, schema: {type: integer, format: int64, minimum: -9223372036854775808, maximum: 9223372036854775807}}
         - {name: status, in: query, schema: {$ref: "#/components/schemas/JobStatus"}}
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "200":
           description: A page of jobs, oldest first.
           content:
@@ -316,6 +324,7 @@ paths:
                 preset: {enum: [bubblesort, null]}
                 config: {oneOf: [{$ref: "#/components/schemas/TrainConfig"}, {type: "null"}]}
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "413": {$ref: "#/components/responses/Problem"}
         "202":
           description: Queued.
@@ -337,6 +346,7 @@ paths:
       x-scope: read
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: The job with its live progress.
@@ -354,6 +364,7 @@ paths:
       x-scope: write
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: Cancelled.
@@ -380,6 +391,7 @@ paths:
       x-scope: read
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: An event stream.
@@ -404,8 +416,9 @@ paths:
       parameters:
         - $ref: "#/components/parameters/limit"
         - $ref: "#/components/parameters/cursor"
-        - {name: dataset_id, in: query, schema: {type: integer}}
+        - {name: dataset_id, in: query, schema: {type: integer, format: int64, minimum: -9223372036854775808, maximum: 9223372036854775807}}
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "200":
           description: A page of policies, oldest first.
           content:
@@ -420,6 +433,7 @@ paths:
       x-scope: read
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: Metadata and metrics.
@@ -436,6 +450,7 @@ paths:
       x-scope: read
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: safetensors bytes.
@@ -452,6 +467,7 @@ paths:
       x-scope: read
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: The policy config (algorithm, schema, hierarchy, model sizes).
@@ -478,6 +494,7 @@ paths:
               properties:
                 task: {type: array, items: {type: number}}
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "413": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "201":
@@ -520,6 +537,7 @@ paths:
                 task: {type: [array, "null"], items: {type: number}}
                 observation: {type: array, items: {type: number}}
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "413": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "200":
@@ -556,6 +574,7 @@ paths:
                 max_traces: {type: [integer, "null"], minimum: 1}
                 traces: {type: [array, "null"], items: {$ref: "#/components/schemas/Trace"}}
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "413": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "200":
@@ -582,6 +601,7 @@ paths:
       x-scope: read
       parameters: [{$ref: "#/components/parameters/key"}]
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: The session.
@@ -604,6 +624,7 @@ paths:
       x-scope: read
       parameters: [{$ref: "#/components/parameters/key"}]
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "204": {description: Ended.}
         "401": {$ref: "#/components/responses/Problem"}
@@ -626,6 +647,7 @@ paths:
               properties:
                 observation: {type: array, items: {type: number}}
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "413": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "200":
@@ -663,6 +685,7 @@ paths:
                       session_id: {type: string}
                       observation: {type: array, items: {type: number}}
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "413": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "200":
@@ -691,6 +714,7 @@ paths:
       operationId: listTokens
       x-scope: admin
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "200":
           description: Tokens (never their secrets).
@@ -729,6 +753,7 @@ paths:
                 scope: {$ref: "#/components/schemas/Scope"}
                 name: {type: string, maxLength: 200}
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "413": {$ref: "#/components/responses/Problem"}
         "415": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
@@ -754,6 +779,7 @@ paths:
       x-scope: admin
       parameters: [{$ref: "#/components/parameters/key"}]
       responses:
+        "405": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
         "204": {description: Revoked.}
         "401": {$ref: "#/components/responses/Problem"}
