@@ -4,6 +4,8 @@
 # positive data, auth...) plus hooks.py's: every 4xx/5xx is problem+json.
 # Revoking tokens is left out: the stateful phase would revoke the very token it runs with (the
 # listing links to it), and every later answer would be a 401; tests/api.rs covers revocation.
+# One worker: with two threads, CPython 3.11 trips over its own AST recursion counter inside
+# schemathesis's coverage phase ("SystemError: AST constructor recursion depth mismatch").
 # Bounded: HILT_ST_MAX_EXAMPLES cases per operation and phase, HILT_ST_MAX_TIME seconds at most.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
@@ -58,7 +60,7 @@ set +e
     --no-color --config-file "$here/schemathesis.toml" run "$url/openapi.json" \
     -H "Authorization: Bearer $token" --checks all --exclude-operation-id revokeToken \
     --max-examples "${HILT_ST_MAX_EXAMPLES:-20}" --max-time "${HILT_ST_MAX_TIME:-150}" \
-    --workers 2 --seed "${HILT_ST_SEED:-1}" --generation-database none) >"$report" 2>&1
+    --workers 1 --seed "${HILT_ST_SEED:-1}" --generation-database none) >"$report" 2>&1
 status=$?
 set -e
 if [ "$status" -eq 0 ]; then tail -n 25 "$report"; else cat "$report"; fi
