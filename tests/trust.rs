@@ -268,6 +268,40 @@ async fn deeply_nested_and_malformed_json_bodies_are_400s_not_crashes() {
     s.stop().await;
 }
 
+/// Sends an oversized body until its answer is read, and checks it is a 413 problem. The server
+/// answers before reading the body and closes the connection, so the client may meet the reset
+/// before the answer (a race in the TCP stacks, not in the server): a transport error is tried
+/// again, a wrong answer is not.
+async fn refused_as_too_large(
+    s: &TestServer,
+    path: &str,
+    content_type: &str,
+    body: impl Fn() -> reqwest::Body,
+) {
+    for _ in 0..20 {
+        let sent = s
+            .http
+            .post(format!("{}{path}", s.url))
+            .bearer_auth(ADMIN)
+            .header("content-type", content_type)
+            .body(body())
+            .send()
+            .await;
+        let Ok(res) = sent else { continue };
+        let status = res.status();
+        let media = res.headers()["content-type"].to_str().unwrap().to_string();
+        let Ok(bytes) = res.bytes().await else {
+            continue;
+        };
+        assert_eq!(status, 413, "{}", String::from_utf8_lossy(&bytes));
+        assert_eq!(media, "application/problem+json");
+        let p: Value = serde_json::from_slice(&bytes).unwrap();
+        assert_eq!(p["status"], 413);
+        return;
+    }
+    panic!("no answer to an oversized POST {path} could be read in 20 tries");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn oversized_bodies_are_413_and_wrong_content_types_are_415() {
     let s = start_with(|c| {
@@ -279,31 +313,25 @@ async fn oversized_bodies_are_413_and_wrong_content_types_are_415() {
     let big = ndjson(&(0..40).map(valid_trace).collect::<Vec<_>>());
     assert!(big.len() > 64 * 1024);
     // With a Content-Length…
-    upload(&s, ds, "application/x-ndjson", big.clone())
-        .await
-        .problem(413);
+    let traces_path = format!("/v1/datasets/{ds}/traces");
+    refused_as_too_large(&s, &traces_path, "application/x-ndjson", || {
+        reqwest::Body::from(big.clone())
+    })
+    .await;
     // …and streamed without one.
-    let chunks: Vec<Result<Vec<u8>, std::io::Error>> =
-        big.chunks(4096).map(|c| Ok(c.to_vec())).collect();
-    let res = s
-        .http
-        .post(format!("{}/v1/datasets/{ds}/traces", s.url))
-        .bearer_auth(ADMIN)
-        .header("content-type", "application/x-ndjson")
-        .body(reqwest::Body::wrap_stream(futures::stream::iter(chunks)))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(res.status(), 413);
-    assert_eq!(res.headers()["content-type"], "application/problem+json");
+    refused_as_too_large(&s, &traces_path, "application/x-ndjson", || {
+        let chunks: Vec<Result<Vec<u8>, std::io::Error>> =
+            big.chunks(4096).map(|c| Ok(c.to_vec())).collect();
+        reqwest::Body::wrap_stream(futures::stream::iter(chunks))
+    })
+    .await;
     // A JSON body of another route past its own, smaller limit.
     let name = "x".repeat(8 * 1024);
-    s.post(
-        "/v1/datasets",
-        &json!({"name": name, "preset": "bubblesort"}),
-    )
-    .await
-    .problem(413);
+    let dataset = serde_json::to_vec(&json!({"name": name, "preset": "bubblesort"})).unwrap();
+    refused_as_too_large(&s, "/v1/datasets", "application/json", || {
+        reqwest::Body::from(dataset.clone())
+    })
+    .await;
     // Wrong content types.
     let one = ndjson(&[valid_trace(1)]);
     for ct in [
