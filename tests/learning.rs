@@ -207,6 +207,63 @@ fn restarts_keep_the_model_with_the_lowest_training_objective_and_resume_exactly
     assert_eq!(resumed.weights, both.weights);
 }
 
+/// Asks for a suspend (checkpoint, then stop) after `at` traces.
+struct Suspender {
+    at: usize,
+    checkpoints: Vec<Checkpoint>,
+}
+
+impl TrainObserver for Suspender {
+    fn progress(&mut self, p: &Progress) -> Control {
+        if p.step >= self.at {
+            Control::Suspend
+        } else {
+            Control::Continue
+        }
+    }
+    fn checkpoint(&mut self, c: &Checkpoint) -> anyhow::Result<()> {
+        self.checkpoints.push(c.clone());
+        Ok(())
+    }
+}
+
+#[test]
+fn suspending_checkpoints_at_the_current_step_and_the_resumed_run_loses_nothing() {
+    let demos = short_demos(3);
+    let config = TrainConfig {
+        steps: 200,
+        seed: 8,
+        ..TrainConfig::default()
+    };
+    let mut s = Suspender {
+        at: 44,
+        checkpoints: Vec::new(),
+    };
+    match train(Algorithm::Hvil, &demos, &config, &mut s, None) {
+        TrainResult::Cancelled { step } => assert_eq!(step, 44),
+        TrainResult::Finished { .. } => panic!("should have stopped"),
+    }
+    assert_eq!(
+        s.checkpoints.iter().map(|c| c.step).collect::<Vec<_>>(),
+        vec![44]
+    );
+    let resumed = finished(train(
+        Algorithm::Hvil,
+        &demos,
+        &config,
+        &mut NoObserver,
+        Some(&s.checkpoints[0]),
+    ));
+    let whole = finished(train(
+        Algorithm::Hvil,
+        &demos,
+        &config,
+        &mut NoObserver,
+        None,
+    ));
+    assert_eq!(resumed.weights, whole.weights);
+}
+
 #[test]
 fn cancelling_stops_training_at_the_next_batch() {
     let demos = short_demos(2);

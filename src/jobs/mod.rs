@@ -23,6 +23,8 @@ pub struct RunState {
     pub cancel: AtomicBool,
     /// The lease was lost (another attempt owns the job): stop and write nothing.
     pub lost: AtomicBool,
+    /// The server is shutting down: checkpoint, then stop (the job goes back to the queue).
+    pub suspend: AtomicBool,
 }
 
 impl RunState {

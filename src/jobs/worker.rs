@@ -154,6 +154,8 @@ impl TrainObserver for Observer {
         self.jobs.bump(self.job_id);
         if self.run.should_stop() {
             Control::Cancel
+        } else if self.run.suspend.load(Ordering::Relaxed) {
+            Control::Suspend
         } else {
             Control::Continue
         }
@@ -257,8 +259,8 @@ async fn run_job(
                 res = &mut training => break res,
                 _ = beat.tick() => heartbeat(jobs, &run, id, attempt).await,
                 _ = shutdown.changed() => {
-                    // Stop cooperatively; the job goes back to the queue below.
-                    run.cancel.store(true, Ordering::Relaxed);
+                    // Checkpoint and stop; the job goes back to the queue below.
+                    run.suspend.store(true, Ordering::Relaxed);
                 }
             }
         }

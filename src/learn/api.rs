@@ -120,6 +120,9 @@ pub enum Control {
     Continue,
     /// Stop now (cooperative cancel): `train` returns [`TrainResult::Cancelled`].
     Cancel,
+    /// Checkpoint now through [`TrainObserver::checkpoint`], then stop as for `Cancel` (a
+    /// graceful shutdown: the resumed run loses no work).
+    Suspend,
 }
 
 /// Opaque resumable state: weights, optimizer moments, RNG and the best model so far.

@@ -690,8 +690,15 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
                 traces_per_second: rate,
                 eta_seconds: (total_steps - global) as f64 / rate.max(1e-9),
             };
-            if observer.progress(&progress) == Control::Cancel {
-                return Ok(TrainResult::Cancelled { step: global });
+            match observer.progress(&progress) {
+                Control::Continue => {}
+                Control::Cancel => return Ok(TrainResult::Cancelled { step: global }),
+                Control::Suspend => {
+                    let ckpt =
+                        save_checkpoint(r, &st, learner.as_ref(), &adam, chosen.as_ref(), c.steps)?;
+                    observer.checkpoint(&ckpt)?;
+                    return Ok(TrainResult::Cancelled { step: global });
+                }
             }
             if stop != StopReason::Completed {
                 break;
