@@ -144,13 +144,38 @@ impl Learner for HvilLearner<'_> {
     }
 }
 
-struct LstmLearner<'a> {
-    model: BcLstm,
+/// A flat behaviour-cloning model: a summed cross-entropy over whole traces.
+trait BcModel: Sync {
+    fn loss(&self, traces: &[&Trace]) -> candle_core::Result<Tensor>;
+    fn config_json(&self) -> serde_json::Value;
+}
+
+impl BcModel for BcLstm {
+    fn loss(&self, traces: &[&Trace]) -> candle_core::Result<Tensor> {
+        BcLstm::loss(self, traces)
+    }
+    fn config_json(&self) -> serde_json::Value {
+        serde_json::to_value(&self.cfg).expect("config serialises")
+    }
+}
+
+impl BcModel for BcMlp {
+    fn loss(&self, traces: &[&Trace]) -> candle_core::Result<Tensor> {
+        BcMlp::loss(self, traces)
+    }
+    fn config_json(&self) -> serde_json::Value {
+        serde_json::to_value(&self.cfg).expect("config serialises")
+    }
+}
+
+/// Either baseline: the loss is deterministic, so the report is the loss itself.
+struct BcLearner<'a, M> {
+    model: M,
     params: Params,
     traces: Vec<&'a Trace>,
 }
 
-impl Learner for LstmLearner<'_> {
+impl<M: BcModel> Learner for BcLearner<'_, M> {
     fn params(&self) -> &Params {
         &self.params
     }
@@ -165,32 +190,7 @@ impl Learner for LstmLearner<'_> {
         })
     }
     fn model_config(&self) -> serde_json::Value {
-        serde_json::to_value(&self.model.cfg).expect("config serialises")
-    }
-}
-
-struct MlpLearner<'a> {
-    model: BcMlp,
-    params: Params,
-    traces: Vec<&'a Trace>,
-}
-
-impl Learner for MlpLearner<'_> {
-    fn params(&self) -> &Params {
-        &self.params
-    }
-    fn loss(&self, batch: &[usize], _: &mut rand::rngs::StdRng) -> Result<LossOut> {
-        let traces: Vec<&Trace> = batch.iter().map(|&i| self.traces[i]).collect();
-        let loss = self.model.loss(&traces)?;
-        let report = f64::from(loss.to_scalar::<f32>()?);
-        Ok(LossOut {
-            loss,
-            report,
-            updates: Vec::new(),
-        })
-    }
-    fn model_config(&self) -> serde_json::Value {
-        serde_json::to_value(&self.model.cfg).expect("config serialises")
+        self.model.config_json()
     }
 }
 
@@ -239,7 +239,7 @@ fn build<'a>(
         }
         Algorithm::BcLstm => {
             let model = BcLstm::new(model_cfg::<BcLstmConfig>(&config.model)?, td, od, na, vb)?;
-            Box::new(LstmLearner {
+            Box::new(BcLearner {
                 model,
                 params,
                 traces,
@@ -247,7 +247,7 @@ fn build<'a>(
         }
         Algorithm::BcMlp => {
             let model = BcMlp::new(model_cfg::<BcMlpConfig>(&config.model)?, td, od, na, vb)?;
-            Box::new(MlpLearner {
+            Box::new(BcLearner {
                 model,
                 params,
                 traces,
@@ -411,6 +411,14 @@ fn save_checkpoint(
     })
 }
 
+/// The tensors named `prefix…`, with the prefix removed.
+fn with_prefix(tensors: &HashMap<String, Tensor>, prefix: &str) -> HashMap<String, Tensor> {
+    tensors
+        .iter()
+        .filter_map(|(k, v)| k.strip_prefix(prefix).map(|n| (n.to_string(), v.clone())))
+        .collect()
+}
+
 /// A checkpoint read back: where to resume and what the earlier restarts left.
 struct SavedRun {
     restart: usize,
@@ -422,12 +430,7 @@ struct SavedRun {
 fn read_checkpoint(ckpt: &Checkpoint) -> Result<SavedRun> {
     let (tensors, meta) =
         params::from_safetensors(&ckpt.bytes).context("reading the checkpoint")?;
-    let strip = |prefix: &str| -> HashMap<String, Tensor> {
-        tensors
-            .iter()
-            .filter_map(|(k, v)| k.strip_prefix(prefix).map(|n| (n.to_string(), v.clone())))
-            .collect()
-    };
+    let strip = |prefix: &str| with_prefix(&tensors, prefix);
     let get = |k: &str| {
         meta.get(k)
             .with_context(|| format!("the checkpoint lacks {k}"))
@@ -463,12 +466,7 @@ impl SavedRun {
 
     /// Loads the weights, optimizer and learner state, and returns the loop state.
     fn restore(self, learner: &dyn Learner, adam: &mut Adam) -> Result<LoopState> {
-        let strip = |prefix: &str| -> HashMap<String, Tensor> {
-            self.tensors
-                .iter()
-                .filter_map(|(k, v)| k.strip_prefix(prefix).map(|n| (n.to_string(), v.clone())))
-                .collect()
-        };
+        let strip = |prefix: &str| with_prefix(&self.tensors, prefix);
         let get = |k: &str| {
             self.meta
                 .get(k)
