@@ -49,44 +49,28 @@ fn short_demos(count: usize) -> Vec<hilt::domain::Trace> {
         .collect()
 }
 
-#[test]
-fn hvil_fits_a_tiny_dataset_exactly() {
+/// Trains `algorithm` on four short demos for `steps` traces and checks it reproduces them all.
+fn fits_a_tiny_dataset_exactly(algorithm: Algorithm, steps: usize) {
     let demos = short_demos(4);
     let config = TrainConfig {
-        steps: 3_000,
+        steps,
         seed: 1,
         ..TrainConfig::default()
     };
-    let policy = learn::Policy::load(&finished(train(
-        Algorithm::Hvil,
-        &demos,
-        &config,
-        &mut NoObserver,
-        None,
-    )))
-    .unwrap();
+    let artifact = finished(train(algorithm, &demos, &config, &mut NoObserver, None));
+    let policy = learn::Policy::load(&artifact).unwrap();
     let eval = learn::evaluate(&policy, &demos).unwrap();
-    assert_eq!(eval.exact_match, 1.0, "{eval:?}");
+    assert_eq!(eval.exact_match, 1.0, "{algorithm:?}: {eval:?}");
+}
+
+#[test]
+fn hvil_fits_a_tiny_dataset_exactly() {
+    fits_a_tiny_dataset_exactly(Algorithm::Hvil, 3_000);
 }
 
 #[test]
 fn bc_lstm_fits_a_tiny_dataset_exactly() {
-    let demos = short_demos(4);
-    let config = TrainConfig {
-        steps: 5_000,
-        seed: 1,
-        ..TrainConfig::default()
-    };
-    let policy = learn::Policy::load(&finished(train(
-        Algorithm::BcLstm,
-        &demos,
-        &config,
-        &mut NoObserver,
-        None,
-    )))
-    .unwrap();
-    let eval = learn::evaluate(&policy, &demos).unwrap();
-    assert_eq!(eval.exact_match, 1.0, "{eval:?}");
+    fits_a_tiny_dataset_exactly(Algorithm::BcLstm, 5_000);
 }
 
 #[test]

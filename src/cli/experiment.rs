@@ -170,6 +170,8 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
         );
     }
     let queue = Mutex::new(cells.into_iter());
+    // Runs kept from the CSV, so the counter shows this invocation's progress.
+    let resumed = earlier.len();
     let results = Mutex::new(earlier);
     std::thread::scope(|s| {
         for _ in 0..args.jobs.max(1) {
@@ -226,7 +228,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                         }
                         println!(
                             "[{}/{total}] {} demos={} seed={}: exact match {:.2}, per-step {:.3}{}, {} traces in {:.0}s{}",
-                            r.len(),
+                            r.len() - resumed,
                             algorithm.name(),
                             demos,
                             seed,
