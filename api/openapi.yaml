@@ -386,8 +386,10 @@ paths:
       operationId: jobEvents
       summary: Server-sent events of a job's metrics.
       description: |
-        `status` (the Job) when its status changes, `progress` (the Progress) on every report while
-        it runs, and a last `end` (the final Job) once it has ended; then the stream closes.
+        `history` first (an array of Progress: the reports so far, evenly thinned to at most 2048,
+        when the job runs in this server), `status` (the Job) when its status changes, `progress`
+        (the Progress) on every report while it runs, and a last `end` (the final Job) once it
+        has ended; then the stream closes.
       x-scope: read
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
@@ -398,7 +400,7 @@ paths:
           content:
             text/event-stream:
               schema:
-                description: "One server-sent event: `data` holds JSON (the job's progress; the whole job in the last event, `end`)."
+                description: "One server-sent event: `data` holds JSON (the reports so far in `history`, the job's progress in `progress`, the whole job in `status` and the last event, `end`)."
                 type: object
                 properties:
                   event: {type: string}

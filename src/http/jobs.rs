@@ -336,16 +336,19 @@ pub async fn cancel(State(state): State<AppState>, PathId(id): PathId) -> ApiRes
 /// How often a stream re-reads the job when nothing wakes it.
 const EVENTS_POLL: Duration = Duration::from_secs(1);
 
-/// Server-sent events: `status` when the status changes, `progress` on every report while
-/// running, and a last `end` event with the final job when it has ended.
+/// Server-sent events: `history` first (the reports so far, when the job runs here, so a
+/// late subscriber draws the whole curve), `status` when the status changes, `progress` on
+/// every report while running, and a last `end` event with the final job when it has ended.
 pub async fn events(State(state): State<AppState>, PathId(id): PathId) -> ApiResult<Response> {
     let job = fetch(&state, id).await?;
     let rx = state.jobs.subscribe(id);
+    let history = state.jobs.live_history(id);
     struct S {
         state: AppState,
         id: i64,
         rx: tokio::sync::watch::Receiver<u64>,
         first: Option<JobRow>,
+        history: Vec<Progress>,
         last_status: Option<JobStatus>,
         last_step: Option<usize>,
         ended: bool,
@@ -356,6 +359,7 @@ pub async fn events(State(state): State<AppState>, PathId(id): PathId) -> ApiRes
         id,
         rx,
         first: Some(job),
+        history,
         last_status: None,
         last_step: None,
         ended: false,
@@ -364,6 +368,11 @@ pub async fn events(State(state): State<AppState>, PathId(id): PathId) -> ApiRes
     let stream = futures::stream::unfold(init, |mut s| async move {
         if s.ended {
             return None;
+        }
+        if !s.history.is_empty() {
+            let points = std::mem::take(&mut s.history);
+            let data = serde_json::to_string(&points).expect("progress serialises");
+            return Some((Ok(Event::default().event("history").data(data)), s));
         }
         loop {
             let job = match s.first.take() {

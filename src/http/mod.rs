@@ -5,6 +5,7 @@
 //! covers it ([`required_scope`]).
 
 pub mod auth;
+pub mod dashboard;
 pub mod datasets;
 pub mod extract;
 pub mod health;
@@ -76,8 +77,18 @@ impl AppState {
     }
 }
 
-/// Routes that need no token and are never refused for load (probes, scrapes, the spec).
-pub const PUBLIC: [&str; 4] = ["/healthz", "/readyz", "/metrics", "/openapi.json"];
+/// Routes that need no token and are never refused for load (probes, scrapes, the spec, and
+/// the dashboard's static assets: the page itself asks for a token).
+pub const PUBLIC: [&str; 8] = [
+    "/healthz",
+    "/readyz",
+    "/metrics",
+    "/openapi.json",
+    "/",
+    "/dashboard/app.js",
+    "/dashboard/style.css",
+    "/dashboard/favicon.svg",
+];
 
 /// The scope a route needs; `None` for the public routes.
 pub fn required_scope(method: &Method, path: &str) -> Option<Scope> {
@@ -135,6 +146,10 @@ fn routes() -> Routes {
         .at("/readyz", &[M::GET], get(health::readyz))
         .at("/metrics", &[M::GET], get(health::metrics))
         .at("/openapi.json", &[M::GET], get(health::openapi))
+        .at("/", &[M::GET], get(dashboard::index))
+        .at("/dashboard/app.js", &[M::GET], get(dashboard::app_js))
+        .at("/dashboard/style.css", &[M::GET], get(dashboard::style_css))
+        .at("/dashboard/favicon.svg", &[M::GET], get(dashboard::favicon))
         .at(
             "/v1/datasets",
             &[M::GET, M::POST],

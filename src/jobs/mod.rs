@@ -15,10 +15,12 @@ use crate::config::Config;
 use crate::learn::Progress;
 use crate::store::Db;
 
-/// What a running job shares with the outside: its latest progress and the flags that stop it.
+/// What a running job shares with the outside: its latest progress, the reports so far (for
+/// streams that join late), and the flags that stop it.
 #[derive(Debug, Default)]
 pub struct RunState {
     pub latest: Mutex<Option<Progress>>,
+    pub history: Mutex<History>,
     /// Cancel was asked for: the trainer stops at its next report.
     pub cancel: AtomicBool,
     /// The lease was lost (another attempt owns the job): stop and write nothing.
@@ -30,6 +32,55 @@ pub struct RunState {
 impl RunState {
     pub fn should_stop(&self) -> bool {
         self.cancel.load(Ordering::Relaxed) || self.lost.load(Ordering::Relaxed)
+    }
+
+    /// Takes a progress report from the trainer.
+    pub fn record(&self, progress: &Progress) {
+        *self.latest.lock().unwrap() = Some(progress.clone());
+        self.history.lock().unwrap().push(progress);
+    }
+}
+
+/// The progress reports of this attempt, evenly thinned to at most [`History::CAPACITY`]: a
+/// curve needs no more points than it has pixels, and a long job reports tens of thousands.
+#[derive(Debug, Clone)]
+pub struct History {
+    points: Vec<Progress>,
+    /// Every `stride`-th report is kept.
+    stride: usize,
+    seen: usize,
+}
+
+impl Default for History {
+    fn default() -> Self {
+        History {
+            points: Vec::new(),
+            stride: 1,
+            seen: 0,
+        }
+    }
+}
+
+impl History {
+    pub const CAPACITY: usize = 2048;
+
+    pub fn push(&mut self, progress: &Progress) {
+        self.seen += 1;
+        if (self.seen - 1) % self.stride != 0 {
+            return;
+        }
+        self.points.push(progress.clone());
+        if self.points.len() >= Self::CAPACITY {
+            self.points = std::mem::take(&mut self.points)
+                .into_iter()
+                .step_by(2)
+                .collect();
+            self.stride *= 2;
+        }
+    }
+
+    pub fn points(&self) -> &[Progress] {
+        &self.points
     }
 }
 
@@ -94,6 +145,15 @@ impl Jobs {
         p
     }
 
+    /// The progress reports so far of a job running in this process (empty otherwise).
+    pub fn live_history(&self, id: i64) -> Vec<Progress> {
+        let Some(run) = self.running.lock().unwrap().get(&id).cloned() else {
+            return Vec::new();
+        };
+        let points = run.history.lock().unwrap().points().to_vec();
+        points
+    }
+
     /// Asks a job running in this process to stop now (the database flag reaches it too,
     /// through the heartbeat, when it runs elsewhere).
     pub fn cancel_running(&self, id: i64) {
@@ -141,5 +201,36 @@ impl Jobs {
 
     pub fn db(&self) -> &Db {
         &self.db
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn report(step: usize) -> Progress {
+        Progress {
+            step,
+            total_steps: 100_000,
+            loss: 1.0,
+            kl: 1.0,
+            validation_exact_match: None,
+            best_validation_exact_match: None,
+            traces_per_second: 1.0,
+            eta_seconds: 1.0,
+        }
+    }
+
+    #[test]
+    fn a_long_history_is_thinned_evenly_from_the_first_report() {
+        let mut h = History::default();
+        for step in 1..=10_000 {
+            h.push(&report(step));
+        }
+        let steps: Vec<usize> = h.points().iter().map(|p| p.step).collect();
+        assert!(steps.len() < History::CAPACITY && steps.len() > History::CAPACITY / 4);
+        assert_eq!(steps[0], 1);
+        let gap = steps[1] - steps[0];
+        assert!(steps.windows(2).all(|w| w[1] - w[0] == gap), "{steps:?}");
     }
 }

@@ -150,7 +150,7 @@ struct Observer {
 
 impl TrainObserver for Observer {
     fn progress(&mut self, progress: &Progress) -> Control {
-        *self.run.latest.lock().unwrap() = Some(progress.clone());
+        self.run.record(progress);
         self.jobs.bump(self.job_id);
         if self.run.should_stop() {
             Control::Cancel

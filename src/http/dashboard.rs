@@ -1,0 +1,131 @@
+//! The dashboard: one static page (HTML, CSS, vanilla JS) compiled into the binary and served at
+//! `/`. The assets need no token: the page asks for one, keeps it in the browser's session
+//! storage and calls the API with it. Nothing is loaded from elsewhere, and the
+//! Content-Security-Policy says so to the browser.
+
+use std::sync::LazyLock;
+
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use sha2::{Digest, Sha256};
+
+/// Only this origin's scripts, styles, images and API; no inline script, no frames.
+pub const CONTENT_SECURITY_POLICY: &str = "default-src 'none'; script-src 'self'; \
+     style-src 'self'; img-src 'self'; connect-src 'self'; base-uri 'none'; \
+     form-action 'none'; frame-ancestors 'none'";
+
+struct Asset {
+    body: &'static [u8],
+    content_type: &'static str,
+    /// A strong validator: the browser revalidates (`no-cache`) and gets a 304 while the binary
+    /// is the same, and the new asset right after an upgrade.
+    etag: LazyLock<String>,
+}
+
+fn etag_of(body: &[u8]) -> String {
+    let digest = Sha256::digest(body);
+    let hex: String = digest[..12].iter().map(|b| format!("{b:02x}")).collect();
+    format!("\"{hex}\"")
+}
+
+macro_rules! asset {
+    ($file:literal, $content_type:literal) => {
+        Asset {
+            body: include_bytes!(concat!("dashboard/", $file)),
+            content_type: $content_type,
+            etag: LazyLock::new(|| etag_of(include_bytes!(concat!("dashboard/", $file)))),
+        }
+    };
+}
+
+static INDEX: Asset = asset!("index.html", "text/html; charset=utf-8");
+static APP_JS: Asset = asset!("app.js", "text/javascript; charset=utf-8");
+static STYLE_CSS: Asset = asset!("style.css", "text/css; charset=utf-8");
+static FAVICON: Asset = asset!("favicon.svg", "image/svg+xml");
+
+fn serve(asset: &Asset, request: &HeaderMap) -> Response {
+    let etag = asset.etag.as_str();
+    let fresh = request
+        .get(header::IF_NONE_MATCH)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.split(',').any(|t| t.trim() == etag || t.trim() == "*"));
+    let headers = [
+        (header::CACHE_CONTROL, HeaderValue::from_static("no-cache")),
+        (
+            header::ETAG,
+            HeaderValue::from_str(etag).expect("a hex etag is a header value"),
+        ),
+        (
+            header::CONTENT_SECURITY_POLICY,
+            HeaderValue::from_static(CONTENT_SECURITY_POLICY),
+        ),
+        (
+            header::X_CONTENT_TYPE_OPTIONS,
+            HeaderValue::from_static("nosniff"),
+        ),
+        (
+            header::REFERRER_POLICY,
+            HeaderValue::from_static("no-referrer"),
+        ),
+    ];
+    if fresh {
+        return (StatusCode::NOT_MODIFIED, headers).into_response();
+    }
+    (
+        StatusCode::OK,
+        headers,
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static(asset.content_type),
+        )],
+        asset.body,
+    )
+        .into_response()
+}
+
+pub async fn index(headers: HeaderMap) -> Response {
+    serve(&INDEX, &headers)
+}
+
+pub async fn app_js(headers: HeaderMap) -> Response {
+    serve(&APP_JS, &headers)
+}
+
+pub async fn style_css(headers: HeaderMap) -> Response {
+    serve(&STYLE_CSS, &headers)
+}
+
+pub async fn favicon(headers: HeaderMap) -> Response {
+    serve(&FAVICON, &headers)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_page_loads_only_assets_that_are_served_here() {
+        let html = std::str::from_utf8(INDEX.body).unwrap();
+        for route in [
+            "/dashboard/app.js",
+            "/dashboard/style.css",
+            "/dashboard/favicon.svg",
+        ] {
+            assert!(html.contains(route), "index.html does not use {route}");
+        }
+        // The CSP forbids inline script and style: the page must not rely on them.
+        assert!(!html.contains("<script>") && !html.contains("style="));
+        assert!(!html.contains("http://") && !html.contains("https://"));
+    }
+
+    #[test]
+    fn an_unchanged_asset_is_answered_304() {
+        let mut h = HeaderMap::new();
+        h.insert(
+            header::IF_NONE_MATCH,
+            HeaderValue::from_str(APP_JS.etag.as_str()).unwrap(),
+        );
+        assert_eq!(serve(&APP_JS, &h).status(), StatusCode::NOT_MODIFIED);
+        assert_eq!(serve(&APP_JS, &HeaderMap::new()).status(), StatusCode::OK);
+    }
+}
