@@ -10,8 +10,8 @@ info:
     Every error is `application/problem+json` (RFC 9457); a problem about a field of the request
     carries a JSON `pointer` to it (e.g. `/traces/3/steps/17/observation`).
 
-    Every route but `/healthz`, `/readyz`, `/metrics` and `/openapi.json` needs
-    `Authorization: Bearer <token>`. Scopes nest: `read` < `write` < `admin`. Each operation
+    Every route but `/healthz`, `/readyz`, `/metrics`, `/openapi.json` and the dashboard's
+    static assets (`/`, `/dashboard/*`) needs `Authorization: Bearer <token>`. Scopes nest: `read` < `write` < `admin`. Each operation
     names the scope it needs in `x-scope`.
 
     Listings are paginated with `?limit=` (1–500, default 50) and `?cursor=` (the `next_cursor`
@@ -34,6 +34,7 @@ tags:
   - name: policies
   - name: rollout
   - name: tokens
+  - name: dashboard
 
 paths:
   /healthz:
@@ -90,6 +91,78 @@ paths:
             application/json:
               schema: {type: object}
 
+  /:
+    get:
+      tags: [dashboard]
+      operationId: dashboard
+      summary: The dashboard page (it asks for a token and calls this API with it).
+      security: []
+      x-scope: none
+      responses:
+        "200":
+          description: "The asset, with `Cache-Control: no-cache`, an `ETag` and a `Content-Security-Policy` that allows this origin only."
+          headers:
+            ETag: {schema: {type: string}}
+            Content-Security-Policy: {schema: {type: string}}
+          content:
+            text/html:
+              schema: {type: string}
+        "304":
+          description: Unchanged since the `If-None-Match` ETag.
+  /dashboard/app.js:
+    get:
+      tags: [dashboard]
+      operationId: dashboardScript
+      summary: The dashboard's script.
+      security: []
+      x-scope: none
+      responses:
+        "200":
+          description: "The asset, with `Cache-Control: no-cache`, an `ETag` and a `Content-Security-Policy` that allows this origin only."
+          headers:
+            ETag: {schema: {type: string}}
+            Content-Security-Policy: {schema: {type: string}}
+          content:
+            text/javascript:
+              schema: {type: string}
+        "304":
+          description: Unchanged since the `If-None-Match` ETag.
+  /dashboard/style.css:
+    get:
+      tags: [dashboard]
+      operationId: dashboardStyle
+      summary: The dashboard's style sheet.
+      security: []
+      x-scope: none
+      responses:
+        "200":
+          description: "The asset, with `Cache-Control: no-cache`, an `ETag` and a `Content-Security-Policy` that allows this origin only."
+          headers:
+            ETag: {schema: {type: string}}
+            Content-Security-Policy: {schema: {type: string}}
+          content:
+            text/css:
+              schema: {type: string}
+        "304":
+          description: Unchanged since the `If-None-Match` ETag.
+  /dashboard/favicon.svg:
+    get:
+      tags: [dashboard]
+      operationId: dashboardIcon
+      summary: The dashboard's icon.
+      security: []
+      x-scope: none
+      responses:
+        "200":
+          description: "The asset, with `Cache-Control: no-cache`, an `ETag` and a `Content-Security-Policy` that allows this origin only."
+          headers:
+            ETag: {schema: {type: string}}
+            Content-Security-Policy: {schema: {type: string}}
+          content:
+            image/svg+xml:
+              schema: {type: string}
+        "304":
+          description: Unchanged since the `If-None-Match` ETag.
   /v1/datasets:
     get:
       tags: [datasets]

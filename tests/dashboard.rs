@@ -12,9 +12,9 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use base64::Engine;
-use rand::Rng;
 use common::{start, TestServer, ADMIN};
 use hilt::envs::bubblesort::{self, Env};
+use rand::Rng;
 use reqwest::Method;
 use serde_json::{json, Value};
 
@@ -144,15 +144,23 @@ impl Browser {
 
     async fn click(&self, css: &str) {
         let el = self.find(css).await;
-        self.cmd(Method::POST, &format!("/element/{el}/click"), Some(json!({})))
-            .await;
+        self.cmd(
+            Method::POST,
+            &format!("/element/{el}/click"),
+            Some(json!({})),
+        )
+        .await;
     }
 
     /// Clears a text field and types `text` into it, key by key.
     async fn type_into(&self, css: &str, text: &str) {
         let el = self.find(css).await;
-        self.cmd(Method::POST, &format!("/element/{el}/clear"), Some(json!({})))
-            .await;
+        self.cmd(
+            Method::POST,
+            &format!("/element/{el}/clear"),
+            Some(json!({})),
+        )
+        .await;
         self.cmd(
             Method::POST,
             &format!("/element/{el}/value"),
@@ -305,10 +313,7 @@ async fn a_newcomer_signs_in_watches_a_job_curve_grow_and_replays_a_rollout_step
             Duration::from_secs(10),
         )
         .await;
-    assert!(
-        refused.as_str().unwrap().contains("refused"),
-        "{refused}"
-    );
+    assert!(refused.as_str().unwrap().contains("refused"), "{refused}");
     assert_eq!(
         b.eval("return document.getElementById('login').open").await,
         true
@@ -346,7 +351,10 @@ async fn a_newcomer_signs_in_watches_a_job_curve_grow_and_replays_a_rollout_step
         .map(|c| std::str::from_utf8(c).unwrap())
         .collect::<Vec<_>>()
         .join(",");
-    assert!(shown.as_str().unwrap().contains(&steps), "{shown} lacks {steps}");
+    assert!(
+        shown.as_str().unwrap().contains(&steps),
+        "{shown} lacks {steps}"
+    );
 
     // Training jobs started through the API: the first one's curve grows in the page while
     // it runs; the second (queued behind it) makes the policy the viewer rolls out.
@@ -394,7 +402,10 @@ async fn a_newcomer_signs_in_watches_a_job_curve_grow_and_replays_a_rollout_step
     let first = b
         .eval("return Number(document.getElementById('chart-loss').dataset.firstStep)")
         .await;
-    assert!(first.as_u64().unwrap() <= 40, "the curve starts at step {first}");
+    assert!(
+        first.as_u64().unwrap() <= 40,
+        "the curve starts at step {first}"
+    );
     let val_points = b
         .eval("return Number(document.getElementById('chart-val').dataset.points)")
         .await;
@@ -516,7 +527,20 @@ async fn a_newcomer_signs_in_watches_a_job_curve_grow_and_replays_a_rollout_step
     let r = b
         .eval("return Object.assign({}, document.getElementById('rollout').dataset)")
         .await;
-    assert_eq!((r["position"].clone(), r["state"].clone()), (json!("1"), json!("done")));
+    assert_eq!(
+        (r["position"].clone(), r["state"].clone()),
+        (json!("1"), json!("done"))
+    );
+
+    // Everything the page loaded came from the server itself.
+    let loaded = b
+        .eval("return performance.getEntriesByType('resource').map(e => e.name)")
+        .await;
+    let loaded = loaded.as_array().unwrap();
+    assert!(!loaded.is_empty());
+    for url in loaded {
+        assert!(url.as_str().unwrap().starts_with(&s.url), "{url}");
+    }
 
     // The picture in the README: the policy's first swap, three procedures deep; the whole page.
     b.click("#timeline .chip[title*=\"swap\"]").await;
@@ -545,7 +569,11 @@ async fn the_dashboard_is_served_without_a_token_under_a_strict_content_security
     assert_eq!(page.status, 200);
     assert_eq!(page.content_type, "text/html; charset=utf-8");
     let csp = page.headers["content-security-policy"].to_str().unwrap();
-    for directive in ["default-src 'none'", "script-src 'self'", "connect-src 'self'"] {
+    for directive in [
+        "default-src 'none'",
+        "script-src 'self'",
+        "connect-src 'self'",
+    ] {
         assert!(csp.contains(directive), "{csp}");
     }
     assert_eq!(page.headers["x-content-type-options"], "nosniff");
@@ -557,7 +585,10 @@ async fn the_dashboard_is_served_without_a_token_under_a_strict_content_security
     ] {
         assert!(html.contains(path), "the page does not load {path}");
         let a = s.send(Method::GET, path, None, None, Vec::new()).await;
-        assert_eq!((a.status.as_u16(), a.content_type.as_str()), (200, content_type));
+        assert_eq!(
+            (a.status.as_u16(), a.content_type.as_str()),
+            (200, content_type)
+        );
         // Revalidated on every load, so an upgraded binary's assets show at once.
         assert_eq!(a.headers["cache-control"], "no-cache");
         let etag = a.headers["etag"].to_str().unwrap().to_string();

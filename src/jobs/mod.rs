@@ -66,7 +66,7 @@ impl History {
 
     pub fn push(&mut self, progress: &Progress) {
         self.seen += 1;
-        if (self.seen - 1) % self.stride != 0 {
+        if !(self.seen - 1).is_multiple_of(self.stride) {
             return;
         }
         self.points.push(progress.clone());

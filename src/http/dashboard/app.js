@@ -195,7 +195,7 @@ async function refresh() {
       }
       state.jobs.set(j.id, j);
       restoreCurve(j.id);
-      addPoint(j.id, j.progress, j.config);
+      addPoint(j.id, j.progress, j);
     }
     for (const id of [...state.jobs.keys()]) if (!jobs.some((j) => j.id === id)) state.jobs.delete(id);
     state.policies = new Map(policies.map((p) => [p.id, p]));
@@ -240,34 +240,39 @@ function restoreCurve(id) {
     if (saved && Array.isArray(saved.loss) && Array.isArray(saved.val)) {
       c.loss = saved.loss;
       c.val = saved.val;
+      c.attempt = saved.attempt;
     }
   } catch (_) { /* a corrupt entry is dropped */ }
 }
 
-function saveCurve(id, c) {
-  const now = Date.now();
+function saveCurve(id, c, now = Date.now()) {
   if (now - c.saved < 2000) return;
   c.saved = now;
   try {
-    sessionStorage.setItem(CURVES_KEY + id, JSON.stringify({ loss: c.loss, val: c.val }));
+    sessionStorage.setItem(CURVES_KEY + id, JSON.stringify({ loss: c.loss, val: c.val, attempt: c.attempt }));
   } catch (_) { /* storage full: the curve still lives in memory */ }
 }
 
-/** Records one progress report of job `id` (a report repeats the last validation score). */
-function addPoint(id, p, config) {
+/** Records one progress report of `job` (a report repeats the last validation score). */
+function addPoint(id, p, job) {
   if (!p || !(p.step > 0) || p.kl === null || p.kl === undefined) return;
   const c = curveOf(id);
-  // A job resumed from a checkpoint redoes the steps after it: drop what it will redo.
-  while (c.loss.length && c.loss[c.loss.length - 1][0] > p.step) c.loss.pop();
-  while (c.val.length && c.val[c.val.length - 1][0] > p.step) c.val.pop();
+  if (c.attempt !== undefined && job.attempt > c.attempt) {
+    // A new attempt resumes from a checkpoint and redoes the steps after it.
+    while (c.loss.length && c.loss[c.loss.length - 1][0] >= p.step) c.loss.pop();
+    while (c.val.length && c.val[c.val.length - 1][0] >= p.step) c.val.pop();
+  }
+  c.attempt = Math.max(c.attempt || 0, job.attempt || 0);
   const last = c.loss[c.loss.length - 1];
-  if (!last || last[0] < p.step) c.loss.push([p.step, p.kl]);
+  // An older report (a listing read before the last event) adds nothing.
+  if (last && last[0] >= p.step) return;
+  c.loss.push([p.step, p.kl]);
   if (p.validation_exact_match !== null && p.validation_exact_match !== undefined) {
-    const every = (config && config.eval_every) || 1;
+    const every = (job.config && job.config.eval_every) || 1;
     const lastVal = c.val[c.val.length - 1];
     const bucket = Math.floor(p.step / every);
     const newScore = !lastVal || Math.floor(lastVal[0] / every) !== bucket || lastVal[1] !== p.validation_exact_match;
-    if (newScore && (!lastVal || lastVal[0] < p.step)) c.val.push([p.step, p.validation_exact_match]);
+    if (newScore) c.val.push([p.step, p.validation_exact_match]);
   }
   if (c.loss.length > MAX_POINTS) c.loss = c.loss.filter((_, i) => i % 2 === 0 || i === c.loss.length - 1);
   saveCurve(id, c);
@@ -321,6 +326,7 @@ async function follow(id) {
     if (e.name === "AbortError") return;
   } finally {
     if (state.streams.get(id) === ctrl) state.streams.delete(id);
+    if (state.curves.has(id)) saveCurve(id, state.curves.get(id), Infinity);
   }
 }
 
@@ -344,21 +350,22 @@ function onEvent(id, { event, data }) {
   try { body = JSON.parse(data); } catch (_) { return; }
   const job = state.jobs.get(id);
   if (event === "history" && job && Array.isArray(body)) {
-    // The reports before this stream opened (the server keeps them while the job runs).
+    // The reports of this attempt before the stream opened (the server keeps them while the
+    // job runs): they replace what this page recorded from their first step on.
     const c = curveOf(id);
-    const known = c.loss.length ? c.loss[c.loss.length - 1][0] : 0;
-    if (body.length && body[0].step < known) { c.loss = []; c.val = []; }
-    for (const p of body) addPoint(id, p, job.config);
+    if (body.length) {
+      const from = body[0].step;
+      while (c.loss.length && c.loss[c.loss.length - 1][0] >= from) c.loss.pop();
+      while (c.val.length && c.val[c.val.length - 1][0] >= from) c.val.pop();
+    }
+    for (const p of body) addPoint(id, p, job);
   } else if (event === "progress" && job) {
     job.progress = body;
-    addPoint(id, body, job.config);
+    addPoint(id, body, job);
   } else if (event === "status" || event === "end") {
     state.jobs.set(id, body);
-    addPoint(id, body.progress, body.config);
-    if (event === "end") {
-      saveCurve(id, Object.assign(curveOf(id), { saved: 0 }));
-      refresh(); // its policy, and the next job to follow
-    }
+    addPoint(id, body.progress, body);
+    if (event === "end") refresh(); // its policy, and the next job to follow
   }
   scheduleRender();
 }
@@ -931,7 +938,10 @@ document.addEventListener("DOMContentLoaded", () => {
     if (ep.done || ep.failed) { pause(); seek(ep.frames.length - 1); } else play(0);
   });
   $("rw-slider").addEventListener("input", (e) => { pause(); seek(Number(e.target.value)); });
-  window.addEventListener("pagehide", endSession);
+  window.addEventListener("pagehide", () => {
+    endSession();
+    for (const [id, c] of state.curves) saveCurve(id, c, Infinity);
+  });
   renderEpisode();
   serverStatus();
   if (auth.token) start();
