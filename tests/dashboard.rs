@@ -207,17 +207,24 @@ impl Browser {
             .decode(b64.as_str().unwrap())
             .unwrap()
     }
-
-    async fn quit(mut self) {
-        self.cmd(Method::DELETE, "", None).await;
-        let _ = self.driver.kill();
-        let _ = self.driver.wait();
-    }
 }
 
 impl Drop for Browser {
-    // A failed assertion skips quit(): still stop the driver (and so its browser).
+    // A failed assertion skips quit(): still close the browser (killing chromedriver alone
+    // would leave Chromium running), with a plain blocking request since drop cannot await.
     fn drop(&mut self) {
+        use std::io::{Read, Write};
+        let rest = self.session.trim_start_matches("http://");
+        if let Some((host, path)) = rest.split_once('/') {
+            if let Ok(mut tcp) = std::net::TcpStream::connect(host) {
+                let _ = tcp.set_read_timeout(Some(Duration::from_secs(10)));
+                let _ = write!(
+                    tcp,
+                    "DELETE /{path} HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n"
+                );
+                let _ = tcp.read_to_end(&mut Vec::new());
+            }
+        }
         let _ = self.driver.kill();
         let _ = self.driver.wait();
     }
@@ -558,7 +565,7 @@ async fn a_newcomer_signs_in_watches_a_job_curve_grow_and_replays_a_rollout_step
         std::fs::write(&path, &png).unwrap();
         eprintln!("saved {}", path.display());
     }
-    b.quit().await;
+    drop(b); // closes the browser
     s.stop().await;
 }
 
