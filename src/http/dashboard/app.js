@@ -469,13 +469,9 @@ function renderCurves() {
   const j = state.jobs.get(state.selectedJob);
   const box = $("curves");
   box.dataset.jobId = j ? j.id : "";
-  if (!j) {
-    $("curves-title").textContent = "No job selected";
-    $("curves-status").replaceChildren();
-    drawChart($("chart-loss"), [], {});
-    drawChart($("chart-val"), [], {});
-    return;
-  }
+  // Without a job there is nothing to plot.
+  box.hidden = !j;
+  if (!j) return;
   const c = curveOf(j.id);
   $("curves-title").textContent = `Job #${j.id} · ${j.algorithm} on ${datasetName(j.dataset_id)}`;
   $("curves-status").replaceChildren(h("span", { class: `badge ${j.status}`, text: j.status }));
@@ -484,7 +480,7 @@ function renderCurves() {
     ? "Negative ELBO (KL) per trace, against training traces seen"
     : "Loss (cross-entropy) per trace, against training traces seen";
   $("curves-note").textContent = c.loss.length
-    ? `${fmtInt(c.loss.length)} reports, drawn from the job's live event stream while this page is open`
+    ? `${fmtInt(c.loss.length)} report${c.loss.length === 1 ? "" : "s"}, from the job's live event stream`
     : "Drawn from the job's live event stream while this page is open.";
   const total = (j.progress && j.progress.total_steps) || (j.config && j.config.steps) || 1;
   drawChart($("chart-loss"), c.loss, { xMax: total, cls: "", smooth: true });
