@@ -1,8 +1,8 @@
 //! The HTTP API v1 (axum): one module per resource, one [`AppState`].
 //!
 //! Every error is `application/problem+json` ([`crate::error::ApiError`]). Every route except
-//! the health, metrics and spec routes needs `Authorization: Bearer <token>` with a scope that
-//! covers it ([`required_scope`]).
+//! the health, metrics and spec routes and the dashboard's static assets ([`PUBLIC`]) needs
+//! `Authorization: Bearer <token>` with a scope that covers it ([`required_scope`]).
 
 pub mod auth;
 pub mod dashboard;
