@@ -2,6 +2,7 @@
 
 mod bench_serve;
 mod bench_train;
+mod client;
 mod experiment;
 mod gen;
 mod serve;
@@ -33,6 +34,18 @@ pub enum Command {
     Serve(crate::config::ServeArgs),
     /// Make, list and revoke API tokens.
     Token(token::TokenArgs),
+    /// Upload NDJSON traces to a dataset (or --create one first).
+    Upload(client::UploadArgs),
+    /// Queue a training job (--watch to follow it).
+    Train(client::TrainArgs),
+    /// Follow or list training jobs.
+    #[command(subcommand)]
+    Jobs(client::JobsCommand),
+    /// List trained policies.
+    Policies(client::PoliciesArgs),
+    /// Roll a policy out over the session API on a local environment and score it against
+    /// the teacher.
+    Rollout(client::RolloutArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -53,5 +66,10 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(Bench::Serve(args)) => bench_serve::run(args),
         Command::Serve(args) => serve::run(args),
         Command::Token(args) => token::run(args),
+        Command::Upload(args) => client::exit_on_error(client::commands::upload(args)),
+        Command::Train(args) => client::exit_on_error(client::commands::train(args)),
+        Command::Jobs(command) => client::exit_on_error(client::commands::jobs(command)),
+        Command::Policies(args) => client::exit_on_error(client::commands::policies(args)),
+        Command::Rollout(args) => client::exit_on_error(client::rollout::run(args)),
     }
 }

@@ -23,23 +23,46 @@ pub async fn healthz() -> Json<serde_json::Value> {
     Json(json!({"status": "ok"}))
 }
 
-/// The process can serve: the database answers.
+/// The process can serve: the database answers and, when workers are configured, at least one
+/// of them has looped recently (a worker that died or hangs stops beating).
 pub async fn readyz(State(state): State<AppState>) -> Response {
-    if state.db.ping().await {
-        Json(json!({"status": "ready"})).into_response()
-    } else {
-        ApiError::unavailable("the database does not answer").into_response()
+    let database = state.db.ping().await;
+    let configured = state.config.workers;
+    let alive = state.jobs.workers_alive();
+    let workers = json!({"configured": configured, "alive": alive});
+    if !database {
+        return ApiError::unavailable("the database does not answer")
+            .with_extension("workers", workers)
+            .into_response();
     }
+    if configured > 0 && alive == 0 {
+        return ApiError::unavailable(format!(
+            "none of the {configured} training workers has reported in the last {} s",
+            crate::jobs::WORKER_STALE.as_secs()
+        ))
+        .with_extension("workers", workers)
+        .into_response();
+    }
+    Json(json!({"status": "ready", "database": "ok", "workers": workers})).into_response()
 }
 
 pub async fn metrics(State(state): State<AppState>) -> Response {
+    // One small query per scrape; when the database does not answer, the jobs-by-status
+    // series are left out rather than failing the whole scrape.
+    let by_status = match crate::store::jobs::count_by_status(&state.db.reader).await {
+        Ok(rows) => Some(rows),
+        Err(e) => {
+            tracing::warn!(error = %e, "counting jobs by status for /metrics failed");
+            None
+        }
+    };
     (
         StatusCode::OK,
         [(
             header::CONTENT_TYPE,
             "text/plain; version=0.0.4; charset=utf-8",
         )],
-        state.metrics.render(&state),
+        state.metrics.render(&state, by_status.as_deref()),
     )
         .into_response()
 }

@@ -1,5 +1,5 @@
-//! Prometheus text metrics: request counts and latency histograms per route, and a few
-//! service gauges and counters.
+//! Prometheus text metrics: request counts and latency histograms per route, jobs by status,
+//! job durations, training speed, and a few service gauges and counters.
 
 use std::collections::HashMap;
 use std::fmt::Write;
@@ -14,25 +14,57 @@ use axum::response::Response;
 
 use super::AppState;
 
-/// Upper bounds of the latency buckets, in seconds.
+/// Upper bounds of the request latency buckets, in seconds.
 const BUCKETS: [f64; 14] = [
     50e-6, 100e-6, 200e-6, 500e-6, 1e-3, 2e-3, 5e-3, 10e-3, 25e-3, 50e-3, 0.1, 0.5, 1.0, 5.0,
 ];
 
-#[derive(Debug, Default, Clone)]
-struct Histogram {
-    counts: [u64; BUCKETS.len()],
+/// Upper bounds of the job duration buckets, in seconds: training runs take seconds to hours.
+pub const JOB_BUCKETS: [f64; 12] = [
+    1.0, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0, 3600.0, 7200.0, 14400.0,
+];
+
+#[derive(Debug, Clone)]
+pub struct Histogram {
+    bounds: &'static [f64],
+    counts: Vec<u64>,
     count: u64,
     sum: f64,
 }
 
 impl Histogram {
-    fn observe(&mut self, secs: f64) {
-        if let Some(i) = BUCKETS.iter().position(|b| secs <= *b) {
+    pub fn new(bounds: &'static [f64]) -> Histogram {
+        Histogram {
+            bounds,
+            counts: vec![0; bounds.len()],
+            count: 0,
+            sum: 0.0,
+        }
+    }
+
+    pub fn observe(&mut self, secs: f64) {
+        if let Some(i) = self.bounds.iter().position(|b| secs <= *b) {
             self.counts[i] += 1;
         }
         self.count += 1;
         self.sum += secs;
+    }
+
+    /// The `_bucket`, `_sum` and `_count` lines; `labels` is `k="v",…` (may be empty).
+    fn write(&self, out: &mut String, name: &str, labels: &str) {
+        let sep = if labels.is_empty() { "" } else { "," };
+        let mut cum = 0;
+        for (b, c) in self.bounds.iter().zip(&self.counts) {
+            cum += c;
+            let _ = writeln!(out, "{name}_bucket{{{labels}{sep}le=\"{b}\"}} {cum}");
+        }
+        let _ = writeln!(
+            out,
+            "{name}_bucket{{{labels}{sep}le=\"+Inf\"}} {}",
+            self.count
+        );
+        let _ = writeln!(out, "{name}_sum{{{labels}}} {}", self.sum);
+        let _ = writeln!(out, "{name}_count{{{labels}}} {}", self.count);
     }
 }
 
@@ -69,13 +101,14 @@ impl Metrics {
             None => stats
                 .latency
                 .entry(method.to_string())
-                .or_default()
+                .or_insert_with(|| Histogram::new(&BUCKETS))
                 .observe(secs),
         }
     }
 
-    /// The exposition text.
-    pub fn render(&self, state: &AppState) -> String {
+    /// The exposition text; `jobs_by_status` is the queue's `(status, count)` read at scrape
+    /// time (`None` when it could not be read).
+    pub fn render(&self, state: &AppState, jobs_by_status: Option<&[(String, i64)]>) -> String {
         let mut out = String::new();
         let routes = self.routes.lock().unwrap();
         let mut names: Vec<&String> = routes.keys().collect();
@@ -98,28 +131,10 @@ impl Metrics {
             let mut rows: Vec<_> = routes[*r].latency.iter().collect();
             rows.sort_by(|a, b| a.0.cmp(b.0));
             for (m, h) in rows {
-                let mut cum = 0;
-                for (b, c) in BUCKETS.iter().zip(h.counts) {
-                    cum += c;
-                    let _ = writeln!(
-                        out,
-                        "hilt_http_request_duration_seconds_bucket{{route=\"{r}\",method=\"{m}\",le=\"{b}\"}} {cum}"
-                    );
-                }
-                let _ = writeln!(
-                    out,
-                    "hilt_http_request_duration_seconds_bucket{{route=\"{r}\",method=\"{m}\",le=\"+Inf\"}} {}",
-                    h.count
-                );
-                let _ = writeln!(
-                    out,
-                    "hilt_http_request_duration_seconds_sum{{route=\"{r}\",method=\"{m}\"}} {}",
-                    h.sum
-                );
-                let _ = writeln!(
-                    out,
-                    "hilt_http_request_duration_seconds_count{{route=\"{r}\",method=\"{m}\"}} {}",
-                    h.count
+                h.write(
+                    &mut out,
+                    "hilt_http_request_duration_seconds",
+                    &format!("route=\"{r}\",method=\"{m}\""),
                 );
             }
         }
@@ -202,6 +217,39 @@ impl Metrics {
         ];
         for (name, help, v) in gauges {
             let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}");
+        }
+        if let Some(rows) = jobs_by_status {
+            out.push_str("# HELP hilt_jobs Jobs in the database, by status.\n");
+            out.push_str("# TYPE hilt_jobs gauge\n");
+            // Every status is listed, at 0 when no job has it, so a series never vanishes.
+            for status in crate::store::jobs::JobStatus::ALL {
+                let n = rows
+                    .iter()
+                    .find(|(s, _)| s == status.as_str())
+                    .map_or(0, |(_, n)| *n);
+                let _ = writeln!(out, "hilt_jobs{{status=\"{}\"}} {n}", status.as_str());
+            }
+        }
+        out.push_str(
+            "# HELP hilt_job_duration_seconds Wall time of the attempt that ended a job, by how it ended.\n",
+        );
+        out.push_str("# TYPE hilt_job_duration_seconds histogram\n");
+        for (status, h) in state.jobs.durations() {
+            h.write(
+                &mut out,
+                "hilt_job_duration_seconds",
+                &format!("status=\"{status}\""),
+            );
+        }
+        out.push_str(
+            "# HELP hilt_job_training_traces_per_second Training speed of each job running here, from its last progress report.\n",
+        );
+        out.push_str("# TYPE hilt_job_training_traces_per_second gauge\n");
+        for (job, tps) in state.jobs.training_speeds() {
+            let _ = writeln!(
+                out,
+                "hilt_job_training_traces_per_second{{job=\"{job}\"}} {tps}"
+            );
         }
         out
     }

@@ -11,6 +11,7 @@ pub mod health;
 pub mod jobs;
 pub mod metrics;
 pub mod policies;
+pub mod request_id;
 pub mod server;
 pub mod serving;
 pub mod sessions;
@@ -214,6 +215,7 @@ pub fn router(state: AppState) -> Router {
             state.clone(),
             metrics::record,
         ))
+        .layer(middleware::from_fn(request_id::track))
         .with_state(state)
 }
 

@@ -5,13 +5,15 @@
 
 mod worker;
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 use tokio::sync::{watch, Notify};
 
 use crate::config::Config;
+use crate::http::metrics::{Histogram, JOB_BUCKETS};
 use crate::learn::Progress;
 use crate::store::Db;
 
@@ -44,6 +46,10 @@ pub struct JobCounters {
     pub checkpoints: AtomicU64,
 }
 
+/// A worker that has not looped for this long counts as dead for `/readyz`. Workers loop at
+/// least every idle poll (2 s) and every job heartbeat (at most 1 s).
+pub const WORKER_STALE: Duration = Duration::from_secs(10);
+
 /// The job system: wakes workers, tracks running jobs, publishes live progress.
 pub struct Jobs {
     db: Db,
@@ -53,17 +59,25 @@ pub struct Jobs {
     /// Bumped on every progress report or status change of a job, to wake SSE streams.
     live: Mutex<HashMap<i64, watch::Sender<u64>>>,
     pub counters: JobCounters,
+    /// Per worker: milliseconds after `epoch` of its last loop (0: not started).
+    beats: Vec<AtomicU64>,
+    epoch: Instant,
+    /// Wall time of the attempts that ended jobs, by final status.
+    durations: Mutex<BTreeMap<&'static str, Histogram>>,
 }
 
 impl Jobs {
     pub fn new(db: Db, config: Arc<Config>) -> Arc<Jobs> {
         Arc::new(Jobs {
             db,
-            config,
             wake: Notify::new(),
             running: Mutex::new(HashMap::new()),
             live: Mutex::new(HashMap::new()),
             counters: JobCounters::default(),
+            beats: (0..config.workers).map(|_| AtomicU64::new(0)).collect(),
+            epoch: Instant::now(),
+            durations: Mutex::new(BTreeMap::new()),
+            config,
         })
     }
 
@@ -73,6 +87,8 @@ impl Jobs {
         self: &Arc<Self>,
         shutdown: watch::Receiver<bool>,
     ) -> Vec<tokio::task::JoinHandle<()>> {
+        // Counted alive from the start, before each task first runs.
+        (0..self.config.workers).for_each(|i| self.beat(i));
         (0..self.config.workers)
             .map(|i| {
                 let jobs = self.clone();
@@ -133,6 +149,59 @@ impl Jobs {
             base_ms: self.config.retry_backoff.as_millis() as i64,
             max_ms: 300_000,
         }
+    }
+
+    /// Worker `index` is looping.
+    fn beat(&self, index: usize) {
+        let now = self.epoch.elapsed().as_millis() as u64;
+        // At least 1, so that a beat at the epoch is not mistaken for "never".
+        self.beats[index].store(now.max(1), Ordering::Relaxed);
+    }
+
+    /// Worker `index` stopped on purpose (shutdown).
+    fn stopped(&self, index: usize) {
+        self.beats[index].store(0, Ordering::Relaxed);
+    }
+
+    /// Workers that have looped within [`WORKER_STALE`].
+    pub fn workers_alive(&self) -> usize {
+        let now = self.epoch.elapsed().as_millis() as u64;
+        let stale = WORKER_STALE.as_millis() as u64;
+        self.beats
+            .iter()
+            .map(|b| b.load(Ordering::Relaxed))
+            .filter(|&b| b > 0 && now.saturating_sub(b) <= stale)
+            .count()
+    }
+
+    /// Records how long the attempt that ended a job took.
+    fn observe_end(&self, status: crate::store::jobs::JobStatus, took: Duration) {
+        self.durations
+            .lock()
+            .unwrap()
+            .entry(status.as_str())
+            .or_insert_with(|| Histogram::new(&JOB_BUCKETS))
+            .observe(took.as_secs_f64());
+    }
+
+    /// Job duration histograms by final status.
+    pub fn durations(&self) -> Vec<(&'static str, Histogram)> {
+        let d = self.durations.lock().unwrap();
+        d.iter().map(|(k, h)| (*k, h.clone())).collect()
+    }
+
+    /// `(job id, traces per second)` of every job running here that has reported progress.
+    pub fn training_speeds(&self) -> Vec<(i64, f64)> {
+        let running = self.running.lock().unwrap();
+        let mut v: Vec<(i64, f64)> = running
+            .iter()
+            .filter_map(|(id, run)| {
+                let p = run.latest.lock().unwrap();
+                p.as_ref().map(|p| (*id, p.traces_per_second))
+            })
+            .collect();
+        v.sort_by_key(|(id, _)| *id);
+        v
     }
 
     pub fn running_count(&self) -> usize {

@@ -3,7 +3,7 @@
 
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use tokio::sync::watch;
@@ -25,6 +25,7 @@ pub(super) async fn run(jobs: Arc<Jobs>, index: usize, mut shutdown: watch::Rece
     let worker_id = format!("{}:{}:{index}", hostname(), std::process::id());
     tracing::info!(worker = %worker_id, "worker started");
     loop {
+        jobs.beat(index);
         if *shutdown.borrow() {
             break;
         }
@@ -33,7 +34,7 @@ pub(super) async fn run(jobs: Arc<Jobs>, index: usize, mut shutdown: watch::Rece
                 jobs.counters.claimed.fetch_add(1, Ordering::Relaxed);
                 let id = job.id;
                 tracing::info!(job = id, attempt = job.attempt, "job claimed");
-                if let Err(e) = run_job(&jobs, job, &mut shutdown).await {
+                if let Err(e) = run_job(&jobs, index, job, &mut shutdown).await {
                     tracing::error!(job = id, error = %format!("{e:#}"), "job bookkeeping failed");
                 }
             }
@@ -50,6 +51,7 @@ pub(super) async fn run(jobs: Arc<Jobs>, index: usize, mut shutdown: watch::Rece
             }
         }
     }
+    jobs.stopped(index);
     tracing::info!(worker = %worker_id, "worker stopped");
 }
 
@@ -200,9 +202,11 @@ impl TrainObserver for Observer {
 
 async fn run_job(
     jobs: &Arc<Jobs>,
+    index: usize,
     job: JobRow,
     shutdown: &mut watch::Receiver<bool>,
 ) -> anyhow::Result<()> {
+    let started = Instant::now();
     let (id, attempt) = (job.id, job.attempt);
     jobs.bump(id);
     let prepared = match prepare(jobs, &job).await {
@@ -210,7 +214,8 @@ async fn run_job(
         Err(e) => {
             let msg = format!("{e:#}");
             tracing::warn!(job = id, error = %msg, "job cannot start");
-            end(jobs, id, attempt, JobStatus::Failed, Some(&msg), None, None).await?;
+            let failed = (JobStatus::Failed, started);
+            end(jobs, id, attempt, failed, Some(&msg), None, None).await?;
             return Ok(());
         }
     };
@@ -257,7 +262,10 @@ async fn run_job(
         loop {
             tokio::select! {
                 res = &mut training => break res,
-                _ = beat.tick() => heartbeat(jobs, &run, id, attempt).await,
+                _ = beat.tick() => {
+                    jobs.beat(index);
+                    heartbeat(jobs, &run, id, attempt).await
+                }
                 _ = shutdown.changed() => {
                     // Checkpoint and stop; the job goes back to the queue below.
                     run.suspend.store(true, Ordering::Relaxed);
@@ -316,6 +324,7 @@ async fn run_job(
             if ok {
                 tx.commit().await?;
                 jobs.counters.succeeded.fetch_add(1, Ordering::Relaxed);
+                jobs.observe_end(JobStatus::Succeeded, started.elapsed());
                 tracing::info!(job = id, policy = policy_id, "job succeeded");
             } else {
                 tx.rollback().await?;
@@ -339,7 +348,7 @@ async fn run_job(
                 jobs,
                 id,
                 attempt,
-                JobStatus::Cancelled,
+                (JobStatus::Cancelled, started),
                 None,
                 None,
                 progress_json,
@@ -350,12 +359,12 @@ async fn run_job(
         Ok(Err(e)) => {
             let msg = format!("attempt {attempt}: training failed: {e:#}");
             tracing::warn!(job = id, error = %msg, "training failed");
-            fail_attempt(jobs, id, attempt, &msg, progress_json).await?;
+            fail_attempt(jobs, id, attempt, started, &msg, progress_json).await?;
         }
         Err(join) => {
             let msg = format!("attempt {attempt}: training panicked: {join}");
             tracing::error!(job = id, error = %msg);
-            fail_attempt(jobs, id, attempt, &msg, progress_json).await?;
+            fail_attempt(jobs, id, attempt, started, &msg, progress_json).await?;
         }
     }
     Ok(())
@@ -366,6 +375,7 @@ async fn fail_attempt(
     jobs: &Jobs,
     id: i64,
     attempt: i64,
+    started: Instant,
     msg: &str,
     progress_json: Option<&str>,
 ) -> anyhow::Result<()> {
@@ -382,6 +392,7 @@ async fn fail_attempt(
         Some(true) => tracing::info!(job = id, attempt, "job will be retried after a backoff"),
         Some(false) => {
             jobs.counters.failed.fetch_add(1, Ordering::Relaxed);
+            jobs.observe_end(JobStatus::Failed, started.elapsed());
             tracing::warn!(job = id, attempt, "job failed: no attempts left");
         }
         None => {
@@ -401,11 +412,12 @@ async fn job_cancel_requested(jobs: &Jobs, id: i64) -> bool {
     matches!(q::get(&jobs.db.reader, id).await, Ok(Some(j)) if j.cancel_requested)
 }
 
+/// Writes a job's final status; `status` comes with the start of the attempt ending it.
 async fn end(
     jobs: &Jobs,
     id: i64,
     attempt: i64,
-    status: JobStatus,
+    (status, started): (JobStatus, Instant),
     error: Option<&str>,
     policy_id: Option<i64>,
     progress_json: Option<&str>,
@@ -427,6 +439,7 @@ async fn end(
             _ => &jobs.counters.succeeded,
         };
         c.fetch_add(1, Ordering::Relaxed);
+        jobs.observe_end(status, started.elapsed());
     } else {
         jobs.counters.lost.fetch_add(1, Ordering::Relaxed);
         tracing::warn!(

@@ -21,6 +21,14 @@ pub enum JobStatus {
 }
 
 impl JobStatus {
+    pub const ALL: [JobStatus; 5] = [
+        JobStatus::Queued,
+        JobStatus::Running,
+        JobStatus::Succeeded,
+        JobStatus::Failed,
+        JobStatus::Cancelled,
+    ];
+
     pub fn as_str(&self) -> &'static str {
         match self {
             JobStatus::Queued => "queued",
@@ -176,6 +184,15 @@ pub async fn list<'e, E: Executor<'e, Database = Sqlite>>(
     .fetch_all(ex)
     .await?;
     rows.into_iter().map(decode).collect()
+}
+
+/// How many jobs have each status (statuses with none are left out).
+pub async fn count_by_status<'e, E: Executor<'e, Database = Sqlite>>(
+    ex: E,
+) -> sqlx::Result<Vec<(String, i64)>> {
+    sqlx::query_as("SELECT status, COUNT(*) FROM jobs GROUP BY status")
+        .fetch_all(ex)
+        .await
 }
 
 /// Claims the oldest runnable job: a queued one whose retry backoff (if any) is over. Bumps
