@@ -47,9 +47,11 @@ pub fn drain_events(buf: &mut String) -> Vec<SseEvent> {
 /// How progress is shown.
 enum View {
     Bar(ProgressBar),
-    /// Plain lines, at most one a second (and the last one), never the same step twice.
+    /// Plain lines, at most one a second, never the same step twice; the last report held
+    /// back is printed when the job ends.
     Lines {
         last: Option<(Instant, u64)>,
+        held: Option<String>,
     },
 }
 
@@ -95,7 +97,10 @@ impl View {
             );
             View::Bar(bar)
         } else {
-            View::Lines { last: None }
+            View::Lines {
+                last: None,
+                held: None,
+            }
         }
     }
 
@@ -109,17 +114,20 @@ impl View {
                 bar.set_position(step);
                 bar.set_message(summary(algorithm, p));
             }
-            View::Lines { last } => {
-                let shown = last.is_some_and(|(at, last_step)| {
-                    last_step == step || (at.elapsed() < Duration::from_secs(1) && step < total)
-                });
-                if shown {
+            View::Lines { last, held } => {
+                if last.is_some_and(|(_, shown)| shown == step) {
+                    return;
+                }
+                let summary = summary(algorithm, p);
+                let sep = if summary.is_empty() { "" } else { ", " };
+                let line = format!("job {id} running: step {step}/{total}{sep}{summary}");
+                if last.is_some_and(|(at, _)| at.elapsed() < Duration::from_secs(1)) {
+                    *held = Some(line);
                     return;
                 }
                 *last = Some((Instant::now(), step));
-                let summary = summary(algorithm, p);
-                let sep = if summary.is_empty() { "" } else { ", " };
-                println!("job {id} running: step {step}/{total}{sep}{summary}");
+                *held = None;
+                println!("{line}");
             }
         }
     }
@@ -132,9 +140,14 @@ impl View {
         }
     }
 
-    fn finish(&self) {
-        if let View::Bar(bar) = self {
-            bar.finish();
+    fn finish(&mut self) {
+        match self {
+            View::Bar(bar) => bar.finish(),
+            View::Lines { held, .. } => {
+                if let Some(line) = held.take() {
+                    println!("{line}");
+                }
+            }
         }
     }
 }
@@ -167,11 +180,9 @@ pub async fn watch(client: &Client, id: i64) -> anyhow::Result<()> {
                 }
                 "progress" => view.progress(id, &algorithm, &data),
                 "end" => {
-                    view.progress(
-                        id,
-                        &data["algorithm"].as_str().unwrap_or(""),
-                        &data["progress"],
-                    );
+                    if let View::Bar(_) = view {
+                        view.progress(id, &algorithm, &data["progress"]);
+                    }
                     view.finish();
                     return ended(id, &data);
                 }
