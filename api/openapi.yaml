@@ -10,6 +10,10 @@ info:
     Every error is `application/problem+json` (RFC 9457); a problem about a field of the request
     carries a JSON `pointer` to it (e.g. `/traces/3/steps/17/observation`).
 
+    Every answer carries an `x-request-id` header: the request's own `x-request-id` when it sent
+    one of 1–128 characters of `[A-Za-z0-9._:-]`, else one the server made. The server's log
+    names each request by it.
+
     Every route but `/healthz`, `/readyz`, `/metrics` and `/openapi.json` needs
     `Authorization: Bearer <token>`. Scopes nest: `read` < `write` < `admin`. Each operation
     names the scope it needs in `x-scope`.
@@ -53,7 +57,10 @@ paths:
     get:
       tags: [health]
       operationId: readyz
-      summary: The process can serve (its database answers).
+      summary: The process can serve (its database answers and a training worker is alive).
+      description: |
+        503 when the database does not answer, or when workers are configured and none has
+        looped in the last 10 s (a worker loops at least every 2 s, idle or training).
       security: []
       x-scope: none
       responses:
@@ -61,13 +68,35 @@ paths:
           description: Ready.
           content:
             application/json:
-              schema: {type: object, properties: {status: {const: ready}}}
-        "503": {$ref: "#/components/responses/Problem"}
+              schema:
+                type: object
+                required: [status, database, workers]
+                properties:
+                  status: {const: ready}
+                  database: {const: ok}
+                  workers: {$ref: "#/components/schemas/Workers"}
+        "503":
+          description: Not ready; the problem says why and carries `workers`.
+          content:
+            application/problem+json:
+              schema:
+                allOf:
+                  - {$ref: "#/components/schemas/Problem"}
+                  - type: object
+                    properties:
+                      workers: {$ref: "#/components/schemas/Workers"}
   /metrics:
     get:
       tags: [health]
       operationId: metrics
       summary: Prometheus metrics (text exposition format).
+      description: |
+        Among them: `hilt_http_requests_total` and `hilt_http_request_duration_seconds` (by
+        route template, method and status), `hilt_jobs{status}` (jobs in the database, read at
+        scrape time), `hilt_job_duration_seconds{status}` (wall time of the attempt that ended
+        a job), `hilt_job_training_traces_per_second{job}` (each job training here),
+        `hilt_sessions_open`, and counters of uploads, rollout steps, job outcomes and
+        checkpoints.
       security: []
       x-scope: none
       responses:
@@ -819,6 +848,12 @@ components:
         application/problem+json:
           schema: {$ref: "#/components/schemas/Problem"}
   schemas:
+    Workers:
+      type: object
+      required: [configured, alive]
+      properties:
+        configured: {type: integer, minimum: 0, description: "Training workers this process runs (`--workers`)."}
+        alive: {type: integer, minimum: 0, description: "Those that looped in the last 10 s."}
     Problem:
       type: object
       required: [type, title, status, detail]

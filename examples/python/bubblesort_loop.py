@@ -198,7 +198,7 @@ def main():
     ap.add_argument("--server", default=os.environ.get("HILT_SERVER", "http://127.0.0.1:8080"))
     ap.add_argument("--token", default=os.environ.get("HILT_TOKEN"))
     ap.add_argument("--demos", type=int, default=40)
-    ap.add_argument("--steps", type=int, default=10000, help="training traces to see")
+    ap.add_argument("--steps", type=int, default=8000, help="training traces to see")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()

@@ -50,6 +50,11 @@ pub struct JobCounters {
 /// least every idle poll (2 s) and every job heartbeat (at most 1 s).
 pub const WORKER_STALE: Duration = Duration::from_secs(10);
 
+/// A beat at `beat` ms is recent at `now` ms (0 is "never" or "stopped").
+fn beat_is_fresh(beat: u64, now: u64) -> bool {
+    beat > 0 && now.saturating_sub(beat) <= WORKER_STALE.as_millis() as u64
+}
+
 /// The job system: wakes workers, tracks running jobs, publishes live progress.
 pub struct Jobs {
     db: Db,
@@ -166,11 +171,9 @@ impl Jobs {
     /// Workers that have looped within [`WORKER_STALE`].
     pub fn workers_alive(&self) -> usize {
         let now = self.epoch.elapsed().as_millis() as u64;
-        let stale = WORKER_STALE.as_millis() as u64;
         self.beats
             .iter()
-            .map(|b| b.load(Ordering::Relaxed))
-            .filter(|&b| b > 0 && now.saturating_sub(b) <= stale)
+            .filter(|b| beat_is_fresh(b.load(Ordering::Relaxed), now))
             .count()
     }
 
@@ -210,5 +213,38 @@ impl Jobs {
 
     pub fn db(&self) -> &Db {
         &self.db
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_worker_counts_alive_only_while_it_beats() {
+        assert!(!beat_is_fresh(0, 5), "never beaten");
+        assert!(beat_is_fresh(1_000, 1_000 + 10_000));
+        assert!(
+            !beat_is_fresh(1_000, 1_000 + 10_001),
+            "stale past WORKER_STALE"
+        );
+    }
+
+    #[tokio::test]
+    async fn workers_are_alive_from_their_start_until_they_stop() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut config = Config::for_data_dir(dir.path());
+        config.workers = 2;
+        let db = Db::open(dir.path(), 1).await.unwrap();
+        let jobs = Jobs::new(db, Arc::new(config));
+        assert_eq!(jobs.workers_alive(), 0, "not started");
+        let (stop, rx) = watch::channel(false);
+        let handles = jobs.spawn_workers(rx);
+        assert_eq!(jobs.workers_alive(), 2);
+        stop.send(true).unwrap();
+        for h in handles {
+            h.await.unwrap();
+        }
+        assert_eq!(jobs.workers_alive(), 0, "stopped workers are not alive");
     }
 }
