@@ -80,9 +80,15 @@ async fn the_cli_uploads_trains_watches_lists_policies_and_rolls_out() {
     assert!(up.status.success(), "{}", stderr(&up));
     let out = stdout(&up);
     let dataset = number_after(&out, "created dataset ");
-    assert!(out.contains(&format!("uploaded 12 traces (")), "{out}");
     let ds = s.get(&format!("/v1/datasets/{dataset}")).await.json();
     assert_eq!(ds["trace_count"], 12);
+    let steps = ds["step_count"].as_i64().unwrap();
+    assert!(
+        out.contains(&format!(
+            "uploaded 12 traces ({steps} steps) to dataset {dataset}"
+        )),
+        "{out}"
+    );
 
     // Not a terminal: plain lines as the job goes, the last one the outcome.
     let train = hilt(

@@ -2,6 +2,9 @@
 //! it sends a sensible one), runs inside a tracing span carrying it, is logged once when it is
 //! answered (method, route, status, latency), and the id is echoed in the response.
 //!
+//! Successful rollout steps (`/step`, `/batch`, `/act`: thousands a second under load) are
+//! logged at debug level, every other answer at info, server errors as warnings.
+//!
 //! The log names the route's template (`/v1/sessions/{id}/step`), never the path itself, the
 //! query, the headers or the body: session ids, tokens and trace contents stay out of it.
 
@@ -14,6 +17,13 @@ use axum::response::Response;
 use tracing::Instrument;
 
 pub const HEADER: HeaderName = HeaderName::from_static("x-request-id");
+
+/// The rollout step routes, logged at debug level when they succeed.
+const HOT: [&str; 3] = [
+    "/v1/sessions/{id}/step",
+    "/v1/sessions/batch",
+    "/v1/policies/{id}/act",
+];
 
 /// Longest client-chosen id kept; a longer or odd one is replaced.
 const MAX_LEN: usize = 128;
@@ -52,6 +62,8 @@ pub async fn track(req: Request, next: Next) -> Response {
     span.in_scope(|| {
         if status >= 500 {
             tracing::warn!(status, latency_ms, "answered");
+        } else if status < 400 && HOT.contains(&route.as_str()) {
+            tracing::debug!(status, latency_ms, "answered");
         } else {
             tracing::info!(status, latency_ms, "answered");
         }
