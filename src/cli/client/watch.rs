@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use futures::StreamExt;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use reqwest::Method;
 use serde_json::Value;
 
@@ -89,7 +89,8 @@ fn eta(secs: f64) -> String {
 impl View {
     fn new() -> View {
         if std::io::stdout().is_terminal() {
-            let bar = ProgressBar::new(0);
+            // On stdout, where the outcome line goes too.
+            let bar = ProgressBar::with_draw_target(Some(0), ProgressDrawTarget::stdout());
             bar.set_style(
                 ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg}")
                     .expect("the template is valid")
@@ -142,7 +143,21 @@ impl View {
 
     fn finish(&mut self) {
         match self {
-            View::Bar(bar) => bar.finish(),
+            // The bar gives way to a plain line: a bar left on screen can share its last
+            // row with the outcome line on some terminals.
+            View::Bar(bar) => {
+                bar.finish_and_clear();
+                if bar.prefix().is_empty() {
+                    return; // the job had ended before the watch began
+                }
+                println!(
+                    "{}: step {}/{}, {}",
+                    bar.prefix(),
+                    bar.position(),
+                    bar.length().unwrap_or(0),
+                    bar.message()
+                );
+            }
             View::Lines { held, .. } => {
                 if let Some(line) = held.take() {
                     println!("{line}");
@@ -165,6 +180,7 @@ pub async fn watch(client: &Client, id: i64) -> anyhow::Result<()> {
     let mut view = View::new();
     let mut algorithm = String::new();
     let mut buf = String::new();
+    let mut newest = 0;
     while let Some(chunk) = stream.next().await {
         let chunk = chunk.context("reading the job's event stream")?;
         buf.push_str(&String::from_utf8_lossy(&chunk).replace("\r\n", "\n"));
@@ -174,11 +190,15 @@ pub async fn watch(client: &Client, id: i64) -> anyhow::Result<()> {
                 "status" => {
                     algorithm = data["algorithm"].as_str().unwrap_or_default().to_string();
                     view.status(id, &data);
-                    if data["status"] == "running" {
+                    if data["status"] == "running" && newer(&data["progress"], &mut newest) {
                         view.progress(id, &algorithm, &data["progress"]);
                     }
                 }
-                "progress" => view.progress(id, &algorithm, &data),
+                "progress" => {
+                    if newer(&data, &mut newest) {
+                        view.progress(id, &algorithm, &data);
+                    }
+                }
                 "end" => {
                     if let View::Bar(_) = view {
                         view.progress(id, &algorithm, &data["progress"]);
@@ -193,6 +213,17 @@ pub async fn watch(client: &Client, id: i64) -> anyhow::Result<()> {
     }
     view.finish();
     anyhow::bail!("the server closed the event stream of job {id} before the job ended")
+}
+
+/// A report worth showing: one with figures, past the newest shown. (Near the end of a run
+/// the stream can fall back from the live progress to the last one stored, a little older.)
+fn newer(p: &Value, newest: &mut u64) -> bool {
+    let step = p["step"].as_u64().unwrap_or(0);
+    if p["kl"].is_null() || step <= *newest {
+        return false;
+    }
+    *newest = step;
+    true
 }
 
 fn ended(id: i64, job: &Value) -> anyhow::Result<()> {
