@@ -411,7 +411,9 @@ pub async fn events(State(state): State<AppState>, PathId(id): PathId) -> ApiRes
                 let ev = Event::default().event("status").data(body.to_string());
                 return Some((Ok(ev), s));
             }
-            if step.is_some() && step != s.last_step {
+            // Only forward: as a run ends, its live progress is gone before its status changes
+            // and the stored one (the last heartbeat's) can be a little older.
+            if step.is_some() && step > s.last_step {
                 s.last_step = step;
                 let ev = Event::default()
                     .event("progress")
