@@ -194,13 +194,10 @@ pub async fn watch(client: &Client, id: i64) -> anyhow::Result<()> {
                         view.progress(id, &algorithm, &data["progress"]);
                     }
                 }
-                "progress" => {
-                    if newer(&data, &mut newest) {
-                        view.progress(id, &algorithm, &data);
-                    }
-                }
+                "progress" if newer(&data, &mut newest) => view.progress(id, &algorithm, &data),
                 "end" => {
                     if let View::Bar(_) = view {
+                        algorithm = data["algorithm"].as_str().unwrap_or_default().to_string();
                         view.progress(id, &algorithm, &data["progress"]);
                     }
                     view.finish();
