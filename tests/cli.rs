@@ -300,3 +300,40 @@ async fn watching_a_cancelled_job_exits_non_zero() {
     assert_eq!(stderr(&watch).trim(), format!("error: job {job} cancelled"));
     s.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn without_hilt_token_the_cli_reads_the_admin_token_from_the_data_dir() {
+    let s = common::start_with(|c| c.admin_token = None).await;
+    let token = std::fs::read_to_string(s.dir.path().join("admin-token")).unwrap();
+    let created = s
+        .send(
+            reqwest::Method::POST,
+            "/v1/datasets",
+            Some(token.trim()),
+            Some("application/json"),
+            br#"{"name":"d","preset":"bubblesort"}"#.to_vec(),
+        )
+        .await;
+    assert_eq!(created.status, 201);
+    let dataset = created.json()["id"].as_i64().unwrap();
+    let (url, dir) = (s.url.clone(), s.dir.path().to_path_buf());
+    let out = tokio::task::spawn_blocking(move || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_hilt"))
+            .args(["jobs", "list", "--dataset", &dataset.to_string()])
+            .arg("--data-dir")
+            .arg(&dir)
+            .env("HILT_SERVER", url)
+            .env_remove("HILT_TOKEN")
+            .output()
+            .unwrap()
+    })
+    .await
+    .unwrap();
+    assert!(out.status.success(), "{}", stderr(&out));
+    assert!(
+        stdout(&out).starts_with("   id  status"),
+        "{}",
+        stdout(&out)
+    );
+    s.stop().await;
+}
