@@ -47,9 +47,11 @@ class BubbleSortEnv:
         self.max_steps = max_steps
         self.values, self.p1, self.p2, self.steps = [], 0, 0, 0
 
-    def reset(self, seed=None, values=None):
-        rng = random.Random(seed)
+    def reset(self, *, seed=None, options=None):
+        """A random instance drawn from `seed`, or `options={"values": [...]}`."""
+        values = (options or {}).get("values")
         if values is None:
+            rng = random.Random(seed)
             n = rng.randint(MIN_LEN, MAX_LEN)
             values = [rng.randint(0, 9) for _ in range(n)]
         self.values, self.p1, self.p2, self.steps = list(values), 0, 0, 0
@@ -127,7 +129,7 @@ def demonstrate(values):
     """The teacher's demonstration on `values`: a trace as the API takes it, with the call
     stack decisions of every step as its annotation."""
     env = BubbleSortEnv()
-    env.reset(values=values)
+    env.reset(options={"values": values})
     stack = [{"name": "bubblesort", "tau": 0, "last": None}]
     steps, annotation = [], []
     while True:
