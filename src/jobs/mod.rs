@@ -5,13 +5,15 @@
 
 mod worker;
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 use tokio::sync::{watch, Notify};
 
 use crate::config::Config;
+use crate::http::metrics::{Histogram, JOB_BUCKETS};
 use crate::learn::Progress;
 use crate::store::Db;
 
@@ -95,6 +97,15 @@ pub struct JobCounters {
     pub checkpoints: AtomicU64,
 }
 
+/// A worker that has not looped for this long counts as dead for `/readyz`. Workers loop at
+/// least every idle poll (2 s) and every job heartbeat (at most 1 s).
+pub const WORKER_STALE: Duration = Duration::from_secs(10);
+
+/// A beat at `beat` ms is recent at `now` ms (0 is "never" or "stopped").
+fn beat_is_fresh(beat: u64, now: u64) -> bool {
+    beat > 0 && now.saturating_sub(beat) <= WORKER_STALE.as_millis() as u64
+}
+
 /// The job system: wakes workers, tracks running jobs, publishes live progress.
 pub struct Jobs {
     db: Db,
@@ -104,17 +115,25 @@ pub struct Jobs {
     /// Bumped on every progress report or status change of a job, to wake SSE streams.
     live: Mutex<HashMap<i64, watch::Sender<u64>>>,
     pub counters: JobCounters,
+    /// Per worker: milliseconds after `epoch` of its last loop (0: not started).
+    beats: Vec<AtomicU64>,
+    epoch: Instant,
+    /// Wall time of the attempts that ended jobs, by final status.
+    durations: Mutex<BTreeMap<&'static str, Histogram>>,
 }
 
 impl Jobs {
     pub fn new(db: Db, config: Arc<Config>) -> Arc<Jobs> {
         Arc::new(Jobs {
             db,
-            config,
             wake: Notify::new(),
             running: Mutex::new(HashMap::new()),
             live: Mutex::new(HashMap::new()),
             counters: JobCounters::default(),
+            beats: (0..config.workers).map(|_| AtomicU64::new(0)).collect(),
+            epoch: Instant::now(),
+            durations: Mutex::new(BTreeMap::new()),
+            config,
         })
     }
 
@@ -124,6 +143,8 @@ impl Jobs {
         self: &Arc<Self>,
         shutdown: watch::Receiver<bool>,
     ) -> Vec<tokio::task::JoinHandle<()>> {
+        // Counted alive from the start, before each task first runs.
+        (0..self.config.workers).for_each(|i| self.beat(i));
         (0..self.config.workers)
             .map(|i| {
                 let jobs = self.clone();
@@ -195,6 +216,57 @@ impl Jobs {
         }
     }
 
+    /// Worker `index` is looping.
+    fn beat(&self, index: usize) {
+        let now = self.epoch.elapsed().as_millis() as u64;
+        // At least 1, so that a beat at the epoch is not mistaken for "never".
+        self.beats[index].store(now.max(1), Ordering::Relaxed);
+    }
+
+    /// Worker `index` stopped on purpose (shutdown).
+    fn stopped(&self, index: usize) {
+        self.beats[index].store(0, Ordering::Relaxed);
+    }
+
+    /// Workers that have looped within [`WORKER_STALE`].
+    pub fn workers_alive(&self) -> usize {
+        let now = self.epoch.elapsed().as_millis() as u64;
+        self.beats
+            .iter()
+            .filter(|b| beat_is_fresh(b.load(Ordering::Relaxed), now))
+            .count()
+    }
+
+    /// Records how long the attempt that ended a job took.
+    fn observe_end(&self, status: crate::store::jobs::JobStatus, took: Duration) {
+        self.durations
+            .lock()
+            .unwrap()
+            .entry(status.as_str())
+            .or_insert_with(|| Histogram::new(&JOB_BUCKETS))
+            .observe(took.as_secs_f64());
+    }
+
+    /// Job duration histograms by final status.
+    pub fn durations(&self) -> Vec<(&'static str, Histogram)> {
+        let d = self.durations.lock().unwrap();
+        d.iter().map(|(k, h)| (*k, h.clone())).collect()
+    }
+
+    /// `(job id, traces per second)` of every job running here that has reported progress.
+    pub fn training_speeds(&self) -> Vec<(i64, f64)> {
+        let running = self.running.lock().unwrap();
+        let mut v: Vec<(i64, f64)> = running
+            .iter()
+            .filter_map(|(id, run)| {
+                let p = run.latest.lock().unwrap();
+                p.as_ref().map(|p| (*id, p.traces_per_second))
+            })
+            .collect();
+        v.sort_by_key(|(id, _)| *id);
+        v
+    }
+
     pub fn running_count(&self) -> usize {
         self.running.lock().unwrap().len()
     }
@@ -232,5 +304,31 @@ mod tests {
         assert_eq!(steps[0], 1);
         let gap = steps[1] - steps[0];
         assert!(steps.windows(2).all(|w| w[1] - w[0] == gap), "{steps:?}");
+    #[test]
+    fn a_worker_counts_alive_only_while_it_beats() {
+        assert!(!beat_is_fresh(0, 5), "never beaten");
+        assert!(beat_is_fresh(1_000, 1_000 + 10_000));
+        assert!(
+            !beat_is_fresh(1_000, 1_000 + 10_001),
+            "stale past WORKER_STALE"
+        );
+    }
+
+    #[tokio::test]
+    async fn workers_are_alive_from_their_start_until_they_stop() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut config = Config::for_data_dir(dir.path());
+        config.workers = 2;
+        let db = Db::open(dir.path(), 1).await.unwrap();
+        let jobs = Jobs::new(db, Arc::new(config));
+        assert_eq!(jobs.workers_alive(), 0, "not started");
+        let (stop, rx) = watch::channel(false);
+        let handles = jobs.spawn_workers(rx);
+        assert_eq!(jobs.workers_alive(), 2);
+        stop.send(true).unwrap();
+        for h in handles {
+            h.await.unwrap();
+        }
+        assert_eq!(jobs.workers_alive(), 0, "stopped workers are not alive");
     }
 }
