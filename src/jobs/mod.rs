@@ -304,6 +304,8 @@ mod tests {
         assert_eq!(steps[0], 1);
         let gap = steps[1] - steps[0];
         assert!(steps.windows(2).all(|w| w[1] - w[0] == gap), "{steps:?}");
+    }
+
     #[test]
     fn a_worker_counts_alive_only_while_it_beats() {
         assert!(!beat_is_fresh(0, 5), "never beaten");
