@@ -7,18 +7,54 @@ use std::time::Duration;
 
 use clap::Args;
 
-/// `hilt serve` flags; every one can also be set through the environment variable shown.
+/// Where the data lives; shared by `hilt serve` and `hilt worker`.
 #[derive(Args, Debug, Clone)]
-pub struct ServeArgs {
+pub struct StoreArgs {
     /// Directory holding the SQLite database and the generated admin token.
     #[arg(long, env = "HILT_DATA_DIR", default_value = "./hilt-data")]
     pub data_dir: PathBuf,
+}
+
+/// How training jobs run; shared by `hilt serve` and `hilt worker`, so that every process
+/// claiming from one queue can be given the same leases and retries.
+#[derive(Args, Debug, Clone)]
+pub struct JobArgs {
+    /// Training jobs run at once (each on its own thread); 0 with `serve`: a server that
+    /// only serves, leaving training to `hilt worker` processes.
+    #[arg(long, env = "HILT_WORKERS", default_value_t = 1)]
+    pub workers: usize,
+    /// Seconds a job's lease lasts without a heartbeat.
+    #[arg(long, env = "HILT_LEASE_SECS", default_value_t = 30)]
+    pub lease_secs: u64,
+    /// Failed attempts (lost lease or training error) after which a job fails for good.
+    #[arg(long, env = "HILT_MAX_ATTEMPTS", default_value_t = 3)]
+    pub max_attempts: u32,
+    /// Milliseconds a failed job waits before its first retry; doubled at every further
+    /// failure, at most five minutes.
+    #[arg(long, env = "HILT_RETRY_BACKOFF_MS", default_value_t = 2_000)]
+    pub retry_backoff_ms: u64,
+}
+
+/// `hilt worker` flags: a process that only trains, claiming jobs from the queue that a
+/// `hilt serve` on the same data directory fills.
+#[derive(Args, Debug, Clone)]
+pub struct WorkerArgs {
+    #[command(flatten)]
+    pub store: StoreArgs,
+    #[command(flatten)]
+    pub jobs: JobArgs,
+}
+
+/// `hilt serve` flags; every one can also be set through the environment variable shown.
+#[derive(Args, Debug, Clone)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    pub store: StoreArgs,
+    #[command(flatten)]
+    pub jobs: JobArgs,
     /// Address to listen on.
     #[arg(long, env = "HILT_ADDR", default_value = "127.0.0.1:8080")]
     pub addr: SocketAddr,
-    /// Training jobs run at once (each on its own thread).
-    #[arg(long, env = "HILT_WORKERS", default_value_t = 1)]
-    pub workers: usize,
     /// Largest trace upload, in bytes.
     #[arg(long, env = "HILT_MAX_UPLOAD_BYTES", default_value_t = 256 * 1024 * 1024)]
     pub max_upload_bytes: usize,
@@ -31,16 +67,6 @@ pub struct ServeArgs {
     /// A session unused for this many seconds is closed.
     #[arg(long, env = "HILT_SESSION_IDLE_SECS", default_value_t = 900)]
     pub session_idle_secs: u64,
-    /// Seconds a job's lease lasts without a heartbeat.
-    #[arg(long, env = "HILT_LEASE_SECS", default_value_t = 30)]
-    pub lease_secs: u64,
-    /// Failed attempts (lost lease or training error) after which a job fails for good.
-    #[arg(long, env = "HILT_MAX_ATTEMPTS", default_value_t = 3)]
-    pub max_attempts: u32,
-    /// Milliseconds a failed job waits before its first retry; doubled at every further
-    /// failure, at most five minutes.
-    #[arg(long, env = "HILT_RETRY_BACKOFF_MS", default_value_t = 2_000)]
-    pub retry_backoff_ms: u64,
     /// Seconds a graceful shutdown (SIGTERM, Ctrl-C) waits for in-flight requests and
     /// streams before closing them.
     #[arg(long, env = "HILT_SHUTDOWN_TIMEOUT_SECS", default_value_t = 15)]
@@ -84,8 +110,6 @@ pub struct Config {
 
 impl Config {
     pub fn from_args(args: ServeArgs) -> anyhow::Result<Config> {
-        anyhow::ensure!(args.lease_secs >= 2, "--lease-secs must be at least 2");
-        anyhow::ensure!(args.max_attempts >= 1, "--max-attempts must be at least 1");
         anyhow::ensure!(args.max_sessions >= 1, "--max-sessions must be at least 1");
         anyhow::ensure!(
             args.max_in_flight >= 1,
@@ -95,33 +119,40 @@ impl Config {
             args.request_timeout_secs >= 1,
             "--request-timeout-secs must be at least 1"
         );
-        let fault_checkpoint_pause = std::env::var("HILT_FAULT_CHECKPOINT_PAUSE_MS")
-            .ok()
-            .and_then(|v| v.parse::<u64>().ok())
-            .filter(|ms| *ms > 0)
-            .map(Duration::from_millis);
-        let lease = Duration::from_secs(args.lease_secs);
-        let admin_token = std::env::var("HILT_ADMIN_TOKEN")
-            .ok()
-            .filter(|t| !t.is_empty());
         Ok(Config {
-            data_dir: args.data_dir,
             addr: args.addr,
-            workers: args.workers,
             max_upload_bytes: args.max_upload_bytes,
             max_json_bytes: args.max_json_bytes,
             max_sessions: args.max_sessions,
             session_idle: Duration::from_secs(args.session_idle_secs.max(1)),
-            heartbeat: (lease / 5).clamp(Duration::from_millis(200), Duration::from_secs(1)),
-            lease,
-            max_attempts: args.max_attempts,
-            retry_backoff: Duration::from_millis(args.retry_backoff_ms),
             shutdown_timeout: Duration::from_secs(args.shutdown_timeout_secs),
             request_timeout: Duration::from_secs(args.request_timeout_secs),
             max_in_flight: args.max_in_flight,
-            fault_checkpoint_pause,
-            policy_cache: 32,
-            admin_token,
+            admin_token: std::env::var("HILT_ADMIN_TOKEN")
+                .ok()
+                .filter(|t| !t.is_empty()),
+            ..Config::for_jobs(args.store, args.jobs)?
+        })
+    }
+
+    /// The configuration of a process that trains: the store and the job settings from
+    /// flags, the HTTP settings at their defaults (a `hilt worker` serves nothing).
+    pub fn for_jobs(store: StoreArgs, jobs: JobArgs) -> anyhow::Result<Config> {
+        anyhow::ensure!(jobs.lease_secs >= 2, "--lease-secs must be at least 2");
+        anyhow::ensure!(jobs.max_attempts >= 1, "--max-attempts must be at least 1");
+        let lease = Duration::from_secs(jobs.lease_secs);
+        Ok(Config {
+            workers: jobs.workers,
+            heartbeat: (lease / 5).clamp(Duration::from_millis(200), Duration::from_secs(1)),
+            lease,
+            max_attempts: jobs.max_attempts,
+            retry_backoff: Duration::from_millis(jobs.retry_backoff_ms),
+            fault_checkpoint_pause: std::env::var("HILT_FAULT_CHECKPOINT_PAUSE_MS")
+                .ok()
+                .and_then(|v| v.parse::<u64>().ok())
+                .filter(|ms| *ms > 0)
+                .map(Duration::from_millis),
+            ..Config::for_data_dir(store.data_dir)
         })
     }
 

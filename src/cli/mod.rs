@@ -7,6 +7,7 @@ mod experiment;
 mod gen;
 mod serve;
 mod token;
+mod worker;
 
 use clap::{Parser, Subcommand};
 
@@ -32,6 +33,10 @@ pub enum Command {
     Bench(Bench),
     /// Run the HTTP service: datasets, training jobs, policies and rollouts on SQLite.
     Serve(crate::config::ServeArgs),
+    /// Train only: claim jobs from the queue of a data directory a `hilt serve` fills
+    /// (several worker processes can share it; run the server with `--workers 0` to keep
+    /// training off it).
+    Worker(crate::config::WorkerArgs),
     /// Make, list and revoke API tokens.
     Token(token::TokenArgs),
     /// Upload NDJSON traces to a dataset (or --create one first).
@@ -65,6 +70,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(Bench::Train(args)) => bench_train::run(args),
         Command::Bench(Bench::Serve(args)) => bench_serve::run(args),
         Command::Serve(args) => serve::run(args),
+        Command::Worker(args) => worker::run(args),
         Command::Token(args) => token::run(args),
         Command::Upload(args) => client::exit_on_error(client::commands::upload(args)),
         Command::Train(args) => client::exit_on_error(client::commands::train(args)),

@@ -1,0 +1,46 @@
+//! `hilt worker`: a process that only trains. It claims jobs from the queue of the database
+//! in the data directory, the one a `hilt serve` (perhaps started with `--workers 0`) fills,
+//! under the same leases, heartbeats, fencing and checkpoints as the server's own workers:
+//! several processes share one queue and each job runs once.
+
+use anyhow::Context;
+use tokio::sync::watch;
+
+use super::serve::{init_tracing, shutdown_signal};
+use crate::config::{Config, WorkerArgs};
+use crate::jobs::Jobs;
+use crate::store::{self, Db};
+
+/// Read connections: a worker reads its job's dataset and little else.
+const READERS: u32 = 2;
+
+pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
+    init_tracing();
+    let config = std::sync::Arc::new(Config::for_jobs(args.store, args.jobs)?);
+    anyhow::ensure!(config.workers >= 1, "--workers must be at least 1");
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?;
+    rt.block_on(async move {
+        let db = Db::open(&config.data_dir, READERS).await?;
+        let jobs = Jobs::new(db.clone(), config.clone());
+        let (stop, stop_rx) = watch::channel(false);
+        let handles = jobs.spawn_workers(stop_rx);
+        println!(
+            "hilt worker: {} training workers on {}",
+            config.workers,
+            store::db_path(&config.data_dir).display()
+        );
+        shutdown_signal().await;
+        // As in `serve`: running jobs checkpoint at their next batch and go back to the
+        // queue with their lease released, so another process resumes them at once.
+        tracing::info!("shutting down: checkpointing running jobs");
+        let _ = stop.send(true);
+        for h in handles {
+            let _ = h.await;
+        }
+        db.close().await;
+        Ok(())
+    })
+}
