@@ -23,6 +23,8 @@ fn train(
             traces,
             config,
             resume,
+            labelled: &[],
+            warm_start: None,
         },
         observer,
     )

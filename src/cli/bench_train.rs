@@ -58,6 +58,8 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
                     traces: &demos,
                     config: &config,
                     resume: None,
+                    labelled: &[],
+                    warm_start: None,
                 },
                 &mut NoObserver,
             )?;

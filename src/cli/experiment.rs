@@ -15,9 +15,6 @@ use crate::learn::{
 
 #[derive(Args, Debug)]
 pub struct ExperimentArgs {
-    /// The benchmark (only `bubblesort` for now).
-    #[arg(value_parser = ["bubblesort"])]
-    pub env: String,
     /// Numbers of training demonstrations, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "10,20,40,80")]
     pub demos: Vec<usize>,
@@ -195,6 +192,8 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                         traces,
                         config: &config,
                         resume: None,
+                        labelled: &[],
+                        warm_start: None,
                     },
                     &mut NoObserver,
                 )

@@ -22,6 +22,10 @@ pub struct GenArgs {
     /// Leave out the teacher's call-stack annotation (plain observation/action demos).
     #[arg(long)]
     pub no_annotation: bool,
+    /// DART: with this probability per step the environment executes a random action instead
+    /// of the teacher's; the trace records the teacher's intended action (see the README).
+    #[arg(long, default_value_t = 0.0, value_parser = parse_probability)]
+    pub dart_noise: f64,
     /// Write here instead of standard output.
     #[arg(long, short)]
     pub output: Option<std::path::PathBuf>,
@@ -37,7 +41,7 @@ pub fn run(args: GenArgs) -> anyhow::Result<()> {
         None => Box::new(std::io::stdout().lock()),
     };
     let mut out = std::io::BufWriter::new(out);
-    for trace in bubblesort::generate(args.traces, args.seed) {
+    for trace in bubblesort::generate_noisy(args.traces, args.seed, args.dart_noise) {
         let trace = if args.no_annotation {
             trace.without_annotation()
         } else {
@@ -48,4 +52,11 @@ pub fn run(args: GenArgs) -> anyhow::Result<()> {
     }
     out.flush()?;
     Ok(())
+}
+
+fn parse_probability(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(p) if (0.0..=1.0).contains(&p) => Ok(p),
+        _ => Err(format!("{s:?} is not a probability in [0, 1]")),
+    }
 }

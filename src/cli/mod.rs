@@ -4,6 +4,7 @@ mod bench_serve;
 mod bench_train;
 mod experiment;
 mod gen;
+mod interactive;
 mod serve;
 mod token;
 
@@ -24,8 +25,9 @@ pub struct Cli {
 pub enum Command {
     /// Generate demonstrations from a built-in teacher, as NDJSON (one trace a line).
     Gen(gen::GenArgs),
-    /// Reproduce the HVIL paper's Figure 1: exact match against the number of demos.
-    Experiment(experiment::ExperimentArgs),
+    /// Benchmarks of learning: exact match on held-out BubbleSort traces.
+    #[command(subcommand)]
+    Experiment(Experiment),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(Bench),
@@ -33,6 +35,14 @@ pub enum Command {
     Serve(crate::config::ServeArgs),
     /// Make, list and revoke API tokens.
     Token(token::TokenArgs),
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Experiment {
+    /// Reproduce the HVIL paper's Figure 1: exact match against the number of demos.
+    Bubblesort(experiment::ExperimentArgs),
+    /// Interactive imitation: exact match against expert cost for h-BC, DAgger and hg-DAgger.
+    Interactive(interactive::InteractiveArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -48,7 +58,8 @@ pub enum Bench {
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Gen(args) => gen::run(args),
-        Command::Experiment(args) => experiment::run(args),
+        Command::Experiment(Experiment::Bubblesort(args)) => experiment::run(args),
+        Command::Experiment(Experiment::Interactive(args)) => interactive::run(args),
         Command::Bench(Bench::Train(args)) => bench_train::run(args),
         Command::Bench(Bench::Serve(args)) => bench_serve::run(args),
         Command::Serve(args) => serve::run(args),

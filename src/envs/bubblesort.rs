@@ -6,11 +6,13 @@
 
 use rand::{Rng, SeedableRng};
 
+use crate::domain::ActionId;
 use crate::domain::{
     ActionSpec, Annotation, Decision, Hierarchy, HierarchySpec, ProcedureSpec, Schema, StepSpec,
     Trace, TraceSpec,
 };
-use crate::policy::executor::{CallStack, Choice, Decider, Frame, Guide, StepOutcome};
+use crate::learn::interactive::{DecisionRef, Episode, Expert, Rollout, Segment};
+use crate::policy::executor::{CallStack, Choice, Decider, Event, Frame, Guide, StepOutcome};
 
 pub const ACTIONS: [&str; 5] = ["ptr1left", "ptr1right", "ptr2left", "ptr2right", "swap"];
 pub const OBSERVATION_DIM: usize = 22;
@@ -147,49 +149,54 @@ struct Teacher<'a> {
     decisions: Vec<Decision>,
 }
 
+/// The teacher's decision for frame `f` in state `env`. Reactive on `(env, frame)`, so it can
+/// answer for any frame of any stack — the learner's too, which is how it labels rollouts.
+pub fn teacher_choice(env: &Env, h: &Hierarchy, f: &Frame) -> anyhow::Result<Choice> {
+    let name = h.procedure(f.proc).name.as_str();
+    let call = |callee: usize| Choice::Call { callee, arg: None };
+    Ok(match name {
+        // Alternate bubble, resetptr until the counter reaches 2n − 2.
+        "bubblesort" => {
+            if f.tau as usize >= 2 * env.len() - 2 {
+                Choice::Terminate
+            } else {
+                call(f.tau as usize % 2)
+            }
+        }
+        // ptr2right, then bstep until both pointers are at an end (at least once).
+        "bubble" => match f.tau {
+            0 => call(0),
+            1 => call(1),
+            _ if env.both_at_ends() => Choice::Terminate,
+            _ => call(1),
+        },
+        // lshift until both pointers are at an end (at least once).
+        "resetptr" => {
+            if f.tau >= 1 && env.both_at_ends() {
+                Choice::Terminate
+            } else {
+                call(0)
+            }
+        }
+        // swap if out of order, then rshift, then return.
+        "bstep" => match f.last {
+            None if env.values[env.p1] > env.values[env.p2] => call(0),
+            None | Some(0) => call(1),
+            Some(_) => Choice::Terminate,
+        },
+        // Move p1, then p2, then return.
+        "lshift" | "rshift" => match f.tau {
+            0 => call(0),
+            1 => call(1),
+            _ => Choice::Terminate,
+        },
+        other => anyhow::bail!("the BubbleSort teacher has no procedure {other:?}"),
+    })
+}
+
 impl Decider for Teacher<'_> {
     fn decide(&mut self, _stack: &CallStack, f: &Frame, _mask: &[bool]) -> anyhow::Result<Choice> {
-        let env = self.env;
-        let name = self.h.procedure(f.proc).name.as_str();
-        let call = |callee: usize| Choice::Call { callee, arg: None };
-        let choice = match name {
-            // Alternate bubble, resetptr until the counter reaches 2n − 2.
-            "bubblesort" => {
-                if f.tau as usize >= 2 * env.len() - 2 {
-                    Choice::Terminate
-                } else {
-                    call(f.tau as usize % 2)
-                }
-            }
-            // ptr2right, then bstep until both pointers are at an end (at least once).
-            "bubble" => match f.tau {
-                0 => call(0),
-                1 => call(1),
-                _ if env.both_at_ends() => Choice::Terminate,
-                _ => call(1),
-            },
-            // lshift until both pointers are at an end (at least once).
-            "resetptr" => {
-                if f.tau >= 1 && env.both_at_ends() {
-                    Choice::Terminate
-                } else {
-                    call(0)
-                }
-            }
-            // swap if out of order, then rshift, then return.
-            "bstep" => match f.last {
-                None if env.values[env.p1] > env.values[env.p2] => call(0),
-                None | Some(0) => call(1),
-                Some(_) => Choice::Terminate,
-            },
-            // Move p1, then p2, then return.
-            "lshift" | "rshift" => match f.tau {
-                0 => call(0),
-                1 => call(1),
-                _ => Choice::Terminate,
-            },
-            other => anyhow::bail!("the BubbleSort teacher has no procedure {other:?}"),
-        };
+        let choice = teacher_choice(self.env, self.h, f)?;
         self.decisions.push(match choice {
             Choice::Terminate => Decision::Return,
             Choice::Call { callee, arg } => Decision::Call {
@@ -205,7 +212,17 @@ impl Decider for Teacher<'_> {
 }
 
 /// Runs the teacher on `env` and returns its annotated demonstration.
-pub fn demonstrate(mut env: Env) -> Trace {
+pub fn demonstrate(env: Env) -> Trace {
+    demonstrate_noisy(env, 0.0, &mut rand::rngs::StdRng::seed_from_u64(0))
+}
+
+/// DART (Laskey et al. 2017): the teacher demonstrates on `env`, but at each step, with
+/// probability `noise`, the environment executes a uniformly random action instead of the
+/// teacher's. The trace records the teacher's *intended* action and decisions; the next
+/// observation is the one the *executed* action led to. So the trace stays valid — its
+/// annotation replays through the executor, which never looks at the environment — and a
+/// learner sees the states after a slip, each with the teacher's action from there.
+pub fn demonstrate_noisy(mut env: Env, noise: f64, rng: &mut impl Rng) -> Trace {
     let h = hierarchy();
     let schema = schema();
     let mut stack = CallStack::new(&h, &env.task(), usize::MAX);
@@ -230,7 +247,12 @@ pub fn demonstrate(mut env: Env) -> Trace {
                     action: Some(ACTIONS[action].to_string()),
                     arg: None,
                 });
-                env.act(action);
+                let executed = if noise > 0.0 && rng.random_bool(noise.min(1.0)) {
+                    rng.random_range(0..ACTIONS.len())
+                } else {
+                    action
+                };
+                env.act(executed);
             }
             StepOutcome::Finished => {
                 steps.push(StepSpec {
@@ -252,10 +274,129 @@ pub fn demonstrate(mut env: Env) -> Trace {
 
 /// `count` annotated teacher demonstrations on random instances drawn from `seed`.
 pub fn generate(count: usize, seed: u64) -> Vec<Trace> {
+    generate_noisy(count, seed, 0.0)
+}
+
+/// As [`generate`], with DART noise `noise` (see [`demonstrate_noisy`]). The instances are
+/// the same as [`generate`]'s for the same seed; the noise has its own stream.
+pub fn generate_noisy(count: usize, seed: u64, noise: f64) -> Vec<Trace> {
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut noise_rng = rand::rngs::StdRng::seed_from_u64(seed ^ 0xDA27_DA27);
     (0..count)
-        .map(|_| demonstrate(Env::random(&mut rng)))
+        .map(|_| demonstrate_noisy(Env::random(&mut rng), noise, &mut noise_rng))
         .collect()
+}
+
+impl Episode for Env {
+    fn task(&self) -> Vec<f32> {
+        Env::task(self)
+    }
+    fn observation(&self) -> Vec<f32> {
+        Env::observation(self).to_vec()
+    }
+    fn act(&mut self, action: ActionId, _arg: Option<u32>) {
+        Env::act(self, action)
+    }
+}
+
+/// The built-in teacher as a judge of a learner's rollout on instance `start`.
+///
+/// - `label`: [`teacher_choice`] for the learner's frame, in the state the learner was in.
+/// - `inspect_full`: the learner terminated by itself and the array is sorted.
+/// - `inspect_low` for subgoal `g` (`bubble` or `resetptr`): control came back to the root, and
+///   the segment ended in exactly the state (array and both pointers) the teacher's own `g`
+///   reaches from the segment's first state. For `bubble`: the pass carried the largest value
+///   not yet in place to its place and left both pointers at the end; for `resetptr`: both
+///   pointers back at the start, the array untouched.
+pub struct Judge {
+    pub start: Env,
+    h: Hierarchy,
+}
+
+impl Judge {
+    pub fn new(start: Env) -> Judge {
+        Judge {
+            start,
+            h: hierarchy(),
+        }
+    }
+
+    /// The state before each step, and after the last.
+    fn states(&self, rollout: &Rollout) -> Vec<Env> {
+        let mut env = self.start.clone();
+        let mut out = vec![env.clone()];
+        for s in &rollout.steps {
+            if let Some(a) = s.action {
+                env.act(a);
+            }
+            out.push(env.clone());
+        }
+        out
+    }
+
+    /// Where the teacher's own run of root callee `callee` from `env` ends.
+    fn teacher_subgoal(&self, mut env: Env, callee: usize) -> Option<Env> {
+        let h = &self.h;
+        let mut stack = CallStack::new(h, &env.task(), usize::MAX);
+        stack.apply(h, Choice::Call { callee, arg: None }).ok()?;
+        // Generous: a pass over 9 values takes 34 steps.
+        for _ in 0..10_000 {
+            if stack.frames().len() == 1 {
+                return Some(env);
+            }
+            let top = stack.top()?.clone();
+            let choice = teacher_choice(&env, h, &top).ok()?;
+            if let Event::Acted { action, .. } = stack.apply(h, choice).ok()? {
+                env.act(action);
+            }
+        }
+        None
+    }
+}
+
+impl Expert for Judge {
+    fn label(&self, rollout: &Rollout, at: DecisionRef) -> Choice {
+        let env = &self.states(rollout)[at.step];
+        let frame = &rollout.steps[at.step].decisions[at.decision].frame;
+        teacher_choice(env, &self.h, frame).expect("a BubbleSort frame")
+    }
+    fn inspect_full(&self, rollout: &Rollout) -> bool {
+        rollout.terminated && self.states(rollout).last().is_some_and(Env::is_sorted)
+    }
+    fn inspect_low(&self, rollout: &Rollout, segment: &Segment) -> bool {
+        let Some(end) = segment.returned_at else {
+            return false;
+        };
+        let states = self.states(rollout);
+        let start = states[segment.root.step].clone();
+        self.teacher_subgoal(start, segment.callee).as_ref() == Some(&states[end])
+    }
+}
+
+/// Random instances with the built-in teacher, for the interactive drivers.
+#[derive(Clone)]
+pub struct Teaching {
+    rng: rand::rngs::StdRng,
+}
+
+impl Teaching {
+    pub fn new(seed: u64) -> Teaching {
+        Teaching {
+            rng: rand::rngs::StdRng::seed_from_u64(seed),
+        }
+    }
+}
+
+impl crate::learn::interactive::Teaching for Teaching {
+    fn instance(&mut self) -> (Box<dyn Episode>, Box<dyn Expert>, usize) {
+        let env = Env::random(&mut self.rng);
+        // A rollout longer than the teacher's own cannot be right: cut it there.
+        let horizon = trace_len(&env.values);
+        (Box::new(env.clone()), Box::new(Judge::new(env)), horizon)
+    }
+    fn demonstrate(&mut self) -> Trace {
+        demonstrate(Env::random(&mut self.rng))
+    }
 }
 
 /// The array the teacher ends with when it sorts `values`.
@@ -303,6 +444,174 @@ mod tests {
         env.act(3);
         let o = env.observation();
         assert_eq!((o[11 + 1], o[21]), (1.0, 0.0));
+    }
+
+    use crate::learn::interactive::{dagger_feedback, hg_dagger_feedback, Feedback, RolloutStep};
+    use crate::policy::executor::Recording;
+
+    /// The teacher, or a teacher whose `bstep` never swaps, as a decider.
+    struct Acting<'a> {
+        env: &'a Env,
+        h: &'a Hierarchy,
+        never_swap: bool,
+    }
+    impl Decider for Acting<'_> {
+        fn decide(&mut self, _: &CallStack, f: &Frame, _: &[bool]) -> anyhow::Result<Choice> {
+            let c = teacher_choice(self.env, self.h, f)?;
+            let swap = Choice::Call {
+                callee: 0,
+                arg: None,
+            };
+            Ok(
+                if self.never_swap && self.h.procedure(f.proc).name == "bstep" && c == swap {
+                    Choice::Call {
+                        callee: 1,
+                        arg: None,
+                    }
+                } else {
+                    c
+                },
+            )
+        }
+    }
+
+    /// A learner's rollout, with the teacher (or its buggy twin) as the learner.
+    fn rollout_of(values: &[u8], never_swap: bool) -> Rollout {
+        let h = hierarchy();
+        let mut env = Env::new(values.to_vec());
+        let mut stack = CallStack::new(&h, &env.task(), 1_000);
+        let mut steps = Vec::new();
+        loop {
+            let observation = env.observation().to_vec();
+            let mut decisions = Vec::new();
+            let inner = Acting {
+                env: &env,
+                h: &h,
+                never_swap,
+            };
+            let outcome = stack
+                .run_step(
+                    &h,
+                    Guide::Free,
+                    &mut Recording {
+                        inner,
+                        out: &mut decisions,
+                    },
+                )
+                .unwrap();
+            steps.push(RolloutStep {
+                observation,
+                action: outcome.action(),
+                decisions,
+            });
+            match outcome {
+                StepOutcome::Act { action, .. } => env.act(action),
+                StepOutcome::Finished => break,
+            }
+        }
+        Rollout {
+            task: vec![values.len() as f32],
+            steps,
+            terminated: true,
+        }
+    }
+
+    #[test]
+    fn the_teachers_own_rollout_passes_every_inspection_and_every_label_agrees() {
+        let values = [4, 2, 7, 1];
+        let r = rollout_of(&values, false);
+        let judge = Judge::new(Env::new(values.to_vec()));
+        assert_eq!(
+            hg_dagger_feedback(&judge, &r),
+            vec![Feedback::FullInspection { passed: true }]
+        );
+        assert_eq!(r.segments().len(), 2 * values.len() - 2);
+        assert!(r.segments().iter().all(|s| judge.inspect_low(&r, s)));
+        let fb = dagger_feedback(&judge, &r);
+        assert_eq!(fb[0].cost() as usize, r.decisions().count());
+        assert!(fb[0]
+            .labels()
+            .iter()
+            .all(|l| r.decision(l.at).unwrap().choice == l.choice));
+    }
+
+    #[test]
+    fn a_bstep_that_never_swaps_fails_its_first_pass_and_gets_low_level_labels_there() {
+        let values = [3, 1, 2];
+        let h = hierarchy();
+        let r = rollout_of(&values, true);
+        let judge = Judge::new(Env::new(values.to_vec()));
+        let fb = hg_dagger_feedback(&judge, &r);
+        assert_eq!(fb[0], Feedback::FullInspection { passed: false });
+        // The root only counts passes, so every high-level label agrees with the learner...
+        let Feedback::HighLevelLabels { labels } = &fb[1] else {
+            panic!("{fb:?}")
+        };
+        assert_eq!(labels.len(), 2 * values.len() - 1);
+        assert!(labels
+            .iter()
+            .all(|l| r.decision(l.at).unwrap().choice == l.choice));
+        // ...and the first bubble pass, which should have swapped 3 and 1, fails inspection.
+        assert_eq!(
+            fb[2],
+            Feedback::LowLevelInspection {
+                segment: 0,
+                passed: false
+            }
+        );
+        let Feedback::LowLevelLabels { segment: 0, labels } = &fb[3] else {
+            panic!("{fb:?}")
+        };
+        let corrections: Vec<_> = labels
+            .iter()
+            .filter(|l| r.decision(l.at).unwrap().choice != l.choice)
+            .map(|l| {
+                let d = r.decision(l.at).unwrap();
+                crate::learn::interactive::choice_name(&h, &d.frame, l.choice)
+            })
+            .collect();
+        assert_eq!(corrections, vec![Some("swap")]);
+        assert_eq!(fb.len(), 4, "labelling stops at the first failed segment");
+    }
+
+    #[test]
+    fn feedback_that_labels_the_wrong_decisions_is_rejected_with_a_pointer() {
+        let h = hierarchy();
+        let r = rollout_of(&[2, 1], false);
+        let judge = Judge::new(Env::new(vec![2, 1]));
+        let below_root = r.decisions().find(|(_, d)| d.depth > 0).unwrap().0;
+        let bad = Feedback::HighLevelLabels {
+            labels: vec![crate::learn::interactive::Label {
+                at: below_root,
+                choice: judge.label(&r, below_root),
+            }],
+        };
+        assert_eq!(
+            bad.validate(&r, &h).unwrap_err().pointer,
+            "/labels/0/decision"
+        );
+        let fb = Feedback::LowLevelInspection {
+            segment: 99,
+            passed: true,
+        };
+        assert_eq!(fb.validate(&r, &h).unwrap_err().pointer, "/segment");
+        for f in dagger_feedback(&judge, &r) {
+            f.validate(&r, &h).unwrap();
+        }
+    }
+
+    #[test]
+    fn dart_traces_keep_the_teachers_intended_actions_and_replay() {
+        let h = hierarchy();
+        assert_eq!(generate_noisy(5, 3, 0.0), generate(5, 3));
+        let noisy = generate_noisy(30, 3, 0.3);
+        let clean = generate(30, 3);
+        let mut differ = 0;
+        for (n, c) in noisy.iter().zip(&clean) {
+            crate::policy::replay_annotation(&h, n).unwrap();
+            differ += usize::from(n.observations() != c.observations());
+        }
+        assert!(differ > 20, "only {differ} of 30 traces saw a slip");
     }
 
     #[test]

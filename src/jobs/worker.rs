@@ -245,6 +245,8 @@ async fn run_job(
             traces: &p.traces,
             config: &p.config,
             resume: p.resume.as_ref(),
+            labelled: &[],
+            warm_start: None,
         };
         learn::train(req, &mut observer)
     });

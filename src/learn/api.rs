@@ -163,6 +163,12 @@ pub struct TrainRequest<'a> {
     pub config: &'a TrainConfig,
     /// Resume from this checkpoint instead of starting at step 0.
     pub resume: Option<&'a Checkpoint>,
+    /// The teacher's labels on learner rollouts (interactive imitation), trained beside the
+    /// traces; HVIL only.
+    pub labelled: &'a [super::interactive::LabelledRollout],
+    /// Initialise the weights from this policy (a DAgger round retrains its predecessor); its
+    /// model sizes replace `config.model`.
+    pub warm_start: Option<&'a PolicyArtifact>,
 }
 
 /// Why training ended.

@@ -662,6 +662,51 @@ pub fn batch_loss(
     })
 }
 
+/// A teacher's label on a learner's decision: the observation and frame the learner decided
+/// in, and the teacher's choice (see [`super::interactive`]).
+pub type LabelledDecision<'a> = (&'a [f32], &'a Frame, Choice);
+
+/// `−Σ log p(choice | frame, observation)` of the generator over labelled decisions, with the
+/// generator's mask (no termination at τ = 0): the supervised term an annotated decision
+/// contributes, without the posterior (the learner's rollout is not a demonstration).
+pub fn labelled_loss(model: &HvilModel, labels: &[LabelledDecision]) -> Result<Tensor> {
+    let dev = Device::Cpu;
+    let h = &model.hierarchy;
+    let mut total: Option<Tensor> = None;
+    for k in 0..h.procedures().len() {
+        let mine: Vec<&LabelledDecision> = labels.iter().filter(|(_, f, _)| f.proc == k).collect();
+        if mine.is_empty() {
+            continue;
+        }
+        let n = mine.len();
+        let c = h.procedure(k).num_choices();
+        let mut x = Vec::new();
+        let mut mask = Vec::with_capacity(n * c);
+        let mut choices = Vec::with_capacity(n);
+        for (obs, frame, choice) in &mine {
+            executor::push_frame_features(h, frame, &mut x);
+            x.extend_from_slice(obs);
+            mask.push(if frame.tau == 0 { MASKED } else { 0.0 });
+            mask.extend(std::iter::repeat_n(0.0, c - 1));
+            choices.push(choice.index() as u32);
+        }
+        let width = x.len() / n;
+        let xs = Tensor::from_vec(x, (n, width), &dev)?;
+        let logits = (model.generator[k].forward(&xs)? + Tensor::from_vec(mask, (n, c), &dev)?)?;
+        let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
+        let idx = Tensor::from_vec(choices, (n, 1), &dev)?;
+        let nll = logp.gather(&idx, 1)?.sum_all()?.neg()?;
+        total = Some(match total {
+            None => nll,
+            Some(t) => (t + nll)?,
+        });
+    }
+    match total {
+        Some(t) => Ok(t),
+        None => Tensor::new(0f32, &dev),
+    }
+}
+
 /// Score-function weights in decision order (for tests that hold them fixed).
 #[cfg(test)]
 fn score_weights(batch: &BatchDecisions, kl_in_decision_order: &[f32]) -> Vec<f32> {

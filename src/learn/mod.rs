@@ -7,6 +7,7 @@
 mod api;
 pub mod baselines;
 pub mod hvil;
+pub mod interactive;
 pub mod kernels;
 pub mod lstm;
 pub mod params;

@@ -12,6 +12,7 @@ use rand::{Rng, SeedableRng};
 use super::api::*;
 use super::baselines::{BcLstm, BcLstmConfig, BcMlp, BcMlpConfig};
 use super::hvil::{self, HvilConfig, HvilModel};
+use super::interactive::LabelledRollout;
 use super::kernels;
 use super::params::{self, Adam, Params};
 use super::trained::{evaluate, Policy};
@@ -66,6 +67,8 @@ struct HvilLearner<'a> {
     model: HvilModel,
     params: Params,
     traces: Vec<&'a Trace>,
+    /// Training items past the traces: the teacher's labels on one learner rollout each.
+    labelled: Vec<Vec<hvil::LabelledDecision<'a>>>,
     /// The teacher's decisions of annotated traces.
     annotations: Vec<Option<Vec<Vec<Choice>>>>,
     baselines: std::sync::Mutex<hvil::ScoreBaselines>,
@@ -76,6 +79,32 @@ impl Learner for HvilLearner<'_> {
         &self.params
     }
     fn loss(&self, batch: &[usize], rng: &mut rand::rngs::StdRng) -> Result<LossOut> {
+        let n = self.traces.len();
+        let (batch, rollouts): (Vec<usize>, Vec<usize>) = batch.iter().partition(|&&i| i < n);
+        let labels: Vec<hvil::LabelledDecision> = rollouts
+            .iter()
+            .flat_map(|&i| self.labelled[i - n].iter().copied())
+            .collect();
+        let labelled = (!labels.is_empty())
+            .then(|| hvil::labelled_loss(&self.model, &labels))
+            .transpose()?;
+        let labelled_report = labelled
+            .as_ref()
+            .map(|l| l.to_scalar::<f32>().map(f64::from))
+            .transpose()?
+            .unwrap_or(0.0);
+        if batch.is_empty() {
+            let loss = match labelled {
+                Some(l) => l,
+                None => Tensor::new(0f32, &candle_core::Device::Cpu)?,
+            };
+            return Ok(LossOut {
+                loss,
+                report: labelled_report,
+                updates: Vec::new(),
+            });
+        }
+        let batch = batch.as_slice();
         let cpu = self.model.to_cpu()?;
         let traces: Vec<&Trace> = batch.iter().map(|&i| self.traces[i]).collect();
         let ann: Vec<_> = batch.iter().map(|&i| self.annotations[i].clone()).collect();
@@ -101,9 +130,13 @@ impl Learner for HvilLearner<'_> {
         } else {
             Vec::new()
         };
+        let loss = match labelled {
+            Some(lab) => (l.loss + lab)?,
+            None => l.loss,
+        };
         Ok(LossOut {
-            loss: l.loss,
-            report: l.kl_sum,
+            loss,
+            report: l.kl_sum + labelled_report,
             updates,
         })
     }
@@ -206,8 +239,14 @@ fn build<'a>(
     schema: &Schema,
     hierarchy: Option<&Hierarchy>,
     traces: Vec<&'a Trace>,
+    labelled: &'a [LabelledRollout],
     config: &TrainConfig,
 ) -> Result<Box<dyn Learner + 'a>> {
+    ensure!(
+        labelled.is_empty() || algorithm == Algorithm::Hvil,
+        "labelled rollouts train hierarchical (hvil) policies only: a label is a decision of \
+         the learner's call stack"
+    );
     let (params, vb) = Params::seeded(config.seed);
     let (td, od, na) = (
         schema.task_dim(),
@@ -229,10 +268,12 @@ fn build<'a>(
                 .collect::<Result<_>>()?;
             let model = HvilModel::new(model_cfg::<HvilConfig>(&config.model)?, h, od, vb)?;
             let baselines = std::sync::Mutex::new(hvil::ScoreBaselines::new(traces.len()));
+            let labelled = labelled.iter().map(|l| l.examples().collect()).collect();
             Box::new(HvilLearner {
                 model,
                 params,
                 traces,
+                labelled,
                 annotations,
                 baselines,
             })
@@ -523,10 +564,17 @@ fn check_config(c: &TrainConfig) -> Result<()> {
 }
 
 /// Splits the traces into training and validation sets, deterministically from the seed.
-fn split<'a>(traces: &'a [Trace], c: &TrainConfig) -> Result<(Vec<&'a Trace>, Vec<Trace>)> {
+fn split<'a>(
+    traces: &'a [Trace],
+    c: &TrainConfig,
+    has_labels: bool,
+) -> Result<(Vec<&'a Trace>, Vec<Trace>)> {
     let take = c.max_traces.unwrap_or(usize::MAX).min(traces.len());
     let mut all: Vec<&Trace> = traces[..take].iter().collect();
     if all.is_empty() {
+        if has_labels {
+            return Ok((all, Vec::new()));
+        }
         bail!("there are no traces to train on");
     }
     let mut n_val = (c.validation_split * all.len() as f64).round() as usize;
@@ -581,8 +629,40 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
     kernels::flush_denormals();
     let c = req.config;
     check_config(c)?;
-    let (train_set, validation) = split(req.traces, c)?;
-    let n_train = train_set.len();
+    let (train_set, validation) = split(req.traces, c, !req.labelled.is_empty())?;
+    // Labelled rollouts always train: validation is on demonstrations only.
+    let n_train = train_set.len() + req.labelled.len();
+    let model_override;
+    let c = match req.warm_start {
+        Some(ws) => {
+            ensure!(
+                ws.config.algorithm == req.algorithm,
+                "warm_start: the policy was trained with {}, not {}",
+                ws.config.algorithm.name(),
+                req.algorithm.name()
+            );
+            ensure!(
+                ws.config.schema == *req.schema
+                    && ws.config.hierarchy.as_ref() == req.hierarchy.map(|h| h.spec()),
+                "warm_start: the policy's schema or hierarchy differs from the dataset's"
+            );
+            // The warm policy's sizes win: its weights must fit the model.
+            model_override = TrainConfig {
+                model: Some(ws.config.model.clone()),
+                ..c.clone()
+            };
+            &model_override
+        }
+        None => c,
+    };
+    let warm = match req.warm_start {
+        Some(ws) => Some(
+            params::from_safetensors(&ws.weights)
+                .context("warm_start weights")?
+                .0,
+        ),
+        None => None,
+    };
     let total_steps = c.steps * c.restarts;
     let mut resume = match req.resume {
         Some(ckpt) => Some(read_checkpoint(ckpt)?),
@@ -606,8 +686,15 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
             req.schema,
             req.hierarchy,
             train_set.clone(),
+            req.labelled,
             &cfg,
         )?;
+        if let Some(w) = &warm {
+            learner
+                .params()
+                .load(w)
+                .context("warm_start: the policy's weights do not fit the model")?;
+        }
         model_config = learner.model_config();
         let mut adam = Adam::new(learner.params(), c.learning_rate, c.weight_decay);
         let mut st = match resume.take() {

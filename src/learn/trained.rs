@@ -9,7 +9,9 @@ use super::baselines::{self, BcLstm, BcLstmConfig, BcMlp, BcMlpConfig, CpuBcLstm
 use super::hvil::{self, CpuHvil, HvilConfig, HvilModel, PhpDecider};
 use super::params;
 use crate::domain::{Hierarchy, Trace};
-use crate::policy::executor::{CallStack, Choice, Decider, Frame, Guide, StepOutcome};
+use crate::policy::executor::{
+    CallStack, Choice, Decider, Frame, Guide, RecordedDecision, Recording, StepOutcome,
+};
 
 /// Longest rollout a session may take, in steps.
 pub const MAX_ROLLOUT_STEPS: usize = crate::domain::MAX_TRACE_STEPS;
@@ -167,6 +169,26 @@ impl Policy {
 
     /// Feeds one observation and returns the policy's greedy action.
     pub fn step(&self, state: &mut RolloutState, observation: &[f32]) -> Result<StepResult> {
+        self.step_inner(state, observation, None)
+    }
+
+    /// As [`Policy::step`], and appends the call-stack decisions the step took to `record`
+    /// (none for flat policies): what a teacher labels in interactive imitation.
+    pub fn step_recorded(
+        &self,
+        state: &mut RolloutState,
+        observation: &[f32],
+        record: &mut Vec<RecordedDecision>,
+    ) -> Result<StepResult> {
+        self.step_inner(state, observation, Some(record))
+    }
+
+    fn step_inner(
+        &self,
+        state: &mut RolloutState,
+        observation: &[f32],
+        record: Option<&mut Vec<RecordedDecision>>,
+    ) -> Result<StepResult> {
         let want = self.config.schema.observation_dim();
         if observation.len() != want {
             bail!(
@@ -182,8 +204,13 @@ impl Policy {
                 if stack.is_finished() {
                     bail!("the episode is over: the policy has terminated");
                 }
-                let mut d = PhpDecider::new(hierarchy, &cpu.generator, observation);
-                let outcome = stack.run_step(hierarchy, Guide::Free, &mut d)?;
+                let d = PhpDecider::new(hierarchy, &cpu.generator, observation);
+                let outcome = match record {
+                    None => stack.run_step(hierarchy, Guide::Free, &mut { d })?,
+                    Some(out) => {
+                        stack.run_step(hierarchy, Guide::Free, &mut Recording { inner: d, out })?
+                    }
+                };
                 let (action, arg) = match outcome {
                     StepOutcome::Act { action, arg } => (Some(action), arg),
                     StepOutcome::Finished => (None, None),

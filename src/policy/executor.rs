@@ -118,6 +118,38 @@ pub trait Decider {
         -> anyhow::Result<Choice>;
 }
 
+/// One decision as a rollout records it: the frame it was taken in and what was chosen.
+/// `depth` 0 is the root (the high level, in Le et al.'s terms).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecordedDecision {
+    pub depth: usize,
+    pub frame: Frame,
+    pub choice: Choice,
+}
+
+/// Wraps a decider and records every decision it takes (what a teacher later labels).
+pub struct Recording<'a, D> {
+    pub inner: D,
+    pub out: &'a mut Vec<RecordedDecision>,
+}
+
+impl<D: Decider> Decider for Recording<'_, D> {
+    fn decide(
+        &mut self,
+        stack: &CallStack,
+        frame: &Frame,
+        mask: &[bool],
+    ) -> anyhow::Result<Choice> {
+        let choice = self.inner.decide(stack, frame, mask)?;
+        self.out.push(RecordedDecision {
+            depth: stack.frames().len().saturating_sub(1),
+            frame: frame.clone(),
+            choice,
+        });
+        Ok(choice)
+    }
+}
+
 /// The call stack of one episode, with its step count.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CallStack {

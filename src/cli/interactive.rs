@@ -1,0 +1,363 @@
+//! `hilt experiment interactive`: exact match on held-out BubbleSort traces against the
+//! teacher's cumulative cost, for hierarchical behaviour cloning (more demonstrations), flat
+//! DAgger and hierarchically guided DAgger, all from the same initial annotated demos.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::Mutex;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::Args;
+
+use crate::envs::bubblesort;
+use crate::learn::interactive::{Interactive, Method};
+use crate::learn::{self, TrainConfig};
+
+#[derive(Args, Debug)]
+pub struct InteractiveArgs {
+    /// Seeds (each: its own initial demos, instances and training seed).
+    #[arg(long, default_value_t = 3)]
+    pub seeds: u64,
+    /// Initial annotated teacher demonstrations, shared by every method of a seed.
+    #[arg(long, default_value_t = 10)]
+    pub initial_demos: usize,
+    /// Rounds after the initial behaviour cloning.
+    #[arg(long, default_value_t = 4)]
+    pub rounds: usize,
+    /// Rollouts (DAgger, hg-DAgger) or new demonstrations (h-BC) per round.
+    #[arg(long, default_value_t = 5)]
+    pub episodes: usize,
+    /// Training traces of the initial behaviour cloning.
+    #[arg(long, default_value_t = 4_000)]
+    pub initial_steps: usize,
+    /// Training items (traces or labelled rollouts) of each round's warm retrain.
+    #[arg(long, default_value_t = 1_500)]
+    pub round_steps: usize,
+    #[arg(long, value_delimiter = ',', default_value = "h-bc,dagger,hg-dagger")]
+    pub methods: Vec<Method>,
+    /// Held-out test traces.
+    #[arg(long, default_value_t = 100)]
+    pub test: usize,
+    /// Runs at once (one core each).
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
+    /// Where `interactive.csv` and `interactive.svg` go.
+    #[arg(long, default_value = "results/interactive")]
+    pub out: PathBuf,
+}
+
+#[derive(Debug, Clone)]
+struct Row {
+    method: Method,
+    seed: u64,
+    round: usize,
+    cost: learn::interactive::Cost,
+    demos: usize,
+    labelled: usize,
+    rollouts_passed: usize,
+    exact_match: f64,
+    per_step_accuracy: f64,
+    seconds: f64,
+}
+
+fn evaluate(state: &Interactive, test: &[crate::domain::Trace]) -> Result<(f64, f64)> {
+    let policy = learn::Policy::load(&state.policy)?;
+    let e = learn::evaluate(&policy, test)?;
+    Ok((e.exact_match, e.per_step_accuracy))
+}
+
+pub fn run(args: InteractiveArgs) -> Result<()> {
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let schema = bubblesort::schema();
+    let h = bubblesort::hierarchy();
+    // The same test set as `experiment bubblesort`.
+    let test = bubblesort::generate(args.test, 1_000_003);
+    let config = |seed: u64, steps: usize| TrainConfig {
+        steps,
+        seed,
+        ..TrainConfig::default()
+    };
+    let csv = args.out.join("interactive.csv");
+    let rows: Mutex<Vec<Row>> = Mutex::new(Vec::new());
+    let save = |rows: &Mutex<Vec<Row>>| -> Result<()> {
+        let mut r = rows.lock().unwrap().clone();
+        r.sort_by_key(|r| (r.method.name(), r.seed, r.round));
+        write_csv(&csv, &r)
+    };
+
+    // The initial h-BC per seed, shared by every method (Algorithm 2, line 2).
+    let initial: Vec<(bubblesort::Teaching, Interactive, f64)> =
+        parallel((0..args.seeds).collect(), args.jobs, |seed| -> Result<_> {
+            let started = Instant::now();
+            let mut teaching = bubblesort::Teaching::new(20_000 + seed);
+            let state = Interactive::start(
+                Method::HBc,
+                &schema,
+                &h,
+                &mut teaching,
+                args.initial_demos,
+                &config(seed, args.initial_steps),
+            )?;
+            let (em, acc) = evaluate(&state, &test)?;
+            eprintln!(
+                "seed {seed}: initial h-BC on {} demos: exact match {em:.2} ({:.0} s)",
+                args.initial_demos,
+                started.elapsed().as_secs_f64()
+            );
+            Ok((teaching, state, acc))
+        })?;
+
+    let tasks: Vec<(u64, Method)> = (0..args.seeds)
+        .flat_map(|s| args.methods.iter().map(move |&m| (s, m)))
+        .collect();
+    parallel(tasks, args.jobs, |(seed, method)| -> Result<()> {
+        let started = Instant::now();
+        let (teaching, state, _) = &initial[seed as usize];
+        let mut teaching = teaching.clone();
+        let mut state = state.clone();
+        state.method = method;
+        let mut passed = 0;
+        for round in 0..=args.rounds {
+            if round > 0 {
+                let r = state.round(
+                    &schema,
+                    &h,
+                    &mut teaching,
+                    args.episodes,
+                    &config(seed * 1_000 + round as u64, args.round_steps),
+                )?;
+                passed = r.passed;
+            }
+            let (exact_match, per_step_accuracy) = evaluate(&state, &test)?;
+            eprintln!(
+                "{} seed {seed} round {round}: {} labels, {} inspections → exact match {exact_match:.2}",
+                method.name(),
+                state.cost.labels(),
+                state.cost.inspections()
+            );
+            rows.lock().unwrap().push(Row {
+                method,
+                seed,
+                round,
+                cost: state.cost,
+                demos: state.demos.len(),
+                labelled: state.labelled.len(),
+                rollouts_passed: passed,
+                exact_match,
+                per_step_accuracy,
+                seconds: started.elapsed().as_secs_f64(),
+            });
+            save(&rows)?;
+        }
+        Ok(())
+    })?;
+    let rows = rows.into_inner().unwrap();
+    print_table(&rows, &args.methods, args.rounds);
+    plot(&args.out.join("interactive.svg"), &rows, &args.methods)?;
+    eprintln!("wrote {} and interactive.svg", csv.display());
+    Ok(())
+}
+
+/// Runs `f` over `items` on `jobs` threads; the results in item order.
+fn parallel<I: Send, T: Send>(
+    items: Vec<I>,
+    jobs: usize,
+    f: impl Fn(I) -> Result<T> + Sync,
+) -> Result<Vec<T>> {
+    let n = items.len();
+    let queue = Mutex::new(items.into_iter().enumerate().collect::<Vec<_>>());
+    let out: Mutex<Vec<Option<T>>> = Mutex::new((0..n).map(|_| None).collect());
+    std::thread::scope(|s| -> Result<()> {
+        let handles: Vec<_> = (0..jobs.max(1))
+            .map(|_| {
+                s.spawn(|| -> Result<()> {
+                    loop {
+                        let next = {
+                            let mut q = queue.lock().unwrap();
+                            if q.is_empty() {
+                                None
+                            } else {
+                                Some(q.remove(0))
+                            }
+                        };
+                        let Some((i, item)) = next else {
+                            return Ok(());
+                        };
+                        let r = f(item)?;
+                        out.lock().unwrap()[i] = Some(r);
+                    }
+                })
+            })
+            .collect();
+        for h in handles {
+            h.join().expect("an experiment thread panicked")?;
+        }
+        Ok(())
+    })?;
+    Ok(out
+        .into_inner()
+        .unwrap()
+        .into_iter()
+        .map(|r| r.expect("every item ran"))
+        .collect())
+}
+
+fn write_csv(path: &std::path::Path, rows: &[Row]) -> Result<()> {
+    let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);
+    writeln!(
+        f,
+        "method,seed,round,labels,high_level_labels,low_level_labels,full_labels,\
+         full_inspections,low_level_inspections,demos,labelled_rollouts,rollouts_passed,\
+         exact_match,per_step_accuracy,seconds"
+    )?;
+    for r in rows {
+        let c = &r.cost;
+        writeln!(
+            f,
+            "{},{},{},{},{},{},{},{},{},{},{},{},{:.4},{:.4},{:.1}",
+            r.method.name(),
+            r.seed,
+            r.round,
+            c.labels(),
+            c.high_level_labels,
+            c.low_level_labels,
+            c.full_labels,
+            c.full_inspections,
+            c.low_level_inspections,
+            r.demos,
+            r.labelled,
+            r.rollouts_passed,
+            r.exact_match,
+            r.per_step_accuracy,
+            r.seconds
+        )?;
+    }
+    f.flush()?;
+    Ok(())
+}
+
+/// Per method and round: mean labels, mean inspections, exact match mean [min, max].
+struct Cell {
+    method: Method,
+    round: usize,
+    labels: f64,
+    inspections: f64,
+    mean: f64,
+    min: f64,
+    max: f64,
+    seeds: usize,
+}
+
+fn summarize(rows: &[Row], methods: &[Method], rounds: usize) -> Vec<Cell> {
+    let mut out = Vec::new();
+    for &m in methods {
+        for round in 0..=rounds {
+            let rs: Vec<&Row> = rows
+                .iter()
+                .filter(|r| r.method == m && r.round == round)
+                .collect();
+            if rs.is_empty() {
+                continue;
+            }
+            let n = rs.len() as f64;
+            let em = rs.iter().map(|r| r.exact_match);
+            out.push(Cell {
+                method: m,
+                round,
+                labels: rs.iter().map(|r| r.cost.labels() as f64).sum::<f64>() / n,
+                inspections: rs.iter().map(|r| r.cost.inspections() as f64).sum::<f64>() / n,
+                mean: em.clone().sum::<f64>() / n,
+                min: em.clone().fold(f64::INFINITY, f64::min),
+                max: em.fold(f64::NEG_INFINITY, f64::max),
+                seeds: rs.len(),
+            });
+        }
+    }
+    out
+}
+
+fn print_table(rows: &[Row], methods: &[Method], rounds: usize) {
+    println!(
+        "| method | round | labels (mean) | inspections (mean) | exact match (mean [min, max]) |"
+    );
+    println!("|---|---:|---:|---:|---|");
+    for c in summarize(rows, methods, rounds) {
+        println!(
+            "| {} | {} | {:.0} | {:.0} | {:.3} [{:.2}, {:.2}]{} |",
+            c.method.name(),
+            c.round,
+            c.labels,
+            c.inspections,
+            c.mean,
+            c.min,
+            c.max,
+            if c.seeds < 3 {
+                format!(" ({} seeds)", c.seeds)
+            } else {
+                String::new()
+            }
+        );
+    }
+}
+
+fn plot(path: &std::path::Path, rows: &[Row], methods: &[Method]) -> Result<()> {
+    use plotters::prelude::*;
+    let rounds = rows.iter().map(|r| r.round).max().unwrap_or(0);
+    let summary = summarize(rows, methods, rounds);
+    let max_x = rows
+        .iter()
+        .map(|r| r.cost.labels() as f64)
+        .fold(1.0, f64::max);
+    let root = SVGBackend::new(path, (720, 480)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            "BubbleSort: exact match against expert cost",
+            ("sans-serif", 20),
+        )
+        .margin(16)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0f64..max_x * 1.05, 0f64..1.02)?;
+    chart
+        .configure_mesh()
+        .x_desc("expert cost: labels (one per labelled decision)")
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .y_desc("exact-match rate (line: mean over seeds; dots: seeds)")
+        .draw()?;
+    let colors = [
+        RGBColor(31, 119, 180),
+        RGBColor(214, 39, 40),
+        RGBColor(44, 160, 44),
+    ];
+    for (i, m) in methods.iter().enumerate() {
+        let color = colors[i % colors.len()];
+        let cells: Vec<&Cell> = summary.iter().filter(|c| c.method == *m).collect();
+        chart
+            .draw_series(LineSeries::new(
+                cells.iter().map(|c| (c.labels, c.mean)),
+                color.stroke_width(2),
+            ))?
+            .label(m.name())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+        chart.draw_series(rows.iter().filter(|r| r.method == *m).map(|r| {
+            Circle::new(
+                (r.cost.labels() as f64, r.exact_match),
+                3,
+                color.mix(0.5).filled(),
+            )
+        }))?;
+    }
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE)
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()?;
+    root.present()?;
+    Ok(())
+}

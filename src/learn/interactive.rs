@@ -1,0 +1,787 @@
+//! Interactive imitation (Le et al. 2018, "Hierarchical Imitation and Reinforcement Learning"):
+//! a learner's rollouts with their call stacks, a teacher's feedback on them, what the feedback
+//! costs, and how labels become training data.
+//!
+//! **What a label is.** The learner's decisions are taken by one procedure network each, from
+//! `(observation, frame)` alone (see [`super::hvil`]). So a label is one recorded decision of
+//! the learner's rollout — the observation it saw, the frame it was in — together with the
+//! teacher's choice for that frame: exactly one `(s, g)` (root frame) or `(s, a)` (below the
+//! root) pair of Le et al., for a hierarchy deeper than their two levels. Training adds
+//! `−log p(label | observation, frame)` of the generator to the loss, as an annotated
+//! demonstration does for its decisions (that is hierarchical behaviour cloning, h-BC); the
+//! rollout's own actions are never trained on.
+//!
+//! **Cost, as Le et al. count it**: one unit per label (each labelled state) of its kind, and
+//! one unit per inspection of its kind. The experiment's expert-cost axis is labels of every
+//! kind; inspections are counted beside it (Le et al. treat inspection as the lazy, cheaper
+//! feedback).
+
+use std::collections::HashSet;
+
+use serde::{Deserialize, Serialize};
+
+use crate::domain::{ActionId, FieldError, Hierarchy, Trace};
+use crate::policy::executor::{CallStack, Choice, Decider, Frame, Guide, RecordedDecision};
+
+use super::trained::Policy;
+
+/// One step of a learner's rollout.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RolloutStep {
+    pub observation: Vec<f32>,
+    /// The action taken; `None` when the policy terminated at this step.
+    pub action: Option<ActionId>,
+    /// The call-stack decisions of the step, the action's last.
+    pub decisions: Vec<RecordedDecision>,
+}
+
+/// A learner's finished (or cut-off) episode.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Rollout {
+    pub task: Vec<f32>,
+    pub steps: Vec<RolloutStep>,
+    /// The policy terminated by itself (rather than being cut off at the horizon or failing).
+    pub terminated: bool,
+}
+
+/// A decision of a rollout: step `step`, its `decision`-th decision.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct DecisionRef {
+    pub step: usize,
+    pub decision: usize,
+}
+
+/// What the root delegated to one sub-procedure: Le et al.'s `(s_h, g_h, τ_h)`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Segment {
+    /// The root decision that called the subgoal.
+    pub root: DecisionRef,
+    /// The callee of the root that was called (the subgoal `g_h`).
+    pub callee: usize,
+    /// Every decision below the root until control came back to it.
+    pub decisions: Vec<DecisionRef>,
+    /// The step at which control was back at the root (the step of the next root decision);
+    /// `None` when the episode ended inside the subgoal.
+    pub returned_at: Option<usize>,
+}
+
+impl Rollout {
+    pub fn len(&self) -> usize {
+        self.steps.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.steps.is_empty()
+    }
+
+    pub fn decision(&self, at: DecisionRef) -> Option<&RecordedDecision> {
+        self.steps.get(at.step)?.decisions.get(at.decision)
+    }
+
+    /// Every decision in execution order.
+    pub fn decisions(&self) -> impl Iterator<Item = (DecisionRef, &RecordedDecision)> {
+        self.steps.iter().enumerate().flat_map(|(step, s)| {
+            s.decisions
+                .iter()
+                .enumerate()
+                .map(move |(decision, d)| (DecisionRef { step, decision }, d))
+        })
+    }
+
+    /// The root's decisions (the high-level trajectory).
+    pub fn high_level(&self) -> Vec<DecisionRef> {
+        self.decisions()
+            .filter(|(_, d)| d.depth == 0)
+            .map(|(r, _)| r)
+            .collect()
+    }
+
+    /// The segments, in order: one per root decision that called a sub-procedure.
+    pub fn segments(&self) -> Vec<Segment> {
+        let mut out: Vec<Segment> = Vec::new();
+        let mut open = false;
+        for (r, d) in self.decisions() {
+            if d.depth == 0 {
+                if open {
+                    out.last_mut().expect("open segment").returned_at = Some(r.step);
+                }
+                open = false;
+                if let Choice::Call { callee, .. } = d.choice {
+                    out.push(Segment {
+                        root: r,
+                        callee,
+                        decisions: Vec::new(),
+                        returned_at: None,
+                    });
+                    open = true;
+                }
+            } else if let Some(seg) = out.last_mut().filter(|_| open) {
+                seg.decisions.push(r);
+            }
+        }
+        out
+    }
+}
+
+/// Runs `policy` greedily on `env` for at most `horizon` steps, recording every decision.
+/// A rollout the policy cannot continue (a limit of the executor) ends there, not terminated.
+pub fn rollout(policy: &Policy, env: &mut dyn Episode, horizon: usize) -> anyhow::Result<Rollout> {
+    let task = env.task();
+    let mut state = policy.start(&task)?;
+    let mut steps = Vec::new();
+    let mut terminated = false;
+    while steps.len() < horizon {
+        let observation = env.observation();
+        let mut decisions = Vec::new();
+        let Ok(r) = policy.step_recorded(&mut state, &observation, &mut decisions) else {
+            break;
+        };
+        steps.push(RolloutStep {
+            observation,
+            action: r.action,
+            decisions,
+        });
+        match r.action {
+            Some(a) => env.act(a, r.arg),
+            None => {
+                terminated = true;
+                break;
+            }
+        }
+    }
+    Ok(Rollout {
+        task,
+        steps,
+        terminated,
+    })
+}
+
+/// An environment instance a learner acts in.
+pub trait Episode {
+    fn task(&self) -> Vec<f32>;
+    fn observation(&self) -> Vec<f32>;
+    fn act(&mut self, action: ActionId, arg: Option<u32>);
+}
+
+/// A teacher that can judge and label a learner's rollout on its own instance.
+pub trait Expert {
+    /// The teacher's choice for the frame of decision `at`, in the state the learner was in.
+    fn label(&self, rollout: &Rollout, at: DecisionRef) -> Choice;
+    /// `Inspect_FULL`: did the episode achieve the task?
+    fn inspect_full(&self, rollout: &Rollout) -> bool;
+    /// `Inspect_LO`: did the segment achieve its subgoal?
+    fn inspect_low(&self, rollout: &Rollout, segment: &Segment) -> bool;
+}
+
+/// A teacher's labelled choice for one recorded decision.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Label {
+    pub at: DecisionRef,
+    pub choice: Choice,
+}
+
+/// The kinds of feedback, each counted separately.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FeedbackKind {
+    /// Pass/fail of the whole episode (`Inspect_FULL`).
+    FullInspection,
+    /// The teacher's choice at every decision of the episode (`Label_FULL`, flat DAgger).
+    FullLabels,
+    /// The teacher's choices at root decisions (`Label_HI`).
+    HighLevelLabels,
+    /// The teacher's choices at the decisions of one segment (`Label_LO`).
+    LowLevelLabels,
+    /// Whether one segment achieved its subgoal (`Inspect_LO`).
+    LowLevelInspection,
+}
+
+impl FeedbackKind {
+    pub const ALL: [FeedbackKind; 5] = [
+        FeedbackKind::FullInspection,
+        FeedbackKind::FullLabels,
+        FeedbackKind::HighLevelLabels,
+        FeedbackKind::LowLevelLabels,
+        FeedbackKind::LowLevelInspection,
+    ];
+    pub fn name(&self) -> &'static str {
+        match self {
+            FeedbackKind::FullInspection => "full_inspection",
+            FeedbackKind::FullLabels => "full_labels",
+            FeedbackKind::HighLevelLabels => "high_level_labels",
+            FeedbackKind::LowLevelLabels => "low_level_labels",
+            FeedbackKind::LowLevelInspection => "low_level_inspection",
+        }
+    }
+    pub fn from_name(name: &str) -> Option<FeedbackKind> {
+        Self::ALL.into_iter().find(|k| k.name() == name)
+    }
+    pub fn is_inspection(&self) -> bool {
+        matches!(
+            self,
+            FeedbackKind::FullInspection | FeedbackKind::LowLevelInspection
+        )
+    }
+}
+
+/// One piece of feedback on one rollout.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Feedback {
+    FullInspection { passed: bool },
+    FullLabels { labels: Vec<Label> },
+    HighLevelLabels { labels: Vec<Label> },
+    LowLevelLabels { segment: usize, labels: Vec<Label> },
+    LowLevelInspection { segment: usize, passed: bool },
+}
+
+impl Feedback {
+    pub fn kind(&self) -> FeedbackKind {
+        match self {
+            Feedback::FullInspection { .. } => FeedbackKind::FullInspection,
+            Feedback::FullLabels { .. } => FeedbackKind::FullLabels,
+            Feedback::HighLevelLabels { .. } => FeedbackKind::HighLevelLabels,
+            Feedback::LowLevelLabels { .. } => FeedbackKind::LowLevelLabels,
+            Feedback::LowLevelInspection { .. } => FeedbackKind::LowLevelInspection,
+        }
+    }
+    pub fn labels(&self) -> &[Label] {
+        match self {
+            Feedback::FullLabels { labels }
+            | Feedback::HighLevelLabels { labels }
+            | Feedback::LowLevelLabels { labels, .. } => labels,
+            _ => &[],
+        }
+    }
+    /// Expert cost: one per label, one per inspection.
+    pub fn cost(&self) -> u64 {
+        if self.kind().is_inspection() {
+            1
+        } else {
+            self.labels().len() as u64
+        }
+    }
+
+    /// Checks the feedback against the rollout it is about. Pointers: `/labels/{i}/…`,
+    /// `/segment`.
+    pub fn validate(&self, rollout: &Rollout, h: &Hierarchy) -> Result<(), FieldError> {
+        let segments = rollout.segments();
+        let segment = |s: usize| {
+            segments.get(s).ok_or_else(|| {
+                FieldError::new(
+                    "/segment",
+                    format!("the rollout has {} segments", segments.len()),
+                )
+            })
+        };
+        let allowed: Option<HashSet<DecisionRef>> = match self {
+            Feedback::FullInspection { .. } => return Ok(()),
+            Feedback::LowLevelInspection { segment: s, .. } => return segment(*s).map(|_| ()),
+            Feedback::FullLabels { .. } => None,
+            Feedback::HighLevelLabels { .. } => Some(rollout.high_level().into_iter().collect()),
+            Feedback::LowLevelLabels { segment: s, .. } => {
+                Some(segment(*s)?.decisions.iter().copied().collect())
+            }
+        };
+        let labels = self.labels();
+        if labels.is_empty() {
+            return Err(FieldError::new("/labels", "give at least one label"));
+        }
+        let mut seen = HashSet::new();
+        for (i, l) in labels.iter().enumerate() {
+            let at = |f: &str| format!("/labels/{i}/{f}");
+            let Some(d) = rollout.decision(l.at) else {
+                return Err(FieldError::new(
+                    at("decision"),
+                    format!(
+                        "the rollout has no decision {} at step {}",
+                        l.at.decision, l.at.step
+                    ),
+                ));
+            };
+            if let Some(allowed) = &allowed {
+                if !allowed.contains(&l.at) {
+                    let what = match self {
+                        Feedback::HighLevelLabels { .. } => "a root (high-level) decision",
+                        _ => "a decision of the segment",
+                    };
+                    return Err(FieldError::new(at("decision"), format!("is not {what}")));
+                }
+            }
+            if !seen.insert(l.at) {
+                return Err(FieldError::new(at("decision"), "is labelled twice"));
+            }
+            check_choice(h, &d.frame, l.choice).map_err(|m| FieldError::new(at("choice"), m))?;
+        }
+        Ok(())
+    }
+}
+
+/// Whether `choice` is one the generator may take in `frame` (a label it can learn).
+pub fn check_choice(h: &Hierarchy, frame: &Frame, choice: Choice) -> Result<(), String> {
+    let p = h.procedure(frame.proc);
+    match choice {
+        Choice::Terminate if frame.tau == 0 => Err(format!(
+            "{:?} cannot return before it has taken a step",
+            p.name
+        )),
+        Choice::Terminate => Ok(()),
+        Choice::Call { callee, arg } => {
+            let Some(&c) = p.callees.get(callee) else {
+                return Err(format!("{:?} has no callee #{callee}", p.name));
+            };
+            let size = h.callee_arg_size(c);
+            let ok = match arg {
+                None => size == 0,
+                Some(v) => v < size,
+            };
+            if ok {
+                Ok(())
+            } else {
+                Err(format!(
+                    "{:?} takes an argument in 0..{size}",
+                    h.callee_name(c)
+                ))
+            }
+        }
+    }
+}
+
+/// A choice by name as a client writes it: `null` returns, `"name"` calls a callee.
+pub fn parse_choice(
+    h: &Hierarchy,
+    frame: &Frame,
+    name: Option<&str>,
+    arg: Option<u32>,
+) -> Result<Choice, String> {
+    let Some(name) = name else {
+        return Ok(Choice::Terminate);
+    };
+    let p = h.procedure(frame.proc);
+    let callee = p
+        .callees
+        .iter()
+        .position(|&c| h.callee_name(c) == name)
+        .ok_or_else(|| format!("procedure {:?} cannot call {name:?}", p.name))?;
+    Ok(Choice::Call { callee, arg })
+}
+
+/// The name of a choice of `frame`'s procedure (`None`: return).
+pub fn choice_name<'h>(h: &'h Hierarchy, frame: &Frame, choice: Choice) -> Option<&'h str> {
+    match choice {
+        Choice::Terminate => None,
+        Choice::Call { callee, .. } => Some(h.callee_name(h.procedure(frame.proc).callees[callee])),
+    }
+}
+
+/// Expert cost so far, by kind.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Cost {
+    pub full_inspections: u64,
+    pub full_labels: u64,
+    pub high_level_labels: u64,
+    pub low_level_labels: u64,
+    pub low_level_inspections: u64,
+}
+
+impl Cost {
+    pub fn add(&mut self, kind: FeedbackKind, units: u64) {
+        let slot = match kind {
+            FeedbackKind::FullInspection => &mut self.full_inspections,
+            FeedbackKind::FullLabels => &mut self.full_labels,
+            FeedbackKind::HighLevelLabels => &mut self.high_level_labels,
+            FeedbackKind::LowLevelLabels => &mut self.low_level_labels,
+            FeedbackKind::LowLevelInspection => &mut self.low_level_inspections,
+        };
+        *slot += units;
+    }
+    pub fn add_feedback(&mut self, f: &Feedback) {
+        self.add(f.kind(), f.cost());
+    }
+    /// Labels of every kind: the expert-cost axis.
+    pub fn labels(&self) -> u64 {
+        self.full_labels + self.high_level_labels + self.low_level_labels
+    }
+    pub fn inspections(&self) -> u64 {
+        self.full_inspections + self.low_level_inspections
+    }
+}
+
+/// The cost of an annotated teacher demonstration, counted as labels: its root decisions are
+/// high-level labels, the others low-level ones (Le et al.'s `HierDemo`).
+pub fn demonstration_cost(h: &Hierarchy, trace: &Trace) -> Result<Cost, FieldError> {
+    let choices = crate::policy::replay_annotation(h, trace)?;
+    struct Depths<'a> {
+        choices: &'a [Choice],
+        next: usize,
+        root: u64,
+        below: u64,
+    }
+    impl Decider for Depths<'_> {
+        fn decide(&mut self, s: &CallStack, _: &Frame, _: &[bool]) -> anyhow::Result<Choice> {
+            let c = self.choices[self.next];
+            self.next += 1;
+            if s.frames().len() == 1 {
+                self.root += 1;
+            } else {
+                self.below += 1;
+            }
+            Ok(c)
+        }
+    }
+    let mut stack = CallStack::new(h, trace.task(), trace.len());
+    let mut cost = Cost::default();
+    for (t, cs) in choices.iter().enumerate() {
+        let mut d = Depths {
+            choices: cs,
+            next: 0,
+            root: 0,
+            below: 0,
+        };
+        stack
+            .run_step(h, Guide::Observed(trace.action(t)), &mut d)
+            .map_err(|e| FieldError::new(format!("/annotation/{t}"), e.to_string()))?;
+        cost.high_level_labels += d.root;
+        cost.low_level_labels += d.below;
+    }
+    Ok(cost)
+}
+
+/// A rollout with the teacher's labels on some of its decisions: training data.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LabelledRollout {
+    pub rollout: Rollout,
+    pub labels: Vec<Label>,
+}
+
+impl LabelledRollout {
+    /// `(observation, frame, teacher's choice)` per label.
+    pub fn examples(&self) -> impl Iterator<Item = (&[f32], &Frame, Choice)> {
+        self.labels.iter().filter_map(|l| {
+            let d = self.rollout.decision(l.at)?;
+            Some((
+                self.rollout.steps[l.at.step].observation.as_slice(),
+                &d.frame,
+                l.choice,
+            ))
+        })
+    }
+}
+
+fn label_all(expert: &dyn Expert, rollout: &Rollout, at: &[DecisionRef]) -> Vec<Label> {
+    at.iter()
+        .map(|&at| Label {
+            at,
+            choice: expert.label(rollout, at),
+        })
+        .collect()
+}
+
+/// Flat DAgger's feedback: the teacher labels every decision of the rollout (`Label_FULL`),
+/// whatever its outcome.
+pub fn dagger_feedback(expert: &dyn Expert, rollout: &Rollout) -> Vec<Feedback> {
+    let all: Vec<DecisionRef> = rollout.decisions().map(|(r, _)| r).collect();
+    if all.is_empty() {
+        return Vec::new();
+    }
+    vec![Feedback::FullLabels {
+        labels: label_all(expert, rollout, &all),
+    }]
+}
+
+/// hg-DAgger's feedback on one rollout (Algorithm 2, lines 13–19): nothing more than a full
+/// inspection if the episode succeeded; else the high-level labels, then, segment by segment
+/// while the learner's subgoal agrees with the teacher's, a low-level inspection, and the
+/// low-level labels of the first segment that fails it.
+pub fn hg_dagger_feedback(expert: &dyn Expert, rollout: &Rollout) -> Vec<Feedback> {
+    let passed = expert.inspect_full(rollout);
+    let mut out = vec![Feedback::FullInspection { passed }];
+    if passed {
+        return out;
+    }
+    let high = label_all(expert, rollout, &rollout.high_level());
+    let segments = rollout.segments();
+    let mut low = Vec::new();
+    for label in &high {
+        let learner = rollout
+            .decision(label.at)
+            .expect("a recorded decision")
+            .choice;
+        if learner != label.choice {
+            break;
+        }
+        let Some((i, seg)) = segments
+            .iter()
+            .enumerate()
+            .find(|(_, s)| s.root == label.at)
+        else {
+            // The root terminated as the teacher would: nothing below it to check.
+            break;
+        };
+        let ok = expert.inspect_low(rollout, seg);
+        low.push(Feedback::LowLevelInspection {
+            segment: i,
+            passed: ok,
+        });
+        if !ok {
+            if !seg.decisions.is_empty() {
+                low.push(Feedback::LowLevelLabels {
+                    segment: i,
+                    labels: label_all(expert, rollout, &seg.decisions),
+                });
+            }
+            break;
+        }
+    }
+    if !high.is_empty() {
+        out.push(Feedback::HighLevelLabels { labels: high });
+    }
+    out.extend(low);
+    out
+}
+
+/// The labelled data a set of feedback on one rollout adds to the aggregate.
+pub fn aggregate(rollout: &Rollout, feedback: &[Feedback]) -> Option<LabelledRollout> {
+    let labels: Vec<Label> = feedback.iter().flat_map(|f| f.labels()).copied().collect();
+    (!labels.is_empty()).then(|| LabelledRollout {
+        rollout: rollout.clone(),
+        labels,
+    })
+}
+
+/// Where instances and the teacher come from, for the drivers.
+pub trait Teaching {
+    /// A fresh instance, the teacher judging rollouts on it, and the rollout horizon.
+    fn instance(&mut self) -> (Box<dyn Episode>, Box<dyn Expert>, usize);
+    /// An annotated teacher demonstration on a fresh instance (`HierDemo`).
+    fn demonstrate(&mut self) -> Trace;
+}
+
+/// How a round spends the teacher's effort.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// Hierarchical behaviour cloning: more annotated demonstrations each round.
+    HBc,
+    /// Flat DAgger: every decision of every rollout labelled.
+    Dagger,
+    /// Hierarchically guided DAgger (Le et al.'s Algorithm 2).
+    HgDagger,
+}
+
+impl Method {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Method::HBc => "h-bc",
+            Method::Dagger => "dagger",
+            Method::HgDagger => "hg-dagger",
+        }
+    }
+}
+
+impl std::str::FromStr for Method {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        [Method::HBc, Method::Dagger, Method::HgDagger]
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| format!("unknown method {s:?} (expected h-bc, dagger or hg-dagger)"))
+    }
+}
+
+/// Feedback on one rollout, as a driver's method asks for it.
+pub fn feedback(method: Method, expert: &dyn Expert, rollout: &Rollout) -> Vec<Feedback> {
+    match method {
+        Method::HBc => Vec::new(),
+        Method::Dagger => dagger_feedback(expert, rollout),
+        Method::HgDagger => hg_dagger_feedback(expert, rollout),
+    }
+}
+
+/// An interactive learner between rounds: the aggregated data, the cost so far, the policy.
+#[derive(Clone)]
+pub struct Interactive {
+    pub method: Method,
+    pub demos: Vec<Trace>,
+    pub labelled: Vec<LabelledRollout>,
+    pub cost: Cost,
+    pub policy: super::PolicyArtifact,
+    /// Rounds run after the initial behaviour cloning.
+    pub rounds: usize,
+}
+
+/// What one round did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RoundReport {
+    pub rollouts: usize,
+    /// Rollouts that passed the full inspection (hg-DAgger), or that the teacher's labels
+    /// found nothing to correct (flat DAgger).
+    pub passed: usize,
+    pub labels: u64,
+}
+
+fn train_hvil(
+    schema: &crate::domain::Schema,
+    h: &Hierarchy,
+    demos: &[Trace],
+    labelled: &[LabelledRollout],
+    config: &super::TrainConfig,
+    warm: Option<&super::PolicyArtifact>,
+) -> anyhow::Result<super::PolicyArtifact> {
+    let req = super::TrainRequest {
+        algorithm: super::Algorithm::Hvil,
+        schema,
+        hierarchy: Some(h),
+        traces: demos,
+        config,
+        resume: None,
+        labelled,
+        warm_start: warm,
+    };
+    match super::train(req, &mut super::NoObserver)? {
+        super::TrainResult::Finished { policy, .. } => Ok(policy),
+        super::TrainResult::Cancelled { .. } => anyhow::bail!("training was cancelled"),
+    }
+}
+
+impl Interactive {
+    /// Hierarchical behaviour cloning on `demos` annotated teacher demonstrations (Algorithm 2,
+    /// line 2), their labels counted as cost.
+    pub fn start(
+        method: Method,
+        schema: &crate::domain::Schema,
+        h: &Hierarchy,
+        teaching: &mut dyn Teaching,
+        demos: usize,
+        config: &super::TrainConfig,
+    ) -> anyhow::Result<Interactive> {
+        let demos: Vec<Trace> = (0..demos).map(|_| teaching.demonstrate()).collect();
+        let mut cost = Cost::default();
+        for d in &demos {
+            let c = demonstration_cost(h, d).map_err(|e| anyhow::anyhow!("{e}"))?;
+            cost.high_level_labels += c.high_level_labels;
+            cost.low_level_labels += c.low_level_labels;
+        }
+        let policy = train_hvil(schema, h, &demos, &[], config, None)?;
+        Ok(Interactive {
+            method,
+            demos,
+            labelled: Vec::new(),
+            cost,
+            policy,
+            rounds: 0,
+        })
+    }
+
+    /// One round: `episodes` rollouts (or, for h-BC, demonstrations), the teacher's feedback,
+    /// aggregation, and a warm retrain on everything aggregated so far.
+    pub fn round(
+        &mut self,
+        schema: &crate::domain::Schema,
+        h: &Hierarchy,
+        teaching: &mut dyn Teaching,
+        episodes: usize,
+        config: &super::TrainConfig,
+    ) -> anyhow::Result<RoundReport> {
+        let before = self.cost.labels();
+        let mut passed = 0;
+        if self.method == Method::HBc {
+            for _ in 0..episodes {
+                let d = teaching.demonstrate();
+                let c = demonstration_cost(h, &d).map_err(|e| anyhow::anyhow!("{e}"))?;
+                self.cost.high_level_labels += c.high_level_labels;
+                self.cost.low_level_labels += c.low_level_labels;
+                self.demos.push(d);
+            }
+        } else {
+            let policy = Policy::load(&self.policy)?;
+            for _ in 0..episodes {
+                let (mut env, expert, horizon) = teaching.instance();
+                let r = rollout(&policy, env.as_mut(), horizon)?;
+                let fb = feedback(self.method, expert.as_ref(), &r);
+                for f in &fb {
+                    self.cost.add_feedback(f);
+                }
+                let clean = match self.method {
+                    Method::HgDagger => {
+                        matches!(fb.first(), Some(Feedback::FullInspection { passed: true }))
+                    }
+                    _ => fb.iter().all(|f| {
+                        f.labels()
+                            .iter()
+                            .all(|l| r.decision(l.at).is_some_and(|d| d.choice == l.choice))
+                    }),
+                };
+                passed += usize::from(clean);
+                self.labelled.extend(aggregate(&r, &fb));
+            }
+        }
+        self.policy = train_hvil(
+            schema,
+            h,
+            &self.demos,
+            &self.labelled,
+            config,
+            Some(&self.policy),
+        )?;
+        self.rounds += 1;
+        Ok(RoundReport {
+            rollouts: episodes,
+            passed,
+            labels: self.cost.labels() - before,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::envs::bubblesort;
+    use crate::learn::{params, TrainConfig};
+
+    #[test]
+    fn a_warm_start_begins_from_the_given_policy_and_labels_alone_can_train() {
+        let schema = bubblesort::schema();
+        let h = bubblesort::hierarchy();
+        let demos = bubblesort::generate(3, 1);
+        let cfg = TrainConfig {
+            steps: 40,
+            ..TrainConfig::default()
+        };
+        let first = train_hvil(&schema, &h, &demos, &[], &cfg, None).unwrap();
+        // A retrain that can barely move keeps the warm weights, not a fresh seed's.
+        let still = TrainConfig {
+            steps: 1,
+            learning_rate: 1e-12,
+            seed: 77,
+            ..TrainConfig::default()
+        };
+        let again = train_hvil(&schema, &h, &demos, &[], &still, Some(&first)).unwrap();
+        let fresh = train_hvil(&schema, &h, &demos, &[], &still, None).unwrap();
+        let diff = |a: &crate::learn::PolicyArtifact, b: &crate::learn::PolicyArtifact| {
+            let (ta, _) = params::from_safetensors(&a.weights).unwrap();
+            let (tb, _) = params::from_safetensors(&b.weights).unwrap();
+            ta.iter()
+                .map(|(k, t)| {
+                    let d = (t - &tb[k]).unwrap().abs().unwrap();
+                    d.flatten_all()
+                        .unwrap()
+                        .max(0)
+                        .unwrap()
+                        .to_scalar::<f32>()
+                        .unwrap()
+                })
+                .fold(0f32, f32::max)
+        };
+        assert!(diff(&first, &again) < 1e-6, "{}", diff(&first, &again));
+        assert!(diff(&first, &fresh) > 1e-3);
+
+        // Labels on a rollout, without any trace, are a training set of their own.
+        let policy = Policy::load(&first).unwrap();
+        let mut env = bubblesort::Env::new(vec![3, 1, 2]);
+        let judge = bubblesort::Judge::new(env.clone());
+        let r = rollout(&policy, &mut env, 40).unwrap();
+        let fb = dagger_feedback(&judge, &r);
+        let data: Vec<LabelledRollout> = aggregate(&r, &fb).into_iter().collect();
+        assert_eq!(data[0].examples().count() as u64, fb[0].cost());
+        train_hvil(&schema, &h, &[], &data, &cfg, Some(&first)).unwrap();
+    }
+}
