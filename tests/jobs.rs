@@ -462,6 +462,7 @@ async fn claim_for_a_dead_worker(
             hierarchy_json: Some(&hierarchy),
             config_json: &config,
             max_attempts,
+            warm_start_policy_id: None,
         },
     )
     .await

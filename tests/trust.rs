@@ -564,6 +564,7 @@ async fn a_job_whose_training_keeps_failing_is_retried_with_backoff_then_fails_w
             hierarchy_json: Some(&hierarchy),
             config_json: &config,
             max_attempts: 3,
+            warm_start_policy_id: None,
         },
     )
     .await

@@ -58,13 +58,30 @@ struct Row {
     rollouts_passed: usize,
     exact_match: f64,
     per_step_accuracy: f64,
+    /// Fraction of the test instances the policy's own rollout sorts (full inspection).
+    success: f64,
     seconds: f64,
 }
 
-fn evaluate(state: &Interactive, test: &[crate::domain::Trace]) -> Result<(f64, f64)> {
+/// Exact match and per-step accuracy on the test traces, and task success (the full
+/// inspection hg-DAgger asks for: the policy's own rollout ends sorted) on their instances.
+fn evaluate(
+    state: &Interactive,
+    test: &[crate::domain::Trace],
+    instances: &[bubblesort::Env],
+) -> Result<(f64, f64, f64)> {
+    use crate::learn::interactive::Expert;
     let policy = learn::Policy::load(&state.policy)?;
     let e = learn::evaluate(&policy, test)?;
-    Ok((e.exact_match, e.per_step_accuracy))
+    let mut solved = 0;
+    for env in instances {
+        let judge = bubblesort::Judge::new(env.clone());
+        let horizon = bubblesort::trace_len(&env.values);
+        let r = learn::interactive::rollout(&policy, &mut env.clone(), horizon)?;
+        solved += usize::from(judge.inspect_full(&r));
+    }
+    let success = solved as f64 / instances.len().max(1) as f64;
+    Ok((e.exact_match, e.per_step_accuracy, success))
 }
 
 pub fn run(args: InteractiveArgs) -> Result<()> {
@@ -74,6 +91,11 @@ pub fn run(args: InteractiveArgs) -> Result<()> {
     let h = bubblesort::hierarchy();
     // The same test set as `experiment bubblesort`.
     let test = bubblesort::generate(args.test, 1_000_003);
+    // The same instances, drawn as `generate` draws them.
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(1_000_003);
+    let instances: Vec<bubblesort::Env> = (0..args.test)
+        .map(|_| bubblesort::Env::random(&mut rng))
+        .collect();
     let config = |seed: u64, steps: usize| TrainConfig {
         steps,
         seed,
@@ -100,7 +122,7 @@ pub fn run(args: InteractiveArgs) -> Result<()> {
                 args.initial_demos,
                 &config(seed, args.initial_steps),
             )?;
-            let (em, acc) = evaluate(&state, &test)?;
+            let (em, acc, _) = evaluate(&state, &test, &instances)?;
             eprintln!(
                 "seed {seed}: initial h-BC on {} demos: exact match {em:.2} ({:.0} s)",
                 args.initial_demos,
@@ -130,7 +152,7 @@ pub fn run(args: InteractiveArgs) -> Result<()> {
                 )?;
                 passed = r.passed;
             }
-            let (exact_match, per_step_accuracy) = evaluate(&state, &test)?;
+            let (exact_match, per_step_accuracy, success) = evaluate(&state, &test, &instances)?;
             eprintln!(
                 "{} seed {seed} round {round}: {} labels, {} inspections → exact match {exact_match:.2}",
                 method.name(),
@@ -147,6 +169,7 @@ pub fn run(args: InteractiveArgs) -> Result<()> {
                 rollouts_passed: passed,
                 exact_match,
                 per_step_accuracy,
+                success,
                 seconds: started.elapsed().as_secs_f64(),
             });
             save(&rows)?;
@@ -210,13 +233,13 @@ fn write_csv(path: &std::path::Path, rows: &[Row]) -> Result<()> {
         f,
         "method,seed,round,labels,high_level_labels,low_level_labels,full_labels,\
          full_inspections,low_level_inspections,demos,labelled_rollouts,rollouts_passed,\
-         exact_match,per_step_accuracy,seconds"
+         exact_match,per_step_accuracy,success,seconds"
     )?;
     for r in rows {
         let c = &r.cost;
         writeln!(
             f,
-            "{},{},{},{},{},{},{},{},{},{},{},{},{:.4},{:.4},{:.1}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{:.4},{:.4},{:.4},{:.1}",
             r.method.name(),
             r.seed,
             r.round,
@@ -231,6 +254,7 @@ fn write_csv(path: &std::path::Path, rows: &[Row]) -> Result<()> {
             r.rollouts_passed,
             r.exact_match,
             r.per_step_accuracy,
+            r.success,
             r.seconds
         )?;
     }
@@ -247,6 +271,7 @@ struct Cell {
     mean: f64,
     min: f64,
     max: f64,
+    success: f64,
     seeds: usize,
 }
 
@@ -271,6 +296,7 @@ fn summarize(rows: &[Row], methods: &[Method], rounds: usize) -> Vec<Cell> {
                 mean: em.clone().sum::<f64>() / n,
                 min: em.clone().fold(f64::INFINITY, f64::min),
                 max: em.fold(f64::NEG_INFINITY, f64::max),
+                success: rs.iter().map(|r| r.success).sum::<f64>() / n,
                 seeds: rs.len(),
             });
         }
@@ -279,13 +305,11 @@ fn summarize(rows: &[Row], methods: &[Method], rounds: usize) -> Vec<Cell> {
 }
 
 fn print_table(rows: &[Row], methods: &[Method], rounds: usize) {
-    println!(
-        "| method | round | labels (mean) | inspections (mean) | exact match (mean [min, max]) |"
-    );
-    println!("|---|---:|---:|---:|---|");
+    println!("| method | round | labels (mean) | inspections (mean) | exact match (mean [min, max]) | sorted (mean) |");
+    println!("|---|---:|---:|---:|---|---:|");
     for c in summarize(rows, methods, rounds) {
         println!(
-            "| {} | {} | {:.0} | {:.0} | {:.3} [{:.2}, {:.2}]{} |",
+            "| {} | {} | {:.0} | {:.0} | {:.3} [{:.2}, {:.2}]{} | {:.3} |",
             c.method.name(),
             c.round,
             c.labels,
@@ -297,7 +321,8 @@ fn print_table(rows: &[Row], methods: &[Method], rounds: usize) {
                 format!(" ({} seeds)", c.seeds)
             } else {
                 String::new()
-            }
+            },
+            c.success
         );
     }
 }

@@ -28,6 +28,14 @@ pub struct CreateJob {
     pub hierarchy: Option<Value>,
     pub preset: Option<String>,
     pub config: Option<Value>,
+    /// Start from this policy's weights (a DAgger round retrains its predecessor).
+    pub warm_start: Option<WarmStart>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WarmStart {
+    pub policy_id: i64,
 }
 
 /// Checks the parts of a training config that the type does not.
@@ -106,6 +114,7 @@ pub fn to_json(job: &JobRow, live: Option<Progress>) -> ApiResult<Value> {
         "resumed_from_step": job.resumed_from_step,
         "checkpoint_step": job.checkpoint_step,
         "cancel_requested": job.cancel_requested,
+        "warm_start": job.warm_start_policy_id.map(|id| json!({"policy_id": id})),
         "config": config,
         "hierarchy": hierarchy,
         "created_at": rfc3339(job.created_at),
@@ -189,6 +198,17 @@ pub async fn create(
         }
     }
 
+    if let Some(ws) = &body.warm_start {
+        check_warm_start(
+            &state,
+            ws.policy_id,
+            algorithm,
+            &dataset.schema,
+            spec.as_ref(),
+        )
+        .await?;
+    }
+
     let config_json = serde_json::to_string(&config).expect("a config serialises");
     let hierarchy_json = spec.map(|s| serde_json::to_string(&s).expect("a hierarchy serialises"));
     let job = q::insert(
@@ -199,6 +219,7 @@ pub async fn create(
             hierarchy_json: hierarchy_json.as_deref(),
             config_json: &config_json,
             max_attempts: i64::from(state.config.max_attempts),
+            warm_start_policy_id: body.warm_start.as_ref().map(|w| w.policy_id),
         },
     )
     .await?;
@@ -209,6 +230,39 @@ pub async fn create(
         Json(to_json(&job, None)?),
     )
         .into_response())
+}
+
+/// A warm start must come from a policy of the same algorithm, schema and hierarchy: its
+/// weights initialise the new model.
+async fn check_warm_start(
+    state: &AppState,
+    policy_id: i64,
+    algorithm: Algorithm,
+    schema: &crate::domain::Schema,
+    spec: Option<&HierarchySpec>,
+) -> ApiResult<()> {
+    let pointer = "/warm_start/policy_id";
+    let row = crate::store::policies::get(&state.db.reader, policy_id)
+        .await?
+        .ok_or_else(|| ApiError::invalid(pointer, format!("no policy {policy_id}")))?;
+    let config: crate::learn::PolicyConfig = from_json(&row.config_json, "policy config")?;
+    if config.algorithm != algorithm {
+        return Err(ApiError::invalid(
+            pointer,
+            format!(
+                "policy {policy_id} was trained with {}, the job asks for {}",
+                config.algorithm.name(),
+                algorithm.name()
+            ),
+        ));
+    }
+    if config.schema != *schema || config.hierarchy.as_ref() != spec {
+        return Err(ApiError::invalid(
+            pointer,
+            format!("policy {policy_id} has another schema or hierarchy than this job"),
+        ));
+    }
+    Ok(())
 }
 
 async fn check_annotations(

@@ -7,6 +7,7 @@
 pub mod auth;
 pub mod datasets;
 pub mod extract;
+pub mod feedback;
 pub mod health;
 pub mod jobs;
 pub mod metrics;
@@ -194,6 +195,21 @@ fn routes() -> Routes {
         )
         .at("/v1/sessions/{id}/step", &[M::POST], post(sessions::step))
         .at("/v1/sessions/batch", &[M::POST], post(sessions::batch_step))
+        .at(
+            "/v1/sessions/{id}/trajectory",
+            &[M::GET],
+            get(feedback::trajectory),
+        )
+        .at(
+            "/v1/sessions/{id}/feedback",
+            &[M::POST],
+            post(feedback::create),
+        )
+        .at(
+            "/v1/datasets/{id}/feedback",
+            &[M::GET],
+            get(feedback::summary),
+        )
         .at(
             "/v1/tokens",
             &[M::GET, M::POST],

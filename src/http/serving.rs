@@ -42,6 +42,20 @@ impl Loaded {
         check_vector(task, self.config().schema.task_dim(), "task_dim", pointer)
     }
 
+    /// One greedy step, as the API answers it, its call-stack decisions appended to `record`.
+    pub fn step_recorded(
+        &self,
+        state: &mut RolloutState,
+        obs: &[f32],
+        record: &mut Vec<crate::policy::executor::RecordedDecision>,
+    ) -> ApiResult<(StepAnswer, StepResult)> {
+        let r = self
+            .policy
+            .step_recorded(state, obs, record)
+            .map_err(|e| ApiError::conflict(format!("the rollout cannot go on: {e:#}")))?;
+        Ok((self.answer(r.clone()), r))
+    }
+
     /// One greedy step, as the API answers it.
     pub fn step(&self, state: &mut RolloutState, obs: &[f32]) -> ApiResult<StepAnswer> {
         let r = self
@@ -172,7 +186,14 @@ async fn load(db: &Db, id: i64) -> ApiResult<Arc<Loaded>> {
     Ok(Arc::new(Loaded { id, policy }))
 }
 
-/// One rollout in progress.
+/// Most steps of a session's trajectory kept for feedback; a longer rollout goes on, but its
+/// trajectory is marked truncated and takes no feedback.
+pub const MAX_TRAJECTORY_STEPS: usize = 4_096;
+
+/// How long a finished session is kept for the teacher's feedback (past its idle timeout).
+pub const FINISHED_TTL: Duration = Duration::from_secs(3_600);
+
+/// One rollout in progress, or finished and waiting for feedback.
 pub struct Session {
     pub policy: Arc<Loaded>,
     pub state: RolloutState,
@@ -180,6 +201,33 @@ pub struct Session {
     pub done: bool,
     pub created: Instant,
     pub last_used: Instant,
+    /// What the rollout did: observations, actions and call-stack decisions, step by step.
+    pub trajectory: crate::learn::interactive::Rollout,
+    /// More steps than [`MAX_TRAJECTORY_STEPS`] were taken: the trajectory is incomplete.
+    pub truncated: bool,
+}
+
+impl Session {
+    /// Records one step (`decisions` taken on `observation`).
+    pub fn record(
+        &mut self,
+        observation: &[f32],
+        result: &StepResult,
+        decisions: Vec<crate::policy::executor::RecordedDecision>,
+    ) {
+        if self.trajectory.steps.len() >= MAX_TRAJECTORY_STEPS {
+            self.truncated = true;
+            return;
+        }
+        self.trajectory
+            .steps
+            .push(crate::learn::interactive::RolloutStep {
+                observation: observation.to_vec(),
+                action: result.action,
+                decisions,
+            });
+        self.trajectory.terminated = result.done;
+    }
 }
 
 /// Open sessions, capped in number, closed when idle.
@@ -211,7 +259,12 @@ impl Sessions {
     }
 
     /// Opens a session; 429 when the cap is reached.
-    pub fn open(&self, policy: Arc<Loaded>, state: RolloutState) -> ApiResult<String> {
+    pub fn open(
+        &self,
+        policy: Arc<Loaded>,
+        state: RolloutState,
+        task: &[f32],
+    ) -> ApiResult<String> {
         let mut id_bytes = [0u8; 16];
         rand::rng().fill_bytes(&mut id_bytes);
         let id: String = id_bytes.iter().map(|b| format!("{b:02x}")).collect();
@@ -223,6 +276,12 @@ impl Sessions {
             done: false,
             created: now,
             last_used: now,
+            trajectory: crate::learn::interactive::Rollout {
+                task: task.to_vec(),
+                steps: Vec::new(),
+                terminated: false,
+            },
+            truncated: false,
         };
         let mut map = self.map.write().unwrap();
         if map.len() >= self.capacity {
@@ -253,12 +312,15 @@ impl Sessions {
         self.map.write().unwrap().remove(id).is_some()
     }
 
-    /// Closes sessions idle for longer than the timeout; returns how many.
+    /// Closes sessions idle for longer than the timeout, and finished ones after
+    /// [`FINISHED_TTL`] (they wait for the teacher's feedback); returns how many.
     pub fn expire(&self) -> usize {
         let idle = self.idle;
+        let finished = FINISHED_TTL.max(idle);
         let mut map = self.map.write().unwrap();
         let before = map.len();
         map.retain(|_, s| match s.try_lock() {
+            Ok(s) if s.done => s.last_used.elapsed() < finished,
             Ok(s) => s.last_used.elapsed() < idle,
             // In use right now: not idle.
             Err(_) => true,

@@ -37,7 +37,7 @@ pub async fn create(
         .policy
         .start(&body.task)
         .map_err(|e| ApiError::conflict(format!("the policy cannot start a rollout: {e:#}")))?;
-    let id = state.sessions.open(loaded, rollout)?;
+    let id = state.sessions.open(loaded, rollout, &body.task)?;
     Ok((
         StatusCode::CREATED,
         [(header::LOCATION, format!("/v1/sessions/{id}"))],
@@ -67,7 +67,9 @@ fn step_session(state: &AppState, id: &str, obs: &[f32], pointer: &str) -> ApiRe
     }
     let policy = s.policy.clone();
     policy.check_observation(obs, &format!("{pointer}/observation"))?;
-    let answer = policy.step(&mut s.state, obs)?;
+    let mut decisions = Vec::new();
+    let (answer, result) = policy.step_recorded(&mut s.state, obs, &mut decisions)?;
+    s.record(obs, &result, decisions);
     s.steps += 1;
     s.done = answer.done;
     s.last_used = Instant::now();

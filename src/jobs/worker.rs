@@ -84,6 +84,9 @@ struct Prepared {
     hierarchy: Option<Hierarchy>,
     traces: Vec<crate::domain::Trace>,
     resume: Option<Checkpoint>,
+    /// The dataset's labelled rollouts (interactive feedback); HVIL jobs train on them.
+    labelled: Vec<crate::learn::interactive::LabelledRollout>,
+    warm_start: Option<crate::learn::PolicyArtifact>,
 }
 
 async fn prepare(jobs: &Jobs, job: &JobRow) -> anyhow::Result<Prepared> {
@@ -129,7 +132,30 @@ async fn prepare(jobs: &Jobs, job: &JobRow) -> anyhow::Result<Prepared> {
     if let Some(c) = &resume {
         tracing::info!(job = job.id, step = c.step, "resuming from checkpoint");
     }
+    let labelled = if algorithm == Algorithm::Hvil {
+        crate::store::feedback::labelled(&jobs.db.reader, job.dataset_id).await?
+    } else {
+        Vec::new()
+    };
+    let warm_start = match job.warm_start_policy_id {
+        None => None,
+        Some(pid) => {
+            let row = crate::store::policies::get(&jobs.db.reader, pid)
+                .await?
+                .with_context(|| format!("warm-start policy {pid} is gone"))?;
+            let weights = crate::store::policies::weights(&jobs.db.reader, pid)
+                .await?
+                .with_context(|| format!("warm-start policy {pid} is gone"))?;
+            Some(crate::learn::PolicyArtifact {
+                config: serde_json::from_str(&row.config_json)
+                    .context("decoding the warm-start policy's config")?,
+                weights,
+            })
+        }
+    };
     Ok(Prepared {
+        labelled,
+        warm_start,
         algorithm,
         config,
         schema,
@@ -245,8 +271,8 @@ async fn run_job(
             traces: &p.traces,
             config: &p.config,
             resume: p.resume.as_ref(),
-            labelled: &[],
-            warm_start: None,
+            labelled: &p.labelled,
+            warm_start: p.warm_start.as_ref(),
         };
         learn::train(req, &mut observer)
     });

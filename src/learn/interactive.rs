@@ -547,6 +547,156 @@ pub fn aggregate(rollout: &Rollout, feedback: &[Feedback]) -> Option<LabelledRol
     })
 }
 
+/// One decision of a rollout as the API shows it: names instead of indices.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DecisionView {
+    /// 0: the root (a high-level decision).
+    pub depth: usize,
+    pub procedure: String,
+    pub arg: Vec<f32>,
+    pub tau: u32,
+    /// The callee the frame called last (`null`: none yet).
+    pub last: Option<String>,
+    /// What it chose: a callee's name, `null` to return.
+    pub choice: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub choice_arg: Option<u32>,
+}
+
+/// One step of a rollout as the API shows it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StepView {
+    pub observation: Vec<f32>,
+    /// The action taken, `null` when the policy terminated.
+    pub action: Option<String>,
+    /// The call stack (procedure names, root first) when the step's action was taken.
+    pub stack: Vec<String>,
+    pub decisions: Vec<DecisionView>,
+}
+
+impl Rollout {
+    /// The steps as the API shows them (`h`: the policy's hierarchy; flat policies record no
+    /// decisions).
+    pub fn view(&self, h: Option<&Hierarchy>, schema: &crate::domain::Schema) -> Vec<StepView> {
+        let mut stack: Vec<String> = Vec::new();
+        self.steps
+            .iter()
+            .map(|s| {
+                let decisions = s
+                    .decisions
+                    .iter()
+                    .filter_map(|d| {
+                        let h = h?;
+                        let p = h.procedure(d.frame.proc);
+                        stack.truncate(d.depth);
+                        stack.push(p.name.clone());
+                        Some(DecisionView {
+                            depth: d.depth,
+                            procedure: p.name.clone(),
+                            arg: d.frame.arg.clone(),
+                            tau: d.frame.tau,
+                            last: d
+                                .frame
+                                .last
+                                .map(|c| h.callee_name(p.callees[c]).to_string()),
+                            choice: choice_name(h, &d.frame, d.choice).map(str::to_string),
+                            choice_arg: match d.choice {
+                                Choice::Call { arg, .. } => arg,
+                                Choice::Terminate => None,
+                            },
+                        })
+                    })
+                    .collect();
+                StepView {
+                    observation: s.observation.clone(),
+                    action: s.action.map(|a| schema.action_name(a).to_string()),
+                    stack: if s.action.is_some() {
+                        stack.clone()
+                    } else {
+                        Vec::new()
+                    },
+                    decisions,
+                }
+            })
+            .collect()
+    }
+
+    /// A rollout back from its view (what a client-side teacher reads). Pointers:
+    /// `/steps/{t}/decisions/{i}/…`.
+    pub fn from_view(
+        task: Vec<f32>,
+        steps: &[StepView],
+        terminated: bool,
+        h: &Hierarchy,
+    ) -> Result<Rollout, FieldError> {
+        let mut out = Vec::with_capacity(steps.len());
+        for (t, s) in steps.iter().enumerate() {
+            let at = |i: usize, f: &str| format!("/steps/{t}/decisions/{i}/{f}");
+            let mut decisions = Vec::with_capacity(s.decisions.len());
+            for (i, d) in s.decisions.iter().enumerate() {
+                let proc = h.proc_id(&d.procedure).ok_or_else(|| {
+                    FieldError::new(
+                        at(i, "procedure"),
+                        format!("no procedure {:?}", d.procedure),
+                    )
+                })?;
+                let p = h.procedure(proc);
+                let index = |name: &str, f: &str| {
+                    p.callees
+                        .iter()
+                        .position(|&c| h.callee_name(c) == name)
+                        .ok_or_else(|| {
+                            FieldError::new(at(i, f), format!("{:?} cannot call {name:?}", p.name))
+                        })
+                };
+                let frame = Frame {
+                    proc,
+                    arg: d.arg.clone(),
+                    tau: d.tau,
+                    last: d.last.as_deref().map(|n| index(n, "last")).transpose()?,
+                };
+                let choice = match &d.choice {
+                    None => Choice::Terminate,
+                    Some(n) => Choice::Call {
+                        callee: index(n, "choice")?,
+                        arg: d.choice_arg,
+                    },
+                };
+                decisions.push(RecordedDecision {
+                    depth: d.depth,
+                    frame,
+                    choice,
+                });
+            }
+            let action = match &s.action {
+                None => None,
+                Some(n) => Some(
+                    (0..h.num_actions())
+                        .find(|&a| h.action_name(a) == n)
+                        .ok_or_else(|| {
+                            FieldError::new(
+                                format!("/steps/{t}/action"),
+                                format!("no action {n:?}"),
+                            )
+                        })?,
+                ),
+            };
+            out.push(RolloutStep {
+                observation: s.observation.clone(),
+                action,
+                decisions,
+            });
+        }
+        Ok(Rollout {
+            task,
+            steps: out,
+            terminated,
+        })
+    }
+}
+
 /// Where instances and the teacher come from, for the drivers.
 pub trait Teaching {
     /// A fresh instance, the teacher judging rollouts on it, and the rollout horizon.

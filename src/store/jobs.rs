@@ -76,12 +76,14 @@ pub struct JobRow {
     pub resumed_from_step: Option<i64>,
     /// The step of the latest saved checkpoint.
     pub checkpoint_step: Option<i64>,
+    /// The policy whose weights the job starts from.
+    pub warm_start_policy_id: Option<i64>,
 }
 
 const COLUMNS: &str = "id, dataset_id, algorithm, hierarchy_json, config_json, status, attempt,
     max_attempts, cancel_requested, progress_json, error, policy_id, created_at, started_at,
     finished_at, updated_at, lease_expires_at, heartbeat_at, failed_attempts, run_after,
-    resumed_from_step, checkpoint_step";
+    resumed_from_step, checkpoint_step, warm_start_policy_id";
 
 fn decode(r: sqlx::sqlite::SqliteRow) -> sqlx::Result<JobRow> {
     let status: String = r.get(5);
@@ -109,6 +111,7 @@ fn decode(r: sqlx::sqlite::SqliteRow) -> sqlx::Result<JobRow> {
         run_after: r.get(19),
         resumed_from_step: r.get(20),
         checkpoint_step: r.get(21),
+        warm_start_policy_id: r.get(22),
     })
 }
 
@@ -119,6 +122,7 @@ pub struct NewJob<'a> {
     pub hierarchy_json: Option<&'a str>,
     pub config_json: &'a str,
     pub max_attempts: i64,
+    pub warm_start_policy_id: Option<i64>,
 }
 
 pub async fn insert<'e, E: Executor<'e, Database = Sqlite>>(
@@ -128,8 +132,8 @@ pub async fn insert<'e, E: Executor<'e, Database = Sqlite>>(
     let now = now_ms();
     let row = sqlx::query(&format!(
         "INSERT INTO jobs (dataset_id, algorithm, hierarchy_json, config_json, max_attempts,
-             created_at, updated_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?) RETURNING {COLUMNS}"
+             created_at, updated_at, warm_start_policy_id)
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?) RETURNING {COLUMNS}"
     ))
     .bind(job.dataset_id)
     .bind(job.algorithm)
@@ -138,6 +142,7 @@ pub async fn insert<'e, E: Executor<'e, Database = Sqlite>>(
     .bind(job.max_attempts)
     .bind(now)
     .bind(now)
+    .bind(job.warm_start_policy_id)
     .fetch_one(ex)
     .await?;
     decode(row)

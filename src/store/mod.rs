@@ -6,6 +6,7 @@
 //! `SQLITE_BUSY` half-way) and a pool of readers.
 
 pub mod datasets;
+pub mod feedback;
 pub mod jobs;
 pub mod policies;
 pub mod tokens;

@@ -1,0 +1,309 @@
+//! Interactive imitation over HTTP: a session's recorded trajectory
+//! (`GET /v1/sessions/{id}/trajectory`), the teacher's feedback on a finished session
+//! (`POST /v1/sessions/{id}/feedback`, stored in a dataset with its provenance and cost) and the
+//! dataset's cost summary (`GET /v1/datasets/{id}/feedback`). See [`crate::learn::interactive`]
+//! for what each kind means and costs.
+
+use std::collections::BTreeMap;
+
+use axum::extract::State;
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::Deserialize;
+use serde_json::{json, Value};
+
+use super::extract::{JsonBody, PathId, PathKey};
+use super::AppState;
+use crate::error::{ApiError, ApiResult};
+use crate::learn::interactive::{
+    parse_choice, DecisionRef, Feedback, FeedbackKind, Label, LabelledRollout,
+};
+use crate::store::feedback as store;
+
+pub async fn trajectory(
+    State(state): State<AppState>,
+    PathKey(id): PathKey,
+) -> ApiResult<Json<Value>> {
+    let session = state.sessions.get(&id)?;
+    let s = session.lock().unwrap();
+    let h = s.policy.policy.hierarchy();
+    let t = &s.trajectory;
+    let segments: Vec<Value> = t
+        .segments()
+        .iter()
+        .enumerate()
+        .map(|(i, seg)| {
+            let root = t.decision(seg.root).expect("a recorded root decision");
+            json!({
+                "index": i,
+                "subgoal": h.and_then(|h| {
+                    crate::learn::interactive::choice_name(h, &root.frame, root.choice)
+                }),
+                "root": seg.root,
+                "decisions": seg.decisions,
+                "returned_at": seg.returned_at,
+            })
+        })
+        .collect();
+    Ok(Json(json!({
+        "session_id": id,
+        "policy_id": s.policy.id,
+        "task": t.task,
+        "done": s.done,
+        "terminated": t.terminated,
+        "truncated": s.truncated,
+        "steps": t.view(h, &s.policy.config().schema),
+        "high_level": t.high_level(),
+        "segments": segments,
+    })))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LabelBody {
+    pub step: usize,
+    pub decision: usize,
+    /// The teacher's choice for that frame: a callee's name, `null` to return.
+    pub choice: Option<String>,
+    #[serde(default)]
+    pub arg: Option<u32>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FeedbackBody {
+    /// The dataset the feedback is aggregated into.
+    pub dataset_id: i64,
+    /// The interactive round, for provenance.
+    #[serde(default)]
+    pub round: i64,
+    pub kind: String,
+    /// Inspections: the verdict.
+    pub passed: Option<bool>,
+    /// Low-level kinds: which segment (the root's n-th call).
+    pub segment: Option<usize>,
+    /// Label kinds.
+    pub labels: Option<Vec<LabelBody>>,
+}
+
+pub async fn create(
+    State(state): State<AppState>,
+    PathKey(id): PathKey,
+    JsonBody(body): JsonBody<FeedbackBody>,
+) -> ApiResult<Response> {
+    let kind = FeedbackKind::from_name(&body.kind).ok_or_else(|| {
+        ApiError::invalid(
+            "/kind",
+            format!(
+                "unknown kind {:?} (expected one of {})",
+                body.kind,
+                FeedbackKind::ALL.map(|k| k.name()).join(", ")
+            ),
+        )
+    })?;
+    if body.round < 0 {
+        return Err(ApiError::invalid("/round", "must be zero or positive"));
+    }
+    let inspection = kind.is_inspection();
+    let low = matches!(
+        kind,
+        FeedbackKind::LowLevelLabels | FeedbackKind::LowLevelInspection
+    );
+    match (&body.passed, inspection) {
+        (None, true) => {
+            return Err(ApiError::invalid(
+                "/passed",
+                "an inspection needs a verdict",
+            ))
+        }
+        (Some(_), false) => {
+            return Err(ApiError::invalid(
+                "/passed",
+                "only inspections take a verdict",
+            ))
+        }
+        _ => {}
+    }
+    match (&body.labels, inspection) {
+        (None, false) => return Err(ApiError::invalid("/labels", "give the labels")),
+        (Some(_), true) => return Err(ApiError::invalid("/labels", "inspections take no labels")),
+        _ => {}
+    }
+    match (body.segment, low) {
+        (None, true) => {
+            return Err(ApiError::invalid(
+                "/segment",
+                "low-level feedback names its segment",
+            ))
+        }
+        (Some(_), false) => {
+            return Err(ApiError::invalid(
+                "/segment",
+                "only low-level feedback is about a segment",
+            ))
+        }
+        _ => {}
+    }
+
+    // Everything about the session, under its lock; nothing awaits while it is held.
+    let (feedback, rollout, policy) = {
+        let session = state.sessions.get(&id)?;
+        let s = session.lock().unwrap();
+        // A session still running is a rollout the client cut off at its horizon: it is
+        // judged as it stands (not terminated).
+        if s.truncated {
+            return Err(ApiError::conflict(format!(
+                "session {id} ran past {} steps: its trajectory is incomplete",
+                super::serving::MAX_TRAJECTORY_STEPS
+            )));
+        }
+        let labels = match &body.labels {
+            None => Vec::new(),
+            Some(ls) => {
+                let Some(h) = s.policy.policy.hierarchy() else {
+                    return Err(ApiError::invalid(
+                        "/kind",
+                        "labels are on call-stack decisions: the policy is not hierarchical",
+                    ));
+                };
+                let mut out = Vec::with_capacity(ls.len());
+                for (i, l) in ls.iter().enumerate() {
+                    let at = DecisionRef {
+                        step: l.step,
+                        decision: l.decision,
+                    };
+                    let d = s.trajectory.decision(at).ok_or_else(|| {
+                        ApiError::invalid(
+                            format!("/labels/{i}/decision"),
+                            format!(
+                                "the rollout has no decision {} at step {}",
+                                l.decision, l.step
+                            ),
+                        )
+                    })?;
+                    let choice = parse_choice(h, &d.frame, l.choice.as_deref(), l.arg)
+                        .map_err(|m| ApiError::invalid(format!("/labels/{i}/choice"), m))?;
+                    out.push(Label { at, choice });
+                }
+                out
+            }
+        };
+        let segment = body.segment.unwrap_or(0);
+        let passed = body.passed.unwrap_or(false);
+        let feedback = match kind {
+            FeedbackKind::FullInspection => Feedback::FullInspection { passed },
+            FeedbackKind::FullLabels => Feedback::FullLabels { labels },
+            FeedbackKind::HighLevelLabels => Feedback::HighLevelLabels { labels },
+            FeedbackKind::LowLevelLabels => Feedback::LowLevelLabels { segment, labels },
+            FeedbackKind::LowLevelInspection => Feedback::LowLevelInspection { segment, passed },
+        };
+        if let Some(h) = s.policy.policy.hierarchy() {
+            feedback.validate(&s.trajectory, h)?;
+        } else if low {
+            return Err(ApiError::invalid(
+                "/segment",
+                "a flat policy's rollout has no segments",
+            ));
+        }
+        (feedback, s.trajectory.clone(), s.policy.clone())
+    };
+
+    let dataset = crate::store::datasets::get(&state.db.reader, body.dataset_id)
+        .await?
+        .ok_or_else(|| {
+            ApiError::invalid("/dataset_id", format!("no dataset {}", body.dataset_id))
+        })?;
+    if dataset.schema != policy.config().schema {
+        return Err(ApiError::invalid(
+            "/dataset_id",
+            format!(
+                "dataset {} has another schema than policy {}",
+                dataset.id, policy.id
+            ),
+        ));
+    }
+    let labelled_json = (!feedback.labels().is_empty()).then(|| {
+        serde_json::to_string(&LabelledRollout {
+            rollout,
+            labels: feedback.labels().to_vec(),
+        })
+        .expect("a labelled rollout serialises")
+    });
+    let cost = feedback.cost() as i64;
+    let (fid, _) = store::insert(
+        &state.db.writer,
+        &store::NewFeedback {
+            dataset_id: dataset.id,
+            round: body.round,
+            session_id: &id,
+            policy_id: policy.id,
+            kind,
+            cost,
+            passed: inspection.then_some(body.passed.unwrap_or(false)),
+            segment: body.segment.map(|s| s as i64),
+            labelled_json: labelled_json.as_deref(),
+        },
+    )
+    .await?;
+    Ok((
+        StatusCode::CREATED,
+        [(
+            header::LOCATION,
+            format!("/v1/datasets/{}/feedback", dataset.id),
+        )],
+        Json(json!({
+            "id": fid,
+            "dataset_id": dataset.id,
+            "session_id": id,
+            "policy_id": policy.id,
+            "round": body.round,
+            "kind": kind.name(),
+            "cost": cost,
+            "labels": feedback.labels().len(),
+        })),
+    )
+        .into_response())
+}
+
+/// Cost by kind, overall and per round.
+pub async fn summary(
+    State(state): State<AppState>,
+    PathId(dataset_id): PathId,
+) -> ApiResult<Json<Value>> {
+    crate::store::datasets::get(&state.db.reader, dataset_id)
+        .await?
+        .ok_or_else(|| ApiError::not_found(format!("no dataset {dataset_id}")))?;
+    let rows = store::summary(&state.db.reader, dataset_id).await?;
+    let zero = || -> BTreeMap<&'static str, i64> {
+        FeedbackKind::ALL.iter().map(|k| (k.name(), 0)).collect()
+    };
+    let (mut cost, mut count) = (zero(), zero());
+    let mut rounds: BTreeMap<i64, BTreeMap<&'static str, i64>> = BTreeMap::new();
+    let (mut labels, mut inspections) = (0, 0);
+    for (round, kind, n, c) in rows {
+        *cost.get_mut(kind.name()).expect("every kind") += c;
+        *count.get_mut(kind.name()).expect("every kind") += n;
+        *rounds
+            .entry(round)
+            .or_insert_with(zero)
+            .get_mut(kind.name())
+            .expect("every kind") += c;
+        if kind.is_inspection() {
+            inspections += c;
+        } else {
+            labels += c;
+        }
+    }
+    Ok(Json(json!({
+        "dataset_id": dataset_id,
+        "cost": cost,
+        "count": count,
+        "labels": labels,
+        "inspections": inspections,
+        "rounds": rounds
+            .into_iter()
+            .map(|(round, cost)| json!({"round": round, "cost": cost}))
+            .collect::<Vec<_>>(),
+    })))
+}

@@ -1,0 +1,289 @@
+//! Interactive imitation over HTTP against a real server: rollouts over `/step`, the built-in
+//! BubbleSort teacher's feedback on their recorded trajectories, aggregation in the dataset
+//! and a warm-started retrain.
+
+mod common;
+
+use std::time::Duration;
+
+use common::{is_terminal, start};
+use hilt::envs::bubblesort::{self, Env, Judge};
+use hilt::learn::interactive::{
+    choice_name, hg_dagger_feedback, Cost, Feedback, Rollout, StepView,
+};
+use serde_json::{json, Value};
+
+/// Trains an HVIL policy on a few short annotated demos; returns (dataset, policy).
+async fn trained(s: &common::TestServer, extra: Value) -> (i64, i64, Value) {
+    let ds = s.bubblesort_dataset().await;
+    let demos: Vec<_> = [vec![2, 1], vec![3, 1, 2], vec![1, 2], vec![2, 3, 1]]
+        .into_iter()
+        .map(|v| bubblesort::demonstrate(Env::new(v)))
+        .collect();
+    assert_eq!(s.upload_ndjson(ds, &demos).await.status, 201);
+    let mut body = json!({"dataset_id": ds, "algorithm": "hvil", "preset": "bubblesort",
+                          "config": {"steps": 600, "seed": 3}});
+    for (k, v) in extra.as_object().unwrap() {
+        body[k] = v.clone();
+    }
+    let a = s.post("/v1/jobs", &body).await;
+    assert_eq!(a.status, 202, "{}", String::from_utf8_lossy(&a.body));
+    let id = a.json()["id"].as_i64().unwrap();
+    let done = s.wait_job(id, Duration::from_secs(300), is_terminal).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    (ds, done["policy_id"].as_i64().unwrap(), done)
+}
+
+/// Runs one episode over `/step` from `values`, stopping at the teacher's own length.
+async fn roll_out(s: &common::TestServer, policy: i64, values: &[u8]) -> String {
+    let mut env = Env::new(values.to_vec());
+    let a = s
+        .post(
+            &format!("/v1/policies/{policy}/sessions"),
+            &json!({"task": env.task()}),
+        )
+        .await;
+    assert_eq!(a.status, 201);
+    let id = a.json()["id"].as_str().unwrap().to_string();
+    for _ in 0..bubblesort::trace_len(values) {
+        let r = s
+            .post(
+                &format!("/v1/sessions/{id}/step"),
+                &json!({"observation": env.observation()}),
+            )
+            .await
+            .json();
+        match r["action"].as_str() {
+            Some(name) => env.act(bubblesort::ACTIONS.iter().position(|a| *a == name).unwrap()),
+            None => break,
+        }
+    }
+    id
+}
+
+/// The session's recorded trajectory, read back into a rollout.
+async fn trajectory(s: &common::TestServer, id: &str) -> (Rollout, Value) {
+    let t = s.get(&format!("/v1/sessions/{id}/trajectory")).await;
+    assert_eq!(t.status, 200, "{}", String::from_utf8_lossy(&t.body));
+    let t = t.json();
+    let steps: Vec<StepView> = serde_json::from_value(t["steps"].clone()).unwrap();
+    let task = serde_json::from_value(t["task"].clone()).unwrap();
+    let h = bubblesort::hierarchy();
+    let r = Rollout::from_view(task, &steps, t["terminated"] == true, &h).unwrap();
+    (r, t)
+}
+
+/// One piece of feedback as the API takes it.
+fn feedback_json(f: &Feedback, r: &Rollout, dataset: i64, round: i64) -> Value {
+    let h = bubblesort::hierarchy();
+    let mut body = json!({"dataset_id": dataset, "round": round, "kind": f.kind().name()});
+    match f {
+        Feedback::FullInspection { passed } => body["passed"] = json!(passed),
+        Feedback::LowLevelInspection { segment, passed } => {
+            body["passed"] = json!(passed);
+            body["segment"] = json!(segment);
+        }
+        Feedback::LowLevelLabels { segment, .. } => body["segment"] = json!(segment),
+        _ => {}
+    }
+    if !f.labels().is_empty() {
+        body["labels"] = f
+            .labels()
+            .iter()
+            .map(|l| {
+                let frame = &r.decision(l.at).unwrap().frame;
+                json!({"step": l.at.step, "decision": l.at.decision,
+                       "choice": choice_name(&h, frame, l.choice)})
+            })
+            .collect();
+    }
+    body
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_hg_dagger_round_runs_over_http_and_warm_retrains_a_new_policy() {
+    let s = start().await;
+    let (ds, first, _) = trained(&s, json!({})).await;
+
+    // Round 1: roll out, let the built-in teacher judge each trajectory, send its feedback.
+    let episodes: [&[u8]; 3] = [&[3, 1, 2], &[5, 3, 4, 1], &[7, 2, 9, 4, 1]];
+    let mut cost = Cost::default();
+    let mut labelled = 0;
+    for values in episodes {
+        let id = roll_out(&s, first, values).await;
+        let (rollout, t) = trajectory(&s, &id).await;
+        assert_eq!(t["policy_id"], first);
+        assert_eq!(
+            t["segments"].as_array().unwrap().len(),
+            rollout.segments().len()
+        );
+        // Every step shows its observation, action and call stack.
+        assert!(t["steps"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|st| st["stack"][0] == "bubblesort" || st["action"].is_null()));
+        let judge = Judge::new(Env::new(values.to_vec()));
+        for f in hg_dagger_feedback(&judge, &rollout) {
+            let a = s
+                .post(
+                    &format!("/v1/sessions/{id}/feedback"),
+                    &feedback_json(&f, &rollout, ds, 1),
+                )
+                .await;
+            assert_eq!(a.status, 201, "{}", String::from_utf8_lossy(&a.body));
+            let stored = a.json();
+            assert_eq!(stored["kind"], f.kind().name());
+            assert_eq!(stored["cost"], f.cost());
+            assert_eq!(stored["round"], 1);
+            assert_eq!(stored["session_id"], id);
+            cost.add_feedback(&f);
+            labelled += usize::from(!f.labels().is_empty());
+        }
+    }
+    assert!(
+        labelled > 0,
+        "a policy from 4 short demos should fail a longer array"
+    );
+
+    // The dataset counts the expert's cost by kind.
+    let summary = s.get(&format!("/v1/datasets/{ds}/feedback")).await.json();
+    assert_eq!(summary["cost"]["full_inspection"], cost.full_inspections);
+    assert_eq!(summary["cost"]["high_level_labels"], cost.high_level_labels);
+    assert_eq!(summary["cost"]["low_level_labels"], cost.low_level_labels);
+    assert_eq!(
+        summary["cost"]["low_level_inspection"],
+        cost.low_level_inspections
+    );
+    assert_eq!(summary["labels"], cost.labels());
+    assert_eq!(summary["inspections"], cost.inspections());
+    assert_eq!(summary["rounds"][0]["round"], 1);
+    assert_eq!(summary["count"]["full_inspection"], episodes.len());
+
+    // Aggregate and retrain from the first policy's weights.
+    let a = s
+        .post(
+            "/v1/jobs",
+            &json!({"dataset_id": ds, "algorithm": "hvil", "preset": "bubblesort",
+                    "config": {"steps": 300, "seed": 4},
+                    "warm_start": {"policy_id": first}}),
+        )
+        .await;
+    assert_eq!(a.status, 202, "{}", String::from_utf8_lossy(&a.body));
+    let job = a.json();
+    assert_eq!(job["warm_start"]["policy_id"], first);
+    let done = s
+        .wait_job(
+            job["id"].as_i64().unwrap(),
+            Duration::from_secs(300),
+            is_terminal,
+        )
+        .await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    let second = done["policy_id"].as_i64().unwrap();
+    assert_ne!(second, first);
+    let p = s.get(&format!("/v1/policies/{second}")).await.json();
+    assert_eq!(
+        p["metrics"]["train_traces"],
+        4 + labelled,
+        "the demos and every labelled rollout trained: {p}"
+    );
+    // The new policy rolls out.
+    let id = roll_out(&s, second, &[2, 1]).await;
+    assert_eq!(trajectory(&s, &id).await.1["policy_id"], second);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn feedback_and_warm_starts_are_validated_naming_the_field() {
+    let s = start().await;
+    let (ds, policy, _) = trained(&s, json!({})).await;
+    let id = roll_out(&s, policy, &[3, 1, 2]).await;
+    let (rollout, _) = trajectory(&s, &id).await;
+    let post = |body: Value| {
+        let s = &s;
+        let id = id.clone();
+        async move { s.post(&format!("/v1/sessions/{id}/feedback"), &body).await }
+    };
+    let cases = [
+        (json!({"dataset_id": ds, "kind": "praise"}), "/kind"),
+        (
+            json!({"dataset_id": ds, "kind": "full_inspection"}),
+            "/passed",
+        ),
+        (
+            json!({"dataset_id": ds, "kind": "full_inspection", "passed": true, "round": -1}),
+            "/round",
+        ),
+        (
+            json!({"dataset_id": 999, "kind": "full_inspection", "passed": true}),
+            "/dataset_id",
+        ),
+        (
+            json!({"dataset_id": ds, "kind": "low_level_inspection", "passed": true, "segment": 99}),
+            "/segment",
+        ),
+        (
+            json!({"dataset_id": ds, "kind": "high_level_labels", "labels": []}),
+            "/labels",
+        ),
+        (
+            json!({"dataset_id": ds, "kind": "high_level_labels",
+                   "labels": [{"step": 9999, "decision": 0, "choice": "bubble"}]}),
+            "/labels/0/decision",
+        ),
+        (
+            json!({"dataset_id": ds, "kind": "high_level_labels",
+                   "labels": [{"step": 0, "decision": 0, "choice": "swap"}]}),
+            "/labels/0/choice",
+        ),
+    ];
+    for (body, pointer) in cases {
+        let p = post(body.clone()).await.problem(422);
+        assert_eq!(p["pointer"], pointer, "{body} → {p}");
+    }
+    // A label on a decision below the root is not a high-level label.
+    let below = rollout.decisions().find(|(_, d)| d.depth > 0).unwrap().0;
+    let p = post(json!({"dataset_id": ds, "kind": "high_level_labels",
+                        "labels": [{"step": below.step, "decision": below.decision, "choice": null}]}))
+    .await
+    .problem(422);
+    assert_eq!(p["pointer"], "/labels/0/decision");
+    // Nothing was stored by the refused feedback.
+    let summary = s.get(&format!("/v1/datasets/{ds}/feedback")).await.json();
+    assert_eq!(summary["labels"], 0);
+    assert_eq!(summary["inspections"], 0);
+    assert_eq!(
+        s.post(
+            "/v1/sessions/nope/feedback",
+            &json!({"dataset_id": ds, "kind": "full_inspection", "passed": true})
+        )
+        .await
+        .problem(404)["status"],
+        404
+    );
+
+    // A warm start names an existing policy of the same algorithm.
+    let job = |ws: Value, algorithm: &str| {
+        json!({"dataset_id": ds, "algorithm": algorithm, "preset": "bubblesort",
+               "config": {"steps": 10}, "warm_start": ws})
+    };
+    for (body, pointer) in [
+        (
+            job(json!({"policy_id": 999}), "hvil"),
+            "/warm_start/policy_id",
+        ),
+        (
+            job(json!({"policy_id": policy}), "bc-lstm"),
+            "/warm_start/policy_id",
+        ),
+        (job(json!({"id": policy}), "hvil"), "/warm_start"),
+    ] {
+        let p = s.post("/v1/jobs", &body).await.problem(422);
+        assert!(
+            p["pointer"].as_str().unwrap().starts_with(pointer),
+            "{body} → {p}"
+        );
+    }
+    s.stop().await;
+}
