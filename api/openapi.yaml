@@ -34,6 +34,7 @@ tags:
   - name: policies
   - name: rollout
   - name: tokens
+  - name: interactive
 
 paths:
   /healthz:
@@ -276,6 +277,39 @@ paths:
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
 
+  /v1/datasets/{id}/feedback:
+    get:
+      tags: [interactive]
+      operationId: getDatasetFeedback
+      summary: The expert cost of the feedback aggregated in a dataset, by kind and per round.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}]
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "200":
+          description: |
+            `cost`: units by kind (one per label, one per inspection); `count`: pieces of
+            feedback by kind; `labels` and `inspections`: the totals.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  dataset_id: {type: integer}
+                  cost: {$ref: "#/components/schemas/FeedbackCost"}
+                  count: {$ref: "#/components/schemas/FeedbackCost"}
+                  labels: {type: integer}
+                  inspections: {type: integer}
+                  rounds:
+                    type: array
+                    items:
+                      type: object
+                      properties:
+                        round: {type: integer}
+                        cost: {$ref: "#/components/schemas/FeedbackCost"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
   /v1/jobs:
     get:
       tags: [jobs]
@@ -323,6 +357,19 @@ paths:
                 hierarchy: {oneOf: [{$ref: "#/components/schemas/Hierarchy"}, {type: "null"}]}
                 preset: {enum: [bubblesort, null]}
                 config: {oneOf: [{$ref: "#/components/schemas/TrainConfig"}, {type: "null"}]}
+                warm_start:
+                  description: |
+                    Start from this policy's weights (same algorithm, schema and hierarchy; its
+                    model sizes replace `config.model`): a DAgger round retrains its predecessor.
+                    An `hvil` job trains on the dataset's traces and on every labelled rollout
+                    the dataset's feedback holds.
+                  oneOf:
+                    - type: object
+                      required: [policy_id]
+                      additionalProperties: false
+                      properties:
+                        policy_id: {type: integer}
+                    - type: "null"
       responses:
         "405": {$ref: "#/components/responses/Problem"}
         "413": {$ref: "#/components/responses/Problem"}
@@ -708,6 +755,98 @@ paths:
         "415": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
 
+  /v1/sessions/{id}/trajectory:
+    get:
+      tags: [interactive]
+      operationId: getTrajectory
+      summary: What a session's rollout did, step by step, with its call stack and decisions.
+      description: |
+        Every step: the observation, the action (`null`: terminated), the call stack when the
+        action was taken and every call-stack decision (depth 0 is the root) with the frame it
+        was taken in. `high_level` lists the root's decisions; `segments` what the root
+        delegated (one per root call: its decisions and the step control came back). At most
+        4,096 steps are recorded (`truncated` past that). A finished session is kept for an
+        hour for feedback.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/key"}]
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "200":
+          description: The trajectory.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Trajectory"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+  /v1/sessions/{id}/feedback:
+    post:
+      tags: [interactive]
+      operationId: postFeedback
+      summary: A teacher's feedback on a session's rollout, stored in a dataset with its cost.
+      description: |
+        Kinds (Le et al. 2018): `full_inspection` (did the episode succeed: `passed`),
+        `full_labels` (the teacher's choice at any decisions), `high_level_labels` (at root
+        decisions), `low_level_labels` (at decisions of one `segment`), `low_level_inspection`
+        (did `segment` reach its subgoal: `passed`). A label names a decision of the trajectory
+        (`step`, `decision`) and the teacher's `choice` for that frame: a callee's name, or
+        `null` to return. Cost: one per label, one per inspection. Labels become training data
+        of the dataset's `hvil` jobs. A session still running is judged as it stands (a rollout
+        the client cut off).
+      x-scope: write
+      parameters: [{$ref: "#/components/parameters/key"}]
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              required: [dataset_id, kind]
+              additionalProperties: false
+              properties:
+                dataset_id: {type: integer}
+                round: {type: integer, minimum: 0, default: 0}
+                kind: {enum: [full_inspection, full_labels, high_level_labels, low_level_labels, low_level_inspection]}
+                passed: {type: [boolean, "null"]}
+                segment: {type: [integer, "null"], minimum: 0}
+                labels:
+                  type: [array, "null"]
+                  items:
+                    type: object
+                    required: [step, decision, choice]
+                    additionalProperties: false
+                    properties:
+                      step: {type: integer, minimum: 0}
+                      decision: {type: integer, minimum: 0}
+                      choice: {type: [string, "null"]}
+                      arg: {type: [integer, "null"], minimum: 0}
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "413": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "201":
+          description: Stored.
+          headers:
+            Location: {schema: {type: string}}
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  id: {type: integer}
+                  dataset_id: {type: integer}
+                  session_id: {type: string}
+                  policy_id: {type: integer}
+                  round: {type: integer}
+                  kind: {type: string}
+                  cost: {type: integer}
+                  labels: {type: integer}
+        "401": {$ref: "#/components/responses/Problem"}
+        "403": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+        "415": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
   /v1/tokens:
     get:
       tags: [tokens]
@@ -990,6 +1129,12 @@ components:
           description: "Only in GET /v1/jobs/{id}: every attempt, oldest first."
           items: {$ref: "#/components/schemas/JobAttempt"}
         cancel_requested: {type: boolean}
+        warm_start:
+          oneOf:
+            - type: object
+              properties:
+                policy_id: {type: integer}
+            - type: "null"
         config: {$ref: "#/components/schemas/TrainConfig"}
         hierarchy: {oneOf: [{$ref: "#/components/schemas/Hierarchy"}, {type: "null"}]}
         created_at: {type: string, format: date-time}
@@ -1031,6 +1176,59 @@ components:
       properties:
         items: {type: array, items: {$ref: "#/components/schemas/Policy"}}
         next_cursor: {type: [string, "null"]}
+    FeedbackCost:
+      type: object
+      properties:
+        full_inspection: {type: integer}
+        full_labels: {type: integer}
+        high_level_labels: {type: integer}
+        low_level_labels: {type: integer}
+        low_level_inspection: {type: integer}
+    DecisionRef:
+      type: object
+      properties:
+        step: {type: integer}
+        decision: {type: integer}
+    Trajectory:
+      type: object
+      properties:
+        session_id: {type: string}
+        policy_id: {type: integer}
+        task: {type: array, items: {type: number}}
+        done: {type: boolean}
+        terminated: {type: boolean}
+        truncated: {type: boolean}
+        steps:
+          type: array
+          items:
+            type: object
+            properties:
+              observation: {type: array, items: {type: number}}
+              action: {type: [string, "null"]}
+              stack: {type: array, items: {type: string}}
+              decisions:
+                type: array
+                items:
+                  type: object
+                  properties:
+                    depth: {type: integer}
+                    procedure: {type: string}
+                    arg: {type: array, items: {type: number}}
+                    tau: {type: integer}
+                    last: {type: [string, "null"]}
+                    choice: {type: [string, "null"]}
+                    choice_arg: {type: integer}
+        high_level: {type: array, items: {$ref: "#/components/schemas/DecisionRef"}}
+        segments:
+          type: array
+          items:
+            type: object
+            properties:
+              index: {type: integer}
+              subgoal: {type: [string, "null"]}
+              root: {$ref: "#/components/schemas/DecisionRef"}
+              decisions: {type: array, items: {$ref: "#/components/schemas/DecisionRef"}}
+              returned_at: {type: [integer, "null"]}
     StepAnswer:
       type: object
       required: [action, done, stack]
