@@ -268,7 +268,25 @@ fn build<'a>(
                 .collect::<Result<_>>()?;
             let model = HvilModel::new(model_cfg::<HvilConfig>(&config.model)?, h, od, vb)?;
             let baselines = std::sync::Mutex::new(hvil::ScoreBaselines::new(traces.len()));
-            let labelled = labelled.iter().map(|l| l.examples().collect()).collect();
+            let labelled: Vec<Vec<hvil::LabelledDecision>> =
+                labelled.iter().map(|l| l.examples().collect()).collect();
+            // Labels recorded under another hierarchy would index past this model's networks.
+            let h = &model.hierarchy;
+            for (i, examples) in labelled.iter().enumerate() {
+                for (obs, frame, choice) in examples {
+                    let fits = frame.proc < h.procedures().len() && {
+                        let p = h.procedure(frame.proc);
+                        frame.arg.len() == p.arg_dim
+                            && frame.last.is_none_or(|c| c < p.callees.len())
+                            && choice.index() < p.num_choices()
+                            && obs.len() == od
+                    };
+                    ensure!(
+                        fits,
+                        "labelled rollout {i} does not fit the job's hierarchy and schema"
+                    );
+                }
+            }
             Box::new(HvilLearner {
                 model,
                 params,
