@@ -287,3 +287,34 @@ async fn feedback_and_warm_starts_are_validated_naming_the_field() {
     }
     s.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_finished_session_outlives_its_idle_timeout_for_feedback_while_an_idle_one_expires() {
+    let s = common::start_with(|c| c.session_idle = Duration::from_secs(1)).await;
+    let (ds, policy, _) = trained(&s, json!({})).await;
+    let finished = roll_out(&s, policy, &[2, 1]).await;
+    let (rollout, t) = trajectory(&s, &finished).await;
+    assert_eq!(t["done"], true, "the policy sorts [2, 1]: {t}");
+    assert!(rollout.terminated);
+    let idle = s
+        .post(
+            &format!("/v1/policies/{policy}/sessions"),
+            &json!({"task": [2.0]}),
+        )
+        .await
+        .json()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    assert_eq!(s.get(&format!("/v1/sessions/{idle}")).await.status, 404);
+    assert_eq!(s.get(&format!("/v1/sessions/{finished}")).await.status, 200);
+    let a = s
+        .post(
+            &format!("/v1/sessions/{finished}/feedback"),
+            &json!({"dataset_id": ds, "kind": "full_inspection", "passed": true}),
+        )
+        .await;
+    assert_eq!(a.status, 201, "{}", String::from_utf8_lossy(&a.body));
+    s.stop().await;
+}
