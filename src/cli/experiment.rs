@@ -38,6 +38,10 @@ pub struct ExperimentArgs {
     /// Train on the teacher's annotated demos (hierarchical behaviour cloning) instead of plain ones.
     #[arg(long)]
     pub annotated: bool,
+    /// DART: the training demos are generated with this probability per step of a random
+    /// executed action (the trace keeps the teacher's intended one; see the README).
+    #[arg(long, default_value_t = 0.0)]
+    pub dart_noise: f64,
     /// Models trained per run from different seeds; the one with the lowest training objective
     /// (or best validation) is kept. Steps count per restart.
     #[arg(long, default_value_t = 1)]
@@ -118,7 +122,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     let max_demos = args.demos.iter().copied().max().unwrap_or(0);
     let pools: Vec<_> = (0..args.seeds)
         .map(|s| {
-            let pool = bubblesort::generate(max_demos, 10_000 + s);
+            let pool = bubblesort::generate_noisy(max_demos, 10_000 + s, args.dart_noise);
             if args.annotated {
                 pool
             } else {
