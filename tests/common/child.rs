@@ -64,29 +64,7 @@ impl Hilt {
         for (k, v) in env {
             cmd.env(k, v);
         }
-        let mut child = cmd.spawn().expect("the hilt binary starts");
-        let log = Arc::new(Mutex::new(Vec::new()));
-        {
-            let stderr = child.stderr.take().unwrap();
-            let log = log.clone();
-            std::thread::spawn(move || {
-                for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-                    log.lock().unwrap().push(line);
-                }
-            });
-        }
-        let stdout = child.stdout.take().unwrap();
-        let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-                if let Some(url) = line.strip_prefix("hilt listening on ") {
-                    let _ = tx.send(url.trim().to_string());
-                }
-            }
-        });
-        let url = rx
-            .recv_timeout(Duration::from_secs(60))
-            .unwrap_or_else(|_| panic!("hilt did not start: {:?}", log.lock().unwrap()));
+        let (child, log, url) = spawn_until(cmd, "hilt listening on ");
         Hilt {
             child,
             api: Api {
@@ -149,12 +127,7 @@ impl Hilt {
     }
 
     pub fn logged(&self, needle: &str) -> usize {
-        self.log
-            .lock()
-            .unwrap()
-            .iter()
-            .filter(|l| l.contains(needle))
-            .count()
+        count_lines(&self.log, needle)
     }
 }
 
@@ -292,6 +265,87 @@ impl Api {
             .as_array()
             .unwrap()
             .clone()
+    }
+}
+
+/// Spawns `cmd` with its stderr collected line by line, and waits (at most a minute) for the
+/// stdout line that starts with `ready`; returns the rest of that line.
+fn spawn_until(mut cmd: Command, ready: &'static str) -> (Child, Arc<Mutex<Vec<String>>>, String) {
+    let mut child = cmd.spawn().expect("the hilt binary starts");
+    let log = Arc::new(Mutex::new(Vec::new()));
+    {
+        let stderr = child.stderr.take().unwrap();
+        let log = log.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                log.lock().unwrap().push(line);
+            }
+        });
+    }
+    let stdout = child.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            if let Some(rest) = line.strip_prefix(ready) {
+                let _ = tx.send(rest.trim().to_string());
+            }
+        }
+    });
+    let rest = rx
+        .recv_timeout(Duration::from_secs(60))
+        .unwrap_or_else(|_| panic!("hilt did not start: {:?}", log.lock().unwrap()));
+    (child, log, rest)
+}
+
+fn count_lines(log: &Mutex<Vec<String>>, needle: &str) -> usize {
+    log.lock()
+        .unwrap()
+        .iter()
+        .filter(|l| l.contains(needle))
+        .count()
+}
+
+/// A `hilt worker` child process: trains jobs from the queue of a data directory.
+pub struct Worker {
+    pub child: Child,
+    pub log: Arc<Mutex<Vec<String>>>,
+}
+
+impl Worker {
+    /// Starts `hilt worker` on `dir` with the same short leases and backoffs as [`Hilt`].
+    pub fn start(dir: &Path, workers: usize) -> Worker {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_hilt"));
+        cmd.args(["worker", "--lease-secs", LEASE_SECS])
+            .arg("--data-dir")
+            .arg(dir)
+            .args(["--workers", &workers.to_string()])
+            .args(["--retry-backoff-ms", BACKOFF_MS])
+            .env("RAYON_NUM_THREADS", "1")
+            .env("RUST_LOG", "info")
+            .env("NO_COLOR", "1")
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped());
+        let (child, log, _) = spawn_until(cmd, "hilt worker: ");
+        Worker { child, log }
+    }
+
+    /// Log lines that contain `needle`.
+    pub fn logged(&self, needle: &str) -> usize {
+        count_lines(&self.log, needle)
+    }
+
+    /// SIGKILL: no shutdown code runs.
+    pub fn kill(mut self) {
+        self.child.kill().expect("SIGKILL is delivered");
+        self.child.wait().unwrap();
+    }
+}
+
+impl Drop for Worker {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
     }
 }
 

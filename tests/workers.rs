@@ -1,0 +1,113 @@
+//! Training in separate processes: a `hilt serve --workers 0` that only serves, and `hilt
+//! worker` processes claiming jobs from the same data directory's queue (SQLite in WAL mode
+//! takes writers from several processes; leases and fencing keep each job on one worker).
+
+#[path = "common/child.rs"]
+mod child;
+
+use std::time::Duration;
+
+use child::{ndjson_lines, short_demos, Hilt, Worker};
+use serde_json::json;
+
+/// A server that trains nothing, with a dataset of short demos.
+async fn serving_only(dir: &std::path::Path) -> (Hilt, i64) {
+    let server = Hilt::start(dir, 0, &[]);
+    let ds = server.dataset().await;
+    server
+        .upload(ds, ndjson_lines(&short_demos(8, 3)).join("\n"))
+        .await
+        .expect("the upload is answered");
+    (server, ds)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_worker_processes_share_the_queue_and_run_each_job_exactly_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let (server, ds) = serving_only(dir.path()).await;
+    let jobs: Vec<i64> = {
+        let mut ids = Vec::new();
+        for seed in 0..4 {
+            ids.push(server.job(ds, json!({"steps": 400, "seed": seed})).await);
+        }
+        ids
+    };
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    for &id in &jobs {
+        let j = server.get(&format!("/v1/jobs/{id}")).await;
+        assert_eq!(
+            j["status"], "queued",
+            "a --workers 0 server trains nothing: {j}"
+        );
+    }
+
+    let a = Worker::start(dir.path(), 1);
+    let b = Worker::start(dir.path(), 1);
+    for &id in &jobs {
+        let done = server.wait_ended(id, Duration::from_secs(300)).await;
+        assert_eq!(done["status"], "succeeded", "{done}");
+        let attempts = done["attempts"].as_array().unwrap();
+        assert_eq!(attempts.len(), 1, "one attempt: {done}");
+    }
+    let policies = server.policies_of(ds).await;
+    assert_eq!(
+        policies.len(),
+        jobs.len(),
+        "one policy per job: {policies:?}"
+    );
+    for &id in &jobs {
+        assert_eq!(
+            policies.iter().filter(|p| p["job_id"] == id).count(),
+            1,
+            "job {id}"
+        );
+    }
+    let (claimed_a, claimed_b) = (a.logged("job claimed"), b.logged("job claimed"));
+    assert_eq!(claimed_a + claimed_b, jobs.len(), "each job claimed once");
+    assert!(
+        claimed_a >= 1 && claimed_b >= 1,
+        "both processes trained: {claimed_a}, {claimed_b}"
+    );
+    eprintln!(
+        "workers: {} jobs, {claimed_a} on worker A, {claimed_b} on worker B",
+        jobs.len()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_whose_worker_process_is_killed_resumes_on_another_from_its_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let (server, ds) = serving_only(dir.path()).await;
+    let job = server
+        .job(
+            ds,
+            json!({"steps": 4000, "seed": 7, "checkpoint_every": 1000}),
+        )
+        .await;
+    let first = Worker::start(dir.path(), 1);
+    let at_kill = server
+        .wait_job(job, Duration::from_secs(300), |j| {
+            j["checkpoint_step"].as_i64().is_some_and(|s| s >= 1000)
+        })
+        .await;
+    let second = Worker::start(dir.path(), 1);
+    first.kill();
+    let checkpoint = at_kill["checkpoint_step"].as_i64().unwrap();
+
+    let done = server.wait_ended(job, Duration::from_secs(600)).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    let resumed = done["resumed_from_step"].as_i64().expect("resumed");
+    assert!(
+        resumed >= checkpoint,
+        "resumed from {resumed}, checkpoint {checkpoint} before the kill"
+    );
+    let attempts = done["attempts"].as_array().unwrap();
+    assert_eq!(attempts.len(), 2, "{done}");
+    assert_eq!(attempts[0]["outcome"], "retried", "{done}");
+    assert_eq!(attempts[1]["outcome"], "succeeded", "{done}");
+    assert_eq!(second.logged("job claimed"), 1);
+    assert_eq!(server.policies_of(ds).await.len(), 1, "exactly one policy");
+    eprintln!(
+        "workers: worker A killed after checkpoint {checkpoint}; worker B resumed from {resumed}"
+    );
+}
