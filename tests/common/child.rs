@@ -46,21 +46,10 @@ impl Hilt {
 
     /// Starts `hilt serve` with extra flags.
     pub fn start_with(dir: &Path, workers: usize, args: &[&str], env: &[(&str, &str)]) -> Hilt {
-        let mut cmd = Command::new(env!("CARGO_BIN_EXE_hilt"));
-        cmd.args(["serve", "--addr", "127.0.0.1:0", "--lease-secs", LEASE_SECS])
-            .arg("--data-dir")
-            .arg(dir)
-            .args(["--workers", &workers.to_string()])
-            .args(["--retry-backoff-ms", BACKOFF_MS])
-            .args(["--shutdown-timeout-secs", "5"])
+        let mut cmd = hilt_command("serve", dir, workers);
+        cmd.args(["--addr", "127.0.0.1:0", "--shutdown-timeout-secs", "5"])
             .env("HILT_ADMIN_TOKEN", ADMIN)
-            .env("RAYON_NUM_THREADS", "1")
-            .env("RUST_LOG", "info")
-            .env("NO_COLOR", "1")
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped());
-        cmd.args(args);
+            .args(args);
         for (k, v) in env {
             cmd.env(k, v);
         }
@@ -268,6 +257,24 @@ impl Api {
     }
 }
 
+/// `hilt <subcommand>` (`serve` or `worker`) on `dir` with `workers` training workers, short
+/// leases and backoffs, and its output piped.
+fn hilt_command(subcommand: &str, dir: &Path, workers: usize) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_hilt"));
+    cmd.arg(subcommand)
+        .arg("--data-dir")
+        .arg(dir)
+        .args(["--workers", &workers.to_string()])
+        .args(["--lease-secs", LEASE_SECS, "--retry-backoff-ms", BACKOFF_MS])
+        .env("RAYON_NUM_THREADS", "1")
+        .env("RUST_LOG", "info")
+        .env("NO_COLOR", "1")
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    cmd
+}
+
 /// Spawns `cmd` with its stderr collected line by line, and waits (at most a minute) for the
 /// stdout line that starts with `ready`; returns the rest of that line.
 fn spawn_until(mut cmd: Command, ready: &'static str) -> (Child, Arc<Mutex<Vec<String>>>, String) {
@@ -314,19 +321,7 @@ pub struct Worker {
 impl Worker {
     /// Starts `hilt worker` on `dir` with the same short leases and backoffs as [`Hilt`].
     pub fn start(dir: &Path, workers: usize) -> Worker {
-        let mut cmd = Command::new(env!("CARGO_BIN_EXE_hilt"));
-        cmd.args(["worker", "--lease-secs", LEASE_SECS])
-            .arg("--data-dir")
-            .arg(dir)
-            .args(["--workers", &workers.to_string()])
-            .args(["--retry-backoff-ms", BACKOFF_MS])
-            .env("RAYON_NUM_THREADS", "1")
-            .env("RUST_LOG", "info")
-            .env("NO_COLOR", "1")
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped());
-        let (child, log, _) = spawn_until(cmd, "hilt worker: ");
+        let (child, log, _) = spawn_until(hilt_command("worker", dir, workers), "hilt worker: ");
         Worker { child, log }
     }
 
