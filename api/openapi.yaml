@@ -536,8 +536,9 @@ paths:
       operationId: jobEvents
       summary: Server-sent events of a job's metrics.
       description: |
-        `history` first (an array of Progress: the reports so far, evenly thinned to at most 2048,
-        when the job runs in this server), `status` (the Job) when its status changes, `progress`
+        `history` first (an array of Progress: the job's stored curve, by step, evenly thinned to
+        at most 2048 reports; stored by whichever process trains it, and kept after it ends;
+        the curve of the attempt that counts), `status` (the Job) when its status changes, `progress`
         (the Progress) on every report while it runs, and a last `end` (the final Job) once it
         has ended; then the stream closes.
       x-scope: read

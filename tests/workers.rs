@@ -111,3 +111,49 @@ async fn a_job_whose_worker_process_is_killed_resumes_on_another_from_its_checkp
         "workers: worker A killed after checkpoint {checkpoint}; worker B resumed from {resumed}"
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_server_streams_the_whole_curve_of_a_job_a_worker_process_trained() {
+    let dir = tempfile::tempdir().unwrap();
+    let (server, ds) = serving_only(dir.path()).await;
+    let job = server
+        .job(
+            ds,
+            json!({"steps": 1200, "seed": 2, "validation_split": 0.25, "eval_every": 200}),
+        )
+        .await;
+    let _worker = Worker::start(dir.path(), 1);
+    let done = server.wait_ended(job, Duration::from_secs(300)).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+
+    // The job ended in another process: its curve comes from the database.
+    let body = server
+        .http
+        .get(format!("{}/v1/jobs/{job}/events", server.url))
+        .bearer_auth(child::ADMIN)
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let history = body
+        .split("\n\n")
+        .find(|e| e.lines().any(|l| l == "event: history"))
+        .and_then(|e| e.lines().find_map(|l| l.strip_prefix("data: ")))
+        .unwrap_or_else(|| panic!("a history event first: {body}"));
+    let points: Vec<serde_json::Value> = serde_json::from_str(history).unwrap();
+    let steps: Vec<i64> = points.iter().map(|p| p["step"].as_i64().unwrap()).collect();
+    assert!(steps[0] <= 8, "from the first report: {steps:?}");
+    assert_eq!(*steps.last().unwrap(), 1200, "to the last: {steps:?}");
+    assert!(steps.windows(2).all(|w| w[0] < w[1]), "by step: {steps:?}");
+    let validations = points
+        .iter()
+        .filter(|p| p["validation_exact_match"].is_number())
+        .count();
+    assert!(validations >= 1, "validation figures: {points:?}");
+    assert!(
+        body.find("event: history").unwrap() < body.find("event: end").unwrap(),
+        "{body}"
+    );
+}

@@ -16,6 +16,7 @@ use super::{AppState, Page};
 use crate::domain::{Hierarchy, HierarchySpec};
 use crate::envs::bubblesort;
 use crate::error::{pointer_of, ApiError, ApiResult};
+use crate::jobs::{thin, History};
 use crate::learn::{Algorithm, Progress, TrainConfig};
 use crate::store::jobs::{self as q, CancelOutcome, JobRow, JobStatus};
 use crate::store::{from_json, rfc3339};
@@ -390,19 +391,21 @@ pub async fn cancel(State(state): State<AppState>, PathId(id): PathId) -> ApiRes
 /// How often a stream re-reads the job when nothing wakes it.
 const EVENTS_POLL: Duration = Duration::from_secs(1);
 
-/// Server-sent events: `history` first (the reports so far, when the job runs here, so a
-/// late subscriber draws the whole curve), `status` when the status changes, `progress` on
+/// Server-sent events: `history` first (the job's stored curve, at most
+/// [`History::CAPACITY`] reports, so a late subscriber draws the run from its start), `status` when the status changes, `progress` on
 /// every report while running, and a last `end` event with the final job when it has ended.
 pub async fn events(State(state): State<AppState>, PathId(id): PathId) -> ApiResult<Response> {
     let job = fetch(&state, id).await?;
     let rx = state.jobs.subscribe(id);
-    let history = state.jobs.live_history(id);
+    let stored = q::progress_history(&state.db.reader, id).await?;
+    let history = thin(&stored, History::CAPACITY);
     struct S {
         state: AppState,
         id: i64,
         rx: tokio::sync::watch::Receiver<u64>,
         first: Option<JobRow>,
-        history: Vec<Progress>,
+        /// Progress reports as JSON.
+        history: Vec<String>,
         last_status: Option<JobStatus>,
         last_step: Option<usize>,
         ended: bool,
@@ -424,8 +427,7 @@ pub async fn events(State(state): State<AppState>, PathId(id): PathId) -> ApiRes
             return None;
         }
         if !s.history.is_empty() {
-            let points = std::mem::take(&mut s.history);
-            let data = serde_json::to_string(&points).expect("progress serialises");
+            let data = format!("[{}]", std::mem::take(&mut s.history).join(","));
             return Some((Ok(Event::default().event("history").data(data)), s));
         }
         loop {

@@ -17,8 +17,8 @@ use crate::http::metrics::{Histogram, JOB_BUCKETS};
 use crate::learn::Progress;
 use crate::store::Db;
 
-/// What a running job shares with the outside: its latest progress, the reports so far (for
-/// streams that join late), and the flags that stop it.
+/// What a running job shares with the outside: its latest progress, the reports still to be
+/// saved to its curve, and the flags that stop it.
 #[derive(Debug, Default)]
 pub struct RunState {
     pub latest: Mutex<Option<Progress>>,
@@ -43,47 +43,47 @@ impl RunState {
     }
 }
 
-/// The progress reports of this attempt, evenly thinned to at most [`History::CAPACITY`]: a
-/// curve needs no more points than it has pixels, and a long job reports tens of thousands.
-#[derive(Debug, Clone)]
+/// Which progress reports of an attempt go into the job's stored curve: the first report in
+/// each of [`History::CAPACITY`] equal slices of the run's steps (a curve needs no more points
+/// than it has pixels, and a long job reports tens of thousands), plus every report that
+/// brings a new validation figure, so no validation point is thinned away.
+#[derive(Debug, Clone, Default)]
 pub struct History {
-    points: Vec<Progress>,
-    /// Every `stride`-th report is kept.
-    stride: usize,
-    seen: usize,
-}
-
-impl Default for History {
-    fn default() -> Self {
-        History {
-            points: Vec::new(),
-            stride: 1,
-            seen: 0,
-        }
-    }
+    unsaved: Vec<Progress>,
+    last_slice: Option<usize>,
+    last_validation: Option<f64>,
 }
 
 impl History {
     pub const CAPACITY: usize = 2048;
 
     pub fn push(&mut self, progress: &Progress) {
-        self.seen += 1;
-        if !(self.seen - 1).is_multiple_of(self.stride) {
+        let slice = progress.step * Self::CAPACITY / progress.total_steps.max(1);
+        let new_validation = progress.validation_exact_match.is_some()
+            && progress.validation_exact_match != self.last_validation;
+        self.last_validation = progress.validation_exact_match;
+        if self.last_slice == Some(slice) && !new_validation {
             return;
         }
-        self.points.push(progress.clone());
-        if self.points.len() >= Self::CAPACITY {
-            self.points = std::mem::take(&mut self.points)
-                .into_iter()
-                .step_by(2)
-                .collect();
-            self.stride *= 2;
-        }
+        self.last_slice = Some(slice);
+        self.unsaved.push(progress.clone());
     }
 
-    pub fn points(&self) -> &[Progress] {
-        &self.points
+    /// The kept reports not saved yet, oldest first.
+    pub fn take_unsaved(&mut self) -> Vec<Progress> {
+        std::mem::take(&mut self.unsaved)
     }
+}
+
+/// At most `limit` of a curve's points, evenly spread by index, the first and last included.
+pub fn thin<T: Clone>(points: &[T], limit: usize) -> Vec<T> {
+    if points.len() <= limit || limit < 2 {
+        return points.to_vec();
+    }
+    let last = points.len() - 1;
+    (0..limit)
+        .map(|i| points[i * last / (limit - 1)].clone())
+        .collect()
 }
 
 /// Counters for `/metrics`.
@@ -164,15 +164,6 @@ impl Jobs {
         let run = self.running.lock().unwrap().get(&id).cloned()?;
         let p = run.latest.lock().unwrap().clone();
         p
-    }
-
-    /// The progress reports so far of a job running in this process (empty otherwise).
-    pub fn live_history(&self, id: i64) -> Vec<Progress> {
-        let Some(run) = self.running.lock().unwrap().get(&id).cloned() else {
-            return Vec::new();
-        };
-        let points = run.history.lock().unwrap().points().to_vec();
-        points
     }
 
     /// Asks a job running in this process to stop now (the database flag reaches it too,
@@ -294,16 +285,38 @@ mod tests {
     }
 
     #[test]
-    fn a_long_history_is_thinned_evenly_from_the_first_report() {
+    fn a_long_run_keeps_a_bounded_curve_from_its_first_report_with_every_validation() {
         let mut h = History::default();
-        for step in 1..=10_000 {
-            h.push(&report(step));
+        let mut kept = Vec::new();
+        for step in 1..=100_000 {
+            let mut r = report(step);
+            // A validation every 997 reports, with a new figure each time.
+            r.validation_exact_match = Some((step / 997) as f64 / 1000.0).filter(|_| step >= 997);
+            h.push(&r);
+            if step % 1000 == 0 {
+                kept.extend(h.take_unsaved());
+            }
         }
-        let steps: Vec<usize> = h.points().iter().map(|p| p.step).collect();
-        assert!(steps.len() < History::CAPACITY && steps.len() > History::CAPACITY / 4);
+        kept.extend(h.take_unsaved());
+        let steps: Vec<usize> = kept.iter().map(|p| p.step).collect();
         assert_eq!(steps[0], 1);
-        let gap = steps[1] - steps[0];
-        assert!(steps.windows(2).all(|w| w[1] - w[0] == gap), "{steps:?}");
+        assert!(
+            steps.windows(2).all(|w| w[0] < w[1]),
+            "in order, no repeats"
+        );
+        let validations = 100_000 / 997;
+        assert!(
+            steps.len() <= History::CAPACITY + validations + 1,
+            "{} kept",
+            steps.len()
+        );
+        assert_eq!(*steps.last().unwrap(), 100_000, "the last report is kept");
+        for v in (997..=100_000).step_by(997) {
+            assert!(steps.contains(&v), "the validation at {v} is kept");
+        }
+        let thinned = thin(&steps, 500);
+        assert_eq!(thinned.len(), 500);
+        assert_eq!((thinned[0], thinned[499]), (1, *steps.last().unwrap()));
     }
 
     #[test]

@@ -253,6 +253,9 @@ async fn run_job(
             return Ok(());
         }
     }
+    // The stored curve restarts where this attempt does.
+    let from = prepared.resume.as_ref().map_or(-1, |c| c.step as i64);
+    q::truncate_progress(&jobs.db.writer, id, attempt, from).await?;
     let run = Arc::new(RunState::default());
     if job.cancel_requested {
         run.cancel.store(true, Ordering::Relaxed);
@@ -302,6 +305,8 @@ async fn run_job(
         }
     };
     jobs.running.lock().unwrap().remove(&id);
+    // The last reports join the curve before the job ends (fenced: a lost attempt writes none).
+    heartbeat(jobs, &run, id, attempt).await;
     let progress_json = run
         .latest
         .lock()
@@ -487,8 +492,29 @@ async fn heartbeat(jobs: &Jobs, run: &RunState, id: i64, attempt: i64) {
         .unwrap()
         .as_ref()
         .map(|p| serde_json::to_string(p).expect("progress serialises"));
+    let points: Vec<(i64, String)> = run
+        .history
+        .lock()
+        .unwrap()
+        .take_unsaved()
+        .iter()
+        .map(|p| {
+            let json = serde_json::to_string(p).expect("progress serialises");
+            (p.step as i64, json)
+        })
+        .collect();
     let lease_ms = jobs.config.lease.as_millis() as i64;
-    match q::heartbeat(&jobs.db.writer, id, attempt, lease_ms, progress.as_deref()).await {
+    // The lease, the latest progress and the curve's new points in one fenced transaction.
+    let beat = async {
+        let mut tx = jobs.db.write().await?;
+        let r = q::heartbeat(&mut *tx, id, attempt, lease_ms, progress.as_deref()).await?;
+        if r.is_some() {
+            q::append_progress(&mut tx, id, attempt, &points).await?;
+        }
+        tx.commit().await?;
+        Ok::<_, sqlx::Error>(r)
+    };
+    match beat.await {
         Ok(Some(cancel)) => {
             if cancel {
                 run.cancel.store(true, Ordering::Relaxed);
@@ -499,6 +525,7 @@ async fn heartbeat(jobs: &Jobs, run: &RunState, id: i64, attempt: i64) {
             run.lost.store(true, Ordering::Relaxed);
         }
         // A failed heartbeat is retried at the next tick; the lease outlives several ticks.
+        // Its curve points are lost: the curve has a gap there, the job nothing worse.
         Err(e) => tracing::warn!(job = id, error = %e, "heartbeat failed"),
     }
 }

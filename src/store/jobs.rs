@@ -547,3 +547,59 @@ pub async fn request_cancel(tx: &mut super::WriteTx, id: i64) -> sqlx::Result<Ca
         s => CancelOutcome::AlreadyEnded(s),
     })
 }
+
+/// Appends points (step, progress JSON) to a job's stored curve, fenced: nothing is written
+/// unless `attempt` still owns the running job.
+pub async fn append_progress(
+    tx: &mut super::WriteTx,
+    id: i64,
+    attempt: i64,
+    points: &[(i64, String)],
+) -> sqlx::Result<()> {
+    for (step, json) in points {
+        sqlx::query(
+            "INSERT OR REPLACE INTO job_progress (job_id, step, progress_json)
+             SELECT ?1, ?2, ?3 WHERE EXISTS
+                 (SELECT 1 FROM jobs WHERE id = ?1 AND attempt = ?4 AND status = 'running')",
+        )
+        .bind(id)
+        .bind(step)
+        .bind(json)
+        .bind(attempt)
+        .execute(&mut **tx)
+        .await?;
+    }
+    Ok(())
+}
+
+/// Drops a job's stored curve past `step` (all of it for a negative step): the attempt that
+/// starts there redraws it. Fenced like [`append_progress`].
+pub async fn truncate_progress<'e, E: Executor<'e, Database = Sqlite>>(
+    ex: E,
+    id: i64,
+    attempt: i64,
+    step: i64,
+) -> sqlx::Result<()> {
+    sqlx::query(
+        "DELETE FROM job_progress WHERE job_id = ?1 AND step > ?2 AND EXISTS
+             (SELECT 1 FROM jobs WHERE id = ?1 AND attempt = ?3 AND status = 'running')",
+    )
+    .bind(id)
+    .bind(step)
+    .bind(attempt)
+    .execute(ex)
+    .await?;
+    Ok(())
+}
+
+/// A job's stored curve: its progress reports as JSON, by step.
+pub async fn progress_history<'e, E: Executor<'e, Database = Sqlite>>(
+    ex: E,
+    id: i64,
+) -> sqlx::Result<Vec<String>> {
+    let rows = sqlx::query("SELECT progress_json FROM job_progress WHERE job_id = ? ORDER BY step")
+        .bind(id)
+        .fetch_all(ex)
+        .await?;
+    Ok(rows.iter().map(|r| r.get(0)).collect())
+}

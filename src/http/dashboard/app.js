@@ -350,8 +350,9 @@ function onEvent(id, { event, data }) {
   try { body = JSON.parse(data); } catch (_) { return; }
   const job = state.jobs.get(id);
   if (event === "history" && job && Array.isArray(body)) {
-    // The reports of this attempt before the stream opened (the server keeps them while the
-    // job runs): they replace what this page recorded from their first step on.
+    // The job's stored curve up to the moment the stream opened (kept in the database, so it
+    // is there for ended jobs and for jobs that a `hilt worker` process trains): it replaces
+    // what this page recorded from its first step on.
     const c = curveOf(id);
     if (body.length) {
       const from = body[0].step;
