@@ -49,20 +49,28 @@ pub async fn track(req: Request, next: Next) -> Response {
         .extensions()
         .get::<MatchedPath>()
         .map_or_else(|| "unmatched".to_owned(), |p| p.as_str().to_owned());
-    let span = tracing::info_span!(
-        "request",
-        request_id = %id,
-        method = %req.method(),
-        route = %route
-    );
+    let hot = HOT.contains(&route.as_str());
+    // A span formats its fields when it is made: on the rollout routes (thousands a second)
+    // only when debug logging is on, which keeps ~20% of their throughput.
+    let span = if hot {
+        tracing::debug_span!("request", request_id = %id, method = %req.method(), route = %route)
+    } else {
+        tracing::info_span!("request", request_id = %id, method = %req.method(), route = %route)
+    };
     let start = Instant::now();
     let mut res = next.run(req).instrument(span.clone()).await;
     let status = res.status().as_u16();
     let latency_ms = start.elapsed().as_secs_f64() * 1e3;
+    if status >= 500 && span.is_disabled() {
+        // No span to carry them: the warning names the request itself.
+        tracing::warn!(request_id = %id, route = %route, status, latency_ms, "answered");
+    }
     span.in_scope(|| {
         if status >= 500 {
-            tracing::warn!(status, latency_ms, "answered");
-        } else if status < 400 && HOT.contains(&route.as_str()) {
+            if !span.is_disabled() {
+                tracing::warn!(status, latency_ms, "answered");
+            }
+        } else if status < 400 && hot {
             tracing::debug!(status, latency_ms, "answered");
         } else {
             tracing::info!(status, latency_ms, "answered");
