@@ -67,6 +67,10 @@ pub struct ServeArgs {
     /// A session unused for this many seconds is closed.
     #[arg(long, env = "HILT_SESSION_IDLE_SECS", default_value_t = 900)]
     pub session_idle_secs: u64,
+    /// A finished session (its trajectory kept for the teacher's feedback) is closed this many
+    /// seconds after its last step (never sooner than an idle one).
+    #[arg(long, env = "HILT_SESSION_FINISHED_SECS", default_value_t = 3_600)]
+    pub session_finished_secs: u64,
     /// Seconds a graceful shutdown (SIGTERM, Ctrl-C) waits for in-flight requests and
     /// streams before closing them.
     #[arg(long, env = "HILT_SHUTDOWN_TIMEOUT_SECS", default_value_t = 15)]
@@ -90,6 +94,8 @@ pub struct Config {
     pub max_json_bytes: usize,
     pub max_sessions: usize,
     pub session_idle: Duration,
+    /// How long a finished session waits for feedback.
+    pub session_finished: Duration,
     pub lease: Duration,
     /// How often a running job renews its lease and records its progress.
     pub heartbeat: Duration,
@@ -125,6 +131,7 @@ impl Config {
             max_json_bytes: args.max_json_bytes,
             max_sessions: args.max_sessions,
             session_idle: Duration::from_secs(args.session_idle_secs.max(1)),
+            session_finished: Duration::from_secs(args.session_finished_secs),
             shutdown_timeout: Duration::from_secs(args.shutdown_timeout_secs),
             request_timeout: Duration::from_secs(args.request_timeout_secs),
             max_in_flight: args.max_in_flight,
@@ -166,6 +173,7 @@ impl Config {
             max_json_bytes: 16 * 1024 * 1024,
             max_sessions: 10_000,
             session_idle: Duration::from_secs(900),
+            session_finished: Duration::from_secs(3_600),
             lease: Duration::from_secs(30),
             heartbeat: Duration::from_secs(1),
             max_attempts: 3,

@@ -73,6 +73,7 @@ impl AppState {
             sessions: Arc::new(serving::Sessions::new(
                 config.max_sessions,
                 config.session_idle,
+                config.session_finished,
             )),
             state_key: Arc::new(state_key),
             openapi: Arc::new(health::openapi_json().expect("api/openapi.yaml is valid")),

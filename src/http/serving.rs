@@ -190,9 +190,6 @@ async fn load(db: &Db, id: i64) -> ApiResult<Arc<Loaded>> {
 /// trajectory is marked truncated and takes no feedback.
 pub const MAX_TRAJECTORY_STEPS: usize = 4_096;
 
-/// How long a finished session is kept for the teacher's feedback (past its idle timeout).
-pub const FINISHED_TTL: Duration = Duration::from_secs(3_600);
-
 /// One rollout in progress, or finished and waiting for feedback.
 pub struct Session {
     pub policy: Arc<Loaded>,
@@ -235,14 +232,17 @@ pub struct Sessions {
     map: RwLock<HashMap<String, Arc<Mutex<Session>>>>,
     capacity: usize,
     idle: Duration,
+    /// How long a finished session is kept for the teacher's feedback (at least `idle`).
+    finished: Duration,
 }
 
 impl Sessions {
-    pub fn new(capacity: usize, idle: Duration) -> Sessions {
+    pub fn new(capacity: usize, idle: Duration, finished: Duration) -> Sessions {
         Sessions {
             map: RwLock::new(HashMap::new()),
             capacity,
             idle,
+            finished: finished.max(idle),
         }
     }
 
@@ -312,11 +312,10 @@ impl Sessions {
         self.map.write().unwrap().remove(id).is_some()
     }
 
-    /// Closes sessions idle for longer than the timeout, and finished ones after
-    /// [`FINISHED_TTL`] (they wait for the teacher's feedback); returns how many.
+    /// Closes sessions idle for longer than the timeout, and finished ones after their own
+    /// (longer) one: they wait for the teacher's feedback. Returns how many.
     pub fn expire(&self) -> usize {
-        let idle = self.idle;
-        let finished = FINISHED_TTL.max(idle);
+        let (idle, finished) = (self.idle, self.finished);
         let mut map = self.map.write().unwrap();
         let before = map.len();
         map.retain(|_, s| match s.try_lock() {
