@@ -397,34 +397,65 @@ fn write_csv(path: &std::path::Path, runs: &[Run]) -> Result<()> {
     Ok(())
 }
 
+/// Line colours of the experiment plots, one per algorithm or method.
+pub(crate) const PALETTE: [plotters::style::RGBColor; 4] = [
+    plotters::style::RGBColor(31, 119, 180),
+    plotters::style::RGBColor(214, 39, 40),
+    plotters::style::RGBColor(44, 160, 44),
+    plotters::style::RGBColor(148, 103, 189),
+];
+
+/// The axes every experiment plot shares: exact match (0–1) against `x` from 0 to `max_x`,
+/// on a white 720×480 SVG.
+pub(crate) fn exact_match_chart<'a, 'b>(
+    root: &'a plotters::prelude::DrawingArea<
+        plotters::prelude::SVGBackend<'b>,
+        plotters::coord::Shift,
+    >,
+    caption: &str,
+    max_x: f64,
+    x_desc: &str,
+    y_desc: &str,
+) -> Result<
+    plotters::prelude::ChartContext<
+        'a,
+        plotters::prelude::SVGBackend<'b>,
+        plotters::prelude::Cartesian2d<
+            plotters::coord::types::RangedCoordf64,
+            plotters::coord::types::RangedCoordf64,
+        >,
+    >,
+> {
+    use plotters::prelude::*;
+    root.fill(&WHITE)?;
+    let mut chart = ChartBuilder::on(root)
+        .caption(caption, ("sans-serif", 20))
+        .margin(16)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0f64..max_x * 1.05, 0f64..1.02)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .y_desc(y_desc)
+        .draw()?;
+    Ok(chart)
+}
+
 fn plot(path: &std::path::Path, summary: &[Cell], algorithms: &[Algorithm]) -> Result<()> {
     use plotters::prelude::*;
     let max_d = summary.iter().map(|s| s.1).max().unwrap_or(10) as f64;
     let root = SVGBackend::new(path, (720, 480)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            "BubbleSort: exact match on held-out traces",
-            ("sans-serif", 20),
-        )
-        .margin(16)
-        .x_label_area_size(40)
-        .y_label_area_size(50)
-        .build_cartesian_2d(0f64..max_d * 1.05, 0f64..1.02)?;
-    chart
-        .configure_mesh()
-        .x_desc("training demonstrations")
-        .x_label_formatter(&|x| format!("{x:.0}"))
-        .y_desc("exact-match rate (mean over seeds; bars: min–max)")
-        .draw()?;
-    let colors = [
-        RGBColor(31, 119, 180),
-        RGBColor(214, 39, 40),
-        RGBColor(44, 160, 44),
-        RGBColor(148, 103, 189),
-    ];
+    let mut chart = exact_match_chart(
+        &root,
+        "BubbleSort: exact match on held-out traces",
+        max_d,
+        "training demonstrations",
+        "exact-match rate (mean over seeds; bars: min–max)",
+    )?;
     for (i, a) in algorithms.iter().enumerate() {
-        let color = colors[i % colors.len()];
+        let color = PALETTE[i % PALETTE.len()];
         let pts: Vec<&Cell> = summary.iter().filter(|s| s.0 == *a).collect();
         chart
             .draw_series(LineSeries::new(

@@ -336,29 +336,15 @@ fn plot(path: &std::path::Path, rows: &[Row], methods: &[Method]) -> Result<()> 
         .map(|r| r.cost.labels() as f64)
         .fold(1.0, f64::max);
     let root = SVGBackend::new(path, (720, 480)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(
-            "BubbleSort: exact match against expert cost",
-            ("sans-serif", 20),
-        )
-        .margin(16)
-        .x_label_area_size(40)
-        .y_label_area_size(50)
-        .build_cartesian_2d(0f64..max_x * 1.05, 0f64..1.02)?;
-    chart
-        .configure_mesh()
-        .x_desc("expert cost: labels (one per labelled decision)")
-        .x_label_formatter(&|x| format!("{x:.0}"))
-        .y_desc("exact-match rate (line: mean over seeds; dots: seeds)")
-        .draw()?;
-    let colors = [
-        RGBColor(31, 119, 180),
-        RGBColor(214, 39, 40),
-        RGBColor(44, 160, 44),
-    ];
+    let mut chart = super::experiment::exact_match_chart(
+        &root,
+        "BubbleSort: exact match against expert cost",
+        max_x,
+        "expert cost: labels (one per labelled decision)",
+        "exact-match rate (line: mean over seeds; dots: seeds)",
+    )?;
     for (i, m) in methods.iter().enumerate() {
-        let color = colors[i % colors.len()];
+        let color = super::experiment::PALETTE[i % super::experiment::PALETTE.len()];
         let cells: Vec<&Cell> = summary.iter().filter(|c| c.method == *m).collect();
         chart
             .draw_series(LineSeries::new(
