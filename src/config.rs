@@ -7,12 +7,32 @@ use std::time::Duration;
 
 use clap::Args;
 
+use crate::store::Location;
+
 /// Where the data lives; shared by `hilt serve` and `hilt worker`.
 #[derive(Args, Debug, Clone)]
 pub struct StoreArgs {
-    /// Directory holding the SQLite database and the generated admin token.
-    #[arg(long, env = "HILT_DATA_DIR", default_value = "./hilt-data")]
+    /// Directory holding the SQLite database (unless --database-url is given), the generated
+    /// admin token and the session key.
+    #[arg(
+        long,
+        env = "HILT_DATA_DIR",
+        default_value = "./hilt-data",
+        global = true
+    )]
     pub data_dir: PathBuf,
+    /// A PostgreSQL database (`postgres://user@host:5432/db`) to use as the shared store and
+    /// job queue instead of the SQLite file: any number of `hilt serve` and `hilt worker`
+    /// processes, on any machines, can share it.
+    #[arg(long, env = "HILT_DATABASE_URL", global = true)]
+    pub database_url: Option<String>,
+}
+
+impl StoreArgs {
+    /// The database these flags name.
+    pub fn location(&self) -> anyhow::Result<Location> {
+        Location::new(&self.data_dir, self.database_url.as_deref())
+    }
 }
 
 /// How training jobs run; shared by `hilt serve` and `hilt worker`, so that every process
@@ -88,6 +108,8 @@ pub struct ServeArgs {
 #[derive(Debug, Clone)]
 pub struct Config {
     pub data_dir: PathBuf,
+    /// The database: the SQLite file in `data_dir`, or PostgreSQL.
+    pub database: Location,
     pub addr: SocketAddr,
     pub workers: usize,
     pub max_upload_bytes: usize,
@@ -159,14 +181,17 @@ impl Config {
                 .and_then(|v| v.parse::<u64>().ok())
                 .filter(|ms| *ms > 0)
                 .map(Duration::from_millis),
+            database: store.location()?,
             ..Config::for_data_dir(store.data_dir)
         })
     }
 
     /// A configuration for tests and benchmarks: a data dir, port 0, defaults otherwise.
     pub fn for_data_dir(data_dir: impl Into<PathBuf>) -> Config {
+        let data_dir = data_dir.into();
         Config {
-            data_dir: data_dir.into(),
+            database: Location::DataDir(data_dir.clone()),
+            data_dir,
             addr: SocketAddr::from(([127, 0, 0, 1], 0)),
             workers: 1,
             max_upload_bytes: 256 * 1024 * 1024,

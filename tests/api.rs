@@ -320,11 +320,27 @@ async fn tokens_are_needed_and_their_scopes_are_enforced() {
         .await
         .problem(403);
 
-    // Tokens are stored hashed: the secret is nowhere in the database file.
-    let db = std::fs::read(s.dir.path().join("hilt.sqlite")).unwrap();
-    let wal = std::fs::read(s.dir.path().join("hilt.sqlite-wal")).unwrap_or_default();
+    // Tokens are stored hashed: the secret is nowhere in the database file (on PostgreSQL:
+    // nowhere in the tokens table, read as text).
+    let stored = if common::pg::server().is_some() {
+        let db = s.open_db().await;
+        let rows: Vec<String> = sqlx::query_scalar(
+            "SELECT id || ' ' || encode(secret_hash, 'hex') || ' ' || scope || ' ' || name
+             FROM tokens",
+        )
+        .fetch_all(&db.reader)
+        .await
+        .unwrap();
+        db.close().await;
+        assert!(rows.len() >= 2, "the tokens are there: {rows:?}");
+        vec![rows.join("\n").into_bytes()]
+    } else {
+        let db = std::fs::read(s.dir.path().join("hilt.sqlite")).unwrap();
+        let wal = std::fs::read(s.dir.path().join("hilt.sqlite-wal")).unwrap_or_default();
+        vec![db, wal]
+    };
     let secret = read.rsplit('_').next().unwrap().as_bytes();
-    for bytes in [&db, &wal] {
+    for bytes in &stored {
         assert!(!bytes.windows(secret.len()).any(|w| w == secret));
     }
 

@@ -31,7 +31,9 @@ async fn dataset_with_demos(h: &Hilt) -> i64 {
 
 /// Reads the job row straight from the database of a stopped server.
 async fn job_row(dir: &Path, id: i64) -> hilt::store::jobs::JobRow {
-    let db = hilt::store::Db::open(dir, 1).await.unwrap();
+    let db = hilt::store::Db::connect(&child::pg::location(dir), 1)
+        .await
+        .unwrap();
     let row = hilt::store::jobs::get(&db.reader, id)
         .await
         .unwrap()

@@ -88,7 +88,7 @@ async fn an_uploaded_dataset_trains_an_hvil_policy_that_rolls_out_the_teachers_e
     let listed = s.get(&format!("/v1/datasets/{ds}/policies")).await.json();
     assert_eq!(listed["items"][0]["id"], policy_id);
     let checkpoints: i64 =
-        sqlx::query_scalar("SELECT count(*) FROM job_checkpoints WHERE job_id = ?")
+        sqlx::query_scalar("SELECT count(*) FROM job_checkpoints WHERE job_id = $1")
             .bind(id)
             .fetch_one(&s.server.state.db.reader)
             .await
@@ -467,7 +467,7 @@ async fn claim_for_a_dead_worker(
     )
     .await
     .unwrap();
-    let claimed = q::claim(&mut *tx, "dead-worker", 300)
+    let claimed = q::claim(&mut *tx, db.backend, "dead-worker", 300)
         .await
         .unwrap()
         .unwrap();
@@ -485,7 +485,7 @@ async fn a_job_whose_worker_died_is_claimed_again_after_its_lease_and_the_old_at
         s.upload_ndjson(ds, &common::short_demos(3, 2)).await.status,
         201
     );
-    let db = hilt::store::Db::open(s.dir.path(), 1).await.unwrap();
+    let db = s.open_db().await;
     let job = claim_for_a_dead_worker(&db, ds, 3).await;
 
     let done = s
@@ -529,7 +529,7 @@ async fn a_job_that_loses_its_lease_on_its_last_attempt_fails_with_the_reason_re
         s.upload_ndjson(ds, &common::short_demos(2, 3)).await.status,
         201
     );
-    let db = hilt::store::Db::open(s.dir.path(), 1).await.unwrap();
+    let db = s.open_db().await;
     let job = claim_for_a_dead_worker(&db, ds, 1).await;
     let done = s
         .wait_job(job.id, Duration::from_secs(30), is_terminal)

@@ -1,13 +1,11 @@
 //! What an operator sees: Prometheus metrics that move with the work, request ids in answers
 //! and in the log, and a readiness probe that covers the database and the workers.
 
-#[path = "common/child.rs"]
-mod child;
 mod common;
 
 use std::time::Duration;
 
-use common::{is_terminal, short_demos, TestServer};
+use common::{child, is_terminal, short_demos, TestServer};
 use reqwest::Method;
 use serde_json::{json, Value};
 

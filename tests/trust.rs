@@ -548,7 +548,7 @@ async fn a_job_whose_training_keeps_failing_is_retried_with_backoff_then_fails_w
     );
     // A job whose first worker died after writing a corrupt checkpoint: every attempt that
     // resumes from it fails.
-    let db = hilt::store::Db::open(s.dir.path(), 1).await.unwrap();
+    let db = s.open_db().await;
     let mut tx = db.write().await.unwrap();
     let config = serde_json::to_string(&hilt::learn::TrainConfig {
         steps: 50,
@@ -569,7 +569,7 @@ async fn a_job_whose_training_keeps_failing_is_retried_with_backoff_then_fails_w
     )
     .await
     .unwrap();
-    let claimed = q::claim(&mut *tx, "dead-worker", 200)
+    let claimed = q::claim(&mut *tx, db.backend, "dead-worker", 200)
         .await
         .unwrap()
         .unwrap();

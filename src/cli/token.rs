@@ -1,7 +1,5 @@
-//! `hilt token`: make, list and revoke API tokens directly in the data directory's database
-//! (works while the server runs: SQLite in WAL mode takes both).
-
-use std::path::PathBuf;
+//! `hilt token`: make, list and revoke API tokens directly in the server's database (works
+//! while the server runs: SQLite in WAL mode takes both, and so does PostgreSQL).
 
 use clap::{Args, Subcommand};
 
@@ -12,14 +10,9 @@ use crate::store::Db;
 pub struct TokenArgs {
     #[command(subcommand)]
     pub command: TokenCommand,
-    /// The server's data directory.
-    #[arg(
-        long,
-        env = "HILT_DATA_DIR",
-        default_value = "./hilt-data",
-        global = true
-    )]
-    pub data_dir: PathBuf,
+    /// The server's database (its data directory, or --database-url).
+    #[command(flatten)]
+    pub store: crate::config::StoreArgs,
 }
 
 #[derive(Subcommand, Debug)]
@@ -45,7 +38,7 @@ pub fn run(args: TokenArgs) -> anyhow::Result<()> {
         .enable_all()
         .build()?;
     rt.block_on(async move {
-        let db = Db::open(&args.data_dir, 1).await?;
+        let db = Db::connect(&args.store.location()?, 1).await?;
         match args.command {
             TokenCommand::Create { scope, name } => {
                 let (token, id, secret) = tokens::generate();

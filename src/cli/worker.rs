@@ -1,5 +1,6 @@
 //! `hilt worker`: a process that only trains. It claims jobs from the queue of the database
-//! in the data directory, the one a `hilt serve` (perhaps started with `--workers 0`) fills,
+//! (the SQLite file in the data directory, or PostgreSQL with `--database-url`: then on any
+//! machine), the one a `hilt serve` (perhaps started with `--workers 0`) fills,
 //! under the same leases, heartbeats, fencing and checkpoints as the server's own workers:
 //! several processes share one queue and each job runs once.
 
@@ -9,7 +10,7 @@ use tokio::sync::watch;
 use super::serve::{init_tracing, shutdown_signal};
 use crate::config::{Config, WorkerArgs};
 use crate::jobs::Jobs;
-use crate::store::{self, Db};
+use crate::store::Db;
 
 /// Read connections: a worker reads its job's dataset and little else.
 const READERS: u32 = 2;
@@ -23,14 +24,14 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
         .build()
         .context("starting the async runtime")?;
     rt.block_on(async move {
-        let db = Db::open(&config.data_dir, READERS).await?;
+        let db = Db::connect(&config.database, READERS).await?;
         let jobs = Jobs::new(db.clone(), config.clone());
         let (stop, stop_rx) = watch::channel(false);
         let handles = jobs.spawn_workers(stop_rx);
         println!(
             "hilt worker: {} training workers on {}",
             config.workers,
-            store::db_path(&config.data_dir).display()
+            db.describe()
         );
         shutdown_signal().await;
         // As in `serve`: running jobs checkpoint at their next batch and go back to the

@@ -10,7 +10,7 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use axum::http::{header, HeaderMap};
-use sqlx::SqlitePool;
+use sqlx::AnyPool;
 
 use crate::error::{ApiError, ApiResult};
 use crate::store::tokens::{self, Scope};
@@ -30,7 +30,7 @@ pub struct Principal {
 type Cached = (Option<(Vec<u8>, Scope)>, Instant);
 
 pub struct Auth {
-    reader: SqlitePool,
+    reader: AnyPool,
     cache: Mutex<HashMap<String, Cached>>,
 }
 
@@ -43,7 +43,7 @@ pub fn token_key(token: &str) -> (&str, &str) {
 }
 
 impl Auth {
-    pub fn new(reader: SqlitePool) -> Auth {
+    pub fn new(reader: AnyPool) -> Auth {
         Auth {
             reader,
             cache: Mutex::new(HashMap::new()),

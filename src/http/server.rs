@@ -33,9 +33,10 @@ const READERS: u32 = 4;
 /// Opens the store, makes sure an admin token exists, starts the workers and the listener.
 pub async fn start(config: Config) -> anyhow::Result<Server> {
     let config = Arc::new(config);
-    let db = Db::open(&config.data_dir, READERS).await?;
+    let db = Db::connect(&config.database, READERS).await?;
     let bootstrap = bootstrap(&db, &config.data_dir, config.admin_token.as_deref()).await?;
     let key = StateKey::load_or_create(&config.data_dir)?;
+    let db_name = db.describe();
     let jobs = Jobs::new(db.clone(), config.clone());
     let state = AppState::new(config.clone(), db, jobs.clone(), key);
     let (shutdown, shutdown_rx) = watch::channel(false);
@@ -79,7 +80,7 @@ pub async fn start(config: Config) -> anyhow::Result<Server> {
             })
             .await
     });
-    tracing::info!(%addr, workers = config.workers, data_dir = %config.data_dir.display(), "hilt is serving");
+    tracing::info!(%addr, workers = config.workers, database = %db_name, "hilt is serving");
     Ok(Server {
         addr,
         state,

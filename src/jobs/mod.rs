@@ -1,4 +1,4 @@
-//! Training jobs: the in-process worker pool over the SQLite queue, and the live view of
+//! Training jobs: the in-process worker pool over the database's queue, and the live view of
 //! running jobs that the SSE stream and cancel use.
 //!
 //! Training itself runs on a blocking thread (`spawn_blocking`), never on the async runtime.
@@ -15,7 +15,7 @@ use tokio::sync::{watch, Notify};
 use crate::config::Config;
 use crate::http::metrics::{Histogram, JOB_BUCKETS};
 use crate::learn::Progress;
-use crate::store::Db;
+use crate::store::{Backend, Db};
 
 /// What a running job shares with the outside: its latest progress, the reports still to be
 /// saved to its curve, and the flags that stop it.
@@ -145,13 +145,63 @@ impl Jobs {
     ) -> Vec<tokio::task::JoinHandle<()>> {
         // Counted alive from the start, before each task first runs.
         (0..self.config.workers).for_each(|i| self.beat(i));
-        (0..self.config.workers)
+        let mut handles: Vec<_> = (0..self.config.workers)
             .map(|i| {
                 let jobs = self.clone();
                 let shutdown = shutdown.clone();
                 tokio::spawn(async move { worker::run(jobs, i, shutdown).await })
             })
-            .collect()
+            .collect();
+        if self.config.workers > 0 && self.db.backend == Backend::Postgres {
+            let jobs = self.clone();
+            handles.push(tokio::spawn(async move { jobs.listen(shutdown).await }));
+        }
+        handles
+    }
+
+    /// On PostgreSQL, what other processes do reaches this one by NOTIFY (see
+    /// `migrations/postgres/0001_init.sql`): a job queued anywhere wakes an idle worker here
+    /// at once (polling stays as the fallback), and a cancel asked of a job running here
+    /// stops it at its next step instead of at its next heartbeat.
+    async fn listen(self: Arc<Self>, mut shutdown: watch::Receiver<bool>) {
+        let mut listener = loop {
+            match self.db.listen().await {
+                Ok(Some(l)) => break l,
+                Ok(None) => return,
+                Err(e) => {
+                    tracing::warn!(error = %format!("{e:#}"), "cannot listen for job events; polling only");
+                    tokio::select! {
+                        _ = tokio::time::sleep(Duration::from_secs(5)) => continue,
+                        _ = shutdown.changed() => return,
+                    }
+                }
+            }
+        };
+        loop {
+            tokio::select! {
+                n = listener.recv() => match n {
+                    Ok(n) => self.on_event(n.payload()),
+                    // The listener reconnects on the next recv; what was sent meanwhile is
+                    // lost, which the workers' polling makes up for.
+                    Err(e) => {
+                        tracing::warn!(error = %e, "job events connection lost; reconnecting");
+                        tokio::time::sleep(Duration::from_secs(1)).await;
+                    }
+                },
+                _ = shutdown.changed() => return,
+            }
+        }
+    }
+
+    fn on_event(&self, payload: &str) {
+        if payload == "queued" {
+            self.notify_queued();
+        } else if let Some(id) = payload
+            .strip_prefix("cancel:")
+            .and_then(|id| id.parse().ok())
+        {
+            self.cancel_running(id);
+        }
     }
 
     /// Tells an idle worker that a job was queued.

@@ -65,9 +65,9 @@ fn hostname() -> String {
 
 async fn next_job(jobs: &Jobs, worker_id: &str) -> anyhow::Result<Option<JobRow>> {
     let mut tx = jobs.db.write().await?;
-    let reaped = q::reap_expired(&mut *tx, jobs.backoff()).await?;
+    let reaped = q::reap_expired(&mut *tx, jobs.db.backend, jobs.backoff()).await?;
     let lease_ms = jobs.config.lease.as_millis() as i64;
-    let job = q::claim(&mut *tx, worker_id, lease_ms).await?;
+    let job = q::claim(&mut *tx, jobs.db.backend, worker_id, lease_ms).await?;
     tx.commit().await?;
     if reaped > 0 {
         tracing::warn!(

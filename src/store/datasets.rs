@@ -1,6 +1,6 @@
 //! Datasets: a name and the schema every trace of it shares, with running counts.
 
-use sqlx::{Executor, Row, Sqlite};
+use sqlx::{Any, Executor, Row};
 
 use super::{from_json, now_ms};
 use crate::domain::Schema;
@@ -18,7 +18,7 @@ pub struct DatasetRow {
 
 const COLUMNS: &str = "id, name, schema_json, trace_count, step_count, annotated_count, created_at";
 
-fn decode(r: sqlx::sqlite::SqliteRow) -> anyhow::Result<DatasetRow> {
+fn decode(r: sqlx::any::AnyRow) -> anyhow::Result<DatasetRow> {
     Ok(DatasetRow {
         id: r.get(0),
         name: r.get(1),
@@ -30,14 +30,14 @@ fn decode(r: sqlx::sqlite::SqliteRow) -> anyhow::Result<DatasetRow> {
     })
 }
 
-pub async fn insert<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn insert<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     name: &str,
     schema: &Schema,
 ) -> anyhow::Result<DatasetRow> {
     let created_at = now_ms();
     let row = sqlx::query(&format!(
-        "INSERT INTO datasets (name, schema_json, created_at) VALUES (?, ?, ?) RETURNING {COLUMNS}"
+        "INSERT INTO datasets (name, schema_json, created_at) VALUES ($1, $2, $3) RETURNING {COLUMNS}"
     ))
     .bind(name)
     .bind(serde_json::to_string(schema)?)
@@ -47,11 +47,11 @@ pub async fn insert<'e, E: Executor<'e, Database = Sqlite>>(
     decode(row)
 }
 
-pub async fn get<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn get<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     id: i64,
 ) -> anyhow::Result<Option<DatasetRow>> {
-    let row = sqlx::query(&format!("SELECT {COLUMNS} FROM datasets WHERE id = ?"))
+    let row = sqlx::query(&format!("SELECT {COLUMNS} FROM datasets WHERE id = $1"))
         .bind(id)
         .fetch_optional(ex)
         .await?;
@@ -59,13 +59,13 @@ pub async fn get<'e, E: Executor<'e, Database = Sqlite>>(
 }
 
 /// Datasets with `id > after`, oldest first, at most `limit`.
-pub async fn list<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn list<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     after: i64,
     limit: i64,
 ) -> anyhow::Result<Vec<DatasetRow>> {
     let rows = sqlx::query(&format!(
-        "SELECT {COLUMNS} FROM datasets WHERE id > ? ORDER BY id LIMIT ?"
+        "SELECT {COLUMNS} FROM datasets WHERE id > $1 ORDER BY id LIMIT $2"
     ))
     .bind(after)
     .bind(limit)
@@ -75,7 +75,7 @@ pub async fn list<'e, E: Executor<'e, Database = Sqlite>>(
 }
 
 /// Adds to the running counts (in the transaction that inserts the traces).
-pub async fn add_counts<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn add_counts<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     id: i64,
     traces: i64,
@@ -83,8 +83,8 @@ pub async fn add_counts<'e, E: Executor<'e, Database = Sqlite>>(
     annotated: i64,
 ) -> sqlx::Result<()> {
     sqlx::query(
-        "UPDATE datasets SET trace_count = trace_count + ?, step_count = step_count + ?,
-             annotated_count = annotated_count + ? WHERE id = ?",
+        "UPDATE datasets SET trace_count = trace_count + $1, step_count = step_count + $2,
+             annotated_count = annotated_count + $3 WHERE id = $4",
     )
     .bind(traces)
     .bind(steps)

@@ -1,7 +1,7 @@
 //! Feedback on rollouts (interactive imitation): stored per dataset with its provenance and
 //! cost; the labelled ones are training data for the dataset's jobs.
 
-use sqlx::{Executor, Row, Sqlite};
+use sqlx::{Any, Executor, Row};
 
 use super::now_ms;
 use crate::learn::interactive::{FeedbackKind, LabelledRollout};
@@ -19,7 +19,7 @@ pub struct NewFeedback<'a> {
     pub labelled_json: Option<&'a str>,
 }
 
-pub async fn insert<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn insert<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     f: &NewFeedback<'_>,
 ) -> sqlx::Result<(i64, i64)> {
@@ -27,7 +27,7 @@ pub async fn insert<'e, E: Executor<'e, Database = Sqlite>>(
     let row = sqlx::query(
         "INSERT INTO feedback (dataset_id, round, session_id, policy_id, kind, cost, passed,
              segment, labelled_json, created_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id, created_at",
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) RETURNING id, created_at",
     )
     .bind(f.dataset_id)
     .bind(f.round)
@@ -35,7 +35,7 @@ pub async fn insert<'e, E: Executor<'e, Database = Sqlite>>(
     .bind(f.policy_id)
     .bind(f.kind.name())
     .bind(f.cost)
-    .bind(f.passed)
+    .bind(f.passed.map(i64::from))
     .bind(f.segment)
     .bind(f.labelled_json)
     .bind(now)
@@ -45,12 +45,12 @@ pub async fn insert<'e, E: Executor<'e, Database = Sqlite>>(
 }
 
 /// Per round and kind: pieces of feedback and their summed cost.
-pub async fn summary<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn summary<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     dataset_id: i64,
 ) -> anyhow::Result<Vec<(i64, FeedbackKind, i64, i64)>> {
     let rows = sqlx::query(
-        "SELECT round, kind, COUNT(*), SUM(cost) FROM feedback WHERE dataset_id = ?
+        "SELECT round, kind, COUNT(*), CAST(SUM(cost) AS BIGINT) FROM feedback WHERE dataset_id = $1
          GROUP BY round, kind ORDER BY round, kind",
     )
     .bind(dataset_id)
@@ -67,12 +67,12 @@ pub async fn summary<'e, E: Executor<'e, Database = Sqlite>>(
 }
 
 /// Every labelled rollout of the dataset, oldest first: what its jobs aggregate.
-pub async fn labelled<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn labelled<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     dataset_id: i64,
 ) -> anyhow::Result<Vec<LabelledRollout>> {
     let rows = sqlx::query(
-        "SELECT labelled_json FROM feedback WHERE dataset_id = ? AND labelled_json IS NOT NULL
+        "SELECT labelled_json FROM feedback WHERE dataset_id = $1 AND labelled_json IS NOT NULL
          ORDER BY id",
     )
     .bind(dataset_id)

@@ -6,9 +6,9 @@
 //! writes change nothing and it learns that it lost the job.
 
 use serde::{Deserialize, Serialize};
-use sqlx::{Executor, Row, Sqlite};
+use sqlx::{Any, Executor, Row};
 
-use super::now_ms;
+use super::{now_ms, Backend};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -93,7 +93,7 @@ const COLUMNS: &str = "id, dataset_id, algorithm, hierarchy_json, config_json, s
     finished_at, updated_at, lease_expires_at, heartbeat_at, failed_attempts, run_after,
     resumed_from_step, checkpoint_step, warm_start_policy_id";
 
-fn decode(r: sqlx::sqlite::SqliteRow) -> sqlx::Result<JobRow> {
+fn decode(r: sqlx::any::AnyRow) -> sqlx::Result<JobRow> {
     let status: String = r.get(5);
     Ok(JobRow {
         id: r.get(0),
@@ -105,7 +105,7 @@ fn decode(r: sqlx::sqlite::SqliteRow) -> sqlx::Result<JobRow> {
             .ok_or_else(|| sqlx::Error::Decode(format!("unknown job status {status:?}").into()))?,
         attempt: r.get(6),
         max_attempts: r.get(7),
-        cancel_requested: r.get(8),
+        cancel_requested: r.get::<i64, _>(8) != 0,
         progress_json: r.get(9),
         error: r.get(10),
         policy_id: r.get(11),
@@ -133,7 +133,7 @@ pub struct NewJob<'a> {
     pub warm_start_policy_id: Option<i64>,
 }
 
-pub async fn insert<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn insert<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     job: &NewJob<'_>,
 ) -> sqlx::Result<JobRow> {
@@ -141,7 +141,7 @@ pub async fn insert<'e, E: Executor<'e, Database = Sqlite>>(
     let row = sqlx::query(&format!(
         "INSERT INTO jobs (dataset_id, algorithm, hierarchy_json, config_json, max_attempts,
              created_at, updated_at, warm_start_policy_id)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?) RETURNING {COLUMNS}"
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8) RETURNING {COLUMNS}"
     ))
     .bind(job.dataset_id)
     .bind(job.algorithm)
@@ -156,11 +156,11 @@ pub async fn insert<'e, E: Executor<'e, Database = Sqlite>>(
     decode(row)
 }
 
-pub async fn get<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn get<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     id: i64,
 ) -> sqlx::Result<Option<JobRow>> {
-    let row = sqlx::query(&format!("SELECT {COLUMNS} FROM jobs WHERE id = ?"))
+    let row = sqlx::query(&format!("SELECT {COLUMNS} FROM jobs WHERE id = $1"))
         .bind(id)
         .fetch_optional(ex)
         .await?;
@@ -168,7 +168,7 @@ pub async fn get<'e, E: Executor<'e, Database = Sqlite>>(
 }
 
 /// Jobs with `id > after`, oldest first, optionally of one dataset and one status.
-pub async fn list<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn list<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     after: i64,
     limit: i64,
@@ -176,9 +176,9 @@ pub async fn list<'e, E: Executor<'e, Database = Sqlite>>(
     status: Option<JobStatus>,
 ) -> sqlx::Result<Vec<JobRow>> {
     let rows = sqlx::query(&format!(
-        "SELECT {COLUMNS} FROM jobs WHERE id > ?
-             AND (? IS NULL OR dataset_id = ?) AND (? IS NULL OR status = ?)
-         ORDER BY id LIMIT ?"
+        "SELECT {COLUMNS} FROM jobs WHERE id > $1
+             AND ($2 IS NULL OR dataset_id = $3) AND ($4 IS NULL OR status = $5)
+         ORDER BY id LIMIT $6"
     ))
     .bind(after)
     .bind(dataset_id)
@@ -192,7 +192,7 @@ pub async fn list<'e, E: Executor<'e, Database = Sqlite>>(
 }
 
 /// How many jobs have each status (statuses with none are left out).
-pub async fn count_by_status<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn count_by_status<'e, E: Executor<'e, Database = Any>>(
     ex: E,
 ) -> sqlx::Result<Vec<(String, i64)>> {
     sqlx::query_as("SELECT status, COUNT(*) FROM jobs GROUP BY status")
@@ -205,20 +205,29 @@ pub async fn count_by_status<'e, E: Executor<'e, Database = Sqlite>>(
 ///
 /// A running job whose worker died is not claimed here: [`reap_expired`] first puts it back in
 /// the queue (with a backoff) or ends it.
-pub async fn claim<'e, E: Executor<'e, Database = Sqlite>>(
+///
+/// On SQLite the one writer connection serialises claims. On PostgreSQL many processes claim
+/// at once: `FOR UPDATE SKIP LOCKED` gives each the oldest job no other claim holds, so none
+/// waits on another and no job is handed out twice.
+pub async fn claim<'e, E: Executor<'e, Database = Any>>(
     ex: E,
+    backend: Backend,
     worker_id: &str,
     lease_ms: i64,
 ) -> sqlx::Result<Option<JobRow>> {
     let now = now_ms();
+    let lock = match backend {
+        Backend::Sqlite => "",
+        Backend::Postgres => "FOR UPDATE SKIP LOCKED",
+    };
     let row = sqlx::query(&format!(
-        "UPDATE jobs SET status = 'running', attempt = attempt + 1, worker_id = ?1,
-             lease_expires_at = ?2 + ?3, heartbeat_at = ?2, started_at = coalesce(started_at, ?2),
-             updated_at = ?2, error = NULL, run_after = NULL, resumed_from_step = NULL
+        "UPDATE jobs SET status = 'running', attempt = attempt + 1, worker_id = $1,
+             lease_expires_at = $2 + $3, heartbeat_at = $2, started_at = coalesce(started_at, $2),
+             updated_at = $2, error = NULL, run_after = NULL, resumed_from_step = NULL
          WHERE id = (
              SELECT id FROM jobs
-             WHERE status = 'queued' AND (run_after IS NULL OR run_after <= ?2)
-             ORDER BY id LIMIT 1)
+             WHERE status = 'queued' AND (run_after IS NULL OR run_after <= $2)
+             ORDER BY id LIMIT 1 {lock})
          RETURNING {COLUMNS}"
     ))
     .bind(worker_id)
@@ -236,6 +245,17 @@ pub fn backoff_ms(base_ms: i64, max_ms: i64, failed: i64) -> i64 {
     base_ms.saturating_mul(1i64 << doublings).min(max_ms)
 }
 
+/// [`backoff_ms`] in SQL both backends run, for the row being updated (whose `failed_attempts`
+/// is the count before this failure): `base · 2^min(failed_attempts, 20)`, at most `max`;
+/// `base` and `max` are parameters such as `$2`.
+fn backoff_sql(base: &str, max: &str) -> String {
+    let delay = format!(
+        "{base} * (1 << CAST(CASE WHEN failed_attempts < 20 THEN failed_attempts ELSE 20 END \
+         AS INTEGER))"
+    );
+    format!("CASE WHEN {delay} < {max} THEN {delay} ELSE {max} END")
+}
+
 /// Retry policy of the queue.
 #[derive(Debug, Clone, Copy)]
 pub struct Backoff {
@@ -246,13 +266,24 @@ pub struct Backoff {
 /// Deals with running jobs whose lease expired (their worker died or hung): cancelled if a
 /// cancel was asked for, failed once `max_attempts` attempts have failed, otherwise back in the
 /// queue after a backoff, with the reason recorded. Returns how many jobs it touched.
-pub async fn reap_expired<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn reap_expired<'e, E: Executor<'e, Database = Any>>(
     ex: E,
+    backend: Backend,
     backoff: Backoff,
 ) -> sqlx::Result<u64> {
     let now = now_ms();
+    let backoff_sql = backoff_sql("$2", "$3");
+    // On PostgreSQL two processes may reap at once: each takes the rows the other has not
+    // locked, so neither waits on the other (nor deadlocks on rows taken in another order).
+    let expired = match backend {
+        Backend::Sqlite => "status = 'running' AND lease_expires_at < $1",
+        Backend::Postgres => {
+            "id IN (SELECT id FROM jobs WHERE status = 'running' AND lease_expires_at < $1
+                    FOR UPDATE SKIP LOCKED)"
+        }
+    };
     // In SET, every column reads its value from before the update.
-    let r = sqlx::query(
+    let r = sqlx::query(&format!(
         "UPDATE jobs SET
              failed_attempts = failed_attempts + 1,
              status = CASE WHEN cancel_requested = 1 THEN 'cancelled'
@@ -263,12 +294,12 @@ pub async fn reap_expired<'e, E: Executor<'e, Database = Sqlite>>(
                           CASE WHEN failed_attempts + 1 >= max_attempts
                                THEN ', its last' ELSE '; retrying' END END,
              run_after = CASE WHEN cancel_requested = 0 AND failed_attempts + 1 < max_attempts
-                              THEN ?1 + min(?3, ?2 * (1 << min(failed_attempts, 20))) END,
+                              THEN $1 + {backoff_sql} END,
              finished_at = CASE WHEN cancel_requested = 1 OR failed_attempts + 1 >= max_attempts
-                                THEN ?1 END,
-             updated_at = ?1, lease_expires_at = NULL, worker_id = NULL
-         WHERE status = 'running' AND lease_expires_at < ?1",
-    )
+                                THEN $1 END,
+             updated_at = $1, lease_expires_at = NULL, worker_id = NULL
+         WHERE {expired}"
+    ))
     .bind(now)
     .bind(backoff.base_ms)
     .bind(backoff.max_ms)
@@ -280,7 +311,7 @@ pub async fn reap_expired<'e, E: Executor<'e, Database = Sqlite>>(
 /// Ends an attempt that failed (training error), fenced: back in the queue after a backoff
 /// while attempts are left, otherwise failed. `Ok(None)`: the fence failed; `Ok(Some(true))`:
 /// it will be retried.
-pub async fn fail_attempt<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn fail_attempt<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     id: i64,
     attempt: i64,
@@ -289,20 +320,21 @@ pub async fn fail_attempt<'e, E: Executor<'e, Database = Sqlite>>(
     progress_json: Option<&str>,
 ) -> sqlx::Result<Option<bool>> {
     let now = now_ms();
-    let row = sqlx::query(
+    let backoff_sql = backoff_sql("$3", "$4");
+    let row = sqlx::query(&format!(
         "UPDATE jobs SET
              failed_attempts = failed_attempts + 1,
              status = CASE WHEN failed_attempts + 1 >= max_attempts THEN 'failed'
                            ELSE 'queued' END,
-             error = ?2,
+             error = $2,
              run_after = CASE WHEN failed_attempts + 1 < max_attempts
-                              THEN ?1 + min(?4, ?3 * (1 << min(failed_attempts, 20))) END,
-             finished_at = CASE WHEN failed_attempts + 1 >= max_attempts THEN ?1 END,
-             progress_json = coalesce(?5, progress_json),
-             updated_at = ?1, lease_expires_at = NULL, worker_id = NULL
-         WHERE id = ?6 AND attempt = ?7 AND status = 'running'
-         RETURNING status",
-    )
+                              THEN $1 + {backoff_sql} END,
+             finished_at = CASE WHEN failed_attempts + 1 >= max_attempts THEN $1 END,
+             progress_json = coalesce($5, progress_json),
+             updated_at = $1, lease_expires_at = NULL, worker_id = NULL
+         WHERE id = $6 AND attempt = $7 AND status = 'running'
+         RETURNING status"
+    ))
     .bind(now)
     .bind(error)
     .bind(backoff.base_ms)
@@ -317,7 +349,7 @@ pub async fn fail_attempt<'e, E: Executor<'e, Database = Sqlite>>(
 
 /// Hands a running job back to the queue (graceful shutdown), fenced: no failure is counted
 /// and no backoff applies; the checkpoint stays. False if the fence failed.
-pub async fn release<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn release<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     id: i64,
     attempt: i64,
@@ -325,9 +357,9 @@ pub async fn release<'e, E: Executor<'e, Database = Sqlite>>(
 ) -> sqlx::Result<bool> {
     let r = sqlx::query(
         "UPDATE jobs SET status = 'queued', lease_expires_at = NULL, worker_id = NULL,
-             error = NULL, run_after = NULL, progress_json = coalesce(?1, progress_json),
-             updated_at = ?2
-         WHERE id = ?3 AND attempt = ?4 AND status = 'running'",
+             error = NULL, run_after = NULL, progress_json = coalesce($1, progress_json),
+             updated_at = $2
+         WHERE id = $3 AND attempt = $4 AND status = 'running'",
     )
     .bind(progress_json)
     .bind(now_ms())
@@ -339,15 +371,15 @@ pub async fn release<'e, E: Executor<'e, Database = Sqlite>>(
 }
 
 /// Records that this attempt resumed from the checkpoint at `step`, fenced.
-pub async fn record_resume<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn record_resume<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     id: i64,
     attempt: i64,
     step: i64,
 ) -> sqlx::Result<bool> {
     let r = sqlx::query(
-        "UPDATE jobs SET resumed_from_step = ?1, updated_at = ?2
-         WHERE id = ?3 AND attempt = ?4 AND status = 'running'",
+        "UPDATE jobs SET resumed_from_step = $1, updated_at = $2
+         WHERE id = $3 AND attempt = $4 AND status = 'running'",
     )
     .bind(step)
     .bind(now_ms())
@@ -371,13 +403,13 @@ pub struct AttemptRow {
 }
 
 /// The job's attempts, oldest first.
-pub async fn attempts<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn attempts<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     id: i64,
 ) -> sqlx::Result<Vec<AttemptRow>> {
     let rows = sqlx::query(
         "SELECT attempt, worker_id, started_at, resumed_from_step, ended_at, outcome, error
-         FROM job_attempts WHERE job_id = ? ORDER BY attempt",
+         FROM job_attempts WHERE job_id = $1 ORDER BY attempt",
     )
     .bind(id)
     .fetch_all(ex)
@@ -398,7 +430,7 @@ pub async fn attempts<'e, E: Executor<'e, Database = Sqlite>>(
 
 /// Renews the lease and records progress. `Ok(None)`: the fence failed (the job is no longer
 /// this attempt's); otherwise whether a cancel has been requested.
-pub async fn heartbeat<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn heartbeat<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     id: i64,
     attempt: i64,
@@ -407,9 +439,9 @@ pub async fn heartbeat<'e, E: Executor<'e, Database = Sqlite>>(
 ) -> sqlx::Result<Option<bool>> {
     let now = now_ms();
     let row = sqlx::query(
-        "UPDATE jobs SET lease_expires_at = ?1 + ?2, heartbeat_at = ?1, updated_at = ?1,
-             progress_json = coalesce(?3, progress_json)
-         WHERE id = ?4 AND attempt = ?5 AND status = 'running'
+        "UPDATE jobs SET lease_expires_at = $1 + $2, heartbeat_at = $1, updated_at = $1,
+             progress_json = coalesce($3, progress_json)
+         WHERE id = $4 AND attempt = $5 AND status = 'running'
          RETURNING cancel_requested",
     )
     .bind(now)
@@ -419,13 +451,13 @@ pub async fn heartbeat<'e, E: Executor<'e, Database = Sqlite>>(
     .bind(attempt)
     .fetch_optional(ex)
     .await?;
-    Ok(row.map(|r| r.get::<bool, _>(0)))
+    Ok(row.map(|r| r.get::<i64, _>(0) != 0))
 }
 
 /// Saves the job's checkpoint (replacing the previous one) and its step on the job row, fenced;
 /// false if the fence failed (then nothing is written). Both statements run in one transaction
 /// (a savepoint when `conn` is already in one).
-pub async fn save_checkpoint<'a, A: sqlx::Acquire<'a, Database = Sqlite>>(
+pub async fn save_checkpoint<'a, A: sqlx::Acquire<'a, Database = Any>>(
     conn: A,
     id: i64,
     attempt: i64,
@@ -435,8 +467,8 @@ pub async fn save_checkpoint<'a, A: sqlx::Acquire<'a, Database = Sqlite>>(
     let mut conn = conn.begin().await?;
     let now = now_ms();
     let fenced = sqlx::query(
-        "UPDATE jobs SET checkpoint_step = ?1, updated_at = ?2
-         WHERE id = ?3 AND attempt = ?4 AND status = 'running'",
+        "UPDATE jobs SET checkpoint_step = $1, updated_at = $2
+         WHERE id = $3 AND attempt = $4 AND status = 'running'",
     )
     .bind(step)
     .bind(now)
@@ -450,7 +482,7 @@ pub async fn save_checkpoint<'a, A: sqlx::Acquire<'a, Database = Sqlite>>(
     }
     sqlx::query(
         "INSERT INTO job_checkpoints (job_id, attempt, step, bytes, created_at)
-         VALUES (?1, ?2, ?3, ?4, ?5)
+         VALUES ($1, $2, $3, $4, $5)
          ON CONFLICT (job_id) DO UPDATE SET attempt = excluded.attempt, step = excluded.step,
              bytes = excluded.bytes, created_at = excluded.created_at",
     )
@@ -466,11 +498,11 @@ pub async fn save_checkpoint<'a, A: sqlx::Acquire<'a, Database = Sqlite>>(
 }
 
 /// The job's latest checkpoint: `(step, bytes)`.
-pub async fn load_checkpoint<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn load_checkpoint<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     id: i64,
 ) -> sqlx::Result<Option<(i64, Vec<u8>)>> {
-    let row = sqlx::query("SELECT step, bytes FROM job_checkpoints WHERE job_id = ?")
+    let row = sqlx::query("SELECT step, bytes FROM job_checkpoints WHERE job_id = $1")
         .bind(id)
         .fetch_optional(ex)
         .await?;
@@ -478,7 +510,7 @@ pub async fn load_checkpoint<'e, E: Executor<'e, Database = Sqlite>>(
 }
 
 /// Ends a running job, fenced; false if the fence failed.
-pub async fn finish<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn finish<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     id: i64,
     attempt: i64,
@@ -490,10 +522,10 @@ pub async fn finish<'e, E: Executor<'e, Database = Sqlite>>(
     debug_assert!(status.is_terminal());
     let now = now_ms();
     let r = sqlx::query(
-        "UPDATE jobs SET status = ?1, error = ?2, policy_id = ?3,
-             progress_json = coalesce(?4, progress_json), finished_at = ?5, updated_at = ?5,
+        "UPDATE jobs SET status = $1, error = $2, policy_id = $3,
+             progress_json = coalesce($4, progress_json), finished_at = $5, updated_at = $5,
              lease_expires_at = NULL
-         WHERE id = ?6 AND attempt = ?7 AND status = 'running'",
+         WHERE id = $6 AND attempt = $7 AND status = 'running'",
     )
     .bind(status.as_str())
     .bind(error)
@@ -520,32 +552,35 @@ pub enum CancelOutcome {
 }
 
 pub async fn request_cancel(tx: &mut super::WriteTx, id: i64) -> sqlx::Result<CancelOutcome> {
-    let Some(job) = get(&mut **tx, id).await? else {
-        return Ok(CancelOutcome::NotFound);
-    };
-    let now = now_ms();
-    Ok(match job.status {
-        JobStatus::Queued => {
-            sqlx::query(
-                "UPDATE jobs SET status = 'cancelled', cancel_requested = 1, finished_at = ?1,
-                     updated_at = ?1 WHERE id = ?2",
-            )
+    // Each UPDATE names the status it expects: on PostgreSQL a worker may claim the job between
+    // the read and the write, and then the read is taken again.
+    loop {
+        let Some(job) = get(&mut **tx, id).await? else {
+            return Ok(CancelOutcome::NotFound);
+        };
+        let now = now_ms();
+        let (sql, outcome) = match job.status {
+            JobStatus::Queued => (
+                "UPDATE jobs SET status = 'cancelled', cancel_requested = 1, finished_at = $1,
+                     updated_at = $1 WHERE id = $2 AND status = 'queued'",
+                CancelOutcome::Cancelled,
+            ),
+            JobStatus::Running => (
+                "UPDATE jobs SET cancel_requested = 1, updated_at = $1
+                 WHERE id = $2 AND status = 'running'",
+                CancelOutcome::Requested,
+            ),
+            s => return Ok(CancelOutcome::AlreadyEnded(s)),
+        };
+        let r = sqlx::query(sql)
             .bind(now)
             .bind(id)
             .execute(&mut **tx)
             .await?;
-            CancelOutcome::Cancelled
+        if r.rows_affected() == 1 {
+            return Ok(outcome);
         }
-        JobStatus::Running => {
-            sqlx::query("UPDATE jobs SET cancel_requested = 1, updated_at = ?1 WHERE id = ?2")
-                .bind(now)
-                .bind(id)
-                .execute(&mut **tx)
-                .await?;
-            CancelOutcome::Requested
-        }
-        s => CancelOutcome::AlreadyEnded(s),
-    })
+    }
 }
 
 /// Appends points (step, progress JSON) to a job's stored curve, fenced: nothing is written
@@ -558,9 +593,10 @@ pub async fn append_progress(
 ) -> sqlx::Result<()> {
     for (step, json) in points {
         sqlx::query(
-            "INSERT OR REPLACE INTO job_progress (job_id, step, progress_json)
-             SELECT ?1, ?2, ?3 WHERE EXISTS
-                 (SELECT 1 FROM jobs WHERE id = ?1 AND attempt = ?4 AND status = 'running')",
+            "INSERT INTO job_progress (job_id, step, progress_json)
+             SELECT $1, $2, $3 WHERE EXISTS
+                 (SELECT 1 FROM jobs WHERE id = $1 AND attempt = $4 AND status = 'running')
+             ON CONFLICT (job_id, step) DO UPDATE SET progress_json = excluded.progress_json",
         )
         .bind(id)
         .bind(step)
@@ -574,15 +610,15 @@ pub async fn append_progress(
 
 /// Drops a job's stored curve past `step` (all of it for a negative step): the attempt that
 /// starts there redraws it. Fenced like [`append_progress`].
-pub async fn truncate_progress<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn truncate_progress<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     id: i64,
     attempt: i64,
     step: i64,
 ) -> sqlx::Result<()> {
     sqlx::query(
-        "DELETE FROM job_progress WHERE job_id = ?1 AND step > ?2 AND EXISTS
-             (SELECT 1 FROM jobs WHERE id = ?1 AND attempt = ?3 AND status = 'running')",
+        "DELETE FROM job_progress WHERE job_id = $1 AND step > $2 AND EXISTS
+             (SELECT 1 FROM jobs WHERE id = $1 AND attempt = $3 AND status = 'running')",
     )
     .bind(id)
     .bind(step)
@@ -593,13 +629,14 @@ pub async fn truncate_progress<'e, E: Executor<'e, Database = Sqlite>>(
 }
 
 /// A job's stored curve: its progress reports as JSON, by step.
-pub async fn progress_history<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn progress_history<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     id: i64,
 ) -> sqlx::Result<Vec<String>> {
-    let rows = sqlx::query("SELECT progress_json FROM job_progress WHERE job_id = ? ORDER BY step")
-        .bind(id)
-        .fetch_all(ex)
-        .await?;
+    let rows =
+        sqlx::query("SELECT progress_json FROM job_progress WHERE job_id = $1 ORDER BY step")
+            .bind(id)
+            .fetch_all(ex)
+            .await?;
     Ok(rows.iter().map(|r| r.get(0)).collect())
 }

@@ -1,9 +1,17 @@
-//! SQLite storage: plain SQL in small functions that take an executor, so that one transaction
-//! can span several of them.
+//! Storage: plain SQL in small functions that take an executor, so that one transaction can
+//! span several of them. Two backends run the same SQL text through sqlx's `Any` driver:
 //!
-//! One file in WAL mode, pragmas on the connect options, a single writer connection (every write
-//! transaction `BEGIN IMMEDIATE`, so writers queue on the pool instead of failing with
-//! `SQLITE_BUSY` half-way) and a pool of readers.
+//! - **SQLite** (the embedded default): one file in WAL mode, pragmas set on every connection, a
+//!   single writer connection (every write transaction `BEGIN IMMEDIATE`, so writers queue on
+//!   the pool instead of failing with `SQLITE_BUSY` half-way) and a pool of readers.
+//! - **PostgreSQL** (`--database-url postgres://…`): one pool for reads and writes, shared by
+//!   any number of server and worker processes on any machines; claims use
+//!   `FOR UPDATE SKIP LOCKED` ([`jobs::claim`]) and wake-ups arrive by LISTEN/NOTIFY
+//!   ([`Db::listen`]).
+//!
+//! The SQL both run is the common dialect: `$n` parameters, `RETURNING`, `ON CONFLICT`, and
+//! every integer (flags too) a 64-bit integer; each backend has its own migration set with the
+//! same tables (`migrations/sqlite`, `migrations/postgres`).
 
 pub mod datasets;
 pub mod feedback;
@@ -16,56 +24,167 @@ use std::path::Path;
 use std::time::Duration;
 
 use anyhow::Context;
-use sqlx::sqlite::{
-    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
-};
-use sqlx::{Sqlite, Transaction};
+use sqlx::any::AnyPoolOptions;
+use sqlx::AnyPool;
+use sqlx::{Any, Executor, Transaction};
 
 /// The database file's name inside the data directory.
 pub const DB_FILE: &str = "hilt.sqlite";
 
-static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
+static SQLITE_MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations/sqlite");
+static POSTGRES_MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations/postgres");
 
-/// The two pools over one database file.
-#[derive(Clone, Debug)]
-pub struct Db {
-    /// Exactly one connection: all writes go through it.
-    pub writer: SqlitePool,
-    /// Read-only connections.
-    pub reader: SqlitePool,
+/// Pragmas of every SQLite connection. FULL: a write acknowledged to a client survives a power
+/// cut, not only a crash.
+const SQLITE_PRAGMAS: &str = "PRAGMA foreign_keys = ON; PRAGMA busy_timeout = 10000;
+    PRAGMA synchronous = FULL; PRAGMA temp_store = memory; PRAGMA cache_size = -32000;";
+
+/// The LISTEN/NOTIFY channel of the job queue (see `migrations/postgres/0001_init.sql`).
+pub const JOBS_CHANNEL: &str = "hilt_jobs";
+
+/// Which database a process uses: chosen once, from the configuration.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Location {
+    /// The SQLite file in this data directory.
+    DataDir(std::path::PathBuf),
+    /// A PostgreSQL server (`postgres://` or `postgresql://` URL).
+    Postgres(String),
 }
 
-/// A write transaction (`BEGIN IMMEDIATE` on the writer).
-pub type WriteTx = Transaction<'static, Sqlite>;
+impl Location {
+    /// `database_url` when one is given (it must be PostgreSQL's), else the data directory.
+    pub fn new(data_dir: &Path, database_url: Option<&str>) -> anyhow::Result<Location> {
+        match database_url {
+            None => Ok(Location::DataDir(data_dir.to_path_buf())),
+            Some(url) if url.starts_with("postgres://") || url.starts_with("postgresql://") => {
+                Ok(Location::Postgres(url.to_string()))
+            }
+            Some(url) => anyhow::bail!(
+                "--database-url must be a postgres:// URL (got {:?}); without it hilt uses \
+                 SQLite in --data-dir",
+                redact(url)
+            ),
+        }
+    }
 
-fn options(path: &Path) -> SqliteConnectOptions {
-    SqliteConnectOptions::new()
-        .filename(path)
-        .journal_mode(SqliteJournalMode::Wal)
-        // FULL: a write acknowledged to a client survives a power cut, not only a crash.
-        .synchronous(SqliteSynchronous::Full)
-        .foreign_keys(true)
-        .busy_timeout(Duration::from_secs(10))
-        .pragma("temp_store", "memory")
-        .pragma("cache_size", "-32000")
-        .optimize_on_close(true, None)
+    /// For messages: the file, or the URL without its password.
+    pub fn describe(&self) -> String {
+        match self {
+            Location::DataDir(dir) => dir.join(DB_FILE).display().to_string(),
+            Location::Postgres(url) => redact(url),
+        }
+    }
+}
+
+/// A URL with its password (if any) replaced by `***`.
+pub fn redact(url: &str) -> String {
+    let Some((scheme, rest)) = url.split_once("://") else {
+        return url.to_string();
+    };
+    let (authority, tail) = rest.split_at(rest.find('/').unwrap_or(rest.len()));
+    match authority.rsplit_once('@') {
+        Some((userinfo, host)) if userinfo.contains(':') => {
+            let user = userinfo.split(':').next().unwrap_or_default();
+            format!("{scheme}://{user}:***@{host}{tail}")
+        }
+        _ => url.to_string(),
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    Sqlite,
+    Postgres,
+}
+
+/// The pools of one database.
+#[derive(Clone, Debug)]
+pub struct Db {
+    /// Where writes go: SQLite's one writer connection, or the PostgreSQL pool.
+    pub writer: AnyPool,
+    /// Where reads go: SQLite's read-only connections, or the same PostgreSQL pool.
+    pub reader: AnyPool,
+    pub backend: Backend,
+    location: Location,
+}
+
+/// A write transaction (`BEGIN IMMEDIATE` on SQLite's writer).
+pub type WriteTx = Transaction<'static, Any>;
+
+/// `sqlite://` URL of a file, percent-encoded so that any path survives URL parsing.
+fn sqlite_url(path: &Path, mode: &str) -> String {
+    let mut url = String::from("sqlite://");
+    for b in path.to_string_lossy().bytes() {
+        match b {
+            b'a'..=b'z' | b'A'..=b'Z' | b'0'..=b'9' | b'/' | b'-' | b'_' | b'.' => {
+                url.push(b as char)
+            }
+            _ => url.push_str(&format!("%{b:02X}")),
+        }
+    }
+    url.push_str("?mode=");
+    url.push_str(mode);
+    url
+}
+
+fn sqlite_pool(max: u32) -> AnyPoolOptions {
+    AnyPoolOptions::new()
+        .max_connections(max)
+        .acquire_timeout(Duration::from_secs(30))
+        .after_connect(|conn, _| {
+            Box::pin(async move {
+                conn.execute(SQLITE_PRAGMAS).await?;
+                Ok(())
+            })
+        })
 }
 
 impl Db {
-    /// Opens (creating if needed) the database in `data_dir` and applies the migrations.
+    /// Opens the database at `location` and applies its migrations. `readers`: SQLite's read
+    /// connections; a PostgreSQL pool gets `readers + 2` connections.
+    pub async fn connect(location: &Location, readers: u32) -> anyhow::Result<Db> {
+        sqlx::any::install_default_drivers();
+        match location {
+            Location::DataDir(dir) => Db::open(dir, readers).await,
+            Location::Postgres(url) => {
+                let pool = AnyPoolOptions::new()
+                    .max_connections(readers.max(1) + 2)
+                    .acquire_timeout(Duration::from_secs(30))
+                    .connect(url)
+                    .await
+                    .with_context(|| format!("connecting to {}", redact(url)))?;
+                POSTGRES_MIGRATOR
+                    .run(&pool)
+                    .await
+                    .context("applying the database migrations")?;
+                Ok(Db {
+                    writer: pool.clone(),
+                    reader: pool,
+                    backend: Backend::Postgres,
+                    location: location.clone(),
+                })
+            }
+        }
+    }
+
+    /// Opens (creating if needed) the SQLite database in `data_dir` and applies the migrations.
     pub async fn open(data_dir: &Path, readers: u32) -> anyhow::Result<Db> {
+        sqlx::any::install_default_drivers();
         std::fs::create_dir_all(data_dir)
             .with_context(|| format!("creating the data directory {}", data_dir.display()))?;
         restrict(data_dir, 0o700);
         let path = data_dir.join(DB_FILE);
-        let writer = SqlitePoolOptions::new()
-            .max_connections(1)
+        let writer = sqlite_pool(1)
             .min_connections(1)
-            .acquire_timeout(Duration::from_secs(30))
-            .connect_with(options(&path).create_if_missing(true))
+            .connect(&sqlite_url(&path, "rwc"))
             .await
             .with_context(|| format!("opening {}", path.display()))?;
-        MIGRATOR
+        // Persistent in the file: set once, before any reader opens it.
+        writer
+            .execute("PRAGMA journal_mode = WAL")
+            .await
+            .with_context(|| format!("switching {} to WAL", path.display()))?;
+        SQLITE_MIGRATOR
             .run(&writer)
             .await
             .context("applying the database migrations")?;
@@ -78,19 +197,43 @@ impl Db {
                 restrict(&p, 0o600);
             }
         }
-        let reader = SqlitePoolOptions::new()
-            .max_connections(readers.max(1))
-            .acquire_timeout(Duration::from_secs(30))
-            .connect_with(options(&path).read_only(true))
+        let reader = sqlite_pool(readers.max(1))
+            .connect(&sqlite_url(&path, "ro"))
             .await
             .with_context(|| format!("opening {} for reading", path.display()))?;
-        Ok(Db { writer, reader })
+        Ok(Db {
+            writer,
+            reader,
+            backend: Backend::Sqlite,
+            location: Location::DataDir(data_dir.to_path_buf()),
+        })
     }
 
-    /// Starts a write transaction. `BEGIN IMMEDIATE` takes the write lock at once, so the
-    /// transaction cannot fail later on a lock upgrade.
+    /// Starts a write transaction. On SQLite `BEGIN IMMEDIATE` takes the write lock at once,
+    /// so the transaction cannot fail later on a lock upgrade.
     pub async fn write(&self) -> sqlx::Result<WriteTx> {
-        self.writer.begin_with("BEGIN IMMEDIATE").await
+        match self.backend {
+            Backend::Sqlite => self.writer.begin_with("BEGIN IMMEDIATE").await,
+            Backend::Postgres => self.writer.begin().await,
+        }
+    }
+
+    /// Where this database lives, for messages.
+    pub fn describe(&self) -> String {
+        self.location.describe()
+    }
+
+    /// A listener on the job queue's channel (PostgreSQL only: `None` on SQLite, whose
+    /// processes poll). Each notification is `queued` or `cancel:<job id>`.
+    pub async fn listen(&self) -> anyhow::Result<Option<sqlx::postgres::PgListener>> {
+        let Location::Postgres(url) = &self.location else {
+            return Ok(None);
+        };
+        let mut listener = sqlx::postgres::PgListener::connect(url)
+            .await
+            .with_context(|| format!("connecting to {} to listen", redact(url)))?;
+        listener.listen(JOBS_CHANNEL).await?;
+        Ok(Some(listener))
     }
 
     /// Whether both pools answer.
@@ -101,11 +244,14 @@ impl Db {
     }
 
     pub async fn close(&self) {
+        if self.backend == Backend::Sqlite {
+            // What `optimize_on_close` did: refresh the planner's statistics where stale.
+            let _ = self.writer.execute("PRAGMA optimize").await;
+        }
         self.reader.close().await;
         self.writer.close().await;
     }
 }
-
 /// Sets the mode of a path the service owns; a failure (e.g. a mounted volume owned by
 /// someone else) is logged, not fatal.
 fn restrict(path: &Path, mode: u32) {

@@ -1,6 +1,6 @@
 //! Policies: immutable artifacts written once by a succeeded job (a trigger refuses updates).
 
-use sqlx::{Executor, Row, Sqlite};
+use sqlx::{Any, Executor, Row};
 
 use super::now_ms;
 
@@ -20,7 +20,7 @@ pub struct PolicyRow {
 const COLUMNS: &str = "id, job_id, dataset_id, algorithm, config_json, train_config_json,
     metrics_json, length(weights), created_at";
 
-fn decode(r: sqlx::sqlite::SqliteRow) -> PolicyRow {
+fn decode(r: sqlx::any::AnyRow) -> PolicyRow {
     PolicyRow {
         id: r.get(0),
         job_id: r.get(1),
@@ -44,14 +44,14 @@ pub struct NewPolicy<'a> {
     pub weights: &'a [u8],
 }
 
-pub async fn insert<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn insert<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     p: &NewPolicy<'_>,
 ) -> sqlx::Result<i64> {
     sqlx::query_scalar(
         "INSERT INTO policies (job_id, dataset_id, algorithm, config_json, train_config_json,
              metrics_json, weights, created_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8) RETURNING id",
     )
     .bind(p.job_id)
     .bind(p.dataset_id)
@@ -65,37 +65,37 @@ pub async fn insert<'e, E: Executor<'e, Database = Sqlite>>(
     .await
 }
 
-pub async fn get<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn get<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     id: i64,
 ) -> sqlx::Result<Option<PolicyRow>> {
-    let row = sqlx::query(&format!("SELECT {COLUMNS} FROM policies WHERE id = ?"))
+    let row = sqlx::query(&format!("SELECT {COLUMNS} FROM policies WHERE id = $1"))
         .bind(id)
         .fetch_optional(ex)
         .await?;
     Ok(row.map(decode))
 }
 
-pub async fn weights<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn weights<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     id: i64,
 ) -> sqlx::Result<Option<Vec<u8>>> {
-    sqlx::query_scalar("SELECT weights FROM policies WHERE id = ?")
+    sqlx::query_scalar("SELECT weights FROM policies WHERE id = $1")
         .bind(id)
         .fetch_optional(ex)
         .await
 }
 
 /// Policies with `id > after`, oldest first, optionally of one dataset.
-pub async fn list<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn list<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     after: i64,
     limit: i64,
     dataset_id: Option<i64>,
 ) -> sqlx::Result<Vec<PolicyRow>> {
     let rows = sqlx::query(&format!(
-        "SELECT {COLUMNS} FROM policies WHERE id > ? AND (? IS NULL OR dataset_id = ?)
-         ORDER BY id LIMIT ?"
+        "SELECT {COLUMNS} FROM policies WHERE id > $1 AND ($2 IS NULL OR dataset_id = $3)
+         ORDER BY id LIMIT $4"
     ))
     .bind(after)
     .bind(dataset_id)

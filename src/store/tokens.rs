@@ -6,7 +6,7 @@
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
-use sqlx::{Executor, Row, Sqlite};
+use sqlx::{Any, Executor, Row};
 use subtle::ConstantTimeEq;
 
 use super::now_ms;
@@ -104,14 +104,14 @@ pub struct TokenRow {
 }
 
 /// Stores a token given in full (e.g. `HILT_ADMIN_TOKEN`), replacing a token of the same id.
-pub async fn insert<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn insert<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     parts: &TokenParts<'_>,
     scope: Scope,
     name: &str,
 ) -> sqlx::Result<()> {
     sqlx::query(
-        "INSERT INTO tokens (id, secret_hash, scope, name, created_at) VALUES (?, ?, ?, ?, ?)
+        "INSERT INTO tokens (id, secret_hash, scope, name, created_at) VALUES ($1, $2, $3, $4, $5)
          ON CONFLICT (id) DO UPDATE SET secret_hash = excluded.secret_hash,
              scope = excluded.scope, name = excluded.name, revoked_at = NULL",
     )
@@ -126,12 +126,12 @@ pub async fn insert<'e, E: Executor<'e, Database = Sqlite>>(
 }
 
 /// The stored hash and scope of token `id`, if it exists and is not revoked.
-pub async fn lookup<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn lookup<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     id: &str,
 ) -> sqlx::Result<Option<(Vec<u8>, Scope)>> {
     let row =
-        sqlx::query("SELECT secret_hash, scope FROM tokens WHERE id = ? AND revoked_at IS NULL")
+        sqlx::query("SELECT secret_hash, scope FROM tokens WHERE id = $1 AND revoked_at IS NULL")
             .bind(id)
             .fetch_optional(ex)
             .await?;
@@ -141,7 +141,7 @@ pub async fn lookup<'e, E: Executor<'e, Database = Sqlite>>(
     }))
 }
 
-pub async fn list<'e, E: Executor<'e, Database = Sqlite>>(ex: E) -> sqlx::Result<Vec<TokenRow>> {
+pub async fn list<'e, E: Executor<'e, Database = Any>>(ex: E) -> sqlx::Result<Vec<TokenRow>> {
     let rows = sqlx::query(
         "SELECT id, scope, name, created_at, revoked_at FROM tokens ORDER BY created_at, id",
     )
@@ -163,8 +163,8 @@ pub async fn list<'e, E: Executor<'e, Database = Sqlite>>(ex: E) -> sqlx::Result
 }
 
 /// Revokes token `id`; false if there is no such live token.
-pub async fn revoke<'e, E: Executor<'e, Database = Sqlite>>(ex: E, id: &str) -> sqlx::Result<bool> {
-    let r = sqlx::query("UPDATE tokens SET revoked_at = ? WHERE id = ? AND revoked_at IS NULL")
+pub async fn revoke<'e, E: Executor<'e, Database = Any>>(ex: E, id: &str) -> sqlx::Result<bool> {
+    let r = sqlx::query("UPDATE tokens SET revoked_at = $1 WHERE id = $2 AND revoked_at IS NULL")
         .bind(now_ms())
         .bind(id)
         .execute(ex)
@@ -173,7 +173,7 @@ pub async fn revoke<'e, E: Executor<'e, Database = Sqlite>>(ex: E, id: &str) -> 
 }
 
 /// Whether any live admin token exists.
-pub async fn has_admin<'e, E: Executor<'e, Database = Sqlite>>(ex: E) -> sqlx::Result<bool> {
+pub async fn has_admin<'e, E: Executor<'e, Database = Any>>(ex: E) -> sqlx::Result<bool> {
     let n: i64 = sqlx::query_scalar(
         "SELECT count(*) FROM tokens WHERE scope = 'admin' AND revoked_at IS NULL",
     )

@@ -3,7 +3,7 @@
 //! Packing is exact: f32 values are stored bit for bit, so a trace read back and written as
 //! JSON is the same text `Trace::to_spec` gives.
 
-use sqlx::{Executor, Row, Sqlite};
+use sqlx::{Any, Executor, Row};
 
 use crate::domain::{Schema, StepSpec, Trace, TraceSpec};
 
@@ -129,7 +129,7 @@ impl PackedTrace {
 }
 
 /// Inserts one packed trace; returns its id.
-pub async fn insert<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn insert<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     dataset_id: i64,
     t: &PackedTrace,
@@ -137,7 +137,7 @@ pub async fn insert<'e, E: Executor<'e, Database = Sqlite>>(
 ) -> sqlx::Result<i64> {
     sqlx::query_scalar(
         "INSERT INTO traces (dataset_id, steps, task, observations, actions, args, annotation, created_at)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8) RETURNING id",
     )
     .bind(dataset_id)
     .bind(t.steps)
@@ -161,15 +161,15 @@ pub struct TraceSummary {
 }
 
 /// Traces of a dataset with `id > after`, in upload order, at most `limit`.
-pub async fn list<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn list<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     dataset_id: i64,
     after: i64,
     limit: i64,
 ) -> sqlx::Result<Vec<TraceSummary>> {
     let rows = sqlx::query(
-        "SELECT id, steps, annotation IS NOT NULL, created_at FROM traces
-         WHERE dataset_id = ? AND id > ? ORDER BY id LIMIT ?",
+        "SELECT id, steps, CASE WHEN annotation IS NULL THEN 0 ELSE 1 END, created_at FROM traces
+         WHERE dataset_id = $1 AND id > $2 ORDER BY id LIMIT $3",
     )
     .bind(dataset_id)
     .bind(after)
@@ -181,14 +181,14 @@ pub async fn list<'e, E: Executor<'e, Database = Sqlite>>(
         .map(|r| TraceSummary {
             id: r.get(0),
             steps: r.get(1),
-            annotated: r.get(2),
+            annotated: r.get::<i64, _>(2) != 0,
             created_at: super::rfc3339(r.get(3)),
         })
         .collect())
 }
 
 /// Full traces of a dataset with `id > after`, in upload order, at most `limit`.
-pub async fn fetch_packed<'e, E: Executor<'e, Database = Sqlite>>(
+pub async fn fetch_packed<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     dataset_id: i64,
     after: i64,
@@ -196,7 +196,7 @@ pub async fn fetch_packed<'e, E: Executor<'e, Database = Sqlite>>(
 ) -> sqlx::Result<Vec<(i64, PackedTrace)>> {
     let rows = sqlx::query(
         "SELECT id, steps, task, observations, actions, args, annotation FROM traces
-         WHERE dataset_id = ? AND id > ? ORDER BY id LIMIT ?",
+         WHERE dataset_id = $1 AND id > $2 ORDER BY id LIMIT $3",
     )
     .bind(dataset_id)
     .bind(after)
@@ -229,7 +229,7 @@ pub async fn load_all<'e, E>(
     limit: Option<usize>,
 ) -> anyhow::Result<Vec<(i64, Trace)>>
 where
-    E: Executor<'e, Database = Sqlite>,
+    E: Executor<'e, Database = Any>,
 {
     let limit = limit
         .map(|l| l.min(i64::MAX as usize) as i64)

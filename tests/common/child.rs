@@ -8,6 +8,9 @@ use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+#[path = "pg.rs"]
+pub mod pg;
+
 use hilt::envs::bubblesort;
 use reqwest::StatusCode;
 use serde_json::{json, Value};
@@ -261,10 +264,11 @@ impl Api {
 /// leases and backoffs, and its output piped.
 fn hilt_command(subcommand: &str, dir: &Path, workers: usize) -> Command {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_hilt"));
-    cmd.arg(subcommand)
-        .arg("--data-dir")
-        .arg(dir)
-        .args(["--workers", &workers.to_string()])
+    cmd.arg(subcommand).arg("--data-dir").arg(dir);
+    if let Some(url) = pg::database_url(dir) {
+        cmd.arg("--database-url").arg(url);
+    }
+    cmd.args(["--workers", &workers.to_string()])
         .args(["--lease-secs", LEASE_SECS, "--retry-backoff-ms", BACKOFF_MS])
         .env("RAYON_NUM_THREADS", "1")
         .env("RUST_LOG", "info")

@@ -1,7 +1,12 @@
-//! A real server on port 0 with a temporary data directory, and a small client for it.
+//! A real server on port 0 with a temporary data directory (and its own PostgreSQL database
+//! on the PostgreSQL run, see `pg.rs`), and a small client for it.
 #![allow(dead_code)]
 
 use std::time::{Duration, Instant};
+
+#[path = "child.rs"]
+pub mod child;
+pub use child::pg;
 
 use hilt::config::Config;
 use hilt::envs::bubblesort;
@@ -56,6 +61,7 @@ pub async fn start() -> TestServer {
 pub async fn start_with(tune: impl FnOnce(&mut Config)) -> TestServer {
     let dir = tempfile::tempdir().unwrap();
     let mut config = Config::for_data_dir(dir.path());
+    config.database = pg::location(dir.path());
     config.admin_token = Some(ADMIN.into());
     tune(&mut config);
     let server = server::start(config).await.expect("the server starts");
@@ -68,6 +74,13 @@ pub async fn start_with(tune: impl FnOnce(&mut Config)) -> TestServer {
 }
 
 impl TestServer {
+    /// The server's database, opened a second time (for tests that look at its rows).
+    pub async fn open_db(&self) -> hilt::store::Db {
+        hilt::store::Db::connect(&pg::location(self.dir.path()), 1)
+            .await
+            .unwrap()
+    }
+
     pub async fn send(
         &self,
         method: Method,
