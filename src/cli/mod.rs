@@ -2,6 +2,7 @@
 
 mod bench_serve;
 mod bench_train;
+mod bench_workers;
 mod client;
 mod experiment;
 mod gen;
@@ -70,6 +71,9 @@ pub enum Bench {
     /// Rollout step latency and throughput at 1, 16 and 64 sessions, beside a bare route,
     /// and the upload rate of 1,000 traces, on a server on loopback.
     Serve(bench_serve::BenchServeArgs),
+    /// Queue throughput in jobs per minute with 1, 2 and 4 `hilt worker` processes sharing
+    /// one store (SQLite, or PostgreSQL with --database-url), beside a serving-only server.
+    Workers(bench_workers::BenchWorkersArgs),
 }
 
 /// Runs the parsed command line.
@@ -80,6 +84,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Experiment(Experiment::Interactive(args)) => interactive::run(args),
         Command::Bench(Bench::Train(args)) => bench_train::run(args),
         Command::Bench(Bench::Serve(args)) => bench_serve::run(args),
+        Command::Bench(Bench::Workers(args)) => bench_workers::run(args),
         Command::Serve(args) => serve::run(args),
         Command::Worker(args) => worker::run(args),
         Command::Token(args) => token::run(args),
