@@ -31,8 +31,9 @@ pub struct BenchWorkersArgs {
     /// Jobs queued per measurement (at most 500, one listing page of policies).
     #[arg(long, default_value_t = 12)]
     pub jobs: usize,
-    /// Training traces per job (HVIL on BubbleSort; 2000 take about 3 s on one core, so the
-    /// default bench takes about two minutes on two cores).
+    /// Training traces per job (HVIL on BubbleSort): 2000 take about 3 s on an idle core at
+    /// `hilt bench train`'s 700 traces/s, long enough that claiming a job costs little beside
+    /// training it, short enough that the default bench ends within about 4 minutes.
     #[arg(long, default_value_t = 2_000)]
     pub steps: usize,
     /// A PostgreSQL admin URL (postgres://user:pass@host/db): each measurement creates a
@@ -189,8 +190,7 @@ impl FreshStore {
             .await
             .with_context(|| format!("creating the database {name}"))?;
         admin.close().await?;
-        let mut url = admin_url.clone();
-        url.set_path(&format!("/{name}"));
+        let url = database_url(admin_url, &name);
         Ok(FreshStore {
             data_dir,
             database: Some(FreshDatabase {
@@ -225,6 +225,14 @@ impl FreshStore {
         }
         Ok(())
     }
+}
+
+/// The admin URL pointing at database `name` instead: same server, credentials and
+/// parameters (`sslmode`, …).
+fn database_url(admin_url: &reqwest::Url, name: &str) -> reqwest::Url {
+    let mut url = admin_url.clone();
+    url.set_path(&format!("/{name}"));
+    url
 }
 
 /// A directory removed when dropped.
@@ -585,5 +593,37 @@ impl Api {
         let v: Value = r.json().await.unwrap_or(Value::Null);
         ensure!(status.is_success(), "GET {path}: {status} {v}");
         Ok(v)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_measured_database_replaces_only_the_admin_urls_path() {
+        let admin =
+            reqwest::Url::parse("postgres://hilt:s3cret@db.local:5433/postgres?sslmode=require")
+                .unwrap();
+        assert_eq!(
+            database_url(&admin, "hilt_bench_42_1").as_str(),
+            "postgres://hilt:s3cret@db.local:5433/hilt_bench_42_1?sslmode=require"
+        );
+        let bare = reqwest::Url::parse("postgresql://localhost").unwrap();
+        assert_eq!(
+            database_url(&bare, "hilt_bench_42_0").as_str(),
+            "postgresql://localhost/hilt_bench_42_0"
+        );
+    }
+
+    #[test]
+    fn only_postgres_urls_are_taken() {
+        assert!(matches!(Backend::new(None), Ok(Backend::Sqlite)));
+        assert!(matches!(
+            Backend::new(Some("postgres://localhost/postgres")),
+            Ok(Backend::Postgres { .. })
+        ));
+        assert!(Backend::new(Some("sqlite://hilt.sqlite")).is_err());
+        assert!(Backend::new(Some("not a url")).is_err());
     }
 }
