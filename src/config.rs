@@ -46,6 +46,11 @@ pub struct JobArgs {
     /// Seconds a job's lease lasts without a heartbeat.
     #[arg(long, env = "HILT_LEASE_SECS", default_value_t = 30)]
     pub lease_secs: u64,
+    /// Milliseconds an idle worker waits before looking at the queue again. A job queued in
+    /// the same process wakes it at once, and on PostgreSQL so does one queued anywhere
+    /// (LISTEN/NOTIFY), so this is only the fallback there.
+    #[arg(long, env = "HILT_POLL_MS", default_value_t = 2_000)]
+    pub poll_ms: u64,
     /// Failed attempts (lost lease or training error) after which a job fails for good.
     #[arg(long, env = "HILT_MAX_ATTEMPTS", default_value_t = 3)]
     pub max_attempts: u32,
@@ -119,6 +124,8 @@ pub struct Config {
     /// How long a finished session waits for feedback.
     pub session_finished: Duration,
     pub lease: Duration,
+    /// How long an idle worker waits before polling the queue again.
+    pub poll: Duration,
     /// How often a running job renews its lease and records its progress.
     pub heartbeat: Duration,
     pub max_attempts: u32,
@@ -175,6 +182,7 @@ impl Config {
             heartbeat: (lease / 5).clamp(Duration::from_millis(200), Duration::from_secs(1)),
             lease,
             max_attempts: jobs.max_attempts,
+            poll: Duration::from_millis(jobs.poll_ms.max(10)),
             retry_backoff: Duration::from_millis(jobs.retry_backoff_ms),
             fault_checkpoint_pause: std::env::var("HILT_FAULT_CHECKPOINT_PAUSE_MS")
                 .ok()
@@ -201,6 +209,7 @@ impl Config {
             session_finished: Duration::from_secs(3_600),
             lease: Duration::from_secs(30),
             heartbeat: Duration::from_secs(1),
+            poll: Duration::from_secs(2),
             max_attempts: 3,
             retry_backoff: Duration::from_millis(200),
             shutdown_timeout: Duration::from_secs(15),

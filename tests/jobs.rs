@@ -597,3 +597,65 @@ async fn sessions_are_capped_and_idle_ones_expire() {
     assert!(m.contains("hilt_sessions_expired_total 2"), "{m}");
     server.stop().await;
 }
+
+/// The queue alone, without a server: many claimers at once (on PostgreSQL, each on its own
+/// connection, racing through `FOR UPDATE SKIP LOCKED`; on SQLite, queued on the one writer).
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn concurrent_claimers_take_every_queued_job_exactly_once() {
+    const JOBS: usize = 120;
+    const CLAIMERS: usize = 6;
+    let dir = tempfile::tempdir().unwrap();
+    let db = hilt::store::Db::connect(&common::pg::location(dir.path()), CLAIMERS as u32)
+        .await
+        .unwrap();
+    let ds = hilt::store::datasets::insert(&db.writer, "queue", &bubblesort::schema())
+        .await
+        .unwrap();
+    for _ in 0..JOBS {
+        q::insert(
+            &db.writer,
+            &q::NewJob {
+                dataset_id: ds.id,
+                algorithm: "bc-mlp",
+                hierarchy_json: None,
+                config_json: "{}",
+                max_attempts: 3,
+                warm_start_policy_id: None,
+            },
+        )
+        .await
+        .unwrap();
+    }
+    let claimers: Vec<_> = (0..CLAIMERS)
+        .map(|c| {
+            let db = db.clone();
+            tokio::spawn(async move {
+                let mut mine = Vec::new();
+                loop {
+                    let mut tx = db.write().await.unwrap();
+                    let job = q::claim(&mut *tx, db.backend, &format!("claimer-{c}"), 60_000)
+                        .await
+                        .unwrap();
+                    tx.commit().await.unwrap();
+                    match job {
+                        Some(j) => mine.push((j.id, j.attempt)),
+                        None => return mine,
+                    }
+                }
+            })
+        })
+        .collect();
+    let mut all = Vec::new();
+    for c in claimers {
+        all.extend(c.await.unwrap());
+    }
+    assert_eq!(all.len(), JOBS, "every job claimed once, none twice");
+    assert!(all.iter().all(|&(_, attempt)| attempt == 1), "{all:?}");
+    let mut ids: Vec<i64> = all.iter().map(|&(id, _)| id).collect();
+    ids.sort_unstable();
+    ids.dedup();
+    assert_eq!(ids.len(), JOBS, "no job handed out twice");
+    let running = q::count_by_status(&db.reader).await.unwrap();
+    assert_eq!(running, vec![("running".to_string(), JOBS as i64)]);
+    db.close().await;
+}

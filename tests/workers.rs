@@ -1,13 +1,14 @@
 //! Training in separate processes: a `hilt serve --workers 0` that only serves, and `hilt
-//! worker` processes claiming jobs from the same data directory's queue (SQLite in WAL mode
-//! takes writers from several processes; leases and fencing keep each job on one worker).
+//! worker` processes claiming jobs from the same queue: the data directory's SQLite file (WAL
+//! mode takes writers from several processes), or PostgreSQL on the suite's PostgreSQL run.
+//! Leases and fencing keep each job on one worker.
 
 #[path = "common/child.rs"]
 mod child;
 
 use std::time::Duration;
 
-use child::{ndjson_lines, short_demos, Hilt, Worker};
+use child::{ndjson_lines, pg, short_demos, Hilt, Worker};
 use serde_json::json;
 
 /// A server that trains nothing, with a dataset of short demos.
@@ -156,4 +157,22 @@ async fn the_server_streams_the_whole_curve_of_a_job_a_worker_process_trained() 
         body.find("event: history").unwrap() < body.find("event: end").unwrap(),
         "{body}"
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn on_postgres_a_job_queued_by_the_server_wakes_an_idle_worker_process_at_once() {
+    if pg::server().is_none() {
+        eprintln!("PostgreSQL only (HILT_TEST_POSTGRES): LISTEN/NOTIFY; SQLite workers poll");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let (server, ds) = serving_only(dir.path()).await;
+    // A worker that would not look at the queue again for ten minutes on its own.
+    let worker = Worker::start_with(dir.path(), 1, &["--poll-ms", "600000"]);
+    // Past its first look at the (empty) queue: it is waiting now.
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let id = server.job(ds, json!({"steps": 200, "seed": 1})).await;
+    let done = server.wait_ended(id, Duration::from_secs(120)).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    assert_eq!(worker.logged("job claimed"), 1);
 }

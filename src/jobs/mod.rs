@@ -98,7 +98,7 @@ pub struct JobCounters {
 }
 
 /// A worker that has not looped for this long counts as dead for `/readyz`. Workers loop at
-/// least every idle poll (2 s) and every job heartbeat (at most 1 s).
+/// least every 2 s while idle and every job heartbeat (at most 1 s).
 pub const WORKER_STALE: Duration = Duration::from_secs(10);
 
 /// A beat at `beat` ms is recent at `now` ms (0 is "never" or "stopped").

@@ -17,9 +17,11 @@ use crate::learn::{
 use crate::store::jobs::{self as q, JobRow, JobStatus};
 use crate::store::{datasets, policies, traces};
 
-/// How long an idle worker sleeps before polling the queue again (it is woken sooner when a
-/// job is queued in this process).
-const IDLE_POLL: Duration = Duration::from_secs(2);
+/// An idle worker still counts itself alive this often, however long it waits between polls.
+const IDLE_BEAT: Duration = Duration::from_secs(2);
+
+/// How long a worker waits after a failed claim (the database did not answer).
+const RETRY_CLAIM: Duration = Duration::from_secs(2);
 
 pub(super) async fn run(jobs: Arc<Jobs>, index: usize, mut shutdown: watch::Receiver<bool>) {
     let worker_id = format!("{}:{}:{index}", hostname(), std::process::id());
@@ -38,21 +40,33 @@ pub(super) async fn run(jobs: Arc<Jobs>, index: usize, mut shutdown: watch::Rece
                     tracing::error!(job = id, error = %format!("{e:#}"), "job bookkeeping failed");
                 }
             }
-            Ok(None) => {
-                tokio::select! {
-                    _ = jobs.wake.notified() => {}
-                    _ = tokio::time::sleep(IDLE_POLL) => {}
-                    _ = shutdown.changed() => {}
-                }
-            }
+            Ok(None) => idle(&jobs, index, &mut shutdown).await,
             Err(e) => {
                 tracing::error!(error = %format!("{e:#}"), "claiming a job failed");
-                tokio::time::sleep(IDLE_POLL).await;
+                tokio::time::sleep(RETRY_CLAIM).await;
             }
         }
     }
     jobs.stopped(index);
     tracing::info!(worker = %worker_id, "worker stopped");
+}
+
+/// Waits for work: until a job is queued here (or, on PostgreSQL, anywhere: see
+/// `Jobs::listen`), the poll interval has passed, or shutdown.
+async fn idle(jobs: &Jobs, index: usize, shutdown: &mut watch::Receiver<bool>) {
+    let until = Instant::now() + jobs.config.poll;
+    loop {
+        jobs.beat(index);
+        let left = until.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return;
+        }
+        tokio::select! {
+            _ = jobs.wake.notified() => return,
+            _ = tokio::time::sleep(left.min(IDLE_BEAT)) => {}
+            _ = shutdown.changed() => return,
+        }
+    }
 }
 
 fn hostname() -> String {

@@ -325,7 +325,14 @@ pub struct Worker {
 impl Worker {
     /// Starts `hilt worker` on `dir` with the same short leases and backoffs as [`Hilt`].
     pub fn start(dir: &Path, workers: usize) -> Worker {
-        let (child, log, _) = spawn_until(hilt_command("worker", dir, workers), "hilt worker: ");
+        Worker::start_with(dir, workers, &[])
+    }
+
+    /// Starts `hilt worker` with extra flags.
+    pub fn start_with(dir: &Path, workers: usize, args: &[&str]) -> Worker {
+        let mut cmd = hilt_command("worker", dir, workers);
+        cmd.args(args);
+        let (child, log, _) = spawn_until(cmd, "hilt worker: ");
         Worker { child, log }
     }
 
