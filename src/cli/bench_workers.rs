@@ -457,9 +457,15 @@ fn print_table(args: &BenchWorkersArgs, backend: &Backend, measurements: &[Measu
             split(&m.jobs_per_process)
         );
     }
+    let wake = match backend {
+        Backend::Sqlite => {
+            "an idle worker polls the queue every 2 s, so a claim may wait up to 2 s"
+        }
+        Backend::Postgres { .. } => "idle workers are woken by NOTIFY when a job is queued",
+    };
     println!(
         "seconds: from the first submit until the last job is seen succeeded (polled every {} ms); \
-         an idle worker polls the queue every 2 s, so the first claims wait up to 2 s",
+         {wake}",
         POLL.as_millis()
     );
 }
