@@ -314,6 +314,45 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_database_url_must_be_postgres_and_its_password_stays_out_of_messages() {
+        let dir = Path::new("/data");
+        assert_eq!(
+            Location::new(dir, None).unwrap(),
+            Location::DataDir(dir.into())
+        );
+        let pg = Location::new(dir, Some("postgres://hilt:s3cret@db:5432/hilt")).unwrap();
+        assert_eq!(pg.describe(), "postgres://hilt:***@db:5432/hilt");
+        assert_eq!(
+            redact("postgresql://hilt@db/hilt?sslmode=require"),
+            "postgresql://hilt@db/hilt?sslmode=require"
+        );
+        let err = Location::new(dir, Some("mysql://root:pw@db/hilt")).unwrap_err();
+        assert!(err.to_string().contains("postgres://"), "{err}");
+        assert!(!err.to_string().contains("pw"), "{err}");
+    }
+
+    #[test]
+    fn sqlite_urls_survive_any_path() {
+        assert_eq!(
+            sqlite_url(Path::new("/tmp/a b/é?#.sqlite"), "ro"),
+            "sqlite:///tmp/a%20b/%C3%A9%3F%23.sqlite?mode=ro"
+        );
+    }
+
+    #[tokio::test]
+    async fn a_data_dir_with_spaces_and_accents_opens_for_writing_and_reading() {
+        let parent = tempfile::tempdir().unwrap();
+        let dir = parent.path().join("my data é#1");
+        let db = Db::open(&dir, 1).await.unwrap();
+        let schema = crate::envs::bubblesort::schema();
+        let made = datasets::insert(&db.writer, "d", &schema).await.unwrap();
+        let read = datasets::get(&db.reader, made.id).await.unwrap().unwrap();
+        assert_eq!(read.name, "d");
+        db.close().await;
+        assert!(dir.join(DB_FILE).exists());
+    }
+
+    #[test]
     fn times_format_as_rfc3339_utc() {
         assert_eq!(rfc3339(0), "1970-01-01T00:00:00.000Z");
         assert_eq!(rfc3339(1_709_251_199_999), "2024-02-29T23:59:59.999Z");
