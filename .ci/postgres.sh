@@ -17,12 +17,15 @@ if ! pg_answers; then
     if ! grep -q '^host all all 127.0.0.1/32 trust' "$hba"; then
         sed -i 's/^\(host\|local\)\(.*\)\(scram-sha-256\|md5\|peer\)$/\1\2trust/' "$hba"
     fi
-    pg_ctlcluster --skip-systemctl-redirect "$version" main start
+    # Started if it is not running (a fresh install may have started it: then it re-reads
+    # pg_hba.conf).
+    pg_ctlcluster --skip-systemctl-redirect "$version" main start ||
+        pg_ctlcluster --skip-systemctl-redirect "$version" main reload
     for _ in $(seq 1 60); do pg_answers && break; sleep 0.5; done
     pg_answers || { echo "PostgreSQL did not start"; exit 1; }
 fi
 
-psql_admin() { psql -q -v ON_ERROR_STOP=1 -h "$pg_host" -U postgres -d postgres "$@"; }
+psql_admin() { PGOPTIONS="-c client_min_messages=warning" psql -q -v ON_ERROR_STOP=1 -h "$pg_host" -U postgres -d postgres "$@"; }
 # Databases the suite made in earlier runs (tests/common/pg.rs names them hilt_t_…).
 drop_test_databases() {
     psql_admin -At -c "SELECT datname FROM pg_database WHERE datname LIKE 'hilt\_t\_%'" |

@@ -621,11 +621,18 @@ async fn the_data_dir_is_private_and_the_generated_admin_token_file_is_owner_onl
     let parent = tempfile::tempdir().unwrap();
     let dir = parent.path().join("data");
     let mut config = hilt::config::Config::for_data_dir(&dir);
+    // On the PostgreSQL run the directory holds no database, yet it is made all the same.
+    config.database = common::pg::location(&dir);
     config.admin_token = None;
     let server = hilt::http::server::start(config).await.unwrap();
     let mode = |p: &std::path::Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
     assert_eq!(mode(&dir), 0o700);
     assert_eq!(mode(&dir.join("admin-token")), 0o600);
+    if common::pg::server().is_some() {
+        assert!(!dir.join(hilt::store::DB_FILE).exists());
+        server.shutdown().await.unwrap();
+        return;
+    }
     assert_eq!(mode(&dir.join(hilt::store::DB_FILE)), 0o600);
     let token = std::fs::read_to_string(dir.join("admin-token")).unwrap();
     // The file holds the token itself; the database holds only its hash.

@@ -18,12 +18,17 @@ use crate::http::server;
 
 #[derive(Args, Debug)]
 pub struct BenchServeArgs {
-    /// Use this policy instead of training one (it must be in --data-dir).
-    #[arg(long, requires = "data_dir")]
+    /// Use this policy instead of training one (it must be in the store: --data-dir or
+    /// --database-url).
+    #[arg(long)]
     pub policy: Option<i64>,
     /// Serve this data directory (default: a fresh temporary one, removed afterwards).
     #[arg(long)]
     pub data_dir: Option<PathBuf>,
+    /// Keep the server's data in this PostgreSQL database (`postgres://…`) instead of SQLite
+    /// in the data directory; the upload measured adds a dataset to it.
+    #[arg(long)]
+    pub database_url: Option<String>,
     /// Concurrent sessions (and concurrent bare requests) to measure at.
     #[arg(long, value_delimiter = ',', default_value = "1,16,64")]
     pub concurrency: Vec<usize>,
@@ -124,6 +129,10 @@ impl Client {
 }
 
 pub fn run(args: BenchServeArgs) -> Result<()> {
+    anyhow::ensure!(
+        args.policy.is_none() || args.data_dir.is_some() || args.database_url.is_some(),
+        "--policy needs the store it is in: --data-dir or --database-url"
+    );
     let (dir, temporary) = match &args.data_dir {
         Some(d) => (d.clone(), false),
         None => {
@@ -150,6 +159,7 @@ pub fn run(args: BenchServeArgs) -> Result<()> {
 async fn bench(args: &BenchServeArgs, dir: PathBuf) -> Result<()> {
     let (token, _, _) = crate::store::tokens::generate();
     let mut config = Config::for_data_dir(&dir);
+    config.database = crate::store::Location::new(&dir, args.database_url.as_deref())?;
     config.admin_token = Some(token.clone());
     // An existing data dir may hold queued jobs of its own: leave them alone.
     config.workers = usize::from(args.policy.is_none());
@@ -163,11 +173,12 @@ async fn bench(args: &BenchServeArgs, dir: PathBuf) -> Result<()> {
         auth: format!("Bearer {token}"),
     });
     println!(
-        "hilt bench serve: server on {} (loopback, in this process, {} cores)",
+        "hilt bench serve: server on {} (loopback, in this process, {} cores), store {}",
         server.addr,
         std::thread::available_parallelism()
             .map(|n| n.get())
-            .unwrap_or(1)
+            .unwrap_or(1),
+        server.state.db.describe()
     );
 
     // Upload.

@@ -33,6 +33,8 @@ const READERS: u32 = 4;
 /// Opens the store, makes sure an admin token exists, starts the workers and the listener.
 pub async fn start(config: Config) -> anyhow::Result<Server> {
     let config = Arc::new(config);
+    // On PostgreSQL too: the admin token file and the session key live there.
+    crate::store::create_data_dir(&config.data_dir)?;
     let db = Db::connect(&config.database, READERS).await?;
     let bootstrap = bootstrap(&db, &config.data_dir, config.admin_token.as_deref()).await?;
     let key = StateKey::load_or_create(&config.data_dir)?;

@@ -170,9 +170,7 @@ impl Db {
     /// Opens (creating if needed) the SQLite database in `data_dir` and applies the migrations.
     pub async fn open(data_dir: &Path, readers: u32) -> anyhow::Result<Db> {
         sqlx::any::install_default_drivers();
-        std::fs::create_dir_all(data_dir)
-            .with_context(|| format!("creating the data directory {}", data_dir.display()))?;
-        restrict(data_dir, 0o700);
+        create_data_dir(data_dir)?;
         let path = data_dir.join(DB_FILE);
         let writer = sqlite_pool(1)
             .min_connections(1)
@@ -252,6 +250,15 @@ impl Db {
         self.writer.close().await;
     }
 }
+/// Creates the data directory if needed, owner only: it holds the SQLite database (token
+/// hashes, the users' traces), the generated admin token and the session key.
+pub fn create_data_dir(data_dir: &Path) -> anyhow::Result<()> {
+    std::fs::create_dir_all(data_dir)
+        .with_context(|| format!("creating the data directory {}", data_dir.display()))?;
+    restrict(data_dir, 0o700);
+    Ok(())
+}
+
 /// Sets the mode of a path the service owns; a failure (e.g. a mounted volume owned by
 /// someone else) is logged, not fatal.
 fn restrict(path: &Path, mode: u32) {
