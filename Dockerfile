@@ -4,6 +4,8 @@
 #   docker run -p 8080:8080 -v hilt-data:/data -e HILT_ADMIN_TOKEN=change-me hilt
 #
 # The data directory (SQLite database, generated admin token, state key) is the volume /data.
+# With -e HILT_DATABASE_URL=postgres://… the data lives in PostgreSQL instead, and the same image
+# runs `serve --workers 0` and any number of `worker` containers on it.
 
 # ---- build ----
 FROM rust:1-bookworm AS build
