@@ -143,10 +143,10 @@ impl Db {
     /// Opens the database at `location` and applies its migrations. `readers`: SQLite's read
     /// connections; a PostgreSQL pool gets `readers + 2` connections.
     pub async fn connect(location: &Location, readers: u32) -> anyhow::Result<Db> {
-        sqlx::any::install_default_drivers();
         match location {
             Location::DataDir(dir) => Db::open(dir, readers).await,
             Location::Postgres(url) => {
+                sqlx::any::install_default_drivers();
                 let pool = AnyPoolOptions::new()
                     .max_connections(readers.max(1) + 2)
                     .acquire_timeout(Duration::from_secs(30))
@@ -234,11 +234,15 @@ impl Db {
         Ok(Some(listener))
     }
 
-    /// Whether both pools answer.
+    /// Whether the pools answer (on PostgreSQL reader and writer are one pool).
     pub async fn ping(&self) -> bool {
-        let r = sqlx::query("SELECT 1").execute(&self.reader).await;
-        let w = sqlx::query("SELECT 1").execute(&self.writer).await;
-        r.is_ok() && w.is_ok()
+        let writer = sqlx::query("SELECT 1").execute(&self.writer).await.is_ok();
+        match self.backend {
+            Backend::Sqlite => {
+                writer && sqlx::query("SELECT 1").execute(&self.reader).await.is_ok()
+            }
+            Backend::Postgres => writer,
+        }
     }
 
     pub async fn close(&self) {

@@ -5,6 +5,7 @@
 #![allow(dead_code)]
 
 use std::path::Path;
+use std::sync::Mutex;
 
 use hilt::store::Location;
 
@@ -36,7 +37,20 @@ pub fn database_url(dir: &Path) -> Option<String> {
         std::process::id(),
         fnv1a(dir.to_string_lossy().as_bytes())
     );
-    let (admin, db) = (server.clone(), name.clone());
+    let mut url = reqwest::Url::parse(&server).expect("HILT_TEST_POSTGRES is a URL");
+    url.set_path(&format!("/{name}"));
+    // Made once per directory: a test that restarts its server reuses it.
+    static MADE: Mutex<Vec<String>> = Mutex::new(Vec::new());
+    let mut made = MADE.lock().unwrap();
+    if !made.contains(&name) {
+        create_database(&server, &name);
+        made.push(name);
+    }
+    Some(url.into())
+}
+
+fn create_database(server: &str, name: &str) {
+    let (admin, db) = (server.to_string(), name.to_string());
     // On a thread of its own: the caller may be inside an async runtime, or not.
     std::thread::spawn(move || {
         let rt = tokio::runtime::Builder::new_current_thread()
@@ -48,31 +62,14 @@ pub fn database_url(dir: &Path) -> Option<String> {
             let mut c = sqlx::PgConnection::connect(&admin)
                 .await
                 .unwrap_or_else(|e| panic!("connecting to HILT_TEST_POSTGRES: {e}"));
-            if let Err(e) = sqlx::query(&format!("CREATE DATABASE {db}"))
+            sqlx::query(&format!("CREATE DATABASE {db}"))
                 .execute(&mut c)
                 .await
-            {
-                // 42P04: it exists (this directory's database was made before).
-                let exists = e
-                    .as_database_error()
-                    .and_then(|d| d.code())
-                    .is_some_and(|c| c == "42P04");
-                assert!(exists, "creating the test database {db}: {e}");
-            }
+                .unwrap_or_else(|e| panic!("creating the test database {db}: {e}"));
         })
     })
     .join()
     .expect("the test database is made");
-    Some(with_database(&server, &name))
-}
-
-/// `url` naming database `name` instead of its own.
-fn with_database(url: &str, name: &str) -> String {
-    let start = url.find("://").map(|i| i + 3).unwrap_or(0);
-    let (head, rest) = url.split_at(start);
-    let (authority, tail) = rest.split_at(rest.find('/').unwrap_or(rest.len()));
-    let query = tail.find('?').map(|i| &tail[i..]).unwrap_or("");
-    format!("{head}{authority}/{name}{query}")
 }
 
 fn fnv1a(bytes: &[u8]) -> u64 {
