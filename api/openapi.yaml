@@ -194,6 +194,26 @@ paths:
               schema: {type: string}
         "304":
           description: Unchanged since the `If-None-Match` ETag.
+  /dashboard/envs/bubblesort.js:
+    get:
+      tags: [dashboard]
+      operationId: dashboardEnvBubblesort
+      summary: >-
+        The rollout viewer's drawing module for the BubbleSort environment (each built-in
+        environment with a drawing module has one at `/dashboard/envs/<preset>.js`).
+      security: []
+      x-scope: none
+      responses:
+        "200":
+          description: "The asset, with `Cache-Control: no-cache`, an `ETag` and a `Content-Security-Policy` that allows this origin only."
+          headers:
+            ETag: {schema: {type: string}}
+            Content-Security-Policy: {schema: {type: string}}
+          content:
+            text/javascript:
+              schema: {type: string}
+        "304":
+          description: Unchanged since the `If-None-Match` ETag.
   /v1/datasets:
     get:
       tags: [datasets]
@@ -1119,6 +1139,9 @@ components:
             step_count: {type: integer}
             annotated_count: {type: integer}
             created_at: {type: string, format: date-time}
+            preset:
+              type: [string, "null"]
+              description: The built-in environment whose schema this is (null for any other schema).
     DatasetPage:
       type: object
       properties:

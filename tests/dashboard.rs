@@ -472,7 +472,7 @@ async fn a_newcomer_signs_in_watches_a_job_curve_grow_and_replays_a_rollout_step
     )
     .await;
     b.click(&option).await;
-    b.type_into("#rollout-array", "3 1 2").await;
+    b.type_into("#rollout-instance", "3 1 2").await;
     b.click("#rollout-new").await;
     b.wait_for(
         "the first step",
@@ -503,7 +503,7 @@ async fn a_newcomer_signs_in_watches_a_job_curve_grow_and_replays_a_rollout_step
         json!(bubblesort::trace_len(&[3, 1, 2]).to_string()),
         "{r}"
     );
-    assert_eq!(r["sorted"], "true", "{r}");
+    assert_eq!(r["solved"], "true", "{r}");
     let cells = b
         .eval("return [...document.querySelectorAll('#array .cell')].map(c => c.dataset.value)")
         .await;

@@ -8,7 +8,7 @@ use std::sync::Mutex;
 use anyhow::{Context, Result};
 use clap::Args;
 
-use crate::envs::bubblesort;
+use crate::envs::{self, Environment};
 use crate::learn::{
     self, Algorithm, NoObserver, StopReason, TrainConfig, TrainRequest, TrainResult,
 };
@@ -52,8 +52,9 @@ pub struct ExperimentArgs {
     /// After each run, list where the policy first departs from the failed test traces.
     #[arg(long)]
     pub explain: bool,
-    /// Keep the runs already in `OUT/bubblesort.csv` and train only the missing ones (the CSV is
-    /// rewritten after every run, so an interrupted grid resumes where it stopped).
+    /// Keep the runs already in the CSV in OUT (named after the environment) and train only the
+    /// missing ones (the CSV is rewritten after every run, so an interrupted grid resumes where
+    /// it stopped).
     #[arg(long)]
     pub resume: bool,
     /// Train nothing: print the table and draw the plot from the runs already in the CSV.
@@ -65,8 +66,11 @@ pub struct ExperimentArgs {
 }
 
 /// The commonest first departures from the test traces: (stack, teacher's action, policy's).
-fn explain(policy: &learn::Policy, test: &[crate::domain::Trace]) -> Result<String> {
-    let schema = bubblesort::schema();
+fn explain(
+    schema: &crate::domain::Schema,
+    policy: &learn::Policy,
+    test: &[crate::domain::Trace],
+) -> Result<String> {
     let name = |a: Option<usize>| {
         a.map_or("terminate".to_string(), |a| {
             schema.action_name(a).to_string()
@@ -112,17 +116,23 @@ struct Run {
     seconds: f64,
 }
 
+/// `hilt experiment bubblesort`: the experiment on the environment the command names.
 pub fn run(args: ExperimentArgs) -> Result<()> {
+    let env = envs::get("bubblesort").context("no environment \"bubblesort\" in the registry")?;
+    run_on(env, args)
+}
+
+fn run_on(env: &dyn Environment, args: ExperimentArgs) -> Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
-    let schema = bubblesort::schema();
-    let hierarchy = bubblesort::hierarchy();
+    let schema = env.schema();
+    let hierarchy = env.hierarchy();
     // One fixed test set; per seed one pool of demos, so that 20 demos contain the 10.
-    let test = bubblesort::generate(args.test, 1_000_003);
+    let test = env.generate(args.test, 1_000_003, 0.0);
     let max_demos = args.demos.iter().copied().max().unwrap_or(0);
     let pools: Vec<_> = (0..args.seeds)
         .map(|s| {
-            let pool = bubblesort::generate_noisy(max_demos, 10_000 + s, args.dart_noise);
+            let pool = env.generate(max_demos, 10_000 + s, args.dart_noise);
             if args.annotated {
                 pool
             } else {
@@ -130,7 +140,8 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
             }
         })
         .collect();
-    let csv = args.out.join("bubblesort.csv");
+    let csv = args.out.join(format!("{}.csv", env.name()));
+    let svg = args.out.join(format!("{}.svg", env.name()));
     let earlier = if (args.resume || args.report_only) && csv.exists() {
         read_csv(&csv)?
     } else {
@@ -206,7 +217,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
                 .and_then(|r| match r {
                     TrainResult::Finished { policy, metrics } => {
                         let p = learn::Policy::load(&policy)?;
-                        let why = if args.explain { explain(&p, &test)? } else { String::new() };
+                        let why = if args.explain { explain(&schema, &p, &test)? } else { String::new() };
                         Ok((learn::evaluate(&p, &test)?, metrics, why))
                     }
                     TrainResult::Cancelled { .. } => anyhow::bail!("cancelled"),
@@ -297,15 +308,11 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
     if summary.iter().any(|s| s.6 as u64 != args.seeds) {
         println!("(n=N: the cell has N runs, not {})", args.seeds);
     }
-    plot(&args.out.join("bubblesort.svg"), &summary, &args.algorithms)?;
+    plot(env, &svg, &summary, &args.algorithms)?;
     if args.report_only {
-        println!("\nwrote {}", args.out.join("bubblesort.svg").display());
+        println!("\nwrote {}", svg.display());
     } else {
-        println!(
-            "\nwrote {} and {}",
-            csv.display(),
-            args.out.join("bubblesort.svg").display()
-        );
+        println!("\nwrote {} and {}", csv.display(), svg.display());
     }
     Ok(())
 }
@@ -443,13 +450,18 @@ pub(crate) fn exact_match_chart<'a, 'b>(
     Ok(chart)
 }
 
-fn plot(path: &std::path::Path, summary: &[Cell], algorithms: &[Algorithm]) -> Result<()> {
+fn plot(
+    env: &dyn Environment,
+    path: &std::path::Path,
+    summary: &[Cell],
+    algorithms: &[Algorithm],
+) -> Result<()> {
     use plotters::prelude::*;
     let max_d = summary.iter().map(|s| s.1).max().unwrap_or(10) as f64;
     let root = SVGBackend::new(path, (720, 480)).into_drawing_area();
     let mut chart = exact_match_chart(
         &root,
-        "BubbleSort: exact match on held-out traces",
+        &format!("{}: exact match on held-out traces", env.title()),
         max_d,
         "training demonstrations",
         "exact-match rate (mean over seeds; bars: min–max)",

@@ -1,19 +1,26 @@
+//! `hilt gen ENV`: annotated teacher demonstrations of a built-in environment, as NDJSON; and
+//! the argument parser of every command line flag that names an environment.
+
 use std::io::Write;
 
 use anyhow::Context;
-use clap::{Args, ValueEnum};
+use clap::builder::{PossibleValuesParser, TypedValueParser};
+use clap::Args;
 
-use crate::envs::bubblesort;
+use crate::envs::{self, Environment};
 
-#[derive(Debug, Clone, Copy, ValueEnum)]
-pub enum Env {
-    Bubblesort,
+/// Parses a built-in environment by its preset name; the registry's names are the possible
+/// values `--help` lists.
+pub fn env_arg() -> impl TypedValueParser<Value = &'static dyn Environment> {
+    PossibleValuesParser::new(envs::names())
+        .map(|name| envs::get(&name).expect("a possible value is a registry name"))
 }
 
 #[derive(Args, Debug)]
 pub struct GenArgs {
     /// The environment whose teacher demonstrates.
-    pub env: Env,
+    #[arg(value_parser = env_arg())]
+    pub env: &'static dyn Environment,
     /// Number of traces.
     #[arg(long, default_value_t = 100)]
     pub traces: usize,
@@ -32,8 +39,7 @@ pub struct GenArgs {
 }
 
 pub fn run(args: GenArgs) -> anyhow::Result<()> {
-    let Env::Bubblesort = args.env;
-    let schema = bubblesort::schema();
+    let schema = args.env.schema();
     let out: Box<dyn Write> = match &args.output {
         Some(path) => Box::new(
             std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
@@ -41,7 +47,7 @@ pub fn run(args: GenArgs) -> anyhow::Result<()> {
         None => Box::new(std::io::stdout().lock()),
     };
     let mut out = std::io::BufWriter::new(out);
-    for trace in bubblesort::generate_noisy(args.traces, args.seed, args.dart_noise) {
+    for trace in args.env.generate(args.traces, args.seed, args.dart_noise) {
         let trace = if args.no_annotation {
             trace.without_annotation()
         } else {

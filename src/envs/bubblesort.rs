@@ -399,6 +399,53 @@ impl crate::learn::interactive::Teaching for Teaching {
     }
 }
 
+/// BubbleSort in the registry ([`crate::envs::get`]`("bubblesort")`).
+pub struct BubbleSort;
+
+impl super::Environment for BubbleSort {
+    fn name(&self) -> &'static str {
+        "bubblesort"
+    }
+    fn title(&self) -> &'static str {
+        "BubbleSort"
+    }
+    fn goal_reached(&self) -> &'static str {
+        "sorted"
+    }
+    fn schema(&self) -> Schema {
+        schema()
+    }
+    fn hierarchy_spec(&self) -> HierarchySpec {
+        hierarchy_spec()
+    }
+    fn hierarchy(&self) -> Hierarchy {
+        hierarchy()
+    }
+    fn generate(&self, count: usize, seed: u64, noise: f64) -> Vec<Trace> {
+        generate_noisy(count, seed, noise)
+    }
+    fn teaching(&self, seed: u64) -> Box<dyn crate::learn::interactive::Teaching> {
+        Box::new(Teaching::new(seed))
+    }
+    fn instances(&self, count: usize, seed: u64) -> Vec<super::Instance> {
+        // The instance stream of `generate_noisy`.
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        (0..count)
+            .map(|_| {
+                let env = Env::random(&mut rng);
+                super::Instance {
+                    episode: Box::new(env.clone()),
+                    demonstration: demonstrate(env.clone()),
+                    judge: Box::new(Judge::new(env)),
+                }
+            })
+            .collect()
+    }
+    fn dashboard_module(&self) -> Option<&'static str> {
+        Some(include_str!("../http/dashboard/envs/bubblesort.js"))
+    }
+}
+
 /// The array the teacher ends with when it sorts `values`.
 #[cfg(test)]
 fn run_teacher_to_end(values: Vec<u8>) -> (Trace, Env) {

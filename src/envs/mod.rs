@@ -1,3 +1,132 @@
-//! Built-in environments with their teachers.
+//! Built-in environments with their teachers, found by preset name through one registry.
+//!
+//! An environment is one module under `envs/` implementing [`Environment`]: its schema, the
+//! skeleton of its teacher's procedure hierarchy, a generator of annotated demonstrations, the
+//! teacher and judge the interactive drivers and `hilt rollout` use, and optionally a drawing
+//! module for the dashboard's rollout viewer. Adding one is that module plus one line in
+//! [`REGISTRY`]; the HTTP layer, the jobs and the CLI only ever reach it through [`get`].
+
+use crate::domain::{Hierarchy, HierarchySpec, Schema, Trace};
+use crate::learn::interactive::{Episode, Expert, Teaching};
 
 pub mod bubblesort;
+
+/// Every built-in environment, in the order the CLI and error messages list them.
+static REGISTRY: [&dyn Environment; 1] = [&bubblesort::BubbleSort];
+
+/// A built-in domain: what a dataset of it holds, how its teacher acts, and how to judge a
+/// learner on it.
+pub trait Environment: Send + Sync + 'static {
+    /// The preset name, as requests and the CLI write it (e.g. `"bubblesort"`).
+    fn name(&self) -> &'static str;
+    /// The name as prose writes it (e.g. `"BubbleSort"`), for reports and plots.
+    fn title(&self) -> &'static str;
+    /// What a report calls an episode that achieved the task (e.g. `"sorted"`).
+    fn goal_reached(&self) -> &'static str {
+        "solved"
+    }
+    fn schema(&self) -> Schema;
+    /// The teacher's procedure skeleton, the `"preset"` hierarchy of a training job.
+    fn hierarchy_spec(&self) -> HierarchySpec;
+    /// [`hierarchy_spec`](Self::hierarchy_spec) checked against [`schema`](Self::schema).
+    fn hierarchy(&self) -> Hierarchy {
+        Hierarchy::new(self.hierarchy_spec(), &self.schema())
+            .unwrap_or_else(|e| panic!("the {} hierarchy is invalid: {e:?}", self.name()))
+    }
+    /// `count` annotated teacher demonstrations on random instances, deterministic in `seed`;
+    /// `noise` > 0 injects DART noise (the instances stay those of `noise` = 0).
+    fn generate(&self, count: usize, seed: u64, noise: f64) -> Vec<Trace>;
+    /// Random instances with the teacher and its judge, for the interactive drivers.
+    fn teaching(&self, seed: u64) -> Box<dyn Teaching>;
+    /// The `count` instances [`generate`](Self::generate) demonstrates for `seed`, each with
+    /// the teacher's demonstration from it and its judge: a policy rolled out on them
+    /// elsewhere (`hilt rollout`, over the session API) is scored against the teacher.
+    fn instances(&self, count: usize, seed: u64) -> Vec<Instance>;
+    /// The dashboard's drawing module for this environment, if it has one (JavaScript,
+    /// served at `/dashboard/envs/<name>.js`; the interface it implements is documented at
+    /// the top of `src/http/dashboard/app.js`).
+    fn dashboard_module(&self) -> Option<&'static str> {
+        None
+    }
+}
+
+impl std::fmt::Debug for dyn Environment {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// One instance for a rollout outside the interactive drivers.
+pub struct Instance {
+    /// The environment in its initial state.
+    pub episode: Box<dyn Episode>,
+    /// The teacher's annotated demonstration from that state.
+    pub demonstration: Trace,
+    /// The teacher as a judge of rollouts from that state.
+    pub judge: Box<dyn Expert>,
+}
+
+/// The environment whose preset name is `name`.
+pub fn get(name: &str) -> Option<&'static dyn Environment> {
+    REGISTRY.iter().copied().find(|e| e.name() == name)
+}
+
+/// Every built-in environment.
+pub fn all() -> &'static [&'static dyn Environment] {
+    &REGISTRY
+}
+
+/// The preset names, in registry order.
+pub fn names() -> Vec<&'static str> {
+    REGISTRY.iter().map(|e| e.name()).collect()
+}
+
+/// `"a", "b"`: the preset names quoted, for messages that list them.
+pub fn quoted_names() -> String {
+    names()
+        .iter()
+        .map(|n| format!("{n:?}"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// The environment whose schema `schema` is, if any (the first in registry order).
+pub fn with_schema(schema: &Schema) -> Option<&'static dyn Environment> {
+    REGISTRY.iter().copied().find(|e| e.schema() == *schema)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_environment_is_found_by_its_name_and_its_hierarchy_fits_its_schema() {
+        assert!(!all().is_empty());
+        for env in all() {
+            let found = get(env.name()).unwrap();
+            assert_eq!(found.name(), env.name());
+            assert_eq!(with_schema(&env.schema()).unwrap().name(), env.name());
+            env.hierarchy();
+            let traces = env.generate(3, 5, 0.0);
+            assert_eq!(traces.len(), 3);
+            for t in &traces {
+                crate::policy::replay_annotation(&env.hierarchy(), t).unwrap();
+            }
+        }
+        assert_eq!(names().len(), all().len());
+        assert!(get("no such environment").is_none());
+    }
+
+    #[test]
+    fn instances_are_the_ones_generate_demonstrates() {
+        for env in all() {
+            let instances = env.instances(4, 9);
+            let generated = env.generate(4, 9, 0.0);
+            for (i, g) in instances.iter().zip(&generated) {
+                assert_eq!(&i.demonstration, g);
+                assert_eq!(i.episode.observation(), g.observation(0).to_vec());
+                assert_eq!(i.episode.task(), g.task().to_vec());
+            }
+        }
+    }
+}

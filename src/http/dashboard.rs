@@ -1,9 +1,11 @@
 //! The dashboard: one static page (HTML, CSS, vanilla JS) compiled into the binary and served at
-//! `/`. The assets need no token: the page asks for one, keeps it in the browser's session
-//! storage and calls the API with it. Nothing is loaded from elsewhere, and the
-//! Content-Security-Policy says so to the browser.
+//! `/`, with the drawing module of each built-in environment that has one
+//! ([`crate::envs::Environment::dashboard_module`]) at `/dashboard/envs/<name>.js`. The assets
+//! need no token: the page asks for one, keeps it in the browser's session storage and calls
+//! the API with it. Nothing is loaded from elsewhere, and the Content-Security-Policy says so
+//! to the browser.
 
-use std::sync::LazyLock;
+use std::sync::{LazyLock, OnceLock};
 
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -19,7 +21,20 @@ struct Asset {
     content_type: &'static str,
     /// A strong validator: the browser revalidates (`no-cache`) and gets a 304 while the binary
     /// is the same, and the new asset right after an upgrade.
-    etag: LazyLock<String>,
+    etag: OnceLock<String>,
+}
+
+impl Asset {
+    const fn new(body: &'static [u8], content_type: &'static str) -> Asset {
+        Asset {
+            body,
+            content_type,
+            etag: OnceLock::new(),
+        }
+    }
+    fn etag(&self) -> &str {
+        self.etag.get_or_init(|| etag_of(self.body))
+    }
 }
 
 fn etag_of(body: &[u8]) -> String {
@@ -30,11 +45,7 @@ fn etag_of(body: &[u8]) -> String {
 
 macro_rules! asset {
     ($file:literal, $content_type:literal) => {
-        Asset {
-            body: include_bytes!(concat!("dashboard/", $file)),
-            content_type: $content_type,
-            etag: LazyLock::new(|| etag_of(include_bytes!(concat!("dashboard/", $file)))),
-        }
+        Asset::new(include_bytes!(concat!("dashboard/", $file)), $content_type)
     };
 }
 
@@ -43,8 +54,41 @@ static APP_JS: Asset = asset!("app.js", "text/javascript; charset=utf-8");
 static STYLE_CSS: Asset = asset!("style.css", "text/css; charset=utf-8");
 static FAVICON: Asset = asset!("favicon.svg", "image/svg+xml");
 
+/// The environments' drawing modules, each with its route.
+static ENV_MODULES: LazyLock<Vec<(String, Asset)>> = LazyLock::new(|| {
+    crate::envs::all()
+        .iter()
+        .filter_map(|env| {
+            let js = env.dashboard_module()?;
+            Some((
+                format!("/dashboard/envs/{}.js", env.name()),
+                Asset::new(js.as_bytes(), "text/javascript; charset=utf-8"),
+            ))
+        })
+        .collect()
+});
+
+/// The routes of the environments' drawing modules.
+pub fn env_module_routes() -> impl Iterator<Item = &'static str> {
+    ENV_MODULES.iter().map(|(route, _)| route.as_str())
+}
+
+/// Whether `path` is the route of an environment's drawing module.
+pub fn is_env_module(path: &str) -> bool {
+    ENV_MODULES.iter().any(|(route, _)| route == path)
+}
+
+/// The handler of the environment drawing module served at `route`.
+pub fn env_module(route: &str) -> axum::routing::MethodRouter<super::AppState> {
+    let (_, asset) = ENV_MODULES
+        .iter()
+        .find(|(r, _)| r == route)
+        .expect("a route of env_module_routes");
+    axum::routing::get(move |headers: HeaderMap| async move { serve(asset, &headers) })
+}
+
 fn serve(asset: &Asset, request: &HeaderMap) -> Response {
-    let etag = asset.etag.as_str();
+    let etag = asset.etag();
     let fresh = request
         .get(header::IF_NONE_MATCH)
         .and_then(|v| v.to_str().ok())
@@ -113,6 +157,10 @@ mod tests {
         ] {
             assert!(html.contains(route), "index.html does not use {route}");
         }
+        // The environments' modules are loaded by app.js, for the datasets that need them.
+        let app = std::str::from_utf8(APP_JS.body).unwrap();
+        assert!(app.contains("/dashboard/envs/"));
+        assert!(env_module_routes().all(|r| r.starts_with("/dashboard/envs/")));
         // The CSP forbids inline script and style: the page must not rely on them.
         assert!(!html.contains("<script>") && !html.contains("style="));
         assert!(!html.contains("http://") && !html.contains("https://"));
@@ -123,9 +171,27 @@ mod tests {
         let mut h = HeaderMap::new();
         h.insert(
             header::IF_NONE_MATCH,
-            HeaderValue::from_str(APP_JS.etag.as_str()).unwrap(),
+            HeaderValue::from_str(APP_JS.etag()).unwrap(),
         );
         assert_eq!(serve(&APP_JS, &h).status(), StatusCode::NOT_MODIFIED);
         assert_eq!(serve(&APP_JS, &HeaderMap::new()).status(), StatusCode::OK);
+    }
+
+    #[test]
+    fn every_environment_module_is_served_and_the_generic_script_names_none() {
+        let app = std::str::from_utf8(APP_JS.body).unwrap().to_lowercase();
+        for env in crate::envs::all() {
+            let route = format!("/dashboard/envs/{}.js", env.name());
+            assert_eq!(env.dashboard_module().is_some(), is_env_module(&route));
+            assert!(!app.contains(env.name()), "app.js names {}", env.name());
+        }
+        for route in env_module_routes() {
+            let (_, asset) = ENV_MODULES.iter().find(|(r, _)| r == route).unwrap();
+            let js = std::str::from_utf8(asset.body).unwrap();
+            assert!(
+                js.contains("hiltEnvs.register("),
+                "{route} does not register itself"
+            );
+        }
     }
 }

@@ -9,7 +9,7 @@ use serde_json::{json, Value};
 use super::extract::{JsonBody, Pagination, PathId, Query};
 use super::{AppState, Page};
 use crate::domain::{Schema, SchemaSpec};
-use crate::envs::bubblesort;
+use crate::envs;
 use crate::error::{pointer_of, ApiError, ApiResult};
 use crate::store::datasets::{self, DatasetRow};
 use crate::store::rfc3339;
@@ -25,10 +25,16 @@ pub fn to_json(d: &DatasetRow) -> Value {
     o.insert("step_count".into(), json!(d.step_count));
     o.insert("annotated_count".into(), json!(d.annotated_count));
     o.insert("created_at".into(), json!(rfc3339(d.created_at)));
+    // The built-in environment this data is of (the dashboard loads its drawing module).
+    o.insert(
+        "preset".into(),
+        json!(envs::with_schema(&d.schema).map(|e| e.name())),
+    );
     v
 }
 
-/// Reads `{name, observation_dim, actions, task_dim}` or `{name, preset: "bubblesort"}`.
+/// Reads `{name, observation_dim, actions, task_dim}` or `{name, preset}` (the schema of the
+/// registry's environment of that name).
 fn parse_create(body: Value) -> ApiResult<(String, Schema)> {
     let Value::Object(mut o) = body else {
         return Err(ApiError::invalid("", "the body must be a JSON object"));
@@ -46,20 +52,15 @@ fn parse_create(body: Value) -> ApiResult<(String, Schema)> {
         ));
     }
     let schema = match o.remove("preset") {
-        Some(Value::String(p)) if p == "bubblesort" => {
+        Some(preset) => {
+            let env = preset_env(&preset)?;
             if let Some(k) = o.keys().next() {
                 return Err(ApiError::invalid(
                     format!("/{k}"),
                     "a preset gives the whole schema: leave this field out",
                 ));
             }
-            bubblesort::schema()
-        }
-        Some(_) => {
-            return Err(ApiError::invalid(
-                "/preset",
-                "the only preset is \"bubblesort\"",
-            ))
+            env.schema()
         }
         None => {
             let spec: SchemaSpec = serde_path_to_error::deserialize(Value::Object(o))
@@ -68,6 +69,25 @@ fn parse_create(body: Value) -> ApiResult<(String, Schema)> {
         }
     };
     Ok((trimmed.to_string(), schema))
+}
+
+/// The registry's environment named by `"preset"`, or 422 at `/preset` listing the known ones.
+pub fn preset_env(preset: &Value) -> ApiResult<&'static dyn envs::Environment> {
+    preset
+        .as_str()
+        .and_then(envs::get)
+        .ok_or_else(|| unknown_preset(preset))
+}
+
+/// 422 at `/preset`: `preset` names no environment of the registry.
+pub fn unknown_preset(preset: &Value) -> ApiError {
+    ApiError::invalid(
+        "/preset",
+        format!(
+            "unknown preset {preset} (known: {})",
+            envs::names().join(", ")
+        ),
+    )
 }
 
 pub async fn create(
@@ -132,6 +152,17 @@ mod tests {
     fn the_bubblesort_preset_gives_its_schema() {
         let (name, schema) = parse_create(json!({"name": " bs ", "preset": "bubblesort"})).unwrap();
         assert_eq!(name, "bs");
-        assert_eq!(schema, bubblesort::schema());
+        assert_eq!(schema, crate::envs::bubblesort::schema());
+    }
+
+    #[test]
+    fn an_unknown_preset_is_answered_with_the_known_ones() {
+        for preset in [json!("chess"), json!(3)] {
+            let e = parse_create(json!({"name": "x", "preset": preset})).unwrap_err();
+            assert_eq!(e.status, StatusCode::UNPROCESSABLE_ENTITY);
+            assert_eq!(e.pointer.as_deref(), Some("/preset"));
+            let known = format!("(known: {})", crate::envs::names().join(", "));
+            assert!(e.detail.contains(&known), "{}", e.detail);
+        }
     }
 }

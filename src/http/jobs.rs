@@ -14,7 +14,7 @@ use serde_json::{json, Value};
 use super::extract::{JsonBody, Pagination, PathId, Query};
 use super::{AppState, Page};
 use crate::domain::{Hierarchy, HierarchySpec};
-use crate::envs::bubblesort;
+use crate::envs;
 use crate::error::{pointer_of, ApiError, ApiResult};
 use crate::jobs::{thin, History};
 use crate::learn::{Algorithm, Progress, TrainConfig};
@@ -161,13 +161,11 @@ pub async fn create(
                 "give either a hierarchy or a preset, not both",
             ))
         }
-        (None, Some(p)) if p == "bubblesort" => Some(bubblesort::hierarchy_spec()),
-        (None, Some(_)) => {
-            return Err(ApiError::invalid(
-                "/preset",
-                "the only preset is \"bubblesort\"",
-            ))
-        }
+        (None, Some(p)) => Some(
+            envs::get(&p)
+                .ok_or_else(|| super::datasets::unknown_preset(&json!(p)))?
+                .hierarchy_spec(),
+        ),
         (Some(v), None) => Some(serde_path_to_error::deserialize(v).map_err(|e| {
             ApiError::invalid(
                 format!("/hierarchy{}", pointer_of(e.path())),
@@ -185,8 +183,9 @@ pub async fn create(
             return Err(ApiError::invalid(
                 "/hierarchy",
                 format!(
-                    "{} needs a hierarchy: give one, or preset \"bubblesort\"",
-                    algorithm.name()
+                    "{} needs a hierarchy: give one, or preset {}",
+                    algorithm.name(),
+                    envs::quoted_names()
                 ),
             ))
         }

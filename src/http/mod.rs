@@ -1,7 +1,7 @@
 //! The HTTP API v1 (axum): one module per resource, one [`AppState`].
 //!
 //! Every error is `application/problem+json` ([`crate::error::ApiError`]). Every route except
-//! the health, metrics and spec routes and the dashboard's static assets ([`PUBLIC`]) needs
+//! the health, metrics and spec routes and the dashboard's static assets ([`is_public`]) needs
 //! `Authorization: Bearer <token>` with a scope that covers it ([`required_scope`]).
 
 pub mod auth;
@@ -105,6 +105,11 @@ pub const PUBLIC: [&str; 8] = [
     "/dashboard/favicon.svg",
 ];
 
+/// Whether the route `path` is public: one of [`PUBLIC`], or an environment's dashboard module.
+pub fn is_public(path: &str) -> bool {
+    PUBLIC.contains(&path) || dashboard::is_env_module(path)
+}
+
 /// The scope a route needs; `None` for the public routes.
 pub fn required_scope(method: &Method, path: &str) -> Option<Scope> {
     // Rollouts and evaluations change no stored data: a read token may run them.
@@ -116,7 +121,7 @@ pub fn required_scope(method: &Method, path: &str) -> Option<Scope> {
         "/v1/sessions/{id}",
         "/v1/sessions/batch",
     ];
-    if PUBLIC.contains(&path) {
+    if is_public(path) {
         None
     } else if path.starts_with("/v1/tokens") {
         Some(Scope::Admin)
@@ -147,6 +152,12 @@ impl Routes {
         self.router = self.router.route(path, mr);
         self
     }
+    /// `GET /dashboard/envs/<name>.js` for every environment with a dashboard module.
+    fn env_modules(self) -> Self {
+        dashboard::env_module_routes().fold(self, |r, path| {
+            r.at(path, &[Method::GET], dashboard::env_module(path))
+        })
+    }
 }
 
 /// Every `(method, path)` the API serves, in axum's `{param}` syntax.
@@ -165,6 +176,7 @@ fn routes() -> Routes {
         .at("/dashboard/app.js", &[M::GET], get(dashboard::app_js))
         .at("/dashboard/style.css", &[M::GET], get(dashboard::style_css))
         .at("/dashboard/favicon.svg", &[M::GET], get(dashboard::favicon))
+        .env_modules()
         .at(
             "/v1/datasets",
             &[M::GET, M::POST],
@@ -271,7 +283,7 @@ async fn guard(State(state): State<AppState>, req: Request, next: Next) -> Respo
     let public = req
         .extensions()
         .get::<MatchedPath>()
-        .is_some_and(|p| PUBLIC.contains(&p.as_str()));
+        .is_some_and(|p| is_public(p.as_str()));
     let _permit = if public {
         None
     } else {

@@ -4,16 +4,13 @@ use std::io::Read;
 use std::path::PathBuf;
 
 use anyhow::Context;
-use clap::{Args, Subcommand, ValueEnum};
+use clap::{Args, Subcommand};
 use reqwest::Method;
 use serde_json::{json, Value};
 
 use super::{block_on, watch, Connection};
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-pub enum Preset {
-    Bubblesort,
-}
+use crate::cli::gen::env_arg;
+use crate::envs::Environment;
 
 #[derive(Args, Debug)]
 pub struct UploadArgs {
@@ -26,8 +23,8 @@ pub struct UploadArgs {
     #[arg(long)]
     pub create: Option<String>,
     /// The schema of the dataset --create makes.
-    #[arg(long, requires = "create", conflicts_with = "schema")]
-    pub preset: Option<Preset>,
+    #[arg(long, requires = "create", conflicts_with = "schema", value_parser = env_arg())]
+    pub preset: Option<&'static dyn Environment>,
     /// A JSON file `{"observation_dim", "actions", "task_dim"}`: the schema of the dataset
     /// --create makes.
     #[arg(long, requires = "create")]
@@ -46,8 +43,8 @@ pub struct TrainArgs {
     #[arg(long, default_value = "hvil")]
     pub algorithm: String,
     /// A built-in hierarchy.
-    #[arg(long, conflicts_with = "hierarchy")]
-    pub preset: Option<Preset>,
+    #[arg(long, conflicts_with = "hierarchy", value_parser = env_arg())]
+    pub preset: Option<&'static dyn Environment>,
     /// A JSON file with the hierarchy `{"root", "procedures": [...]}`.
     #[arg(long)]
     pub hierarchy: Option<PathBuf>,
@@ -118,7 +115,7 @@ pub fn upload(args: UploadArgs) -> anyhow::Result<()> {
             (Some(id), _) => id,
             (None, Some(name)) => {
                 let create = match (args.preset, &args.schema) {
-                    (Some(Preset::Bubblesort), _) => json!({"name": name, "preset": "bubblesort"}),
+                    (Some(env), _) => json!({"name": name, "preset": env.name()}),
                     (None, Some(path)) => {
                         let mut v = read_json_file(path)?;
                         v.as_object_mut()
@@ -154,7 +151,7 @@ pub fn upload(args: UploadArgs) -> anyhow::Result<()> {
 pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     let mut body = json!({"dataset_id": args.dataset, "algorithm": args.algorithm});
     match (args.preset, &args.hierarchy) {
-        (Some(Preset::Bubblesort), _) => body["preset"] = json!("bubblesort"),
+        (Some(env), _) => body["preset"] = json!(env.name()),
         (None, Some(path)) => body["hierarchy"] = read_json_file(path)?,
         (None, None) => {}
     }

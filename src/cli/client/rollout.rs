@@ -1,20 +1,16 @@
-//! `hilt rollout`: runs the built-in BubbleSort environment here and asks the server for every
-//! action over the session API, then compares each episode with the teacher's.
+//! `hilt rollout`: runs a built-in environment here and asks the server for every action over
+//! the session API, then compares each episode with the teacher's.
 
 use anyhow::Context;
-use clap::{Args, ValueEnum};
+use clap::Args;
 use futures::StreamExt;
-use rand::SeedableRng;
 use reqwest::Method;
 use serde_json::json;
 
 use super::{block_on, Client, Connection};
-use crate::envs::bubblesort::{self, Env};
-
-#[derive(Debug, Clone, Copy, ValueEnum)]
-pub enum RolloutEnv {
-    Bubblesort,
-}
+use crate::cli::gen::env_arg;
+use crate::envs::{Environment, Instance};
+use crate::learn::interactive::{Rollout, RolloutStep};
 
 #[derive(Args, Debug)]
 pub struct RolloutArgs {
@@ -22,11 +18,11 @@ pub struct RolloutArgs {
     pub conn: Connection,
     #[arg(long)]
     pub policy: i64,
-    #[arg(long, value_enum, default_value = "bubblesort")]
-    pub env: RolloutEnv,
+    #[arg(long, default_value = "bubblesort", value_parser = env_arg())]
+    pub env: &'static dyn Environment,
     #[arg(long, default_value_t = 100)]
     pub episodes: usize,
-    /// Draws the instances: the same seed gives the arrays `hilt gen --seed` demonstrates.
+    /// Draws the instances: the same seed gives the ones `hilt gen --seed` demonstrates.
     #[arg(long, default_value_t = 1000)]
     pub seed: u64,
     /// Episodes stepped at once.
@@ -39,71 +35,94 @@ pub struct RolloutArgs {
 struct Episode {
     /// Every action and the termination equal the teacher's.
     exact: bool,
-    sorted: bool,
+    /// The policy terminated and the teacher's judge says the episode achieved the task.
+    achieved: bool,
     steps: usize,
     teacher_steps: usize,
 }
 
-async fn episode(client: &Client, policy: i64, env: Env) -> anyhow::Result<Episode> {
-    let teacher = bubblesort::demonstrate(env.clone());
+async fn episode(
+    client: &Client,
+    env: &dyn Environment,
+    policy: i64,
+    instance: Instance,
+) -> anyhow::Result<Episode> {
+    let Instance {
+        mut episode,
+        demonstration: teacher,
+        judge,
+    } = instance;
+    let schema = env.schema();
     let expected = teacher.actions();
     // A policy that never terminates is cut off well past the teacher's length.
     let limit = 2 * teacher.len() + 10;
+    let task = episode.task();
     let session = client
         .post(
             &format!("/v1/policies/{policy}/sessions"),
-            &json!({"task": env.task()}),
+            &json!({ "task": task }),
         )
         .await?;
     let sid = session["id"].as_str().context("the session has no id")?;
-    let mut env = env;
-    let mut actions = Vec::new();
+    let mut steps = Vec::new();
     let mut terminated = false;
-    while actions.len() < limit {
+    while steps.len() < limit {
+        let observation = episode.observation();
         let answer = client
             .post(
                 &format!("/v1/sessions/{sid}/step"),
-                &json!({"observation": env.observation()}),
+                &json!({ "observation": observation }),
             )
             .await?;
-        match answer["action"].as_str() {
+        let action = match answer["action"].as_str() {
+            None => None,
+            Some(name) => Some(
+                schema
+                    .action_id(name)
+                    .with_context(|| format!("the policy answered an unknown action {name:?}"))?,
+            ),
+        };
+        steps.push(RolloutStep {
+            observation,
+            action,
+            decisions: Vec::new(),
+        });
+        match action {
             None => {
                 terminated = true;
                 break;
             }
-            Some(name) => {
-                let a = bubblesort::ACTIONS
-                    .iter()
-                    .position(|n| *n == name)
-                    .with_context(|| format!("the policy answered an unknown action {name:?}"))?;
-                env.act(a);
-                actions.push(a);
-            }
+            Some(a) => episode.act(a, None),
         }
     }
     // Closed now rather than left to the idle expiry.
     client
         .send(client.request(Method::DELETE, &format!("/v1/sessions/{sid}")))
         .await?;
+    let actions: Vec<_> = steps.iter().filter_map(|s| s.action).collect();
+    let rollout = Rollout {
+        task,
+        steps,
+        terminated,
+    };
     Ok(Episode {
         exact: terminated && actions == expected,
-        sorted: terminated && env.is_sorted(),
+        achieved: judge.inspect_full(&rollout),
         steps: actions.len() + usize::from(terminated),
         teacher_steps: teacher.len(),
     })
 }
 
 pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
-    let RolloutEnv::Bubblesort = args.env;
     anyhow::ensure!(args.episodes >= 1, "--episodes must be at least 1");
     let client = args.conn.client()?;
-    let mut rng = rand::rngs::StdRng::seed_from_u64(args.seed);
-    let envs: Vec<Env> = (0..args.episodes).map(|_| Env::random(&mut rng)).collect();
+    let env = args.env;
+    let instances = env.instances(args.episodes, args.seed);
     block_on(async move {
         let started = std::time::Instant::now();
         let client = &client;
-        let results: Vec<Episode> = futures::stream::iter(envs)
-            .map(|env| episode(client, args.policy, env))
+        let results: Vec<Episode> = futures::stream::iter(instances)
+            .map(|instance| episode(client, env, args.policy, instance))
             .buffered(args.parallel.max(1))
             .collect::<Vec<_>>()
             .await
@@ -111,17 +130,19 @@ pub fn run(args: RolloutArgs) -> anyhow::Result<()> {
             .collect::<anyhow::Result<_>>()?;
         let n = results.len();
         let exact = results.iter().filter(|e| e.exact).count();
-        let sorted = results.iter().filter(|e| e.sorted).count();
+        let achieved = results.iter().filter(|e| e.achieved).count();
         let steps: usize = results.iter().map(|e| e.steps).sum();
         let teacher: usize = results.iter().map(|e| e.teacher_steps).sum();
         let secs = started.elapsed().as_secs_f64();
         println!(
-            "policy {} on {n} BubbleSort episodes (seed {}): exact match {exact}/{n} ({:.3}), \
-             sorted {sorted}/{n} ({:.3})",
+            "policy {} on {n} {} episodes (seed {}): exact match {exact}/{n} ({:.3}), \
+             {} {achieved}/{n} ({:.3})",
             args.policy,
+            env.title(),
             args.seed,
             exact as f64 / n as f64,
-            sorted as f64 / n as f64,
+            env.goal_reached(),
+            achieved as f64 / n as f64,
         );
         println!(
             "steps: policy {steps}, teacher {teacher}; {:.0} steps/s over the API",

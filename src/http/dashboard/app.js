@@ -9,7 +9,7 @@ const REFRESH_MS = 3000;
 const MAX_STREAMS = 3;
 // Beyond this many points a curve keeps every other one (the plot has far fewer pixels).
 const MAX_POINTS = 20000;
-// An episode the policy does not end by then is stopped here (the teacher needs at most 301).
+// An episode the policy does not end by then is stopped here.
 const MAX_EPISODE_STEPS = 2000;
 const SVG_NS = "http://www.w3.org/2000/svg";
 
@@ -199,6 +199,7 @@ async function refresh() {
     }
     for (const id of [...state.jobs.keys()]) if (!jobs.some((j) => j.id === id)) state.jobs.delete(id);
     state.policies = new Map(policies.map((p) => [p.id, p]));
+    loadEnvModules();
     setStatus(true, `updated ${new Date().toLocaleTimeString("en-GB")}`);
     pickJob();
     followJobs();
@@ -585,95 +586,105 @@ function renderPolicies() {
       h("td", { class: "num", text: fmtNum(m.final_kl) }),
       h("td", { text: (m.stop_reason || "–").replace(/_/g, " ") }),
       h("td", { class: "num", text: fmtDuration(m.seconds) }),
-      h("td", {}, isBubbleSort(p)
+      h("td", {}, envOf(p)
         ? h("button", { class: "ghost small", type: "button", text: "Roll out", onclick: () => chooseForRollout(p.id) })
-        : h("span", { class: "muted small", text: "not BubbleSort" })));
+        : h("span", { class: "muted small", text: "no viewer" })));
   });
   syncRows($("policies").tBodies[0], rows);
   $("policies-empty").hidden = rows.length > 0;
 }
 
-// ---------------------------------------------------------------- BubbleSort, as src/envs/bubblesort.rs
+// ---------------------------------------------------------------- environment modules
+//
+// The rollout viewer runs a built-in environment in this page; the server only picks actions.
+// Everything about one environment lives in its own script, /dashboard/envs/<preset>.js,
+// loaded when the listing of datasets names its preset (`preset` of GET /v1/datasets: the
+// built-in environment whose schema a dataset has). The script registers itself with
+//
+//   hiltEnvs.register(preset, {
+//     title,                  // its name in prose, shown in the viewer
+//     instanceLabel, example, // the label of the instance field, and an instance to start from
+//     actions,                // the schema's action names: any other answer is an error
+//     randomInstance(),       // a random instance, as the text of the instance field
+//     start(text),            // parses that text (throws an Error saying what is wrong) and
+//                             // returns { instance, episode }; the episode has task(),
+//                             // observation(), act(actionName) and snapshot() (its state,
+//                             // a plain object the frames keep)
+//     glyph(action),          // optional: a short label of an action for the timeline
+//     draw(container, view),  // fills the viewer's environment panel for view =
+//                             // { state, observation, action, done }: the state the policy
+//                             // saw, the observation sent, its answer (undefined before it)
+//     facts(view, instance),  // optional: [[label, text]] shown beside the step's facts
+//     teacherSteps(instance), // optional: the teacher's episode length
+//     result(instance, frames), // once the policy terminated: { solved, text }
+//   });
+//
+// `hiltEnvs.h` is this page's element builder. A dataset without a preset, or whose preset
+// has no module, has no viewer: its policies are listed without a "Roll out" button.
 
-const ACTIONS = ["ptr1left", "ptr1right", "ptr2left", "ptr2right", "swap"];
-const ACTION_GLYPH = { ptr1left: "1←", ptr1right: "1→", ptr2left: "2←", ptr2right: "2→", swap: "⇄" };
-const OBSERVATION_DIM = 22;
+window.hiltEnvs = {
+  modules: new Map(),
+  requested: new Set(),
+  h,
+  register(name, module) {
+    this.modules.set(name, module);
+    scheduleRender();
+  },
+};
 
-/** The array and the two pointers (0-based here, 1-based on screen), clamped to the array. */
-class BubbleSortEnv {
-  constructor(values) { this.values = [...values]; this.p1 = 0; this.p2 = 0; }
-  get n() { return this.values.length; }
-  atEnd(p) { return p === 0 || p + 1 === this.n; }
-  /** The task argument handed to the root: [n]. */
-  task() { return [this.n]; }
-  /** onehot(a[p1]) ‖ end(p1) ‖ onehot(a[p2]) ‖ end(p2). */
-  observation() {
-    const o = new Array(OBSERVATION_DIM).fill(0);
-    o[this.values[this.p1]] = 1;
-    o[10] = this.atEnd(this.p1) ? 1 : 0;
-    o[11 + this.values[this.p2]] = 1;
-    o[21] = this.atEnd(this.p2) ? 1 : 0;
-    return o;
-  }
-  act(name) {
-    const last = this.n - 1;
-    switch (name) {
-      case "ptr1left": this.p1 = Math.max(0, this.p1 - 1); break;
-      case "ptr1right": this.p1 = Math.min(last, this.p1 + 1); break;
-      case "ptr2left": this.p2 = Math.max(0, this.p2 - 1); break;
-      case "ptr2right": this.p2 = Math.min(last, this.p2 + 1); break;
-      case "swap": [this.values[this.p1], this.values[this.p2]] = [this.values[this.p2], this.values[this.p1]]; break;
-      default: throw new Error(`BubbleSort has no action ${JSON.stringify(name)}`);
-    }
+/** Loads the modules of the presets the datasets name (once each; a missing one stays absent). */
+function loadEnvModules() {
+  for (const d of state.datasets.values()) {
+    const name = d.preset;
+    if (!name || hiltEnvs.requested.has(name)) continue;
+    hiltEnvs.requested.add(name);
+    document.head.append(h("script", { src: `/dashboard/envs/${encodeURIComponent(name)}.js` }));
   }
 }
 
-const isSorted = (v) => v.every((x, i) => i === 0 || v[i - 1] <= x);
-const inversions = (v) => v.reduce((s, x, i) => s + v.slice(i + 1).filter((y) => x > y).length, 0);
-/** The teacher's episode length, the final termination included: (n−1)(4n−3) + inversions + 1. */
-const teacherSteps = (v) => (v.length - 1) * (4 * v.length - 3) + inversions(v) + 1;
-
-function isBubbleSort(p) {
-  const s = p.config && p.config.schema;
-  if (!s) return false;
-  const names = actionNames(s);
-  return s.observation_dim === OBSERVATION_DIM && s.task_dim === 1 &&
-    names.length === ACTIONS.length && names.every((a, i) => a === ACTIONS[i]);
-}
-
-function parseArray(text) {
-  const parts = text.trim().split(/[\s,]+/).filter(Boolean);
-  if (parts.length < 2 || parts.length > 9) throw new Error("give 2 to 9 values (BubbleSort's n ~ U{2..9})");
-  return parts.map((t) => {
-    if (!/^\d$/.test(t)) throw new Error(`"${t}" is not a digit 0–9`);
-    return Number(t);
-  });
+/** The environment module that can run `policy`, if its dataset's preset has one. */
+function envOf(policy) {
+  const d = policy && state.datasets.get(policy.dataset_id);
+  return (d && d.preset && hiltEnvs.modules.get(d.preset)) || null;
 }
 
 // ---------------------------------------------------------------- rollout viewer
 
 const ep = {
-  policyId: null, values: [], env: null, session: null,
-  frames: [], // { values, p1, p2, observation, action, stack, done }
+  policyId: null, instance: null, env: null, episode: null, session: null,
+  frames: [], // { state, observation, action, stack, done }
   pos: -1, done: false, failed: false, busy: false, playing: 0, runs: 0, serial: 0,
 };
 
 function renderPolicyChoice() {
   const sel = $("rollout-policy");
-  const choices = [...state.policies.values()].filter(isBubbleSort).sort((a, b) => b.id - a.id);
+  const choices = [...state.policies.values()].filter(envOf).sort((a, b) => b.id - a.id);
   const key = choices.map((p) => p.id).join(",");
   if (sel.dataset.key === key) return;
   const keep = sel.value;
   sel.dataset.key = key;
   sel.replaceChildren(...(choices.length
     ? choices.map((p) => h("option", { value: p.id }, `#${p.id} · ${p.algorithm} on ${datasetName(p.dataset_id)}`))
-    : [h("option", { value: "" }, "no BubbleSort policy yet")]));
+    : [h("option", { value: "" }, "no policy of a built-in environment yet")]));
   if (choices.some((p) => String(p.id) === keep)) sel.value = keep;
+  choosePolicy();
+}
+
+/** The instance field follows the environment of the chosen policy. */
+let instanceEnv = null;
+function choosePolicy() {
+  const env = envOf(state.policies.get(Number($("rollout-policy").value)));
+  if (env && env !== instanceEnv) {
+    instanceEnv = env;
+    $("rollout-instance-label").textContent = env.instanceLabel;
+    $("rollout-instance").value = env.example;
+  }
   updateTransport();
 }
 
 function chooseForRollout(id) {
   $("rollout-policy").value = String(id);
+  choosePolicy();
   $("rollout-card").scrollIntoView({ behavior: "smooth", block: "start" });
 }
 
@@ -693,20 +704,22 @@ async function newEpisode(event) {
   if (event) event.preventDefault();
   pause();
   endSession();
-  let values;
-  try { values = parseArray($("rollout-array").value); } catch (e) { message(e.message, true); return; }
   const policyId = Number($("rollout-policy").value);
-  if (!policyId) { message("Train a BubbleSort policy first.", true); return; }
-  const serial = ++ep.serial;
   const policy = state.policies.get(policyId);
+  const env = envOf(policy);
+  if (!policyId || !env) { message("Train a policy on a built-in environment first.", true); return; }
+  let started;
+  try { started = env.start($("rollout-instance").value); } catch (e) { message(e.message, true); return; }
+  const serial = ++ep.serial;
   Object.assign(ep, {
-    policyId, values, hierarchical: !!(policy && policy.config && policy.config.hierarchy), env: new BubbleSortEnv(values), session: null, frames: [], pos: -1,
+    policyId, env, instance: started.instance, episode: started.episode,
+    hierarchical: !!(policy.config && policy.config.hierarchy), session: null, frames: [], pos: -1,
     done: false, failed: false, busy: false,
   });
   message("");
   renderEpisode();
   try {
-    const s = await api("POST", `/v1/policies/${policyId}/sessions`, { task: ep.env.task() });
+    const s = await api("POST", `/v1/policies/${policyId}/sessions`, { task: ep.episode.task() });
     if (serial !== ep.serial) { api("DELETE", `/v1/sessions/${s.id}`).catch(() => {}); return; }
     ep.session = s.id;
     await stepLive();
@@ -729,21 +742,22 @@ async function stepLive() {
   if (ep.done || ep.failed || ep.busy || !ep.session) return;
   ep.busy = true;
   const serial = ep.serial;
-  const env = ep.env;
-  const frame = { values: [...env.values], p1: env.p1, p2: env.p2, observation: env.observation() };
+  const episode = ep.episode;
+  const frame = { state: episode.snapshot(), observation: episode.observation() };
   try {
     const a = await api("POST", `/v1/sessions/${encodeURIComponent(ep.session)}/step`, { observation: frame.observation });
     if (serial !== ep.serial) return;
-    if (a.action !== null && !ACTIONS.includes(a.action)) throw new Error(`the policy answered an unknown action ${a.action}`);
+    if (a.action !== null && !ep.env.actions.includes(a.action)) throw new Error(`the policy answered an unknown action ${a.action}`);
     Object.assign(frame, { action: a.action, stack: a.stack || [], done: a.done });
-    if (a.action !== null) env.act(a.action);
+    if (a.action !== null) episode.act(a.action);
     ep.frames.push(frame);
     ep.pos = ep.frames.length - 1;
     if (a.done) {
       ep.done = true;
       endSession();
     } else if (ep.frames.length >= MAX_EPISODE_STEPS) {
-      throw new Error(`the policy did not terminate within ${MAX_EPISODE_STEPS} steps (the teacher needs ${teacherSteps(ep.values)})`);
+      const teacher = ep.env.teacherSteps ? ` (the teacher needs ${ep.env.teacherSteps(ep.instance)})` : "";
+      throw new Error(`the policy did not terminate within ${MAX_EPISODE_STEPS} steps${teacher}`);
     }
   } catch (e) {
     if (serial === ep.serial) fail(e);
@@ -807,42 +821,14 @@ function renderEpisode() {
   root.dataset.state = ep.failed ? "error" : ep.done ? "done" : ep.frames.length ? "running" : "idle";
   root.dataset.steps = String(ep.frames.length);
   root.dataset.position = String(ep.pos);
-  const final = ep.done ? ep.frames[ep.frames.length - 1] : null;
-  root.dataset.sorted = String(!!final && isSorted(final.values));
+  const outcome = ep.done ? ep.env.result(ep.instance, ep.frames) : null;
+  root.dataset.solved = String(!!outcome && outcome.solved);
 
-  // The array: what the policy saw at this step, before its action.
-  const view = frame || (ep.env && { values: ep.env.values, p1: ep.env.p1, p2: ep.env.p2 });
-  const cells = [];
-  if (view) {
-    const maxV = 9;
-    const swapping = frame && frame.action === "swap";
-    const ended = frame && frame.done && frame.action === null;
-    view.values.forEach((v, i) => {
-      const bar = h("div", { class: "value-bar" }, h("span", { class: "value", text: v }));
-      bar.style.height = `${14 + (96 * v) / maxV}px`;
-      const marks = h("div", { class: "marks" },
-        i === view.p1 ? h("span", { class: "mark p1", text: "p1" }) : null,
-        i === view.p2 ? h("span", { class: "mark p2", text: "p2" }) : null);
-      const cls = ["cell", i === view.p1 && "at-p1", i === view.p2 && "at-p2",
-        swapping && (i === view.p1 || i === view.p2) && "swapped", ended && isSorted(view.values) && "sorted"]
-        .filter(Boolean).join(" ");
-      cells.push(h("div", { class: cls, "data-value": v },
-        h("div", { class: "column" }, bar), h("span", { class: "index", text: i + 1 }), marks));
-    });
-  }
-  $("array").replaceChildren(...cells);
-
-  // The observation vector that was sent, in its two one-hot groups and end flags.
-  const obs = frame ? frame.observation : view ? new BubbleSortEnv(view.values).observation() : null;
-  const groups = [];
-  if (obs) {
-    for (const [label, off] of [["a[p1]", 0], ["a[p2]", 11]]) {
-      groups.push(h("div", { class: "obs-group" }, h("span", { class: "obs-label", text: label }),
-        ...Array.from({ length: 10 }, (_, k) => h("span", { class: `obs-bit${obs[off + k] ? " on" : ""}`, text: k })),
-        h("span", { class: `obs-bit flag${obs[off + 10] ? " on" : ""}`, text: "end", title: "the pointer is at an end" })));
-    }
-  }
-  $("observation").replaceChildren(...groups);
+  // The environment as the policy saw it at this step, before its action.
+  const view = frame || (ep.episode && { state: ep.episode.snapshot(), observation: ep.episode.observation() });
+  const panel = $("env-view");
+  if (view) ep.env.draw(panel, view);
+  else panel.replaceChildren(h("h3", { text: "Environment" }), h("p", { class: "muted", text: "choose a policy and start an episode" }));
 
   // The call stack as the policy acted: root at the bottom, the action on top.
   const items = [];
@@ -858,22 +844,20 @@ function renderEpisode() {
   $("stack").replaceChildren(...items);
   $("stack").dataset.depth = frame ? String(frame.stack.length) : "0";
 
+  $("fact-env").textContent = ep.env ? ep.env.title : "–";
   $("fact-step").textContent = frame ? `${ep.pos + 1} of ${ep.frames.length}${ep.done ? "" : "+"}` : "–";
   $("fact-action").textContent = frame ? (frame.action === null ? "terminate" : frame.action) : "–";
-  $("fact-pointers").textContent = view ? `p1 = ${view.p1 + 1}, p2 = ${view.p2 + 1} (of ${view.values.length})` : "–";
   $("fact-depth").textContent = frame ? String(frame.stack.length) : "–";
-  $("fact-task").textContent = ep.env ? `[${ep.env.task().join(", ")}]` : "–";
+  $("fact-task").textContent = ep.episode ? `[${ep.episode.task().join(", ")}]` : "–";
   const policy = state.policies.get(ep.policyId);
   $("fact-policy").textContent = policy ? `#${policy.id} ${policy.algorithm}` : "–";
-  $("fact-teacher").textContent = ep.values.length ? `${teacherSteps(ep.values)} steps` : "–";
+  const facts = view && ep.env.facts ? ep.env.facts(view, ep.instance) : [];
+  $("env-facts").replaceChildren(...facts.flatMap(([label, text]) => [h("dt", { text: label }), h("dd", { text })]));
 
   const result = $("rollout-result");
-  if (ep.done) {
-    const sorted = isSorted(final.values);
-    const same = ep.frames.length === teacherSteps(ep.values);
-    result.className = `result ${sorted ? "ok" : "bad"}`;
-    result.textContent = `Terminated after ${ep.frames.length} steps · ${sorted ? "sorted ✓" : "not sorted ✗"}` +
-      (same ? " · as long as the teacher's episode" : ` · the teacher takes ${teacherSteps(ep.values)}`);
+  if (outcome) {
+    result.className = `result ${outcome.solved ? "ok" : "bad"}`;
+    result.textContent = outcome.text;
   } else {
     result.className = "result";
     result.textContent = ep.frames.length ? `${ep.frames.length} steps so far` : "";
@@ -890,22 +874,23 @@ function colorOf(name) {
 }
 
 function renderTimeline() {
+  const glyph = (a) => (ep.env.glyph && ep.env.glyph(a)) || a;
   const chips = ep.frames.map((f, i) => {
     const top = f.stack[f.stack.length - 1];
     const cls = f.action === null ? "end" : top ? colorOf(top) : "";
     return h("button", {
       type: "button", class: `chip ${cls}${i === ep.pos ? " current" : ""}`,
       title: `step ${i + 1}: ${f.action === null ? "terminate" : f.action}${top ? ` (in ${top})` : ""}`,
-      text: f.action === null ? "■" : ACTION_GLYPH[f.action] || f.action,
+      text: f.action === null ? "■" : glyph(f.action),
       onclick: () => { pause(); seek(i); },
     });
   });
   $("timeline").replaceChildren(...chips);
 }
 
-function randomArray() {
-  const n = 2 + Math.floor(Math.random() * 8);
-  $("rollout-array").value = Array.from({ length: n }, () => Math.floor(Math.random() * 10)).join(" ");
+function randomInstance() {
+  const env = envOf(state.policies.get(Number($("rollout-policy").value)));
+  if (env) $("rollout-instance").value = env.randomInstance();
 }
 
 // ---------------------------------------------------------------- wiring
@@ -925,8 +910,8 @@ document.addEventListener("DOMContentLoaded", () => {
   $("login").addEventListener("cancel", (e) => { if (!auth.token) e.preventDefault(); });
   $("signout").addEventListener("click", () => askForToken(""));
   $("rollout-form").addEventListener("submit", newEpisode);
-  $("rollout-random").addEventListener("click", randomArray);
-  $("rollout-policy").addEventListener("change", updateTransport);
+  $("rollout-random").addEventListener("click", randomInstance);
+  $("rollout-policy").addEventListener("change", choosePolicy);
   $("rw-reset").addEventListener("click", () => { pause(); seek(0); });
   $("rw-back").addEventListener("click", () => { pause(); seek(ep.pos - 1); });
   $("rw-step").addEventListener("click", () => { pause(); forward(); });
