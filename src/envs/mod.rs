@@ -43,8 +43,8 @@ pub trait Environment: Send + Sync + 'static {
     /// elsewhere (`hilt rollout`, over the session API) is scored against the teacher.
     fn instances(&self, count: usize, seed: u64) -> Vec<Instance>;
     /// The dashboard's drawing module for this environment, if it has one (JavaScript,
-    /// served at `/dashboard/envs/<name>.js`; the interface it implements is documented at
-    /// the top of `src/http/dashboard/app.js`).
+    /// served at `/dashboard/envs/<name>.js`; the interface it implements is documented in
+    /// `src/http/dashboard/app.js`, section "environment modules").
     fn dashboard_module(&self) -> Option<&'static str> {
         None
     }

@@ -165,4 +165,23 @@ mod tests {
             assert!(e.detail.contains(&known), "{}", e.detail);
         }
     }
+
+    #[test]
+    fn a_dataset_names_the_environment_whose_schema_it_has() {
+        let row = |body| DatasetRow {
+            id: 1,
+            name: "d".into(),
+            schema: parse_create(body).unwrap().1,
+            trace_count: 0,
+            step_count: 0,
+            annotated_count: 0,
+            created_at: 0,
+        };
+        for env in crate::envs::all() {
+            let v = to_json(&row(json!({"name": "d", "preset": env.name()})));
+            assert_eq!(v["preset"], env.name());
+        }
+        let custom = row(json!({"name": "d", "observation_dim": 2, "actions": ["a"]}));
+        assert_eq!(to_json(&custom)["preset"], Value::Null);
+    }
 }
