@@ -4,6 +4,8 @@
 //! - [`envs`]: built-in environments and teachers (BubbleSort).
 //! - [`policy`]: the call-stack executor shared by training, evaluation and serving.
 //! - [`learn`]: candle models, losses and the training loop.
+//! - [`telemetry`]: the Prometheus metrics, one registry per service (below jobs and HTTP).
+//! - [`serving`]: loaded policies, rollout sessions and the `/act` state key (below HTTP).
 
 pub mod cli;
 pub mod config;
@@ -14,4 +16,6 @@ pub mod http;
 pub mod jobs;
 pub mod learn;
 pub mod policy;
+pub mod serving;
 pub mod store;
+pub mod telemetry;

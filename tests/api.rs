@@ -475,7 +475,9 @@ async fn metrics_count_requests_by_route_in_prometheus_text() {
     let m = s
         .send(Method::GET, "/metrics", None, None, Vec::new())
         .await;
-    assert!(m.content_type.starts_with("text/plain"));
+    assert!(m
+        .content_type
+        .starts_with("application/openmetrics-text; version=1.0.0"));
     let text = String::from_utf8(m.body).unwrap();
     assert!(
         text.contains(

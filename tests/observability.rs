@@ -114,7 +114,7 @@ async fn metrics_follow_jobs_by_status_their_durations_training_speed_and_open_s
     assert_eq!(
         value(
             &m,
-            "hilt_job_duration_seconds_bucket{status=\"succeeded\",le=\"+Inf\"}"
+            "hilt_job_duration_seconds_bucket{le=\"+Inf\",status=\"succeeded\"}"
         ),
         Some(1.0)
     );

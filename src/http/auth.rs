@@ -138,31 +138,11 @@ pub async fn bootstrap(
     }
     let (token, id, secret) = tokens::generate();
     let path = data_dir.join("admin-token");
-    write_private(&path, format!("{token}\n").as_bytes())?;
+    crate::store::write_private(&path, format!("{token}\n").as_bytes())?;
     let parts = tokens::TokenParts {
         id: &id,
         secret: &secret,
     };
     tokens::insert(&db.writer, &parts, Scope::Admin, "bootstrap admin").await?;
     Ok(Bootstrap::Generated { token, path })
-}
-
-/// Writes a file only its owner may read (mode 0600 from the start).
-pub fn write_private(path: &std::path::Path, contents: &[u8]) -> anyhow::Result<()> {
-    use std::io::Write;
-    let mut opts = std::fs::OpenOptions::new();
-    opts.write(true).create(true).truncate(true);
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::OpenOptionsExt;
-        opts.mode(0o600);
-    }
-    let mut f = opts.open(path)?;
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        f.set_permissions(std::fs::Permissions::from_mode(0o600))?;
-    }
-    f.write_all(contents)?;
-    Ok(())
 }

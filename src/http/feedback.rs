@@ -155,7 +155,7 @@ pub async fn create(
         if s.truncated {
             return Err(ApiError::conflict(format!(
                 "session {id} ran past {} steps: its trajectory is incomplete",
-                super::serving::MAX_TRAJECTORY_STEPS
+                crate::serving::MAX_TRAJECTORY_STEPS
             )));
         }
         let labels = match &body.labels {

@@ -56,13 +56,18 @@ pub async fn metrics(State(state): State<AppState>) -> Response {
             None
         }
     };
+    let training_speeds = state.jobs.training_speeds();
+    let text = state.telemetry.render(&crate::telemetry::Scrape {
+        sessions_open: state.sessions.len(),
+        jobs_running: state.jobs.running_count(),
+        policies_cached: state.policies.len(),
+        jobs_by_status: by_status.as_deref(),
+        training_speeds: &training_speeds,
+    });
     (
         StatusCode::OK,
-        [(
-            header::CONTENT_TYPE,
-            "text/plain; version=0.0.4; charset=utf-8",
-        )],
-        state.metrics.render(&state, by_status.as_deref()),
+        [(header::CONTENT_TYPE, crate::telemetry::CONTENT_TYPE)],
+        text,
     )
         .into_response()
 }

@@ -15,7 +15,6 @@ pub mod metrics;
 pub mod policies;
 pub mod request_id;
 pub mod server;
-pub mod serving;
 pub mod sessions;
 pub mod tokens;
 pub mod traces;
@@ -33,6 +32,7 @@ use serde::Serialize;
 use crate::config::Config;
 use crate::error::ApiError;
 use crate::jobs::Jobs;
+use crate::serving;
 use crate::store::tokens::Scope;
 use crate::store::Db;
 
@@ -48,7 +48,8 @@ pub struct Services {
     pub db: Db,
     pub jobs: Arc<Jobs>,
     pub auth: Arc<auth::Auth>,
-    pub metrics: Arc<metrics::Metrics>,
+    /// The service's metrics and their registry (`/metrics`).
+    pub telemetry: crate::telemetry::Telemetry,
     pub policies: Arc<serving::PolicyCache>,
     pub sessions: Arc<serving::Sessions>,
     /// Signs the opaque rollout states of `/act`.
@@ -68,7 +69,7 @@ impl AppState {
     ) -> AppState {
         AppState(Arc::new(Services {
             auth: Arc::new(auth::Auth::new(db.reader.clone())),
-            metrics: Arc::new(metrics::Metrics::default()),
+            telemetry: crate::telemetry::Telemetry::new(&jobs.metrics),
             policies: Arc::new(serving::PolicyCache::new(config.policy_cache)),
             sessions: Arc::new(serving::Sessions::new(
                 config.max_sessions,
@@ -82,6 +83,24 @@ impl AppState {
             db,
             jobs,
         }))
+    }
+}
+
+/// Serving's failures as problems: bad input 422 at its field, a missing policy or session
+/// 404, a rollout that cannot go on 409, the session cap 429 with `Retry-After`.
+impl From<serving::Error> for ApiError {
+    fn from(e: serving::Error) -> Self {
+        match e {
+            serving::Error::NotFound(m) => ApiError::not_found(m),
+            serving::Error::Invalid(field) => field.into(),
+            serving::Error::Conflict(m) => ApiError::conflict(m),
+            serving::Error::Capacity {
+                message,
+                retry_after_secs,
+            } => ApiError::too_many(message, retry_after_secs),
+            serving::Error::Database(e) => e.into(),
+            serving::Error::Internal(e) => ApiError::internal(format!("{e:#}")),
+        }
     }
 }
 

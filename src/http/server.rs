@@ -1,7 +1,6 @@
 //! Starting and stopping the whole service: database, tokens, workers, sweeper, listener.
 
 use std::net::SocketAddr;
-use std::sync::atomic::Ordering;
 use std::sync::Arc;
 
 use anyhow::Context;
@@ -9,10 +8,10 @@ use tokio::sync::watch;
 use tokio::task::JoinHandle;
 
 use super::auth::{bootstrap, Bootstrap};
-use super::serving::StateKey;
 use super::{router, AppState};
 use crate::config::Config;
 use crate::jobs::Jobs;
+use crate::serving::StateKey;
 use crate::store::Db;
 
 /// A running service.
@@ -59,7 +58,7 @@ pub async fn start(config: Config) -> anyhow::Result<Server> {
                     _ = tick.tick() => {
                         let n = state.sessions.expire();
                         if n > 0 {
-                            state.metrics.sessions_expired.fetch_add(n as u64, Ordering::Relaxed);
+                            state.telemetry.sessions_expired.inc_by(n as u64);
                             tracing::debug!(count = n, "idle sessions closed");
                         }
                     }

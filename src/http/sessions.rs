@@ -1,11 +1,9 @@
 //! Rollouts: sessions (`/v1/policies/{id}/sessions`, `/v1/sessions/{id}[/step]`), a batch step
 //! over many sessions, and the stateless `/v1/policies/{id}/act`.
 //!
-//! A step is a few small matrix products: it runs inline on the request's task (well under a
-//! millisecond), so a step costs no thread hand-off.
-
-use std::sync::atomic::Ordering;
-use std::time::Instant;
+//! The rollouts themselves are [`crate::serving`]'s; a step is a few small matrix products: it
+//! runs inline on the request's task (well under a millisecond), so a step costs no thread
+//! hand-off.
 
 use axum::extract::State;
 use axum::http::{header, StatusCode};
@@ -15,9 +13,9 @@ use serde::Deserialize;
 use serde_json::{json, Value};
 
 use super::extract::{JsonBody, PathId, PathKey};
-use super::serving::StepAnswer;
 use super::AppState;
 use crate::error::{ApiError, ApiResult};
+use crate::serving::StepAnswer;
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -32,12 +30,7 @@ pub async fn create(
     JsonBody(body): JsonBody<CreateSession>,
 ) -> ApiResult<Response> {
     let loaded = state.policies.get(&state.db, policy_id).await?;
-    loaded.check_task(&body.task, "/task")?;
-    let rollout = loaded
-        .policy
-        .start(&body.task)
-        .map_err(|e| ApiError::conflict(format!("the policy cannot start a rollout: {e:#}")))?;
-    let id = state.sessions.open(loaded, rollout, &body.task)?;
+    let id = state.sessions.open(loaded, &body.task)?;
     Ok((
         StatusCode::CREATED,
         [(header::LOCATION, format!("/v1/sessions/{id}"))],
@@ -58,22 +51,8 @@ pub struct StepBody {
 
 /// Steps one session; `pointer` prefixes field errors (for the batch).
 fn step_session(state: &AppState, id: &str, obs: &[f32], pointer: &str) -> ApiResult<StepAnswer> {
-    let session = state.sessions.get(id)?;
-    let mut s = session.lock().unwrap();
-    if s.done {
-        return Err(ApiError::conflict(format!(
-            "session {id} has terminated: start a new one"
-        )));
-    }
-    let policy = s.policy.clone();
-    policy.check_observation(obs, &format!("{pointer}/observation"))?;
-    let mut decisions = Vec::new();
-    let (answer, result) = policy.step_recorded(&mut s.state, obs, &mut decisions)?;
-    s.record(obs, &result, decisions);
-    s.steps += 1;
-    s.done = answer.done;
-    s.last_used = Instant::now();
-    state.metrics.rollout_steps.fetch_add(1, Ordering::Relaxed);
+    let answer = state.sessions.step(id, obs, pointer)?;
+    state.telemetry.rollout_steps.inc();
     Ok(answer)
 }
 
@@ -193,17 +172,10 @@ pub async fn act(
             ))
         }
         (Some(sealed), None) => state.state_key.open(policy_id, &sealed)?,
-        (None, task) => {
-            let task = task.unwrap_or_default();
-            loaded.check_task(&task, "/task")?;
-            loaded.policy.start(&task).map_err(|e| {
-                ApiError::conflict(format!("the policy cannot start a rollout: {e:#}"))
-            })?
-        }
+        (None, task) => loaded.start(&task.unwrap_or_default())?,
     };
-    loaded.check_observation(&body.observation, "/observation")?;
     let answer = loaded.step(&mut rollout, &body.observation)?;
-    state.metrics.rollout_steps.fetch_add(1, Ordering::Relaxed);
+    state.telemetry.rollout_steps.inc();
     let mut v = serde_json::to_value(&answer).expect("an answer serialises");
     v["state"] = json!(state.state_key.seal(policy_id, &rollout));
     Ok(Json(v))

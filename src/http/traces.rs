@@ -5,8 +5,6 @@
 //! validated against the dataset's schema and packed as they arrive. Nothing is written unless
 //! every trace is valid; then all of them go in one transaction.
 
-use std::sync::atomic::Ordering;
-
 use axum::body::Body;
 use axum::extract::{Request, State};
 use axum::http::{header, StatusCode};
@@ -192,14 +190,8 @@ pub async fn upload(
     }
     crate::store::datasets::add_counts(&mut *wtx, id, ids.len() as i64, steps, annotated).await?;
     wtx.commit().await?;
-    state
-        .metrics
-        .traces_uploaded
-        .fetch_add(ids.len() as u64, Ordering::Relaxed);
-    state
-        .metrics
-        .steps_uploaded
-        .fetch_add(steps as u64, Ordering::Relaxed);
+    state.telemetry.traces_uploaded.inc_by(ids.len() as u64);
+    state.telemetry.steps_uploaded.inc_by(steps as u64);
     Ok((
         StatusCode::CREATED,
         [(header::LOCATION, format!("/v1/datasets/{id}/traces"))],

@@ -5,7 +5,7 @@
 
 mod worker;
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -13,9 +13,9 @@ use std::time::{Duration, Instant};
 use tokio::sync::{watch, Notify};
 
 use crate::config::Config;
-use crate::http::metrics::{Histogram, JOB_BUCKETS};
 use crate::learn::Progress;
 use crate::store::{Backend, Db};
+use crate::telemetry::JobMetrics;
 
 /// What a running job shares with the outside: its latest progress, the reports still to be
 /// saved to its curve, and the flags that stop it.
@@ -86,17 +86,6 @@ pub fn thin<T: Clone>(points: &[T], limit: usize) -> Vec<T> {
         .collect()
 }
 
-/// Counters for `/metrics`.
-#[derive(Debug, Default)]
-pub struct JobCounters {
-    pub claimed: AtomicU64,
-    pub succeeded: AtomicU64,
-    pub failed: AtomicU64,
-    pub cancelled: AtomicU64,
-    pub lost: AtomicU64,
-    pub checkpoints: AtomicU64,
-}
-
 /// A worker that has not looped for this long counts as dead for `/readyz`. Workers loop at
 /// least every 2 s while idle and every job heartbeat (at most 1 s).
 pub const WORKER_STALE: Duration = Duration::from_secs(10);
@@ -114,12 +103,11 @@ pub struct Jobs {
     running: Mutex<HashMap<i64, Arc<RunState>>>,
     /// Bumped on every progress report or status change of a job, to wake SSE streams.
     live: Mutex<HashMap<i64, watch::Sender<u64>>>,
-    pub counters: JobCounters,
+    /// Attempts by outcome, checkpoints and job durations (exposed by the server's `/metrics`).
+    pub metrics: JobMetrics,
     /// Per worker: milliseconds after `epoch` of its last loop (0: not started).
     beats: Vec<AtomicU64>,
     epoch: Instant,
-    /// Wall time of the attempts that ended jobs, by final status.
-    durations: Mutex<BTreeMap<&'static str, Histogram>>,
 }
 
 impl Jobs {
@@ -129,10 +117,9 @@ impl Jobs {
             wake: Notify::new(),
             running: Mutex::new(HashMap::new()),
             live: Mutex::new(HashMap::new()),
-            counters: JobCounters::default(),
+            metrics: JobMetrics::default(),
             beats: (0..config.workers).map(|_| AtomicU64::new(0)).collect(),
             epoch: Instant::now(),
-            durations: Mutex::new(BTreeMap::new()),
             config,
         })
     }
@@ -280,18 +267,7 @@ impl Jobs {
 
     /// Records how long the attempt that ended a job took.
     fn observe_end(&self, status: crate::store::jobs::JobStatus, took: Duration) {
-        self.durations
-            .lock()
-            .unwrap()
-            .entry(status.as_str())
-            .or_insert_with(|| Histogram::new(&JOB_BUCKETS))
-            .observe(took.as_secs_f64());
-    }
-
-    /// Job duration histograms by final status.
-    pub fn durations(&self) -> Vec<(&'static str, Histogram)> {
-        let d = self.durations.lock().unwrap();
-        d.iter().map(|(k, h)| (*k, h.clone())).collect()
+        self.metrics.observe_end(status.as_str(), took);
     }
 
     /// `(job id, traces per second)` of every job running here that has reported progress.

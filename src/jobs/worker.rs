@@ -33,7 +33,7 @@ pub(super) async fn run(jobs: Arc<Jobs>, index: usize, mut shutdown: watch::Rece
         }
         match next_job(&jobs, &worker_id).await {
             Ok(Some(job)) => {
-                jobs.counters.claimed.fetch_add(1, Ordering::Relaxed);
+                jobs.metrics.claimed.inc();
                 let id = job.id;
                 tracing::info!(job = id, attempt = job.attempt, "job claimed");
                 if let Err(e) = run_job(&jobs, index, job, &mut shutdown).await {
@@ -232,10 +232,7 @@ impl TrainObserver for Observer {
             self.run.lost.store(true, Ordering::Relaxed);
             anyhow::bail!("the job's lease was lost; another attempt owns it");
         }
-        self.jobs
-            .counters
-            .checkpoints
-            .fetch_add(1, Ordering::Relaxed);
+        self.jobs.metrics.checkpoints.inc();
         Ok(())
     }
 }
@@ -261,7 +258,7 @@ async fn run_job(
     };
     if let Some(c) = &prepared.resume {
         if !q::record_resume(&jobs.db.writer, id, attempt, c.step as i64).await? {
-            jobs.counters.lost.fetch_add(1, Ordering::Relaxed);
+            jobs.metrics.lease_lost.inc();
             tracing::warn!(job = id, attempt, "lease lost before training started");
             jobs.close_live(id);
             return Ok(());
@@ -330,7 +327,7 @@ async fn run_job(
     let progress_json = progress_json.as_deref();
 
     if run.lost.load(Ordering::Relaxed) {
-        jobs.counters.lost.fetch_add(1, Ordering::Relaxed);
+        jobs.metrics.lease_lost.inc();
         tracing::warn!(
             job = id,
             attempt,
@@ -370,12 +367,12 @@ async fn run_job(
             .await?;
             if ok {
                 tx.commit().await?;
-                jobs.counters.succeeded.fetch_add(1, Ordering::Relaxed);
+                jobs.metrics.succeeded.inc();
                 jobs.observe_end(JobStatus::Succeeded, started.elapsed());
                 tracing::info!(job = id, policy = policy_id, "job succeeded");
             } else {
                 tx.rollback().await?;
-                jobs.counters.lost.fetch_add(1, Ordering::Relaxed);
+                jobs.metrics.lease_lost.inc();
                 tracing::warn!(job = id, attempt, "lease lost before the policy was saved");
             }
             jobs.close_live(id);
@@ -385,7 +382,7 @@ async fn run_job(
         {
             // Shutdown, not a user's cancel: give the job back to the queue (its checkpoint stays).
             if !q::release(&jobs.db.writer, id, attempt, progress_json).await? {
-                jobs.counters.lost.fetch_add(1, Ordering::Relaxed);
+                jobs.metrics.lease_lost.inc();
             }
             jobs.close_live(id);
             tracing::info!(job = id, step, "job handed back to the queue at shutdown");
@@ -438,12 +435,12 @@ async fn fail_attempt(
     {
         Some(true) => tracing::info!(job = id, attempt, "job will be retried after a backoff"),
         Some(false) => {
-            jobs.counters.failed.fetch_add(1, Ordering::Relaxed);
+            jobs.metrics.failed.inc();
             jobs.observe_end(JobStatus::Failed, started.elapsed());
             tracing::warn!(job = id, attempt, "job failed: no attempts left");
         }
         None => {
-            jobs.counters.lost.fetch_add(1, Ordering::Relaxed);
+            jobs.metrics.lease_lost.inc();
             tracing::warn!(
                 job = id,
                 attempt,
@@ -481,14 +478,14 @@ async fn end(
     .await?;
     if ok {
         let c = match status {
-            JobStatus::Failed => &jobs.counters.failed,
-            JobStatus::Cancelled => &jobs.counters.cancelled,
-            _ => &jobs.counters.succeeded,
+            JobStatus::Failed => &jobs.metrics.failed,
+            JobStatus::Cancelled => &jobs.metrics.cancelled,
+            _ => &jobs.metrics.succeeded,
         };
-        c.fetch_add(1, Ordering::Relaxed);
+        c.inc();
         jobs.observe_end(status, started.elapsed());
     } else {
-        jobs.counters.lost.fetch_add(1, Ordering::Relaxed);
+        jobs.metrics.lease_lost.inc();
         tracing::warn!(
             job = id,
             attempt,

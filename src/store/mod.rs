@@ -263,6 +263,26 @@ pub fn create_data_dir(data_dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Writes a file only its owner may read (mode 0600 from the start).
+pub fn write_private(path: &std::path::Path, contents: &[u8]) -> anyhow::Result<()> {
+    use std::io::Write;
+    let mut opts = std::fs::OpenOptions::new();
+    opts.write(true).create(true).truncate(true);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        opts.mode(0o600);
+    }
+    let mut f = opts.open(path)?;
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        f.set_permissions(std::fs::Permissions::from_mode(0o600))?;
+    }
+    f.write_all(contents)?;
+    Ok(())
+}
+
 /// Sets the mode of a path the service owns; a failure (e.g. a mounted volume owned by
 /// someone else) is logged, not fatal.
 fn restrict(path: &Path, mode: u32) {
