@@ -92,7 +92,7 @@ paths:
     get:
       tags: [health]
       operationId: metrics
-      summary: Prometheus metrics (text exposition format).
+      summary: Prometheus metrics (OpenMetrics text format, which Prometheus scrapes).
       description: |
         Among them: `hilt_http_requests_total` and `hilt_http_request_duration_seconds` (by
         route template, method and status), `hilt_jobs{status}` (jobs in the database, read at
@@ -104,9 +104,9 @@ paths:
       x-scope: none
       responses:
         "200":
-          description: Metrics.
+          description: Metrics (`version=1.0.0; charset=utf-8`), ending with `# EOF`.
           content:
-            text/plain:
+            application/openmetrics-text:
               schema: {type: string}
   /openapi.json:
     get:

@@ -1,5 +1,5 @@
 //! What the job workers count: attempts by outcome, checkpoints, and the wall time of the
-//! attempts that ended jobs. Kept by [`crate::jobs::Jobs`] (in every process that trains, a
+//! attempts that ended jobs. Kept by the job system (`Jobs`) (in every process that trains, a
 //! `hilt worker` too) and exposed by the server's registry.
 
 use std::time::Duration;
