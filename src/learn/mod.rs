@@ -11,6 +11,8 @@ pub mod interactive;
 pub mod kernels;
 pub mod lstm;
 pub mod params;
+#[cfg(test)]
+mod reproducible;
 mod train;
 mod trained;
 

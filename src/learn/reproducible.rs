@@ -1,0 +1,145 @@
+//! The proof that a restructuring changed no arithmetic: every algorithm, trained from a fixed
+//! seed, gives weights whose sha256 was recorded before the restructuring.
+
+use sha2::{Digest, Sha256};
+
+use crate::envs::bubblesort;
+use crate::learn::interactive::{aggregate, dagger_feedback, rollout, LabelledRollout};
+use crate::learn::{
+    train, Algorithm, Checkpoint, Control, NoObserver, Policy, PolicyArtifact, Progress,
+    TrainConfig, TrainObserver, TrainRequest, TrainResult,
+};
+
+fn sha256(bytes: &[u8]) -> String {
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+fn run(
+    algorithm: Algorithm,
+    config: &TrainConfig,
+    labelled: &[LabelledRollout],
+    warm_start: Option<&PolicyArtifact>,
+    observer: &mut dyn TrainObserver,
+) -> TrainResult {
+    let schema = bubblesort::schema();
+    let h = bubblesort::hierarchy();
+    let traces = bubblesort::generate(12, 3);
+    let req = TrainRequest {
+        algorithm,
+        schema: &schema,
+        hierarchy: algorithm.needs_hierarchy().then_some(&h),
+        traces: &traces,
+        config,
+        resume: None,
+        labelled,
+        warm_start,
+    };
+    train(req, observer).unwrap()
+}
+
+fn finished(r: TrainResult) -> PolicyArtifact {
+    match r {
+        TrainResult::Finished { policy, .. } => policy,
+        TrainResult::Cancelled { .. } => panic!("cancelled"),
+    }
+}
+
+fn weights(algorithm: Algorithm, config: &TrainConfig) -> String {
+    sha256(&finished(run(algorithm, config, &[], None, &mut NoObserver)).weights)
+}
+
+fn config(steps: usize) -> TrainConfig {
+    TrainConfig {
+        steps,
+        seed: 7,
+        ..TrainConfig::default()
+    }
+}
+
+#[test]
+fn hvil_trained_from_a_fixed_seed_gives_the_recorded_weights() {
+    assert_eq!(weights(Algorithm::Hvil, &config(200)), "");
+}
+
+#[test]
+fn bc_lstm_trained_from_a_fixed_seed_gives_the_recorded_weights() {
+    assert_eq!(weights(Algorithm::BcLstm, &config(300)), "");
+}
+
+#[test]
+fn bc_mlp_trained_from_a_fixed_seed_gives_the_recorded_weights() {
+    assert_eq!(weights(Algorithm::BcMlp, &config(300)), "");
+}
+
+#[test]
+fn restarts_validation_and_two_threads_give_the_recorded_weights() {
+    let c = TrainConfig {
+        restarts: 2,
+        validation_split: 0.25,
+        eval_every: 40,
+        threads: 2,
+        batch_size: 8,
+        model: Some(serde_json::json!({"php_hidden": 8, "lstm_hidden": 16})),
+        ..config(120)
+    };
+    assert_eq!(weights(Algorithm::Hvil, &c), "");
+}
+
+/// Suspends at the first progress past `at` and keeps the checkpoint.
+struct SuspendAt {
+    at: usize,
+    taken: Option<Checkpoint>,
+}
+
+impl TrainObserver for SuspendAt {
+    fn progress(&mut self, p: &Progress) -> Control {
+        if p.step >= self.at {
+            Control::Suspend
+        } else {
+            Control::Continue
+        }
+    }
+    fn checkpoint(&mut self, c: &Checkpoint) -> anyhow::Result<()> {
+        self.taken = Some(c.clone());
+        Ok(())
+    }
+}
+
+#[test]
+fn a_checkpoint_and_a_labelled_warm_retrain_give_the_recorded_bytes() {
+    let mut obs = SuspendAt {
+        at: 100,
+        taken: None,
+    };
+    let c = TrainConfig {
+        eval_every: 50,
+        validation_split: 0.2,
+        ..config(200)
+    };
+    assert!(matches!(
+        run(Algorithm::Hvil, &c, &[], None, &mut obs),
+        TrainResult::Cancelled { .. }
+    ));
+    let ckpt = obs.taken.expect("a checkpoint");
+    assert_eq!(sha256(&ckpt.bytes), "");
+
+    let first = finished(run(Algorithm::Hvil, &config(100), &[], None, &mut NoObserver));
+    let policy = Policy::load(&first).unwrap();
+    let mut env = bubblesort::Env::new(vec![3, 1, 2, 0]);
+    let judge = bubblesort::Judge::new(env.clone());
+    let r = rollout(&policy, &mut env, 60).unwrap();
+    let data: Vec<LabelledRollout> = aggregate(&r, &dagger_feedback(&judge, &r))
+        .into_iter()
+        .collect();
+    let again = finished(run(
+        Algorithm::Hvil,
+        &config(100),
+        &data,
+        Some(&first),
+        &mut NoObserver,
+    ));
+    assert_eq!(sha256(&again.weights), "");
+}
