@@ -6,7 +6,7 @@ use sha2::{Digest, Sha256};
 use crate::envs::bubblesort;
 use crate::learn::interactive::{aggregate, dagger_feedback, rollout, LabelledRollout};
 use crate::learn::{
-    train, Algorithm, Checkpoint, Control, NoObserver, Policy, PolicyArtifact, Progress,
+    params, train, Algorithm, Checkpoint, Control, NoObserver, Policy, PolicyArtifact, Progress,
     TrainConfig, TrainObserver, TrainRequest, TrainResult,
 };
 
@@ -61,17 +61,26 @@ fn config(steps: usize) -> TrainConfig {
 
 #[test]
 fn hvil_trained_from_a_fixed_seed_gives_the_recorded_weights() {
-    assert_eq!(weights(Algorithm::Hvil, &config(200)), "");
+    assert_eq!(
+        weights(Algorithm::Hvil, &config(200)),
+        "4643165ec9da852b05175e5617c23fb7e38b92c64ebe5f5b4cde34250cb04035"
+    );
 }
 
 #[test]
 fn bc_lstm_trained_from_a_fixed_seed_gives_the_recorded_weights() {
-    assert_eq!(weights(Algorithm::BcLstm, &config(300)), "");
+    assert_eq!(
+        weights(Algorithm::BcLstm, &config(300)),
+        "fdd2f7c0db66a5bda3a345695c27735d275ef7756009673c97af4d3abf1b2e84"
+    );
 }
 
 #[test]
 fn bc_mlp_trained_from_a_fixed_seed_gives_the_recorded_weights() {
-    assert_eq!(weights(Algorithm::BcMlp, &config(300)), "");
+    assert_eq!(
+        weights(Algorithm::BcMlp, &config(300)),
+        "4b91825dfc6973c7070967e73636b34dab0a33a58263691428a2eb625ab33b51"
+    );
 }
 
 #[test]
@@ -85,7 +94,10 @@ fn restarts_validation_and_two_threads_give_the_recorded_weights() {
         model: Some(serde_json::json!({"php_hidden": 8, "lstm_hidden": 16})),
         ..config(120)
     };
-    assert_eq!(weights(Algorithm::Hvil, &c), "");
+    assert_eq!(
+        weights(Algorithm::Hvil, &c),
+        "9397448989f4728ea850e8785f55ffa5964942dcd1b25fbff712ed17cbba7c67"
+    );
 }
 
 /// Suspends at the first progress past `at` and keeps the checkpoint.
@@ -124,9 +136,24 @@ fn a_checkpoint_and_a_labelled_warm_retrain_give_the_recorded_bytes() {
         TrainResult::Cancelled { .. }
     ));
     let ckpt = obs.taken.expect("a checkpoint");
-    assert_eq!(sha256(&ckpt.bytes), "");
+    // The metadata is a map without order: hash the tensors (sorted) and the sorted metadata.
+    let (tensors, meta) = params::from_safetensors(&ckpt.bytes).unwrap();
+    let mut meta: Vec<_> = meta.into_iter().collect();
+    meta.sort();
+    let mut bytes = params::to_safetensors(&tensors, None).unwrap();
+    bytes.extend(format!("{meta:?}").into_bytes());
+    assert_eq!(
+        sha256(&bytes),
+        "716735d129f990b0d08cd2f510e7b756f15a6cbb83a4261baf0633fd1a7c9575"
+    );
 
-    let first = finished(run(Algorithm::Hvil, &config(100), &[], None, &mut NoObserver));
+    let first = finished(run(
+        Algorithm::Hvil,
+        &config(100),
+        &[],
+        None,
+        &mut NoObserver,
+    ));
     let policy = Policy::load(&first).unwrap();
     let mut env = bubblesort::Env::new(vec![3, 1, 2, 0]);
     let judge = bubblesort::Judge::new(env.clone());
@@ -141,5 +168,8 @@ fn a_checkpoint_and_a_labelled_warm_retrain_give_the_recorded_bytes() {
         Some(&first),
         &mut NoObserver,
     ));
-    assert_eq!(sha256(&again.weights), "");
+    assert_eq!(
+        sha256(&again.weights),
+        "4cb7950f867b3559df30c7a520510032881ec53ab8f7f427948b72f52d1d413a"
+    );
 }
