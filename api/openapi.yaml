@@ -1175,28 +1175,23 @@ components:
     TrainConfig:
       type: object
       additionalProperties: false
-      description: Every field has a default.
+      description: Every field has a default. These limits are the trainer's own (one validation serves the API and the trainer).
       properties:
         steps: {type: integer, minimum: 1, default: 50000, description: Training traces to see in all.}
-        batch_size: {type: integer, minimum: 1, default: 4}
-        seed: {type: integer, default: 0}
+        batch_size: {type: integer, minimum: 1, maximum: 1024, default: 4}
+        seed: {type: integer, minimum: 0, default: 0}
         max_traces: {type: [integer, "null"], minimum: 1, description: Use at most this many traces (the first ones).}
-        validation_split: {type: number, minimum: 0, exclusiveMaximum: 1, default: 0}
+        validation_split: {type: number, minimum: 0, maximum: 0.9, default: 0}
         eval_every: {type: integer, minimum: 1, default: 2000}
         patience: {type: integer, minimum: 0, default: 0}
         checkpoint_every: {type: integer, minimum: 1, default: 5000}
-        learning_rate: {type: number, default: 0.001}
-        weight_decay: {type: number, default: 0.001}
+        learning_rate: {type: number, exclusiveMinimum: 0, default: 0.001}
+        weight_decay: {type: number, minimum: 0, default: 0.001}
         threads: {type: integer, minimum: 1, maximum: 64, default: 1, description: Threads for one job (data-parallel over the batch).}
-        restarts: {type: integer, minimum: 1, maximum: 16, default: 1, description: Models trained from different seeds; the best validation score or else the lowest training objective is kept. steps counts per restart.}
-        restarts:
-          type: integer
-          minimum: 1
-          default: 1
-          description: "Models trained from different seeds one after the other; the best is kept. `steps` counts per restart."
+        restarts: {type: integer, minimum: 1, maximum: 16, default: 1, description: Models trained from different seeds one after the other; the best validation score or else the lowest training objective is kept. steps counts per restart.}
         model:
           type: [object, "null"]
-          description: "Model sizes, algorithm-specific (e.g. php_hidden and lstm_hidden for hvil); omitted fields take the paper's values."
+          description: "Model sizes, algorithm-specific; omitted fields take the paper's values, unknown fields are refused, sizes are at least 1. hvil: php_hidden (16), lstm_hidden (32), score_baseline (false); bc-lstm: hidden (64), layers (4), mlp (64); bc-mlp: hidden (64)."
     Progress:
       type: object
       properties:

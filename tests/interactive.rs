@@ -8,9 +8,8 @@ use std::time::Duration;
 
 use common::{is_terminal, start};
 use hilt::envs::bubblesort::{self, Env, Judge};
-use hilt::learn::interactive::{
-    choice_name, hg_dagger_feedback, Cost, Feedback, Rollout, StepView,
-};
+use hilt::learn::feedback::{choice_name, hg_dagger_feedback, Cost, Feedback, StepView};
+use hilt::learn::rollout::Rollout;
 use serde_json::{json, Value};
 
 /// Trains an HVIL policy on a few short annotated demos; returns (dataset, policy).

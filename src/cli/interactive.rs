@@ -10,8 +10,8 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::Args;
 
+use super::driver::{Interactive, Method};
 use crate::envs::bubblesort;
-use crate::learn::interactive::{Interactive, Method};
 use crate::learn::{self, TrainConfig};
 
 #[derive(Args, Debug)]
@@ -52,7 +52,7 @@ struct Row {
     method: Method,
     seed: u64,
     round: usize,
-    cost: learn::interactive::Cost,
+    cost: learn::feedback::Cost,
     demos: usize,
     labelled: usize,
     rollouts_passed: usize,
@@ -70,14 +70,14 @@ fn evaluate(
     test: &[crate::domain::Trace],
     instances: &[bubblesort::Env],
 ) -> Result<(f64, f64, f64)> {
-    use crate::learn::interactive::Expert;
+    use crate::learn::rollout::Expert;
     let policy = learn::Policy::load(&state.policy)?;
     let e = learn::evaluate(&policy, test)?;
     let mut solved = 0;
     for env in instances {
         let judge = bubblesort::Judge::new(env.clone());
         let horizon = bubblesort::trace_len(&env.values);
-        let r = learn::interactive::rollout(&policy, &mut env.clone(), horizon)?;
+        let r = policy.rollout(&mut env.clone(), horizon)?;
         solved += usize::from(judge.inspect_full(&r));
     }
     let success = solved as f64 / instances.len().max(1) as f64;

@@ -4,6 +4,7 @@ mod bench_serve;
 mod bench_train;
 mod bench_workers;
 mod client;
+mod driver;
 mod experiment;
 mod gen;
 mod interactive;

@@ -11,7 +11,7 @@ use crate::domain::{
     ActionSpec, Annotation, Decision, Hierarchy, HierarchySpec, ProcedureSpec, Schema, StepSpec,
     Trace, TraceSpec,
 };
-use crate::learn::interactive::{DecisionRef, Episode, Expert, Rollout, Segment};
+use crate::learn::rollout::{DecisionRef, Episode, Expert, Rollout, Segment};
 use crate::policy::executor::{CallStack, Choice, Decider, Event, Frame, Guide, StepOutcome};
 
 pub const ACTIONS: [&str; 5] = ["ptr1left", "ptr1right", "ptr2left", "ptr2right", "swap"];
@@ -387,7 +387,7 @@ impl Teaching {
     }
 }
 
-impl crate::learn::interactive::Teaching for Teaching {
+impl crate::learn::rollout::Teaching for Teaching {
     fn instance(&mut self) -> (Box<dyn Episode>, Box<dyn Expert>, usize) {
         let env = Env::random(&mut self.rng);
         // A rollout longer than the teacher's own cannot be right: cut it there.
@@ -446,7 +446,8 @@ mod tests {
         assert_eq!((o[11 + 1], o[21]), (1.0, 0.0));
     }
 
-    use crate::learn::interactive::{dagger_feedback, hg_dagger_feedback, Feedback, RolloutStep};
+    use crate::learn::feedback::{dagger_feedback, hg_dagger_feedback, Feedback};
+    use crate::learn::rollout::RolloutStep;
     use crate::policy::executor::Recording;
 
     /// The teacher, or a teacher whose `bstep` never swaps, as a decider.
@@ -567,7 +568,7 @@ mod tests {
             .filter(|l| r.decision(l.at).unwrap().choice != l.choice)
             .map(|l| {
                 let d = r.decision(l.at).unwrap();
-                crate::learn::interactive::choice_name(&h, &d.frame, l.choice)
+                crate::learn::feedback::choice_name(&h, &d.frame, l.choice)
             })
             .collect();
         assert_eq!(corrections, vec![Some("swap")]);
@@ -581,7 +582,7 @@ mod tests {
         let judge = Judge::new(Env::new(vec![2, 1]));
         let below_root = r.decisions().find(|(_, d)| d.depth > 0).unwrap().0;
         let bad = Feedback::HighLevelLabels {
-            labels: vec![crate::learn::interactive::Label {
+            labels: vec![crate::learn::feedback::Label {
                 at: below_root,
                 choice: judge.label(&r, below_root),
             }],

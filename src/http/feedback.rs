@@ -1,7 +1,7 @@
 //! Interactive imitation over HTTP: a session's recorded trajectory
 //! (`GET /v1/sessions/{id}/trajectory`), the teacher's feedback on a finished session
 //! (`POST /v1/sessions/{id}/feedback`, stored in a dataset with its provenance and cost) and the
-//! dataset's cost summary (`GET /v1/datasets/{id}/feedback`). See [`crate::learn::interactive`]
+//! dataset's cost summary (`GET /v1/datasets/{id}/feedback`). See [`crate::learn::feedback`]
 //! for what each kind means and costs.
 
 use std::collections::BTreeMap;
@@ -16,9 +16,8 @@ use serde_json::{json, Value};
 use super::extract::{JsonBody, PathId, PathKey};
 use super::AppState;
 use crate::error::{ApiError, ApiResult};
-use crate::learn::interactive::{
-    parse_choice, DecisionRef, Feedback, FeedbackKind, Label, LabelledRollout,
-};
+use crate::learn::feedback::{parse_choice, Feedback, FeedbackKind, Label, LabelledRollout};
+use crate::learn::rollout::DecisionRef;
 use crate::store::feedback as store;
 
 pub async fn trajectory(
@@ -38,7 +37,7 @@ pub async fn trajectory(
             json!({
                 "index": i,
                 "subgoal": h.and_then(|h| {
-                    crate::learn::interactive::choice_name(h, &root.frame, root.choice)
+                    crate::learn::feedback::choice_name(h, &root.frame, root.choice)
                 }),
                 "root": seg.root,
                 "decisions": seg.decisions,

@@ -39,37 +39,10 @@ pub struct WarmStart {
     pub policy_id: i64,
 }
 
-/// Checks the parts of a training config that the type does not.
-fn check_config(c: &TrainConfig) -> ApiResult<()> {
-    let bad = |field: &str, msg: &str| Err(ApiError::invalid(format!("/config/{field}"), msg));
-    if c.steps == 0 {
-        return bad("steps", "must be at least 1");
-    }
-    if !(1..=4096).contains(&c.batch_size) {
-        return bad("batch_size", "must be between 1 and 4096");
-    }
-    if c.max_traces == Some(0) {
-        return bad("max_traces", "must be at least 1");
-    }
-    if !(0.0..1.0).contains(&c.validation_split) {
-        return bad("validation_split", "must be at least 0 and below 1");
-    }
-    if c.eval_every == 0 {
-        return bad("eval_every", "must be at least 1");
-    }
-    if c.checkpoint_every == 0 {
-        return bad("checkpoint_every", "must be at least 1");
-    }
-    if !(c.learning_rate.is_finite() && c.learning_rate > 0.0) {
-        return bad("learning_rate", "must be a positive number");
-    }
-    if !(c.weight_decay.is_finite() && c.weight_decay >= 0.0) {
-        return bad("weight_decay", "must be zero or positive");
-    }
-    if !(1..=64).contains(&c.threads) {
-        return bad("threads", "must be between 1 and 64");
-    }
-    Ok(())
+/// The one validation of a training config ([`TrainConfig::validate`]), pointed under `/config`.
+fn check_config(c: &TrainConfig, algorithm: Algorithm) -> ApiResult<()> {
+    c.validate(algorithm)
+        .map_err(|e| ApiError::invalid(format!("/config{}", e.pointer), e.message))
 }
 
 /// The job's progress object: the last reported one, or zeros before the first report.
@@ -142,7 +115,7 @@ pub async fn create(
             )
         })?,
     };
-    check_config(&config)?;
+    check_config(&config, algorithm)?;
     let dataset = crate::store::datasets::get(&state.db.reader, body.dataset_id)
         .await?
         .ok_or_else(|| {
@@ -501,10 +474,13 @@ mod tests {
     #[test]
     fn config_checks_name_the_field() {
         let mut c = TrainConfig::default();
-        assert!(check_config(&c).is_ok());
+        assert!(check_config(&c, Algorithm::Hvil).is_ok());
         c.validation_split = 1.0;
         assert_eq!(
-            check_config(&c).unwrap_err().pointer.as_deref(),
+            check_config(&c, Algorithm::Hvil)
+                .unwrap_err()
+                .pointer
+                .as_deref(),
             Some("/config/validation_split")
         );
         let c = TrainConfig {
@@ -512,7 +488,10 @@ mod tests {
             ..TrainConfig::default()
         };
         assert_eq!(
-            check_config(&c).unwrap_err().pointer.as_deref(),
+            check_config(&c, Algorithm::Hvil)
+                .unwrap_err()
+                .pointer
+                .as_deref(),
             Some("/config/batch_size")
         );
     }

@@ -199,7 +199,7 @@ pub struct Session {
     pub created: Instant,
     pub last_used: Instant,
     /// What the rollout did: observations, actions and call-stack decisions, step by step.
-    pub trajectory: crate::learn::interactive::Rollout,
+    pub trajectory: crate::learn::rollout::Rollout,
     /// More steps than [`MAX_TRAJECTORY_STEPS`] were taken: the trajectory is incomplete.
     pub truncated: bool,
 }
@@ -218,7 +218,7 @@ impl Session {
         }
         self.trajectory
             .steps
-            .push(crate::learn::interactive::RolloutStep {
+            .push(crate::learn::rollout::RolloutStep {
                 observation: observation.to_vec(),
                 action: result.action,
                 decisions,
@@ -276,7 +276,7 @@ impl Sessions {
             done: false,
             created: now,
             last_used: now,
-            trajectory: crate::learn::interactive::Rollout {
+            trajectory: crate::learn::rollout::Rollout {
                 task: task.to_vec(),
                 steps: Vec::new(),
                 terminated: false,

@@ -101,7 +101,7 @@ struct Prepared {
     traces: Vec<crate::domain::Trace>,
     resume: Option<Checkpoint>,
     /// The dataset's labelled rollouts (interactive feedback); HVIL jobs train on them.
-    labelled: Vec<crate::learn::interactive::LabelledRollout>,
+    labelled: Vec<crate::learn::feedback::LabelledRollout>,
     warm_start: Option<crate::learn::PolicyArtifact>,
 }
 

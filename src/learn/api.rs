@@ -1,47 +1,12 @@
-//! The public face of the learning core: what a job hands in and what it gets back.
+//! The plain types of the learning core, below every algorithm: a training configuration,
+//! progress, checkpoints and their observer, and what a served policy steps through.
 
 use serde::{Deserialize, Serialize};
 
-use crate::domain::{ActionId, Hierarchy, HierarchySpec, Schema, Trace};
+use crate::domain::ActionId;
 
-/// A training method.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Algorithm {
-    /// Variational inference of control programs (the HVIL paper): needs a hierarchy.
-    Hvil,
-    /// End-to-end recurrent baseline: 4-layer 64-unit LSTM with 64-unit MLPs in and out.
-    BcLstm,
-    /// Reactive baseline: an MLP from (task, observation) to the action.
-    BcMlp,
-}
-
-impl Algorithm {
-    pub fn name(&self) -> &'static str {
-        match self {
-            Algorithm::Hvil => "hvil",
-            Algorithm::BcLstm => "bc-lstm",
-            Algorithm::BcMlp => "bc-mlp",
-        }
-    }
-    pub fn needs_hierarchy(&self) -> bool {
-        matches!(self, Algorithm::Hvil)
-    }
-}
-
-impl std::str::FromStr for Algorithm {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "hvil" => Ok(Algorithm::Hvil),
-            "bc-lstm" => Ok(Algorithm::BcLstm),
-            "bc-mlp" => Ok(Algorithm::BcMlp),
-            other => Err(format!(
-                "unknown algorithm {other:?} (expected hvil, bc-lstm or bc-mlp)"
-            )),
-        }
-    }
-}
+/// Longest rollout a session may take, in steps.
+pub const MAX_ROLLOUT_STEPS: usize = crate::domain::MAX_TRACE_STEPS;
 
 /// Training hyper-parameters. Every field has a default (the paper's where it gives one).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -75,6 +40,17 @@ pub struct TrainConfig {
     /// Model sizes, algorithm-specific (e.g. `{"php_hidden": 16, "lstm_hidden": 32}` for
     /// HVIL); omitted fields take the paper's values.
     pub model: Option<serde_json::Value>,
+}
+
+impl TrainConfig {
+    /// The largest batch the trainer takes.
+    pub const MAX_BATCH_SIZE: usize = 1024;
+    /// The largest fraction of the traces held out for validation.
+    pub const MAX_VALIDATION_SPLIT: f64 = 0.9;
+    /// The most threads one job trains on.
+    pub const MAX_THREADS: usize = 64;
+    /// The most restarts one job runs.
+    pub const MAX_RESTARTS: usize = 16;
 }
 
 impl Default for TrainConfig {
@@ -153,24 +129,6 @@ impl TrainObserver for NoObserver {
     }
 }
 
-/// Everything a training run needs.
-pub struct TrainRequest<'a> {
-    pub algorithm: Algorithm,
-    pub schema: &'a Schema,
-    /// Required for HVIL; ignored by the flat baselines.
-    pub hierarchy: Option<&'a Hierarchy>,
-    pub traces: &'a [Trace],
-    pub config: &'a TrainConfig,
-    /// Resume from this checkpoint instead of starting at step 0.
-    pub resume: Option<&'a Checkpoint>,
-    /// The teacher's labels on learner rollouts (interactive imitation), trained beside the
-    /// traces; HVIL only.
-    pub labelled: &'a [super::interactive::LabelledRollout],
-    /// Initialise the weights from this policy (a DAgger round retrains its predecessor); its
-    /// model sizes replace `config.model`.
-    pub warm_start: Option<&'a PolicyArtifact>,
-}
-
 /// Why training ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -198,38 +156,6 @@ pub struct TrainMetrics {
     pub final_kl: f64,
     pub seconds: f64,
     pub traces_per_second: f64,
-}
-
-/// How a training run ended.
-// Returned once per run: the size difference of the variants costs nothing.
-#[allow(clippy::large_enum_variant)]
-pub enum TrainResult {
-    Finished {
-        policy: PolicyArtifact,
-        metrics: TrainMetrics,
-    },
-    Cancelled {
-        step: usize,
-    },
-}
-
-/// What a trained policy is built from: enough to rebuild its models exactly.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PolicyConfig {
-    pub algorithm: Algorithm,
-    pub schema: Schema,
-    /// The skeleton, for hierarchical policies.
-    pub hierarchy: Option<HierarchySpec>,
-    /// The model's own configuration (sizes), algorithm-specific.
-    pub model: serde_json::Value,
-}
-
-/// An immutable trained policy: `config.json` beside safetensors weights.
-#[derive(Debug, Clone, PartialEq)]
-pub struct PolicyArtifact {
-    pub config: PolicyConfig,
-    /// The weights in safetensors format.
-    pub weights: Vec<u8>,
 }
 
 /// The memory of one rollout, serialisable so that a stateless API can hand it to the client.

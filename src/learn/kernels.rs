@@ -22,15 +22,42 @@ fn has_avx2() -> bool {
     })
 }
 
-/// Sets flush-to-zero and denormals-are-zero on this thread: saturated gates of trained models
-/// otherwise produce denormal floats that make every later multiply ~100× slower.
-pub fn flush_denormals() {
+/// Sets flush-to-zero and denormals-are-zero on this thread until the returned guard drops,
+/// which restores the thread's previous mode: saturated gates of trained models otherwise
+/// produce denormal floats that make every later multiply ~100× slower.
+#[must_use = "the mode is restored when the guard drops"]
+pub fn flush_denormals() -> DenormalsGuard {
     #[cfg(target_arch = "x86_64")]
     unsafe {
         let mut csr: u32 = 0;
         std::arch::asm!("stmxcsr [{}]", in(reg) &mut csr, options(nostack));
-        csr |= 0x8040;
-        std::arch::asm!("ldmxcsr [{}]", in(reg) &csr, options(nostack));
+        let flushed = csr | 0x8040;
+        std::arch::asm!("ldmxcsr [{}]", in(reg) &flushed, options(nostack));
+        DenormalsGuard {
+            previous: csr,
+            _thread: std::marker::PhantomData,
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    DenormalsGuard {
+        _thread: std::marker::PhantomData,
+    }
+}
+
+/// Restores the floating-point mode [`flush_denormals`] changed, on the thread that changed it
+/// (the guard is neither `Send` nor `Sync`).
+pub struct DenormalsGuard {
+    #[cfg(target_arch = "x86_64")]
+    previous: u32,
+    _thread: std::marker::PhantomData<*const ()>,
+}
+
+impl Drop for DenormalsGuard {
+    fn drop(&mut self) {
+        #[cfg(target_arch = "x86_64")]
+        unsafe {
+            std::arch::asm!("ldmxcsr [{}]", in(reg) &self.previous, options(nostack));
+        }
     }
 }
 
@@ -378,5 +405,34 @@ mod tests {
         }
         assert!(exp(-1000.0).is_finite());
         assert!(exp(1000.0).is_finite());
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    fn mxcsr() -> u32 {
+        let mut csr: u32 = 0;
+        unsafe { std::arch::asm!("stmxcsr [{}]", in(reg) &mut csr, options(nostack)) };
+        csr
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn flushing_denormals_lasts_as_long_as_its_guard() {
+        let before = mxcsr();
+        {
+            let _outer = flush_denormals();
+            assert_eq!(mxcsr() & 0x8040, 0x8040);
+            {
+                let _inner = flush_denormals();
+                assert_eq!(mxcsr() & 0x8040, 0x8040);
+            }
+            assert_eq!(
+                mxcsr() & 0x8040,
+                0x8040,
+                "a nested guard keeps the outer mode"
+            );
+            let tiny = std::hint::black_box(f32::MIN_POSITIVE) / 4.0;
+            assert_eq!(tiny, 0.0, "denormals flush to zero");
+        }
+        assert_eq!(mxcsr(), before);
     }
 }

@@ -3,19 +3,39 @@
 //!
 //! The entry points are [`train`] (a blocking call: run it on a worker thread, never on the
 //! async runtime), [`Policy::load`] and [`evaluate`].
+//!
+//! The modules, each importing only those above it in this list:
+//! - [`kernels`], [`lstm`], [`params`]: numerics (fused LSTM, tiny MLPs, parameters, Adam).
+//! - `api`: the plain types (training configuration, progress, checkpoints, rollout state).
+//! - [`rollout`], [`feedback`]: a learner's rollouts, and a teacher's feedback on them.
+//! - [`algorithm`]: the trait an algorithm implements ([`algorithm::AlgorithmModule`]).
+//! - [`hvil`], [`baselines`]: the algorithms.
+//! - `registry`: the one list of algorithms, the [`Algorithm`] name, and
+//!   [`TrainConfig::validate`].
+//! - `trained`: a loaded [`Policy`], rollouts and evaluation.
+//! - `train`: the training loop and its checkpoints.
+//!
+//! A new algorithm is a module beside [`hvil`] implementing [`algorithm::AlgorithmModule`],
+//! and one line in [`ALGORITHMS`].
 
+pub mod algorithm;
 mod api;
 pub mod baselines;
+pub mod feedback;
 pub mod hvil;
-pub mod interactive;
 pub mod kernels;
 pub mod lstm;
 pub mod params;
+mod registry;
 #[cfg(test)]
 mod reproducible;
+pub mod rollout;
 mod train;
 mod trained;
 
 pub use api::*;
-pub use train::train;
-pub use trained::{evaluate, score_trace, Divergence, Policy, TraceScore, MAX_ROLLOUT_STEPS};
+pub use registry::{Algorithm, ALGORITHMS};
+pub use train::{train, TrainRequest, TrainResult};
+pub use trained::{
+    evaluate, score_trace, Divergence, Policy, PolicyArtifact, PolicyConfig, TraceScore,
+};

@@ -4,7 +4,7 @@
 use sha2::{Digest, Sha256};
 
 use crate::envs::bubblesort;
-use crate::learn::interactive::{aggregate, dagger_feedback, rollout, LabelledRollout};
+use crate::learn::feedback::{aggregate, dagger_feedback, LabelledRollout};
 use crate::learn::{
     params, train, Algorithm, Checkpoint, Control, NoObserver, Policy, PolicyArtifact, Progress,
     TrainConfig, TrainObserver, TrainRequest, TrainResult,
@@ -157,7 +157,7 @@ fn a_checkpoint_and_a_labelled_warm_retrain_give_the_recorded_bytes() {
     let policy = Policy::load(&first).unwrap();
     let mut env = bubblesort::Env::new(vec![3, 1, 2, 0]);
     let judge = bubblesort::Judge::new(env.clone());
-    let r = rollout(&policy, &mut env, 60).unwrap();
+    let r = policy.rollout(&mut env, 60).unwrap();
     let data: Vec<LabelledRollout> = aggregate(&r, &dagger_feedback(&judge, &r))
         .into_iter()
         .collect();

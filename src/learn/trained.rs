@@ -1,31 +1,67 @@
 //! A loaded, trained policy: rollouts step by step, and evaluation on traces.
+//!
+//! [`Policy`] is the one face of every algorithm's served model: it checks the caller's task
+//! and observations against the schema (a [`FieldError`] names the offending value) and hands
+//! the rest to the algorithm.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use candle_core::{DType, Device};
 use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
 
-use super::api::*;
-use super::baselines::{self, BcLstm, BcLstmConfig, BcMlp, BcMlpConfig, CpuBcLstm, CpuBcMlp};
-use super::hvil::{self, CpuHvil, HvilConfig, HvilModel, PhpDecider};
+use super::algorithm::{ModelInput, ServedModel};
+use super::api::{Evaluation, RolloutState, StepResult};
 use super::params;
-use crate::domain::{Hierarchy, Trace};
-use crate::policy::executor::{
-    CallStack, Choice, Decider, Frame, Guide, RecordedDecision, Recording, StepOutcome,
-};
+use super::registry::Algorithm;
+use super::rollout::{Episode, Rollout, RolloutStep};
+use crate::domain::{FieldError, Hierarchy, HierarchySpec, Schema, Trace};
+use crate::policy::executor::RecordedDecision;
 
-/// Longest rollout a session may take, in steps.
-pub const MAX_ROLLOUT_STEPS: usize = crate::domain::MAX_TRACE_STEPS;
+/// What a trained policy is built from: enough to rebuild its models exactly.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyConfig {
+    pub algorithm: Algorithm,
+    pub schema: Schema,
+    /// The skeleton, for hierarchical policies.
+    pub hierarchy: Option<HierarchySpec>,
+    /// The model's own configuration (sizes), algorithm-specific.
+    pub model: serde_json::Value,
+}
 
-enum Model {
-    Hvil { hierarchy: Hierarchy, cpu: CpuHvil },
-    Lstm { cpu: CpuBcLstm },
-    Mlp { cpu: CpuBcMlp },
+/// An immutable trained policy: `config.json` beside safetensors weights.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicyArtifact {
+    pub config: PolicyConfig,
+    /// The weights in safetensors format.
+    pub weights: Vec<u8>,
 }
 
 /// A trained policy ready for rollouts. Cheap to share between threads (`Send + Sync`).
 pub struct Policy {
     config: PolicyConfig,
-    model: Model,
+    model: Box<dyn ServedModel>,
+}
+
+/// Checks a vector of the caller's against its expected length and for finite values:
+/// `pointer` names a wrong length, `pointer/i` a value that is not a finite number.
+fn check_input(values: &[f32], want: usize, what: &str, dim: &str) -> Result<(), FieldError> {
+    let pointer = format!("/{what}");
+    if values.len() != want {
+        return Err(FieldError::new(
+            pointer,
+            format!(
+                "the {what} has {} values, the policy's {dim} is {want}",
+                values.len()
+            ),
+        ));
+    }
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(i) => Err(FieldError::new(
+            format!("{pointer}/{i}"),
+            format!("{what} value {i} is not a finite number"),
+        )),
+        None => Ok(()),
+    }
 }
 
 impl Policy {
@@ -33,49 +69,15 @@ impl Policy {
     pub fn load(artifact: &PolicyArtifact) -> Result<Policy> {
         let (tensors, _) =
             params::from_safetensors(&artifact.weights).context("reading the weights")?;
-        let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
         let cfg = &artifact.config;
-        let schema = &cfg.schema;
-        let model = match cfg.algorithm {
-            Algorithm::Hvil => {
-                let spec = cfg
-                    .hierarchy
-                    .clone()
-                    .context("an HVIL policy needs its hierarchy")?;
-                let hierarchy =
-                    Hierarchy::new(spec, schema).map_err(|e| anyhow::anyhow!("hierarchy: {e}"))?;
-                let mc: HvilConfig = serde_json::from_value(cfg.model.clone())?;
-                let m = HvilModel::new(mc, hierarchy.clone(), schema.observation_dim(), vb)?;
-                Model::Hvil {
-                    cpu: m.to_cpu()?,
-                    hierarchy,
-                }
-            }
-            Algorithm::BcLstm => {
-                let mc: BcLstmConfig = serde_json::from_value(cfg.model.clone())?;
-                let m = BcLstm::new(
-                    mc,
-                    schema.task_dim(),
-                    schema.observation_dim(),
-                    schema.num_actions(),
-                    vb,
-                )?;
-                Model::Lstm { cpu: m.to_cpu()? }
-            }
-            Algorithm::BcMlp => {
-                let mc: BcMlpConfig = serde_json::from_value(cfg.model.clone())?;
-                let m = BcMlp::new(
-                    mc,
-                    schema.task_dim(),
-                    schema.observation_dim(),
-                    schema.num_actions(),
-                    vb,
-                )?;
-                Model::Mlp { cpu: m.to_cpu()? }
-            }
-        };
+        let model = cfg.algorithm.module().load(ModelInput {
+            schema: &cfg.schema,
+            hierarchy: cfg.hierarchy.as_ref(),
+            model: &cfg.model,
+            vb: VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu),
+        })?;
         Ok(Policy {
-            config: artifact.config.clone(),
+            config: cfg.clone(),
             model,
         })
     }
@@ -86,88 +88,25 @@ impl Policy {
 
     /// The hierarchy of a hierarchical policy.
     pub fn hierarchy(&self) -> Option<&Hierarchy> {
-        match &self.model {
-            Model::Hvil { hierarchy, .. } => Some(hierarchy),
-            _ => None,
-        }
+        self.model.hierarchy()
     }
 
-    /// A fresh rollout state for a task.
+    /// A fresh rollout state for a task. A task of the wrong length or with a non-finite value
+    /// is a [`FieldError`] at `/task` or `/task/{i}`.
     pub fn start(&self, task: &[f32]) -> Result<RolloutState> {
-        let want = self.config.schema.task_dim();
-        if task.len() != want {
-            bail!(
-                "the task has {} values, the policy's task_dim is {want}",
-                task.len()
-            );
-        }
-        if let Some(i) = task.iter().position(|v| !v.is_finite()) {
-            bail!("task value {i} is not a finite number");
-        }
-        Ok(match &self.model {
-            Model::Hvil { hierarchy, .. } => RolloutState::Stack {
-                stack: CallStack::new(hierarchy, task, MAX_ROLLOUT_STEPS),
-            },
-            Model::Lstm { cpu } => RolloutState::Recurrent {
-                task: task.to_vec(),
-                h: vec![0.0; cpu.state_size()],
-                c: vec![0.0; cpu.state_size()],
-                prev_action: None,
-                steps: 0,
-                done: false,
-            },
-            Model::Mlp { .. } => RolloutState::Reactive {
-                task: task.to_vec(),
-                steps: 0,
-                done: false,
-            },
-        })
+        check_input(task, self.config.schema.task_dim(), "task", "task_dim")?;
+        Ok(self.model.start(task))
     }
 
     /// Checks that a state handed back by a client fits this policy.
     pub fn check_state(&self, state: &RolloutState) -> Result<()> {
-        match (&self.model, state) {
-            (Model::Hvil { hierarchy, .. }, RolloutState::Stack { stack }) => {
-                stack.validate(hierarchy)
-            }
-            (
-                Model::Lstm { cpu },
-                RolloutState::Recurrent {
-                    task,
-                    h,
-                    c,
-                    prev_action,
-                    ..
-                },
-            ) => {
-                let n = cpu.state_size();
-                if h.len() != n || c.len() != n {
-                    bail!("the recurrent state must have {n} values in h and c");
-                }
-                if task.len() != self.config.schema.task_dim() {
-                    bail!("the state's task has the wrong length");
-                }
-                if prev_action.is_some_and(|a| a >= self.config.schema.num_actions()) {
-                    bail!("the state's previous action is out of range");
-                }
-                if h.iter().chain(c).chain(task).any(|v| !v.is_finite()) {
-                    bail!("the state holds non-finite numbers");
-                }
-                Ok(())
-            }
-            (Model::Mlp { .. }, RolloutState::Reactive { task, .. }) => {
-                if task.len() != self.config.schema.task_dim()
-                    || task.iter().any(|v| !v.is_finite())
-                {
-                    bail!("the state's task does not fit the policy");
-                }
-                Ok(())
-            }
-            _ => bail!("the state is of another kind of policy"),
-        }
+        self.model.check_state(state)
     }
 
-    /// Feeds one observation and returns the policy's greedy action.
+    /// Feeds one observation and returns the policy's greedy action. An observation of the
+    /// wrong length or with a non-finite value is a [`FieldError`] at `/observation` or
+    /// `/observation/{i}`; every other failure (the episode is over, a state of another kind
+    /// of policy, the step limit) is a plain error.
     pub fn step(&self, state: &mut RolloutState, observation: &[f32]) -> Result<StepResult> {
         self.step_inner(state, observation, None)
     }
@@ -190,87 +129,42 @@ impl Policy {
         record: Option<&mut Vec<RecordedDecision>>,
     ) -> Result<StepResult> {
         let want = self.config.schema.observation_dim();
-        if observation.len() != want {
-            bail!(
-                "the observation has {} values, the policy's observation_dim is {want}",
-                observation.len()
-            );
-        }
-        if let Some(i) = observation.iter().position(|v| !v.is_finite()) {
-            bail!("observation value {i} is not a finite number");
-        }
-        match (&self.model, state) {
-            (Model::Hvil { hierarchy, cpu }, RolloutState::Stack { stack }) => {
-                if stack.is_finished() {
-                    bail!("the episode is over: the policy has terminated");
+        check_input(observation, want, "observation", "observation_dim")?;
+        self.model.step(state, observation, record)
+    }
+
+    /// Runs the policy greedily on `env` for at most `horizon` steps, recording every
+    /// decision. A rollout the policy cannot continue (a limit of the executor) ends there,
+    /// not terminated.
+    pub fn rollout(&self, env: &mut dyn Episode, horizon: usize) -> Result<Rollout> {
+        let task = env.task();
+        let mut state = self.start(&task)?;
+        let mut steps = Vec::new();
+        let mut terminated = false;
+        while steps.len() < horizon {
+            let observation = env.observation();
+            let mut decisions = Vec::new();
+            let Ok(r) = self.step_recorded(&mut state, &observation, &mut decisions) else {
+                break;
+            };
+            steps.push(RolloutStep {
+                observation,
+                action: r.action,
+                decisions,
+            });
+            match r.action {
+                Some(a) => env.act(a, r.arg),
+                None => {
+                    terminated = true;
+                    break;
                 }
-                let d = PhpDecider::new(hierarchy, &cpu.generator, observation);
-                let outcome = match record {
-                    None => stack.run_step(hierarchy, Guide::Free, &mut { d })?,
-                    Some(out) => {
-                        stack.run_step(hierarchy, Guide::Free, &mut Recording { inner: d, out })?
-                    }
-                };
-                let (action, arg) = match outcome {
-                    StepOutcome::Act { action, arg } => (Some(action), arg),
-                    StepOutcome::Finished => (None, None),
-                };
-                Ok(StepResult {
-                    action,
-                    arg,
-                    done: stack.is_finished(),
-                    stack: stack.names(hierarchy),
-                })
             }
-            (
-                Model::Lstm { cpu },
-                RolloutState::Recurrent {
-                    task,
-                    h,
-                    c,
-                    prev_action,
-                    steps,
-                    done,
-                },
-            ) => {
-                if *done {
-                    bail!("the episode is over: the policy has terminated");
-                }
-                if *steps >= MAX_ROLLOUT_STEPS {
-                    bail!("the episode exceeded its limit of {MAX_ROLLOUT_STEPS} steps");
-                }
-                let logits = cpu.step(task, observation, *prev_action, h, c);
-                let action = baselines::greedy(&logits, self.config.schema.num_actions());
-                *prev_action = action;
-                *steps += 1;
-                *done = action.is_none();
-                Ok(StepResult {
-                    action,
-                    arg: None,
-                    done: *done,
-                    stack: Vec::new(),
-                })
-            }
-            (Model::Mlp { cpu }, RolloutState::Reactive { task, steps, done }) => {
-                if *done {
-                    bail!("the episode is over: the policy has terminated");
-                }
-                if *steps >= MAX_ROLLOUT_STEPS {
-                    bail!("the episode exceeded its limit of {MAX_ROLLOUT_STEPS} steps");
-                }
-                let logits = cpu.logits(task, observation);
-                let action = baselines::greedy(&logits, self.config.schema.num_actions());
-                *steps += 1;
-                *done = action.is_none();
-                Ok(StepResult {
-                    action,
-                    arg: None,
-                    done: *done,
-                    stack: Vec::new(),
-                })
-            }
-            _ => bail!("the state is of another kind of policy"),
         }
+        Ok(Rollout {
+            task,
+            steps,
+            terminated,
+        })
     }
 }
 
@@ -372,10 +266,7 @@ pub fn evaluate(policy: &Policy, traces: &[Trace]) -> Result<Evaluation> {
         correct += s.correct_steps;
         steps += trace.len();
     }
-    let structure_recovery = match &policy.model {
-        Model::Hvil { hierarchy, cpu } => structure_recovery(hierarchy, cpu, traces)?,
-        _ => None,
-    };
+    let structure_recovery = policy.model.structure_recovery(traces)?;
     let n = traces.len().max(1) as f64;
     Ok(Evaluation {
         traces: traces.len(),
@@ -383,39 +274,4 @@ pub fn evaluate(policy: &Policy, traces: &[Trace]) -> Result<Evaluation> {
         per_step_accuracy: correct as f64 / steps.max(1) as f64,
         structure_recovery,
     })
-}
-
-/// Fraction of action steps of the annotated traces at which the posterior's MAP call stack
-/// equals the teacher's; `None` if no trace is annotated.
-fn structure_recovery(h: &Hierarchy, cpu: &CpuHvil, traces: &[Trace]) -> Result<Option<f64>> {
-    struct Fixed<'a>(&'a [Choice], usize);
-    impl Decider for Fixed<'_> {
-        fn decide(&mut self, _: &CallStack, _: &Frame, _: &[bool]) -> Result<Choice> {
-            self.1 += 1;
-            self.0
-                .get(self.1 - 1)
-                .copied()
-                .context("annotation ran out of decisions")
-        }
-    }
-    let (mut same, mut total) = (0usize, 0usize);
-    for trace in traces.iter().filter(|t| t.annotation().is_some()) {
-        let choices =
-            crate::policy::replay_annotation(h, trace).map_err(|e| anyhow::anyhow!("{e}"))?;
-        let packed = hvil::Packed::new(&[trace], h.num_actions());
-        let ctx = cpu.context(&packed.lstm_inputs, &packed.seqs);
-        let cw = ctx.len() / trace.len();
-        let mut teacher = CallStack::new(h, trace.task(), trace.len());
-        let mut map = CallStack::new(h, trace.task(), trace.len());
-        for t in 0..trace.len() - 1 {
-            let guide = Guide::Observed(trace.action(t));
-            teacher.run_step(h, guide, &mut Fixed(&choices[t], 0))?;
-            let mut d = PhpDecider::new(h, &cpu.posterior, &ctx[t * cw..(t + 1) * cw]);
-            map.run_step(h, guide, &mut d)?;
-            total += 1;
-            let procs = |s: &CallStack| s.frames().iter().map(|f| f.proc).collect::<Vec<_>>();
-            same += usize::from(procs(&teacher) == procs(&map));
-        }
-    }
-    Ok((total > 0).then(|| same as f64 / total as f64))
 }

@@ -4,7 +4,7 @@
 use sqlx::{Any, Executor, Row};
 
 use super::now_ms;
-use crate::learn::interactive::{FeedbackKind, LabelledRollout};
+use crate::learn::feedback::{FeedbackKind, LabelledRollout};
 
 /// A piece of feedback to store.
 pub struct NewFeedback<'a> {

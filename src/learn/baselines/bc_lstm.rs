@@ -1,13 +1,20 @@
-//! Flat behaviour-cloning baselines: the paper's end-to-end RNN (`bc-lstm`) and a reactive MLP
-//! (`bc-mlp`). Both predict a softmax over the actions and termination (index `A`).
+//! `bc-lstm`: the paper's end-to-end recurrent baseline, a 4-layer 64-unit LSTM between 64-unit
+//! MLPs in and out, fed the task, the observation and its own previous action.
 
-use candle_core::{Device, Module, Result, Tensor, D};
+use anyhow::{bail, Context};
+use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use super::kernels::{self, Seq};
-use super::lstm::{CpuDense, CpuLstm, Dense, LstmLayer};
-use crate::domain::{ActionId, Trace};
+use super::{cross_entropy_sum, greedy, refuse_labels, target, BcLearner, BcModel};
+use crate::domain::{ActionId, FieldError, Trace};
+use crate::learn::algorithm::{
+    at_least_one, parse_model, AlgorithmModule, Learner, LearnerInput, ModelInput, ServedModel,
+};
+use crate::learn::api::{RolloutState, StepResult, MAX_ROLLOUT_STEPS};
+use crate::learn::kernels::Seq;
+use crate::learn::lstm::{CpuDense, CpuLstm, Dense, LstmLayer};
+use crate::policy::executor::RecordedDecision;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -30,18 +37,6 @@ impl Default for BcLstmConfig {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct BcMlpConfig {
-    pub hidden: usize,
-}
-
-impl Default for BcMlpConfig {
-    fn default() -> Self {
-        BcMlpConfig { hidden: 64 }
-    }
-}
-
 /// Input row of the recurrent baseline at step `t`: `[task ‖ o_t ‖ onehot(a_{t−1}, with none)]`.
 /// Giving it its own previous action makes it a stronger baseline than observations alone.
 pub fn push_lstm_input(
@@ -60,18 +55,6 @@ pub fn push_lstm_input(
 
 pub fn lstm_input_dim(task_dim: usize, obs_dim: usize, num_actions: usize) -> usize {
     task_dim + obs_dim + num_actions + 1
-}
-
-/// Target class of step `t`: its action, or `A` for termination.
-fn target(trace: &Trace, t: usize, num_actions: usize) -> u32 {
-    trace.action(t).unwrap_or(num_actions) as u32
-}
-
-/// Sum over steps of `−log p(a_t)` from logits `rows × (A + 1)`.
-fn cross_entropy_sum(logits: &Tensor, targets: &[u32]) -> Result<Tensor> {
-    let logp = candle_nn::ops::log_softmax(logits, D::Minus1)?;
-    let idx = Tensor::from_slice(targets, (targets.len(), 1), &Device::Cpu)?;
-    logp.gather(&idx, 1)?.sum_all()?.neg()
 }
 
 /// The paper's RNN baseline: MLP in, stacked LSTM, MLP out.
@@ -201,83 +184,146 @@ impl CpuBcLstm {
     }
 }
 
-/// The reactive baseline: `[task ‖ o_t] → hidden → hidden → A + 1`.
-pub struct BcMlp {
-    pub cfg: BcMlpConfig,
-    l1: Dense,
-    l2: Dense,
-    out: Dense,
-    num_actions: usize,
-    in_dim: usize,
-}
+/// The `bc-lstm` algorithm.
+pub struct BcLstmAlgorithm;
 
-impl BcMlp {
-    pub fn new(
-        cfg: BcMlpConfig,
-        task_dim: usize,
-        obs_dim: usize,
-        num_actions: usize,
-        vb: VarBuilder,
-    ) -> Result<Self> {
-        let in_dim = task_dim + obs_dim;
-        Ok(BcMlp {
-            l1: Dense::new(in_dim, cfg.hidden, vb.pp("l1"))?,
-            l2: Dense::new(cfg.hidden, cfg.hidden, vb.pp("l2"))?,
-            out: Dense::new(cfg.hidden, num_actions + 1, vb.pp("out"))?,
-            num_actions,
-            in_dim,
+impl AlgorithmModule for BcLstmAlgorithm {
+    fn name(&self) -> &'static str {
+        "bc-lstm"
+    }
+    fn needs_hierarchy(&self) -> bool {
+        false
+    }
+    fn check_model(
+        &self,
+        model: Option<&serde_json::Value>,
+    ) -> std::result::Result<(), FieldError> {
+        let c: BcLstmConfig = parse_model(model)?;
+        at_least_one(&[("hidden", c.hidden), ("layers", c.layers), ("mlp", c.mlp)])
+    }
+    fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>> {
+        refuse_labels(&input)?;
+        let s = input.schema;
+        let cfg: BcLstmConfig = parse_model(input.model).context("config.model")?;
+        let model = BcLstm::new(
             cfg,
-        })
+            s.task_dim(),
+            s.observation_dim(),
+            s.num_actions(),
+            input.vb,
+        )?;
+        Ok(Box::new(BcLearner {
+            model,
+            params: input.params,
+            traces: input.traces,
+        }))
     }
+    fn load(&self, input: ModelInput<'_>) -> anyhow::Result<Box<dyn ServedModel>> {
+        let s = input.schema;
+        let mc: BcLstmConfig = serde_json::from_value(input.model.clone())?;
+        let m = BcLstm::new(
+            mc,
+            s.task_dim(),
+            s.observation_dim(),
+            s.num_actions(),
+            input.vb,
+        )?;
+        Ok(Box::new(ServedBcLstm {
+            cpu: m.to_cpu()?,
+            task_dim: s.task_dim(),
+            num_actions: s.num_actions(),
+        }))
+    }
+}
 
-    pub fn loss(&self, traces: &[&Trace]) -> Result<Tensor> {
-        let mut x = Vec::new();
-        let mut targets = Vec::new();
-        for tr in traces {
-            for t in 0..tr.len() {
-                x.extend_from_slice(tr.task());
-                x.extend_from_slice(tr.observation(t));
-                targets.push(target(tr, t, self.num_actions));
-            }
+impl BcModel for BcLstm {
+    fn loss(&self, traces: &[&Trace]) -> Result<Tensor> {
+        BcLstm::loss(self, traces)
+    }
+    fn config_json(&self) -> serde_json::Value {
+        serde_json::to_value(&self.cfg).expect("config serialises")
+    }
+}
+
+/// A trained `bc-lstm` policy: its state is the LSTM's and its previous action.
+struct ServedBcLstm {
+    cpu: CpuBcLstm,
+    task_dim: usize,
+    num_actions: usize,
+}
+
+impl ServedModel for ServedBcLstm {
+    fn start(&self, task: &[f32]) -> RolloutState {
+        RolloutState::Recurrent {
+            task: task.to_vec(),
+            h: vec![0.0; self.cpu.state_size()],
+            c: vec![0.0; self.cpu.state_size()],
+            prev_action: None,
+            steps: 0,
+            done: false,
         }
-        let x = Tensor::from_vec(x, (targets.len(), self.in_dim), &Device::Cpu)?;
-        let h = self.l2.forward(&self.l1.forward(&x)?.relu()?)?.relu()?;
-        cross_entropy_sum(&self.out.forward(&h)?, &targets)
     }
 
-    pub fn to_cpu(&self) -> Result<CpuBcMlp> {
-        Ok(CpuBcMlp {
-            l1: self.l1.to_cpu()?,
-            l2: self.l2.to_cpu()?,
-            out: self.out.to_cpu()?,
+    fn check_state(&self, state: &RolloutState) -> anyhow::Result<()> {
+        let RolloutState::Recurrent {
+            task,
+            h,
+            c,
+            prev_action,
+            ..
+        } = state
+        else {
+            bail!("the state is of another kind of policy");
+        };
+        let n = self.cpu.state_size();
+        if h.len() != n || c.len() != n {
+            bail!("the recurrent state must have {n} values in h and c");
+        }
+        if task.len() != self.task_dim {
+            bail!("the state's task has the wrong length");
+        }
+        if prev_action.is_some_and(|a| a >= self.num_actions) {
+            bail!("the state's previous action is out of range");
+        }
+        if h.iter().chain(c).chain(task).any(|v| !v.is_finite()) {
+            bail!("the state holds non-finite numbers");
+        }
+        Ok(())
+    }
+
+    fn step(
+        &self,
+        state: &mut RolloutState,
+        observation: &[f32],
+        _: Option<&mut Vec<RecordedDecision>>,
+    ) -> anyhow::Result<StepResult> {
+        let RolloutState::Recurrent {
+            task,
+            h,
+            c,
+            prev_action,
+            steps,
+            done,
+        } = state
+        else {
+            bail!("the state is of another kind of policy");
+        };
+        if *done {
+            bail!("the episode is over: the policy has terminated");
+        }
+        if *steps >= MAX_ROLLOUT_STEPS {
+            bail!("the episode exceeded its limit of {MAX_ROLLOUT_STEPS} steps");
+        }
+        let logits = self.cpu.step(task, observation, *prev_action, h, c);
+        let action = greedy(&logits, self.num_actions);
+        *prev_action = action;
+        *steps += 1;
+        *done = action.is_none();
+        Ok(StepResult {
+            action,
+            arg: None,
+            done: *done,
+            stack: Vec::new(),
         })
     }
-}
-
-pub struct CpuBcMlp {
-    l1: CpuDense,
-    l2: CpuDense,
-    out: CpuDense,
-}
-
-impl CpuBcMlp {
-    pub fn logits(&self, task: &[f32], obs: &[f32]) -> Vec<f32> {
-        let x: Vec<f32> = task.iter().chain(obs).copied().collect();
-        let mut a = vec![0.0; self.l1.out_dim()];
-        self.l1.apply(&x, &mut a);
-        a.iter_mut().for_each(|v| *v = v.max(0.0));
-        let mut b = vec![0.0; self.l2.out_dim()];
-        self.l2.apply(&a, &mut b);
-        b.iter_mut().for_each(|v| *v = v.max(0.0));
-        let mut y = vec![0.0; self.out.out_dim()];
-        self.out.apply(&b, &mut y);
-        y
-    }
-}
-
-/// Greedy choice among actions and termination: `None` is termination.
-pub fn greedy(logits: &[f32], num_actions: usize) -> Option<ActionId> {
-    let mask = vec![true; logits.len()];
-    let i = kernels::argmax_masked(logits, &mask);
-    (i < num_actions).then_some(i)
 }

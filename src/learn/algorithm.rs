@@ -1,0 +1,192 @@
+//! What an algorithm is to the rest of the learning core: one module behind
+//! [`AlgorithmModule`], listed once in [`super::registry`].
+//!
+//! An algorithm checks its own model configuration (`config.model`), builds a [`Learner`] for
+//! the shared training loop (parameters, a loss per batch, running state for checkpoints), and
+//! loads a trained artifact into a [`ServedModel`] that starts, steps and checks rollouts.
+
+use std::collections::HashMap;
+
+use candle_core::Tensor;
+use candle_nn::VarBuilder;
+use serde::{de::DeserializeOwned, Serialize};
+
+use super::api::{RolloutState, StepResult};
+use super::feedback::LabelledRollout;
+use super::params::Params;
+use crate::domain::{FieldError, Hierarchy, HierarchySpec, Schema, Trace};
+use crate::policy::executor::RecordedDecision;
+
+/// One training method: its name, its model configuration, its learner and its served model.
+pub trait AlgorithmModule: Send + Sync + 'static {
+    /// The name jobs, policies and the CLI carry (`"hvil"`).
+    fn name(&self) -> &'static str;
+    /// Whether it trains against a procedure hierarchy (a job must then give one).
+    fn needs_hierarchy(&self) -> bool;
+    /// Whether it trains on a teacher's labels of learner rollouts (interactive imitation).
+    fn learns_labels(&self) -> bool {
+        false
+    }
+    /// Checks `config.model` (`None`: every size takes its default). Pointers are relative to
+    /// the model object (`/php_hidden`).
+    fn check_model(&self, model: Option<&serde_json::Value>) -> Result<(), FieldError>;
+    /// The model and loss of one training run (one restart), its weights drawn from
+    /// `input.params`.
+    fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>>;
+    /// A trained artifact's model, ready to serve rollouts.
+    fn load(&self, input: ModelInput<'_>) -> anyhow::Result<Box<dyn ServedModel>>;
+}
+
+/// What [`AlgorithmModule::learner`] builds from.
+pub struct LearnerInput<'a> {
+    pub schema: &'a Schema,
+    /// Given when the algorithm [needs one](AlgorithmModule::needs_hierarchy).
+    pub hierarchy: Option<&'a Hierarchy>,
+    /// The training traces.
+    pub traces: Vec<&'a Trace>,
+    /// The teacher's labels on learner rollouts, trained beside the traces (empty unless the
+    /// algorithm [learns them](AlgorithmModule::learns_labels)).
+    pub labelled: &'a [LabelledRollout],
+    /// `config.model`, already [checked](AlgorithmModule::check_model).
+    pub model: Option<&'a serde_json::Value>,
+    /// The seeded parameter store the model's weights are drawn from, and its builder.
+    pub params: Params,
+    pub vb: VarBuilder<'static>,
+}
+
+/// What [`AlgorithmModule::load`] builds from: a trained policy's configuration and weights.
+pub struct ModelInput<'a> {
+    pub schema: &'a Schema,
+    pub hierarchy: Option<&'a HierarchySpec>,
+    /// The model configuration the learner reported ([`Learner::model_config`]).
+    pub model: &'a serde_json::Value,
+    /// The trained weights.
+    pub vb: VarBuilder<'static>,
+}
+
+/// One algorithm's model and loss, as the training loop sees it.
+pub trait Learner: Sync {
+    fn params(&self) -> &Params;
+    /// Summed loss of the training items `batch` (indices: the traces, then the labelled
+    /// rollouts), and the reported figure (HVIL: Σ KL, the negative ELBO estimate; BC: Σ
+    /// cross-entropy).
+    fn loss(&self, batch: &[usize], rng: &mut rand::rngs::StdRng) -> anyhow::Result<LossOut>;
+    /// The full model configuration (every size), stored with the policy.
+    fn model_config(&self) -> serde_json::Value;
+    /// Folds the per-trace statistics of a finished batch into the learner's running state.
+    fn apply(&self, _updates: Vec<(usize, Vec<f32>)>) {}
+    /// Running state beyond the weights, for checkpoints.
+    fn state(&self) -> anyhow::Result<HashMap<String, Tensor>> {
+        Ok(HashMap::new())
+    }
+    fn load_state(&self, _tensors: &HashMap<String, Tensor>) -> anyhow::Result<()> {
+        Ok(())
+    }
+    /// Samples of the loss per trace that the restart objective averages (1: deterministic).
+    fn objective_samples(&self) -> usize {
+        1
+    }
+}
+
+/// The loss of one batch.
+pub struct LossOut {
+    pub loss: Tensor,
+    pub report: f64,
+    /// Per training trace, statistics to fold into the learner's state once the batch is done
+    /// (so that every thread of a batch sees the same state).
+    pub updates: Vec<(usize, Vec<f32>)>,
+}
+
+/// A trained model serving rollouts. The caller has checked the task and observation lengths
+/// and values against the policy's schema.
+pub trait ServedModel: Send + Sync {
+    /// The hierarchy of a hierarchical model.
+    fn hierarchy(&self) -> Option<&Hierarchy> {
+        None
+    }
+    /// A fresh rollout state for a task.
+    fn start(&self, task: &[f32]) -> RolloutState;
+    /// Checks that a state handed back by a client fits this model.
+    fn check_state(&self, state: &RolloutState) -> anyhow::Result<()>;
+    /// Feeds one observation and returns the greedy action; appends the call-stack decisions
+    /// the step took to `record` when given (none for flat models).
+    fn step(
+        &self,
+        state: &mut RolloutState,
+        observation: &[f32],
+        record: Option<&mut Vec<RecordedDecision>>,
+    ) -> anyhow::Result<StepResult>;
+    /// On annotated traces, for hierarchical models: the fraction of steps whose MAP
+    /// posterior call stack equals the teacher's (`None`: not measured).
+    fn structure_recovery(&self, _traces: &[Trace]) -> anyhow::Result<Option<f64>> {
+        Ok(None)
+    }
+}
+
+/// Parses a model configuration (`None`: the defaults), refusing a field the configuration
+/// does not have or a value of the wrong type. Pointers are relative to the model object.
+pub fn parse_model<T: Serialize + DeserializeOwned + Default>(
+    model: Option<&serde_json::Value>,
+) -> Result<T, FieldError> {
+    let Some(model) = model else {
+        return Ok(T::default());
+    };
+    let Some(fields) = model.as_object() else {
+        return Err(FieldError::new("", "must be an object"));
+    };
+    let known = serde_json::to_value(T::default()).expect("a model configuration serialises");
+    if let Some(k) = fields.keys().find(|k| known.get(k.as_str()).is_none()) {
+        let names: Vec<&str> = known
+            .as_object()
+            .map(|o| o.keys().map(String::as_str).collect())
+            .unwrap_or_default();
+        return Err(FieldError::new(
+            format!("/{}", k.replace('~', "~0").replace('/', "~1")),
+            format!("unknown field (expected one of {})", names.join(", ")),
+        ));
+    }
+    serde_path_to_error::deserialize(model).map_err(|e| {
+        let pointer: String = e
+            .path()
+            .iter()
+            .filter_map(|s| match s {
+                serde_path_to_error::Segment::Map { key } => Some(format!("/{key}")),
+                serde_path_to_error::Segment::Seq { index } => Some(format!("/{index}")),
+                _ => None,
+            })
+            .collect();
+        FieldError::new(pointer, e.inner().to_string())
+    })
+}
+
+/// Refuses a size below 1 (`sizes`: field name and value).
+pub fn at_least_one(sizes: &[(&str, usize)]) -> Result<(), FieldError> {
+    match sizes.iter().find(|(_, v)| *v == 0) {
+        Some((name, _)) => Err(FieldError::new(format!("/{name}"), "must be at least 1")),
+        None => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::learn::hvil::HvilConfig;
+    use serde_json::json;
+
+    #[test]
+    fn a_model_configuration_names_the_field_it_refuses() {
+        let at = |v: serde_json::Value| parse_model::<HvilConfig>(Some(&v)).unwrap_err().pointer;
+        assert_eq!(at(json!({"php_hidden": -1})), "/php_hidden");
+        assert_eq!(at(json!({"php_hidden": "16"})), "/php_hidden");
+        assert_eq!(at(json!({"phphidden": 16})), "/phphidden");
+        assert_eq!(at(json!([16])), "");
+        let c: HvilConfig = parse_model(Some(&json!({"lstm_hidden": 8}))).unwrap();
+        assert_eq!((c.php_hidden, c.lstm_hidden), (16, 8));
+        assert_eq!(
+            parse_model::<HvilConfig>(None).unwrap(),
+            HvilConfig::default()
+        );
+        let e = at_least_one(&[("php_hidden", 3), ("lstm_hidden", 0)]).unwrap_err();
+        assert_eq!(e.pointer, "/lstm_hidden");
+    }
+}

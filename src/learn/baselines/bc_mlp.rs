@@ -1,0 +1,216 @@
+//! `bc-mlp`: the reactive baseline, an MLP from `(task, observation)` to the action.
+
+use anyhow::{bail, Context};
+use candle_core::{Device, Module, Result, Tensor};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+use super::{cross_entropy_sum, greedy, refuse_labels, target, BcLearner, BcModel};
+use crate::domain::{FieldError, Trace};
+use crate::learn::algorithm::{
+    at_least_one, parse_model, AlgorithmModule, Learner, LearnerInput, ModelInput, ServedModel,
+};
+use crate::learn::api::{RolloutState, StepResult, MAX_ROLLOUT_STEPS};
+use crate::learn::lstm::{CpuDense, Dense};
+use crate::policy::executor::RecordedDecision;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BcMlpConfig {
+    pub hidden: usize,
+}
+
+impl Default for BcMlpConfig {
+    fn default() -> Self {
+        BcMlpConfig { hidden: 64 }
+    }
+}
+
+/// The reactive baseline: `[task ‖ o_t] → hidden → hidden → A + 1`.
+pub struct BcMlp {
+    pub cfg: BcMlpConfig,
+    l1: Dense,
+    l2: Dense,
+    out: Dense,
+    num_actions: usize,
+    in_dim: usize,
+}
+
+impl BcMlp {
+    pub fn new(
+        cfg: BcMlpConfig,
+        task_dim: usize,
+        obs_dim: usize,
+        num_actions: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let in_dim = task_dim + obs_dim;
+        Ok(BcMlp {
+            l1: Dense::new(in_dim, cfg.hidden, vb.pp("l1"))?,
+            l2: Dense::new(cfg.hidden, cfg.hidden, vb.pp("l2"))?,
+            out: Dense::new(cfg.hidden, num_actions + 1, vb.pp("out"))?,
+            num_actions,
+            in_dim,
+            cfg,
+        })
+    }
+
+    pub fn loss(&self, traces: &[&Trace]) -> Result<Tensor> {
+        let mut x = Vec::new();
+        let mut targets = Vec::new();
+        for tr in traces {
+            for t in 0..tr.len() {
+                x.extend_from_slice(tr.task());
+                x.extend_from_slice(tr.observation(t));
+                targets.push(target(tr, t, self.num_actions));
+            }
+        }
+        let x = Tensor::from_vec(x, (targets.len(), self.in_dim), &Device::Cpu)?;
+        let h = self.l2.forward(&self.l1.forward(&x)?.relu()?)?.relu()?;
+        cross_entropy_sum(&self.out.forward(&h)?, &targets)
+    }
+
+    pub fn to_cpu(&self) -> Result<CpuBcMlp> {
+        Ok(CpuBcMlp {
+            l1: self.l1.to_cpu()?,
+            l2: self.l2.to_cpu()?,
+            out: self.out.to_cpu()?,
+        })
+    }
+}
+
+pub struct CpuBcMlp {
+    l1: CpuDense,
+    l2: CpuDense,
+    out: CpuDense,
+}
+
+impl CpuBcMlp {
+    pub fn logits(&self, task: &[f32], obs: &[f32]) -> Vec<f32> {
+        let x: Vec<f32> = task.iter().chain(obs).copied().collect();
+        let mut a = vec![0.0; self.l1.out_dim()];
+        self.l1.apply(&x, &mut a);
+        a.iter_mut().for_each(|v| *v = v.max(0.0));
+        let mut b = vec![0.0; self.l2.out_dim()];
+        self.l2.apply(&a, &mut b);
+        b.iter_mut().for_each(|v| *v = v.max(0.0));
+        let mut y = vec![0.0; self.out.out_dim()];
+        self.out.apply(&b, &mut y);
+        y
+    }
+}
+
+/// The `bc-mlp` algorithm.
+pub struct BcMlpAlgorithm;
+
+impl AlgorithmModule for BcMlpAlgorithm {
+    fn name(&self) -> &'static str {
+        "bc-mlp"
+    }
+    fn needs_hierarchy(&self) -> bool {
+        false
+    }
+    fn check_model(
+        &self,
+        model: Option<&serde_json::Value>,
+    ) -> std::result::Result<(), FieldError> {
+        let c: BcMlpConfig = parse_model(model)?;
+        at_least_one(&[("hidden", c.hidden)])
+    }
+    fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>> {
+        refuse_labels(&input)?;
+        let s = input.schema;
+        let cfg: BcMlpConfig = parse_model(input.model).context("config.model")?;
+        let model = BcMlp::new(
+            cfg,
+            s.task_dim(),
+            s.observation_dim(),
+            s.num_actions(),
+            input.vb,
+        )?;
+        Ok(Box::new(BcLearner {
+            model,
+            params: input.params,
+            traces: input.traces,
+        }))
+    }
+    fn load(&self, input: ModelInput<'_>) -> anyhow::Result<Box<dyn ServedModel>> {
+        let s = input.schema;
+        let mc: BcMlpConfig = serde_json::from_value(input.model.clone())?;
+        let m = BcMlp::new(
+            mc,
+            s.task_dim(),
+            s.observation_dim(),
+            s.num_actions(),
+            input.vb,
+        )?;
+        Ok(Box::new(ServedBcMlp {
+            cpu: m.to_cpu()?,
+            task_dim: s.task_dim(),
+            num_actions: s.num_actions(),
+        }))
+    }
+}
+
+impl BcModel for BcMlp {
+    fn loss(&self, traces: &[&Trace]) -> Result<Tensor> {
+        BcMlp::loss(self, traces)
+    }
+    fn config_json(&self) -> serde_json::Value {
+        serde_json::to_value(&self.cfg).expect("config serialises")
+    }
+}
+
+/// A trained `bc-mlp` policy: it only remembers the task.
+struct ServedBcMlp {
+    cpu: CpuBcMlp,
+    task_dim: usize,
+    num_actions: usize,
+}
+
+impl ServedModel for ServedBcMlp {
+    fn start(&self, task: &[f32]) -> RolloutState {
+        RolloutState::Reactive {
+            task: task.to_vec(),
+            steps: 0,
+            done: false,
+        }
+    }
+
+    fn check_state(&self, state: &RolloutState) -> anyhow::Result<()> {
+        let RolloutState::Reactive { task, .. } = state else {
+            bail!("the state is of another kind of policy");
+        };
+        if task.len() != self.task_dim || task.iter().any(|v| !v.is_finite()) {
+            bail!("the state's task does not fit the policy");
+        }
+        Ok(())
+    }
+
+    fn step(
+        &self,
+        state: &mut RolloutState,
+        observation: &[f32],
+        _: Option<&mut Vec<RecordedDecision>>,
+    ) -> anyhow::Result<StepResult> {
+        let RolloutState::Reactive { task, steps, done } = state else {
+            bail!("the state is of another kind of policy");
+        };
+        if *done {
+            bail!("the episode is over: the policy has terminated");
+        }
+        if *steps >= MAX_ROLLOUT_STEPS {
+            bail!("the episode exceeded its limit of {MAX_ROLLOUT_STEPS} steps");
+        }
+        let logits = self.cpu.logits(task, observation);
+        let action = greedy(&logits, self.num_actions);
+        *steps += 1;
+        *done = action.is_none();
+        Ok(StepResult {
+            action,
+            arg: None,
+            done: *done,
+            stack: Vec::new(),
+        })
+    }
+}

@@ -1,0 +1,340 @@
+//! HVIL's losses on sampled call stacks: the batched surrogate of eq. 6 (analytic one-step KLs
+//! and the score-function term), its decision-by-decision reference, the score-function
+//! baselines, and the supervised loss of a teacher's labels.
+
+use candle_core::{Device, Result, Tensor, D};
+
+use super::model::{HvilModel, Packed};
+use super::sampling::{BatchDecisions, DecisionKind, Recorded};
+use crate::policy::executor::{self, Choice, Frame};
+
+/// Masked logits get this value: large enough to vanish, finite so `0 · log 0` stays 0.
+pub const MASKED: f32 = -1e9;
+
+/// The loss of a batch, and what to report of it.
+pub struct BatchLoss {
+    /// The surrogate whose gradient is the estimator of eq. 6 (a sum over traces).
+    pub loss: Tensor,
+    /// Σ of the analytic KLs over sampled decisions (the negative ELBO estimate), plus
+    /// `−log p(z)` over annotated ones.
+    pub kl_sum: f64,
+    /// Per batch trace and time step `t`: the KL of the sampled decisions after step `t`
+    /// (what the score-function baseline estimates).
+    pub future_kl: Vec<Vec<f32>>,
+}
+
+/// Running means of the KL still to come after each time step, per training trace: the
+/// control variate of [`HvilConfig::score_baseline`].
+#[derive(Debug, Clone, Default)]
+pub struct ScoreBaselines {
+    /// Per training trace: `None` until first seen, then one value per time step.
+    pub means: Vec<Option<Vec<f32>>>,
+}
+
+impl ScoreBaselines {
+    /// Weight of the newest observation in the running mean.
+    pub const RATE: f32 = 0.2;
+
+    pub fn new(traces: usize) -> Self {
+        ScoreBaselines {
+            means: vec![None; traces],
+        }
+    }
+
+    /// Folds one observed `future_kl` of training trace `i` into its running mean.
+    pub fn update(&mut self, i: usize, observed: &[f32]) {
+        match &mut self.means[i] {
+            Some(m) => m
+                .iter_mut()
+                .zip(observed)
+                .for_each(|(m, &o)| *m += Self::RATE * (o - *m)),
+            slot @ None => *slot = Some(observed.to_vec()),
+        }
+    }
+}
+
+/// Everything the per-procedure evaluation needs, grouped by procedure.
+struct Group {
+    /// Positions in `BatchDecisions::decisions`.
+    ids: Vec<usize>,
+    rows: Vec<u32>,
+    features: Vec<f32>,
+    mask_p: Vec<f32>,
+    mask_q: Vec<f32>,
+    choices: Vec<u32>,
+}
+
+fn mask_add(allowed: &[bool]) -> impl Iterator<Item = f32> + '_ {
+    allowed.iter().map(|&a| if a { 0.0 } else { MASKED })
+}
+
+/// Generator mask for a recorded decision: no termination at τ = 0.
+fn generator_allowed(model: &HvilModel, r: &Recorded) -> Vec<bool> {
+    let mut m = vec![true; model.hierarchy.procedure(r.proc).num_choices()];
+    m[0] = !r.fresh;
+    m
+}
+
+/// The analytic one-step `KL(q‖p) = Σ_c q(c)(log q(c) − log p(c))` per row, from log-probs
+/// (`n × choices` → `n`).
+pub fn analytic_kl(logq: &Tensor, logp: &Tensor) -> Result<Tensor> {
+    (logq.exp()? * (logq - logp)?)?.sum(D::Minus1)
+}
+
+/// Computes the batched loss on sampled (or annotated) call stacks.
+///
+/// `frozen_weights`, when given, replaces the score-function weights `Σ_{i>j} KL_i` (used by
+/// the finite-difference test, which must hold them fixed). `baselines`, per batch trace, are
+/// subtracted from them (see [`HvilConfig::score_baseline`]).
+pub fn batch_loss(
+    model: &HvilModel,
+    packed: &Packed,
+    ctx: &Tensor,
+    batch: &BatchDecisions,
+    frozen_weights: Option<&[f32]>,
+    baselines: Option<&[Option<Vec<f32>>]>,
+) -> Result<BatchLoss> {
+    let dev = Device::Cpu;
+    let h = &model.hierarchy;
+    let n_rows = packed.rows;
+    let obs = Tensor::from_slice(&packed.observations, (n_rows, model.observation_dim), &dev)?;
+
+    let mut groups: Vec<Group> = (0..h.procedures().len())
+        .map(|_| Group {
+            ids: Vec::new(),
+            rows: Vec::new(),
+            features: Vec::new(),
+            mask_p: Vec::new(),
+            mask_q: Vec::new(),
+            choices: Vec::new(),
+        })
+        .collect();
+    for (id, (_, row, _, r)) in batch.decisions.iter().enumerate() {
+        let g = &mut groups[r.proc];
+        g.ids.push(id);
+        g.rows.push(*row as u32);
+        g.features.extend_from_slice(&r.features);
+        g.mask_p.extend(mask_add(&generator_allowed(model, r)));
+        g.mask_q.extend(mask_add(&r.mask_q));
+        g.choices.push(r.choice as u32);
+    }
+
+    let mut kls = Vec::new();
+    let mut logq_zs = Vec::new();
+    let mut logp_zs = Vec::new();
+    let mut order = Vec::new();
+    for (k, g) in groups.iter().enumerate() {
+        let n = g.ids.len();
+        if n == 0 {
+            continue;
+        }
+        let c = h.procedure(k).num_choices();
+        let fdim = g.features.len() / n;
+        let rows = Tensor::from_slice(&g.rows, n, &dev)?;
+        let feats = Tensor::from_slice(&g.features, (n, fdim), &dev)?;
+        let xp = Tensor::cat(&[&feats, &obs.index_select(&rows, 0)?], 1)?;
+        let xq = Tensor::cat(&[&feats, &ctx.index_select(&rows, 0)?], 1)?;
+        let lp = (model.generator[k].forward(&xp)? + Tensor::from_slice(&g.mask_p, (n, c), &dev)?)?;
+        let lq = (model.posterior[k].forward(&xq)? + Tensor::from_slice(&g.mask_q, (n, c), &dev)?)?;
+        let logp = candle_nn::ops::log_softmax(&lp, D::Minus1)?;
+        let logq = candle_nn::ops::log_softmax(&lq, D::Minus1)?;
+        let kl = analytic_kl(&logq, &logp)?;
+        let idx = Tensor::from_slice(&g.choices, (n, 1), &dev)?;
+        logq_zs.push(logq.gather(&idx, 1)?.squeeze(1)?);
+        logp_zs.push(logp.gather(&idx, 1)?.squeeze(1)?);
+        kls.push(kl);
+        order.extend_from_slice(&g.ids);
+    }
+    let kl = Tensor::cat(&kls, 0)?;
+    let logq_z = Tensor::cat(&logq_zs, 0)?;
+    let logp_z = Tensor::cat(&logp_zs, 0)?;
+    let kl_vals = kl.to_vec1::<f32>()?;
+    let logp_vals = logp_z.to_vec1::<f32>()?;
+
+    // Coefficients per decision (in grouped order): which terms it contributes to.
+    let total = batch.decisions.len();
+    let mut pos = vec![0usize; total];
+    for (j, &id) in order.iter().enumerate() {
+        pos[id] = j;
+    }
+    let mut a_kl = vec![0.0f32; total];
+    let mut c_sup = vec![0.0f32; total];
+    let mut w_sf = vec![0.0f32; total];
+    let mut kl_sum = 0.0f64;
+    // Score-function weights: Σ of the KLs of the *later* decisions of the same trace, less
+    // the baseline of the decision's time step when there is one.
+    let mut future_kl: Vec<Vec<f32>> = packed.seqs.iter().map(|q| vec![0.0; q.len]).collect();
+    let mut future = 0.0f32;
+    let mut current_trace = usize::MAX;
+    let mut current_step = usize::MAX;
+    for id in (0..total).rev() {
+        let (trace, row, kind, _) = &batch.decisions[id];
+        let j = pos[id];
+        let t = row - packed.seqs[*trace].start;
+        if *trace != current_trace {
+            current_trace = *trace;
+            future = 0.0;
+            current_step = usize::MAX;
+        }
+        if t != current_step {
+            // Entering step t (walking backwards): `future` is the KL of the steps after it.
+            let steps = &mut future_kl[*trace];
+            let upto = current_step.min(steps.len());
+            for v in &mut steps[t..upto] {
+                *v = future;
+            }
+            current_step = t;
+        }
+        match kind {
+            DecisionKind::Sampled => {
+                a_kl[j] = 1.0;
+                let b = baselines
+                    .and_then(|b| b[*trace].as_ref())
+                    .map_or(0.0, |m| m[t]);
+                w_sf[j] = future - b;
+                future += kl_vals[j];
+                kl_sum += f64::from(kl_vals[j]);
+            }
+            DecisionKind::Annotated => {
+                c_sup[j] = 1.0;
+                kl_sum -= f64::from(logp_vals[j]);
+            }
+        }
+    }
+    if let Some(w) = frozen_weights {
+        for (id, &v) in w.iter().enumerate() {
+            w_sf[pos[id]] = v;
+        }
+    }
+    let t = |v: Vec<f32>| Tensor::from_vec(v, total, &dev);
+    let loss = ((kl * t(a_kl)?)?.sum_all()? + (&logq_z * t(w_sf)?)?.sum_all()?
+        - ((logp_z + logq_z)? * t(c_sup)?)?.sum_all()?)?;
+    Ok(BatchLoss {
+        loss,
+        kl_sum,
+        future_kl,
+    })
+}
+
+/// A teacher's label on a learner's decision: the observation and frame the learner decided
+/// in, and the teacher's choice (see [`crate::learn::feedback`]).
+pub type LabelledDecision<'a> = (&'a [f32], &'a Frame, Choice);
+
+/// `−Σ log p(choice | frame, observation)` of the generator over labelled decisions, with the
+/// generator's mask (no termination at τ = 0): the supervised term an annotated decision
+/// contributes, without the posterior (the learner's rollout is not a demonstration).
+pub fn labelled_loss(model: &HvilModel, labels: &[LabelledDecision]) -> Result<Tensor> {
+    let dev = Device::Cpu;
+    let h = &model.hierarchy;
+    let mut total: Option<Tensor> = None;
+    for k in 0..h.procedures().len() {
+        let mine: Vec<&LabelledDecision> = labels.iter().filter(|(_, f, _)| f.proc == k).collect();
+        if mine.is_empty() {
+            continue;
+        }
+        let n = mine.len();
+        let c = h.procedure(k).num_choices();
+        let mut x = Vec::new();
+        let mut mask = Vec::with_capacity(n * c);
+        let mut choices = Vec::with_capacity(n);
+        for (obs, frame, choice) in &mine {
+            executor::push_frame_features(h, frame, &mut x);
+            x.extend_from_slice(obs);
+            mask.push(if frame.tau == 0 { MASKED } else { 0.0 });
+            mask.extend(std::iter::repeat_n(0.0, c - 1));
+            choices.push(choice.index() as u32);
+        }
+        let width = x.len() / n;
+        let xs = Tensor::from_vec(x, (n, width), &dev)?;
+        let logits = (model.generator[k].forward(&xs)? + Tensor::from_vec(mask, (n, c), &dev)?)?;
+        let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
+        let idx = Tensor::from_vec(choices, (n, 1), &dev)?;
+        let nll = logp.gather(&idx, 1)?.sum_all()?.neg()?;
+        total = Some(match total {
+            None => nll,
+            Some(t) => (t + nll)?,
+        });
+    }
+    match total {
+        Some(t) => Ok(t),
+        None => Tensor::new(0f32, &dev),
+    }
+}
+
+/// Score-function weights in decision order (for tests that hold them fixed).
+#[cfg(test)]
+pub(super) fn score_weights(batch: &BatchDecisions, kl_in_decision_order: &[f32]) -> Vec<f32> {
+    let mut w = vec![0.0; batch.decisions.len()];
+    let mut future = 0.0;
+    let mut current = usize::MAX;
+    for id in (0..batch.decisions.len()).rev() {
+        let (trace, _, kind, _) = &batch.decisions[id];
+        if *trace != current {
+            current = *trace;
+            future = 0.0;
+        }
+        if *kind == DecisionKind::Sampled {
+            w[id] = future;
+            future += kl_in_decision_order[id];
+        }
+    }
+    w
+}
+
+/// The same loss computed decision by decision, as the authors' code walks it (slow; the
+/// reference the batched loss is tested against).
+pub fn sequential_loss(
+    model: &HvilModel,
+    packed: &Packed,
+    batch: &BatchDecisions,
+) -> Result<(Tensor, Vec<f32>)> {
+    let dev = Device::Cpu;
+    let n_rows = packed.rows;
+    let lin = packed.lstm_inputs.len() / n_rows;
+    let x = Tensor::from_slice(&packed.lstm_inputs, (n_rows, lin), &dev)?;
+    let ctx = model.context(&x, &packed.seqs)?;
+    let obs = Tensor::from_slice(&packed.observations, (n_rows, model.observation_dim), &dev)?;
+    let mut kls = Vec::new();
+    let mut terms = Vec::new();
+    let mut logqs: Vec<Tensor> = Vec::new();
+    for (trace, row, kind, r) in &batch.decisions {
+        let c = model.hierarchy.procedure(r.proc).num_choices();
+        let f = Tensor::from_slice(&r.features, (1, r.features.len()), &dev)?;
+        let xp = Tensor::cat(&[&f, &obs.narrow(0, *row, 1)?], 1)?;
+        let xq = Tensor::cat(&[&f, &ctx.narrow(0, *row, 1)?], 1)?;
+        let mp: Vec<f32> = mask_add(&generator_allowed(model, r)).collect();
+        let mq: Vec<f32> = mask_add(&r.mask_q).collect();
+        let lp = (model.generator[r.proc].forward(&xp)? + Tensor::from_vec(mp, (1, c), &dev)?)?;
+        let lq = (model.posterior[r.proc].forward(&xq)? + Tensor::from_vec(mq, (1, c), &dev)?)?;
+        let logp = candle_nn::ops::log_softmax(&lp, D::Minus1)?;
+        let logq = candle_nn::ops::log_softmax(&lq, D::Minus1)?;
+        let logq_z = logq.narrow(1, r.choice, 1)?.sum_all()?;
+        let logp_z = logp.narrow(1, r.choice, 1)?.sum_all()?;
+        match kind {
+            DecisionKind::Sampled => {
+                let kl = analytic_kl(&logq, &logp)?.sum_all()?;
+                let kl_v = kl.to_scalar::<f32>()?;
+                kls.push(kl_v);
+                // KL_i.detach() · Σ_{j<i, same trace} log q(z_j)
+                let earlier: Vec<&Tensor> = logqs
+                    .iter()
+                    .zip(&batch.decisions)
+                    .filter(|(_, d)| d.0 == *trace && d.2 == DecisionKind::Sampled)
+                    .map(|(t, _)| t)
+                    .collect();
+                if !earlier.is_empty() {
+                    let s = Tensor::stack(&earlier, 0)?.sum_all()?;
+                    terms.push((s * f64::from(kl_v))?);
+                }
+                terms.push(kl);
+            }
+            DecisionKind::Annotated => {
+                kls.push(0.0);
+                terms.push((logp_z + &logq_z)?.neg()?);
+            }
+        }
+        logqs.push(logq_z);
+    }
+    let loss = Tensor::stack(&terms, 0)?.sum_all()?;
+    Ok((loss, kls))
+}

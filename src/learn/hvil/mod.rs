@@ -1,0 +1,231 @@
+//! HVIL: variational inference of control programs (Fox et al.), as the authors implemented it,
+//! batched.
+//!
+//! - Generator `p`: one PHP per procedure, an MLP over `[frame features ‖ o_t]` with a softmax
+//!   over `{terminate} ∪ callees`.
+//! - Posterior `q`: the same structure with its own weights, reading a bidirectional-LSTM
+//!   context `b_t` instead of `o_t`.
+//! - Loss per unannotated trace: sample the call stack from `q` (no gradient), then at every
+//!   decision the analytic one-step `KL(q‖p)`, plus the sequential score-function term
+//!   `Σ_i KL_i.detach() · Σ_{j<i} log q(z_j)`; annotated decisions: `−log p(z) − log q(z)`.
+//!
+//! Batching: sampling runs in plain Rust on copies of the posterior's weights; once a batch's
+//! call stacks are known, every decision's inputs are known, so each procedure's `p` and `q`
+//! logits for all its decisions are one matmul each, and the loss a handful of tensor ops.
+//!
+//! The seams: [`model`] (the networks), [`sampling`] (call stacks from the posterior),
+//! [`loss`] (the surrogate and the labels' loss); this module is the [`HvilAlgorithm`] algorithm the
+//! registry lists (its learner), [`serve`] its served model.
+
+mod loss;
+mod model;
+mod sampling;
+mod serve;
+#[cfg(test)]
+mod tests;
+
+use std::collections::HashMap;
+use std::sync::Mutex;
+
+use anyhow::{ensure, Context};
+use candle_core::Tensor;
+
+pub use loss::*;
+pub use model::*;
+pub use sampling::*;
+
+use super::algorithm::{
+    at_least_one, parse_model, AlgorithmModule, Learner, LearnerInput, LossOut, ModelInput,
+    ServedModel,
+};
+use super::params::Params;
+use crate::domain::{FieldError, Trace};
+use crate::policy::executor::Choice;
+
+/// The HVIL algorithm (`"hvil"`): needs a hierarchy, learns from labels.
+pub struct HvilAlgorithm;
+
+impl AlgorithmModule for HvilAlgorithm {
+    fn name(&self) -> &'static str {
+        "hvil"
+    }
+    fn needs_hierarchy(&self) -> bool {
+        true
+    }
+    fn learns_labels(&self) -> bool {
+        true
+    }
+    fn check_model(&self, model: Option<&serde_json::Value>) -> Result<(), FieldError> {
+        let c: HvilConfig = parse_model(model)?;
+        at_least_one(&[("php_hidden", c.php_hidden), ("lstm_hidden", c.lstm_hidden)])
+    }
+    fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>> {
+        let LearnerInput {
+            schema,
+            hierarchy,
+            traces,
+            labelled,
+            model,
+            params,
+            vb,
+        } = input;
+        let od = schema.observation_dim();
+        let h = hierarchy.context("HVIL needs a hierarchy")?.clone();
+        let annotations = traces
+            .iter()
+            .enumerate()
+            .map(|(i, t)| {
+                t.annotation()
+                    .map(|_| crate::policy::replay_annotation(&h, t))
+                    .transpose()
+                    .map_err(|e| anyhow::anyhow!("trace {i}: {e}"))
+            })
+            .collect::<anyhow::Result<_>>()?;
+        let cfg: HvilConfig = parse_model(model).context("config.model")?;
+        let model = HvilModel::new(cfg, h, od, vb)?;
+        let baselines = Mutex::new(ScoreBaselines::new(traces.len()));
+        let labelled: Vec<Vec<LabelledDecision>> =
+            labelled.iter().map(|l| l.examples().collect()).collect();
+        // Labels recorded under another hierarchy would index past this model's networks.
+        let h = &model.hierarchy;
+        for (i, examples) in labelled.iter().enumerate() {
+            for (obs, frame, choice) in examples {
+                let fits = frame.proc < h.procedures().len() && {
+                    let p = h.procedure(frame.proc);
+                    frame.arg.len() == p.arg_dim
+                        && frame.last.is_none_or(|c| c < p.callees.len())
+                        && choice.index() < p.num_choices()
+                        && obs.len() == od
+                };
+                ensure!(
+                    fits,
+                    "labelled rollout {i} does not fit the job's hierarchy and schema"
+                );
+            }
+        }
+        Ok(Box::new(HvilLearner {
+            model,
+            params,
+            traces,
+            labelled,
+            annotations,
+            baselines,
+        }))
+    }
+    fn load(&self, input: ModelInput<'_>) -> anyhow::Result<Box<dyn ServedModel>> {
+        Ok(Box::new(serve::ServedHvil::load(input)?))
+    }
+}
+
+struct HvilLearner<'a> {
+    model: HvilModel,
+    params: Params,
+    traces: Vec<&'a Trace>,
+    /// Training items past the traces: the teacher's labels on one learner rollout each.
+    labelled: Vec<Vec<LabelledDecision<'a>>>,
+    /// The teacher's decisions of annotated traces.
+    annotations: Vec<Option<Vec<Vec<Choice>>>>,
+    baselines: Mutex<ScoreBaselines>,
+}
+
+impl Learner for HvilLearner<'_> {
+    fn params(&self) -> &Params {
+        &self.params
+    }
+    fn loss(&self, batch: &[usize], rng: &mut rand::rngs::StdRng) -> anyhow::Result<LossOut> {
+        let n = self.traces.len();
+        let (batch, rollouts): (Vec<usize>, Vec<usize>) = batch.iter().partition(|&&i| i < n);
+        let labels: Vec<LabelledDecision> = rollouts
+            .iter()
+            .flat_map(|&i| self.labelled[i - n].iter().copied())
+            .collect();
+        let labelled = (!labels.is_empty())
+            .then(|| labelled_loss(&self.model, &labels))
+            .transpose()?;
+        let labelled_report = labelled
+            .as_ref()
+            .map(|l| l.to_scalar::<f32>().map(f64::from))
+            .transpose()?
+            .unwrap_or(0.0);
+        if batch.is_empty() {
+            let loss = match labelled {
+                Some(l) => l,
+                None => Tensor::new(0f32, &candle_core::Device::Cpu)?,
+            };
+            return Ok(LossOut {
+                loss,
+                report: labelled_report,
+                updates: Vec::new(),
+            });
+        }
+        let batch = batch.as_slice();
+        let cpu = self.model.to_cpu()?;
+        let traces: Vec<&Trace> = batch.iter().map(|&i| self.traces[i]).collect();
+        let ann: Vec<_> = batch.iter().map(|&i| self.annotations[i].clone()).collect();
+        let packed = Packed::new(&traces, self.model.hierarchy.num_actions());
+        let ctx = self.model.packed_context(&packed)?;
+        let ctx_values = ctx.flatten_all()?.to_vec1::<f32>()?;
+        let decisions = sample_batch(&self.model, &cpu, &traces, &packed, &ctx_values, rng, &ann)?;
+        let baselines: Option<Vec<Option<Vec<f32>>>> = self.model.cfg.score_baseline.then(|| {
+            let b = self.baselines.lock().expect("baselines");
+            batch.iter().map(|&i| b.means[i].clone()).collect()
+        });
+        let l = batch_loss(
+            &self.model,
+            &packed,
+            &ctx,
+            &decisions,
+            None,
+            baselines.as_deref(),
+        )?;
+        let updates = if self.model.cfg.score_baseline {
+            batch.iter().copied().zip(l.future_kl).collect()
+        } else {
+            Vec::new()
+        };
+        let loss = match labelled {
+            Some(lab) => (l.loss + lab)?,
+            None => l.loss,
+        };
+        Ok(LossOut {
+            loss,
+            report: l.kl_sum + labelled_report,
+            updates,
+        })
+    }
+    fn model_config(&self) -> serde_json::Value {
+        serde_json::to_value(&self.model.cfg).expect("config serialises")
+    }
+    fn objective_samples(&self) -> usize {
+        4
+    }
+    fn apply(&self, updates: Vec<(usize, Vec<f32>)>) {
+        let mut b = self.baselines.lock().expect("baselines");
+        for (i, f) in updates {
+            b.update(i, &f);
+        }
+    }
+    fn state(&self) -> anyhow::Result<HashMap<String, Tensor>> {
+        let b = self.baselines.lock().expect("baselines");
+        let mut out = HashMap::new();
+        for (i, m) in b.means.iter().enumerate() {
+            if let Some(m) = m {
+                out.insert(
+                    format!("baseline.{i}"),
+                    Tensor::new(m.as_slice(), &candle_core::Device::Cpu)?,
+                );
+            }
+        }
+        Ok(out)
+    }
+    fn load_state(&self, tensors: &HashMap<String, Tensor>) -> anyhow::Result<()> {
+        let mut b = self.baselines.lock().expect("baselines");
+        for (i, m) in b.means.iter_mut().enumerate() {
+            *m = tensors
+                .get(&format!("baseline.{i}"))
+                .map(|t| t.to_vec1())
+                .transpose()?;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,190 @@
+//! Sampling HVIL's call stacks: a PHP set deciding greedily or from its masked softmax, and a
+//! batch's stacks drawn from the posterior (or replayed from annotations), in plain Rust and
+//! without gradient.
+
+use rand::Rng;
+
+use super::model::{CpuHvil, CpuPhp, HvilModel, Packed};
+use crate::domain::{Hierarchy, ProcId, Trace};
+use crate::learn::kernels;
+use crate::policy::executor::{self, CallStack, Choice, Decider, Frame, Guide};
+
+/// Picks decisions from a PHP set reading `[frame features ‖ input row]`: greedily, or by
+/// sampling from the masked softmax.
+pub struct PhpDecider<'a> {
+    pub h: &'a Hierarchy,
+    pub phps: &'a [CpuPhp],
+    /// The current step's input row (`o_t` for the generator, `b_t` for the posterior).
+    pub input: &'a [f32],
+    /// `None`: greedy; `Some`: sample.
+    pub rng: Option<&'a mut rand::rngs::StdRng>,
+    /// Every decision taken, if recording.
+    pub record: Option<&'a mut Vec<Recorded>>,
+    scratch: Vec<f32>,
+}
+
+/// A decision as the loss needs it.
+#[derive(Debug, Clone)]
+pub struct Recorded {
+    pub proc: ProcId,
+    /// The frame had taken no step yet (τ = 0): the generator may not terminate.
+    pub fresh: bool,
+    pub features: Vec<f32>,
+    pub choice: usize,
+    pub mask_q: Vec<bool>,
+}
+
+impl<'a> PhpDecider<'a> {
+    pub fn new(h: &'a Hierarchy, phps: &'a [CpuPhp], input: &'a [f32]) -> Self {
+        PhpDecider {
+            h,
+            phps,
+            input,
+            rng: None,
+            record: None,
+            scratch: Vec::new(),
+        }
+    }
+}
+
+impl Decider for PhpDecider<'_> {
+    fn decide(&mut self, _: &CallStack, f: &Frame, mask: &[bool]) -> anyhow::Result<Choice> {
+        self.scratch.clear();
+        executor::push_frame_features(self.h, f, &mut self.scratch);
+        let nf = self.scratch.len();
+        self.scratch.extend_from_slice(self.input);
+        let logits = self.phps[f.proc].logits(&self.scratch);
+        let index = match self.rng.as_deref_mut() {
+            None => kernels::argmax_masked(&logits, mask),
+            Some(rng) => sample_masked(&logits, mask, rng),
+        };
+        if let Some(rec) = self.record.as_deref_mut() {
+            rec.push(Recorded {
+                proc: f.proc,
+                fresh: f.tau == 0,
+                features: self.scratch[..nf].to_vec(),
+                choice: index,
+                mask_q: mask.to_vec(),
+            });
+        }
+        Ok(Choice::from_index(index, None))
+    }
+}
+
+/// Draws an index from `softmax(logits)` restricted to `mask`.
+pub fn sample_masked(logits: &[f32], mask: &[bool], rng: &mut impl Rng) -> usize {
+    let max = logits
+        .iter()
+        .zip(mask)
+        .filter(|(_, &m)| m)
+        .map(|(&l, _)| l)
+        .fold(f32::NEG_INFINITY, f32::max);
+    let weights: Vec<f32> = logits
+        .iter()
+        .zip(mask)
+        .map(|(&l, &m)| if m { (l - max).exp() } else { 0.0 })
+        .collect();
+    let total: f32 = weights.iter().sum();
+    let mut u = rng.random::<f32>() * total;
+    let mut last = 0;
+    for (i, &w) in weights.iter().enumerate() {
+        if w > 0.0 {
+            last = i;
+            if u < w {
+                return i;
+            }
+            u -= w;
+        }
+    }
+    last
+}
+
+/// How a decision enters the loss.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DecisionKind {
+    /// Sampled from `q`: analytic KL plus the score-function term.
+    Sampled,
+    /// Given by the teacher's annotation: `−log p(z) − log q(z)`.
+    Annotated,
+}
+
+/// Every decision of a batch, in execution order per trace.
+pub struct BatchDecisions {
+    /// `(trace, row, kind, decision)`.
+    pub decisions: Vec<(usize, usize, DecisionKind, Recorded)>,
+}
+
+/// Samples call stacks for the batch from the posterior (annotated traces replay their
+/// annotation instead). No gradient: plain Rust on `cpu`'s weights, reading the posterior
+/// context `ctx` (`rows × 2H`, the values of [`HvilModel::packed_context`]).
+pub fn sample_batch(
+    model: &HvilModel,
+    cpu: &CpuHvil,
+    traces: &[&Trace],
+    packed: &Packed,
+    ctx: &[f32],
+    rng: &mut rand::rngs::StdRng,
+    annotations: &[Option<Vec<Vec<Choice>>>],
+) -> anyhow::Result<BatchDecisions> {
+    let h = &model.hierarchy;
+    let cw = 2 * model.cfg.lstm_hidden;
+    let mut decisions = Vec::new();
+    for (i, trace) in traces.iter().enumerate() {
+        let seq = packed.seqs[i];
+        let mut stack = CallStack::new(h, trace.task(), trace.len());
+        for t in 0..trace.len() {
+            let row = seq.start + t;
+            let mut rec = Vec::new();
+            let guide = Guide::Observed(trace.action(t));
+            let kind = match &annotations[i] {
+                None => {
+                    let mut d = PhpDecider::new(h, &cpu.posterior, &ctx[row * cw..(row + 1) * cw]);
+                    d.rng = Some(rng);
+                    d.record = Some(&mut rec);
+                    stack.run_step(h, guide, &mut d)?;
+                    DecisionKind::Sampled
+                }
+                Some(choices) => {
+                    let mut d = Replayed {
+                        h,
+                        choices: &choices[t],
+                        next: 0,
+                        record: &mut rec,
+                    };
+                    stack.run_step(h, guide, &mut d)?;
+                    DecisionKind::Annotated
+                }
+            };
+            decisions.extend(rec.into_iter().map(|r| (i, row, kind, r)));
+        }
+    }
+    Ok(BatchDecisions { decisions })
+}
+
+/// Replays known choices, recording them like sampled ones.
+struct Replayed<'a> {
+    h: &'a Hierarchy,
+    choices: &'a [Choice],
+    next: usize,
+    record: &'a mut Vec<Recorded>,
+}
+
+impl Decider for Replayed<'_> {
+    fn decide(&mut self, _: &CallStack, f: &Frame, mask: &[bool]) -> anyhow::Result<Choice> {
+        let c = *self
+            .choices
+            .get(self.next)
+            .ok_or_else(|| anyhow::anyhow!("annotation ran out of decisions"))?;
+        self.next += 1;
+        let mut features = Vec::new();
+        executor::push_frame_features(self.h, f, &mut features);
+        self.record.push(Recorded {
+            proc: f.proc,
+            fresh: f.tau == 0,
+            features,
+            choice: c.index(),
+            mask_q: mask.to_vec(),
+        });
+        Ok(c)
+    }
+}

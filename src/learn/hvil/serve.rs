@@ -1,0 +1,125 @@
+//! A trained HVIL policy serving rollouts: the generator's PHPs deciding greedily on the call
+//! stack, and the posterior's structure recovery on annotated traces.
+
+use anyhow::{bail, Context, Result};
+
+use super::model::{CpuHvil, HvilConfig, HvilModel, Packed};
+use super::sampling::PhpDecider;
+use crate::domain::{Hierarchy, Trace};
+use crate::learn::algorithm::{ModelInput, ServedModel};
+use crate::learn::api::{RolloutState, StepResult, MAX_ROLLOUT_STEPS};
+use crate::policy::executor::{
+    CallStack, Choice, Decider, Frame, Guide, RecordedDecision, Recording, StepOutcome,
+};
+
+pub(super) struct ServedHvil {
+    hierarchy: Hierarchy,
+    cpu: CpuHvil,
+}
+
+impl ServedHvil {
+    pub(super) fn load(input: ModelInput<'_>) -> Result<ServedHvil> {
+        let spec = input
+            .hierarchy
+            .cloned()
+            .context("an HVIL policy needs its hierarchy")?;
+        let hierarchy =
+            Hierarchy::new(spec, input.schema).map_err(|e| anyhow::anyhow!("hierarchy: {e}"))?;
+        let mc: HvilConfig = serde_json::from_value(input.model.clone())?;
+        let m = HvilModel::new(
+            mc,
+            hierarchy.clone(),
+            input.schema.observation_dim(),
+            input.vb,
+        )?;
+        Ok(ServedHvil {
+            cpu: m.to_cpu()?,
+            hierarchy,
+        })
+    }
+}
+
+impl ServedModel for ServedHvil {
+    fn hierarchy(&self) -> Option<&Hierarchy> {
+        Some(&self.hierarchy)
+    }
+
+    fn start(&self, task: &[f32]) -> RolloutState {
+        RolloutState::Stack {
+            stack: CallStack::new(&self.hierarchy, task, MAX_ROLLOUT_STEPS),
+        }
+    }
+
+    fn check_state(&self, state: &RolloutState) -> Result<()> {
+        match state {
+            RolloutState::Stack { stack } => stack.validate(&self.hierarchy),
+            _ => bail!("the state is of another kind of policy"),
+        }
+    }
+
+    fn step(
+        &self,
+        state: &mut RolloutState,
+        observation: &[f32],
+        record: Option<&mut Vec<RecordedDecision>>,
+    ) -> Result<StepResult> {
+        let RolloutState::Stack { stack } = state else {
+            bail!("the state is of another kind of policy");
+        };
+        let h = &self.hierarchy;
+        if stack.is_finished() {
+            bail!("the episode is over: the policy has terminated");
+        }
+        let d = PhpDecider::new(h, &self.cpu.generator, observation);
+        let outcome = match record {
+            None => stack.run_step(h, Guide::Free, &mut { d })?,
+            Some(out) => stack.run_step(h, Guide::Free, &mut Recording { inner: d, out })?,
+        };
+        let (action, arg) = match outcome {
+            StepOutcome::Act { action, arg } => (Some(action), arg),
+            StepOutcome::Finished => (None, None),
+        };
+        Ok(StepResult {
+            action,
+            arg,
+            done: stack.is_finished(),
+            stack: stack.names(h),
+        })
+    }
+
+    /// Fraction of action steps of the annotated traces at which the posterior's MAP call
+    /// stack equals the teacher's; `None` if no trace is annotated.
+    fn structure_recovery(&self, traces: &[Trace]) -> Result<Option<f64>> {
+        struct Fixed<'a>(&'a [Choice], usize);
+        impl Decider for Fixed<'_> {
+            fn decide(&mut self, _: &CallStack, _: &Frame, _: &[bool]) -> Result<Choice> {
+                self.1 += 1;
+                self.0
+                    .get(self.1 - 1)
+                    .copied()
+                    .context("annotation ran out of decisions")
+            }
+        }
+        let (h, cpu) = (&self.hierarchy, &self.cpu);
+        let (mut same, mut total) = (0usize, 0usize);
+        for trace in traces.iter().filter(|t| t.annotation().is_some()) {
+            let choices =
+                crate::policy::replay_annotation(h, trace).map_err(|e| anyhow::anyhow!("{e}"))?;
+            let packed = Packed::new(&[trace], h.num_actions());
+            let ctx = cpu.context(&packed.lstm_inputs, &packed.seqs);
+            let cw = ctx.len() / trace.len();
+            let mut teacher = CallStack::new(h, trace.task(), trace.len());
+            let mut map = CallStack::new(h, trace.task(), trace.len());
+            for t in 0..trace.len() - 1 {
+                let guide = Guide::Observed(trace.action(t));
+                teacher.run_step(h, guide, &mut Fixed(&choices[t], 0))?;
+                let mut d = PhpDecider::new(h, &cpu.posterior, &ctx[t * cw..(t + 1) * cw]);
+                map.run_step(h, guide, &mut d)?;
+                total += 1;
+                let procs = |s: &CallStack| s.frames().iter().map(|f| f.proc).collect::<Vec<_>>();
+                same += usize::from(procs(&teacher) == procs(&map));
+            }
+        }
+        Ok((total > 0).then(|| same as f64 / total as f64))
+    }
+}

@@ -1,0 +1,233 @@
+//! The one list of algorithms, and the [`Algorithm`] name that jobs, policies and the CLI
+//! carry. Adding an algorithm is a module behind [`AlgorithmModule`] and one line in
+//! [`ALGORITHMS`].
+//!
+//! It also holds the one validation of a training configuration, [`TrainConfig::validate`]:
+//! the trainer and the HTTP API both call it.
+
+use std::fmt;
+
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+use super::algorithm::AlgorithmModule;
+use super::api::TrainConfig;
+use super::baselines::{bc_lstm::BcLstmAlgorithm, bc_mlp::BcMlpAlgorithm};
+use super::hvil::HvilAlgorithm;
+use crate::domain::FieldError;
+
+/// Every algorithm, in the order error messages list them.
+pub static ALGORITHMS: &[&dyn AlgorithmModule] =
+    &[&HvilAlgorithm, &BcLstmAlgorithm, &BcMlpAlgorithm];
+
+/// A training method, by name (`"hvil"`, `"bc-lstm"`, `"bc-mlp"` in JSON and on the command
+/// line).
+#[derive(Clone, Copy)]
+pub struct Algorithm(&'static dyn AlgorithmModule);
+
+// The names of the three built-in algorithms, as the enum this type replaced spelled them.
+#[allow(non_upper_case_globals)]
+impl Algorithm {
+    /// Variational inference of control programs (the HVIL paper): needs a hierarchy.
+    pub const Hvil: Algorithm = Algorithm(&HvilAlgorithm);
+    /// End-to-end recurrent baseline: 4-layer 64-unit LSTM with 64-unit MLPs in and out.
+    pub const BcLstm: Algorithm = Algorithm(&BcLstmAlgorithm);
+    /// Reactive baseline: an MLP from (task, observation) to the action.
+    pub const BcMlp: Algorithm = Algorithm(&BcMlpAlgorithm);
+}
+
+impl Algorithm {
+    /// The algorithm of this name.
+    pub fn get(name: &str) -> Option<Algorithm> {
+        ALGORITHMS
+            .iter()
+            .find(|a| a.name() == name)
+            .map(|&a| Algorithm(a))
+    }
+    pub fn name(&self) -> &'static str {
+        self.0.name()
+    }
+    pub fn needs_hierarchy(&self) -> bool {
+        self.0.needs_hierarchy()
+    }
+    /// Whether it trains on a teacher's labels of learner rollouts.
+    pub fn learns_labels(&self) -> bool {
+        self.0.learns_labels()
+    }
+    pub(crate) fn module(&self) -> &'static dyn AlgorithmModule {
+        self.0
+    }
+}
+
+impl PartialEq for Algorithm {
+    fn eq(&self, other: &Self) -> bool {
+        self.name() == other.name()
+    }
+}
+
+impl Eq for Algorithm {}
+
+impl std::hash::Hash for Algorithm {
+    fn hash<H: std::hash::Hasher>(&self, state: &mut H) {
+        self.name().hash(state)
+    }
+}
+
+impl fmt::Debug for Algorithm {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "Algorithm({:?})", self.name())
+    }
+}
+
+impl std::str::FromStr for Algorithm {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Algorithm::get(s).ok_or_else(|| {
+            let names: Vec<&str> = ALGORITHMS.iter().map(|a| a.name()).collect();
+            let expected = match names.split_last() {
+                Some((last, [])) => last.to_string(),
+                Some((last, rest)) => format!("{} or {last}", rest.join(", ")),
+                None => String::new(),
+            };
+            format!("unknown algorithm {s:?} (expected {expected})")
+        })
+    }
+}
+
+impl Serialize for Algorithm {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.name())
+    }
+}
+
+impl<'de> Deserialize<'de> for Algorithm {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let name = String::deserialize(d)?;
+        name.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+impl TrainConfig {
+    /// The one validation of a training configuration: the trainer's limits, then the
+    /// algorithm's own model configuration. Pointers are relative to the configuration
+    /// (`/batch_size`, `/model/php_hidden`).
+    pub fn validate(&self, algorithm: Algorithm) -> Result<(), FieldError> {
+        let bad = |field: &str, msg: String| Err(FieldError::new(format!("/{field}"), msg));
+        let between = |lo: usize, hi: usize| format!("must be between {lo} and {hi}");
+        if self.steps < 1 {
+            return bad("steps", "must be at least 1".into());
+        }
+        if !(1..=TrainConfig::MAX_BATCH_SIZE).contains(&self.batch_size) {
+            return bad("batch_size", between(1, TrainConfig::MAX_BATCH_SIZE));
+        }
+        if self.max_traces == Some(0) {
+            return bad("max_traces", "must be at least 1".into());
+        }
+        if !(0.0..=TrainConfig::MAX_VALIDATION_SPLIT).contains(&self.validation_split) {
+            return bad(
+                "validation_split",
+                format!(
+                    "must be between 0 and {}",
+                    TrainConfig::MAX_VALIDATION_SPLIT
+                ),
+            );
+        }
+        if self.eval_every < 1 {
+            return bad("eval_every", "must be at least 1".into());
+        }
+        if self.checkpoint_every < 1 {
+            return bad("checkpoint_every", "must be at least 1".into());
+        }
+        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
+            return bad("learning_rate", "must be a positive number".into());
+        }
+        if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
+            return bad("weight_decay", "must be zero or positive".into());
+        }
+        if !(1..=TrainConfig::MAX_THREADS).contains(&self.threads) {
+            return bad("threads", between(1, TrainConfig::MAX_THREADS));
+        }
+        if !(1..=TrainConfig::MAX_RESTARTS).contains(&self.restarts) {
+            return bad("restarts", between(1, TrainConfig::MAX_RESTARTS));
+        }
+        algorithm
+            .module()
+            .check_model(self.model.as_ref())
+            .map_err(|e| e.under("/model"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    #[test]
+    fn algorithms_keep_their_names_in_json_and_list_the_registry_when_unknown() {
+        for a in [Algorithm::Hvil, Algorithm::BcLstm, Algorithm::BcMlp] {
+            let v = serde_json::to_value(a).unwrap();
+            assert_eq!(v, json!(a.name()));
+            assert_eq!(serde_json::from_value::<Algorithm>(v).unwrap(), a);
+            assert_eq!(a.name().parse::<Algorithm>().unwrap(), a);
+        }
+        assert_eq!(
+            "bc-gru".parse::<Algorithm>().unwrap_err(),
+            "unknown algorithm \"bc-gru\" (expected hvil, bc-lstm or bc-mlp)"
+        );
+        assert!(Algorithm::Hvil.needs_hierarchy() && !Algorithm::BcMlp.needs_hierarchy());
+    }
+
+    #[test]
+    fn a_config_is_refused_at_the_field_past_its_limit() {
+        let at = |c: TrainConfig, a: Algorithm| c.validate(a).unwrap_err().pointer;
+        let base = TrainConfig::default;
+        assert!(base().validate(Algorithm::Hvil).is_ok());
+        let edge = TrainConfig {
+            batch_size: 1024,
+            validation_split: 0.9,
+            threads: 64,
+            restarts: 16,
+            weight_decay: 0.0,
+            ..base()
+        };
+        assert!(edge.validate(Algorithm::BcMlp).is_ok());
+        let c = |f: fn(&mut TrainConfig)| {
+            let mut c = base();
+            f(&mut c);
+            c
+        };
+        let hvil = Algorithm::Hvil;
+        assert_eq!(at(c(|c| c.batch_size = 1025), hvil), "/batch_size");
+        assert_eq!(
+            at(c(|c| c.validation_split = 0.95), hvil),
+            "/validation_split"
+        );
+        assert_eq!(at(c(|c| c.steps = 0), hvil), "/steps");
+        assert_eq!(at(c(|c| c.threads = 65), hvil), "/threads");
+        assert_eq!(at(c(|c| c.restarts = 0), hvil), "/restarts");
+        assert_eq!(at(c(|c| c.max_traces = Some(0)), hvil), "/max_traces");
+        assert_eq!(
+            at(c(|c| c.learning_rate = f64::NAN), hvil),
+            "/learning_rate"
+        );
+        let model = |m| TrainConfig {
+            model: Some(m),
+            ..base()
+        };
+        assert_eq!(
+            at(model(json!({"php_hidden": -1})), hvil),
+            "/model/php_hidden"
+        );
+        assert_eq!(
+            at(model(json!({"php_hidden": 0})), hvil),
+            "/model/php_hidden"
+        );
+        assert_eq!(at(model(json!({"layers": 2})), hvil), "/model/layers");
+        assert_eq!(
+            at(model(json!({"layers": "2"})), Algorithm::BcLstm),
+            "/model/layers"
+        );
+        assert!(model(json!({"layers": 2}))
+            .validate(Algorithm::BcLstm)
+            .is_ok());
+    }
+}

@@ -1,0 +1,431 @@
+//! The training loop shared by every algorithm: batches drawn with replacement, Adam with
+//! coupled weight decay, validation at intervals with the best model kept, early stopping,
+//! restarts, checkpoints ([`checkpoint`]), progress and cooperative cancel. The algorithm
+//! comes in as a [`Learner`] its module builds.
+
+mod checkpoint;
+
+use std::collections::HashMap;
+use std::time::Instant;
+
+use anyhow::{bail, ensure, Context, Result};
+use candle_core::Tensor;
+use rand::{Rng, SeedableRng};
+
+use super::algorithm::{Learner, LearnerInput};
+use super::api::*;
+use super::feedback::LabelledRollout;
+use super::kernels;
+use super::params::{self, Adam, Params};
+use super::registry::Algorithm;
+use super::trained::{evaluate, Policy, PolicyArtifact, PolicyConfig};
+use crate::domain::{Hierarchy, Schema, Trace};
+use checkpoint::{read_checkpoint, save_checkpoint, Candidate, LoopState};
+
+/// Everything a training run needs.
+pub struct TrainRequest<'a> {
+    pub algorithm: Algorithm,
+    pub schema: &'a Schema,
+    /// Required by an algorithm that needs one (HVIL); ignored by the flat baselines.
+    pub hierarchy: Option<&'a Hierarchy>,
+    pub traces: &'a [Trace],
+    pub config: &'a TrainConfig,
+    /// Resume from this checkpoint instead of starting at step 0.
+    pub resume: Option<&'a Checkpoint>,
+    /// The teacher's labels on learner rollouts (interactive imitation), trained beside the
+    /// traces; only for an algorithm that learns labels (HVIL).
+    pub labelled: &'a [LabelledRollout],
+    /// Initialise the weights from this policy (a DAgger round retrains its predecessor); its
+    /// model sizes replace `config.model`.
+    pub warm_start: Option<&'a PolicyArtifact>,
+}
+
+/// How a training run ended.
+// Returned once per run: the size difference of the variants costs nothing.
+#[allow(clippy::large_enum_variant)]
+pub enum TrainResult {
+    Finished {
+        policy: PolicyArtifact,
+        metrics: TrainMetrics,
+    },
+    Cancelled {
+        step: usize,
+    },
+}
+
+/// The training objective of `learner` over all `n` training items, per item (HVIL: the
+/// negative ELBO estimate; BC: the cross-entropy). Restarts are ranked by it.
+fn objective(learner: &dyn Learner, n: usize) -> Result<f64> {
+    let mut rng = batch_rng(0x0B1E_C71E, 0, 0);
+    let samples = learner.objective_samples();
+    let all: Vec<usize> = (0..n).collect();
+    let mut total = 0.0;
+    for _ in 0..samples {
+        for chunk in all.chunks(8) {
+            total += learner.loss(chunk, &mut rng)?.report;
+        }
+    }
+    Ok(total / (n * samples) as f64)
+}
+
+fn build<'a>(
+    algorithm: Algorithm,
+    schema: &'a Schema,
+    hierarchy: Option<&'a Hierarchy>,
+    traces: Vec<&'a Trace>,
+    labelled: &'a [LabelledRollout],
+    config: &'a TrainConfig,
+) -> Result<Box<dyn Learner + 'a>> {
+    let (params, vb) = Params::seeded(config.seed);
+    algorithm.module().learner(LearnerInput {
+        schema,
+        hierarchy,
+        traces,
+        labelled,
+        model: config.model.as_ref(),
+        params,
+        vb,
+    })
+}
+
+/// A deterministic RNG per batch, so that a resumed run draws what the original would have.
+fn batch_rng(seed: u64, batch: u64, part: u64) -> rand::rngs::StdRng {
+    // SplitMix64 over the three numbers.
+    let mut z = seed
+        .wrapping_add(batch.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+        .wrapping_add(part.wrapping_mul(0xD1B5_4A32_D192_ED03));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    rand::rngs::StdRng::seed_from_u64(z ^ (z >> 31))
+}
+
+type Grads = Vec<Option<Vec<f32>>>;
+
+/// Summed gradients of a batch, its loss and report figure, and the learner's updates.
+struct BatchGrads {
+    grads: Grads,
+    loss: f64,
+    report: f64,
+    updates: Vec<(usize, Vec<f32>)>,
+}
+
+/// Gradients of the summed loss of `batch`, split over `threads` threads.
+fn gradients(
+    learner: &dyn Learner,
+    adam: &Adam,
+    batch: &[usize],
+    threads: usize,
+    seed: u64,
+    batch_no: u64,
+) -> Result<BatchGrads> {
+    let run = |part: &[usize], k: u64| -> Result<BatchGrads> {
+        let _denormals = kernels::flush_denormals();
+        let mut rng = batch_rng(seed, batch_no, k);
+        let out = learner.loss(part, &mut rng)?;
+        let loss = f64::from(out.loss.to_scalar::<f32>()?);
+        let grads = out.loss.backward()?;
+        Ok(BatchGrads {
+            grads: adam.collect(&grads)?,
+            loss,
+            report: out.report,
+            updates: out.updates,
+        })
+    };
+    let threads = threads.clamp(1, batch.len());
+    if threads == 1 {
+        return run(batch, 0);
+    }
+    let chunk = batch.len().div_ceil(threads);
+    let parts: Vec<Result<BatchGrads>> = std::thread::scope(|s| {
+        let handles: Vec<_> = batch
+            .chunks(chunk)
+            .enumerate()
+            .map(|(k, part)| s.spawn(move || run(part, k as u64)))
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("a training thread panicked"))
+            .collect()
+    });
+    let mut iter = parts.into_iter();
+    let mut total = iter.next().expect("at least one part")?;
+    for part in iter {
+        let part = part?;
+        total.loss += part.loss;
+        total.report += part.report;
+        total.updates.extend(part.updates);
+        for (acc, g) in total.grads.iter_mut().zip(part.grads) {
+            match (acc.as_mut(), g) {
+                (Some(a), Some(g)) => a.iter_mut().zip(g).for_each(|(x, y)| *x += y),
+                (None, Some(g)) => *acc = Some(g),
+                (_, None) => {}
+            }
+        }
+    }
+    Ok(total)
+}
+
+/// Splits the traces into training and validation sets, deterministically from the seed.
+fn split<'a>(
+    traces: &'a [Trace],
+    c: &TrainConfig,
+    has_labels: bool,
+) -> Result<(Vec<&'a Trace>, Vec<Trace>)> {
+    let take = c.max_traces.unwrap_or(usize::MAX).min(traces.len());
+    let mut all: Vec<&Trace> = traces[..take].iter().collect();
+    if all.is_empty() {
+        if has_labels {
+            return Ok((all, Vec::new()));
+        }
+        bail!("there are no traces to train on");
+    }
+    let mut n_val = (c.validation_split * all.len() as f64).round() as usize;
+    if c.validation_split > 0.0 && all.len() >= 2 {
+        n_val = n_val.clamp(1, all.len() - 1);
+    } else {
+        n_val = 0;
+    }
+    let mut rng = batch_rng(c.seed, u64::MAX, 7);
+    for i in (1..all.len()).rev() {
+        all.swap(i, rng.random_range(0..=i));
+    }
+    let val = all
+        .split_off(all.len() - n_val)
+        .into_iter()
+        .cloned()
+        .collect();
+    Ok((all, val))
+}
+
+/// The seed of restart `r` (restart 0 uses the configured seed itself).
+fn restart_seed(seed: u64, r: usize) -> u64 {
+    seed.wrapping_add((r as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15))
+}
+
+/// Trains a policy. Blocking and CPU-bound: run it on its own thread.
+///
+/// With `config.restarts > 1` it trains that many models from different seeds, one after the
+/// other, and keeps the one with the best validation score, or, without a validation split,
+/// the lowest training objective (the negative ELBO for HVIL): latent-structure models have
+/// local optima, and the objective on the training demos alone tells them apart.
+pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<TrainResult> {
+    let _denormals = kernels::flush_denormals();
+    let c = req.config;
+    c.validate(req.algorithm)
+        .map_err(|e| anyhow::anyhow!("config{}: {}", e.pointer, e.message))?;
+    let (train_set, validation) = split(req.traces, c, !req.labelled.is_empty())?;
+    // Labelled rollouts always train: validation is on demonstrations only.
+    let n_train = train_set.len() + req.labelled.len();
+    let model_override;
+    let c = match req.warm_start {
+        Some(ws) => {
+            ensure!(
+                ws.config.algorithm == req.algorithm,
+                "warm_start: the policy was trained with {}, not {}",
+                ws.config.algorithm.name(),
+                req.algorithm.name()
+            );
+            ensure!(
+                ws.config.schema == *req.schema
+                    && ws.config.hierarchy.as_ref() == req.hierarchy.map(|h| h.spec()),
+                "warm_start: the policy's schema or hierarchy differs from the dataset's"
+            );
+            // The warm policy's sizes win: its weights must fit the model.
+            model_override = TrainConfig {
+                model: Some(ws.config.model.clone()),
+                ..c.clone()
+            };
+            &model_override
+        }
+        None => c,
+    };
+    let warm = match req.warm_start {
+        Some(ws) => Some(
+            params::from_safetensors(&ws.weights)
+                .context("warm_start weights")?
+                .0,
+        ),
+        None => None,
+    };
+    let total_steps = c.steps * c.restarts;
+    let mut resume = match req.resume {
+        Some(ckpt) => Some(read_checkpoint(ckpt)?),
+        None => None,
+    };
+    let first = resume.as_ref().map_or(0, |r| r.restart);
+    let mut chosen: Option<Candidate> = resume.as_mut().and_then(|r| r.candidate.take());
+    let started = Instant::now();
+    let start_step = first * c.steps + resume.as_ref().map_or(0, |r| r.state_step());
+    let mut stop = StopReason::Completed;
+    let (mut loss, mut kl) = (f64::NAN, f64::NAN);
+    let mut steps_done = 0;
+    let mut model_config = serde_json::Value::Null;
+    for r in first..c.restarts {
+        let cfg = TrainConfig {
+            seed: restart_seed(c.seed, r),
+            ..c.clone()
+        };
+        let learner = build(
+            req.algorithm,
+            req.schema,
+            req.hierarchy,
+            train_set.clone(),
+            req.labelled,
+            &cfg,
+        )?;
+        if let Some(w) = &warm {
+            learner
+                .params()
+                .load(w)
+                .context("warm_start: the policy's weights do not fit the model")?;
+        }
+        model_config = learner.model_config();
+        let mut adam = Adam::new(learner.params(), c.learning_rate, c.weight_decay);
+        let mut st = match resume.take() {
+            Some(saved) => saved.restore(learner.as_ref(), &mut adam)?,
+            None => LoopState::default(),
+        };
+        let artifact = |tensors: &HashMap<String, Tensor>| -> Result<PolicyArtifact> {
+            Ok(PolicyArtifact {
+                config: PolicyConfig {
+                    algorithm: req.algorithm,
+                    schema: req.schema.clone(),
+                    hierarchy: req.hierarchy.map(|h| h.spec().clone()),
+                    model: learner.model_config(),
+                },
+                weights: params::to_safetensors(tensors, None)?,
+            })
+        };
+        let offset = r * c.steps;
+        while st.step < c.steps {
+            let b = c.batch_size.min(c.steps - st.step);
+            let mut rng = batch_rng(cfg.seed, st.batches, u64::MAX);
+            let batch: Vec<usize> = (0..b).map(|_| rng.random_range(0..n_train)).collect();
+            let g = gradients(
+                learner.as_ref(),
+                &adam,
+                &batch,
+                c.threads,
+                cfg.seed,
+                st.batches,
+            )?;
+            ensure!(
+                g.loss.is_finite(),
+                "the loss diverged (not finite) at step {}",
+                st.step
+            );
+            adam.step_with(&g.grads)?;
+            learner.apply(g.updates);
+            let before = st.step;
+            st.step += b;
+            st.batches += 1;
+            (loss, kl) = (g.loss / b as f64, g.report / b as f64);
+
+            let crossed = |every: usize| before / every != st.step / every || st.step == c.steps;
+            if !validation.is_empty() && crossed(c.eval_every) {
+                let now = learner.params().tensors();
+                let policy = Policy::load(&artifact(&now)?)?;
+                let score = evaluate(&policy, &validation)?.exact_match;
+                st.last_validation = Some(score);
+                if st.best_score.is_none_or(|b| score > b) {
+                    st.best_score = Some(score);
+                    st.best = Some(now);
+                    st.best_step = offset + st.step;
+                    st.stale_validations = 0;
+                } else {
+                    st.stale_validations += 1;
+                }
+                if score >= 1.0 {
+                    stop = StopReason::PerfectValidation;
+                } else if c.patience > 0 && st.stale_validations >= c.patience {
+                    stop = StopReason::Plateau;
+                }
+            }
+            let global = offset + st.step;
+            let elapsed = started.elapsed().as_secs_f64().max(1e-9);
+            let rate = (global - start_step) as f64 / elapsed;
+            let best_validation = match (&chosen, st.best_score) {
+                (Some(ch), Some(s)) => Some(ch.validation.unwrap_or(0.0).max(s)),
+                (Some(ch), None) => ch.validation,
+                (None, s) => s,
+            };
+            let progress = Progress {
+                step: global,
+                total_steps,
+                loss,
+                kl,
+                validation_exact_match: st.last_validation,
+                best_validation_exact_match: best_validation,
+                traces_per_second: rate,
+                eta_seconds: (total_steps - global) as f64 / rate.max(1e-9),
+            };
+            match observer.progress(&progress) {
+                Control::Continue => {}
+                Control::Cancel => return Ok(TrainResult::Cancelled { step: global }),
+                Control::Suspend => {
+                    let ckpt =
+                        save_checkpoint(r, &st, learner.as_ref(), &adam, chosen.as_ref(), c.steps)?;
+                    observer.checkpoint(&ckpt)?;
+                    return Ok(TrainResult::Cancelled { step: global });
+                }
+            }
+            if stop != StopReason::Completed {
+                break;
+            }
+            if crossed(c.checkpoint_every) && st.step < c.steps {
+                let ckpt =
+                    save_checkpoint(r, &st, learner.as_ref(), &adam, chosen.as_ref(), c.steps)?;
+                observer.checkpoint(&ckpt)?;
+            }
+        }
+        steps_done = offset + st.step;
+        let candidate = Candidate {
+            objective: if c.restarts > 1 {
+                objective(learner.as_ref(), n_train)?
+            } else {
+                0.0
+            },
+            validation: st.best_score,
+            best_step: if st.best.is_some() {
+                st.best_step
+            } else {
+                offset + st.step
+            },
+            tensors: st.best.take().unwrap_or_else(|| learner.params().tensors()),
+        };
+        if chosen.as_ref().is_none_or(|ch| candidate.beats(ch)) {
+            chosen = Some(candidate);
+        }
+        if stop == StopReason::PerfectValidation {
+            break;
+        }
+        if stop == StopReason::Plateau && r + 1 < c.restarts {
+            stop = StopReason::Completed;
+        }
+    }
+    let chosen = chosen.context("no restart ran")?;
+    let seconds = started.elapsed().as_secs_f64();
+    Ok(TrainResult::Finished {
+        policy: PolicyArtifact {
+            config: PolicyConfig {
+                algorithm: req.algorithm,
+                schema: req.schema.clone(),
+                hierarchy: req.hierarchy.map(|h| h.spec().clone()),
+                model: model_config,
+            },
+            weights: params::to_safetensors(&chosen.tensors, None)?,
+        },
+        metrics: TrainMetrics {
+            steps: steps_done,
+            stop_reason: stop,
+            train_traces: n_train,
+            validation_traces: validation.len(),
+            validation_exact_match: chosen.validation,
+            best_step: chosen.best_step,
+            final_loss: loss,
+            final_kl: kl,
+            seconds,
+            traces_per_second: (steps_done - start_step) as f64 / seconds.max(1e-9),
+        },
+    })
+}
