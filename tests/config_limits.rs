@@ -44,7 +44,7 @@ fn train_config_properties() -> Map<String, Value> {
 fn config(field: &str, value: Value) -> Value {
     let mut c = json!({"steps": 8, "seed": 1});
     // A full batch of the largest size: as many steps as the batch holds.
-    if field == "batch_size" {
+    if field == "batch_size" && value.as_i64() > Some(8) {
         c["steps"] = value.clone();
     }
     c[field] = value;
