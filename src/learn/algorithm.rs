@@ -170,23 +170,42 @@ pub fn at_least_one(sizes: &[(&str, usize)]) -> Result<(), FieldError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::learn::hvil::HvilConfig;
+    use serde::Deserialize;
     use serde_json::json;
+
+    #[derive(Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(default, deny_unknown_fields)]
+    struct Sizes {
+        hidden: usize,
+        layers: usize,
+    }
+
+    impl Default for Sizes {
+        fn default() -> Self {
+            Sizes {
+                hidden: 16,
+                layers: 2,
+            }
+        }
+    }
 
     #[test]
     fn a_model_configuration_names_the_field_it_refuses() {
-        let at = |v: serde_json::Value| parse_model::<HvilConfig>(Some(&v)).unwrap_err().pointer;
-        assert_eq!(at(json!({"php_hidden": -1})), "/php_hidden");
-        assert_eq!(at(json!({"php_hidden": "16"})), "/php_hidden");
-        assert_eq!(at(json!({"phphidden": 16})), "/phphidden");
+        let at = |v: serde_json::Value| parse_model::<Sizes>(Some(&v)).unwrap_err().pointer;
+        assert_eq!(at(json!({"hidden": -1})), "/hidden");
+        assert_eq!(at(json!({"hidden": "16"})), "/hidden");
+        assert_eq!(at(json!({"hiden": 16})), "/hiden");
         assert_eq!(at(json!([16])), "");
-        let c: HvilConfig = parse_model(Some(&json!({"lstm_hidden": 8}))).unwrap();
-        assert_eq!((c.php_hidden, c.lstm_hidden), (16, 8));
+        let c: Sizes = parse_model(Some(&json!({"layers": 8}))).unwrap();
         assert_eq!(
-            parse_model::<HvilConfig>(None).unwrap(),
-            HvilConfig::default()
+            c,
+            Sizes {
+                hidden: 16,
+                layers: 8
+            }
         );
-        let e = at_least_one(&[("php_hidden", 3), ("lstm_hidden", 0)]).unwrap_err();
-        assert_eq!(e.pointer, "/lstm_hidden");
+        assert_eq!(parse_model::<Sizes>(None).unwrap(), Sizes::default());
+        let e = at_least_one(&[("hidden", 3), ("layers", 0)]).unwrap_err();
+        assert_eq!(e.pointer, "/layers");
     }
 }

@@ -275,3 +275,67 @@ pub fn evaluate(policy: &Policy, traces: &[Trace]) -> Result<Evaluation> {
         structure_recovery,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::envs::bubblesort;
+    use crate::learn::{train, NoObserver, TrainConfig, TrainRequest, TrainResult};
+
+    fn policy(algorithm: Algorithm) -> Policy {
+        let schema = bubblesort::schema();
+        let h = bubblesort::hierarchy();
+        let traces = bubblesort::generate(2, 1);
+        let config = TrainConfig {
+            steps: 2,
+            ..TrainConfig::default()
+        };
+        let req = TrainRequest {
+            algorithm,
+            schema: &schema,
+            hierarchy: Some(&h),
+            traces: &traces,
+            config: &config,
+            resume: None,
+            labelled: &[],
+            warm_start: None,
+        };
+        match train(req, &mut NoObserver).unwrap() {
+            TrainResult::Finished { policy, .. } => Policy::load(&policy).unwrap(),
+            TrainResult::Cancelled { .. } => panic!("cancelled"),
+        }
+    }
+
+    fn pointer(e: anyhow::Error) -> Option<String> {
+        e.downcast::<FieldError>().ok().map(|f| f.pointer)
+    }
+
+    #[test]
+    fn bad_tasks_and_observations_are_field_errors_and_other_step_failures_are_not() {
+        for algorithm in [Algorithm::Hvil, Algorithm::BcLstm, Algorithm::BcMlp] {
+            let p = policy(algorithm);
+            let (td, od) = (
+                p.config().schema.task_dim(),
+                p.config().schema.observation_dim(),
+            );
+            let at = |e| pointer(e).unwrap_or_else(|| panic!("{algorithm:?}: not a FieldError"));
+            assert_eq!(at(p.start(&vec![1.0; td + 1]).unwrap_err()), "/task");
+            let mut task = vec![1.0; td];
+            task[0] = f32::NAN;
+            assert_eq!(at(p.start(&task).unwrap_err()), "/task/0");
+            let mut state = p.start(&vec![3.0; td]).unwrap();
+            assert_eq!(at(p.step(&mut state, &[0.0]).unwrap_err()), "/observation");
+            let mut obs = vec![0.0; od];
+            obs[3] = f32::INFINITY;
+            assert_eq!(at(p.step(&mut state, &obs).unwrap_err()), "/observation/3");
+            // A state of another kind of policy is the caller's state, not a field of the step.
+            let other = match state {
+                RolloutState::Reactive { .. } => policy(Algorithm::BcLstm),
+                _ => policy(Algorithm::BcMlp),
+            };
+            let mut foreign = other.start(&vec![3.0; td]).unwrap();
+            let e = p.step(&mut foreign, &vec![0.0; od]).unwrap_err();
+            assert!(pointer(e).is_none(), "{algorithm:?}");
+        }
+    }
+}

@@ -38,6 +38,8 @@ fn opt_str(v: Option<f64>) -> String {
     v.map_or(String::new(), |v| v.to_string())
 }
 
+/// A checkpoint of restart `restart` where its loop stands (`st`), with the kept model of the
+/// earlier restarts (`chosen`).
 pub(super) fn save_checkpoint(
     restart: usize,
     st: &LoopState,
@@ -105,6 +107,7 @@ pub(super) struct SavedRun {
     meta: HashMap<String, String>,
 }
 
+/// Reads a checkpoint back (what [`save_checkpoint`] wrote).
 pub(super) fn read_checkpoint(ckpt: &Checkpoint) -> Result<SavedRun> {
     let (tensors, meta) =
         params::from_safetensors(&ckpt.bytes).context("reading the checkpoint")?;

@@ -68,6 +68,8 @@ fn objective(learner: &dyn Learner, n: usize) -> Result<f64> {
     Ok(total / (n * samples) as f64)
 }
 
+/// The learner of one restart, built by the algorithm's module from weights drawn from
+/// `config.seed`.
 fn build<'a>(
     algorithm: Algorithm,
     schema: &'a Schema,
