@@ -1,5 +1,5 @@
 //! What an algorithm is to the rest of the learning core: one module behind
-//! [`AlgorithmModule`], listed once in [`super::registry`].
+//! [`AlgorithmModule`], listed once in the registry ([`super::ALGORITHMS`]).
 //!
 //! An algorithm checks its own model configuration (`config.model`), builds a [`Learner`] for
 //! the shared training loop (parameters, a loss per batch, running state for checkpoints), and

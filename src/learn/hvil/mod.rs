@@ -13,9 +13,9 @@
 //! call stacks are known, every decision's inputs are known, so each procedure's `p` and `q`
 //! logits for all its decisions are one matmul each, and the loss a handful of tensor ops.
 //!
-//! The seams: [`model`] (the networks), [`sampling`] (call stacks from the posterior),
-//! [`loss`] (the surrogate and the labels' loss); this module is the [`HvilAlgorithm`] algorithm the
-//! registry lists (its learner), [`serve`] its served model.
+//! The seams: `model` (the networks), `sampling` (call stacks from the posterior), `loss` (the
+//! surrogate and the labels' loss), `serve` (the served model); this module is the
+//! [`HvilAlgorithm`] the registry lists, and its learner.
 
 mod loss;
 mod model;

@@ -214,7 +214,7 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
     let _denormals = kernels::flush_denormals();
     let c = req.config;
     c.validate(req.algorithm)
-        .map_err(|e| anyhow::anyhow!("config{}: {}", e.pointer, e.message))?;
+        .map_err(|e| anyhow::anyhow!("config{}: {}", e.pointer.replace('/', "."), e.message))?;
     let (train_set, validation) = split(req.traces, c, !req.labelled.is_empty())?;
     // Labelled rollouts always train: validation is on demonstrations only.
     let n_train = train_set.len() + req.labelled.len();
