@@ -194,13 +194,15 @@ paths:
               schema: {type: string}
         "304":
           description: Unchanged since the `If-None-Match` ETag.
-  /dashboard/envs/bubblesort.js:
+  /dashboard/envs/{module}:
     get:
       tags: [dashboard]
-      operationId: dashboardEnvBubblesort
+      operationId: dashboardEnvModule
       summary: >-
-        The rollout viewer's drawing module for the BubbleSort environment (each built-in
-        environment with a drawing module has one at `/dashboard/envs/<preset>.js`).
+        The rollout viewer's drawing module of a built-in environment, `<preset>.js` (e.g.
+        `bubblesort.js`), loaded by the page for datasets of that environment.
+      parameters:
+        - {name: module, in: path, required: true, schema: {type: string}}
       security: []
       x-scope: none
       responses:
@@ -214,6 +216,7 @@ paths:
               schema: {type: string}
         "304":
           description: Unchanged since the `If-None-Match` ETag.
+        "404": {$ref: "#/components/responses/Problem"}
   /v1/datasets:
     get:
       tags: [datasets]

@@ -424,7 +424,7 @@ impl super::Environment for BubbleSort {
     fn generate(&self, count: usize, seed: u64, noise: f64) -> Vec<Trace> {
         generate_noisy(count, seed, noise)
     }
-    fn teaching(&self, seed: u64) -> Box<dyn crate::learn::interactive::Teaching> {
+    fn teaching(&self, seed: u64) -> Box<dyn crate::learn::rollout::Teaching> {
         Box::new(Teaching::new(seed))
     }
     fn instances(&self, count: usize, seed: u64) -> Vec<super::Instance> {
@@ -442,7 +442,7 @@ impl super::Environment for BubbleSort {
             .collect()
     }
     fn dashboard_module(&self) -> Option<&'static str> {
-        Some(include_str!("../http/dashboard/envs/bubblesort.js"))
+        Some(include_str!("bubblesort.js"))
     }
 }
 

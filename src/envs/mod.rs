@@ -7,7 +7,7 @@
 //! [`REGISTRY`]; the HTTP layer, the jobs and the CLI only ever reach it through [`get`].
 
 use crate::domain::{Hierarchy, HierarchySpec, Schema, Trace};
-use crate::learn::interactive::{Episode, Expert, Teaching};
+use crate::learn::rollout::{Episode, Expert, Teaching};
 
 pub mod bubblesort;
 

@@ -54,37 +54,36 @@ static APP_JS: Asset = asset!("app.js", "text/javascript; charset=utf-8");
 static STYLE_CSS: Asset = asset!("style.css", "text/css; charset=utf-8");
 static FAVICON: Asset = asset!("favicon.svg", "image/svg+xml");
 
-/// The environments' drawing modules, each with its route.
+/// The environments' drawing modules by file name (`<preset>.js`), built from the registry.
 static ENV_MODULES: LazyLock<Vec<(String, Asset)>> = LazyLock::new(|| {
     crate::envs::all()
         .iter()
         .filter_map(|env| {
             let js = env.dashboard_module()?;
             Some((
-                format!("/dashboard/envs/{}.js", env.name()),
+                format!("{}.js", env.name()),
                 Asset::new(js.as_bytes(), "text/javascript; charset=utf-8"),
             ))
         })
         .collect()
 });
 
-/// The routes of the environments' drawing modules.
-pub fn env_module_routes() -> impl Iterator<Item = &'static str> {
-    ENV_MODULES.iter().map(|(route, _)| route.as_str())
-}
-
-/// Whether `path` is the route of an environment's drawing module.
-pub fn is_env_module(path: &str) -> bool {
-    ENV_MODULES.iter().any(|(route, _)| route == path)
-}
-
-/// The handler of the environment drawing module served at `route`.
-pub fn env_module(route: &str) -> axum::routing::MethodRouter<super::AppState> {
+/// `GET /dashboard/envs/{module}`: the drawing module of the environment `module` names
+/// (`bubblesort.js`); 404 for an environment without one.
+pub async fn env_module(
+    axum::extract::Path(module): axum::extract::Path<String>,
+    headers: HeaderMap,
+) -> Result<Response, crate::error::ApiError> {
     let (_, asset) = ENV_MODULES
         .iter()
-        .find(|(r, _)| r == route)
-        .expect("a route of env_module_routes");
-    axum::routing::get(move |headers: HeaderMap| async move { serve(asset, &headers) })
+        .find(|(file, _)| *file == module)
+        .ok_or_else(|| {
+            crate::error::ApiError::not_found(format!(
+                "no environment drawing module {module:?} (known: {})",
+                crate::envs::quoted_names()
+            ))
+        })?;
+    Ok(serve(asset, &headers))
 }
 
 fn serve(asset: &Asset, request: &HeaderMap) -> Response {
@@ -160,7 +159,6 @@ mod tests {
         // The environments' modules are loaded by app.js, for the datasets that need them.
         let app = std::str::from_utf8(APP_JS.body).unwrap();
         assert!(app.contains("/dashboard/envs/"));
-        assert!(env_module_routes().all(|r| r.starts_with("/dashboard/envs/")));
         // The CSP forbids inline script and style: the page must not rely on them.
         assert!(!html.contains("<script>") && !html.contains("style="));
         assert!(!html.contains("http://") && !html.contains("https://"));
@@ -181,17 +179,17 @@ mod tests {
     fn every_environment_module_is_served_and_the_generic_script_names_none() {
         let app = std::str::from_utf8(APP_JS.body).unwrap().to_lowercase();
         for env in crate::envs::all() {
-            let route = format!("/dashboard/envs/{}.js", env.name());
-            assert_eq!(env.dashboard_module().is_some(), is_env_module(&route));
+            let file = format!("{}.js", env.name());
+            let served = ENV_MODULES.iter().find(|(f, _)| *f == file);
+            assert_eq!(env.dashboard_module().is_some(), served.is_some());
             assert!(!app.contains(env.name()), "app.js names {}", env.name());
-        }
-        for route in env_module_routes() {
-            let (_, asset) = ENV_MODULES.iter().find(|(r, _)| r == route).unwrap();
-            let js = std::str::from_utf8(asset.body).unwrap();
-            assert!(
-                js.contains("hiltEnvs.register("),
-                "{route} does not register itself"
-            );
+            if let Some((_, asset)) = served {
+                let js = std::str::from_utf8(asset.body).unwrap();
+                assert!(
+                    js.contains(&format!("hiltEnvs.register({:?}", env.name())),
+                    "{file} does not register itself"
+                );
+            }
         }
     }
 }

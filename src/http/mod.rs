@@ -1,7 +1,7 @@
 //! The HTTP API v1 (axum): one module per resource, one [`AppState`].
 //!
 //! Every error is `application/problem+json` ([`crate::error::ApiError`]). Every route except
-//! the health, metrics and spec routes and the dashboard's static assets ([`is_public`]) needs
+//! the health, metrics and spec routes and the dashboard's static assets ([`PUBLIC`]) needs
 //! `Authorization: Bearer <token>` with a scope that covers it ([`required_scope`]).
 
 pub mod auth;
@@ -113,7 +113,7 @@ impl std::ops::Deref for AppState {
 
 /// Routes that need no token and are never refused for load (probes, scrapes, the spec, and
 /// the dashboard's static assets: the page itself asks for a token).
-pub const PUBLIC: [&str; 8] = [
+pub const PUBLIC: [&str; 9] = [
     "/healthz",
     "/readyz",
     "/metrics",
@@ -122,12 +122,8 @@ pub const PUBLIC: [&str; 8] = [
     "/dashboard/app.js",
     "/dashboard/style.css",
     "/dashboard/favicon.svg",
+    "/dashboard/envs/{module}",
 ];
-
-/// Whether the route `path` is public: one of [`PUBLIC`], or an environment's dashboard module.
-pub fn is_public(path: &str) -> bool {
-    PUBLIC.contains(&path) || dashboard::is_env_module(path)
-}
 
 /// The scope a route needs; `None` for the public routes.
 pub fn required_scope(method: &Method, path: &str) -> Option<Scope> {
@@ -140,7 +136,7 @@ pub fn required_scope(method: &Method, path: &str) -> Option<Scope> {
         "/v1/sessions/{id}",
         "/v1/sessions/batch",
     ];
-    if is_public(path) {
+    if PUBLIC.contains(&path) {
         None
     } else if path.starts_with("/v1/tokens") {
         Some(Scope::Admin)
@@ -171,12 +167,6 @@ impl Routes {
         self.router = self.router.route(path, mr);
         self
     }
-    /// `GET /dashboard/envs/<name>.js` for every environment with a dashboard module.
-    fn env_modules(self) -> Self {
-        dashboard::env_module_routes().fold(self, |r, path| {
-            r.at(path, &[Method::GET], dashboard::env_module(path))
-        })
-    }
 }
 
 /// Every `(method, path)` the API serves, in axum's `{param}` syntax.
@@ -195,7 +185,11 @@ fn routes() -> Routes {
         .at("/dashboard/app.js", &[M::GET], get(dashboard::app_js))
         .at("/dashboard/style.css", &[M::GET], get(dashboard::style_css))
         .at("/dashboard/favicon.svg", &[M::GET], get(dashboard::favicon))
-        .env_modules()
+        .at(
+            "/dashboard/envs/{module}",
+            &[M::GET],
+            get(dashboard::env_module),
+        )
         .at(
             "/v1/datasets",
             &[M::GET, M::POST],
@@ -302,7 +296,7 @@ async fn guard(State(state): State<AppState>, req: Request, next: Next) -> Respo
     let public = req
         .extensions()
         .get::<MatchedPath>()
-        .is_some_and(|p| is_public(p.as_str()));
+        .is_some_and(|p| PUBLIC.contains(&p.as_str()));
     let _permit = if public {
         None
     } else {

@@ -148,7 +148,7 @@ async fn prepare(jobs: &Jobs, job: &JobRow) -> anyhow::Result<Prepared> {
     if let Some(c) = &resume {
         tracing::info!(job = job.id, step = c.step, "resuming from checkpoint");
     }
-    let labelled = if algorithm == Algorithm::Hvil {
+    let labelled = if algorithm.learns_labels() {
         crate::store::feedback::labelled(&jobs.db.reader, job.dataset_id).await?
     } else {
         Vec::new()

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 use rand::RngCore;
 
 use super::{Error, Loaded, Result, StepAnswer};
-use crate::learn::interactive::{Rollout, RolloutStep};
+use crate::learn::rollout::{Rollout, RolloutStep};
 use crate::learn::{RolloutState, StepResult};
 use crate::policy::executor::RecordedDecision;
 

@@ -10,7 +10,7 @@ use serde_json::json;
 use super::{block_on, Client, Connection};
 use crate::cli::gen::env_arg;
 use crate::envs::{Environment, Instance};
-use crate::learn::interactive::{Rollout, RolloutStep};
+use crate::learn::rollout::{Rollout, RolloutStep};
 
 #[derive(Args, Debug)]
 pub struct RolloutArgs {
