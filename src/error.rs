@@ -124,26 +124,26 @@ impl ApiError {
     }
 
     /// The problem object.
+    pub fn problem(&self) -> crate::wire::Problem {
+        crate::wire::Problem {
+            kind: format!("urn:hilt:problem:{}", self.kind),
+            title: self.title().to_string(),
+            status: self.status.as_u16(),
+            detail: self.detail.clone(),
+            pointer: self.pointer.clone(),
+            errors: self.pointer.as_ref().map(|p| {
+                vec![crate::wire::FieldProblem {
+                    pointer: p.clone(),
+                    detail: self.detail.clone(),
+                }]
+            }),
+            extensions: self.extensions.clone(),
+        }
+    }
+
+    /// The problem object as JSON.
     pub fn body(&self) -> Value {
-        let mut body = Map::new();
-        body.insert(
-            "type".into(),
-            json!(format!("urn:hilt:problem:{}", self.kind)),
-        );
-        body.insert("title".into(), json!(self.title()));
-        body.insert("status".into(), json!(self.status.as_u16()));
-        body.insert("detail".into(), json!(self.detail));
-        if let Some(p) = &self.pointer {
-            body.insert("pointer".into(), json!(p));
-            body.insert(
-                "errors".into(),
-                json!([{ "pointer": p, "detail": self.detail }]),
-            );
-        }
-        for (k, v) in &self.extensions {
-            body.insert(k.clone(), v.clone());
-        }
-        Value::Object(body)
+        serde_json::to_value(self.problem()).expect("a problem serialises")
     }
 }
 
@@ -160,7 +160,7 @@ impl std::error::Error for ApiError {}
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        let body = serde_json::to_vec(&self.body()).expect("a problem serialises");
+        let body = serde_json::to_vec(&self.problem()).expect("a problem serialises");
         let mut res = (self.status, body).into_response();
         let h = res.headers_mut();
         h.insert(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));

@@ -4,7 +4,10 @@
 //! - [`envs`]: built-in environments and teachers (BubbleSort).
 //! - [`policy`]: the call-stack executor shared by training, evaluation and serving.
 //! - [`learn`]: candle models, losses and the training loop.
+//! - [`bench`]: the `hilt bench` harnesses (training, serving and queue throughput).
+//! - [`wire`]: the request and response bodies of the HTTP API, and its typed client.
 
+pub mod bench;
 pub mod cli;
 pub mod config;
 pub mod domain;
@@ -15,3 +18,4 @@ pub mod jobs;
 pub mod learn;
 pub mod policy;
 pub mod store;
+pub mod wire;

@@ -317,9 +317,10 @@ async fn sigterm_lets_an_in_flight_upload_finish_and_closes_a_stalled_one_at_the
             .post(format!("{}/v1/datasets/{ds}/traces", api.url))
             .bearer_auth(ADMIN)
             .header("content-type", "application/x-ndjson")
-            .body(reqwest::Body::wrap_stream(
-                tokio_stream::wrappers::ReceiverStream::new(rx),
-            ));
+            .body(reqwest::Body::wrap_stream(futures::stream::unfold(
+                rx,
+                |mut rx| async move { rx.recv().await.map(|chunk| (chunk, rx)) },
+            )));
         (tokio::spawn(req.send()), tx)
     };
     // One upload is half sent, another will never finish.

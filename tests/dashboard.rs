@@ -286,8 +286,36 @@ async fn curve(b: &Browser, id: i64) -> (String, u64) {
     (v[0].as_str().unwrap().to_string(), v[1].as_u64().unwrap())
 }
 
+/// Whether Chromium and chromedriver are installed. Without them the browser test is skipped
+/// with a loud line on stderr (the README's `cargo test --release` passes on a fresh machine),
+/// unless `HILT_REQUIRE_BROWSER=1` (set by `.ci/run` once it has installed them) makes it fail.
+fn browser_installed() -> bool {
+    let missing: Vec<&str> = [CHROMIUM, CHROMEDRIVER]
+        .into_iter()
+        .filter(|bin| !Path::new(bin).exists())
+        .collect();
+    if missing.is_empty() {
+        return true;
+    }
+    assert!(
+        std::env::var("HILT_REQUIRE_BROWSER").as_deref() != Ok("1"),
+        "HILT_REQUIRE_BROWSER=1 but {} is missing: the dashboard test needs Debian's Chromium \
+         and its driver (apt-get install -y chromium chromium-driver; .ci/run installs them)",
+        missing.join(" and ")
+    );
+    eprintln!(
+        "SKIPPED: tests/dashboard.rs needs {CHROMIUM} and {CHROMEDRIVER} \
+         (apt-get install chromium chromium-driver); {} is missing",
+        missing.join(" and ")
+    );
+    false
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_newcomer_signs_in_watches_a_job_curve_grow_and_replays_a_rollout_step_by_step() {
+    if !browser_installed() {
+        return;
+    }
     let s = start().await;
     // Arrays of 2 to 5 values: a job on them trains long enough to watch, and learns visibly.
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(1);

@@ -473,9 +473,10 @@ fn stalled_upload(s: &TestServer, ds: i64) -> Stalled {
         .post(format!("{}/v1/datasets/{ds}/traces", s.url))
         .bearer_auth(ADMIN)
         .header("content-type", "application/x-ndjson")
-        .body(reqwest::Body::wrap_stream(
-            tokio_stream::wrappers::ReceiverStream::new(rx),
-        ));
+        .body(reqwest::Body::wrap_stream(futures::stream::unfold(
+            rx,
+            |mut rx| async move { rx.recv().await.map(|chunk| (chunk, rx)) },
+        )));
     (tokio::spawn(req.send()), tx)
 }
 

@@ -1,8 +1,5 @@
 //! The `hilt` command line: one binary for the service, its client and the learning tools.
 
-mod bench_serve;
-mod bench_train;
-mod bench_workers;
 mod client;
 mod experiment;
 mod gen;
@@ -67,13 +64,13 @@ pub enum Experiment {
 #[derive(Subcommand, Debug)]
 pub enum Bench {
     /// Training throughput of each algorithm on BubbleSort at batch 4.
-    Train(bench_train::BenchTrainArgs),
+    Train(crate::bench::train::BenchTrainArgs),
     /// Rollout step latency and throughput at 1, 16 and 64 sessions, beside a bare route,
     /// and the upload rate of 1,000 traces, on a server on loopback.
-    Serve(bench_serve::BenchServeArgs),
+    Serve(crate::bench::serve::BenchServeArgs),
     /// Queue throughput in jobs per minute with 1, 2 and 4 `hilt worker` processes sharing
     /// one store (SQLite, or PostgreSQL with --database-url), beside a serving-only server.
-    Workers(bench_workers::BenchWorkersArgs),
+    Workers(crate::bench::workers::BenchWorkersArgs),
 }
 
 /// Runs the parsed command line.
@@ -82,9 +79,9 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Gen(args) => gen::run(args),
         Command::Experiment(Experiment::Bubblesort(args)) => experiment::run(args),
         Command::Experiment(Experiment::Interactive(args)) => interactive::run(args),
-        Command::Bench(Bench::Train(args)) => bench_train::run(args),
-        Command::Bench(Bench::Serve(args)) => bench_serve::run(args),
-        Command::Bench(Bench::Workers(args)) => bench_workers::run(args),
+        Command::Bench(Bench::Train(args)) => crate::bench::train::run(args),
+        Command::Bench(Bench::Serve(args)) => crate::bench::serve::run(args),
+        Command::Bench(Bench::Workers(args)) => crate::bench::workers::run(args),
         Command::Serve(args) => serve::run(args),
         Command::Worker(args) => worker::run(args),
         Command::Token(args) => token::run(args),

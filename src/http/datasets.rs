@@ -4,7 +4,7 @@ use axum::extract::State;
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use serde_json::{json, Value};
+use serde_json::Value;
 
 use super::extract::{JsonBody, Pagination, PathId, Query};
 use super::{AppState, Page};
@@ -13,19 +13,20 @@ use crate::envs::bubblesort;
 use crate::error::{pointer_of, ApiError, ApiResult};
 use crate::store::datasets::{self, DatasetRow};
 use crate::store::rfc3339;
+use crate::wire::Dataset;
 
 pub const MAX_NAME_CHARS: usize = 200;
 
-pub fn to_json(d: &DatasetRow) -> Value {
-    let mut v = serde_json::to_value(&d.schema).expect("a schema serialises");
-    let o = v.as_object_mut().expect("a schema is an object");
-    o.insert("id".into(), json!(d.id));
-    o.insert("name".into(), json!(d.name));
-    o.insert("trace_count".into(), json!(d.trace_count));
-    o.insert("step_count".into(), json!(d.step_count));
-    o.insert("annotated_count".into(), json!(d.annotated_count));
-    o.insert("created_at".into(), json!(rfc3339(d.created_at)));
-    v
+pub fn to_json(d: &DatasetRow) -> Dataset {
+    Dataset {
+        id: d.id,
+        name: d.name.clone(),
+        schema: d.schema.clone(),
+        trace_count: d.trace_count,
+        step_count: d.step_count,
+        annotated_count: d.annotated_count,
+        created_at: rfc3339(d.created_at),
+    }
 }
 
 /// Reads `{name, observation_dim, actions, task_dim}` or `{name, preset: "bubblesort"}`.
@@ -87,16 +88,17 @@ pub async fn create(
 pub async fn list(
     State(state): State<AppState>,
     Query(p): Query<Pagination>,
-) -> ApiResult<Json<Page<Value>>> {
+) -> ApiResult<Json<Page<Dataset>>> {
     let (after, limit) = p.bounds()?;
     let rows = datasets::list(&state.db.reader, after, limit + 1).await?;
-    let rows: Vec<Value> = rows.iter().map(to_json).collect();
-    Ok(Json(Page::from_rows(rows, limit, |v| {
-        v["id"].as_i64().unwrap_or(0)
-    })))
+    let rows: Vec<Dataset> = rows.iter().map(to_json).collect();
+    Ok(Json(Page::from_rows(rows, limit, |d| d.id)))
 }
 
-pub async fn get_one(State(state): State<AppState>, PathId(id): PathId) -> ApiResult<Json<Value>> {
+pub async fn get_one(
+    State(state): State<AppState>,
+    PathId(id): PathId,
+) -> ApiResult<Json<Dataset>> {
     let row = fetch(&state, id).await?;
     Ok(Json(to_json(&row)))
 }
@@ -111,6 +113,7 @@ pub async fn fetch(state: &AppState, id: i64) -> ApiResult<DatasetRow> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use serde_json::json;
 
     #[test]
     fn a_schema_error_points_at_the_top_level_field() {

@@ -10,8 +10,6 @@ use axum::extract::State;
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use serde::Deserialize;
-use serde_json::{json, Value};
 
 use super::extract::{JsonBody, PathId, PathKey};
 use super::AppState;
@@ -20,77 +18,54 @@ use crate::learn::interactive::{
     parse_choice, DecisionRef, Feedback, FeedbackKind, Label, LabelledRollout,
 };
 use crate::store::feedback as store;
+use crate::wire::{
+    CreateFeedback, FeedbackCreated, FeedbackSummary, RoundCost, Trajectory, TrajectorySegment,
+};
 
 pub async fn trajectory(
     State(state): State<AppState>,
     PathKey(id): PathKey,
-) -> ApiResult<Json<Value>> {
+) -> ApiResult<Json<Trajectory>> {
     let session = state.sessions.get(&id)?;
     let s = session.lock().unwrap();
     let h = s.policy.policy.hierarchy();
     let t = &s.trajectory;
-    let segments: Vec<Value> = t
+    let segments: Vec<TrajectorySegment> = t
         .segments()
         .iter()
         .enumerate()
         .map(|(i, seg)| {
             let root = t.decision(seg.root).expect("a recorded root decision");
-            json!({
-                "index": i,
-                "subgoal": h.and_then(|h| {
-                    crate::learn::interactive::choice_name(h, &root.frame, root.choice)
-                }),
-                "root": seg.root,
-                "decisions": seg.decisions,
-                "returned_at": seg.returned_at,
-            })
+            TrajectorySegment {
+                index: i,
+                subgoal: h
+                    .and_then(|h| {
+                        crate::learn::interactive::choice_name(h, &root.frame, root.choice)
+                    })
+                    .map(str::to_string),
+                root: seg.root,
+                decisions: seg.decisions.clone(),
+                returned_at: seg.returned_at,
+            }
         })
         .collect();
-    Ok(Json(json!({
-        "session_id": id,
-        "policy_id": s.policy.id,
-        "task": t.task,
-        "done": s.done,
-        "terminated": t.terminated,
-        "truncated": s.truncated,
-        "steps": t.view(h, &s.policy.config().schema),
-        "high_level": t.high_level(),
-        "segments": segments,
-    })))
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct LabelBody {
-    pub step: usize,
-    pub decision: usize,
-    /// The teacher's choice for that frame: a callee's name, `null` to return.
-    pub choice: Option<String>,
-    #[serde(default)]
-    pub arg: Option<u32>,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct FeedbackBody {
-    /// The dataset the feedback is aggregated into.
-    pub dataset_id: i64,
-    /// The interactive round, for provenance.
-    #[serde(default)]
-    pub round: i64,
-    pub kind: String,
-    /// Inspections: the verdict.
-    pub passed: Option<bool>,
-    /// Low-level kinds: which segment (the root's n-th call).
-    pub segment: Option<usize>,
-    /// Label kinds.
-    pub labels: Option<Vec<LabelBody>>,
+    Ok(Json(Trajectory {
+        session_id: id.clone(),
+        policy_id: s.policy.id,
+        task: t.task.clone(),
+        done: s.done,
+        terminated: t.terminated,
+        truncated: s.truncated,
+        steps: t.view(h, &s.policy.config().schema),
+        high_level: t.high_level(),
+        segments,
+    }))
 }
 
 pub async fn create(
     State(state): State<AppState>,
     PathKey(id): PathKey,
-    JsonBody(body): JsonBody<FeedbackBody>,
+    JsonBody(body): JsonBody<CreateFeedback>,
 ) -> ApiResult<Response> {
     let kind = FeedbackKind::from_name(&body.kind).ok_or_else(|| {
         ApiError::invalid(
@@ -252,16 +227,16 @@ pub async fn create(
             header::LOCATION,
             format!("/v1/datasets/{}/feedback", dataset.id),
         )],
-        Json(json!({
-            "id": fid,
-            "dataset_id": dataset.id,
-            "session_id": id,
-            "policy_id": policy.id,
-            "round": body.round,
-            "kind": kind.name(),
-            "cost": cost,
-            "labels": feedback.labels().len(),
-        })),
+        Json(FeedbackCreated {
+            id: fid,
+            dataset_id: dataset.id,
+            session_id: id,
+            policy_id: policy.id,
+            round: body.round,
+            kind: kind.name().to_string(),
+            cost,
+            labels: feedback.labels().len(),
+        }),
     )
         .into_response())
 }
@@ -270,16 +245,19 @@ pub async fn create(
 pub async fn summary(
     State(state): State<AppState>,
     PathId(dataset_id): PathId,
-) -> ApiResult<Json<Value>> {
+) -> ApiResult<Json<FeedbackSummary>> {
     crate::store::datasets::get(&state.db.reader, dataset_id)
         .await?
         .ok_or_else(|| ApiError::not_found(format!("no dataset {dataset_id}")))?;
     let rows = store::summary(&state.db.reader, dataset_id).await?;
-    let zero = || -> BTreeMap<&'static str, i64> {
-        FeedbackKind::ALL.iter().map(|k| (k.name(), 0)).collect()
+    let zero = || -> BTreeMap<String, i64> {
+        FeedbackKind::ALL
+            .iter()
+            .map(|k| (k.name().to_string(), 0))
+            .collect()
     };
     let (mut cost, mut count) = (zero(), zero());
-    let mut rounds: BTreeMap<i64, BTreeMap<&'static str, i64>> = BTreeMap::new();
+    let mut rounds: BTreeMap<i64, BTreeMap<String, i64>> = BTreeMap::new();
     let (mut labels, mut inspections) = (0, 0);
     for (round, kind, n, c) in rows {
         *cost.get_mut(kind.name()).expect("every kind") += c;
@@ -295,15 +273,15 @@ pub async fn summary(
             labels += c;
         }
     }
-    Ok(Json(json!({
-        "dataset_id": dataset_id,
-        "cost": cost,
-        "count": count,
-        "labels": labels,
-        "inspections": inspections,
-        "rounds": rounds
+    Ok(Json(FeedbackSummary {
+        dataset_id,
+        cost,
+        count,
+        labels,
+        inspections,
+        rounds: rounds
             .into_iter()
-            .map(|(round, cost)| json!({"round": round, "cost": cost}))
-            .collect::<Vec<_>>(),
-    })))
+            .map(|(round, cost)| RoundCost { round, cost })
+            .collect(),
+    }))
 }

@@ -4,23 +4,25 @@ use axum::extract::State;
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use serde_json::json;
 
 use super::AppState;
 use crate::error::ApiError;
+use crate::wire::{Health, Ready, Workers};
 
 /// The spec, as written in `api/openapi.yaml`.
 pub const OPENAPI_YAML: &str = include_str!("../../api/openapi.yaml");
 
 /// The spec as JSON bytes.
 pub fn openapi_json() -> anyhow::Result<bytes::Bytes> {
-    let value: serde_json::Value = serde_yaml::from_str(OPENAPI_YAML)?;
+    let value: serde_json::Value = serde_norway::from_str(OPENAPI_YAML)?;
     Ok(serde_json::to_vec(&value)?.into())
 }
 
 /// The process is up.
-pub async fn healthz() -> Json<serde_json::Value> {
-    Json(json!({"status": "ok"}))
+pub async fn healthz() -> Json<Health> {
+    Json(Health {
+        status: "ok".into(),
+    })
 }
 
 /// The process can serve: the database answers and, when workers are configured, at least one
@@ -29,10 +31,11 @@ pub async fn readyz(State(state): State<AppState>) -> Response {
     let database = state.db.ping().await;
     let configured = state.config.workers;
     let alive = state.jobs.workers_alive();
-    let workers = json!({"configured": configured, "alive": alive});
+    let workers = Workers { configured, alive };
+    let extension = || serde_json::to_value(workers).expect("workers serialise");
     if !database {
         return ApiError::unavailable("the database does not answer")
-            .with_extension("workers", workers)
+            .with_extension("workers", extension())
             .into_response();
     }
     if configured > 0 && alive == 0 {
@@ -40,10 +43,15 @@ pub async fn readyz(State(state): State<AppState>) -> Response {
             "none of the {configured} training workers has reported in the last {} s",
             crate::jobs::WORKER_STALE.as_secs()
         ))
-        .with_extension("workers", workers)
+        .with_extension("workers", extension())
         .into_response();
     }
-    Json(json!({"status": "ready", "database": "ok", "workers": workers})).into_response()
+    Json(Ready {
+        status: "ready".into(),
+        database: "ok".into(),
+        workers,
+    })
+    .into_response()
 }
 
 pub async fn metrics(State(state): State<AppState>) -> Response {

@@ -8,36 +8,18 @@ use axum::http::{header, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use serde::Deserialize;
-use serde_json::{json, Value};
+use serde_json::json;
 
 use super::extract::{JsonBody, Pagination, PathId, Query};
 use super::{AppState, Page};
 use crate::domain::{Hierarchy, HierarchySpec};
 use crate::envs::bubblesort;
-use crate::error::{pointer_of, ApiError, ApiResult};
+use crate::error::{ApiError, ApiResult};
 use crate::jobs::{thin, History};
 use crate::learn::{Algorithm, Progress, TrainConfig};
 use crate::store::jobs::{self as q, CancelOutcome, JobRow, JobStatus};
 use crate::store::{from_json, rfc3339};
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct CreateJob {
-    pub dataset_id: i64,
-    pub algorithm: String,
-    pub hierarchy: Option<Value>,
-    pub preset: Option<String>,
-    pub config: Option<Value>,
-    /// Start from this policy's weights (a DAgger round retrains its predecessor).
-    pub warm_start: Option<WarmStart>,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct WarmStart {
-    pub policy_id: i64,
-}
+use crate::wire::{CreateJob, Job, JobAttempt, JobEvent, WarmStart};
 
 /// Checks the parts of a training config that the type does not.
 fn check_config(c: &TrainConfig) -> ApiResult<()> {
@@ -73,56 +55,55 @@ fn check_config(c: &TrainConfig) -> ApiResult<()> {
 }
 
 /// The job's progress object: the last reported one, or zeros before the first report.
-fn progress_json(job: &JobRow, live: Option<Progress>) -> Value {
+fn progress_json(job: &JobRow, live: Option<Progress>) -> crate::wire::Progress {
     let stored = job
         .progress_json
         .as_deref()
         .and_then(|t| serde_json::from_str::<Progress>(t).ok());
     match live.or(stored) {
-        Some(p) => serde_json::to_value(p).expect("progress serialises"),
+        Some(p) => p.into(),
         None => {
             let total = serde_json::from_str::<TrainConfig>(&job.config_json)
                 .map(|c| c.steps)
                 .unwrap_or(0);
-            json!({
-                "step": 0, "total_steps": total, "loss": null, "kl": null,
-                "validation_exact_match": null, "best_validation_exact_match": null,
-                "traces_per_second": null, "eta_seconds": null,
-            })
+            crate::wire::Progress::zero(total)
         }
     }
 }
 
-pub fn to_json(job: &JobRow, live: Option<Progress>) -> ApiResult<Value> {
-    let config: Value = from_json(&job.config_json, "job config")?;
-    let hierarchy: Option<Value> = job
+pub fn to_json(job: &JobRow, live: Option<Progress>) -> ApiResult<Job> {
+    let config: TrainConfig = from_json(&job.config_json, "job config")?;
+    let hierarchy: Option<HierarchySpec> = job
         .hierarchy_json
         .as_deref()
         .map(|t| from_json(t, "job hierarchy"))
         .transpose()?;
-    Ok(json!({
-        "id": job.id,
-        "dataset_id": job.dataset_id,
-        "algorithm": job.algorithm,
-        "status": job.status,
-        "progress": progress_json(job, live),
-        "policy_id": job.policy_id,
-        "error": job.error,
-        "attempt": job.attempt,
-        "max_attempts": job.max_attempts,
-        "failed_attempts": job.failed_attempts,
-        "retry_at": job.run_after.map(rfc3339),
-        "resumed_from_step": job.resumed_from_step,
-        "checkpoint_step": job.checkpoint_step,
-        "cancel_requested": job.cancel_requested,
-        "warm_start": job.warm_start_policy_id.map(|id| json!({"policy_id": id})),
-        "config": config,
-        "hierarchy": hierarchy,
-        "created_at": rfc3339(job.created_at),
-        "started_at": job.started_at.map(rfc3339),
-        "finished_at": job.finished_at.map(rfc3339),
-        "heartbeat_at": job.heartbeat_at.map(rfc3339),
-    }))
+    Ok(Job {
+        id: job.id,
+        dataset_id: job.dataset_id,
+        algorithm: job.algorithm.clone(),
+        status: job.status,
+        progress: progress_json(job, live),
+        policy_id: job.policy_id,
+        error: job.error.clone(),
+        attempt: job.attempt,
+        max_attempts: job.max_attempts,
+        failed_attempts: job.failed_attempts,
+        retry_at: job.run_after.map(rfc3339),
+        resumed_from_step: job.resumed_from_step,
+        checkpoint_step: job.checkpoint_step,
+        cancel_requested: job.cancel_requested,
+        warm_start: job
+            .warm_start_policy_id
+            .map(|policy_id| WarmStart { policy_id }),
+        config,
+        hierarchy,
+        created_at: rfc3339(job.created_at),
+        started_at: job.started_at.map(rfc3339),
+        finished_at: job.finished_at.map(rfc3339),
+        heartbeat_at: job.heartbeat_at.map(rfc3339),
+        attempts: None,
+    })
 }
 
 pub async fn create(
@@ -133,15 +114,7 @@ pub async fn create(
         .algorithm
         .parse()
         .map_err(|e: String| ApiError::invalid("/algorithm", e))?;
-    let config: TrainConfig = match body.config {
-        None => TrainConfig::default(),
-        Some(v) => serde_path_to_error::deserialize(v).map_err(|e| {
-            ApiError::invalid(
-                format!("/config{}", pointer_of(e.path())),
-                e.inner().to_string(),
-            )
-        })?,
-    };
+    let config: TrainConfig = body.config.unwrap_or_default();
     check_config(&config)?;
     let dataset = crate::store::datasets::get(&state.db.reader, body.dataset_id)
         .await?
@@ -168,12 +141,7 @@ pub async fn create(
                 "the only preset is \"bubblesort\"",
             ))
         }
-        (Some(v), None) => Some(serde_path_to_error::deserialize(v).map_err(|e| {
-            ApiError::invalid(
-                format!("/hierarchy{}", pointer_of(e.path())),
-                e.inner().to_string(),
-            )
-        })?),
+        (Some(spec), None) => Some(spec),
         (None, None) => None,
     };
     let hierarchy = match spec.clone() {
@@ -309,7 +277,7 @@ async fn check_annotations(
 pub async fn list(
     State(state): State<AppState>,
     Query(p): Query<Pagination>,
-) -> ApiResult<Json<Page<Value>>> {
+) -> ApiResult<Json<Page<Job>>> {
     let (after, limit) = p.bounds()?;
     let status = match p.status.as_deref() {
         None => None,
@@ -325,9 +293,7 @@ pub async fn list(
         .iter()
         .map(|j| to_json(j, state.jobs.live_progress(j.id)))
         .collect::<ApiResult<Vec<_>>>()?;
-    Ok(Json(Page::from_rows(rows, limit, |v| {
-        v["id"].as_i64().unwrap_or(0)
-    })))
+    Ok(Json(Page::from_rows(rows, limit, |j| j.id)))
 }
 
 async fn fetch(state: &AppState, id: i64) -> ApiResult<JobRow> {
@@ -337,24 +303,24 @@ async fn fetch(state: &AppState, id: i64) -> ApiResult<JobRow> {
 }
 
 /// One job, with the history of its attempts (where each resumed from and how it ended).
-pub async fn get_one(State(state): State<AppState>, PathId(id): PathId) -> ApiResult<Json<Value>> {
+pub async fn get_one(State(state): State<AppState>, PathId(id): PathId) -> ApiResult<Json<Job>> {
     let job = fetch(&state, id).await?;
     let attempts = q::attempts(&state.db.reader, id).await?;
     let mut body = to_json(&job, live_if_running(&state, &job))?;
-    body["attempts"] = attempts
-        .iter()
-        .map(|a| {
-            json!({
-                "attempt": a.attempt,
-                "worker_id": a.worker_id,
-                "started_at": rfc3339(a.started_at),
-                "resumed_from_step": a.resumed_from_step,
-                "ended_at": a.ended_at.map(rfc3339),
-                "outcome": a.outcome,
-                "error": a.error,
+    body.attempts = Some(
+        attempts
+            .iter()
+            .map(|a| JobAttempt {
+                attempt: a.attempt,
+                worker_id: a.worker_id.clone(),
+                started_at: rfc3339(a.started_at),
+                resumed_from_step: a.resumed_from_step,
+                ended_at: a.ended_at.map(rfc3339),
+                outcome: a.outcome.clone(),
+                error: a.error.clone(),
             })
-        })
-        .collect();
+            .collect(),
+    );
     Ok(Json(body))
 }
 
@@ -386,6 +352,11 @@ pub async fn cancel(State(state): State<AppState>, PathId(id): PathId) -> ApiRes
     };
     let job = fetch(&state, id).await?;
     Ok((code, Json(to_json(&job, None)?)).into_response())
+}
+
+/// One server-sent event.
+fn sse(ev: JobEvent) -> Event {
+    Event::default().event(ev.name()).data(ev.data())
 }
 
 /// How often a stream re-reads the job when nothing wakes it.
@@ -446,9 +417,7 @@ pub async fn events(State(state): State<AppState>, PathId(id): PathId) -> ApiRes
                         Ok(Some(j)) => j,
                         Ok(None) | Err(_) => {
                             s.ended = true;
-                            let ev = Event::default()
-                                .event("error")
-                                .data("the job can no longer be read");
+                            let ev = sse(JobEvent::Error("the job can no longer be read".into()));
                             return Some((Ok::<_, Infallible>(ev), s));
                         }
                     }
@@ -467,22 +436,20 @@ pub async fn events(State(state): State<AppState>, PathId(id): PathId) -> ApiRes
             };
             if job.status.is_terminal() {
                 s.ended = true;
-                let ev = Event::default().event("end").data(body.to_string());
+                let ev = sse(JobEvent::End(Box::new(body)));
                 return Some((Ok(ev), s));
             }
             if s.last_status != Some(job.status) {
                 s.last_status = Some(job.status);
                 s.last_step = step;
-                let ev = Event::default().event("status").data(body.to_string());
+                let ev = sse(JobEvent::Status(Box::new(body)));
                 return Some((Ok(ev), s));
             }
             // Only forward: as a run ends, its live progress is gone before its status changes
             // and the stored one (the last heartbeat's) can be a little older.
             if step.is_some() && step > s.last_step {
                 s.last_step = step;
-                let ev = Event::default()
-                    .event("progress")
-                    .data(body["progress"].to_string());
+                let ev = sse(JobEvent::Progress(body.progress));
                 return Some((Ok(ev), s));
             }
         }

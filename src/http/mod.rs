@@ -28,7 +28,6 @@ use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{delete, get, post, MethodRouter};
 use axum::Router;
-use serde::Serialize;
 
 use crate::config::Config;
 use crate::error::ApiError;
@@ -321,26 +320,5 @@ async fn authenticate(State(state): State<AppState>, mut req: Request, next: Nex
     }
 }
 
-/// A page of a listing with the cursor of the next page (`null` on the last page).
-#[derive(Debug, Serialize)]
-pub struct Page<T: Serialize> {
-    pub items: Vec<T>,
-    pub next_cursor: Option<String>,
-}
-
-impl<T: Serialize> Page<T> {
-    /// Builds a page from up to `limit + 1` rows fetched (the extra row says there is more).
-    pub fn from_rows(mut rows: Vec<T>, limit: i64, cursor_of: impl Fn(&T) -> i64) -> Page<T> {
-        let more = rows.len() as i64 > limit;
-        rows.truncate(limit as usize);
-        let next_cursor = if more {
-            rows.last().map(|r| cursor_of(r).to_string())
-        } else {
-            None
-        };
-        Page {
-            items: rows,
-            next_cursor,
-        }
-    }
-}
+/// A page of a listing (the wire type).
+pub use crate::wire::Page;

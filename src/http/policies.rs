@@ -5,8 +5,6 @@ use axum::extract::State;
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use serde::Deserialize;
-use serde_json::{json, Value};
 
 use super::extract::{JsonBody, Pagination, PathId, Query};
 use super::{datasets, traces, AppState, Page};
@@ -14,26 +12,21 @@ use crate::error::{ApiError, ApiResult};
 use crate::learn::{evaluate as run_evaluation, PolicyConfig};
 use crate::store::policies::{self, PolicyRow};
 use crate::store::{from_json, rfc3339};
+use crate::wire::{Evaluate, EvaluationAnswer, EvaluationSource, Policy, PolicyLinks};
 
-pub fn to_json(p: &PolicyRow) -> ApiResult<Value> {
-    let config: Value = from_json(&p.config_json, "policy config")?;
-    let train_config: Value = from_json(&p.train_config_json, "train config")?;
-    let metrics: Value = from_json(&p.metrics_json, "metrics")?;
-    Ok(json!({
-        "id": p.id,
-        "job_id": p.job_id,
-        "dataset_id": p.dataset_id,
-        "algorithm": p.algorithm,
-        "config": config,
-        "train_config": train_config,
-        "metrics": metrics,
-        "weights_bytes": p.weights_bytes,
-        "created_at": rfc3339(p.created_at),
-        "links": {
-            "weights": format!("/v1/policies/{}/weights", p.id),
-            "config": format!("/v1/policies/{}/config.json", p.id),
-        },
-    }))
+pub fn to_json(p: &PolicyRow) -> ApiResult<Policy> {
+    Ok(Policy {
+        id: p.id,
+        job_id: p.job_id,
+        dataset_id: p.dataset_id,
+        algorithm: p.algorithm.clone(),
+        config: from_json(&p.config_json, "policy config")?,
+        train_config: from_json(&p.train_config_json, "train config")?,
+        metrics: from_json(&p.metrics_json, "metrics")?,
+        weights_bytes: p.weights_bytes,
+        created_at: rfc3339(p.created_at),
+        links: PolicyLinks::of(p.id),
+    })
 }
 
 async fn fetch(state: &AppState, id: i64) -> ApiResult<PolicyRow> {
@@ -46,19 +39,17 @@ async fn page(
     state: &AppState,
     p: &Pagination,
     dataset_id: Option<i64>,
-) -> ApiResult<Json<Page<Value>>> {
+) -> ApiResult<Json<Page<Policy>>> {
     let (after, limit) = p.bounds()?;
     let rows = policies::list(&state.db.reader, after, limit + 1, dataset_id).await?;
     let rows = rows.iter().map(to_json).collect::<ApiResult<Vec<_>>>()?;
-    Ok(Json(Page::from_rows(rows, limit, |v| {
-        v["id"].as_i64().unwrap_or(0)
-    })))
+    Ok(Json(Page::from_rows(rows, limit, |p| p.id)))
 }
 
 pub async fn list(
     State(state): State<AppState>,
     Query(p): Query<Pagination>,
-) -> ApiResult<Json<Page<Value>>> {
+) -> ApiResult<Json<Page<Policy>>> {
     page(&state, &p, p.dataset_id).await
 }
 
@@ -66,12 +57,12 @@ pub async fn list_for_dataset(
     State(state): State<AppState>,
     PathId(id): PathId,
     Query(p): Query<Pagination>,
-) -> ApiResult<Json<Page<Value>>> {
+) -> ApiResult<Json<Page<Policy>>> {
     datasets::fetch(&state, id).await?;
     page(&state, &p, Some(id)).await
 }
 
-pub async fn get_one(State(state): State<AppState>, PathId(id): PathId) -> ApiResult<Json<Value>> {
+pub async fn get_one(State(state): State<AppState>, PathId(id): PathId) -> ApiResult<Json<Policy>> {
     Ok(Json(to_json(&fetch(&state, id).await?)?))
 }
 
@@ -108,22 +99,11 @@ pub async fn config_json(State(state): State<AppState>, PathId(id): PathId) -> A
         .into_response())
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct EvaluateBody {
-    /// Evaluate on this dataset's traces …
-    pub dataset_id: Option<i64>,
-    /// … (at most this many, the first ones) …
-    pub max_traces: Option<usize>,
-    /// … or on these traces.
-    pub traces: Option<Vec<Value>>,
-}
-
 pub async fn evaluate(
     State(state): State<AppState>,
     PathId(id): PathId,
-    JsonBody(body): JsonBody<EvaluateBody>,
-) -> ApiResult<Json<Value>> {
+    JsonBody(body): JsonBody<Evaluate>,
+) -> ApiResult<Json<EvaluationAnswer>> {
     let loaded = state.policies.get(&state.db, id).await?;
     let schema = loaded.config().schema.clone();
     let (source, traces) = match (body.dataset_id, body.traces) {
@@ -153,11 +133,14 @@ pub async fn evaluate(
                 crate::store::traces::load_all(&state.db.reader, ds, &schema, body.max_traces)
                     .await?;
             (
-                json!({"dataset_id": ds}),
+                EvaluationSource::Dataset { dataset_id: ds },
                 rows.into_iter().map(|(_, t)| t).collect::<Vec<_>>(),
             )
         }
-        (None, Some(specs)) => (json!("request"), traces::parse_inline(specs, &schema)?),
+        (None, Some(specs)) => (
+            EvaluationSource::Request(crate::wire::policies::RequestSource::Request),
+            traces::parse_inline(specs, &schema)?,
+        ),
     };
     if traces.is_empty() {
         return Err(ApiError::invalid(
@@ -169,8 +152,9 @@ pub async fn evaluate(
         .await
         .map_err(ApiError::internal)?
         .map_err(|e| ApiError::internal(format!("evaluating policy {id}: {e:#}")))?;
-    let mut v = serde_json::to_value(evaluation).expect("an evaluation serialises");
-    v["policy_id"] = json!(id);
-    v["source"] = source;
-    Ok(Json(v))
+    Ok(Json(EvaluationAnswer {
+        policy_id: id,
+        source,
+        evaluation,
+    }))
 }

@@ -94,15 +94,7 @@ fn check_vector(v: &[f32], dim: usize, what: &str, pointer: &str) -> ApiResult<(
 }
 
 /// The answer to one observation.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct StepAnswer {
-    /// The action's name, `null` for termination.
-    pub action: Option<String>,
-    #[serde(skip_serializing_if = "Option::is_none", default)]
-    pub arg: Option<u32>,
-    pub done: bool,
-    pub stack: Vec<String>,
-}
+pub use crate::wire::StepAnswer;
 
 struct CacheEntry {
     cell: Arc<OnceCell<Arc<Loaded>>>,

@@ -11,20 +11,15 @@ use axum::extract::State;
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use serde::Deserialize;
-use serde_json::{json, Value};
 
 use super::extract::{JsonBody, PathId, PathKey};
 use super::serving::StepAnswer;
 use super::AppState;
 use crate::error::{ApiError, ApiResult};
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct CreateSession {
-    #[serde(default)]
-    pub task: Vec<f32>,
-}
+use crate::wire::{
+    Act, ActAnswer, BatchAnswer, BatchItem, BatchResult, BatchStep, CreateSession, SessionCreated,
+    SessionInfo, Step,
+};
 
 pub async fn create(
     State(state): State<AppState>,
@@ -41,19 +36,13 @@ pub async fn create(
     Ok((
         StatusCode::CREATED,
         [(header::LOCATION, format!("/v1/sessions/{id}"))],
-        Json(json!({
-            "id": id,
-            "policy_id": policy_id,
-            "idle_timeout_seconds": state.sessions.idle_timeout().as_secs(),
-        })),
+        Json(SessionCreated {
+            id,
+            policy_id,
+            idle_timeout_seconds: state.sessions.idle_timeout().as_secs(),
+        }),
     )
         .into_response())
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct StepBody {
-    pub observation: Vec<f32>,
 }
 
 /// Steps one session; `pointer` prefixes field errors (for the batch).
@@ -80,7 +69,7 @@ fn step_session(state: &AppState, id: &str, obs: &[f32], pointer: &str) -> ApiRe
 pub async fn step(
     State(state): State<AppState>,
     PathKey(id): PathKey,
-    JsonBody(body): JsonBody<StepBody>,
+    JsonBody(body): JsonBody<Step>,
 ) -> ApiResult<Json<StepAnswer>> {
     step_session(&state, &id, &body.observation, "").map(Json)
 }
@@ -88,17 +77,17 @@ pub async fn step(
 pub async fn get_one(
     State(state): State<AppState>,
     PathKey(id): PathKey,
-) -> ApiResult<Json<Value>> {
+) -> ApiResult<Json<SessionInfo>> {
     let session = state.sessions.get(&id)?;
     let s = session.lock().unwrap();
-    Ok(Json(json!({
-        "id": id,
-        "policy_id": s.policy.id,
-        "steps": s.steps,
-        "done": s.done,
-        "age_seconds": s.created.elapsed().as_secs_f64(),
-        "idle_seconds": s.last_used.elapsed().as_secs_f64(),
-    })))
+    Ok(Json(SessionInfo {
+        policy_id: s.policy.id,
+        steps: s.steps,
+        done: s.done,
+        age_seconds: s.created.elapsed().as_secs_f64(),
+        idle_seconds: s.last_used.elapsed().as_secs_f64(),
+        id,
+    }))
 }
 
 pub async fn remove(State(state): State<AppState>, PathKey(id): PathKey) -> ApiResult<StatusCode> {
@@ -112,47 +101,30 @@ pub async fn remove(State(state): State<AppState>, PathKey(id): PathKey) -> ApiR
 /// Most steps in one batch request.
 pub const MAX_BATCH: usize = 1024;
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct BatchBody {
-    pub steps: Vec<BatchItem>,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct BatchItem {
-    pub session_id: String,
-    pub observation: Vec<f32>,
-}
-
 /// Steps many sessions at once. Each item succeeds or fails on its own: a failed item holds
 /// its problem object (with a pointer into the request) instead of an answer.
 pub async fn batch_step(
     State(state): State<AppState>,
-    JsonBody(body): JsonBody<BatchBody>,
-) -> ApiResult<Json<Value>> {
+    JsonBody(body): JsonBody<BatchStep>,
+) -> ApiResult<Json<BatchAnswer>> {
     if body.steps.len() > MAX_BATCH {
         return Err(ApiError::invalid(
             "/steps",
             format!("at most {MAX_BATCH} steps a request"),
         ));
     }
-    let run = move |state: AppState, items: Vec<BatchItem>| -> Vec<Value> {
+    let run = move |state: AppState, items: Vec<BatchItem>| -> Vec<BatchResult> {
         items
-            .iter()
+            .into_iter()
             .enumerate()
             .map(|(i, item)| {
-                match step_session(
+                let outcome = step_session(
                     &state,
                     &item.session_id,
                     &item.observation,
                     &format!("/steps/{i}"),
-                ) {
-                    Ok(a) => json!({"session_id": item.session_id, "ok": true, "result": a}),
-                    Err(e) => {
-                        json!({"session_id": item.session_id, "ok": false, "error": e.body()})
-                    }
-                }
+                );
+                BatchResult::of(item.session_id, outcome.map_err(|e| e.problem()))
             })
             .collect()
     };
@@ -165,25 +137,15 @@ pub async fn batch_step(
     } else {
         run(state, body.steps)
     };
-    Ok(Json(json!({ "results": results })))
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ActBody {
-    /// The state `/act` returned last; absent to start a rollout.
-    pub state: Option<String>,
-    /// The task, to start a rollout (without `state`).
-    pub task: Option<Vec<f32>>,
-    pub observation: Vec<f32>,
+    Ok(Json(BatchAnswer { results }))
 }
 
 /// Stateless rollout: the client holds the (signed, opaque) state between steps.
 pub async fn act(
     State(state): State<AppState>,
     PathId(policy_id): PathId,
-    JsonBody(body): JsonBody<ActBody>,
-) -> ApiResult<Json<Value>> {
+    JsonBody(body): JsonBody<Act>,
+) -> ApiResult<Json<ActAnswer>> {
     let loaded = state.policies.get(&state.db, policy_id).await?;
     let mut rollout = match (body.state, body.task) {
         (Some(_), Some(_)) => {
@@ -204,7 +166,8 @@ pub async fn act(
     loaded.check_observation(&body.observation, "/observation")?;
     let answer = loaded.step(&mut rollout, &body.observation)?;
     state.metrics.rollout_steps.fetch_add(1, Ordering::Relaxed);
-    let mut v = serde_json::to_value(&answer).expect("an answer serialises");
-    v["state"] = json!(state.state_key.seal(policy_id, &rollout));
-    Ok(Json(v))
+    Ok(Json(ActAnswer {
+        answer,
+        state: state.state_key.seal(policy_id, &rollout),
+    }))
 }

@@ -4,22 +4,13 @@ use axum::extract::State;
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use serde::Deserialize;
-use serde_json::{json, Value};
 
 use super::extract::{JsonBody, PathKey};
 use super::AppState;
 use crate::error::{ApiError, ApiResult};
 use crate::store::rfc3339;
-use crate::store::tokens::{self, Scope, TokenParts};
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct CreateToken {
-    pub scope: Scope,
-    #[serde(default)]
-    pub name: String,
-}
+use crate::store::tokens::{self, TokenParts};
+use crate::wire::{CreateToken, Page, TokenCreated, TokenInfo, TokenList};
 
 /// Makes a token; the answer is the only time its secret is shown.
 pub async fn create(
@@ -45,21 +36,32 @@ pub async fn create(
     .await?;
     Ok((
         StatusCode::CREATED,
-        Json(json!({"id": id, "token": token, "scope": body.scope, "name": body.name})),
+        Json(TokenCreated {
+            id,
+            token,
+            scope: body.scope,
+            name: body.name,
+        }),
     )
         .into_response())
 }
 
-pub async fn list(State(state): State<AppState>) -> ApiResult<Json<Value>> {
+pub async fn list(State(state): State<AppState>) -> ApiResult<Json<TokenList>> {
     let rows = tokens::list(&state.db.reader).await?;
-    let items: Vec<Value> = rows
+    let items = rows
         .iter()
-        .map(|t| {
-            json!({"id": t.id, "scope": t.scope, "name": t.name,
-                   "created_at": rfc3339(t.created_at), "revoked": t.revoked})
+        .map(|t| TokenInfo {
+            id: t.id.clone(),
+            scope: t.scope,
+            name: t.name.clone(),
+            created_at: rfc3339(t.created_at),
+            revoked: t.revoked,
         })
         .collect();
-    Ok(Json(json!({ "items": items, "next_cursor": null })))
+    Ok(Json(Page {
+        items,
+        next_cursor: None,
+    }))
 }
 
 pub async fn revoke(State(state): State<AppState>, PathKey(id): PathKey) -> ApiResult<StatusCode> {

@@ -13,8 +13,7 @@ use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use futures::StreamExt;
-use serde::Deserialize;
-use serde_json::{json, Value};
+use serde_json::json;
 use tokio::sync::mpsc;
 
 use super::extract::{content_length, media_type, Pagination, PathId, Query};
@@ -22,6 +21,7 @@ use super::{datasets, AppState, Page};
 use crate::domain::{Schema, Trace, TraceSpec};
 use crate::error::{json_error, pointer_of, ApiError, ApiResult};
 use crate::store::traces::{self as store, PackedTrace};
+use crate::wire::{UploadTraces, Uploaded};
 
 /// Media types taken as NDJSON.
 pub const NDJSON_TYPES: [&str; 4] = [
@@ -73,12 +73,7 @@ fn parse_stream(
             while let Some(c) = chunks.blocking_recv() {
                 buf.extend_from_slice(&c);
             }
-            #[derive(Deserialize)]
-            #[serde(deny_unknown_fields)]
-            struct Upload {
-                traces: Vec<TraceSpec>,
-            }
-            let up: Upload = crate::error::parse_json(&buf)?;
+            let up: UploadTraces = crate::error::parse_json(&buf)?;
             drop(buf);
             up.traces
                 .into_iter()
@@ -203,7 +198,11 @@ pub async fn upload(
     Ok((
         StatusCode::CREATED,
         [(header::LOCATION, format!("/v1/datasets/{id}/traces"))],
-        Json(json!({"inserted": ids.len(), "steps": steps, "trace_ids": ids})),
+        Json(Uploaded {
+            inserted: ids.len(),
+            steps,
+            trace_ids: ids,
+        }),
     )
         .into_response())
 }
@@ -268,17 +267,11 @@ pub async fn download(State(state): State<AppState>, PathId(id): PathId) -> ApiR
 }
 
 /// Traces of a request body (`{"traces": [...]}` in evaluate), validated against `schema`.
-pub fn parse_inline(specs: Vec<Value>, schema: &Schema) -> ApiResult<Vec<Trace>> {
+pub fn parse_inline(specs: Vec<TraceSpec>, schema: &Schema) -> ApiResult<Vec<Trace>> {
     specs
         .into_iter()
         .enumerate()
-        .map(|(i, v)| {
-            let spec: TraceSpec = serde_path_to_error::deserialize(v).map_err(|e| {
-                ApiError::invalid(
-                    format!("/traces/{i}{}", pointer_of(e.path())),
-                    e.inner().to_string(),
-                )
-            })?;
+        .map(|(i, spec)| {
             Trace::parse(spec, schema).map_err(|e| e.under(&format!("/traces/{i}")).into())
         })
         .collect()

@@ -152,7 +152,7 @@ pub async fn insert<'e, E: Executor<'e, Database = Any>>(
 }
 
 /// A trace's summary for listings.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TraceSummary {
     pub id: i64,
     pub steps: i64,

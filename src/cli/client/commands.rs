@@ -5,10 +5,12 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
-use reqwest::Method;
-use serde_json::{json, Value};
+use serde::de::DeserializeOwned;
 
 use super::{block_on, watch, Connection};
+use crate::domain::{HierarchySpec, SchemaSpec};
+use crate::learn::TrainConfig;
+use crate::wire::{CreateDataset, CreateJob, DatasetSource, Job, Policy};
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
 pub enum Preset {
@@ -96,10 +98,10 @@ pub struct PoliciesArgs {
     pub dataset: Option<i64>,
 }
 
-fn read_json_file(path: &PathBuf) -> anyhow::Result<Value> {
+fn read_json_file<T: DeserializeOwned>(path: &PathBuf, what: &str) -> anyhow::Result<T> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))
+    serde_json::from_str(&text).with_context(|| format!("{} is not {what}", path.display()))
 }
 
 pub fn upload(args: UploadArgs) -> anyhow::Result<()> {
@@ -118,70 +120,62 @@ pub fn upload(args: UploadArgs) -> anyhow::Result<()> {
             (Some(id), _) => id,
             (None, Some(name)) => {
                 let create = match (args.preset, &args.schema) {
-                    (Some(Preset::Bubblesort), _) => json!({"name": name, "preset": "bubblesort"}),
+                    (Some(Preset::Bubblesort), _) => CreateDataset::preset(name, "bubblesort"),
                     (None, Some(path)) => {
-                        let mut v = read_json_file(path)?;
-                        v.as_object_mut()
-                            .context("the schema file must hold a JSON object")?
-                            .insert("name".into(), json!(name));
-                        v
+                        let spec: SchemaSpec = read_json_file(path, "a schema")?;
+                        CreateDataset {
+                            name: name.clone(),
+                            source: DatasetSource::Schema(spec),
+                        }
                     }
                     (None, None) => anyhow::bail!("--create needs --preset or --schema"),
                 };
-                let ds = client.post("/v1/datasets", &create).await?;
-                let id = ds["id"].as_i64().context("the dataset has no id")?;
+                let id = client.create_dataset(&create).await?.id;
                 println!("created dataset {id} ({name})");
                 id
             }
             (None, None) => anyhow::bail!("give --dataset ID or --create NAME"),
         };
-        let res = client
-            .send(
-                client
-                    .request(Method::POST, &format!("/v1/datasets/{dataset}/traces"))
-                    .header("content-type", "application/x-ndjson")
-                    .body(body),
-            )
-            .await?;
+        let res = client.upload(dataset, "application/x-ndjson", body).await?;
         println!(
             "uploaded {} traces ({} steps) to dataset {dataset}",
-            res["inserted"], res["steps"]
+            res.inserted, res.steps
         );
         Ok(())
     })
 }
 
 pub fn train(args: TrainArgs) -> anyhow::Result<()> {
-    let mut body = json!({"dataset_id": args.dataset, "algorithm": args.algorithm});
+    let mut body = CreateJob::new(args.dataset, args.algorithm.clone());
     match (args.preset, &args.hierarchy) {
-        (Some(Preset::Bubblesort), _) => body["preset"] = json!("bubblesort"),
-        (None, Some(path)) => body["hierarchy"] = read_json_file(path)?,
+        (Some(Preset::Bubblesort), _) => body.preset = Some("bubblesort".into()),
+        (None, Some(path)) => {
+            body.hierarchy = Some(read_json_file::<HierarchySpec>(path, "a hierarchy")?)
+        }
         (None, None) => {}
     }
-    let mut config = serde_json::Map::new();
-    let options = [
-        ("steps", args.steps.map(|v| json!(v))),
-        ("seed", args.seed.map(|v| json!(v))),
-        ("batch_size", args.batch_size.map(|v| json!(v))),
-        ("max_traces", args.max_traces.map(|v| json!(v))),
-    ];
-    for (key, v) in options {
-        if let Some(v) = v {
-            config.insert(key.into(), v);
-        }
-    }
-    if !config.is_empty() {
-        body["config"] = Value::Object(config);
+    let given = args.steps.is_some()
+        || args.seed.is_some()
+        || args.batch_size.is_some()
+        || args.max_traces.is_some();
+    if given {
+        // The flags left out keep the server's defaults, which are the config's.
+        let defaults = TrainConfig::default();
+        body.config = Some(TrainConfig {
+            steps: args.steps.unwrap_or(defaults.steps),
+            seed: args.seed.unwrap_or(defaults.seed),
+            batch_size: args.batch_size.unwrap_or(defaults.batch_size),
+            max_traces: args.max_traces.or(defaults.max_traces),
+            ..defaults
+        });
     }
     let client = args.conn.client()?;
     block_on(async move {
-        let job = client.post("/v1/jobs", &body).await?;
-        let id = job["id"].as_i64().context("the job has no id")?;
+        let job = client.create_job(&body).await?;
+        let id = job.id;
         println!(
             "job {id} queued: {} on dataset {}, {} steps",
-            job["algorithm"].as_str().unwrap_or("?"),
-            job["dataset_id"],
-            job["progress"]["total_steps"]
+            job.algorithm, job.dataset_id, job.progress.total_steps
         );
         if args.watch {
             watch::watch(&client, id).await?;
@@ -214,12 +208,14 @@ pub fn jobs(command: JobsCommand) -> anyhow::Result<()> {
             } else {
                 format!("/v1/jobs?{}", query.join("&"))
             };
-            block_on(async move { print_jobs(&client.list_all(&path).await?) })
+            block_on(async move { print_jobs(&client.list_all::<Job>(&path).await?) })
         }
     }
 }
 
-fn or_dash(v: &Value) -> String {
+/// A listing's cell: `-` for none, floats to three places.
+fn or_dash(v: &serde_json::Value) -> String {
+    use serde_json::Value;
     match v {
         Value::Null => "-".into(),
         Value::String(s) => s.clone(),
@@ -231,22 +227,26 @@ fn or_dash(v: &Value) -> String {
     }
 }
 
-fn print_jobs(jobs: &[Value]) -> anyhow::Result<()> {
+fn dash<T: ToString>(v: Option<T>) -> String {
+    v.map_or_else(|| "-".into(), |v| v.to_string())
+}
+
+fn print_jobs(jobs: &[Job]) -> anyhow::Result<()> {
     println!(
         "{:>5}  {:<10}  {:<8}  {:>7}  {:>15}  {:>6}  error",
         "id", "status", "algo", "dataset", "step", "policy"
     );
     for j in jobs {
-        let p = &j["progress"];
+        let p = &j.progress;
         println!(
             "{:>5}  {:<10}  {:<8}  {:>7}  {:>15}  {:>6}  {}",
-            or_dash(&j["id"]),
-            or_dash(&j["status"]),
-            or_dash(&j["algorithm"]),
-            or_dash(&j["dataset_id"]),
-            format!("{}/{}", p["step"], p["total_steps"]),
-            or_dash(&j["policy_id"]),
-            j["error"].as_str().unwrap_or(""),
+            j.id,
+            j.status.as_str(),
+            j.algorithm,
+            j.dataset_id,
+            format!("{}/{}", p.step, p.total_steps),
+            dash(j.policy_id),
+            j.error.as_deref().unwrap_or(""),
         );
     }
     Ok(())
@@ -254,27 +254,23 @@ fn print_jobs(jobs: &[Value]) -> anyhow::Result<()> {
 
 pub fn policies(args: PoliciesArgs) -> anyhow::Result<()> {
     let client = args.conn.client()?;
-    let path = match args.dataset {
-        Some(d) => format!("/v1/datasets/{d}/policies"),
-        None => "/v1/policies".into(),
-    };
     block_on(async move {
-        let items = client.list_all(&path).await?;
+        let items: Vec<Policy> = client.policies(args.dataset).await?;
         println!(
             "{:>5}  {:<8}  {:>7}  {:>5}  {:>8}  {:>9}  created",
             "id", "algo", "dataset", "job", "steps", "val exact"
         );
         for p in &items {
-            let m = &p["metrics"];
+            let m = &p.metrics;
             println!(
                 "{:>5}  {:<8}  {:>7}  {:>5}  {:>8}  {:>9}  {}",
-                or_dash(&p["id"]),
-                or_dash(&p["algorithm"]),
-                or_dash(&p["dataset_id"]),
-                or_dash(&p["job_id"]),
+                p.id,
+                p.algorithm,
+                p.dataset_id,
+                p.job_id,
                 or_dash(&m["steps"]),
                 or_dash(&m["validation_exact_match"]),
-                or_dash(&p["created_at"]),
+                p.created_at,
             );
         }
         Ok(())

@@ -5,11 +5,10 @@ use anyhow::Context;
 use clap::{Args, ValueEnum};
 use futures::StreamExt;
 use rand::SeedableRng;
-use reqwest::Method;
-use serde_json::json;
 
 use super::{block_on, Client, Connection};
 use crate::envs::bubblesort::{self, Env};
+use crate::wire::{CreateSession, Step};
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
 pub enum RolloutEnv {
@@ -50,23 +49,22 @@ async fn episode(client: &Client, policy: i64, env: Env) -> anyhow::Result<Episo
     // A policy that never terminates is cut off well past the teacher's length.
     let limit = 2 * teacher.len() + 10;
     let session = client
-        .post(
-            &format!("/v1/policies/{policy}/sessions"),
-            &json!({"task": env.task()}),
-        )
+        .open_session(policy, &CreateSession { task: env.task() })
         .await?;
-    let sid = session["id"].as_str().context("the session has no id")?;
+    let sid = session.id.as_str();
     let mut env = env;
     let mut actions = Vec::new();
     let mut terminated = false;
     while actions.len() < limit {
         let answer = client
-            .post(
-                &format!("/v1/sessions/{sid}/step"),
-                &json!({"observation": env.observation()}),
+            .step(
+                sid,
+                &Step {
+                    observation: env.observation().to_vec(),
+                },
             )
             .await?;
-        match answer["action"].as_str() {
+        match answer.action.as_deref() {
             None => {
                 terminated = true;
                 break;
@@ -82,9 +80,7 @@ async fn episode(client: &Client, policy: i64, env: Env) -> anyhow::Result<Episo
         }
     }
     // Closed now rather than left to the idle expiry.
-    client
-        .send(client.request(Method::DELETE, &format!("/v1/sessions/{sid}")))
-        .await?;
+    client.close_session(sid).await?;
     Ok(Episode {
         exact: terminated && actions == expected,
         sorted: terminated && env.is_sorted(),

@@ -4,45 +4,12 @@
 use std::io::IsTerminal;
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use futures::StreamExt;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use reqwest::Method;
-use serde_json::Value;
 
 use super::Client;
-
-/// One server-sent event.
-#[derive(Debug, PartialEq)]
-pub struct SseEvent {
-    pub event: String,
-    pub data: String,
-}
-
-/// Splits a growing buffer into complete events, leaving an incomplete tail in `buf`.
-pub fn drain_events(buf: &mut String) -> Vec<SseEvent> {
-    let mut out = Vec::new();
-    while let Some(end) = buf.find("\n\n") {
-        let block: String = buf.drain(..end + 2).collect();
-        let mut event = String::from("message");
-        let mut data: Vec<&str> = Vec::new();
-        for line in block.lines() {
-            // Lines starting with ':' are comments (the keep-alives).
-            if let Some(v) = line.strip_prefix("event:") {
-                event = v.trim_start().to_string();
-            } else if let Some(v) = line.strip_prefix("data:") {
-                data.push(v.strip_prefix(' ').unwrap_or(v));
-            }
-        }
-        if !data.is_empty() {
-            out.push(SseEvent {
-                event,
-                data: data.join("\n"),
-            });
-        }
-    }
-    out
-}
+use crate::store::jobs::JobStatus;
+use crate::wire::{Job, JobEvent, Progress};
 
 /// How progress is shown.
 enum View {
@@ -56,22 +23,22 @@ enum View {
 }
 
 /// `ELBO …` for HVIL (its `kl` is the negative ELBO per trace), `loss …` for the baselines.
-fn summary(algorithm: &str, p: &Value) -> String {
+fn summary(algorithm: &str, p: &Progress) -> String {
     let mut parts = Vec::new();
-    if let Some(kl) = p["kl"].as_f64() {
+    if let Some(kl) = p.kl {
         if algorithm == "hvil" {
             parts.push(format!("ELBO {:.3}", -kl));
         } else {
             parts.push(format!("loss {kl:.4}"));
         }
     }
-    if let Some(v) = p["validation_exact_match"].as_f64() {
+    if let Some(v) = p.validation_exact_match {
         parts.push(format!("val exact match {v:.2}"));
     }
-    if let Some(t) = p["traces_per_second"].as_f64() {
+    if let Some(t) = p.traces_per_second {
         parts.push(format!("{t:.0} traces/s"));
     }
-    if let Some(e) = p["eta_seconds"].as_f64() {
+    if let Some(e) = p.eta_seconds {
         parts.push(format!("ETA {}", eta(e)));
     }
     parts.join(", ")
@@ -105,9 +72,9 @@ impl View {
         }
     }
 
-    fn progress(&mut self, id: i64, algorithm: &str, p: &Value) {
-        let step = p["step"].as_u64().unwrap_or(0);
-        let total = p["total_steps"].as_u64().unwrap_or(0);
+    fn progress(&mut self, id: i64, algorithm: &str, p: &Progress) {
+        let step = p.step as u64;
+        let total = p.total_steps as u64;
         match self {
             View::Bar(bar) => {
                 bar.set_prefix(format!("job {id}"));
@@ -133,8 +100,8 @@ impl View {
         }
     }
 
-    fn status(&mut self, id: i64, job: &Value) {
-        let line = format!("job {id} {}", job["status"].as_str().unwrap_or("?"));
+    fn status(&mut self, id: i64, job: &Job) {
+        let line = format!("job {id} {}", job.status.as_str());
         match self {
             View::Bar(bar) => bar.println(line),
             View::Lines { .. } => println!("{line}"),
@@ -169,43 +136,30 @@ impl View {
 
 /// Follows job `id` to its end: `Ok` when it succeeded, an error when it failed or was cancelled.
 pub async fn watch(client: &Client, id: i64) -> anyhow::Result<()> {
-    let res = client
-        .request(Method::GET, &format!("/v1/jobs/{id}/events"))
-        .header("accept", "text/event-stream")
-        .send()
-        .await
-        .context("cannot reach the server")?;
-    let res = Client::check(res).await?;
-    let mut stream = res.bytes_stream();
+    let mut events = client.job_events(id).await?;
     let mut view = View::new();
     let mut algorithm = String::new();
-    let mut buf = String::new();
     let mut newest = 0;
-    while let Some(chunk) = stream.next().await {
-        let chunk = chunk.context("reading the job's event stream")?;
-        buf.push_str(&String::from_utf8_lossy(&chunk).replace("\r\n", "\n"));
-        for ev in drain_events(&mut buf) {
-            let data: Value = serde_json::from_str(&ev.data).unwrap_or(Value::Null);
-            match ev.event.as_str() {
-                "status" => {
-                    algorithm = data["algorithm"].as_str().unwrap_or_default().to_string();
-                    view.status(id, &data);
-                    if data["status"] == "running" && newer(&data["progress"], &mut newest) {
-                        view.progress(id, &algorithm, &data["progress"]);
-                    }
+    while let Some(ev) = events.next().await {
+        match ev? {
+            JobEvent::Status(job) => {
+                algorithm = job.algorithm.clone();
+                view.status(id, &job);
+                if job.status == JobStatus::Running && newer(&job.progress, &mut newest) {
+                    view.progress(id, &algorithm, &job.progress);
                 }
-                "progress" if newer(&data, &mut newest) => view.progress(id, &algorithm, &data),
-                "end" => {
-                    if let View::Bar(_) = view {
-                        algorithm = data["algorithm"].as_str().unwrap_or_default().to_string();
-                        view.progress(id, &algorithm, &data["progress"]);
-                    }
-                    view.finish();
-                    return ended(id, &data);
-                }
-                "error" => anyhow::bail!("job {id}: {}", ev.data),
-                _ => {}
             }
+            JobEvent::Progress(p) if newer(&p, &mut newest) => view.progress(id, &algorithm, &p),
+            JobEvent::End(job) => {
+                if let View::Bar(_) = view {
+                    algorithm = job.algorithm.clone();
+                    view.progress(id, &algorithm, &job.progress);
+                }
+                view.finish();
+                return ended(id, &job);
+            }
+            JobEvent::Error(message) => anyhow::bail!("job {id}: {message}"),
+            JobEvent::History(_) | JobEvent::Progress(_) => {}
         }
     }
     view.finish();
@@ -214,57 +168,37 @@ pub async fn watch(client: &Client, id: i64) -> anyhow::Result<()> {
 
 /// A report worth showing: one with figures, past the newest shown. (Near the end of a run
 /// the stream can fall back from the live progress to the last one stored, a little older.)
-fn newer(p: &Value, newest: &mut u64) -> bool {
-    let step = p["step"].as_u64().unwrap_or(0);
-    if p["kl"].is_null() || step <= *newest {
+fn newer(p: &Progress, newest: &mut u64) -> bool {
+    let step = p.step as u64;
+    if p.kl.is_none() || step <= *newest {
         return false;
     }
     *newest = step;
     true
 }
 
-fn ended(id: i64, job: &Value) -> anyhow::Result<()> {
-    let status = job["status"].as_str().unwrap_or("?");
-    if status == "succeeded" {
-        let m = &job["progress"];
-        let val = m["best_validation_exact_match"]
-            .as_f64()
+fn ended(id: i64, job: &Job) -> anyhow::Result<()> {
+    let status = job.status.as_str();
+    if job.status == JobStatus::Succeeded {
+        let m = &job.progress;
+        let val = m
+            .best_validation_exact_match
             .map(|v| format!(", best val exact match {v:.2}"))
             .unwrap_or_default();
+        let policy = job
+            .policy_id
+            .map_or_else(|| "null".to_string(), |p| p.to_string());
         println!(
-            "job {id} succeeded: policy {} (step {}/{}{val})",
-            job["policy_id"], m["step"], m["total_steps"]
+            "job {id} succeeded: policy {policy} (step {}/{}{val})",
+            m.step, m.total_steps
         );
         Ok(())
     } else {
-        let why = job["error"]
-            .as_str()
+        let why = job
+            .error
+            .as_deref()
             .map(|e| format!(": {e}"))
             .unwrap_or_default();
         anyhow::bail!("job {id} {status}{why}")
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn events_are_split_at_blank_lines_and_comments_skipped() {
-        let mut buf = String::from(
-            ":keep-alive\n\nevent: progress\ndata: {\"step\":1}\n\nevent: end\ndata: {",
-        );
-        let evs = drain_events(&mut buf);
-        assert_eq!(
-            evs,
-            vec![SseEvent {
-                event: "progress".into(),
-                data: "{\"step\":1}".into()
-            }]
-        );
-        assert_eq!(buf, "event: end\ndata: {");
-        buf.push_str("}\n\n");
-        assert_eq!(drain_events(&mut buf)[0].event, "end");
-        assert!(buf.is_empty());
     }
 }

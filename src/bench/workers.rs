@@ -18,10 +18,11 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, ensure, Context, Result};
 use clap::Args;
-use serde_json::{json, Value};
 use sqlx::Connection;
 
 use crate::envs::bubblesort;
+use crate::store::jobs::JobStatus;
+use crate::wire::{Client, CreateDataset, CreateJob, Job, Policy, UploadTraces};
 
 #[derive(Args, Debug)]
 pub struct BenchWorkersArgs {
@@ -275,11 +276,7 @@ async fn measure(
         "hilt listening on ",
     )
     .await?;
-    let api = Api {
-        http: reqwest::Client::new(),
-        base: url,
-        auth: format!("Bearer {token}"),
-    };
+    let api = Client::new(&url, &token)?;
     let dataset = upload_demos(&api).await?;
 
     let mut workers = Vec::with_capacity(processes);
@@ -301,15 +298,19 @@ async fn measure(
     let start = Instant::now();
     let mut jobs = Vec::with_capacity(args.jobs);
     for seed in 0..args.jobs {
-        let (status, job) = api
-            .post(
-                "/v1/jobs",
-                &json!({"dataset_id": dataset, "algorithm": "hvil", "preset": "bubblesort",
-                        "config": {"steps": args.steps, "seed": seed}}),
-            )
-            .await?;
-        ensure!(status == 202, "queueing a job: {status} {job}");
-        jobs.push(job["id"].as_i64().context("job id")?);
+        let job = api
+            .create_job(&CreateJob {
+                preset: Some("bubblesort".into()),
+                config: Some(crate::learn::TrainConfig {
+                    steps: args.steps,
+                    seed: seed as u64,
+                    ..Default::default()
+                }),
+                ..CreateJob::new(dataset, "hvil")
+            })
+            .await
+            .context("queueing a job")?;
+        jobs.push(job.id);
     }
     let finished = wait_all_succeeded(&api, &jobs, start).await?;
     let seconds = start.elapsed().as_secs_f64();
@@ -328,44 +329,39 @@ async fn measure(
 
 /// Creates a BubbleSort dataset and uploads the demonstrations, without their call stacks
 /// (HVIL infers them); returns the dataset's id.
-async fn upload_demos(api: &Api) -> Result<i64> {
-    let (status, dataset) = api
-        .post(
-            "/v1/datasets",
-            &json!({"name": "bench-workers", "preset": "bubblesort"}),
-        )
-        .await?;
-    ensure!(status == 201, "creating the dataset: {status} {dataset}");
-    let id = dataset["id"].as_i64().context("dataset id")?;
+async fn upload_demos(api: &Client) -> Result<i64> {
+    let id = api
+        .create_dataset(&CreateDataset::preset("bench-workers", "bubblesort"))
+        .await
+        .context("creating the dataset")?
+        .id;
     let schema = bubblesort::schema();
     let traces: Vec<_> = bubblesort::generate(DEMOS, 1)
         .iter()
         .map(|t| t.without_annotation().to_spec(&schema))
         .collect();
-    let (status, answer) = api
-        .post(
-            &format!("/v1/datasets/{id}/traces"),
-            &json!({"traces": traces}),
-        )
-        .await?;
-    ensure!(status == 201, "uploading the demos: {status} {answer}");
+    api.upload_traces(id, &UploadTraces { traces })
+        .await
+        .context("uploading the demos")?;
     Ok(id)
 }
 
 /// Polls the jobs not yet finished until every one has succeeded; returns each job's final
-/// JSON (with its attempts), in `jobs`' order. A job that fails or is cancelled ends the
+/// state (with its attempts), in `jobs`' order. A job that fails or is cancelled ends the
 /// measurement: its figures would not be the queue's throughput.
-async fn wait_all_succeeded(api: &Api, jobs: &[i64], start: Instant) -> Result<Vec<Value>> {
-    let mut finished: Vec<Option<Value>> = vec![None; jobs.len()];
+async fn wait_all_succeeded(api: &Client, jobs: &[i64], start: Instant) -> Result<Vec<Job>> {
+    let mut finished: Vec<Option<Job>> = vec![None; jobs.len()];
     while finished.iter().any(Option::is_none) {
         for (slot, &id) in finished.iter_mut().zip(jobs) {
             if slot.is_some() {
                 continue;
             }
-            let job = api.get(&format!("/v1/jobs/{id}")).await?;
-            match job["status"].as_str() {
-                Some("succeeded") => *slot = Some(job),
-                Some("failed" | "cancelled") => bail!("job {id} did not succeed: {job}"),
+            let job = api.job(id).await?;
+            match job.status {
+                JobStatus::Succeeded => *slot = Some(job),
+                JobStatus::Failed | JobStatus::Cancelled => {
+                    bail!("job {id} did not succeed: {}", serde_json::to_string(&job)?)
+                }
                 _ => {}
             }
         }
@@ -387,36 +383,46 @@ async fn wait_all_succeeded(api: &Api, jobs: &[i64], start: Instant) -> Result<V
 /// yielded exactly one policy (a job trained twice, or by two processes at once, would show a
 /// second attempt or a second policy). Returns the jobs each worker process trained.
 async fn check_each_job_ran_once(
-    api: &Api,
+    api: &Client,
     dataset: i64,
-    finished: &[Value],
+    finished: &[Job],
     worker_pids: &[u32],
 ) -> Result<Vec<usize>> {
     let mut jobs_per_process = vec![0; worker_pids.len()];
     for job in finished {
-        let id = &job["id"];
-        let attempts = job["attempts"].as_array().context("the job's attempts")?;
+        let id = job.id;
+        let shown = || serde_json::to_string(job).unwrap_or_default();
+        let attempts = job.attempts.as_deref().context("the job's attempts")?;
         ensure!(
-            job["attempt"] == 1 && attempts.len() == 1 && attempts[0]["outcome"] == "succeeded",
-            "job {id} took more than one attempt: {job}"
+            job.attempt == 1
+                && attempts.len() == 1
+                && attempts[0].outcome.as_deref() == Some("succeeded"),
+            "job {id} took more than one attempt: {}",
+            shown()
         );
-        ensure!(job["policy_id"].is_i64(), "job {id} has no policy: {job}");
+        ensure!(
+            job.policy_id.is_some(),
+            "job {id} has no policy: {}",
+            shown()
+        );
         // Worker ids are `host:pid:index`.
-        let pid = attempts[0]["worker_id"]
-            .as_str()
+        let pid = attempts[0]
+            .worker_id
+            .as_deref()
             .and_then(|w| w.rsplit(':').nth(1))
             .and_then(|p| p.parse::<u32>().ok());
         let process = pid
             .and_then(|pid| worker_pids.iter().position(|&p| p == pid))
-            .with_context(|| format!("job {id} was not trained by a worker process: {job}"))?;
+            .with_context(|| {
+                format!("job {id} was not trained by a worker process: {}", shown())
+            })?;
         jobs_per_process[process] += 1;
     }
-    let policies = api
+    let policies: crate::wire::Page<Policy> = api
         .get(&format!("/v1/datasets/{dataset}/policies?limit=500"))
         .await?;
-    let policies = policies["items"].as_array().context("policy items")?;
-    let policy_jobs: Vec<&Value> = policies.iter().map(|p| &p["job_id"]).collect();
-    let distinct: HashSet<String> = policy_jobs.iter().map(|j| j.to_string()).collect();
+    let policy_jobs: Vec<i64> = policies.items.iter().map(|p| p.job_id).collect();
+    let distinct: HashSet<i64> = policy_jobs.iter().copied().collect();
     ensure!(
         policy_jobs.len() == finished.len() && distinct.len() == finished.len(),
         "{} jobs but {} policies from {} distinct jobs",
@@ -564,42 +570,6 @@ fn tail(log: &Path) -> String {
     let text = std::fs::read_to_string(log).unwrap_or_default();
     let lines: Vec<&str> = text.lines().collect();
     lines[lines.len().saturating_sub(20)..].join("\n")
-}
-
-/// A client of the measured server.
-struct Api {
-    http: reqwest::Client,
-    base: String,
-    auth: String,
-}
-
-impl Api {
-    async fn post(&self, path: &str, body: &Value) -> Result<(reqwest::StatusCode, Value)> {
-        let r = self
-            .http
-            .post(format!("{}{path}", self.base))
-            .header("authorization", &self.auth)
-            .json(body)
-            .send()
-            .await
-            .with_context(|| format!("POST {path}"))?;
-        let status = r.status();
-        Ok((status, r.json().await.unwrap_or(Value::Null)))
-    }
-
-    async fn get(&self, path: &str) -> Result<Value> {
-        let r = self
-            .http
-            .get(format!("{}{path}", self.base))
-            .header("authorization", &self.auth)
-            .send()
-            .await
-            .with_context(|| format!("GET {path}"))?;
-        let status = r.status();
-        let v: Value = r.json().await.unwrap_or(Value::Null);
-        ensure!(status.is_success(), "GET {path}: {status} {v}");
-        Ok(v)
-    }
 }
 
 #[cfg(test)]

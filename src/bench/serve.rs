@@ -10,11 +10,15 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use serde_json::{json, Value};
+use reqwest::Method;
 
 use crate::config::Config;
 use crate::envs::bubblesort::{self, Env};
 use crate::http::server;
+use crate::store::jobs::JobStatus;
+use crate::wire::{
+    Client, CreateDataset, CreateJob, CreateSession, Step, StepAnswer, UploadTraces, Uploaded,
+};
 
 #[derive(Args, Debug)]
 pub struct BenchServeArgs {
@@ -98,36 +102,6 @@ fn server_us(r: &reqwest::Response) -> f64 {
         .map_or(f64::NAN, |ms| ms * 1e3)
 }
 
-struct Client {
-    http: reqwest::Client,
-    base: String,
-    auth: String,
-}
-
-impl Client {
-    async fn post(&self, path: &str, body: &Value) -> Result<reqwest::Response> {
-        Ok(self
-            .http
-            .post(format!("{}{path}", self.base))
-            .header("authorization", &self.auth)
-            .json(body)
-            .send()
-            .await?)
-    }
-    async fn get_json(&self, path: &str) -> Result<Value> {
-        let r = self
-            .http
-            .get(format!("{}{path}", self.base))
-            .header("authorization", &self.auth)
-            .send()
-            .await?;
-        let status = r.status();
-        let v: Value = r.json().await?;
-        anyhow::ensure!(status.is_success(), "GET {path}: {status} {v}");
-        Ok(v)
-    }
-}
-
 pub fn run(args: BenchServeArgs) -> Result<()> {
     anyhow::ensure!(
         args.policy.is_none() || args.data_dir.is_some() || args.database_url.is_some(),
@@ -164,14 +138,14 @@ async fn bench(args: &BenchServeArgs, dir: PathBuf) -> Result<()> {
     // An existing data dir may hold queued jobs of its own: leave them alone.
     config.workers = usize::from(args.policy.is_none());
     let server = server::start(config).await?;
-    let client = Arc::new(Client {
-        http: reqwest::Client::builder()
+    let client = Arc::new(Client::with_http(
+        reqwest::Client::builder()
             .tcp_nodelay(true)
             .pool_max_idle_per_host(256)
             .build()?,
-        base: server.url(),
-        auth: format!("Bearer {token}"),
-    });
+        &server.url(),
+        &token,
+    )?);
     println!(
         "hilt bench serve: server on {} (loopback, in this process, {} cores), store {}",
         server.addr,
@@ -185,35 +159,28 @@ async fn bench(args: &BenchServeArgs, dir: PathBuf) -> Result<()> {
     let schema = bubblesort::schema();
     let traces = bubblesort::generate(args.upload_traces, 1);
     let steps: usize = traces.iter().map(|t| t.len()).sum();
-    let body = serde_json::to_vec(&json!({
-        "traces": traces.iter().map(|t| t.to_spec(&schema)).collect::<Vec<_>>()
-    }))?;
+    let body = serde_json::to_vec(&UploadTraces {
+        traces: traces.iter().map(|t| t.to_spec(&schema)).collect(),
+    })?;
     let mut rates = Vec::new();
     let mut first_dataset = None;
     for _ in 0..3 {
         let ds = client
-            .post(
-                "/v1/datasets",
-                &json!({"name": "bench", "preset": "bubblesort"}),
-            )
-            .await?
-            .json::<Value>()
+            .create_dataset(&CreateDataset::preset("bench", "bubblesort"))
             .await?;
-        let ds_id = ds["id"].as_i64().context("dataset id")?;
-        first_dataset.get_or_insert(ds_id);
+        first_dataset.get_or_insert(ds.id);
         let start = Instant::now();
-        let r = client
-            .http
-            .post(format!("{}/v1/datasets/{ds_id}/traces", client.base))
-            .header("authorization", &client.auth)
-            .header("content-type", "application/json")
-            .body(body.clone())
-            .send()
-            .await?;
-        let status = r.status();
-        let answer: Value = r.json().await?;
+        let answer: Uploaded = client
+            .upload(ds.id, "application/json", body.clone())
+            .await
+            .context("upload failed")?;
         let secs = start.elapsed().as_secs_f64();
-        anyhow::ensure!(status.as_u16() == 201, "upload failed: {status} {answer}");
+        anyhow::ensure!(
+            answer.inserted == args.upload_traces,
+            "upload inserted {} traces of {}",
+            answer.inserted,
+            args.upload_traces
+        );
         rates.push(steps as f64 / secs);
     }
     rates.sort_by(f64::total_cmp);
@@ -231,17 +198,10 @@ async fn bench(args: &BenchServeArgs, dir: PathBuf) -> Result<()> {
         None => train_policy(&client, first_dataset.expect("a dataset"), args.train_steps).await?,
     };
     // Load it once before measuring.
-    let warm = client
-        .post(
-            &format!("/v1/policies/{policy_id}/sessions"),
-            &json!({"task": [3.0]}),
-        )
-        .await?;
-    anyhow::ensure!(
-        warm.status().as_u16() == 201,
-        "policy {policy_id}: {}",
-        warm.text().await?
-    );
+    client
+        .open_session(policy_id, &CreateSession { task: vec![3.0] })
+        .await
+        .with_context(|| format!("policy {policy_id}"))?;
 
     println!(
         "{:>5} {:<24} {:>8} {:>6} {:>10} {:>10} {:>10} {:>10} {:>8} {:>7}",
@@ -291,27 +251,33 @@ async fn bench(args: &BenchServeArgs, dir: PathBuf) -> Result<()> {
 
 async fn train_policy(client: &Client, dataset_id: i64, steps: usize) -> Result<i64> {
     let job = client
-        .post(
-            "/v1/jobs",
-            &json!({"dataset_id": dataset_id, "algorithm": "hvil", "preset": "bubblesort",
-                    "config": {"steps": steps, "max_traces": 40, "seed": 1}}),
-        )
-        .await?
-        .json::<Value>()
-        .await?;
-    let id = job["id"]
-        .as_i64()
-        .with_context(|| format!("job not created: {job}"))?;
+        .create_job(&CreateJob {
+            preset: Some("bubblesort".into()),
+            config: Some(crate::learn::TrainConfig {
+                steps,
+                max_traces: Some(40),
+                seed: 1,
+                ..Default::default()
+            }),
+            ..CreateJob::new(dataset_id, "hvil")
+        })
+        .await
+        .context("job not created")?;
+    let id = job.id;
     let start = Instant::now();
     println!("training a small HVIL policy for the rollouts (job {id}, {steps} traces) ...");
     loop {
-        let j = client.get_json(&format!("/v1/jobs/{id}")).await?;
-        match j["status"].as_str() {
-            Some("succeeded") => {
+        let j = client.job(id).await?;
+        match j.status {
+            JobStatus::Succeeded => {
                 println!("  trained in {:.1} s", start.elapsed().as_secs_f64());
-                return j["policy_id"].as_i64().context("policy id");
+                return j.policy_id.context("policy id");
             }
-            Some("failed") | Some("cancelled") => bail!("the training job ended: {j}"),
+            JobStatus::Failed | JobStatus::Cancelled => bail!(
+                "the training job ended {}: {}",
+                j.status.as_str(),
+                j.error.unwrap_or_default()
+            ),
             _ if start.elapsed() > Duration::from_secs(600) => {
                 bail!("training took over 10 minutes")
             }
@@ -331,16 +297,9 @@ async fn measure_bare(client: &Arc<Client>, c: usize, max: usize, seconds: f64) 
             let issued = issued.clone();
             tokio::spawn(async move {
                 let (mut lat, mut errors) = (Vec::new(), 0usize);
-                let url = format!("{}/healthz", client.base);
                 while issued.fetch_add(1, Ordering::Relaxed) < max && Instant::now() < deadline {
                     let t = Instant::now();
-                    let ok = match client
-                        .http
-                        .get(&url)
-                        .header("authorization", &client.auth)
-                        .send()
-                        .await
-                    {
+                    let ok = match client.request(Method::GET, "/healthz").send().await {
                         Ok(r) if r.status().is_success() => {
                             let server = server_us(&r);
                             r.bytes().await.ok().map(|_| server)
@@ -393,44 +352,29 @@ async fn measure_steps(
                     <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(worker as u64);
                 'episodes: while Instant::now() < deadline && issued.load(Ordering::Relaxed) < max {
                     let mut env = Env::random(&mut rng);
-                    let Ok(r) = client
-                        .post(
-                            &format!("/v1/policies/{policy}/sessions"),
-                            &json!({"task": env.task()}),
-                        )
-                        .await
+                    let task = env.task();
+                    let Ok(session) = client.open_session(policy, &CreateSession { task }).await
                     else {
                         errors += 1;
                         continue;
                     };
-                    let Ok(s) = r.json::<Value>().await else {
-                        errors += 1;
-                        continue;
-                    };
-                    let Some(sid) = s["id"].as_str().map(str::to_owned) else {
-                        errors += 1;
-                        continue;
-                    };
-                    let url = format!("{}/v1/sessions/{sid}/step", client.base);
+                    let sid = session.id;
+                    let path = format!("/v1/sessions/{sid}/step");
                     for _ in 0..400 {
                         if issued.fetch_add(1, Ordering::Relaxed) >= max
                             || Instant::now() >= deadline
                         {
                             break;
                         }
-                        let body = json!({"observation": env.observation().to_vec()});
+                        let body = Step {
+                            observation: env.observation().to_vec(),
+                        };
                         let t = Instant::now();
-                        let res = client
-                            .http
-                            .post(&url)
-                            .header("authorization", &client.auth)
-                            .json(&body)
-                            .send()
-                            .await;
+                        let res = client.request(Method::POST, &path).json(&body).send().await;
                         let answer = match res {
                             Ok(r) if r.status().is_success() => {
                                 let server = server_us(&r);
-                                r.json::<Value>().await.ok().map(|a| (a, server))
+                                r.json::<StepAnswer>().await.ok().map(|a| (a, server))
                             }
                             _ => None,
                         };
@@ -439,23 +383,18 @@ async fn measure_steps(
                             break;
                         };
                         lat.push((t.elapsed().as_secs_f64() * 1e6, server));
-                        if answer["done"].as_bool() == Some(true) {
+                        if answer.done {
                             break;
                         }
-                        match answer["action"]
-                            .as_str()
+                        match answer
+                            .action
                             .and_then(|a| bubblesort::ACTIONS.iter().position(|x| *x == a))
                         {
                             Some(a) => env.act(a),
                             None => break,
                         }
                     }
-                    let _ = client
-                        .http
-                        .delete(format!("{}/v1/sessions/{sid}", client.base))
-                        .header("authorization", &client.auth)
-                        .send()
-                        .await;
+                    let _ = client.close_session(&sid).await;
                     if Instant::now() >= deadline {
                         break 'episodes;
                     }

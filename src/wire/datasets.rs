@@ -1,0 +1,68 @@
+//! Datasets (`/v1/datasets`) and their traces (`/v1/datasets/{id}/traces`).
+
+use serde::{Deserialize, Serialize};
+
+use crate::domain::{Schema, SchemaSpec, TraceSpec};
+
+pub use crate::store::traces::TraceSummary;
+
+/// `POST /v1/datasets`: a name and either a preset or a whole schema. (The server reads the
+/// body field by field, to point at the one that is wrong; this is what a client sends.)
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CreateDataset {
+    pub name: String,
+    #[serde(flatten)]
+    pub source: DatasetSource,
+}
+
+/// Where a new dataset's schema comes from.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum DatasetSource {
+    /// A built-in environment's schema, by preset name (`{"preset": "bubblesort"}`).
+    Preset { preset: String },
+    /// `{"observation_dim", "actions", "task_dim"}`.
+    Schema(SchemaSpec),
+}
+
+impl CreateDataset {
+    /// A dataset with a preset's schema.
+    pub fn preset(name: impl Into<String>, preset: impl Into<String>) -> CreateDataset {
+        CreateDataset {
+            name: name.into(),
+            source: DatasetSource::Preset {
+                preset: preset.into(),
+            },
+        }
+    }
+}
+
+/// A dataset: its schema and what it holds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Dataset {
+    pub id: i64,
+    pub name: String,
+    #[serde(flatten)]
+    pub schema: Schema,
+    pub trace_count: i64,
+    pub step_count: i64,
+    pub annotated_count: i64,
+    /// RFC 3339.
+    pub created_at: String,
+}
+
+/// `POST /v1/datasets/{id}/traces` as `application/json` (NDJSON sends one [`TraceSpec`] a
+/// line instead).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UploadTraces {
+    pub traces: Vec<TraceSpec>,
+}
+
+/// The answer to an upload: every trace went in, in order.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Uploaded {
+    pub inserted: usize,
+    pub steps: i64,
+    pub trace_ids: Vec<i64>,
+}

@@ -1,0 +1,124 @@
+//! Rollouts: sessions (`/v1/policies/{id}/sessions`, `/v1/sessions/{id}[/step]`), the batch
+//! step (`/v1/sessions/batch`) and the stateless `/v1/policies/{id}/act`.
+
+use serde::{Deserialize, Serialize};
+
+use super::Problem;
+
+/// `POST /v1/policies/{id}/sessions`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CreateSession {
+    /// The task vector (`task_dim` values; empty for a schema without one).
+    #[serde(default)]
+    pub task: Vec<f32>,
+}
+
+/// The session opened.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SessionCreated {
+    pub id: String,
+    pub policy_id: i64,
+    pub idle_timeout_seconds: u64,
+}
+
+/// `POST /v1/sessions/{id}/step`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Step {
+    pub observation: Vec<f32>,
+}
+
+/// The answer to one observation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepAnswer {
+    /// The action's name, `null` for termination.
+    pub action: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub arg: Option<u32>,
+    pub done: bool,
+    /// Procedure names, root first.
+    pub stack: Vec<String>,
+}
+
+/// `GET /v1/sessions/{id}`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SessionInfo {
+    pub id: String,
+    pub policy_id: i64,
+    pub steps: u64,
+    pub done: bool,
+    pub age_seconds: f64,
+    pub idle_seconds: f64,
+}
+
+/// `POST /v1/sessions/batch`: one step of each of many sessions.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BatchStep {
+    pub steps: Vec<BatchItem>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BatchItem {
+    pub session_id: String,
+    pub observation: Vec<f32>,
+}
+
+/// The batch's answers, in the request's order.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BatchAnswer {
+    pub results: Vec<BatchResult>,
+}
+
+/// One item's outcome: its answer, or its problem (with a pointer into the request).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BatchResult {
+    pub session_id: String,
+    pub ok: bool,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub result: Option<StepAnswer>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<Problem>,
+}
+
+impl BatchResult {
+    pub fn of(session_id: String, outcome: Result<StepAnswer, Problem>) -> BatchResult {
+        match outcome {
+            Ok(a) => BatchResult {
+                session_id,
+                ok: true,
+                result: Some(a),
+                error: None,
+            },
+            Err(p) => BatchResult {
+                session_id,
+                ok: false,
+                result: None,
+                error: Some(p),
+            },
+        }
+    }
+}
+
+/// `POST /v1/policies/{id}/act`: the client holds the rollout's (signed, opaque) state.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Act {
+    /// The state `/act` returned last; absent to start a rollout.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state: Option<String>,
+    /// The task, to start a rollout (without `state`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub task: Option<Vec<f32>>,
+    pub observation: Vec<f32>,
+}
+
+/// The step's answer and the state to send with the next observation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActAnswer {
+    #[serde(flatten)]
+    pub answer: StepAnswer,
+    pub state: String,
+}
