@@ -12,12 +12,21 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use child::{ndjson_lines, short_demos, Acked, Hilt, ADMIN};
-use serde_json::{json, Value};
+use hilt::learn::TrainConfig;
+use hilt::store::jobs::JobStatus;
+use hilt::wire::Job;
 
 /// The job config of the crash tests: long enough to be killed mid-way, several checkpoints.
-fn crash_job_config() -> Value {
-    json!({"steps": 6000, "seed": 11, "checkpoint_every": 1000, "batch_size": 4,
-           "validation_split": 0.25, "eval_every": 2000})
+fn crash_job_config() -> TrainConfig {
+    TrainConfig {
+        steps: 6000,
+        seed: 11,
+        checkpoint_every: 1000,
+        batch_size: 4,
+        validation_split: 0.25,
+        eval_every: 2000,
+        ..TrainConfig::default()
+    }
 }
 
 /// A dataset of short demos on a running server.
@@ -47,28 +56,36 @@ async fn job_row(dir: &Path, id: i64) -> hilt::store::jobs::JobRow {
 async fn assert_finished_once_from(
     h: &Hilt,
     dataset: i64,
-    done: &Value,
+    done: &Job,
     first_outcome: &str,
     from_step: i64,
 ) -> i64 {
-    assert_eq!(done["status"], "succeeded", "{done}");
-    assert_eq!(done["resumed_from_step"], from_step, "{done}");
-    let attempts = done["attempts"].as_array().unwrap();
-    assert_eq!(attempts.len(), 2, "{done}");
-    assert_eq!(attempts[0]["outcome"], first_outcome, "{done}");
-    assert!(attempts[0]["resumed_from_step"].is_null(), "{done}");
-    assert_eq!(attempts[1]["outcome"], "succeeded", "{done}");
-    assert_eq!(attempts[1]["resumed_from_step"], from_step, "{done}");
-    assert_eq!(done["progress"]["step"], done["progress"]["total_steps"]);
-    let policy = done["policy_id"].as_i64().expect("a policy");
+    assert_eq!(done.status, JobStatus::Succeeded, "{done:?}");
+    assert_eq!(done.resumed_from_step, Some(from_step), "{done:?}");
+    let attempts = done.attempts.as_deref().unwrap();
+    assert_eq!(attempts.len(), 2, "{done:?}");
+    assert_eq!(
+        attempts[0].outcome.as_deref(),
+        Some(first_outcome),
+        "{done:?}"
+    );
+    assert!(attempts[0].resumed_from_step.is_none(), "{done:?}");
+    assert_eq!(
+        attempts[1].outcome.as_deref(),
+        Some("succeeded"),
+        "{done:?}"
+    );
+    assert_eq!(attempts[1].resumed_from_step, Some(from_step), "{done:?}");
+    assert_eq!(done.progress.step, done.progress.total_steps);
+    let policy = done.policy_id.expect("a policy");
     let of_job: Vec<_> = h
         .policies_of(dataset)
         .await
         .into_iter()
-        .filter(|p| p["job_id"] == done["id"])
+        .filter(|p| p.job_id == done.id)
         .collect();
     assert_eq!(of_job.len(), 1, "exactly one policy: {of_job:?}");
-    assert_eq!(of_job[0]["id"], policy);
+    assert_eq!(of_job[0].id, policy);
     policy
 }
 
@@ -81,7 +98,7 @@ async fn a_training_job_killed_after_a_checkpoint_resumes_from_it_and_ends_as_an
     let job = first.job(ds, crash_job_config()).await;
     first
         .wait_job(job, Duration::from_secs(300), |j| {
-            j["checkpoint_step"].as_i64().is_some_and(|s| s >= 1000)
+            j.checkpoint_step.is_some_and(|s| s >= 1000)
         })
         .await;
     first.kill();
@@ -97,17 +114,18 @@ async fn a_training_job_killed_after_a_checkpoint_resumes_from_it_and_ends_as_an
     let done = second.wait_ended(job, Duration::from_secs(600)).await;
     let policy = assert_finished_once_from(&second, ds, &done, "retried", checkpoint).await;
     assert!(
-        done["attempts"][0]["error"]
-            .as_str()
+        done.attempts.as_ref().unwrap()[0]
+            .error
+            .as_deref()
             .unwrap()
             .contains("lease expired"),
-        "{done}"
+        "{done:?}"
     );
-    assert_eq!(done["failed_attempts"], 1);
+    assert_eq!(done.failed_attempts, 1);
     let reference = second.wait_ended(reference, Duration::from_secs(600)).await;
-    assert_eq!(reference["status"], "succeeded", "{reference}");
-    assert!(reference["resumed_from_step"].is_null());
-    let reference_policy = reference["policy_id"].as_i64().unwrap();
+    assert_eq!(reference.status, JobStatus::Succeeded, "{reference:?}");
+    assert!(reference.resumed_from_step.is_none());
+    let reference_policy = reference.policy_id.unwrap();
     assert_eq!(
         second.weights(policy).await,
         second.weights(reference_policy).await,
@@ -161,7 +179,7 @@ async fn sigterm_hands_a_running_job_back_with_its_lease_released_and_the_next_s
     let job = first.job(ds, crash_job_config()).await;
     first
         .wait_job(job, Duration::from_secs(300), |j| {
-            j["checkpoint_step"].as_i64().is_some_and(|s| s >= 1000)
+            j.checkpoint_step.is_some_and(|s| s >= 1000)
         })
         .await;
     let (status, took) = first.terminate();
@@ -177,7 +195,7 @@ async fn sigterm_hands_a_running_job_back_with_its_lease_released_and_the_next_s
     let second = Hilt::start(dir.path(), 1, &[]);
     let done = second.wait_ended(job, Duration::from_secs(600)).await;
     assert_finished_once_from(&second, ds, &done, "released", checkpoint).await;
-    assert_eq!(done["failed_attempts"], 0);
+    assert_eq!(done.failed_attempts, 0);
     eprintln!(
         "crash/sigterm: graceful exit in {took:?}; lease released; resumed from step {checkpoint}"
     );
@@ -354,8 +372,8 @@ async fn sigterm_lets_an_in_flight_upload_finish_and_closes_a_stalled_one_at_the
     drop(tx);
     let res = finishing.await.unwrap().unwrap();
     assert_eq!(res.status(), 201);
-    let body: Value = res.json().await.unwrap();
-    assert_eq!(body["inserted"], 30);
+    let body: hilt::wire::Uploaded = res.json().await.unwrap();
+    assert_eq!(body.inserted, 30);
     // The stalled one is cut at the 5 s shutdown timeout and the process exits.
     let (status, _log) = h.terminate_keep_log();
     let took = signalled.elapsed();
@@ -386,7 +404,7 @@ async fn a_job_killed_twice_resumes_each_time_from_its_latest_checkpoint_and_fin
     let job = first.job(ds, crash_job_config()).await;
     first
         .wait_job(job, Duration::from_secs(300), |j| {
-            j["checkpoint_step"].as_i64().is_some_and(|s| s >= 1000)
+            j.checkpoint_step.is_some_and(|s| s >= 1000)
         })
         .await;
     first.kill();
@@ -396,10 +414,7 @@ async fn a_job_killed_twice_resumes_each_time_from_its_latest_checkpoint_and_fin
     let second = Hilt::start(dir.path(), 1, &[]);
     second
         .wait_job(job, Duration::from_secs(300), |j| {
-            j["attempt"] == 2
-                && j["checkpoint_step"]
-                    .as_i64()
-                    .is_some_and(|s| s >= c1 + 2000)
+            j.attempt == 2 && j.checkpoint_step.is_some_and(|s| s >= c1 + 2000)
         })
         .await;
     second.kill();
@@ -408,24 +423,21 @@ async fn a_job_killed_twice_resumes_each_time_from_its_latest_checkpoint_and_fin
 
     let third = Hilt::start(dir.path(), 1, &[]);
     let done = third.wait_ended(job, Duration::from_secs(600)).await;
-    assert_eq!(done["status"], "succeeded", "{done}");
-    let attempts = done["attempts"].as_array().unwrap();
-    let outcomes: Vec<_> = attempts.iter().map(|a| a["outcome"].clone()).collect();
+    assert_eq!(done.status, JobStatus::Succeeded, "{done:?}");
+    let attempts = done.attempts.as_deref().unwrap();
+    let outcomes: Vec<_> = attempts.iter().map(|a| a.outcome.as_deref()).collect();
     assert_eq!(
         outcomes,
-        [json!("retried"), json!("retried"), json!("succeeded")]
+        [Some("retried"), Some("retried"), Some("succeeded")]
     );
-    let resumed: Vec<_> = attempts
-        .iter()
-        .map(|a| a["resumed_from_step"].clone())
-        .collect();
-    assert_eq!(resumed, [Value::Null, json!(c1), json!(c2)]);
-    assert_eq!(done["failed_attempts"], 2);
+    let resumed: Vec<_> = attempts.iter().map(|a| a.resumed_from_step).collect();
+    assert_eq!(resumed, [None, Some(c1), Some(c2)]);
+    assert_eq!(done.failed_attempts, 2);
     let of_job = third
         .policies_of(ds)
         .await
         .into_iter()
-        .filter(|p| p["job_id"] == job)
+        .filter(|p| p.job_id == job)
         .count();
     assert_eq!(of_job, 1);
     eprintln!("crash/twice: SIGKILL at checkpoints {c1} and {c2}; resumed from {c1}, then {c2}; one policy");

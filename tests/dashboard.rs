@@ -489,8 +489,8 @@ async fn a_newcomer_signs_in_watches_a_job_curve_grow_and_replays_a_rollout_step
     // its demonstrations.
     let short_policy = s
         .wait_job(job_short, Duration::from_secs(300), common::is_terminal)
-        .await["policy_id"]
-        .as_i64()
+        .await
+        .policy_id
         .unwrap_or_else(|| panic!("job {job_short} made no policy"));
     let option = format!("#rollout-policy option[value=\"{short_policy}\"]");
     b.wait_for(

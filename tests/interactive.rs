@@ -11,10 +11,12 @@ use hilt::envs::bubblesort::{self, Env, Judge};
 use hilt::learn::interactive::{
     choice_name, hg_dagger_feedback, Cost, Feedback, Rollout, StepView,
 };
+use hilt::store::jobs::JobStatus;
+use hilt::wire::Job;
 use serde_json::{json, Value};
 
 /// Trains an HVIL policy on a few short annotated demos; returns (dataset, policy).
-async fn trained(s: &common::TestServer, extra: Value) -> (i64, i64, Value) {
+async fn trained(s: &common::TestServer, extra: Value) -> (i64, i64, Job) {
     let ds = s.bubblesort_dataset().await;
     let demos: Vec<_> = [vec![2, 1], vec![3, 1, 2], vec![1, 2], vec![2, 3, 1]]
         .into_iter()
@@ -30,8 +32,8 @@ async fn trained(s: &common::TestServer, extra: Value) -> (i64, i64, Value) {
     assert_eq!(a.status, 202, "{}", String::from_utf8_lossy(&a.body));
     let id = a.json()["id"].as_i64().unwrap();
     let done = s.wait_job(id, Duration::from_secs(300), is_terminal).await;
-    assert_eq!(done["status"], "succeeded", "{done}");
-    (ds, done["policy_id"].as_i64().unwrap(), done)
+    assert_eq!(done.status, JobStatus::Succeeded, "{done:?}");
+    (ds, done.policy_id.unwrap(), done)
 }
 
 /// Runs one episode over `/step` from `values`, stopping at the teacher's own length.
@@ -170,17 +172,13 @@ async fn a_full_hg_dagger_round_runs_over_http_and_warm_retrains_a_new_policy() 
         )
         .await;
     assert_eq!(a.status, 202, "{}", String::from_utf8_lossy(&a.body));
-    let job = a.json();
-    assert_eq!(job["warm_start"]["policy_id"], first);
+    let job: Job = a.parse();
+    assert_eq!(job.warm_start.map(|w| w.policy_id), Some(first));
     let done = s
-        .wait_job(
-            job["id"].as_i64().unwrap(),
-            Duration::from_secs(300),
-            is_terminal,
-        )
+        .wait_job(job.id, Duration::from_secs(300), is_terminal)
         .await;
-    assert_eq!(done["status"], "succeeded", "{done}");
-    let second = done["policy_id"].as_i64().unwrap();
+    assert_eq!(done.status, JobStatus::Succeeded, "{done:?}");
+    let second = done.policy_id.unwrap();
     assert_ne!(second, first);
     let p = s.get(&format!("/v1/policies/{second}")).await.json();
     assert_eq!(

@@ -9,6 +9,8 @@ use common::{is_terminal, start, start_with, ADMIN};
 use futures::StreamExt;
 use hilt::envs::bubblesort::{self, Env};
 use hilt::store::jobs as q;
+use hilt::store::jobs::JobStatus;
+use hilt::wire::Job;
 use reqwest::Method;
 use serde_json::{json, Value};
 
@@ -40,27 +42,27 @@ async fn an_uploaded_dataset_trains_an_hvil_policy_that_rolls_out_the_teachers_e
         )
         .await;
     assert_eq!(a.status, 202, "{}", String::from_utf8_lossy(&a.body));
-    let job = a.json();
-    assert_eq!(job["status"], "queued");
-    assert_eq!(job["progress"]["total_steps"], 3000);
-    let id = job["id"].as_i64().unwrap();
+    let job: Job = a.parse();
+    assert_eq!(job.status, JobStatus::Queued);
+    assert_eq!(job.progress.total_steps, 3000);
+    let id = job.id;
 
     // Progress shows while it runs.
     let running = s
         .wait_job(id, Duration::from_secs(60), |j| {
-            is_terminal(j) || (j["status"] == "running" && j["progress"]["step"].as_u64() > Some(0))
+            is_terminal(j) || (j.status == JobStatus::Running && j.progress.step > 0)
         })
         .await;
-    if running["status"] == "running" {
-        assert_eq!(running["progress"]["total_steps"], 3000);
-        assert!(running["progress"]["kl"].as_f64().unwrap().is_finite());
-        assert!(running["progress"]["eta_seconds"].as_f64().is_some());
-        assert_eq!(running["attempt"], 1);
+    if running.status == JobStatus::Running {
+        assert_eq!(running.progress.total_steps, 3000);
+        assert!(running.progress.kl.unwrap().is_finite());
+        assert!(running.progress.eta_seconds.is_some());
+        assert_eq!(running.attempt, 1);
     }
     let done = s.wait_job(id, Duration::from_secs(300), is_terminal).await;
-    assert_eq!(done["status"], "succeeded", "{done}");
-    assert_eq!(done["progress"]["step"], 3000);
-    let policy_id = done["policy_id"].as_i64().unwrap();
+    assert_eq!(done.status, JobStatus::Succeeded, "{done:?}");
+    assert_eq!(done.progress.step, 3000);
+    let policy_id = done.policy_id.unwrap();
 
     // Policy metadata, weights and config.
     let p = s.get(&format!("/v1/policies/{policy_id}")).await.json();
@@ -429,8 +431,8 @@ async fn cancel_stops_a_running_job_at_its_next_step_and_a_queued_one_at_once() 
     assert_eq!(end["status"], "cancelled");
     assert!(end["progress"]["step"].as_u64().unwrap() < 10_000_000);
     let j = s.wait_job(a, Duration::from_secs(30), is_terminal).await;
-    assert_eq!(j["status"], "cancelled");
-    assert!(j["policy_id"].is_null());
+    assert_eq!(j.status, JobStatus::Cancelled);
+    assert!(j.policy_id.is_none());
     let p = s
         .post(&format!("/v1/jobs/{a}/cancel"), &json!({}))
         .await
@@ -491,8 +493,8 @@ async fn a_job_whose_worker_died_is_claimed_again_after_its_lease_and_the_old_at
     let done = s
         .wait_job(job.id, Duration::from_secs(60), is_terminal)
         .await;
-    assert_eq!(done["status"], "succeeded", "{done}");
-    assert_eq!(done["attempt"], 2);
+    assert_eq!(done.status, JobStatus::Succeeded, "{done:?}");
+    assert_eq!(done.attempt, 2);
     // The dead worker's writes, fenced by attempt 1, change nothing.
     assert_eq!(
         q::heartbeat(&db.writer, job.id, 1, 30_000, None)
@@ -534,12 +536,12 @@ async fn a_job_that_loses_its_lease_on_its_last_attempt_fails_with_the_reason_re
     let done = s
         .wait_job(job.id, Duration::from_secs(30), is_terminal)
         .await;
-    assert_eq!(done["status"], "failed");
+    assert_eq!(done.status, JobStatus::Failed);
     assert!(
-        done["error"].as_str().unwrap().contains("lease expired"),
-        "{done}"
+        done.error.as_deref().unwrap().contains("lease expired"),
+        "{done:?}"
     );
-    assert_eq!(done["attempt"], 1);
+    assert_eq!(done.attempt, 1);
     db.close().await;
     s.stop().await;
 }
@@ -562,16 +564,10 @@ async fn sessions_are_capped_and_idle_ones_expire() {
             &json!({"dataset_id": ds, "algorithm": "bc-mlp", "config": {"steps": 40}}),
         )
         .await
-        .json();
-    let done = s
-        .wait_job(
-            a["id"].as_i64().unwrap(),
-            Duration::from_secs(60),
-            is_terminal,
-        )
-        .await;
-    assert_eq!(done["status"], "succeeded", "{done}");
-    let policy = done["policy_id"].as_i64().unwrap();
+        .parse::<Job>();
+    let done = s.wait_job(a.id, Duration::from_secs(60), is_terminal).await;
+    assert_eq!(done.status, JobStatus::Succeeded, "{done:?}");
+    let policy = done.policy_id.unwrap();
     let server = s;
     let s = &server;
     let open = |task: f32| async move {

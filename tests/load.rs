@@ -11,6 +11,8 @@ use std::time::{Duration, Instant};
 
 use child::{ndjson_lines, short_demos, Api, Hilt, ADMIN};
 use hilt::envs::bubblesort;
+use hilt::learn::TrainConfig;
+use hilt::store::jobs::JobStatus;
 use serde_json::{json, Value};
 
 const SESSIONS: usize = 256;
@@ -141,22 +143,32 @@ async fn sessions_step_without_errors_beside_uploads_and_training_and_memory_sta
     let trained = h
         .job(
             ds,
-            json!({"steps": 2000, "seed": 3, "validation_split": 0.0}),
+            TrainConfig {
+                steps: 2000,
+                seed: 3,
+                validation_split: 0.0,
+                ..TrainConfig::default()
+            },
         )
         .await;
     let trained = h.wait_ended(trained, Duration::from_secs(300)).await;
-    assert_eq!(trained["status"], "succeeded", "{trained}");
-    let policy = trained["policy_id"].as_i64().unwrap();
+    assert_eq!(trained.status, JobStatus::Succeeded, "{trained:?}");
+    let policy = trained.policy_id.unwrap();
 
     // A training job that runs through the whole load.
     let training = h
         .job(
             ds,
-            json!({"steps": 100_000_000, "seed": 4, "checkpoint_every": 20_000}),
+            TrainConfig {
+                steps: 100_000_000,
+                seed: 4,
+                checkpoint_every: 20_000,
+                ..TrainConfig::default()
+            },
         )
         .await;
     h.wait_job(training, Duration::from_secs(60), |j| {
-        j["status"] == "running"
+        j.status == JobStatus::Running
     })
     .await;
 
@@ -319,7 +331,7 @@ async fn sessions_step_without_errors_beside_uploads_and_training_and_memory_sta
         .await;
     assert_eq!(status, 202);
     let cancelled = h.wait_ended(training, Duration::from_secs(60)).await;
-    assert_eq!(cancelled["status"], "cancelled");
+    assert_eq!(cancelled.status, JobStatus::Cancelled);
 
     // Nothing secret or private reached the log: no token, no trace content.
     let (_, took) = h.terminate_keep_log();

@@ -56,10 +56,8 @@ async fn metrics_follow_jobs_by_status_their_durations_training_speed_and_open_s
         .json()["id"]
         .as_i64()
         .unwrap();
-    s.wait_job(long, Duration::from_secs(60), |j| {
-        j["progress"]["step"].as_u64().unwrap_or(0) > 0
-    })
-    .await;
+    s.wait_job(long, Duration::from_secs(60), |j| j.progress.step > 0)
+        .await;
     let m = scrape(&s).await;
     assert_eq!(jobs_with(&m, "running"), 1.0);
     let speed = value(
@@ -104,7 +102,11 @@ async fn metrics_follow_jobs_by_status_their_durations_training_speed_and_open_s
     let job = s
         .wait_job(short, Duration::from_secs(60), is_terminal)
         .await;
-    assert_eq!(job["status"], "succeeded", "{job}");
+    assert_eq!(
+        job.status,
+        hilt::store::jobs::JobStatus::Succeeded,
+        "{job:?}"
+    );
     let m = scrape(&s).await;
     assert_eq!(jobs_with(&m, "succeeded"), 1.0);
     let count = value(&m, "hilt_job_duration_seconds_count{status=\"succeeded\"}");
@@ -122,7 +124,7 @@ async fn metrics_follow_jobs_by_status_their_durations_training_speed_and_open_s
     assert_eq!(value(&m, "hilt_sessions_open"), Some(0.0));
     let session = s
         .post(
-            &format!("/v1/policies/{}/sessions", job["policy_id"]),
+            &format!("/v1/policies/{}/sessions", job.policy_id.unwrap()),
             &json!({"task": [2]}),
         )
         .await;

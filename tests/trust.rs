@@ -585,29 +585,29 @@ async fn a_job_whose_training_keeps_failing_is_retried_with_backoff_then_fails_w
     let done = s
         .wait_job(job.id, Duration::from_secs(60), is_terminal)
         .await;
-    assert_eq!(done["status"], "failed", "{done}");
-    assert_eq!(done["failed_attempts"], 3);
-    let error = done["error"].as_str().unwrap();
+    assert_eq!(done.status, q::JobStatus::Failed, "{done:?}");
+    assert_eq!(done.failed_attempts, 3);
+    let error = done.error.as_deref().unwrap();
     assert!(error.starts_with("attempt 3: training failed"), "{error}");
     assert!(error.contains("checkpoint"), "{error}");
-    let outcomes: Vec<&str> = done["attempts"]
-        .as_array()
-        .unwrap()
+    let attempts = done.attempts.as_deref().unwrap();
+    let outcomes: Vec<&str> = attempts
         .iter()
-        .map(|a| a["outcome"].as_str().unwrap())
+        .map(|a| a.outcome.as_deref().unwrap())
         .collect();
     assert_eq!(outcomes, ["retried", "retried", "failed"]);
-    assert!(done["attempts"][0]["error"]
-        .as_str()
+    assert!(attempts[0]
+        .error
+        .as_deref()
         .unwrap()
         .contains("lease expired"));
-    assert_eq!(done["attempts"][1]["resumed_from_step"], 20);
+    assert_eq!(attempts[1].resumed_from_step, Some(20));
     // The waits between attempts grow: 300 ms after the first failure, 600 ms after the second.
     let rows = q::attempts(&db.reader, job.id).await.unwrap();
     let gap = |i: usize| rows[i + 1].started_at - rows[i].ended_at.unwrap();
     assert!(gap(0) >= 300, "{rows:?}");
     assert!(gap(1) >= 600, "{rows:?}");
-    assert!(done["policy_id"].is_null());
+    assert!(done.policy_id.is_none());
     db.close().await;
     s.stop().await;
 }

@@ -9,7 +9,19 @@ mod child;
 use std::time::Duration;
 
 use child::{ndjson_lines, pg, short_demos, Hilt, Worker};
-use serde_json::json;
+use futures::StreamExt;
+use hilt::learn::TrainConfig;
+use hilt::store::jobs::JobStatus;
+use hilt::wire::JobEvent;
+
+/// An HVIL job's config: `steps` traces from `seed`, the rest defaults.
+fn config(steps: usize, seed: u64) -> TrainConfig {
+    TrainConfig {
+        steps,
+        seed,
+        ..TrainConfig::default()
+    }
+}
 
 /// A server that trains nothing, with a dataset of short demos.
 async fn serving_only(dir: &std::path::Path) -> (Hilt, i64) {
@@ -29,16 +41,17 @@ async fn two_worker_processes_share_the_queue_and_run_each_job_exactly_once() {
     let jobs: Vec<i64> = {
         let mut ids = Vec::new();
         for seed in 0..4 {
-            ids.push(server.job(ds, json!({"steps": 400, "seed": seed})).await);
+            ids.push(server.job(ds, config(400, seed)).await);
         }
         ids
     };
     tokio::time::sleep(Duration::from_millis(500)).await;
     for &id in &jobs {
-        let j = server.get(&format!("/v1/jobs/{id}")).await;
+        let j = server.get_job(id).await;
         assert_eq!(
-            j["status"], "queued",
-            "a --workers 0 server trains nothing: {j}"
+            j.status,
+            JobStatus::Queued,
+            "a --workers 0 server trains nothing: {j:?}"
         );
     }
 
@@ -46,9 +59,9 @@ async fn two_worker_processes_share_the_queue_and_run_each_job_exactly_once() {
     let b = Worker::start(dir.path(), 1);
     for &id in &jobs {
         let done = server.wait_ended(id, Duration::from_secs(300)).await;
-        assert_eq!(done["status"], "succeeded", "{done}");
-        let attempts = done["attempts"].as_array().unwrap();
-        assert_eq!(attempts.len(), 1, "one attempt: {done}");
+        assert_eq!(done.status, JobStatus::Succeeded, "{done:?}");
+        let attempts = done.attempts.as_deref().unwrap();
+        assert_eq!(attempts.len(), 1, "one attempt: {done:?}");
     }
     let policies = server.policies_of(ds).await;
     assert_eq!(
@@ -58,7 +71,7 @@ async fn two_worker_processes_share_the_queue_and_run_each_job_exactly_once() {
     );
     for &id in &jobs {
         assert_eq!(
-            policies.iter().filter(|p| p["job_id"] == id).count(),
+            policies.iter().filter(|p| p.job_id == id).count(),
             1,
             "job {id}"
         );
@@ -82,30 +95,37 @@ async fn a_job_whose_worker_process_is_killed_resumes_on_another_from_its_checkp
     let job = server
         .job(
             ds,
-            json!({"steps": 4000, "seed": 7, "checkpoint_every": 1000}),
+            TrainConfig {
+                checkpoint_every: 1000,
+                ..config(4000, 7)
+            },
         )
         .await;
     let first = Worker::start(dir.path(), 1);
     let at_kill = server
         .wait_job(job, Duration::from_secs(300), |j| {
-            j["checkpoint_step"].as_i64().is_some_and(|s| s >= 1000)
+            j.checkpoint_step.is_some_and(|s| s >= 1000)
         })
         .await;
     let second = Worker::start(dir.path(), 1);
     first.kill();
-    let checkpoint = at_kill["checkpoint_step"].as_i64().unwrap();
+    let checkpoint = at_kill.checkpoint_step.unwrap();
 
     let done = server.wait_ended(job, Duration::from_secs(600)).await;
-    assert_eq!(done["status"], "succeeded", "{done}");
-    let resumed = done["resumed_from_step"].as_i64().expect("resumed");
+    assert_eq!(done.status, JobStatus::Succeeded, "{done:?}");
+    let resumed = done.resumed_from_step.expect("resumed");
     assert!(
         resumed >= checkpoint,
         "resumed from {resumed}, checkpoint {checkpoint} before the kill"
     );
-    let attempts = done["attempts"].as_array().unwrap();
-    assert_eq!(attempts.len(), 2, "{done}");
-    assert_eq!(attempts[0]["outcome"], "retried", "{done}");
-    assert_eq!(attempts[1]["outcome"], "succeeded", "{done}");
+    let attempts = done.attempts.as_deref().unwrap();
+    assert_eq!(attempts.len(), 2, "{done:?}");
+    assert_eq!(attempts[0].outcome.as_deref(), Some("retried"), "{done:?}");
+    assert_eq!(
+        attempts[1].outcome.as_deref(),
+        Some("succeeded"),
+        "{done:?}"
+    );
     assert_eq!(second.logged("job claimed"), 1);
     assert_eq!(server.policies_of(ds).await.len(), 1, "exactly one policy");
     eprintln!(
@@ -120,42 +140,41 @@ async fn the_server_streams_the_whole_curve_of_a_job_a_worker_process_trained() 
     let job = server
         .job(
             ds,
-            json!({"steps": 1200, "seed": 2, "validation_split": 0.25, "eval_every": 200}),
+            TrainConfig {
+                validation_split: 0.25,
+                eval_every: 200,
+                ..config(1200, 2)
+            },
         )
         .await;
     let _worker = Worker::start(dir.path(), 1);
     let done = server.wait_ended(job, Duration::from_secs(300)).await;
-    assert_eq!(done["status"], "succeeded", "{done}");
+    assert_eq!(done.status, JobStatus::Succeeded, "{done:?}");
 
     // The job ended in another process: its curve comes from the database.
-    let body = server
-        .http
-        .get(format!("{}/v1/jobs/{job}/events", server.url))
-        .bearer_auth(child::ADMIN)
-        .send()
+    let events: Vec<JobEvent> = server
+        .client()
+        .job_events(job)
         .await
         .unwrap()
-        .text()
-        .await
-        .unwrap();
-    let history = body
-        .split("\n\n")
-        .find(|e| e.lines().any(|l| l == "event: history"))
-        .and_then(|e| e.lines().find_map(|l| l.strip_prefix("data: ")))
-        .unwrap_or_else(|| panic!("a history event first: {body}"));
-    let points: Vec<serde_json::Value> = serde_json::from_str(history).unwrap();
-    let steps: Vec<i64> = points.iter().map(|p| p["step"].as_i64().unwrap()).collect();
+        .map(|e| e.unwrap())
+        .collect()
+        .await;
+    let Some(JobEvent::History(points)) = events.first() else {
+        panic!("a history event first: {events:?}");
+    };
+    let steps: Vec<usize> = points.iter().map(|p| p.step).collect();
     assert!(steps[0] <= 8, "from the first report: {steps:?}");
     assert_eq!(*steps.last().unwrap(), 1200, "to the last: {steps:?}");
     assert!(steps.windows(2).all(|w| w[0] < w[1]), "by step: {steps:?}");
     let validations = points
         .iter()
-        .filter(|p| p["validation_exact_match"].is_number())
+        .filter(|p| p.validation_exact_match.is_some())
         .count();
     assert!(validations >= 1, "validation figures: {points:?}");
     assert!(
-        body.find("event: history").unwrap() < body.find("event: end").unwrap(),
-        "{body}"
+        matches!(events.last(), Some(JobEvent::End(_))),
+        "the end last: {events:?}"
     );
 }
 
@@ -171,8 +190,8 @@ async fn on_postgres_a_job_queued_by_the_server_wakes_an_idle_worker_process_at_
     let worker = Worker::start_with(dir.path(), 1, &["--poll-ms", "600000"]);
     // Past its first look at the (empty) queue: it is waiting now.
     tokio::time::sleep(Duration::from_secs(1)).await;
-    let id = server.job(ds, json!({"steps": 200, "seed": 1})).await;
+    let id = server.job(ds, config(200, 1)).await;
     let done = server.wait_ended(id, Duration::from_secs(120)).await;
-    assert_eq!(done["status"], "succeeded", "{done}");
+    assert_eq!(done.status, JobStatus::Succeeded, "{done:?}");
     assert_eq!(worker.logged("job claimed"), 1);
 }

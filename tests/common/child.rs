@@ -12,8 +12,10 @@ use std::time::{Duration, Instant};
 pub mod pg;
 
 use hilt::envs::bubblesort;
+use hilt::learn::TrainConfig;
+use hilt::wire::{CreateDataset, CreateJob, Dataset, Job, Page, Policy, Uploaded};
 use reqwest::StatusCode;
-use serde_json::{json, Value};
+use serde_json::Value;
 
 pub const ADMIN: &str = "crash-test-admin-token";
 /// Short leases and backoffs so a restarted server picks a dead worker's job up quickly.
@@ -150,19 +152,22 @@ impl Api {
         v
     }
 
-    pub async fn post(&self, path: &str, body: Value) -> (StatusCode, Value) {
+    pub async fn post(&self, path: &str, body: impl serde::Serialize) -> (StatusCode, Value) {
+        let body = serde_json::to_value(body).expect("a request body serialises");
         self.call(reqwest::Method::POST, path, Some(body)).await
+    }
+
+    /// A typed client of this server (the admin token).
+    pub fn client(&self) -> hilt::wire::Client {
+        hilt::wire::Client::with_http(self.http.clone(), &self.url, ADMIN).unwrap()
     }
 
     pub async fn dataset(&self) -> i64 {
         let (status, v) = self
-            .post(
-                "/v1/datasets",
-                json!({"name": "crash", "preset": "bubblesort"}),
-            )
+            .post("/v1/datasets", CreateDataset::preset("crash", "bubblesort"))
             .await;
         assert_eq!(status, 201, "{v}");
-        v["id"].as_i64().unwrap()
+        serde_json::from_value::<Dataset>(v).unwrap().id
     }
 
     /// Uploads NDJSON text; `Ok(trace ids)` on 201, `Err` when the connection broke.
@@ -179,62 +184,63 @@ impl Api {
         let status = res.status();
         let bytes = res.bytes().await.map_err(|e| e.to_string())?;
         assert_eq!(status, 201, "{}", String::from_utf8_lossy(&bytes));
-        let v: Value = serde_json::from_slice(&bytes).unwrap();
-        Ok(v["trace_ids"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|i| i.as_i64().unwrap())
-            .collect())
+        let uploaded: Uploaded = serde_json::from_slice(&bytes).unwrap();
+        Ok(uploaded.trace_ids)
     }
 
-    pub async fn job(&self, dataset: i64, config: Value) -> i64 {
+    /// Queues an HVIL job on the BubbleSort preset; returns its id.
+    pub async fn job(&self, dataset: i64, config: TrainConfig) -> i64 {
         let (status, v) = self
             .post(
                 "/v1/jobs",
-                json!({"dataset_id": dataset, "algorithm": "hvil", "preset": "bubblesort",
-                       "config": config}),
+                CreateJob {
+                    preset: Some("bubblesort".into()),
+                    config: Some(config),
+                    ..CreateJob::new(dataset, "hvil")
+                },
             )
             .await;
         assert_eq!(status, 202, "{v}");
-        v["id"].as_i64().unwrap()
+        serde_json::from_value::<Job>(v).unwrap().id
+    }
+
+    /// The job, with its attempts.
+    pub async fn get_job(&self, id: i64) -> Job {
+        serde_json::from_value(self.get(&format!("/v1/jobs/{id}")).await).unwrap()
     }
 
     /// Polls a job until `done` holds; panics after `limit` or if it ends first (unless
     /// `done` accepts that).
-    pub async fn wait_job(&self, id: i64, limit: Duration, done: impl Fn(&Value) -> bool) -> Value {
+    pub async fn wait_job(&self, id: i64, limit: Duration, done: impl Fn(&Job) -> bool) -> Job {
         let start = Instant::now();
         loop {
-            let j = self.get(&format!("/v1/jobs/{id}")).await;
+            let j = self.get_job(id).await;
             if done(&j) {
                 return j;
             }
             assert!(
-                !matches!(
-                    j["status"].as_str(),
-                    Some("succeeded" | "failed" | "cancelled")
-                ),
-                "job {id} ended before the awaited point: {j}"
+                !j.status.is_terminal(),
+                "job {id} ended before the awaited point: {j:?}"
             );
             assert!(
                 start.elapsed() < limit,
-                "job {id} did not get there in time: {j}"
+                "job {id} did not get there in time: {j:?}"
             );
             tokio::time::sleep(Duration::from_millis(25)).await;
         }
     }
 
-    pub async fn wait_ended(&self, id: i64, limit: Duration) -> Value {
+    pub async fn wait_ended(&self, id: i64, limit: Duration) -> Job {
         let start = Instant::now();
         loop {
-            let j = self.get(&format!("/v1/jobs/{id}")).await;
-            if matches!(
-                j["status"].as_str(),
-                Some("succeeded" | "failed" | "cancelled")
-            ) {
+            let j = self.get_job(id).await;
+            if j.status.is_terminal() {
                 return j;
             }
-            assert!(start.elapsed() < limit, "job {id} did not end in time: {j}");
+            assert!(
+                start.elapsed() < limit,
+                "job {id} did not end in time: {j:?}"
+            );
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
     }
@@ -251,12 +257,13 @@ impl Api {
         res.bytes().await.unwrap().to_vec()
     }
 
-    pub async fn policies_of(&self, dataset: i64) -> Vec<Value> {
-        self.get(&format!("/v1/datasets/{dataset}/policies?limit=500"))
-            .await["items"]
-            .as_array()
-            .unwrap()
-            .clone()
+    pub async fn policies_of(&self, dataset: i64) -> Vec<Policy> {
+        let page: Page<Policy> = serde_json::from_value(
+            self.get(&format!("/v1/datasets/{dataset}/policies?limit=500"))
+                .await,
+        )
+        .unwrap();
+        page.items
     }
 }
 

@@ -11,8 +11,10 @@ pub use child::pg;
 use hilt::config::Config;
 use hilt::envs::bubblesort;
 use hilt::http::server::{self, Server};
+use hilt::wire::{CreateDataset, Dataset, Job};
 use reqwest::{Method, StatusCode};
-use serde_json::{json, Value};
+use serde::de::DeserializeOwned;
+use serde_json::Value;
 
 pub const ADMIN: &str = "test-admin-token";
 
@@ -36,6 +38,15 @@ impl Answer {
     pub fn json(&self) -> Value {
         serde_json::from_slice(&self.body)
             .unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&self.body)))
+    }
+    /// The body as a wire type.
+    pub fn parse<T: DeserializeOwned>(&self) -> T {
+        serde_json::from_slice(&self.body).unwrap_or_else(|e| {
+            panic!(
+                "not the expected body ({e}): {}",
+                String::from_utf8_lossy(&self.body)
+            )
+        })
     }
     /// Asserts a problem+json answer with this status and returns it.
     pub fn problem(&self, status: u16) -> Value {
@@ -121,7 +132,12 @@ impl TestServer {
             .await
     }
 
-    pub async fn post(&self, path: &str, body: &Value) -> Answer {
+    /// A typed client of this server (the admin token).
+    pub fn client(&self) -> hilt::wire::Client {
+        hilt::wire::Client::with_http(self.http.clone(), &self.url, ADMIN).unwrap()
+    }
+
+    pub async fn post<B: serde::Serialize + ?Sized>(&self, path: &str, body: &B) -> Answer {
         self.send(
             Method::POST,
             path,
@@ -142,11 +158,11 @@ impl TestServer {
         let a = self
             .post(
                 "/v1/datasets",
-                &json!({"name": "bubblesort", "preset": "bubblesort"}),
+                &CreateDataset::preset("bubblesort", "bubblesort"),
             )
             .await;
         assert_eq!(a.status, 201, "{}", String::from_utf8_lossy(&a.body));
-        a.json()["id"].as_i64().unwrap()
+        a.parse::<Dataset>().id
     }
 
     /// Uploads traces as NDJSON; returns the answer.
@@ -168,16 +184,16 @@ impl TestServer {
     }
 
     /// Polls a job until `done(job)` holds, for at most `limit`.
-    pub async fn wait_job(&self, id: i64, limit: Duration, done: impl Fn(&Value) -> bool) -> Value {
+    pub async fn wait_job(&self, id: i64, limit: Duration, done: impl Fn(&Job) -> bool) -> Job {
         let start = Instant::now();
         loop {
-            let j = self.get(&format!("/v1/jobs/{id}")).await.json();
+            let j: Job = self.get(&format!("/v1/jobs/{id}")).await.parse();
             if done(&j) {
                 return j;
             }
             assert!(
                 start.elapsed() < limit,
-                "job {id} did not get there in time: {j}"
+                "job {id} did not get there in time: {j:?}"
             );
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
@@ -204,9 +220,6 @@ pub fn short_demos(count: usize, seed: u64) -> Vec<hilt::domain::Trace> {
         .collect()
 }
 
-pub fn is_terminal(j: &Value) -> bool {
-    matches!(
-        j["status"].as_str(),
-        Some("succeeded" | "failed" | "cancelled")
-    )
+pub fn is_terminal(j: &Job) -> bool {
+    j.status.is_terminal()
 }
