@@ -138,7 +138,7 @@ pub async fn evaluate(
             )
         }
         (None, Some(specs)) => (
-            EvaluationSource::Request(crate::wire::policies::RequestSource::Request),
+            EvaluationSource::REQUEST,
             traces::parse_inline(specs, &schema)?,
         ),
     };

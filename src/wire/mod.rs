@@ -59,3 +59,88 @@ impl<T> Page<T> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use serde_json::json;
+
+    use super::*;
+
+    fn round_trip<T: Serialize + serde::de::DeserializeOwned + PartialEq + std::fmt::Debug>(
+        v: serde_json::Value,
+    ) -> T {
+        let t: T = serde_json::from_value(v.clone()).unwrap();
+        assert_eq!(serde_json::to_value(&t).unwrap(), v);
+        t
+    }
+
+    #[test]
+    fn a_dataset_carries_its_schema_at_the_top_level() {
+        let d: Dataset = round_trip(json!({
+            "id": 3, "name": "bs", "observation_dim": 2, "actions": ["a", {"name": "b", "arg_choices": 4}],
+            "task_dim": 1, "trace_count": 0, "step_count": 0, "annotated_count": 0,
+            "created_at": "2026-01-01T00:00:00Z",
+        }));
+        assert_eq!(d.schema.observation_dim(), 2);
+    }
+
+    #[test]
+    fn a_new_dataset_names_a_preset_or_gives_a_schema() {
+        let preset = CreateDataset::preset("bs", "bubblesort");
+        assert_eq!(
+            serde_json::to_value(&preset).unwrap(),
+            json!({"name": "bs", "preset": "bubblesort"})
+        );
+        let own: CreateDataset =
+            serde_json::from_value(json!({"name": "x", "observation_dim": 2, "actions": ["a"]}))
+                .unwrap();
+        assert!(matches!(own.source, DatasetSource::Schema(_)));
+    }
+
+    #[test]
+    fn the_act_answer_is_the_step_answer_and_its_state() {
+        let a: ActAnswer = round_trip(json!({
+            "action": "swap", "arg": 2, "done": false, "stack": ["sort"], "state": "s.m",
+        }));
+        assert_eq!(a.answer.arg, Some(2));
+        round_trip::<ActAnswer>(json!({"action": null, "done": true, "stack": [], "state": "s"}));
+    }
+
+    #[test]
+    fn an_evaluation_names_its_source() {
+        let e = json!({"traces": 2, "exact_match": 0.5, "per_step_accuracy": 0.75,
+                       "structure_recovery": null});
+        let mut on_dataset = e.clone();
+        on_dataset["policy_id"] = json!(1);
+        on_dataset["source"] = json!({"dataset_id": 4});
+        let a: EvaluationAnswer = round_trip(on_dataset);
+        assert_eq!(a.source, EvaluationSource::Dataset { dataset_id: 4 });
+        let mut inline = e;
+        inline["policy_id"] = json!(1);
+        inline["source"] = json!("request");
+        round_trip::<EvaluationAnswer>(inline);
+    }
+
+    #[test]
+    fn a_batch_item_holds_its_answer_or_its_problem() {
+        round_trip::<BatchAnswer>(json!({"results": [
+            {"session_id": "a", "ok": true, "result": {"action": "swap", "done": false, "stack": []}},
+            {"session_id": "b", "ok": false, "error": {
+                "type": "urn:hilt:problem:not-found", "title": "Not Found", "status": 404,
+                "detail": "no session \"b\""}},
+        ]}));
+    }
+
+    #[test]
+    fn a_problem_keeps_its_pointer_and_extensions() {
+        let p: Problem = round_trip(json!({
+            "type": "urn:hilt:problem:invalid-field", "title": "Unprocessable Entity",
+            "status": 422, "detail": "must be a number", "pointer": "/traces/0",
+            "errors": [{"pointer": "/traces/0", "detail": "must be a number"}], "line": 3,
+        }));
+        assert_eq!(
+            p.to_string(),
+            "422 Unprocessable Entity: must be a number (at /traces/0) (line 3)"
+        );
+    }
+}

@@ -64,12 +64,17 @@ pub struct EvaluationAnswer {
     pub evaluation: Evaluation,
 }
 
-/// What an evaluation ran on: `{"dataset_id": …}` or `"request"`.
+/// What an evaluation ran on: `{"dataset_id": …}` or `"request"` ([`EvaluationSource::REQUEST`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(untagged)]
 pub enum EvaluationSource {
     Dataset { dataset_id: i64 },
     Request(RequestSource),
+}
+
+impl EvaluationSource {
+    /// The traces came in the request.
+    pub const REQUEST: EvaluationSource = EvaluationSource::Request(RequestSource::Request);
 }
 
 /// The traces came in the request.
