@@ -14,6 +14,8 @@ use std::time::{Duration, Instant};
 use base64::Engine;
 use common::{start, TestServer, ADMIN};
 use hilt::envs::bubblesort::{self, Env};
+use hilt::learn::TrainConfig;
+use hilt::wire::{CreateDataset, CreateJob, Dataset, Job};
 use rand::Rng;
 use reqwest::Method;
 use serde_json::{json, Value};
@@ -245,13 +247,10 @@ const SHORT: [&[u8]; 8] = [
 /// A BubbleSort dataset named `name` holding the teacher's demonstrations on `arrays`.
 async fn dataset(s: &TestServer, name: &str, arrays: &[Vec<u8>]) -> i64 {
     let a = s
-        .post(
-            "/v1/datasets",
-            &json!({"name": name, "preset": "bubblesort"}),
-        )
+        .post("/v1/datasets", &CreateDataset::preset(name, "bubblesort"))
         .await;
     assert_eq!(a.status, 201, "{}", String::from_utf8_lossy(&a.body));
-    let ds = a.json()["id"].as_i64().unwrap();
+    let ds = a.parse::<Dataset>().id;
     let demos: Vec<_> = arrays
         .iter()
         .map(|a| bubblesort::demonstrate(Env::new(a.clone())).without_annotation())
@@ -262,14 +261,15 @@ async fn dataset(s: &TestServer, name: &str, arrays: &[Vec<u8>]) -> i64 {
 }
 
 async fn queue_hvil(s: &TestServer, ds: i64, config: Value) -> i64 {
-    let a = s
-        .post(
-            "/v1/jobs",
-            &json!({"dataset_id": ds, "algorithm": "hvil", "preset": "bubblesort", "config": config}),
-        )
-        .await;
+    let config: TrainConfig = serde_json::from_value(config).expect("a training config");
+    let job = CreateJob {
+        preset: Some("bubblesort".into()),
+        config: Some(config),
+        ..CreateJob::new(ds, "hvil")
+    };
+    let a = s.post("/v1/jobs", &job).await;
     assert_eq!(a.status, 202, "{}", String::from_utf8_lossy(&a.body));
-    a.json()["id"].as_i64().unwrap()
+    a.parse::<Job>().id
 }
 
 /// `(status, points)` of job `id` as the page shows them.

@@ -13,6 +13,7 @@ use child::{ndjson_lines, short_demos, Api, Hilt, ADMIN};
 use hilt::envs::bubblesort;
 use hilt::learn::TrainConfig;
 use hilt::store::jobs::JobStatus;
+use hilt::wire::{CreateSession, Step};
 use serde_json::{json, Value};
 
 const SESSIONS: usize = 256;
@@ -36,7 +37,7 @@ struct Tally {
     episodes: u64,
 }
 
-async fn post(api: &Api, path: &str, body: &Value) -> Result<(u16, Value), String> {
+async fn post(api: &Api, path: &str, body: &impl serde::Serialize) -> Result<(u16, Value), String> {
     let res = api
         .http
         .post(format!("{}{path}", api.url))
@@ -63,20 +64,16 @@ async fn session_loop(
     steps: Arc<AtomicU64>,
 ) -> Tally {
     let mut tally = Tally::default();
+    let client = api.client();
     let mut e = first;
     while !stop.load(Ordering::Relaxed) {
         let trace = &episodes[e % episodes.len()];
         e += 1;
-        let created = post(
-            &api,
-            &format!("/v1/policies/{policy}/sessions"),
-            &json!({"task": trace.task()}),
-        )
-        .await;
-        let id = match created {
-            Ok((201, v)) => v["id"].as_str().unwrap().to_string(),
-            other => {
-                tally.errors.push(format!("create: {other:?}"));
+        let task = trace.task().to_vec();
+        let id = match client.open_session(policy, &CreateSession { task }).await {
+            Ok(session) => session.id,
+            Err(err) => {
+                tally.errors.push(format!("create: {err:#}"));
                 continue;
             }
         };
@@ -86,35 +83,23 @@ async fn session_loop(
                 break;
             }
             let start = Instant::now();
-            let r = post(
-                &api,
-                &format!("/v1/sessions/{id}/step"),
-                &json!({"observation": trace.observation(t)}),
-            )
-            .await;
+            let observation = trace.observation(t).to_vec();
+            let r = client.step(&id, &Step { observation }).await;
             tally
                 .latencies_us
                 .push(start.elapsed().as_micros().min(u32::MAX as u128) as u32);
             match r {
-                Ok((200, v)) if v["done"] == true => break,
-                Ok((200, _)) => {}
-                other => {
-                    tally.errors.push(format!("step: {other:?}"));
+                Ok(answer) if answer.done => break,
+                Ok(_) => {}
+                Err(err) => {
+                    tally.errors.push(format!("step: {err:#}"));
                     break;
                 }
             }
         }
-        let res = api
-            .http
-            .delete(format!("{}/v1/sessions/{id}", api.url))
-            .bearer_auth(ADMIN)
-            .send()
-            .await;
-        match res {
-            Ok(r) if r.status() == 204 => tally.episodes += 1,
-            other => tally
-                .errors
-                .push(format!("delete: {:?}", other.map(|r| r.status()))),
+        match client.close_session(&id).await {
+            Ok(()) => tally.episodes += 1,
+            Err(err) => tally.errors.push(format!("delete: {err:#}")),
         }
     }
     tally
@@ -289,7 +274,7 @@ async fn sessions_step_without_errors_beside_uploads_and_training_and_memory_sta
         let (status, v) = post(
             &h.api,
             &format!("/v1/policies/{policy}/sessions"),
-            &json!({"task": [2.0]}),
+            &CreateSession { task: vec![2.0] },
         )
         .await
         .unwrap();
