@@ -6,6 +6,7 @@
 
 mod common;
 
+use std::io::Write;
 use std::net::TcpListener;
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
@@ -303,7 +304,9 @@ fn browser_installed() -> bool {
          and its driver (apt-get install -y chromium chromium-driver; .ci/run installs them)",
         missing.join(" and ")
     );
-    eprintln!(
+    // Straight to stderr: the test harness captures `eprintln!` of a passing test.
+    let _ = writeln!(
+        std::io::stderr(),
         "SKIPPED: tests/dashboard.rs needs {CHROMIUM} and {CHROMEDRIVER} \
          (apt-get install chromium chromium-driver); {} is missing",
         missing.join(" and ")
