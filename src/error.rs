@@ -140,11 +140,6 @@ impl ApiError {
             extensions: self.extensions.clone(),
         }
     }
-
-    /// The problem object as JSON.
-    pub fn body(&self) -> Value {
-        serde_json::to_value(self.problem()).expect("a problem serialises")
-    }
 }
 
 impl std::fmt::Display for ApiError {
@@ -266,9 +261,9 @@ mod tests {
             parse_json::<Body>(br#"{"traces":[{"steps":[[1]]},{"steps":[[1,"x"]]}]}"#).unwrap_err();
         assert_eq!(e.status, StatusCode::UNPROCESSABLE_ENTITY);
         assert_eq!(e.pointer.as_deref(), Some("/traces/1/steps/0/1"));
-        let body = e.body();
-        assert_eq!(body["pointer"], "/traces/1/steps/0/1");
-        assert_eq!(body["status"], 422);
+        let body = e.problem();
+        assert_eq!(body.pointer.as_deref(), Some("/traces/1/steps/0/1"));
+        assert_eq!(body.status, 422);
     }
 
     #[test]
