@@ -6,7 +6,10 @@
 //! - [`learn`]: candle models, losses and the training loop.
 //! - [`telemetry`]: the Prometheus metrics, one registry per service (below jobs and HTTP).
 //! - [`serving`]: loaded policies, rollout sessions and the `/act` state key (below HTTP).
+//! - [`bench`]: the `hilt bench` harnesses (training, serving and queue throughput).
+//! - [`wire`]: the request and response bodies of the HTTP API, and its typed client.
 
+pub mod bench;
 pub mod cli;
 pub mod config;
 pub mod domain;
@@ -19,3 +22,4 @@ pub mod policy;
 pub mod serving;
 pub mod store;
 pub mod telemetry;
+pub mod wire;

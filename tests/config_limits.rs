@@ -8,6 +8,7 @@ mod common;
 use std::time::Duration;
 
 use common::{is_terminal, start};
+use hilt::store::jobs::JobStatus;
 use serde_json::{json, Map, Value};
 
 /// A number just past `limit`: one below a minimum, one above a maximum (for integers), or the
@@ -133,7 +134,11 @@ async fn the_specs_extreme_training_values_train_and_values_past_them_are_refuse
     }
     for (field, value, id) in ids {
         let done = s.wait_job(id, Duration::from_secs(60), is_terminal).await;
-        assert_eq!(done["status"], "succeeded", "{field} = {value}: {done}");
+        assert_eq!(
+            done.status,
+            JobStatus::Succeeded,
+            "{field} = {value}: {done:?}"
+        );
     }
     s.stop().await;
 }

@@ -6,6 +6,7 @@
 
 mod common;
 
+use std::io::Write;
 use std::net::TcpListener;
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
@@ -14,6 +15,8 @@ use std::time::{Duration, Instant};
 use base64::Engine;
 use common::{start, TestServer, ADMIN};
 use hilt::envs::bubblesort::{self, Env};
+use hilt::learn::TrainConfig;
+use hilt::wire::{CreateDataset, CreateJob, Dataset, Job};
 use rand::Rng;
 use reqwest::Method;
 use serde_json::{json, Value};
@@ -245,13 +248,10 @@ const SHORT: [&[u8]; 8] = [
 /// A BubbleSort dataset named `name` holding the teacher's demonstrations on `arrays`.
 async fn dataset(s: &TestServer, name: &str, arrays: &[Vec<u8>]) -> i64 {
     let a = s
-        .post(
-            "/v1/datasets",
-            &json!({"name": name, "preset": "bubblesort"}),
-        )
+        .post("/v1/datasets", &CreateDataset::preset(name, "bubblesort"))
         .await;
     assert_eq!(a.status, 201, "{}", String::from_utf8_lossy(&a.body));
-    let ds = a.json()["id"].as_i64().unwrap();
+    let ds = a.parse::<Dataset>().id;
     let demos: Vec<_> = arrays
         .iter()
         .map(|a| bubblesort::demonstrate(Env::new(a.clone())).without_annotation())
@@ -262,14 +262,15 @@ async fn dataset(s: &TestServer, name: &str, arrays: &[Vec<u8>]) -> i64 {
 }
 
 async fn queue_hvil(s: &TestServer, ds: i64, config: Value) -> i64 {
-    let a = s
-        .post(
-            "/v1/jobs",
-            &json!({"dataset_id": ds, "algorithm": "hvil", "preset": "bubblesort", "config": config}),
-        )
-        .await;
+    let config: TrainConfig = serde_json::from_value(config).expect("a training config");
+    let job = CreateJob {
+        preset: Some("bubblesort".into()),
+        config: Some(config),
+        ..CreateJob::new(ds, "hvil")
+    };
+    let a = s.post("/v1/jobs", &job).await;
     assert_eq!(a.status, 202, "{}", String::from_utf8_lossy(&a.body));
-    a.json()["id"].as_i64().unwrap()
+    a.parse::<Job>().id
 }
 
 /// `(status, points)` of job `id` as the page shows them.
@@ -286,8 +287,38 @@ async fn curve(b: &Browser, id: i64) -> (String, u64) {
     (v[0].as_str().unwrap().to_string(), v[1].as_u64().unwrap())
 }
 
+/// Whether Chromium and chromedriver are installed. Without them the browser test is skipped
+/// with a loud line on stderr (the README's `cargo test --release` passes on a fresh machine),
+/// unless `HILT_REQUIRE_BROWSER=1` (set by `.ci/run` once it has installed them) makes it fail.
+fn browser_installed() -> bool {
+    let missing: Vec<&str> = [CHROMIUM, CHROMEDRIVER]
+        .into_iter()
+        .filter(|bin| !Path::new(bin).exists())
+        .collect();
+    if missing.is_empty() {
+        return true;
+    }
+    assert!(
+        std::env::var("HILT_REQUIRE_BROWSER").as_deref() != Ok("1"),
+        "HILT_REQUIRE_BROWSER=1 but {} is missing: the dashboard test needs Debian's Chromium \
+         and its driver (apt-get install -y chromium chromium-driver; .ci/run installs them)",
+        missing.join(" and ")
+    );
+    // Straight to stderr: the test harness captures `eprintln!` of a passing test.
+    let _ = writeln!(
+        std::io::stderr(),
+        "SKIPPED: tests/dashboard.rs needs {CHROMIUM} and {CHROMEDRIVER} \
+         (apt-get install chromium chromium-driver); {} is missing",
+        missing.join(" and ")
+    );
+    false
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_newcomer_signs_in_watches_a_job_curve_grow_and_replays_a_rollout_step_by_step() {
+    if !browser_installed() {
+        return;
+    }
     let s = start().await;
     // Arrays of 2 to 5 values: a job on them trains long enough to watch, and learns visibly.
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(1);
@@ -461,8 +492,8 @@ async fn a_newcomer_signs_in_watches_a_job_curve_grow_and_replays_a_rollout_step
     // its demonstrations.
     let short_policy = s
         .wait_job(job_short, Duration::from_secs(300), common::is_terminal)
-        .await["policy_id"]
-        .as_i64()
+        .await
+        .policy_id
         .unwrap_or_else(|| panic!("job {job_short} made no policy"));
     let option = format!("#rollout-policy option[value=\"{short_policy}\"]");
     b.wait_for(

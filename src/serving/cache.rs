@@ -11,7 +11,7 @@ use std::sync::{Arc, Mutex};
 use anyhow::Context;
 use tokio::sync::OnceCell;
 
-use super::{refused, Error, Result};
+use super::{refused, Error, Result, StepAnswer};
 use crate::learn::{Policy, PolicyArtifact, PolicyConfig, RolloutState, StepResult};
 use crate::policy::executor::RecordedDecision;
 use crate::store::{policies, Db};
@@ -69,17 +69,6 @@ impl Loaded {
             stack: r.stack,
         }
     }
-}
-
-/// The answer to one observation.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct StepAnswer {
-    /// The action's name, `null` for termination.
-    pub action: Option<String>,
-    #[serde(skip_serializing_if = "Option::is_none", default)]
-    pub arg: Option<u32>,
-    pub done: bool,
-    pub stack: Vec<String>,
 }
 
 struct CacheEntry {

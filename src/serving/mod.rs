@@ -13,7 +13,8 @@ pub mod cache;
 pub mod sessions;
 pub mod state;
 
-pub use cache::{Loaded, PolicyCache, StepAnswer};
+pub use crate::wire::StepAnswer;
+pub use cache::{Loaded, PolicyCache};
 pub use sessions::{Session, Sessions, MAX_TRAJECTORY_STEPS};
 pub use state::StateKey;
 

@@ -4,13 +4,12 @@
 use anyhow::Context;
 use clap::Args;
 use futures::StreamExt;
-use reqwest::Method;
-use serde_json::json;
 
 use super::{block_on, Client, Connection};
 use crate::cli::gen::env_arg;
 use crate::envs::{Environment, Instance};
 use crate::learn::rollout::{Rollout, RolloutStep};
+use crate::wire::{CreateSession, Step};
 
 #[derive(Args, Debug)]
 pub struct RolloutArgs {
@@ -58,23 +57,22 @@ async fn episode(
     let limit = 2 * teacher.len() + 10;
     let task = episode.task();
     let session = client
-        .post(
-            &format!("/v1/policies/{policy}/sessions"),
-            &json!({ "task": task }),
-        )
+        .open_session(policy, &CreateSession { task: task.clone() })
         .await?;
-    let sid = session["id"].as_str().context("the session has no id")?;
+    let sid = session.id.as_str();
     let mut steps = Vec::new();
     let mut terminated = false;
     while steps.len() < limit {
         let observation = episode.observation();
         let answer = client
-            .post(
-                &format!("/v1/sessions/{sid}/step"),
-                &json!({ "observation": observation }),
+            .step(
+                sid,
+                &Step {
+                    observation: observation.clone(),
+                },
             )
             .await?;
-        let action = match answer["action"].as_str() {
+        let action = match answer.action.as_deref() {
             None => None,
             Some(name) => Some(
                 schema
@@ -96,9 +94,7 @@ async fn episode(
         }
     }
     // Closed now rather than left to the idle expiry.
-    client
-        .send(client.request(Method::DELETE, &format!("/v1/sessions/{sid}")))
-        .await?;
+    client.close_session(sid).await?;
     let actions: Vec<_> = steps.iter().filter_map(|s| s.action).collect();
     let rollout = Rollout {
         task,
