@@ -1,7 +1,7 @@
 //! hilt: a training service for hierarchical imitation learning.
 //!
 //! - [`domain`]: types that parse their input (schema, trace, hierarchy).
-//! - [`envs`]: built-in environments and teachers (BubbleSort).
+//! - [`envs`]: built-in environments and their teachers, found by name through one registry.
 //! - [`policy`]: the call-stack executor shared by training, evaluation and serving.
 //! - [`learn`]: candle models, losses and the training loop.
 //! - [`telemetry`]: the Prometheus metrics, one registry per service (below jobs and HTTP).

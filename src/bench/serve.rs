@@ -1,6 +1,6 @@
 //! `hilt bench serve`: rollout step latency and throughput at several concurrency levels beside
 //! a bare route (`GET /healthz`) of the same server under the same load, and the upload rate of
-//! a 1,000-trace upload. Everything runs on loopback, in this process, bounded in requests and
+//! a 1,000-trace upload, on a built-in environment (`--env`). Everything runs on loopback, in this process, bounded in requests and
 //! in time.
 
 use std::path::PathBuf;
@@ -12,8 +12,10 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use reqwest::Method;
 
+use crate::cli::gen::env_arg;
 use crate::config::Config;
-use crate::envs::bubblesort::{self, Env};
+use crate::domain::Schema;
+use crate::envs::Environment;
 use crate::http::server;
 use crate::store::jobs::JobStatus;
 use crate::wire::{
@@ -22,8 +24,12 @@ use crate::wire::{
 
 #[derive(Args, Debug)]
 pub struct BenchServeArgs {
+    /// The environment uploaded, trained on and stepped through (the sessions' environment
+    /// runs in this process, fed the policy's actions).
+    #[arg(long, default_value = "bubblesort", value_parser = env_arg())]
+    pub env: &'static dyn Environment,
     /// Use this policy instead of training one (it must be in the store: --data-dir or
-    /// --database-url).
+    /// --database-url; a policy of --env's schema).
     #[arg(long)]
     pub policy: Option<i64>,
     /// Serve this data directory (default: a fresh temporary one, removed afterwards).
@@ -156,8 +162,9 @@ async fn bench(args: &BenchServeArgs, dir: PathBuf) -> Result<()> {
     );
 
     // Upload.
-    let schema = bubblesort::schema();
-    let traces = bubblesort::generate(args.upload_traces, 1);
+    let env = args.env;
+    let schema = env.schema();
+    let traces = env.generate(args.upload_traces, 1, 0.0);
     let steps: usize = traces.iter().map(|t| t.len()).sum();
     let body = serde_json::to_vec(&UploadTraces {
         traces: traces.iter().map(|t| t.to_spec(&schema)).collect(),
@@ -166,7 +173,7 @@ async fn bench(args: &BenchServeArgs, dir: PathBuf) -> Result<()> {
     let mut first_dataset = None;
     for _ in 0..3 {
         let ds = client
-            .create_dataset(&CreateDataset::preset("bench", "bubblesort"))
+            .create_dataset(&CreateDataset::preset("bench", env.name()))
             .await?;
         first_dataset.get_or_insert(ds.id);
         let start = Instant::now();
@@ -195,11 +202,20 @@ async fn bench(args: &BenchServeArgs, dir: PathBuf) -> Result<()> {
 
     let policy_id = match args.policy {
         Some(p) => p,
-        None => train_policy(&client, first_dataset.expect("a dataset"), args.train_steps).await?,
+        None => {
+            train_policy(
+                &client,
+                env,
+                first_dataset.expect("a dataset"),
+                args.train_steps,
+            )
+            .await?
+        }
     };
-    // Load it once before measuring.
+    // Load it once before measuring, in a session of its own.
+    let task = env.episodes(u64::MAX).next().context("no episode")?.task();
     client
-        .open_session(policy_id, &CreateSession { task: vec![3.0] })
+        .open_session(policy_id, &CreateSession { task })
         .await
         .with_context(|| format!("policy {policy_id}"))?;
 
@@ -218,7 +234,16 @@ async fn bench(args: &BenchServeArgs, dir: PathBuf) -> Result<()> {
     );
     for &c in &args.concurrency {
         let bare = measure_bare(&client, c, args.requests, args.seconds).await;
-        let step = measure_steps(&client, policy_id, c, args.requests, args.seconds).await;
+        let step = measure_steps(
+            &client,
+            env,
+            &schema,
+            policy_id,
+            c,
+            args.requests,
+            args.seconds,
+        )
+        .await;
         let row = |name: &str, f: &Figures, ratio: Option<f64>| {
             println!(
                 "{:>5} {:<24} {:>8} {:>6} {:>10.0} {:>10.0} {:>10.0} {:>10.0} {:>8.0} {:>7}",
@@ -249,10 +274,15 @@ async fn bench(args: &BenchServeArgs, dir: PathBuf) -> Result<()> {
     server.shutdown().await
 }
 
-async fn train_policy(client: &Client, dataset_id: i64, steps: usize) -> Result<i64> {
+async fn train_policy(
+    client: &Client,
+    env: &dyn Environment,
+    dataset_id: i64,
+    steps: usize,
+) -> Result<i64> {
     let job = client
         .create_job(&CreateJob {
-            preset: Some("bubblesort".into()),
+            preset: Some(env.name().into()),
             config: Some(crate::learn::TrainConfig {
                 steps,
                 max_traces: Some(40),
@@ -330,10 +360,13 @@ async fn collect(tasks: Vec<tokio::task::JoinHandle<Measured>>, start: Instant) 
     figures(all, errors, start.elapsed())
 }
 
-/// `c` sessions step through BubbleSort episodes (the environment runs here, fed the policy's
-/// actions) until `max` steps or `seconds` are done. Only the step requests are timed.
+/// `c` sessions step through episodes of `env` (the environment runs here, fed the policy's
+/// actions; load task `i` draws its episodes from `env.episodes(i)`) until `max` steps or
+/// `seconds` are done. Only the step requests are timed.
 async fn measure_steps(
     client: &Arc<Client>,
+    env: &'static dyn Environment,
+    schema: &Schema,
     policy: i64,
     c: usize,
     max: usize,
@@ -346,13 +379,15 @@ async fn measure_steps(
         .map(|worker| {
             let client = client.clone();
             let issued = issued.clone();
+            let schema = schema.clone();
             tokio::spawn(async move {
                 let (mut lat, mut errors) = (Vec::new(), 0usize);
-                let mut rng =
-                    <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(worker as u64);
+                let mut episodes = env.episodes(worker as u64);
                 'episodes: while Instant::now() < deadline && issued.load(Ordering::Relaxed) < max {
-                    let mut env = Env::random(&mut rng);
-                    let task = env.task();
+                    let Some(mut episode) = episodes.next() else {
+                        break;
+                    };
+                    let task = episode.task();
                     let Ok(session) = client.open_session(policy, &CreateSession { task }).await
                     else {
                         errors += 1;
@@ -367,7 +402,7 @@ async fn measure_steps(
                             break;
                         }
                         let body = Step {
-                            observation: env.observation().to_vec(),
+                            observation: episode.observation(),
                         };
                         let t = Instant::now();
                         let res = client.request(Method::POST, &path).json(&body).send().await;
@@ -386,11 +421,8 @@ async fn measure_steps(
                         if answer.done {
                             break;
                         }
-                        match answer
-                            .action
-                            .and_then(|a| bubblesort::ACTIONS.iter().position(|x| *x == a))
-                        {
-                            Some(a) => env.act(a),
+                        match answer.action.and_then(|a| schema.action_id(&a)) {
+                            Some(a) => episode.act(a, answer.arg),
                             None => break,
                         }
                     }

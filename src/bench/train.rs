@@ -1,13 +1,17 @@
-//! `hilt bench train`: training throughput on BubbleSort at batch 4.
+//! `hilt bench train`: training throughput on a built-in environment (`--env`) at batch 4.
 
 use anyhow::Result;
 use clap::Args;
 
-use crate::envs::bubblesort;
+use crate::cli::gen::env_arg;
+use crate::envs::Environment;
 use crate::learn::{self, Algorithm, NoObserver, TrainConfig, TrainRequest, TrainResult};
 
 #[derive(Args, Debug)]
 pub struct BenchTrainArgs {
+    /// The environment whose teacher's demonstrations are trained on.
+    #[arg(long, default_value = "bubblesort", value_parser = env_arg())]
+    pub env: &'static dyn Environment,
     #[arg(long, value_delimiter = ',', default_value = "hvil,bc-lstm")]
     pub algorithms: Vec<Algorithm>,
     /// Training traces per measurement.
@@ -22,9 +26,10 @@ pub struct BenchTrainArgs {
 }
 
 pub fn run(args: BenchTrainArgs) -> Result<()> {
-    let schema = bubblesort::schema();
-    let hierarchy = bubblesort::hierarchy();
-    let demos: Vec<_> = bubblesort::generate(args.demos, 77).into_iter().collect();
+    let env = args.env;
+    let schema = env.schema();
+    let hierarchy = env.hierarchy();
+    let demos = env.generate(args.demos, 77, 0.0);
     // Decisions per trace (the teacher's), and steps per trace, to express µs per decision.
     let decisions: usize = demos
         .iter()
@@ -36,7 +41,8 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
     let steps: usize = demos.iter().map(|t| t.len()).sum();
     let demos: Vec<_> = demos.into_iter().map(|t| t.without_annotation()).collect();
     println!(
-        "BubbleSort, {} demos ({:.0} steps and {:.0} call-stack decisions per trace), batch 4, {} traces per run",
+        "{}, {} demos ({:.0} steps and {:.0} call-stack decisions per trace), batch 4, {} traces per run",
+        env.title(),
         args.demos,
         steps as f64 / args.demos as f64,
         decisions as f64 / args.demos as f64,

@@ -1,8 +1,8 @@
 //! `hilt bench workers`: the queue's throughput, in jobs per minute, with 1, 2, 4… `hilt worker`
 //! processes training from it. Each measurement starts a `hilt serve --workers 0` (it only
-//! serves) on a fresh store, uploads BubbleSort demonstrations, starts the worker processes,
-//! queues the same jobs and times them from the first submit until the last has succeeded, then
-//! checks that each job ran exactly once. The processes are real children of this one, the way
+//! serves) on a fresh store, uploads demonstrations of a built-in environment (`--env`), starts
+//! the worker processes, queues the same jobs and times them from the first submit until the
+//! last has succeeded, then checks that each job ran exactly once. The processes are real children of this one, the way
 //! an operator runs them, so the figures include the store's cross-process claims and fencing.
 //!
 //! The store is SQLite in a temporary data directory, or, given `--database-url`, a fresh
@@ -20,21 +20,26 @@ use anyhow::{bail, ensure, Context, Result};
 use clap::Args;
 use sqlx::Connection;
 
-use crate::envs::bubblesort;
+use crate::cli::gen::env_arg;
+use crate::envs::Environment;
 use crate::store::jobs::JobStatus;
 use crate::wire::{Client, CreateDataset, CreateJob, Job, Policy, UploadTraces};
 
 #[derive(Args, Debug)]
 pub struct BenchWorkersArgs {
+    /// The environment whose teacher's demonstrations every job trains on.
+    #[arg(long, default_value = "bubblesort", value_parser = env_arg())]
+    pub env: &'static dyn Environment,
     /// Worker processes to measure with, one measurement (on a fresh store) per count.
     #[arg(long, value_delimiter = ',', default_value = "1,2,4")]
     pub processes: Vec<usize>,
     /// Jobs queued per measurement (at most 500, one listing page of policies).
     #[arg(long, default_value_t = 12)]
     pub jobs: usize,
-    /// Training traces per job (HVIL on BubbleSort): 2000 take about 3 s on an idle core at
-    /// `hilt bench train`'s 700 traces/s, long enough that claiming a job costs little beside
-    /// training it, short enough that the default bench ends within about 4 minutes.
+    /// Training traces per job (HVIL). On the default environment 2000 take about 3 s on an
+    /// idle core at `hilt bench train`'s 700 traces/s, long enough that claiming a job costs
+    /// little beside training it, short enough that the default bench ends within about 4
+    /// minutes.
     #[arg(long, default_value_t = 2_000)]
     pub steps: usize,
     /// A PostgreSQL admin URL (postgres://user:pass@host/db): each measurement creates a
@@ -44,7 +49,7 @@ pub struct BenchWorkersArgs {
     pub database_url: Option<String>,
 }
 
-/// Demonstrations every job trains on: the README's 40-trace BubbleSort set.
+/// Demonstrations every job trains on: as many as the README's 40-trace set.
 const DEMOS: usize = 40;
 /// How often the pending jobs are polled: the resolution of the timings.
 const POLL: Duration = Duration::from_millis(100);
@@ -125,10 +130,11 @@ impl Measurement {
 
 async fn measure_all(args: &BenchWorkersArgs, backend: &Backend) -> Result<Vec<Measurement>> {
     eprintln!(
-        "hilt bench workers: {} HVIL jobs of {} traces on {DEMOS} BubbleSort demos per measurement, \
+        "hilt bench workers: {} HVIL jobs of {} traces on {DEMOS} {} demos per measurement, \
          {} store, {} cores",
         args.jobs,
         args.steps,
+        args.env.title(),
         backend.name(),
         std::thread::available_parallelism().map_or(1, |n| n.get())
     );
@@ -277,7 +283,7 @@ async fn measure(
     )
     .await?;
     let api = Client::new(&url, &token)?;
-    let dataset = upload_demos(&api).await?;
+    let dataset = upload_demos(&api, args.env).await?;
 
     let mut workers = Vec::with_capacity(processes);
     for i in 0..processes {
@@ -300,7 +306,7 @@ async fn measure(
     for seed in 0..args.jobs {
         let job = api
             .create_job(&CreateJob {
-                preset: Some("bubblesort".into()),
+                preset: Some(args.env.name().into()),
                 config: Some(crate::learn::TrainConfig {
                     steps: args.steps,
                     seed: seed as u64,
@@ -327,16 +333,17 @@ async fn measure(
     })
 }
 
-/// Creates a BubbleSort dataset and uploads the demonstrations, without their call stacks
-/// (HVIL infers them); returns the dataset's id.
-async fn upload_demos(api: &Client) -> Result<i64> {
+/// Creates a dataset of `env` and uploads its teacher's demonstrations, without their call
+/// stacks (HVIL infers them); returns the dataset's id.
+async fn upload_demos(api: &Client, env: &dyn Environment) -> Result<i64> {
     let id = api
-        .create_dataset(&CreateDataset::preset("bench-workers", "bubblesort"))
+        .create_dataset(&CreateDataset::preset("bench-workers", env.name()))
         .await
         .context("creating the dataset")?
         .id;
-    let schema = bubblesort::schema();
-    let traces: Vec<_> = bubblesort::generate(DEMOS, 1)
+    let schema = env.schema();
+    let traces: Vec<_> = env
+        .generate(DEMOS, 1, 0.0)
         .iter()
         .map(|t| t.without_annotation().to_spec(&schema))
         .collect();

@@ -1,6 +1,7 @@
-//! `hilt experiment interactive`: exact match on held-out BubbleSort traces against the
-//! teacher's cumulative cost, for hierarchical behaviour cloning (more demonstrations), flat
-//! DAgger and hierarchically guided DAgger, all from the same initial annotated demos.
+//! `hilt experiment interactive`: exact match on held-out traces of a built-in environment
+//! (`--env`) against the teacher's cumulative cost, for hierarchical behaviour cloning (more
+//! demonstrations), flat DAgger and hierarchically guided DAgger, all from the same initial
+//! annotated demos.
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -11,11 +12,20 @@ use anyhow::{Context, Result};
 use clap::Args;
 
 use super::driver::{Interactive, Method};
-use crate::envs::bubblesort;
+use super::gen::env_arg;
+use crate::domain::Trace;
+use crate::envs::Environment;
 use crate::learn::{self, TrainConfig};
+
+/// The seed of the held-out test traces and their instances: the test set of the Figure 1
+/// experiment (`experiment.rs`), so that the two are comparable.
+const TEST_SEED: u64 = 1_000_003;
 
 #[derive(Args, Debug)]
 pub struct InteractiveArgs {
+    /// The environment whose teacher demonstrates, labels and inspects.
+    #[arg(long, default_value = "bubblesort", value_parser = env_arg())]
+    pub env: &'static dyn Environment,
     /// Seeds (each: its own initial demos, instances and training seed).
     #[arg(long, default_value_t = 3)]
     pub seeds: u64,
@@ -58,27 +68,25 @@ struct Row {
     rollouts_passed: usize,
     exact_match: f64,
     per_step_accuracy: f64,
-    /// Fraction of the test instances the policy's own rollout sorts (full inspection).
+    /// Fraction of the test instances on which the policy's own rollout reaches the goal
+    /// (full inspection).
     success: f64,
     seconds: f64,
 }
 
 /// Exact match and per-step accuracy on the test traces, and task success (the full
-/// inspection hg-DAgger asks for: the policy's own rollout ends sorted) on their instances.
-fn evaluate(
-    state: &Interactive,
-    test: &[crate::domain::Trace],
-    instances: &[bubblesort::Env],
-) -> Result<(f64, f64, f64)> {
-    use crate::learn::rollout::Expert;
+/// inspection hg-DAgger asks for: the policy's own rollout reaches the goal) on their
+/// instances, each rollout cut at the length of the teacher's demonstration.
+fn evaluate(state: &Interactive, env: &dyn Environment, test: &[Trace]) -> Result<(f64, f64, f64)> {
     let policy = learn::Policy::load(&state.policy)?;
     let e = learn::evaluate(&policy, test)?;
+    // Fresh instances each time: a rollout consumes its episode.
+    let mut instances = env.instances(test.len(), TEST_SEED);
     let mut solved = 0;
-    for env in instances {
-        let judge = bubblesort::Judge::new(env.clone());
-        let horizon = bubblesort::trace_len(&env.values);
-        let r = policy.rollout(&mut env.clone(), horizon)?;
-        solved += usize::from(judge.inspect_full(&r));
+    for instance in &mut instances {
+        let horizon = instance.demonstration.len();
+        let r = policy.rollout(&mut *instance.episode, horizon)?;
+        solved += usize::from(instance.judge.inspect_full(&r));
     }
     let success = solved as f64 / instances.len().max(1) as f64;
     Ok((e.exact_match, e.per_step_accuracy, success))
@@ -87,15 +95,10 @@ fn evaluate(
 pub fn run(args: InteractiveArgs) -> Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
-    let schema = bubblesort::schema();
-    let h = bubblesort::hierarchy();
-    // The same test set as `experiment bubblesort`.
-    let test = bubblesort::generate(args.test, 1_000_003);
-    // The same instances, drawn as `generate` draws them.
-    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(1_000_003);
-    let instances: Vec<bubblesort::Env> = (0..args.test)
-        .map(|_| bubblesort::Env::random(&mut rng))
-        .collect();
+    let env = args.env;
+    let schema = env.schema();
+    let h = env.hierarchy();
+    let test = env.generate(args.test, TEST_SEED, 0.0);
     let config = |seed: u64, steps: usize| TrainConfig {
         steps,
         seed,
@@ -110,25 +113,25 @@ pub fn run(args: InteractiveArgs) -> Result<()> {
     };
 
     // The initial h-BC per seed, shared by every method (Algorithm 2, line 2).
-    let initial: Vec<(bubblesort::Teaching, Interactive, f64)> =
+    let initial: Vec<(Interactive, f64)> =
         parallel((0..args.seeds).collect(), args.jobs, |seed| -> Result<_> {
             let started = Instant::now();
-            let mut teaching = bubblesort::Teaching::new(20_000 + seed);
+            let mut teaching = env.teaching(teaching_seed(seed));
             let state = Interactive::start(
                 Method::HBc,
                 &schema,
                 &h,
-                &mut teaching,
+                &mut *teaching,
                 args.initial_demos,
                 &config(seed, args.initial_steps),
             )?;
-            let (em, acc, _) = evaluate(&state, &test, &instances)?;
+            let (em, acc, _) = evaluate(&state, env, &test)?;
             eprintln!(
                 "seed {seed}: initial h-BC on {} demos: exact match {em:.2} ({:.0} s)",
                 args.initial_demos,
                 started.elapsed().as_secs_f64()
             );
-            Ok((teaching, state, acc))
+            Ok((state, acc))
         })?;
 
     let tasks: Vec<(u64, Method)> = (0..args.seeds)
@@ -136,9 +139,14 @@ pub fn run(args: InteractiveArgs) -> Result<()> {
         .collect();
     parallel(tasks, args.jobs, |(seed, method)| -> Result<()> {
         let started = Instant::now();
-        let (teaching, state, _) = &initial[seed as usize];
-        let mut teaching = teaching.clone();
+        let (state, _) = &initial[seed as usize];
         let mut state = state.clone();
+        // The teacher's stream where the initial h-BC left it: the same seed, past the
+        // initial demonstrations.
+        let mut teaching = env.teaching(teaching_seed(seed));
+        for _ in 0..args.initial_demos {
+            teaching.demonstrate();
+        }
         state.method = method;
         let mut passed = 0;
         for round in 0..=args.rounds {
@@ -146,13 +154,13 @@ pub fn run(args: InteractiveArgs) -> Result<()> {
                 let r = state.round(
                     &schema,
                     &h,
-                    &mut teaching,
+                    &mut *teaching,
                     args.episodes,
                     &config(seed * 1_000 + round as u64, args.round_steps),
                 )?;
                 passed = r.passed;
             }
-            let (exact_match, per_step_accuracy, success) = evaluate(&state, &test, &instances)?;
+            let (exact_match, per_step_accuracy, success) = evaluate(&state, env, &test)?;
             eprintln!(
                 "{} seed {seed} round {round}: {} labels, {} inspections → exact match {exact_match:.2}",
                 method.name(),
@@ -177,10 +185,15 @@ pub fn run(args: InteractiveArgs) -> Result<()> {
         Ok(())
     })?;
     let rows = rows.into_inner().unwrap();
-    print_table(&rows, &args.methods, args.rounds);
-    plot(&args.out.join("interactive.svg"), &rows, &args.methods)?;
+    print_table(env, &rows, &args.methods, args.rounds);
+    plot(env, &args.out.join("interactive.svg"), &rows, &args.methods)?;
     eprintln!("wrote {} and interactive.svg", csv.display());
     Ok(())
+}
+
+/// The seed of the teacher's instance stream for experiment seed `seed`.
+fn teaching_seed(seed: u64) -> u64 {
+    20_000 + seed
 }
 
 /// Runs `f` over `items` on `jobs` threads; the results in item order.
@@ -304,8 +317,11 @@ fn summarize(rows: &[Row], methods: &[Method], rounds: usize) -> Vec<Cell> {
     out
 }
 
-fn print_table(rows: &[Row], methods: &[Method], rounds: usize) {
-    println!("| method | round | labels (mean) | inspections (mean) | exact match (mean [min, max]) | sorted (mean) |");
+fn print_table(env: &dyn Environment, rows: &[Row], methods: &[Method], rounds: usize) {
+    println!(
+        "| method | round | labels (mean) | inspections (mean) | exact match (mean [min, max]) | {} (mean) |",
+        env.goal_reached()
+    );
     println!("|---|---:|---:|---:|---|---:|");
     for c in summarize(rows, methods, rounds) {
         println!(
@@ -327,7 +343,12 @@ fn print_table(rows: &[Row], methods: &[Method], rounds: usize) {
     }
 }
 
-fn plot(path: &std::path::Path, rows: &[Row], methods: &[Method]) -> Result<()> {
+fn plot(
+    env: &dyn Environment,
+    path: &std::path::Path,
+    rows: &[Row],
+    methods: &[Method],
+) -> Result<()> {
     use plotters::prelude::*;
     let rounds = rows.iter().map(|r| r.round).max().unwrap_or(0);
     let summary = summarize(rows, methods, rounds);
@@ -338,7 +359,7 @@ fn plot(path: &std::path::Path, rows: &[Row], methods: &[Method]) -> Result<()> 
     let root = SVGBackend::new(path, (720, 480)).into_drawing_area();
     let mut chart = super::experiment::exact_match_chart(
         &root,
-        "BubbleSort: exact match against expert cost",
+        &format!("{}: exact match against expert cost", env.title()),
         max_x,
         "expert cost: labels (one per labelled decision)",
         "exact-match rate (line: mean over seeds; dots: seeds)",

@@ -3,7 +3,7 @@
 mod client;
 mod driver;
 mod experiment;
-mod gen;
+pub(crate) mod gen;
 mod interactive;
 mod serve;
 mod token;
@@ -26,7 +26,7 @@ pub struct Cli {
 pub enum Command {
     /// Generate demonstrations from a built-in teacher, as NDJSON (one trace a line).
     Gen(gen::GenArgs),
-    /// Benchmarks of learning: exact match on held-out BubbleSort traces.
+    /// Benchmarks of learning: exact match on a built-in environment's held-out traces.
     #[command(subcommand)]
     Experiment(Experiment),
     /// Benchmarks.
@@ -64,7 +64,7 @@ pub enum Experiment {
 
 #[derive(Subcommand, Debug)]
 pub enum Bench {
-    /// Training throughput of each algorithm on BubbleSort at batch 4.
+    /// Training throughput of each algorithm on a built-in environment at batch 4.
     Train(crate::bench::train::BenchTrainArgs),
     /// Rollout step latency and throughput at 1, 16 and 64 sessions, beside a bare route,
     /// and the upload rate of 1,000 traces, on a server on loopback.

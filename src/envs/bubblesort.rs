@@ -441,6 +441,13 @@ impl super::Environment for BubbleSort {
             })
             .collect()
     }
+    fn episodes(&self, seed: u64) -> super::Episodes<'_> {
+        // The instance stream of `instances`, without its demonstrations and judges.
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        Box::new(std::iter::repeat_with(move || {
+            Box::new(Env::random(&mut rng)) as Box<dyn Episode + Send>
+        }))
+    }
     fn dashboard_module(&self) -> Option<&'static str> {
         Some(include_str!("bubblesort.js"))
     }

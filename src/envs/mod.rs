@@ -42,6 +42,33 @@ pub trait Environment: Send + Sync + 'static {
     /// the teacher's demonstration from it and its judge: a policy rolled out on them
     /// elsewhere (`hilt rollout`, over the session API) is scored against the teacher.
     fn instances(&self, count: usize, seed: u64) -> Vec<Instance>;
+    /// The instances of [`instances`](Self::instances) for `seed`, in the same order, as an
+    /// endless stream of bare episodes that may cross threads: a load generator (`hilt bench
+    /// serve`) holds one across the awaits of its requests and needs neither the teacher's
+    /// demonstration nor a judge. The default draws them through `instances`, doubling the
+    /// count it asks for whenever it runs out; an environment whose instances are cheap to
+    /// draw one at a time overrides it.
+    fn episodes(&self, seed: u64) -> Episodes<'_> {
+        let mut drawn = 0;
+        let mut pending = Vec::new().into_iter();
+        Box::new(std::iter::from_fn(move || loop {
+            if let Some(episode) = pending.next() {
+                return Some(episode);
+            }
+            let count = (2 * drawn).max(16);
+            let fresh = self.instances(count, seed);
+            if fresh.len() <= drawn {
+                return None;
+            }
+            pending = fresh
+                .into_iter()
+                .skip(drawn)
+                .map(|i: Instance| i.episode)
+                .collect::<Vec<_>>()
+                .into_iter();
+            drawn = count;
+        }))
+    }
     /// The dashboard's drawing module for this environment, if it has one (JavaScript,
     /// served at `/dashboard/envs/<name>.js`; the interface it implements is documented in
     /// `src/http/dashboard/app.js`, section "environment modules").
@@ -56,10 +83,14 @@ impl std::fmt::Debug for dyn Environment {
     }
 }
 
+/// An endless stream of fresh episodes ([`Environment::episodes`]).
+pub type Episodes<'a> = Box<dyn Iterator<Item = Box<dyn Episode + Send>> + Send + 'a>;
+
 /// One instance for a rollout outside the interactive drivers.
 pub struct Instance {
-    /// The environment in its initial state.
-    pub episode: Box<dyn Episode>,
+    /// The environment in its initial state (`Send`, so that a rollout can hold it across
+    /// the awaits of a multi-threaded runtime).
+    pub episode: Box<dyn Episode + Send>,
     /// The teacher's annotated demonstration from that state.
     pub demonstration: Trace,
     /// The teacher as a judge of rollouts from that state.
@@ -126,6 +157,48 @@ mod tests {
                 assert_eq!(&i.demonstration, g);
                 assert_eq!(i.episode.observation(), g.observation(0).to_vec());
                 assert_eq!(i.episode.task(), g.task().to_vec());
+            }
+        }
+    }
+
+    /// An environment that keeps the default [`Environment::episodes`].
+    struct Defaulted(&'static dyn Environment);
+    impl Environment for Defaulted {
+        fn name(&self) -> &'static str {
+            self.0.name()
+        }
+        fn title(&self) -> &'static str {
+            self.0.title()
+        }
+        fn schema(&self) -> Schema {
+            self.0.schema()
+        }
+        fn hierarchy_spec(&self) -> HierarchySpec {
+            self.0.hierarchy_spec()
+        }
+        fn generate(&self, count: usize, seed: u64, noise: f64) -> Vec<Trace> {
+            self.0.generate(count, seed, noise)
+        }
+        fn teaching(&self, seed: u64) -> Box<dyn Teaching> {
+            self.0.teaching(seed)
+        }
+        fn instances(&self, count: usize, seed: u64) -> Vec<Instance> {
+            self.0.instances(count, seed)
+        }
+    }
+
+    #[test]
+    fn episodes_are_the_instances_in_order_overridden_or_not() {
+        for &env in all() {
+            let instances = env.instances(40, 4);
+            let defaulted = Defaulted(env);
+            for episodes in [env.episodes(4), defaulted.episodes(4)] {
+                let episodes: Vec<_> = episodes.take(40).collect();
+                assert_eq!(episodes.len(), 40);
+                for (e, i) in episodes.iter().zip(&instances) {
+                    assert_eq!(e.task(), i.episode.task());
+                    assert_eq!(e.observation(), i.episode.observation());
+                }
             }
         }
     }
