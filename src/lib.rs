@@ -14,7 +14,6 @@ pub mod cli;
 pub mod config;
 pub mod domain;
 pub mod envs;
-pub mod error;
 pub mod http;
 pub mod jobs;
 pub mod learn;

@@ -53,7 +53,7 @@ fn arb_json() -> impl Strategy<Value = Value> {
 /// Parses JSON as the upload does: into a TraceSpec (with the failing path), then validates.
 fn parse(value: &Value) -> Result<Trace, String> {
     let spec: TraceSpec = serde_path_to_error::deserialize(value).map_err(|e| {
-        let pointer = hilt::error::pointer_of(e.path());
+        let pointer = hilt::http::error::pointer_of(e.path());
         assert!(
             pointer.is_empty() || pointer.starts_with('/'),
             "a decode error names a JSON pointer: {pointer:?}"
@@ -374,6 +374,7 @@ async fn oversized_bodies_are_413_and_wrong_content_types_are_415() {
 /// A concrete path for a route pattern (ids of things that exist where it matters).
 fn concrete(path: &str) -> String {
     path.replace("{id}", "1")
+        .replace("{module}", &format!("{}.js", hilt::envs::names()[0]))
 }
 
 async fn token(s: &TestServer, scope: &str) -> String {

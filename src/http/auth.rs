@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use axum::http::{header, HeaderMap};
 use sqlx::AnyPool;
 
-use crate::error::{ApiError, ApiResult};
+use super::error::{ApiError, ApiResult};
 use crate::store::tokens::{self, Scope};
 
 pub const CACHE_TTL: Duration = Duration::from_secs(30);

@@ -73,12 +73,12 @@ static ENV_MODULES: LazyLock<Vec<(String, Asset)>> = LazyLock::new(|| {
 pub async fn env_module(
     axum::extract::Path(module): axum::extract::Path<String>,
     headers: HeaderMap,
-) -> Result<Response, crate::error::ApiError> {
+) -> Result<Response, super::error::ApiError> {
     let (_, asset) = ENV_MODULES
         .iter()
         .find(|(file, _)| *file == module)
         .ok_or_else(|| {
-            crate::error::ApiError::not_found(format!(
+            super::error::ApiError::not_found(format!(
                 "no environment drawing module {module:?} (known: {})",
                 crate::envs::quoted_names()
             ))

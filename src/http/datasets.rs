@@ -6,11 +6,11 @@ use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde_json::Value;
 
+use super::error::{pointer_of, ApiError, ApiResult};
 use super::extract::{JsonBody, Pagination, PathId, Query};
 use super::{AppState, Page};
 use crate::domain::{Schema, SchemaSpec};
 use crate::envs;
-use crate::error::{pointer_of, ApiError, ApiResult};
 use crate::store::datasets::{self, DatasetRow};
 use crate::store::rfc3339;
 use crate::wire::Dataset;

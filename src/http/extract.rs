@@ -7,8 +7,8 @@ use futures::StreamExt;
 use serde::de::DeserializeOwned;
 use serde::Deserialize;
 
+use super::error::{parse_json, ApiError, ApiResult};
 use super::AppState;
-use crate::error::{parse_json, ApiError, ApiResult};
 
 /// Whether the request says its body is JSON (`application/json` or `…+json`).
 pub fn is_json(headers: &HeaderMap) -> bool {

@@ -11,9 +11,9 @@ use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 
+use super::error::{ApiError, ApiResult};
 use super::extract::{JsonBody, PathId, PathKey};
 use super::AppState;
-use crate::error::{ApiError, ApiResult};
 use crate::learn::feedback::{parse_choice, Feedback, FeedbackKind, Label, LabelledRollout};
 use crate::learn::rollout::DecisionRef;
 use crate::store::feedback as store;

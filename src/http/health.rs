@@ -5,8 +5,8 @@ use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 
+use super::error::ApiError;
 use super::AppState;
-use crate::error::ApiError;
 use crate::wire::{Health, Ready, Workers};
 
 /// The spec, as written in `api/openapi.yaml`.

@@ -10,11 +10,11 @@ use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde_json::json;
 
+use super::error::{ApiError, ApiResult};
 use super::extract::{JsonBody, Pagination, PathId, Query};
 use super::{AppState, Page};
 use crate::domain::{Hierarchy, HierarchySpec};
 use crate::envs;
-use crate::error::{ApiError, ApiResult};
 use crate::jobs::{thin, History};
 use crate::learn::{Algorithm, Progress, TrainConfig};
 use crate::store::jobs::{self as q, CancelOutcome, JobRow, JobStatus};

@@ -1,12 +1,13 @@
 //! The HTTP API v1 (axum): one module per resource, one [`AppState`].
 //!
-//! Every error is `application/problem+json` ([`crate::error::ApiError`]). Every route except
+//! Every error is `application/problem+json` ([`crate::http::error::ApiError`]). Every route except
 //! the health, metrics and spec routes and the dashboard's static assets ([`PUBLIC`]) needs
 //! `Authorization: Bearer <token>` with a scope that covers it ([`required_scope`]).
 
 pub mod auth;
 pub mod dashboard;
 pub mod datasets;
+pub mod error;
 pub mod extract;
 pub mod feedback;
 pub mod health;
@@ -29,7 +30,7 @@ use axum::routing::{delete, get, post, MethodRouter};
 use axum::Router;
 
 use crate::config::Config;
-use crate::error::ApiError;
+use crate::http::error::ApiError;
 use crate::jobs::Jobs;
 use crate::serving;
 use crate::store::tokens::Scope;

@@ -6,9 +6,9 @@ use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 
+use super::error::{ApiError, ApiResult};
 use super::extract::{JsonBody, Pagination, PathId, Query};
 use super::{datasets, traces, AppState, Page};
-use crate::error::{ApiError, ApiResult};
 use crate::learn::{evaluate as run_evaluation, PolicyConfig};
 use crate::store::policies::{self, PolicyRow};
 use crate::store::{from_json, rfc3339};

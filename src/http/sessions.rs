@@ -10,9 +10,9 @@ use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 
+use super::error::{ApiError, ApiResult};
 use super::extract::{JsonBody, PathId, PathKey};
 use super::AppState;
-use crate::error::{ApiError, ApiResult};
 use crate::wire::{
     Act, ActAnswer, BatchAnswer, BatchItem, BatchResult, BatchStep, CreateSession, SessionCreated,
     SessionInfo, Step, StepAnswer,

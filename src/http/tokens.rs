@@ -5,9 +5,9 @@ use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 
+use super::error::{ApiError, ApiResult};
 use super::extract::{JsonBody, PathKey};
 use super::AppState;
-use crate::error::{ApiError, ApiResult};
 use crate::store::rfc3339;
 use crate::store::tokens::{self, TokenParts};
 use crate::wire::{CreateToken, Page, TokenCreated, TokenInfo, TokenList};

@@ -14,10 +14,10 @@ use futures::StreamExt;
 use serde_json::json;
 use tokio::sync::mpsc;
 
+use super::error::{json_error, pointer_of, ApiError, ApiResult};
 use super::extract::{content_length, media_type, Pagination, PathId, Query};
 use super::{datasets, AppState, Page};
 use crate::domain::{Schema, Trace, TraceSpec};
-use crate::error::{json_error, pointer_of, ApiError, ApiResult};
 use crate::store::traces::{self as store, PackedTrace};
 use crate::wire::{UploadTraces, Uploaded};
 
@@ -71,7 +71,7 @@ fn parse_stream(
             while let Some(c) = chunks.blocking_recv() {
                 buf.extend_from_slice(&c);
             }
-            let up: UploadTraces = crate::error::parse_json(&buf)?;
+            let up: UploadTraces = super::error::parse_json(&buf)?;
             drop(buf);
             up.traces
                 .into_iter()

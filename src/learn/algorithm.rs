@@ -145,18 +145,8 @@ pub fn parse_model<T: Serialize + DeserializeOwned + Default>(
             format!("unknown field (expected one of {})", names.join(", ")),
         ));
     }
-    serde_path_to_error::deserialize(model).map_err(|e| {
-        let pointer: String = e
-            .path()
-            .iter()
-            .filter_map(|s| match s {
-                serde_path_to_error::Segment::Map { key } => Some(format!("/{key}")),
-                serde_path_to_error::Segment::Seq { index } => Some(format!("/{index}")),
-                _ => None,
-            })
-            .collect();
-        FieldError::new(pointer, e.inner().to_string())
-    })
+    serde_path_to_error::deserialize(model)
+        .map_err(|e| FieldError::new(crate::domain::pointer_of(e.path()), e.inner().to_string()))
 }
 
 /// Refuses a size below 1 (`sizes`: field name and value).

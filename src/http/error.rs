@@ -187,25 +187,7 @@ impl From<anyhow::Error> for ApiError {
     }
 }
 
-/// A JSON pointer (RFC 6901) from a serde path, e.g. `traces[3].steps[17]` → `/traces/3/steps/17`.
-pub fn pointer_of(path: &serde_path_to_error::Path) -> String {
-    use serde_path_to_error::Segment;
-    let mut out = String::new();
-    for seg in path.iter() {
-        match seg {
-            Segment::Seq { index } => {
-                out.push('/');
-                out.push_str(&index.to_string());
-            }
-            Segment::Map { key } | Segment::Enum { variant: key } => {
-                out.push('/');
-                out.push_str(&key.replace('~', "~0").replace('/', "~1"));
-            }
-            Segment::Unknown => {}
-        }
-    }
-    out
-}
+pub use crate::domain::pointer_of;
 
 /// Deserializes JSON, turning syntax errors into 400 and type errors into 422 at the field.
 pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
