@@ -12,9 +12,9 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use reqwest::Method;
 
-use crate::cli::gen::env_arg;
 use crate::config::Config;
 use crate::domain::Schema;
+use crate::envs::env_arg;
 use crate::envs::Environment;
 use crate::http::server;
 use crate::store::jobs::JobStatus;

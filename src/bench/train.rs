@@ -3,7 +3,7 @@
 use anyhow::Result;
 use clap::Args;
 
-use crate::cli::gen::env_arg;
+use crate::envs::env_arg;
 use crate::envs::Environment;
 use crate::learn::{self, Algorithm, NoObserver, TrainConfig, TrainRequest, TrainResult};
 

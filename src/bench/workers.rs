@@ -20,7 +20,7 @@ use anyhow::{bail, ensure, Context, Result};
 use clap::Args;
 use sqlx::Connection;
 
-use crate::cli::gen::env_arg;
+use crate::envs::env_arg;
 use crate::envs::Environment;
 use crate::store::jobs::JobStatus;
 use crate::wire::{Client, CreateDataset, CreateJob, Job, Policy, UploadTraces};

@@ -1,20 +1,11 @@
-//! `hilt gen ENV`: annotated teacher demonstrations of a built-in environment, as NDJSON; and
-//! the argument parser of every command line flag that names an environment.
+//! `hilt gen ENV`: annotated teacher demonstrations of a built-in environment, as NDJSON.
 
 use std::io::Write;
 
 use anyhow::Context;
-use clap::builder::{PossibleValuesParser, TypedValueParser};
 use clap::Args;
 
-use crate::envs::{self, Environment};
-
-/// Parses a built-in environment by its preset name; the registry's names are the possible
-/// values `--help` lists.
-pub fn env_arg() -> impl TypedValueParser<Value = &'static dyn Environment> {
-    PossibleValuesParser::new(envs::names())
-        .map(|name| envs::get(&name).expect("a possible value is a registry name"))
-}
+use crate::envs::{env_arg, Environment};
 
 #[derive(Args, Debug)]
 pub struct GenArgs {

@@ -12,8 +12,8 @@ use anyhow::{Context, Result};
 use clap::Args;
 
 use super::driver::{Interactive, Method};
-use super::gen::env_arg;
 use crate::domain::Trace;
+use crate::envs::env_arg;
 use crate::envs::Environment;
 use crate::learn::{self, TrainConfig};
 

@@ -3,7 +3,7 @@
 mod client;
 mod driver;
 mod experiment;
-pub(crate) mod gen;
+mod gen;
 mod interactive;
 mod serve;
 mod token;

@@ -126,6 +126,14 @@ pub fn with_schema(schema: &Schema) -> Option<&'static dyn Environment> {
     REGISTRY.iter().copied().find(|e| e.schema() == *schema)
 }
 
+/// The registry as a command-line argument: parses an environment by its preset name, and
+/// `--help` lists the registry's names as the possible values (every `--env` flag uses it).
+pub fn env_arg() -> impl clap::builder::TypedValueParser<Value = &'static dyn Environment> {
+    use clap::builder::TypedValueParser;
+    clap::builder::PossibleValuesParser::new(names())
+        .map(|name| get(&name).expect("a possible value is a registry name"))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -8,8 +8,8 @@ use clap::{Args, Subcommand};
 use serde::de::DeserializeOwned;
 
 use super::{block_on, watch, Connection};
-use crate::cli::gen::env_arg;
 use crate::domain::{HierarchySpec, SchemaSpec};
+use crate::envs::env_arg;
 use crate::envs::Environment;
 use crate::learn::TrainConfig;
 use crate::wire::{CreateDataset, CreateJob, DatasetSource, Job, Policy};

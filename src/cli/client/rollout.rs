@@ -6,7 +6,7 @@ use clap::Args;
 use futures::StreamExt;
 
 use super::{block_on, Client, Connection};
-use crate::cli::gen::env_arg;
+use crate::envs::env_arg;
 use crate::envs::{Environment, Instance};
 use crate::learn::rollout::{Rollout, RolloutStep};
 use crate::wire::{CreateSession, Step};
