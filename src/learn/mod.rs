@@ -27,8 +27,6 @@ pub mod kernels;
 pub mod lstm;
 pub mod params;
 mod registry;
-#[cfg(test)]
-mod reproducible;
 pub mod rollout;
 mod train;
 mod trained;

@@ -3,9 +3,9 @@
 
 use sha2::{Digest, Sha256};
 
-use crate::envs::bubblesort;
-use crate::learn::feedback::{aggregate, dagger_feedback, LabelledRollout};
-use crate::learn::{
+use hilt::envs::bubblesort;
+use hilt::learn::feedback::{aggregate, dagger_feedback, LabelledRollout};
+use hilt::learn::{
     params, train, Algorithm, Checkpoint, Control, NoObserver, Policy, PolicyArtifact, Progress,
     TrainConfig, TrainObserver, TrainRequest, TrainResult,
 };
