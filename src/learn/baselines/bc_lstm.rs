@@ -1,13 +1,13 @@
 //! `bc-lstm`: the paper's end-to-end recurrent baseline, a 4-layer 64-unit LSTM between 64-unit
 //! MLPs in and out, fed the task, the observation and its own previous action.
 
-use anyhow::{bail, Context};
+use anyhow::bail;
 use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use super::{cross_entropy_sum, greedy, refuse_labels, target, BcLearner, BcModel};
-use crate::domain::{ActionId, FieldError, Trace};
+use super::{cross_entropy_sum, greedy, target, BcModel};
+use crate::domain::{ActionId, FieldError, Schema, Trace};
 use crate::learn::algorithm::{
     at_least_one, parse_model, AlgorithmModule, Learner, LearnerInput, ModelInput, ServedModel,
 };
@@ -202,32 +202,11 @@ impl AlgorithmModule for BcLstmAlgorithm {
         at_least_one(&[("hidden", c.hidden), ("layers", c.layers), ("mlp", c.mlp)])
     }
     fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>> {
-        refuse_labels(&input)?;
-        let s = input.schema;
-        let cfg: BcLstmConfig = parse_model(input.model).context("config.model")?;
-        let model = BcLstm::new(
-            cfg,
-            s.task_dim(),
-            s.observation_dim(),
-            s.num_actions(),
-            input.vb,
-        )?;
-        Ok(Box::new(BcLearner {
-            model,
-            params: input.params,
-            traces: input.traces,
-        }))
+        super::learner::<BcLstm>(input)
     }
     fn load(&self, input: ModelInput<'_>) -> anyhow::Result<Box<dyn ServedModel>> {
         let s = input.schema;
-        let mc: BcLstmConfig = serde_json::from_value(input.model.clone())?;
-        let m = BcLstm::new(
-            mc,
-            s.task_dim(),
-            s.observation_dim(),
-            s.num_actions(),
-            input.vb,
-        )?;
+        let m: BcLstm = super::load(input)?;
         Ok(Box::new(ServedBcLstm {
             cpu: m.to_cpu()?,
             task_dim: s.task_dim(),
@@ -237,11 +216,15 @@ impl AlgorithmModule for BcLstmAlgorithm {
 }
 
 impl BcModel for BcLstm {
+    type Config = BcLstmConfig;
+    fn build(cfg: BcLstmConfig, s: &Schema, vb: VarBuilder) -> Result<Self> {
+        BcLstm::new(cfg, s.task_dim(), s.observation_dim(), s.num_actions(), vb)
+    }
     fn loss(&self, traces: &[&Trace]) -> Result<Tensor> {
         BcLstm::loss(self, traces)
     }
-    fn config_json(&self) -> serde_json::Value {
-        serde_json::to_value(&self.cfg).expect("config serialises")
+    fn config(&self) -> &BcLstmConfig {
+        &self.cfg
     }
 }
 

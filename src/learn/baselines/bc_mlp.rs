@@ -1,12 +1,12 @@
 //! `bc-mlp`: the reactive baseline, an MLP from `(task, observation)` to the action.
 
-use anyhow::{bail, Context};
+use anyhow::bail;
 use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use super::{cross_entropy_sum, greedy, refuse_labels, target, BcLearner, BcModel};
-use crate::domain::{FieldError, Trace};
+use super::{cross_entropy_sum, greedy, target, BcModel};
+use crate::domain::{FieldError, Schema, Trace};
 use crate::learn::algorithm::{
     at_least_one, parse_model, AlgorithmModule, Learner, LearnerInput, ModelInput, ServedModel,
 };
@@ -118,32 +118,11 @@ impl AlgorithmModule for BcMlpAlgorithm {
         at_least_one(&[("hidden", c.hidden)])
     }
     fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>> {
-        refuse_labels(&input)?;
-        let s = input.schema;
-        let cfg: BcMlpConfig = parse_model(input.model).context("config.model")?;
-        let model = BcMlp::new(
-            cfg,
-            s.task_dim(),
-            s.observation_dim(),
-            s.num_actions(),
-            input.vb,
-        )?;
-        Ok(Box::new(BcLearner {
-            model,
-            params: input.params,
-            traces: input.traces,
-        }))
+        super::learner::<BcMlp>(input)
     }
     fn load(&self, input: ModelInput<'_>) -> anyhow::Result<Box<dyn ServedModel>> {
         let s = input.schema;
-        let mc: BcMlpConfig = serde_json::from_value(input.model.clone())?;
-        let m = BcMlp::new(
-            mc,
-            s.task_dim(),
-            s.observation_dim(),
-            s.num_actions(),
-            input.vb,
-        )?;
+        let m: BcMlp = super::load(input)?;
         Ok(Box::new(ServedBcMlp {
             cpu: m.to_cpu()?,
             task_dim: s.task_dim(),
@@ -153,11 +132,15 @@ impl AlgorithmModule for BcMlpAlgorithm {
 }
 
 impl BcModel for BcMlp {
+    type Config = BcMlpConfig;
+    fn build(cfg: BcMlpConfig, s: &Schema, vb: VarBuilder) -> Result<Self> {
+        BcMlp::new(cfg, s.task_dim(), s.observation_dim(), s.num_actions(), vb)
+    }
     fn loss(&self, traces: &[&Trace]) -> Result<Tensor> {
         BcMlp::loss(self, traces)
     }
-    fn config_json(&self) -> serde_json::Value {
-        serde_json::to_value(&self.cfg).expect("config serialises")
+    fn config(&self) -> &BcMlpConfig {
+        &self.cfg
     }
 }
 

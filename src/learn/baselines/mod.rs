@@ -6,13 +6,14 @@
 pub mod bc_lstm;
 pub mod bc_mlp;
 
-use anyhow::ensure;
+use anyhow::{ensure, Context};
 use candle_core::{Device, Result, Tensor, D};
+use candle_nn::VarBuilder;
 
-use super::algorithm::{Learner, LearnerInput, LossOut};
+use super::algorithm::{parse_model, Learner, LearnerInput, LossOut, ModelInput};
 use super::kernels;
 use super::params::Params;
-use crate::domain::{ActionId, Trace};
+use crate::domain::{ActionId, Schema, Trace};
 
 pub use bc_lstm::{BcLstm, BcLstmConfig, CpuBcLstm};
 pub use bc_mlp::{BcMlp, BcMlpConfig, CpuBcMlp};
@@ -37,9 +38,33 @@ pub fn greedy(logits: &[f32], num_actions: usize) -> Option<ActionId> {
 }
 
 /// A flat model: a summed cross-entropy over whole traces.
-pub(super) trait BcModel: Sync {
+pub(super) trait BcModel: Sync + Sized {
+    /// Its sizes, `config.model` of a job and the `model` of a policy's configuration.
+    type Config: serde::Serialize + serde::de::DeserializeOwned + Default;
+    /// The model for `schema`'s task, observations and actions, its weights from `vb`.
+    fn build(cfg: Self::Config, schema: &Schema, vb: VarBuilder) -> Result<Self>;
     fn loss(&self, traces: &[&Trace]) -> Result<Tensor>;
-    fn config_json(&self) -> serde_json::Value;
+    fn config(&self) -> &Self::Config;
+}
+
+/// Either baseline's learner: no labelled rollouts, the model built from `config.model`.
+pub(super) fn learner<'a, M: BcModel + 'a>(
+    input: LearnerInput<'a>,
+) -> anyhow::Result<Box<dyn Learner + 'a>> {
+    refuse_labels(&input)?;
+    let cfg: M::Config = parse_model(input.model).context("config.model")?;
+    let model = M::build(cfg, input.schema, input.vb)?;
+    Ok(Box::new(BcLearner {
+        model,
+        params: input.params,
+        traces: input.traces,
+    }))
+}
+
+/// Either baseline's trained model, rebuilt from its policy's configuration and weights.
+pub(super) fn load<M: BcModel>(input: ModelInput<'_>) -> anyhow::Result<M> {
+    let cfg: M::Config = serde_json::from_value(input.model.clone())?;
+    Ok(M::build(cfg, input.schema, input.vb)?)
 }
 
 /// Refuses labelled rollouts: a label is a decision of a learner's call stack, which a flat
@@ -76,6 +101,6 @@ impl<M: BcModel> Learner for BcLearner<'_, M> {
         })
     }
     fn model_config(&self) -> serde_json::Value {
-        self.model.config_json()
+        serde_json::to_value(self.model.config()).expect("config serialises")
     }
 }
