@@ -14,7 +14,14 @@ pub const OPENAPI_YAML: &str = include_str!("../../api/openapi.yaml");
 
 /// The spec as JSON bytes.
 pub fn openapi_json() -> anyhow::Result<bytes::Bytes> {
-    let value: serde_json::Value = serde_norway::from_str(OPENAPI_YAML)?;
+    yaml_to_json(OPENAPI_YAML)
+}
+
+/// YAML to JSON bytes, refusing a mapping that repeats a key: read straight into a JSON value,
+/// the last of two `restarts:` would silently win, so the spec is read as YAML's own value
+/// type first, whose mappings reject duplicates.
+fn yaml_to_json(yaml: &str) -> anyhow::Result<bytes::Bytes> {
+    let value: serde_norway::Value = serde_norway::from_str(yaml)?;
     Ok(serde_json::to_vec(&value)?.into())
 }
 
@@ -87,4 +94,26 @@ pub async fn openapi(State(state): State<AppState>) -> Response {
         state.openapi.as_ref().clone(),
     )
         .into_response()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_spec_parses_and_has_no_duplicate_keys() {
+        let json: serde_json::Value = serde_json::from_slice(&openapi_json().unwrap()).unwrap();
+        assert_eq!(json["openapi"].as_str().map(|v| &v[..2]), Some("3."));
+        assert!(json["paths"].as_object().is_some_and(|p| !p.is_empty()));
+    }
+
+    #[test]
+    fn a_spec_that_repeats_a_key_is_refused() {
+        let err = yaml_to_json("a:\n  restarts: 1\n  restarts: 2\n").unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("duplicate entry with key \"restarts\""),
+            "{err}"
+        );
+    }
 }
