@@ -1,0 +1,61 @@
+"""The server the tests run against: ``$HILT_SERVER`` with ``$HILT_TOKEN`` (what
+.ci/python-client.sh passes), else a ``hilt serve`` started here on a temporary data
+directory and a free port (``$HILT_BIN``, default the repository's target/release/hilt)."""
+
+from __future__ import annotations
+
+import atexit
+import os
+import re
+import secrets
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+from typing import Optional, Tuple
+
+REPO = Path(__file__).resolve().parents[3]
+_started: Optional[Tuple[str, str]] = None
+
+
+def server() -> Tuple[str, str]:
+    """``(url, admin token)`` of the server under test."""
+    global _started
+    if os.environ.get("HILT_SERVER") and os.environ.get("HILT_TOKEN"):
+        return os.environ["HILT_SERVER"], os.environ["HILT_TOKEN"]
+    if _started is None:
+        binary = os.environ.get("HILT_BIN", str(REPO / "target" / "release" / "hilt"))
+        data = tempfile.mkdtemp(prefix="hilt-py-")
+        token = "py-" + secrets.token_hex(16)
+        out = open(os.path.join(data, "stdout"), "w+")
+        env = dict(os.environ, HILT_ADMIN_TOKEN=token, RAYON_NUM_THREADS="1")
+        proc = subprocess.Popen(
+            [binary, "serve", "--data-dir", os.path.join(data, "db"), "--addr", "127.0.0.1:0"],
+            stdout=out,
+            stderr=subprocess.DEVNULL,
+            env=env,
+        )
+
+        def stop() -> None:
+            proc.terminate()
+            proc.wait(10)
+            shutil.rmtree(data, ignore_errors=True)
+
+        atexit.register(stop)
+        for _ in range(300):
+            out.seek(0)
+            m = re.search(r"hilt listening on (\S+)", out.read())
+            if m:
+                _started = (m.group(1), token)
+                break
+            if proc.poll() is not None:
+                raise RuntimeError(f"hilt serve exited with {proc.returncode}")
+            time.sleep(0.1)
+        else:
+            raise RuntimeError("hilt serve did not start")
+    return _started
+
+
+def hilt_bin() -> str:
+    return os.environ.get("HILT_BIN", str(REPO / "target" / "release" / "hilt"))
