@@ -28,7 +28,8 @@ def server() -> Tuple[str, str]:
         binary = os.environ.get("HILT_BIN", str(REPO / "target" / "release" / "hilt"))
         data = tempfile.mkdtemp(prefix="hilt-py-")
         token = "py-" + secrets.token_hex(16)
-        out = open(os.path.join(data, "stdout"), "w+")
+        log = os.path.join(data, "stdout")
+        out = open(log, "w")
         env = dict(os.environ, HILT_ADMIN_TOKEN=token, RAYON_NUM_THREADS="1")
         proc = subprocess.Popen(
             [binary, "serve", "--data-dir", os.path.join(data, "db"), "--addr", "127.0.0.1:0"],
@@ -38,14 +39,15 @@ def server() -> Tuple[str, str]:
         )
 
         def stop() -> None:
+            out.close()
             proc.terminate()
             proc.wait(10)
             shutil.rmtree(data, ignore_errors=True)
 
         atexit.register(stop)
         for _ in range(300):
-            out.seek(0)
-            m = re.search(r"hilt listening on (\S+)", out.read())
+            with open(log) as f:
+                m = re.search(r"hilt listening on (\S+)", f.read())
             if m:
                 _started = (m.group(1), token)
                 break

@@ -20,8 +20,18 @@ _shared: Dict[str, Any] = {}
 
 
 def client() -> Client:
-    url, token = server()
-    return Client(url, token, timeout=120)
+    if "client" not in _clients:
+        url, token = server()
+        _clients["client"] = Client(url, token, timeout=120)
+    return _clients["client"]
+
+
+_clients: Dict[str, Client] = {}
+
+
+def tearDownModule() -> None:
+    for c in _clients.values():
+        c.close()
 
 
 def demos(count: int, seed: int, annotated: bool = True) -> List[Dict[str, Any]]:
@@ -119,8 +129,8 @@ class Problems(unittest.TestCase):
             c.get_dataset(10**9)
         self.assertEqual((e.exception.status, e.exception.pointer), (404, None))
         self.assertTrue(e.exception.request_id)
-        with self.assertRaises(Problem) as e:
-            c.with_token("not-a-token").list_datasets()
+        with self.assertRaises(Problem) as e, c.with_token("not-a-token") as stranger:
+            stranger.list_datasets()
         self.assertEqual(e.exception.status, 401)
 
     def test_health_metrics_spec_and_dashboard_answer(self):
@@ -176,8 +186,13 @@ class Jobs(unittest.TestCase):
         seen: List[str] = []
         done = c.wait_job(job["id"], on_event=lambda ev: seen.append(ev["event"]), timeout=120)
         self.assertEqual(done["status"], "succeeded")
-        self.assertEqual(seen[0], "history")
-        self.assertEqual(seen[-1], "end")
+        # A queued job has no stored curve yet: its status first, its end last.
+        self.assertEqual((seen[0], seen[-1]), ("status", "end"))
+        # Subscribed once it has ended: the stored curve, then the end.
+        late = list(c.job_events(job["id"]))
+        self.assertEqual([e["event"] for e in late], ["history", "end"])
+        self.assertEqual(late[0]["data"][-1]["step"], 400)
+        self.assertEqual(late[1]["data"]["status"], "succeeded")
         pid = done["policy_id"]
         p = c.get_policy(pid)
         self.assertEqual((p["dataset_id"], p["algorithm"]), (ds, "bc-mlp"))
@@ -270,10 +285,10 @@ class Tokens(unittest.TestCase):
     def test_tokens_are_made_with_a_scope_listed_without_secrets_and_revoked(self):
         c = client()
         made = c.create_token("read", name="py-reader")
-        reader = c.with_token(made["token"])
-        self.assertIsInstance(reader.list_datasets()["items"], list)
-        with self.assertRaises(Problem) as e:
-            reader.create_dataset("py-nope", preset="bubblesort")
+        with c.with_token(made["token"]) as reader:
+            self.assertIsInstance(reader.list_datasets()["items"], list)
+            with self.assertRaises(Problem) as e:
+                reader.create_dataset("py-nope", preset="bubblesort")
         self.assertEqual(e.exception.status, 403)
         listed = {t["id"]: t for t in c.list_tokens()}
         self.assertEqual(listed[made["id"]]["scope"], "read")

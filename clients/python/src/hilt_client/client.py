@@ -117,6 +117,8 @@ class Client:
         self._port = url.port
         self._prefix = url.path.rstrip("/")
         self._local = threading.local()
+        self._lock = threading.Lock()
+        self._kept: "set[http.client.HTTPConnection]" = set()
 
     # ---------------------------------------------------------------- transport
 
@@ -172,25 +174,27 @@ class Client:
             kept: Optional[http.client.HTTPConnection] = getattr(self._local, "conn", None)
             reused = kept is not None
             conn = kept if kept is not None else self._connect()
+            if kept is None:
+                with self._lock:
+                    self._kept.add(conn)
             self._local.conn = conn
             try:
                 conn.request(method, target, body=body, headers=headers)
                 res = conn.getresponse()
             except (http.client.RemoteDisconnected, ConnectionResetError, BrokenPipeError):
                 # A kept-alive connection the server closed while idle: once more, afresh.
-                conn.close()
-                self._local.conn = None
+                self._drop(conn)
                 if reused and attempt == 0:
                     continue
                 raise
             except BaseException:
-                conn.close()
-                self._local.conn = None
+                self._drop(conn)
                 raise
-            out = self._finish(res)
-            if res.will_close:
-                conn.close()
-                self._local.conn = None
+            try:
+                out = self._finish(res)
+            finally:
+                if res.will_close:
+                    self._drop(conn)
             return out
         raise AssertionError("unreachable")
 
@@ -221,12 +225,19 @@ class Client:
     def _json(self, method: str, path: str, **kw: Any) -> Any:
         return self.request(method, path, **kw).json()
 
+    def _drop(self, conn: http.client.HTTPConnection) -> None:
+        conn.close()
+        self._local.conn = None
+        with self._lock:
+            self._kept.discard(conn)
+
     def close(self) -> None:
-        """Closes this thread's connection (the others close when their threads end)."""
-        conn = getattr(self._local, "conn", None)
-        if conn is not None:
+        """Closes the kept-alive connections of every thread (a later request opens anew)."""
+        with self._lock:
+            kept, self._kept = self._kept, set()
+        for conn in kept:
             conn.close()
-            self._local.conn = None
+        self._local = threading.local()
 
     def __enter__(self) -> "Client":
         return self
