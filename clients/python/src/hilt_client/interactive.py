@@ -394,7 +394,8 @@ def roll_out(
     """Rolls ``policy_id`` out on ``instance`` over a session and returns its trajectory; the
     session stays open (for feedback). Stops when the policy terminates, the env ends the
     episode, the horizon is reached (the rollout is then cut, not terminated) or the server
-    refuses a step (409/422: the policy cannot go on, as the in-process rollout stops)."""
+    answers a step 409 (the policy cannot go on, e.g. its step limit: the in-process rollout
+    stops there too). Any other refusal (a bad observation: 422) is raised."""
     if actions is None:
         cfg = client.policy_config(policy_id)
         actions = [a if isinstance(a, str) else a["name"] for a in cfg["schema"]["actions"]]
@@ -406,7 +407,7 @@ def roll_out(
         try:
             answer = client.step(sid, obs)
         except Problem as p:
-            if p.status in (409, 422):
+            if p.status == 409:
                 break
             raise
         steps += 1
