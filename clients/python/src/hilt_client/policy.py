@@ -18,9 +18,9 @@ or, the same loop: ``policy.run_episode(env, seed=1)``.
 
 A hilt policy is recurrent (HVIL's call stack, bc-lstm's LSTM state). ``mode="session"`` keeps
 that state on the server in a session per episode (whose trajectory the teacher can then
-inspect and label); ``mode="act"`` keeps it on the client: each step sends the signed state
-the previous step returned (``POST /v1/policies/{id}/act``), so any server of the deployment
-can answer any step.
+inspect and label); ``mode="act"`` keeps it on the client: each step sends back the signed
+state the previous step returned (``POST /v1/policies/{id}/act``), and the server holds
+nothing between steps.
 """
 
 from __future__ import annotations
