@@ -338,6 +338,21 @@ class Interactive(unittest.TestCase):
         self.assertEqual(summary["cost"]["full_labels"], sum(r.cost.full_labels for r in rounds))
         self.assertEqual([x["round"] for x in summary["rounds"]], [1, 2])
 
+    def test_h_bc_rounds_upload_annotated_demos_counted_as_labels_and_retrain(self):
+        c = client()
+        shared = trained_hvil()
+        ds = c.create_dataset("py-hbc", preset="bubblesort")["id"]
+        (r,) = hilt_client.h_bc(
+            c, bs.BubbleSortTeaching(seed=43), dataset_id=ds, policy_id=shared["policy"],
+            procedures=bs.PROCEDURES, episodes=2, train={"steps": 20}, preset="bubblesort",
+        )
+        self.assertEqual((r.demos, r.rollouts), (2, 0))
+        downloaded = list(c.download_traces(ds))
+        self.assertEqual(len(downloaded), 2)
+        self.assertEqual(r.cost.labels, sum(len(d) for t in downloaded for d in t["annotation"]))
+        self.assertEqual(c.dataset_feedback(ds)["labels"], 0)  # demos are not feedback
+        self.assertEqual(c.get_job(r.job_id)["warm_start"], {"policy_id": shared["policy"]})
+
     def test_a_custom_teacher_that_says_nothing_is_ever_right_gets_the_refusal_it_earns(self):
         # A teacher labelling with a callee the frame cannot call: the server refuses the
         # feedback naming the label, and the driver raises it.
