@@ -10,9 +10,10 @@ use crate::domain::{Hierarchy, HierarchySpec, Schema, Trace};
 use crate::learn::rollout::{Episode, Expert, Teaching};
 
 pub mod bubblesort;
+pub mod maze;
 
 /// Every built-in environment, in the order the CLI and error messages list them.
-static REGISTRY: [&dyn Environment; 1] = [&bubblesort::BubbleSort];
+static REGISTRY: [&dyn Environment; 2] = [&bubblesort::BubbleSort, &maze::Maze];
 
 /// A built-in domain: what a dataset of it holds, how its teacher acts, and how to judge a
 /// learner on it.
