@@ -1,0 +1,86 @@
+//! The maze through the binary and the public API: `hilt gen maze` writes traces that parse
+//! against the maze's schema and replay through the executor, and a small model fits them.
+
+use std::process::Command;
+
+use hilt::domain::{Trace, TraceSpec};
+use hilt::envs::{self, maze};
+use hilt::learn::{self, Algorithm, NoObserver, TrainConfig, TrainRequest, TrainResult};
+
+/// The traces `hilt gen maze` prints for `args`.
+fn gen(args: &[&str]) -> Vec<TraceSpec> {
+    let out = Command::new(env!("CARGO_BIN_EXE_hilt"))
+        .args(["gen", "maze"])
+        .args(args)
+        .output()
+        .expect("hilt runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("an NDJSON trace"))
+        .collect()
+}
+
+#[test]
+fn hilt_gen_maze_writes_the_teachers_traces_with_or_without_annotation() {
+    let env = envs::get("maze").expect("the maze is registered");
+    let schema = env.schema();
+    let h = env.hierarchy();
+    let annotated = gen(&["--traces", "4", "--seed", "1"]);
+    assert_eq!(annotated.len(), 4);
+    for (spec, expected) in annotated.into_iter().zip(env.generate(4, 1, 0.0)) {
+        let trace = Trace::parse(spec, &schema).unwrap();
+        hilt::policy::replay_annotation(&h, &trace).unwrap();
+        assert_eq!(trace, expected);
+        assert_eq!(trace.observation_dim(), 867);
+        assert!(trace.len() <= maze::HORIZON + 1);
+    }
+    let plain = gen(&["--traces", "2", "--seed", "1", "--no-annotation"]);
+    assert!(plain.iter().all(|t| t.annotation.is_none()));
+    assert_eq!(
+        plain[0].steps,
+        gen(&["--traces", "1", "--seed", "1"])[0].steps
+    );
+}
+
+#[test]
+fn bc_mlp_fits_a_few_generated_maps_well_above_chance() {
+    let schema = maze::schema();
+    let demos: Vec<Trace> = gen(&["--traces", "6", "--seed", "0", "--no-annotation"])
+        .into_iter()
+        .map(|t| Trace::parse(t, &schema).unwrap())
+        .collect();
+    let config = TrainConfig {
+        steps: 600,
+        seed: 3,
+        learning_rate: 3e-3,
+        ..TrainConfig::default()
+    };
+    let result = learn::train(
+        TrainRequest {
+            algorithm: Algorithm::BcMlp,
+            schema: &schema,
+            hierarchy: None,
+            traces: &demos,
+            config: &config,
+            resume: None,
+            labelled: &[],
+            warm_start: None,
+        },
+        &mut NoObserver,
+    )
+    .expect("training runs");
+    let TrainResult::Finished { policy, .. } = result else {
+        panic!("cancelled")
+    };
+    let policy = learn::Policy::load(&policy).unwrap();
+    let eval = learn::evaluate(&policy, &demos).unwrap();
+    eprintln!("bc-mlp on 6 maps: {eval:?}");
+    // Chance is 1/5 per step (4 actions and termination).
+    assert!(eval.per_step_accuracy > 0.8, "{eval:?}");
+}
