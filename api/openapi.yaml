@@ -256,7 +256,7 @@ paths:
                   additionalProperties: false
                   properties:
                     name: {type: string, minLength: 1, maxLength: 200}
-                    preset: {const: bubblesort}
+                    preset: {enum: [bubblesort, maze]}
       responses:
         "405": {$ref: "#/components/responses/Problem"}
         "201":
@@ -481,7 +481,7 @@ paths:
                 dataset_id: {type: integer}
                 algorithm: {enum: [hvil, bc-lstm, bc-mlp]}
                 hierarchy: {oneOf: [{$ref: "#/components/schemas/Hierarchy"}, {type: "null"}]}
-                preset: {enum: [bubblesort, null]}
+                preset: {enum: [bubblesort, maze, null]}
                 config: {oneOf: [{$ref: "#/components/schemas/TrainConfig"}, {type: "null"}]}
                 warm_start:
                   description: |
