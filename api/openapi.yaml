@@ -1116,9 +1116,18 @@ components:
       pattern: "^[A-Za-z0-9_.-]{1,64}$"
     Schema:
       type: object
-      required: [observation_dim, actions]
+      required: [actions]
+      anyOf:
+        - {required: [observation_dim]}
+        - {required: [observation_shape]}
       properties:
-        observation_dim: {type: integer, minimum: 1}
+        observation_dim: {type: integer, minimum: 1, maximum: 65536, description: "Values per observation; may be left out when observation_shape is given (it is then the shape's product)."}
+        observation_shape:
+          type: array
+          description: "Image observations: [channels, height, width], each at least 1, the product equal to observation_dim (at most 65536). An observation is the image flattened row-major: value (c, y, x) at index (c*H + y)*W + x. Models then embed observations through a convolutional encoder (see the job's config.model). Absent for flat observations."
+          minItems: 3
+          maxItems: 3
+          items: {type: integer, minimum: 1}
         actions:
           type: array
           minItems: 1
@@ -1217,7 +1226,7 @@ components:
         restarts: {type: integer, minimum: 1, maximum: 16, default: 1, description: Models trained from different seeds one after the other; the best validation score or else the lowest training objective is kept. steps counts per restart.}
         model:
           type: [object, "null"]
-          description: "Model sizes, algorithm-specific; omitted fields take the paper's values, unknown fields are refused, sizes are at least 1. hvil: php_hidden (16), lstm_hidden (32), score_baseline (false); bc-lstm: hidden (64), layers (4), mlp (64); bc-mlp: hidden (64)."
+          description: "Model sizes, algorithm-specific; omitted fields take the paper's values, unknown fields are refused, sizes are at least 1. hvil: php_hidden (16), lstm_hidden (32), score_baseline (false), shared_encoder (true: the generator's procedures share one convolutional encoder; false: each has its own); bc-lstm: hidden (64), layers (4), mlp (64); bc-mlp: hidden (64). Every algorithm: conv, the convolutional encoder of image observations, used when the dataset's schema has an observation_shape: {blocks: [32, 64] (output channels of each block of two kernel x kernel convolutions, the first padded and the second not, then a 2x2 max-pool; at most 6 blocks of 1 to 512), kernel: 3 (odd, at most 9), dense: 256 (the embedding's width, 1 to 4096)}."
     Progress:
       type: object
       properties:

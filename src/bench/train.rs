@@ -1,10 +1,18 @@
-//! `hilt bench train`: training throughput on a built-in environment (`--env`) at batch 4.
+//! `hilt bench train`: training throughput on a built-in environment (`--env`) at batch 4;
+//! and, when the environment's observations are images (or `--image C,H,W` asks for a
+//! synthetic image schema), the convolutional policy network's training throughput in samples
+//! per second on one thread (`benches/conv_torch.py` is the same network in PyTorch).
 
 use anyhow::Result;
 use clap::Args;
 
+use rand::{Rng, SeedableRng};
+
+use crate::domain::ObservationShape;
 use crate::envs::env_arg;
 use crate::envs::Environment;
+use crate::learn::conv::{ConvConfig, ConvEncoder};
+use crate::learn::lstm::Dense;
 use crate::learn::{self, Algorithm, NoObserver, TrainConfig, TrainRequest, TrainResult};
 
 #[derive(Args, Debug)]
@@ -23,9 +31,32 @@ pub struct BenchTrainArgs {
     /// Thread counts to measure (data-parallel over the batch), comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,2")]
     pub threads: Vec<usize>,
+    /// Measure only the convolutional policy network, on random images of this shape
+    /// (`C,H,W`) and 4 actions, instead of the environment's.
+    #[arg(long, value_delimiter = ',', num_args = 3)]
+    pub image: Option<Vec<usize>>,
+    /// Batch size of the convolutional network's measurement.
+    #[arg(long, default_value_t = 32)]
+    pub conv_batch: usize,
+    /// Training samples per convolutional measurement.
+    #[arg(long, default_value_t = 6_400)]
+    pub conv_samples: usize,
 }
 
 pub fn run(args: BenchTrainArgs) -> Result<()> {
+    if let Some(image) = &args.image {
+        let shape: ObservationShape = image
+            .as_slice()
+            .try_into()
+            .map_err(|_| anyhow::anyhow!("--image takes C,H,W"))?;
+        let len: usize = shape.iter().product();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let images: Vec<f32> = (0..256 * len)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let labels: Vec<u32> = (0..256).map(|_| rng.random_range(0..4)).collect();
+        return conv_throughput(shape, 4, &images, &labels, &args);
+    }
     let env = args.env;
     let schema = env.schema();
     let hierarchy = env.hierarchy();
@@ -84,8 +115,13 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
                 "step"
             };
             println!(
-                "{}: {:.1} traces/s ({} thread{}, {:.2} µs per {unit})",
+                "{}{}: {:.1} traces/s ({} thread{}, {:.2} µs per {unit})",
                 algorithm.name(),
+                if schema.observation_shape().is_some() {
+                    " (conv encoders)"
+                } else {
+                    ""
+                },
                 metrics.traces_per_second,
                 threads,
                 if threads == 1 { "" } else { "s" },
@@ -93,5 +129,77 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
             );
         }
     }
+    if let Some(shape) = schema.observation_shape() {
+        // The policy network on the demonstrations' observations, labelled with their actions
+        // (termination steps left out).
+        let (mut images, mut labels) = (Vec::new(), Vec::new());
+        for t in &demos {
+            for i in 0..t.len() {
+                if let Some(a) = t.action(i) {
+                    images.extend_from_slice(t.observation(i));
+                    labels.push(a as u32);
+                }
+            }
+        }
+        conv_throughput(shape, schema.num_actions(), &images, &labels, &args)?;
+    }
+    Ok(())
+}
+
+/// Trains the policy network (the convolutional encoder, then a dense softmax over the
+/// actions, Adam 5e-4, the authors' setup) on batches of `images` and prints samples per
+/// second, one thread.
+fn conv_throughput(
+    shape: ObservationShape,
+    num_actions: usize,
+    images: &[f32],
+    labels: &[u32],
+    args: &BenchTrainArgs,
+) -> Result<()> {
+    use candle_core::{Device, Module, Tensor, D};
+    let len: usize = shape.iter().product();
+    let n = labels.len();
+    anyhow::ensure!(n > 0, "no observations to train on");
+    let cfg = ConvConfig::default();
+    let (params, vb) = learn::params::Params::seeded(1);
+    let encoder = ConvEncoder::new(&cfg, shape, vb.pp("encoder"))?;
+    let head = Dense::new(encoder.out_dim(), num_actions, vb.pp("head"))?;
+    let mut adam = learn::params::Adam::new(&params, 5e-4, 0.0);
+    let batch = args.conv_batch.max(1);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+    let mut step = |adam: &mut learn::params::Adam| -> Result<f32> {
+        let idx: Vec<usize> = (0..batch).map(|_| rng.random_range(0..n)).collect();
+        let x: Vec<f32> = idx
+            .iter()
+            .flat_map(|&i| images[i * len..(i + 1) * len].iter().copied())
+            .collect();
+        let y: Vec<u32> = idx.iter().map(|&i| labels[i]).collect();
+        let x = Tensor::from_vec(x, (batch, len), &Device::Cpu)?;
+        let logits = head.forward(&encoder.forward(&x)?)?;
+        let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
+        let y = Tensor::from_vec(y, (batch, 1), &Device::Cpu)?;
+        let loss = (logp.gather(&y, 1)?.sum_all()?.neg()? / batch as f64)?;
+        let grads = loss.backward()?;
+        adam.step_with(&adam.collect(&grads)?)?;
+        Ok(loss.to_scalar::<f32>()?)
+    };
+    for _ in 0..3 {
+        step(&mut adam)?;
+    }
+    let steps = args.conv_samples.div_ceil(batch);
+    let start = std::time::Instant::now();
+    let mut last = 0.0;
+    for _ in 0..steps {
+        last = step(&mut adam)?;
+    }
+    let secs = start.elapsed().as_secs_f64();
+    println!(
+        "conv policy network {shape:?} → {num_actions} ({} parameters): {:.0} samples/s \
+         (batch {batch}, {} threads, {} samples; loss {last:.3})",
+        params.count(),
+        (steps * batch) as f64 / secs,
+        candle_core::utils::get_num_threads(),
+        steps * batch,
+    );
     Ok(())
 }

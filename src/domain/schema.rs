@@ -27,23 +27,38 @@ pub enum ActionInput {
 }
 
 /// The raw, unvalidated schema as it arrives over HTTP.
+///
+/// `observation_dim` may be left out when `observation_shape` is given (it is then the
+/// shape's product); when both are given they must agree.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SchemaSpec {
-    pub observation_dim: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub observation_dim: Option<usize>,
+    /// `[channels, height, width]` of an image observation.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub observation_shape: Option<Vec<usize>>,
     pub actions: Vec<ActionInput>,
     #[serde(default)]
     pub task_dim: usize,
 }
 
-/// What every trace of a dataset shares: observation size, elementary actions, task size.
+/// What every trace of a dataset shares: observation size (and, for images, shape),
+/// elementary actions, task size.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(try_from = "SchemaSpec", into = "SchemaSpec")]
 pub struct Schema {
     observation_dim: usize,
+    observation_shape: Option<ObservationShape>,
     actions: Vec<ActionSpec>,
     task_dim: usize,
 }
+
+/// The shape of an image observation, `[channels, height, width]`: an observation is the
+/// image flattened row-major, value `(c, y, x)` at index `(c·H + y)·W + x` (channel planes,
+/// each row after row). Rank 3 because that is what a 2-D convolution reads; a grey image is
+/// `[1, H, W]`, and a 1-D signal `[C, 1, W]`.
+pub type ObservationShape = [usize; 3];
 
 /// Upper bounds that keep a schema (and so every model built on it) a sane size.
 pub const MAX_OBSERVATION_DIM: usize = 65_536;
@@ -113,13 +128,38 @@ impl Schema {
         }
         Ok(Self {
             observation_dim,
+            observation_shape: None,
             actions,
             task_dim,
         })
     }
 
+    /// The schema with image observations of `shape` (`[C, H, W]`, each at least 1, their
+    /// product the observation dimension).
+    pub fn with_observation_shape(self, shape: ObservationShape) -> Result<Self, FieldError> {
+        check_shape(&shape)?;
+        let product: usize = shape.iter().product();
+        if product != self.observation_dim {
+            return Err(FieldError::new(
+                "/observation_shape",
+                format!(
+                    "{shape:?} holds {product} values, the observation_dim is {}",
+                    self.observation_dim
+                ),
+            ));
+        }
+        Ok(Schema {
+            observation_shape: Some(shape),
+            ..self
+        })
+    }
+
     pub fn observation_dim(&self) -> usize {
         self.observation_dim
+    }
+    /// `[C, H, W]` when observations are images.
+    pub fn observation_shape(&self) -> Option<ObservationShape> {
+        self.observation_shape
     }
     pub fn task_dim(&self) -> usize {
         self.task_dim
@@ -142,9 +182,53 @@ impl Schema {
     }
 }
 
+/// Each entry at least 1, the product within [`MAX_OBSERVATION_DIM`].
+fn check_shape(shape: &[usize]) -> Result<(), FieldError> {
+    if let Some(i) = shape.iter().position(|&d| d == 0) {
+        return Err(FieldError::new(
+            format!("/observation_shape/{i}"),
+            "must be at least 1",
+        ));
+    }
+    let product = shape.iter().try_fold(1usize, |p, &d| p.checked_mul(d));
+    if product.is_none_or(|p| p > MAX_OBSERVATION_DIM) {
+        return Err(FieldError::new(
+            "/observation_shape",
+            format!("must hold at most {MAX_OBSERVATION_DIM} values"),
+        ));
+    }
+    Ok(())
+}
+
 impl TryFrom<SchemaSpec> for Schema {
     type Error = FieldError;
     fn try_from(s: SchemaSpec) -> Result<Self, FieldError> {
+        let shape = match s.observation_shape {
+            None => None,
+            Some(v) => {
+                let shape: ObservationShape = v.as_slice().try_into().map_err(|_| {
+                    FieldError::new(
+                        "/observation_shape",
+                        format!(
+                            "must be [channels, height, width] (3 sizes), not {} sizes",
+                            v.len()
+                        ),
+                    )
+                })?;
+                check_shape(&shape)?;
+                Some(shape)
+            }
+        };
+        let dim = match (s.observation_dim, shape) {
+            (Some(d), _) => d,
+            (None, Some(shape)) => shape.iter().product(),
+            (None, None) => {
+                return Err(FieldError::new(
+                    "/observation_dim",
+                    "a schema needs observation_dim (or observation_shape)",
+                ))
+            }
+        };
         let actions = s
             .actions
             .into_iter()
@@ -156,14 +240,19 @@ impl TryFrom<SchemaSpec> for Schema {
                 ActionInput::Full(spec) => spec,
             })
             .collect();
-        Schema::new(s.observation_dim, actions, s.task_dim)
+        let schema = Schema::new(dim, actions, s.task_dim)?;
+        match shape {
+            Some(shape) => schema.with_observation_shape(shape),
+            None => Ok(schema),
+        }
     }
 }
 
 impl From<Schema> for SchemaSpec {
     fn from(s: Schema) -> Self {
         SchemaSpec {
-            observation_dim: s.observation_dim,
+            observation_dim: Some(s.observation_dim),
+            observation_shape: s.observation_shape.map(Vec::from),
             actions: s
                 .actions
                 .into_iter()
@@ -229,5 +318,75 @@ mod tests {
         )
         .unwrap_err();
         assert_eq!(e.pointer, "/observation_dim");
+    }
+
+    fn parse(v: serde_json::Value) -> Result<Schema, FieldError> {
+        let spec: SchemaSpec = serde_json::from_value(v).unwrap();
+        Schema::try_from(spec)
+    }
+
+    #[test]
+    fn an_image_schema_derives_its_observation_dim_from_its_shape() {
+        let s =
+            parse(serde_json::json!({"observation_shape": [3, 17, 17], "actions": ["n"]})).unwrap();
+        assert_eq!(s.observation_dim(), 867);
+        assert_eq!(s.observation_shape(), Some([3, 17, 17]));
+        let back = serde_json::to_value(&s).unwrap();
+        assert_eq!(back["observation_dim"], 867);
+        assert_eq!(back["observation_shape"], serde_json::json!([3, 17, 17]));
+        let again: Schema = serde_json::from_value(back).unwrap();
+        assert_eq!(again, s);
+        let both = parse(serde_json::json!({
+            "observation_dim": 867, "observation_shape": [3, 17, 17], "actions": ["n"]
+        }))
+        .unwrap();
+        assert_eq!(both, s);
+    }
+
+    #[test]
+    fn a_schema_without_a_shape_serialises_as_before() {
+        let s = Schema::new(
+            2,
+            vec![ActionSpec {
+                name: "a".into(),
+                arg_choices: 0,
+            }],
+            1,
+        )
+        .unwrap();
+        assert_eq!(
+            serde_json::to_string(&s).unwrap(),
+            r#"{"observation_dim":2,"actions":["a"],"task_dim":1}"#
+        );
+        assert_eq!(s.observation_shape(), None);
+    }
+
+    #[test]
+    fn a_bad_observation_shape_is_refused_with_a_pointer() {
+        let at = |v: serde_json::Value| parse(v).unwrap_err().pointer;
+        let a = serde_json::json!(["n"]);
+        assert_eq!(
+            at(serde_json::json!({"observation_shape": [3, 0, 17], "actions": a})),
+            "/observation_shape/1"
+        );
+        assert_eq!(
+            at(serde_json::json!({"observation_shape": [17, 17], "actions": a})),
+            "/observation_shape"
+        );
+        assert_eq!(
+            at(
+                serde_json::json!({"observation_dim": 868, "observation_shape": [3, 17, 17], "actions": a})
+            ),
+            "/observation_shape"
+        );
+        assert_eq!(
+            at(serde_json::json!({"observation_shape": [1000, 1000, 1000], "actions": a})),
+            "/observation_shape"
+        );
+        assert_eq!(
+            at(serde_json::json!({"observation_shape": [usize::MAX, 2, 2], "actions": a})),
+            "/observation_shape"
+        );
+        assert_eq!(at(serde_json::json!({"actions": a})), "/observation_dim");
     }
 }

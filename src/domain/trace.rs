@@ -136,10 +136,17 @@ impl Trace {
             if step.observation.len() != obs_dim {
                 return Err(FieldError::new(
                     format!("/steps/{t}/observation"),
-                    format!(
-                        "has {} values, the dataset's observation_dim is {obs_dim}",
-                        step.observation.len()
-                    ),
+                    match schema.observation_shape() {
+                        None => format!(
+                            "has {} values, the dataset's observation_dim is {obs_dim}",
+                            step.observation.len()
+                        ),
+                        Some(shape) => format!(
+                            "has {} values, the dataset's observations are {shape:?} images \
+                             ({obs_dim} values, row-major)",
+                            step.observation.len()
+                        ),
+                    },
                 ));
             }
             check_finite(&step.observation, || format!("/steps/{t}/observation"))?;

@@ -12,6 +12,7 @@ use crate::learn::algorithm::{
     at_least_one, parse_model, AlgorithmModule, Learner, LearnerInput, ModelInput, ServedModel,
 };
 use crate::learn::api::{RolloutState, StepResult, MAX_ROLLOUT_STEPS};
+use crate::learn::conv::{ConvConfig, CpuObsInput, ObsInput};
 use crate::learn::kernels::Seq;
 use crate::learn::lstm::{CpuDense, CpuLstm, Dense, LstmLayer};
 use crate::policy::executor::RecordedDecision;
@@ -25,6 +26,8 @@ pub struct BcLstmConfig {
     pub layers: usize,
     /// Units of the input and output MLPs (the paper: 64).
     pub mlp: usize,
+    /// The encoder of image observations (used when the schema has an observation shape).
+    pub conv: ConvConfig,
 }
 
 impl Default for BcLstmConfig {
@@ -33,6 +36,7 @@ impl Default for BcLstmConfig {
             hidden: 64,
             layers: 4,
             mlp: 64,
+            conv: ConvConfig::default(),
         }
     }
 }
@@ -57,9 +61,11 @@ pub fn lstm_input_dim(task_dim: usize, obs_dim: usize, num_actions: usize) -> us
     task_dim + obs_dim + num_actions + 1
 }
 
-/// The paper's RNN baseline: MLP in, stacked LSTM, MLP out.
+/// The paper's RNN baseline: MLP in, stacked LSTM, MLP out; `o_t` embedded by the
+/// convolutional encoder when observations are images.
 pub struct BcLstm {
     pub cfg: BcLstmConfig,
+    obs: ObsInput,
     input: Dense,
     layers: Vec<LstmLayer>,
     post: Dense,
@@ -69,14 +75,10 @@ pub struct BcLstm {
 }
 
 impl BcLstm {
-    pub fn new(
-        cfg: BcLstmConfig,
-        task_dim: usize,
-        obs_dim: usize,
-        num_actions: usize,
-        vb: VarBuilder,
-    ) -> Result<Self> {
-        let in_dim = lstm_input_dim(task_dim, obs_dim, num_actions);
+    pub fn new(cfg: BcLstmConfig, schema: &Schema, vb: VarBuilder) -> Result<Self> {
+        let obs = ObsInput::new(schema, &cfg.conv, vb.pp("encoder"))?;
+        let (task_dim, num_actions) = (schema.task_dim(), schema.num_actions());
+        let in_dim = lstm_input_dim(task_dim, obs.dim(), num_actions);
         let layers = (0..cfg.layers)
             .map(|l| {
                 let input = if l == 0 { cfg.mlp } else { cfg.hidden };
@@ -84,6 +86,7 @@ impl BcLstm {
             })
             .collect::<Result<_>>()?;
         Ok(BcLstm {
+            obs,
             input: Dense::new(in_dim, cfg.mlp, vb.pp("input"))?,
             post: Dense::new(cfg.hidden, cfg.mlp, vb.pp("post"))?,
             out: Dense::new(cfg.mlp, num_actions + 1, vb.pp("out"))?,
@@ -100,6 +103,8 @@ impl BcLstm {
         let mut targets = Vec::new();
         let mut seqs = Vec::new();
         let mut rows = 0;
+        let flat = self.obs.is_flat();
+        let mut obs = Vec::new();
         for tr in traces {
             seqs.push(Seq {
                 start: rows,
@@ -108,11 +113,30 @@ impl BcLstm {
             rows += tr.len();
             for t in 0..tr.len() {
                 let prev = t.checked_sub(1).and_then(|p| tr.action(p));
-                push_lstm_input(tr.task(), tr.observation(t), prev, self.num_actions, &mut x);
+                // Images: the row without its observation, which the encoder fills in.
+                let o = if flat { tr.observation(t) } else { &[] };
+                push_lstm_input(tr.task(), o, prev, self.num_actions, &mut x);
                 targets.push(target(tr, t, self.num_actions));
             }
+            if !flat {
+                obs.extend_from_slice(tr.observations());
+            }
         }
-        let x = Tensor::from_vec(x, (rows, self.in_dim), &Device::Cpu)?;
+        let x = if flat {
+            Tensor::from_vec(x, (rows, self.in_dim), &Device::Cpu)?
+        } else {
+            let e = self.obs.dim();
+            let x = Tensor::from_vec(x, (rows, self.in_dim - e), &Device::Cpu)?;
+            let od = obs.len() / rows;
+            let obs = Tensor::from_vec(obs, (rows, od), &Device::Cpu)?;
+            let td = self.in_dim - e - self.num_actions - 1;
+            let parts = [
+                x.narrow(1, 0, td)?,
+                self.obs.forward(&obs)?,
+                x.narrow(1, td, self.num_actions + 1)?,
+            ];
+            Tensor::cat(&parts, 1)?
+        };
         let mut h = self.input.forward(&x)?.relu()?;
         for layer in &self.layers {
             h = layer.forward(&h, &seqs, false)?;
@@ -123,6 +147,7 @@ impl BcLstm {
 
     pub fn to_cpu(&self) -> Result<CpuBcLstm> {
         Ok(CpuBcLstm {
+            obs: self.obs.to_cpu()?,
             input: self.input.to_cpu()?,
             layers: self
                 .layers
@@ -138,6 +163,7 @@ impl BcLstm {
 
 /// The recurrent baseline's weights as plain vectors, for step-by-step inference.
 pub struct CpuBcLstm {
+    obs: CpuObsInput,
     input: CpuDense,
     layers: Vec<CpuLstm>,
     post: CpuDense,
@@ -161,7 +187,7 @@ impl CpuBcLstm {
         c: &mut [f32],
     ) -> Vec<f32> {
         let mut x = Vec::new();
-        push_lstm_input(task, obs, prev, self.num_actions, &mut x);
+        push_lstm_input(task, &self.obs.embed(obs), prev, self.num_actions, &mut x);
         let mut z = vec![0.0; self.input.out_dim()];
         self.input.apply(&x, &mut z);
         z.iter_mut().for_each(|v| *v = v.max(0.0));
@@ -199,7 +225,8 @@ impl AlgorithmModule for BcLstmAlgorithm {
         model: Option<&serde_json::Value>,
     ) -> std::result::Result<(), FieldError> {
         let c: BcLstmConfig = parse_model(model)?;
-        at_least_one(&[("hidden", c.hidden), ("layers", c.layers), ("mlp", c.mlp)])
+        at_least_one(&[("hidden", c.hidden), ("layers", c.layers), ("mlp", c.mlp)])?;
+        c.conv.check().map_err(|e| e.under("/conv"))
     }
     fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>> {
         super::learner::<BcLstm>(input)
@@ -218,7 +245,7 @@ impl AlgorithmModule for BcLstmAlgorithm {
 impl BcModel for BcLstm {
     type Config = BcLstmConfig;
     fn build(cfg: BcLstmConfig, s: &Schema, vb: VarBuilder) -> Result<Self> {
-        BcLstm::new(cfg, s.task_dim(), s.observation_dim(), s.num_actions(), vb)
+        BcLstm::new(cfg, s, vb)
     }
     fn loss(&self, traces: &[&Trace]) -> Result<Tensor> {
         BcLstm::loss(self, traces)

@@ -11,6 +11,7 @@ use crate::learn::algorithm::{
     at_least_one, parse_model, AlgorithmModule, Learner, LearnerInput, ModelInput, ServedModel,
 };
 use crate::learn::api::{RolloutState, StepResult, MAX_ROLLOUT_STEPS};
+use crate::learn::conv::{ConvConfig, CpuObsInput, ObsInput};
 use crate::learn::lstm::{CpuDense, Dense};
 use crate::policy::executor::RecordedDecision;
 
@@ -18,17 +19,24 @@ use crate::policy::executor::RecordedDecision;
 #[serde(default, deny_unknown_fields)]
 pub struct BcMlpConfig {
     pub hidden: usize,
+    /// The encoder of image observations (used when the schema has an observation shape).
+    pub conv: ConvConfig,
 }
 
 impl Default for BcMlpConfig {
     fn default() -> Self {
-        BcMlpConfig { hidden: 64 }
+        BcMlpConfig {
+            hidden: 64,
+            conv: ConvConfig::default(),
+        }
     }
 }
 
-/// The reactive baseline: `[task ‖ o_t] → hidden → hidden → A + 1`.
+/// The reactive baseline: `[task ‖ o_t] → hidden → hidden → A + 1`, `o_t` embedded by the
+/// convolutional encoder when observations are images.
 pub struct BcMlp {
     pub cfg: BcMlpConfig,
+    obs: ObsInput,
     l1: Dense,
     l2: Dense,
     out: Dense,
@@ -37,15 +45,12 @@ pub struct BcMlp {
 }
 
 impl BcMlp {
-    pub fn new(
-        cfg: BcMlpConfig,
-        task_dim: usize,
-        obs_dim: usize,
-        num_actions: usize,
-        vb: VarBuilder,
-    ) -> Result<Self> {
-        let in_dim = task_dim + obs_dim;
+    pub fn new(cfg: BcMlpConfig, schema: &Schema, vb: VarBuilder) -> Result<Self> {
+        let obs = ObsInput::new(schema, &cfg.conv, vb.pp("encoder"))?;
+        let (task_dim, num_actions) = (schema.task_dim(), schema.num_actions());
+        let in_dim = task_dim + obs.dim();
         Ok(BcMlp {
+            obs,
             l1: Dense::new(in_dim, cfg.hidden, vb.pp("l1"))?,
             l2: Dense::new(cfg.hidden, cfg.hidden, vb.pp("l2"))?,
             out: Dense::new(cfg.hidden, num_actions + 1, vb.pp("out"))?,
@@ -58,20 +63,37 @@ impl BcMlp {
     pub fn loss(&self, traces: &[&Trace]) -> Result<Tensor> {
         let mut x = Vec::new();
         let mut targets = Vec::new();
-        for tr in traces {
-            for t in 0..tr.len() {
-                x.extend_from_slice(tr.task());
-                x.extend_from_slice(tr.observation(t));
-                targets.push(target(tr, t, self.num_actions));
+        let x = if self.obs.is_flat() {
+            for tr in traces {
+                for t in 0..tr.len() {
+                    x.extend_from_slice(tr.task());
+                    x.extend_from_slice(tr.observation(t));
+                    targets.push(target(tr, t, self.num_actions));
+                }
             }
-        }
-        let x = Tensor::from_vec(x, (targets.len(), self.in_dim), &Device::Cpu)?;
+            Tensor::from_vec(x, (targets.len(), self.in_dim), &Device::Cpu)?
+        } else {
+            let mut obs = Vec::new();
+            for tr in traces {
+                for t in 0..tr.len() {
+                    x.extend_from_slice(tr.task());
+                    targets.push(target(tr, t, self.num_actions));
+                }
+                obs.extend_from_slice(tr.observations());
+            }
+            let rows = targets.len();
+            let task = Tensor::from_vec(x, (rows, self.in_dim - self.obs.dim()), &Device::Cpu)?;
+            let od = obs.len() / rows;
+            let obs = Tensor::from_vec(obs, (rows, od), &Device::Cpu)?;
+            Tensor::cat(&[task, self.obs.forward(&obs)?], 1)?
+        };
         let h = self.l2.forward(&self.l1.forward(&x)?.relu()?)?.relu()?;
         cross_entropy_sum(&self.out.forward(&h)?, &targets)
     }
 
     pub fn to_cpu(&self) -> Result<CpuBcMlp> {
         Ok(CpuBcMlp {
+            obs: self.obs.to_cpu()?,
             l1: self.l1.to_cpu()?,
             l2: self.l2.to_cpu()?,
             out: self.out.to_cpu()?,
@@ -80,6 +102,7 @@ impl BcMlp {
 }
 
 pub struct CpuBcMlp {
+    obs: CpuObsInput,
     l1: CpuDense,
     l2: CpuDense,
     out: CpuDense,
@@ -87,7 +110,8 @@ pub struct CpuBcMlp {
 
 impl CpuBcMlp {
     pub fn logits(&self, task: &[f32], obs: &[f32]) -> Vec<f32> {
-        let x: Vec<f32> = task.iter().chain(obs).copied().collect();
+        let obs = self.obs.embed(obs);
+        let x: Vec<f32> = task.iter().chain(obs.iter()).copied().collect();
         let mut a = vec![0.0; self.l1.out_dim()];
         self.l1.apply(&x, &mut a);
         a.iter_mut().for_each(|v| *v = v.max(0.0));
@@ -115,7 +139,8 @@ impl AlgorithmModule for BcMlpAlgorithm {
         model: Option<&serde_json::Value>,
     ) -> std::result::Result<(), FieldError> {
         let c: BcMlpConfig = parse_model(model)?;
-        at_least_one(&[("hidden", c.hidden)])
+        at_least_one(&[("hidden", c.hidden)])?;
+        c.conv.check().map_err(|e| e.under("/conv"))
     }
     fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>> {
         super::learner::<BcMlp>(input)
@@ -134,7 +159,7 @@ impl AlgorithmModule for BcMlpAlgorithm {
 impl BcModel for BcMlp {
     type Config = BcMlpConfig;
     fn build(cfg: BcMlpConfig, s: &Schema, vb: VarBuilder) -> Result<Self> {
-        BcMlp::new(cfg, s.task_dim(), s.observation_dim(), s.num_actions(), vb)
+        BcMlp::new(cfg, s, vb)
     }
     fn loss(&self, traces: &[&Trace]) -> Result<Tensor> {
         BcMlp::loss(self, traces)

@@ -98,6 +98,7 @@ pub fn batch_loss(
     let h = &model.hierarchy;
     let n_rows = packed.rows;
     let obs = Tensor::from_slice(&packed.observations, (n_rows, model.observation_dim), &dev)?;
+    let shared = model.shared_embedding(&obs)?;
 
     let mut groups: Vec<Group> = (0..h.procedures().len())
         .map(|_| Group {
@@ -132,7 +133,13 @@ pub fn batch_loss(
         let fdim = g.features.len() / n;
         let rows = Tensor::from_slice(&g.rows, n, &dev)?;
         let feats = Tensor::from_slice(&g.features, (n, fdim), &dev)?;
-        let xp = Tensor::cat(&[&feats, &obs.index_select(&rows, 0)?], 1)?;
+        let xp = Tensor::cat(
+            &[
+                &feats,
+                &model.generator_obs(k, &obs, &rows, shared.as_ref())?,
+            ],
+            1,
+        )?;
         let xq = Tensor::cat(&[&feats, &ctx.index_select(&rows, 0)?], 1)?;
         let lp = (model.generator[k].forward(&xp)? + Tensor::from_slice(&g.mask_p, (n, c), &dev)?)?;
         let lq = (model.posterior[k].forward(&xq)? + Tensor::from_slice(&g.mask_q, (n, c), &dev)?)?;
@@ -237,15 +244,27 @@ pub fn labelled_loss(model: &HvilModel, labels: &[LabelledDecision]) -> Result<T
         let mut x = Vec::new();
         let mut mask = Vec::with_capacity(n * c);
         let mut choices = Vec::with_capacity(n);
+        let flat = model.generator_encoders.is_empty();
+        let mut images = Vec::new();
         for (obs, frame, choice) in &mine {
             executor::push_frame_features(h, frame, &mut x);
-            x.extend_from_slice(obs);
+            if flat {
+                x.extend_from_slice(obs);
+            } else {
+                images.extend_from_slice(obs);
+            }
             mask.push(if frame.tau == 0 { MASKED } else { 0.0 });
             mask.extend(std::iter::repeat_n(0.0, c - 1));
             choices.push(choice.index() as u32);
         }
         let width = x.len() / n;
-        let xs = Tensor::from_vec(x, (n, width), &dev)?;
+        let mut xs = Tensor::from_vec(x, (n, width), &dev)?;
+        if !flat {
+            let od = model.observation_dim;
+            let images = Tensor::from_vec(images, (n, od), &dev)?;
+            let all = Tensor::arange(0u32, n as u32, &dev)?;
+            xs = Tensor::cat(&[xs, model.generator_obs(k, &images, &all, None)?], 1)?;
+        }
         let logits = (model.generator[k].forward(&xs)? + Tensor::from_vec(mask, (n, c), &dev)?)?;
         let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
         let idx = Tensor::from_vec(choices, (n, 1), &dev)?;
@@ -290,9 +309,7 @@ pub fn sequential_loss(
 ) -> Result<(Tensor, Vec<f32>)> {
     let dev = Device::Cpu;
     let n_rows = packed.rows;
-    let lin = packed.lstm_inputs.len() / n_rows;
-    let x = Tensor::from_slice(&packed.lstm_inputs, (n_rows, lin), &dev)?;
-    let ctx = model.context(&x, &packed.seqs)?;
+    let ctx = model.packed_context(packed)?;
     let obs = Tensor::from_slice(&packed.observations, (n_rows, model.observation_dim), &dev)?;
     let mut kls = Vec::new();
     let mut terms = Vec::new();
@@ -300,7 +317,8 @@ pub fn sequential_loss(
     for (trace, row, kind, r) in &batch.decisions {
         let c = model.hierarchy.procedure(r.proc).num_choices();
         let f = Tensor::from_slice(&r.features, (1, r.features.len()), &dev)?;
-        let xp = Tensor::cat(&[&f, &obs.narrow(0, *row, 1)?], 1)?;
+        let one = Tensor::new(&[*row as u32], &dev)?;
+        let xp = Tensor::cat(&[&f, &model.generator_obs(r.proc, &obs, &one, None)?], 1)?;
         let xq = Tensor::cat(&[&f, &ctx.narrow(0, *row, 1)?], 1)?;
         let mp: Vec<f32> = mask_add(&generator_allowed(model, r)).collect();
         let mq: Vec<f32> = mask_add(&r.mask_q).collect();

@@ -57,7 +57,8 @@ impl AlgorithmModule for HvilAlgorithm {
     }
     fn check_model(&self, model: Option<&serde_json::Value>) -> Result<(), FieldError> {
         let c: HvilConfig = parse_model(model)?;
-        at_least_one(&[("php_hidden", c.php_hidden), ("lstm_hidden", c.lstm_hidden)])
+        at_least_one(&[("php_hidden", c.php_hidden), ("lstm_hidden", c.lstm_hidden)])?;
+        c.conv.check().map_err(|e| e.under("/conv"))
     }
     fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>> {
         let LearnerInput {
@@ -82,7 +83,7 @@ impl AlgorithmModule for HvilAlgorithm {
             })
             .collect::<anyhow::Result<_>>()?;
         let cfg: HvilConfig = parse_model(model).context("config.model")?;
-        let model = HvilModel::new(cfg, h, od, vb)?;
+        let model = HvilModel::for_schema(cfg, h, schema, vb)?;
         let baselines = Mutex::new(ScoreBaselines::new(traces.len()));
         let labelled: Vec<Vec<LabelledDecision>> =
             labelled.iter().map(|l| l.examples().collect()).collect();

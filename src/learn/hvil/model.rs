@@ -6,7 +6,8 @@ use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use crate::domain::{Hierarchy, Trace};
+use crate::domain::{Hierarchy, ObservationShape, Schema, Trace};
+use crate::learn::conv::{ConvConfig, ConvEncoder, CpuConv};
 use crate::learn::kernels::Seq;
 use crate::learn::lstm::{CpuDense, CpuLstm, Dense, LstmLayer};
 use crate::policy::executor;
@@ -23,6 +24,12 @@ pub struct HvilConfig {
     /// sample, so the gradient stays unbiased; it cuts the variance of the long sums of future
     /// KLs. Off in the authors' method.
     pub score_baseline: bool,
+    /// The encoder of image observations (used when the schema has an observation shape):
+    /// the generator's PHPs read `[frame features ‖ conv(o_t)]`, the posterior's LSTM
+    /// `conv'(o_t)` in place of `o_t` (its own encoder).
+    pub conv: ConvConfig,
+    /// Whether the generator's procedures share one encoder (`true`) or each has its own.
+    pub shared_encoder: bool,
 }
 
 impl Default for HvilConfig {
@@ -31,6 +38,8 @@ impl Default for HvilConfig {
             php_hidden: 16,
             lstm_hidden: 32,
             score_baseline: false,
+            conv: ConvConfig::default(),
+            shared_encoder: true,
         }
     }
 }
@@ -89,6 +98,11 @@ pub struct HvilModel {
     pub observation_dim: usize,
     pub(super) generator: Vec<Php>,
     pub(super) posterior: Vec<Php>,
+    /// Image observations: the generator's encoders (one shared, or one per procedure);
+    /// empty for flat observations.
+    pub(super) generator_encoders: Vec<ConvEncoder>,
+    /// Image observations: the posterior's encoder.
+    posterior_encoder: Option<ConvEncoder>,
     lstm_fwd: LstmLayer,
     lstm_bwd: LstmLayer,
 }
@@ -119,10 +133,33 @@ pub fn push_lstm_inputs(trace: &Trace, num_actions: usize, out: &mut Vec<f32>) {
 }
 
 impl HvilModel {
+    /// The model over flat observations of `observation_dim` values.
     pub fn new(
         cfg: HvilConfig,
         hierarchy: Hierarchy,
         observation_dim: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        Self::build(cfg, hierarchy, observation_dim, None, vb)
+    }
+
+    /// The model for `schema`'s observations: through convolutional encoders when they are
+    /// images.
+    pub fn for_schema(
+        cfg: HvilConfig,
+        hierarchy: Hierarchy,
+        schema: &Schema,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let od = schema.observation_dim();
+        Self::build(cfg, hierarchy, od, schema.observation_shape(), vb)
+    }
+
+    fn build(
+        cfg: HvilConfig,
+        hierarchy: Hierarchy,
+        observation_dim: usize,
+        shape: Option<ObservationShape>,
         vb: VarBuilder,
     ) -> Result<Self> {
         if let Some((p, c)) = hierarchy.procedures().iter().find_map(|p| {
@@ -139,13 +176,32 @@ impl HvilModel {
         }
         let ctx = 2 * cfg.lstm_hidden;
         let na = hierarchy.num_actions();
+        // Encoders first: flat observations create none, so their weights are drawn as before.
+        let mut generator_encoders = Vec::new();
+        let mut posterior_encoder = None;
+        if let Some(shape) = shape {
+            if cfg.shared_encoder {
+                let vb = vb.pp("generator").pp("encoder");
+                generator_encoders.push(ConvEncoder::new(&cfg.conv, shape, vb)?);
+            } else {
+                for p in hierarchy.procedures() {
+                    let vb = vb.pp("generator").pp(&p.name).pp("encoder");
+                    generator_encoders.push(ConvEncoder::new(&cfg.conv, shape, vb)?);
+                }
+            }
+            let vb = vb.pp("posterior").pp("encoder");
+            posterior_encoder = Some(ConvEncoder::new(&cfg.conv, shape, vb)?);
+        }
+        let obs_width = generator_encoders
+            .first()
+            .map_or(observation_dim, ConvEncoder::out_dim);
         let mut generator = Vec::new();
         let mut posterior = Vec::new();
         for (k, p) in hierarchy.procedures().iter().enumerate() {
             let f = executor::frame_feature_dim(&hierarchy, k);
             let choices = p.num_choices();
             generator.push(Php::new(
-                f + observation_dim,
+                f + obs_width,
                 cfg.php_hidden,
                 choices,
                 vb.pp("generator").pp(&p.name),
@@ -157,8 +213,10 @@ impl HvilModel {
                 vb.pp("posterior").pp(&p.name),
             )?);
         }
-        let lin = lstm_input_dim(na, observation_dim);
+        let lin = lstm_input_dim(na, obs_width);
         Ok(HvilModel {
+            generator_encoders,
+            posterior_encoder,
             lstm_fwd: LstmLayer::new(lin, cfg.lstm_hidden, vb.pp("posterior").pp("lstm_fwd"))?,
             lstm_bwd: LstmLayer::new(lin, cfg.lstm_hidden, vb.pp("posterior").pp("lstm_bwd"))?,
             cfg,
@@ -181,7 +239,48 @@ impl HvilModel {
     pub fn packed_context(&self, packed: &Packed) -> Result<Tensor> {
         let lin = packed.lstm_inputs.len() / packed.rows;
         let x = Tensor::from_slice(&packed.lstm_inputs, (packed.rows, lin), &Device::Cpu)?;
+        let Some(enc) = &self.posterior_encoder else {
+            return self.context(&x, &packed.seqs);
+        };
+        // The rows' observations replaced by their embeddings.
+        let (a1, od) = (self.hierarchy.num_actions() + 1, self.observation_dim);
+        let obs = Tensor::from_slice(&packed.observations, (packed.rows, od), &Device::Cpu)?;
+        let x = Tensor::cat(
+            &[
+                x.narrow(1, 0, a1)?,
+                enc.forward(&obs)?,
+                x.narrow(1, a1 + od, a1)?,
+            ],
+            1,
+        )?;
         self.context(&x, &packed.seqs)
+    }
+
+    /// The generator's input for procedure `k`'s decisions at `rows` of `obs` (`rows_all ×
+    /// observation_dim`): the observations, or their embeddings. `shared` is
+    /// [`HvilModel::shared_embedding`] of `obs`, computed once for all procedures.
+    pub fn generator_obs(
+        &self,
+        k: usize,
+        obs: &Tensor,
+        rows: &Tensor,
+        shared: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        match (self.generator_encoders.len(), shared) {
+            (0, _) => obs.index_select(rows, 0),
+            (1, Some(e)) => e.index_select(rows, 0),
+            (1, None) => self.generator_encoders[0].forward(&obs.index_select(rows, 0)?),
+            _ => self.generator_encoders[k].forward(&obs.index_select(rows, 0)?),
+        }
+    }
+
+    /// The shared generator encoder's embedding of every row of `obs` (`None` unless the
+    /// procedures share one).
+    pub fn shared_embedding(&self, obs: &Tensor) -> Result<Option<Tensor>> {
+        match self.generator_encoders.as_slice() {
+            [e] => e.forward(obs).map(Some),
+            _ => Ok(None),
+        }
     }
 
     /// Plain-Rust copies of the weights, for sampling, serving and evaluation.
@@ -197,6 +296,17 @@ impl HvilModel {
                 .iter()
                 .map(Php::to_cpu)
                 .collect::<Result<_>>()?,
+            generator_encoders: self
+                .generator_encoders
+                .iter()
+                .map(ConvEncoder::to_cpu)
+                .collect::<Result<_>>()?,
+            posterior_encoder: self
+                .posterior_encoder
+                .as_ref()
+                .map(ConvEncoder::to_cpu)
+                .transpose()?,
+            lstm_split: (self.hierarchy.num_actions() + 1, self.observation_dim),
             lstm_fwd: self.lstm_fwd.to_cpu()?,
             lstm_bwd: self.lstm_bwd.to_cpu()?,
         })
@@ -208,13 +318,36 @@ impl HvilModel {
 pub struct CpuHvil {
     pub generator: Vec<CpuPhp>,
     pub posterior: Vec<CpuPhp>,
+    /// The generator's encoders (none, one shared, or one per procedure).
+    pub generator_encoders: Vec<CpuConv>,
+    posterior_encoder: Option<CpuConv>,
+    /// `(A + 1, observation_dim)`: where a raw LSTM input row holds its observation.
+    lstm_split: (usize, usize),
     lstm_fwd: CpuLstm,
     lstm_bwd: CpuLstm,
 }
 
 impl CpuHvil {
-    /// Posterior context of packed traces (`rows × 2H`, row-major), without gradient.
+    /// Posterior context of packed traces (`x`: [`Packed::lstm_inputs`]; `rows × 2H`,
+    /// row-major), without gradient.
     pub fn context(&self, x: &[f32], seqs: &[Seq]) -> Vec<f32> {
+        let embedded;
+        let x = match &self.posterior_encoder {
+            None => x,
+            Some(enc) => {
+                let (a1, od) = self.lstm_split;
+                embedded = x
+                    .chunks_exact(2 * a1 + od)
+                    .flat_map(|r| {
+                        let mut row = r[..a1].to_vec();
+                        row.extend(enc.embed(&r[a1..a1 + od]));
+                        row.extend_from_slice(&r[a1 + od..]);
+                        row
+                    })
+                    .collect::<Vec<f32>>();
+                &embedded
+            }
+        };
         let f = self.lstm_fwd.run(x, seqs, false);
         let b = self.lstm_bwd.run(x, seqs, true);
         let hd = self.lstm_fwd.hidden;

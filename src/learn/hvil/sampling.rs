@@ -6,6 +6,7 @@ use rand::Rng;
 
 use super::model::{CpuHvil, CpuPhp, HvilModel, Packed};
 use crate::domain::{Hierarchy, ProcId, Trace};
+use crate::learn::conv::CpuConv;
 use crate::learn::kernels;
 use crate::policy::executor::{self, CallStack, Choice, Decider, Frame, Guide};
 
@@ -20,6 +21,10 @@ pub struct PhpDecider<'a> {
     pub rng: Option<&'a mut rand::rngs::StdRng>,
     /// Every decision taken, if recording.
     pub record: Option<&'a mut Vec<Recorded>>,
+    /// Image observations: `input` is the raw observation, which these encoders (one shared,
+    /// or one per procedure) embed, once per step and encoder, before a PHP reads it.
+    encoders: &'a [CpuConv],
+    embedded: Vec<Option<Vec<f32>>>,
     scratch: Vec<f32>,
 }
 
@@ -42,7 +47,18 @@ impl<'a> PhpDecider<'a> {
             input,
             rng: None,
             record: None,
+            encoders: &[],
+            embedded: Vec::new(),
             scratch: Vec::new(),
+        }
+    }
+
+    /// The generator deciding on observation `obs` (embedded first when it is an image).
+    pub fn generator(h: &'a Hierarchy, cpu: &'a CpuHvil, obs: &'a [f32]) -> Self {
+        PhpDecider {
+            encoders: &cpu.generator_encoders,
+            embedded: vec![None; cpu.generator_encoders.len()],
+            ..PhpDecider::new(h, &cpu.generator, obs)
         }
     }
 }
@@ -52,7 +68,17 @@ impl Decider for PhpDecider<'_> {
         self.scratch.clear();
         executor::push_frame_features(self.h, f, &mut self.scratch);
         let nf = self.scratch.len();
-        self.scratch.extend_from_slice(self.input);
+        let input = match self.encoders.len() {
+            0 => self.input,
+            n => {
+                let e = if n == 1 { 0 } else { f.proc };
+                let input = self.input;
+                self.embedded[e]
+                    .get_or_insert_with(|| self.encoders[e].embed(input))
+                    .as_slice()
+            }
+        };
+        self.scratch.extend_from_slice(input);
         let logits = self.phps[f.proc].logits(&self.scratch);
         let index = match self.rng.as_deref_mut() {
             None => kernels::argmax_masked(&logits, mask),

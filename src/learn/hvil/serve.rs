@@ -26,12 +26,7 @@ impl ServedHvil {
         let hierarchy =
             Hierarchy::new(spec, input.schema).map_err(|e| anyhow::anyhow!("hierarchy: {e}"))?;
         let mc: HvilConfig = serde_json::from_value(input.model.clone())?;
-        let m = HvilModel::new(
-            mc,
-            hierarchy.clone(),
-            input.schema.observation_dim(),
-            input.vb,
-        )?;
+        let m = HvilModel::for_schema(mc, hierarchy.clone(), input.schema, input.vb)?;
         Ok(ServedHvil {
             cpu: m.to_cpu()?,
             hierarchy,
@@ -70,7 +65,7 @@ impl ServedModel for ServedHvil {
         if stack.is_finished() {
             bail!("the episode is over: the policy has terminated");
         }
-        let d = PhpDecider::new(h, &self.cpu.generator, observation);
+        let d = PhpDecider::generator(h, &self.cpu, observation);
         let outcome = match record {
             None => stack.run_step(h, Guide::Free, &mut { d })?,
             Some(out) => stack.run_step(h, Guide::Free, &mut Recording { inner: d, out })?,

@@ -153,6 +153,7 @@ fn the_loss_gradient_matches_finite_differences_on_a_tiny_hierarchy() {
             php_hidden: 6,
             lstm_hidden: 4,
             score_baseline: false,
+            ..HvilConfig::default()
         },
         h,
         schema.observation_dim(),
