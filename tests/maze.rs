@@ -3,7 +3,7 @@
 
 use std::process::Command;
 
-use hilt::domain::{Trace, TraceSpec};
+use hilt::domain::{Schema, Trace, TraceSpec};
 use hilt::envs::{self, maze};
 use hilt::learn::{self, Algorithm, NoObserver, TrainConfig, TrainRequest, TrainResult};
 
@@ -50,7 +50,10 @@ fn hilt_gen_maze_writes_the_teachers_traces_with_or_without_annotation() {
 
 #[test]
 fn bc_mlp_fits_a_few_generated_maps_well_above_chance() {
-    let schema = maze::schema();
+    // The maze's schema without its image shape: the flat 867-float vector through bc-mlp's
+    // dense layers (the convolutional encoder has its own fit tests).
+    let image = maze::schema();
+    let schema = Schema::new(image.observation_dim(), image.actions().to_vec(), 0).unwrap();
     let demos: Vec<Trace> = gen(&["--traces", "6", "--seed", "0", "--no-annotation"])
         .into_iter()
         .map(|t| Trace::parse(t, &schema).unwrap())

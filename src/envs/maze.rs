@@ -494,7 +494,6 @@ pub fn option_done(option: usize, from: Pos, at: Pos) -> bool {
 }
 
 pub fn schema() -> Schema {
-    // observation_shape: [3, 17, 17]
     Schema::new(
         OBSERVATION_DIM,
         ACTIONS
@@ -506,6 +505,7 @@ pub fn schema() -> Schema {
             .collect(),
         0,
     )
+    .and_then(|s| s.with_observation_shape([3, SIZE, SIZE]))
     .expect("the maze schema is valid")
 }
 
