@@ -1,7 +1,7 @@
 # hilt: the training and serving service.
 #
 #   docker build -t hilt .
-#   docker run -p 8080:8080 -v hilt-data:/data -e HILT_ADMIN_TOKEN=change-me hilt
+#   docker run -p 8080:8080 -v hilt-data:/data -e HILT_ADMIN_TOKEN=$(openssl rand -hex 32) hilt
 #
 # The data directory (SQLite database, generated admin token, state key) is the volume /data.
 # With -e HILT_DATABASE_URL=postgres://… the data lives in PostgreSQL instead, and the same image

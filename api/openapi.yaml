@@ -25,6 +25,29 @@ info:
     Limits: request bodies are capped (413); a server handling `--max-in-flight` requests answers
     any other request but the health, metrics and spec routes 429 with `Retry-After`; a request
     that takes longer than `--request-timeout-secs` (reading its body included) is answered 503.
+
+    Strict parsing: a JSON body is one JSON object and nothing after it but whitespace (text
+    after it is a 400); wherever this spec says an object, an array is refused (422 at its
+    pointer; `""` for the body itself); an NDJSON upload holds one trace a line (a second value
+    on a line refuses the upload, naming the line). A refused upload stores nothing. An error
+    quotes at most 64 characters of any value it echoes (then `…`).
+
+    Connections: at most `--max-connections` (default 900) are open at once; past it new ones
+    wait in the listen backlog. A connection that has not sent a request's line and headers
+    within `--header-read-timeout-secs` (default 30; also how long an idle keep-alive
+    connection stays open) is closed. A URI past 65,534 bytes is answered 414, a request head
+    (line and headers) past about 400 KB 431, a malformed request line or header 400, all as
+    problem+json. A method a path does not take is answered 405 with `Allow`, whatever the
+    token (or none).
+
+    A busy database (SQLite locked by another writer past its 10 s busy timeout, a PostgreSQL
+    lock or connection limit) is answered 503 with `Retry-After`, as is a request past the time
+    limit.
+
+    Revocation holds within `--revocation-secs` (default 30 s) on every server of a database:
+    the token's requests are refused (401), its open job event streams end with an `error`
+    event and its open sessions are closed. `HILT_ADMIN_TOKEN` must have at least 32
+    characters.
   license:
     name: Apache-2.0
     identifier: Apache-2.0
@@ -329,7 +352,9 @@ paths:
         limit is the server's `--max-upload-bytes` (256 MiB by default). Every trace is validated
         against the dataset's schema; one invalid trace rejects the whole upload with a pointer
         under `/traces/{index}` (for NDJSON, `index` counts the non-empty lines from 0, and
-        `line` gives the 1-based line number).
+        `line` gives the 1-based line number). A line holding more than one JSON value (two
+        traces, a trace and anything else) refuses the upload (400, naming the line); a trace
+        given as an array instead of an object is refused (422).
       x-scope: write
       parameters: [{$ref: "#/components/parameters/id"}]
       requestBody:
@@ -559,11 +584,14 @@ paths:
       operationId: jobEvents
       summary: Server-sent events of a job's metrics.
       description: |
-        `history` first (an array of Progress: the job's stored curve, by step, evenly thinned to
-        at most 2048 reports; stored by whichever process trains it, and kept after it ends;
-        the curve of the attempt that counts), `status` (the Job) when its status changes, `progress`
-        (the Progress) on every report while it runs, and a last `end` (the final Job) once it
-        has ended; then the stream closes.
+        `history` first, always (an array of Progress: the job's stored curve, by step, evenly
+        thinned to at most 2048 reports; stored by whichever process trains it, and kept after
+        it ends; the curve of the attempt that counts; `[]` for a job that never ran, e.g.
+        queued or cancelled before it started), `status` (the Job) when its status changes,
+        `progress` (the Progress) on every report while it runs, and a last `end` (the final
+        Job) once it has ended; then the stream closes. A stream whose token is revoked ends
+        (within `--revocation-secs`) with an `error` event saying so, as does one whose job can
+        no longer be read.
       x-scope: read
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
@@ -747,7 +775,7 @@ paths:
               additionalProperties: false
               properties:
                 dataset_id: {type: [integer, "null"]}
-                max_traces: {type: [integer, "null"], minimum: 1}
+                max_traces: {type: [integer, "null"], minimum: 1, description: "At most this many traces of the dataset (the first ones); 0 is refused at `/max_traces`."}
                 traces: {type: [array, "null"], items: {$ref: "#/components/schemas/Trace"}}
       responses:
         "405": {$ref: "#/components/responses/Problem"}
@@ -774,6 +802,12 @@ paths:
     get:
       tags: [rollout]
       operationId: getSession
+      description: |
+        A session belongs to the token that opened it: for any other token (admin included)
+        it is 404, as one that does not exist; the same holds for its step, delete and batch
+        routes. Its trajectory and feedback also take any token of the write scope (a teacher
+        reviewing rollouts a robot's token ran). A session whose rollout cannot go on (its step
+        limit of 100,000 reached) is `done`.
       x-scope: read
       parameters: [{$ref: "#/components/parameters/key"}]
       responses:
@@ -1044,6 +1078,14 @@ paths:
       tags: [tokens]
       operationId: revokeToken
       summary: Revoke a token (servers stop honouring it within 30 s).
+      description: |
+        On the server that revokes it the token is refused at once and its sessions are closed;
+        on every server of the database, within `--revocation-secs` (default 30 s), its
+        requests are refused, its open event streams end with an `error` event and its
+        sessions are closed. The bootstrap token (id `bootstrap`, from `HILT_ADMIN_TOKEN`) can
+        be revoked too, and its revocation holds across restarts: a server started again with
+        the same `HILT_ADMIN_TOKEN` does not honour it; only a new value makes a live
+        bootstrap token again.
       x-scope: admin
       parameters: [{$ref: "#/components/parameters/key"}]
       responses:

@@ -107,6 +107,32 @@ pub struct ServeArgs {
     /// (health, metrics and the spec are exempt).
     #[arg(long, env = "HILT_MAX_IN_FLIGHT", default_value_t = 1024)]
     pub max_in_flight: usize,
+    /// Connections open at once; past it new ones wait in the listen backlog until one
+    /// closes. Keep it below the open-file limit (`ulimit -n`) less about 64.
+    #[arg(long, env = "HILT_MAX_CONNECTIONS", default_value_t = 900)]
+    pub max_connections: usize,
+    /// Seconds a connection has to send a request's line and headers (also how long an idle
+    /// keep-alive connection stays open); past it the connection is closed.
+    #[arg(long, env = "HILT_HEADER_READ_TIMEOUT_SECS", default_value_t = 30)]
+    pub header_read_timeout_secs: u64,
+    /// Seconds within which a revoked token stops working everywhere: its requests, its
+    /// open event streams and its open sessions.
+    #[arg(long, env = "HILT_REVOCATION_SECS", default_value_t = 30)]
+    pub revocation_secs: u64,
+}
+
+/// The shortest `HILT_ADMIN_TOKEN` taken (it guards every admin route).
+pub const MIN_ADMIN_TOKEN_CHARS: usize = 32;
+
+/// `HILT_ADMIN_TOKEN`, unless it is shorter than [`MIN_ADMIN_TOKEN_CHARS`].
+pub fn check_admin_token(token: &str) -> anyhow::Result<()> {
+    let n = token.chars().count();
+    anyhow::ensure!(
+        n >= MIN_ADMIN_TOKEN_CHARS,
+        "HILT_ADMIN_TOKEN has {n} characters: it must have at least {MIN_ADMIN_TOKEN_CHARS} \
+         (e.g. `openssl rand -hex 32`), or leave it unset and hilt makes one"
+    );
+    Ok(())
 }
 
 /// The configuration in force, derived once from [`ServeArgs`].
@@ -134,6 +160,12 @@ pub struct Config {
     pub shutdown_timeout: Duration,
     pub request_timeout: Duration,
     pub max_in_flight: usize,
+    /// Connections open at once.
+    pub max_connections: usize,
+    /// Time a connection has to send a request head (and an idle keep-alive one stays).
+    pub header_read_timeout: Duration,
+    /// Bound on how long a revoked token keeps working (requests, streams, sessions).
+    pub revocation: Duration,
     /// Fault injection for the crash tests (`HILT_FAULT_CHECKPOINT_PAUSE_MS`): hold every
     /// checkpoint's write transaction open this long before committing.
     pub fault_checkpoint_pause: Option<Duration>,
@@ -154,6 +186,24 @@ impl Config {
             args.request_timeout_secs >= 1,
             "--request-timeout-secs must be at least 1"
         );
+        anyhow::ensure!(
+            args.max_connections >= 1,
+            "--max-connections must be at least 1"
+        );
+        anyhow::ensure!(
+            args.header_read_timeout_secs >= 1,
+            "--header-read-timeout-secs must be at least 1"
+        );
+        anyhow::ensure!(
+            args.revocation_secs >= 1,
+            "--revocation-secs must be at least 1"
+        );
+        let admin_token = std::env::var("HILT_ADMIN_TOKEN")
+            .ok()
+            .filter(|t| !t.is_empty());
+        if let Some(t) = &admin_token {
+            check_admin_token(t)?;
+        }
         Ok(Config {
             addr: args.addr,
             max_upload_bytes: args.max_upload_bytes,
@@ -164,9 +214,10 @@ impl Config {
             shutdown_timeout: Duration::from_secs(args.shutdown_timeout_secs),
             request_timeout: Duration::from_secs(args.request_timeout_secs),
             max_in_flight: args.max_in_flight,
-            admin_token: std::env::var("HILT_ADMIN_TOKEN")
-                .ok()
-                .filter(|t| !t.is_empty()),
+            max_connections: args.max_connections,
+            header_read_timeout: Duration::from_secs(args.header_read_timeout_secs),
+            revocation: Duration::from_secs(args.revocation_secs),
+            admin_token,
             ..Config::for_jobs(args.store, args.jobs)?
         })
     }
@@ -215,6 +266,9 @@ impl Config {
             shutdown_timeout: Duration::from_secs(15),
             request_timeout: Duration::from_secs(300),
             max_in_flight: 1024,
+            max_connections: 900,
+            header_read_timeout: Duration::from_secs(30),
+            revocation: Duration::from_secs(30),
             fault_checkpoint_pause: None,
             policy_cache: 32,
             admin_token: None,

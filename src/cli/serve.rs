@@ -42,6 +42,9 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
                 );
             }
             Bootstrap::FromEnv => println!("admin token: the one in HILT_ADMIN_TOKEN"),
+            Bootstrap::Revoked => {
+                println!("admin token: HILT_ADMIN_TOKEN was revoked and stays revoked")
+            }
             Bootstrap::Existing => {}
         }
         println!("hilt listening on {}", server.url());

@@ -2,8 +2,9 @@
 //!
 //! Tokens `hilt_<id>_<secret>` are looked up by id; any other string is checked against the
 //! bootstrap token (`HILT_ADMIN_TOKEN`, stored under the id `bootstrap`). Either way the SHA-256
-//! of the secret is compared in constant time with the stored hash. Rows are cached for
-//! [`CACHE_TTL`], so a revocation takes effect within that time.
+//! of the secret is compared in constant time with the stored hash. Rows are cached for a third
+//! of `config.revocation` (30 s by default), and open event streams and sessions check their
+//! token as often, so a revocation made elsewhere takes effect everywhere within that bound.
 
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -15,7 +16,6 @@ use sqlx::AnyPool;
 use super::error::{ApiError, ApiResult};
 use crate::store::tokens::{self, Scope};
 
-pub const CACHE_TTL: Duration = Duration::from_secs(30);
 /// The id under which a token of free form (from `HILT_ADMIN_TOKEN`) is stored.
 pub const BOOTSTRAP_ID: &str = "bootstrap";
 
@@ -32,6 +32,8 @@ type Cached = (Option<(Vec<u8>, Scope)>, Instant);
 pub struct Auth {
     reader: AnyPool,
     cache: Mutex<HashMap<String, Cached>>,
+    /// How long a token row is trusted.
+    ttl: Duration,
 }
 
 /// The `(id, secret)` a presented token is checked as.
@@ -43,11 +45,18 @@ pub fn token_key(token: &str) -> (&str, &str) {
 }
 
 impl Auth {
-    pub fn new(reader: AnyPool) -> Auth {
+    /// Checks tokens against the database read by `reader`, trusting a row for `ttl`.
+    pub fn new(reader: AnyPool, ttl: Duration) -> Auth {
         Auth {
             reader,
             cache: Mutex::new(HashMap::new()),
+            ttl,
         }
+    }
+
+    /// Whether token `id` is still live (not revoked), as known within the cache's time.
+    pub async fn is_live(&self, id: &str) -> ApiResult<bool> {
+        Ok(self.row(id).await?.is_some())
     }
 
     /// 401 without a valid token, 403 if its scope is below `needed`.
@@ -86,7 +95,7 @@ impl Auth {
 
     async fn row(&self, id: &str) -> ApiResult<Option<(Vec<u8>, Scope)>> {
         if let Some((row, at)) = self.cache.lock().unwrap().get(id) {
-            if at.elapsed() < CACHE_TTL {
+            if at.elapsed() < self.ttl {
                 return Ok(row.clone());
             }
         }
@@ -94,7 +103,8 @@ impl Auth {
         let mut cache = self.cache.lock().unwrap();
         if cache.len() > 10_000 {
             // Unknown ids are cached too; keep a flood of them from growing the map.
-            cache.retain(|_, (_, at)| at.elapsed() < CACHE_TTL);
+            let ttl = self.ttl;
+            cache.retain(|_, (_, at)| at.elapsed() < ttl);
         }
         cache.insert(id.to_string(), (row.clone(), Instant::now()));
         Ok(row)
@@ -111,6 +121,8 @@ impl Auth {
 pub enum Bootstrap {
     /// `HILT_ADMIN_TOKEN` was stored as the admin token.
     FromEnv,
+    /// `HILT_ADMIN_TOKEN` is a token that was revoked: it stays revoked.
+    Revoked,
     /// A new admin token was made, written to this file, and is to be printed once.
     Generated {
         token: String,
@@ -120,8 +132,9 @@ pub enum Bootstrap {
     Existing,
 }
 
-/// Makes sure an admin token exists: `HILT_ADMIN_TOKEN` when set, else a generated one
-/// written to `<data_dir>/admin-token` with mode 0600 (only when no admin token exists yet).
+/// Makes sure an admin token exists: `HILT_ADMIN_TOKEN` when set (unless that very token was
+/// revoked: a revocation holds across restarts; another value replaces it), else a generated
+/// one written to `<data_dir>/admin-token` with mode 0600 (only when no admin token exists yet).
 pub async fn bootstrap(
     db: &crate::store::Db,
     data_dir: &std::path::Path,
@@ -130,7 +143,16 @@ pub async fn bootstrap(
     if let Some(token) = from_env {
         let (id, secret) = token_key(token);
         let parts = tokens::TokenParts { id, secret };
-        tokens::insert(&db.writer, &parts, Scope::Admin, "HILT_ADMIN_TOKEN").await?;
+        let live =
+            tokens::insert_unless_revoked(&db.writer, &parts, Scope::Admin, "HILT_ADMIN_TOKEN")
+                .await?;
+        if !live {
+            tracing::warn!(
+                "HILT_ADMIN_TOKEN was revoked and stays revoked: set a new value to make a \
+                 live bootstrap token"
+            );
+            return Ok(Bootstrap::Revoked);
+        }
         return Ok(Bootstrap::FromEnv);
     }
     if tokens::has_admin(&db.reader).await? {

@@ -60,8 +60,9 @@ fn parse_create(body: Value) -> ApiResult<(String, Schema)> {
             env.schema()
         }
         None => {
-            let spec: SchemaSpec = serde_path_to_error::deserialize(Value::Object(o))
-                .map_err(|e| ApiError::invalid(pointer_of(e.path()), e.inner().to_string()))?;
+            let spec: SchemaSpec =
+                serde_path_to_error::deserialize(super::extract::strict::Strict(Value::Object(o)))
+                    .map_err(|e| ApiError::invalid(pointer_of(e.path()), e.inner().to_string()))?;
             Schema::try_from(spec)?
         }
     };

@@ -27,11 +27,13 @@ pub struct ApiError {
 pub type ApiResult<T> = Result<T, ApiError>;
 
 impl ApiError {
+    /// A problem; its detail passes through [`clip_echoes`], so that no error carries back
+    /// more than a short piece of what a client sent.
     pub fn new(status: StatusCode, kind: &'static str, detail: impl Into<String>) -> Self {
         ApiError {
             status,
             kind,
-            detail: detail.into(),
+            detail: clip_echoes(detail.into()),
             pointer: None,
             extensions: Map::new(),
             headers: Vec::new(),
@@ -96,6 +98,13 @@ impl ApiError {
     pub fn unavailable(detail: impl Into<String>) -> Self {
         Self::new(StatusCode::SERVICE_UNAVAILABLE, "unavailable", detail)
     }
+    /// 503 with `Retry-After`: a passing condition (a busy database, a slow request).
+    pub fn unavailable_retry(detail: impl Into<String>, retry_after_secs: u64) -> Self {
+        Self::unavailable(detail).with_header(
+            header::RETRY_AFTER,
+            HeaderValue::from_str(&retry_after_secs.to_string()).expect("digits are a header"),
+        )
+    }
     /// 500: logged in full, answered generically.
     pub fn internal(err: impl std::fmt::Display) -> Self {
         tracing::error!(error = %err, "internal error");
@@ -106,8 +115,23 @@ impl ApiError {
         )
     }
 
+    /// Points at a field; a segment of the pointer past [`MAX_ECHO_CHARS`] (a key the client
+    /// made up) is cut there and marked `…`, as quoted input is in the detail.
     pub fn at(mut self, pointer: impl Into<String>) -> Self {
-        self.pointer = Some(pointer.into());
+        let pointer: String = pointer.into();
+        let pointer = if pointer.len() <= MAX_ECHO_CHARS {
+            pointer
+        } else {
+            pointer
+                .split('/')
+                .map(|seg| match seg.char_indices().nth(MAX_ECHO_CHARS) {
+                    Some((i, _)) => format!("{}…", &seg[..i]),
+                    None => seg.to_string(),
+                })
+                .collect::<Vec<_>>()
+                .join("/")
+        };
+        self.pointer = Some(pointer);
         self
     }
     pub fn with_extension(mut self, key: &str, value: Value) -> Self {
@@ -172,9 +196,43 @@ impl From<FieldError> for ApiError {
     }
 }
 
+/// A busy or locked database (SQLite's busy timeout passed, a PostgreSQL lock or connection
+/// limit, no pooled connection free in time) is a passing condition: 503 with `Retry-After`.
+/// Anything else from the database is a 500.
 impl From<sqlx::Error> for ApiError {
     fn from(e: sqlx::Error) -> Self {
+        if is_busy(&e) {
+            tracing::warn!(error = %e, "database busy");
+            return ApiError::unavailable_retry(
+                "the database is busy (locked by another writer); retry shortly",
+                1,
+            );
+        }
         ApiError::internal(format!("database: {e}"))
+    }
+}
+
+/// SQLite: BUSY and LOCKED with their extended codes; PostgreSQL: lock not available,
+/// serialization failure, deadlock, too many connections, cannot connect now.
+pub fn is_busy(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::PoolTimedOut => true,
+        sqlx::Error::Database(d) => matches!(
+            d.code().as_deref(),
+            Some(
+                "5" | "6"
+                    | "261"
+                    | "262"
+                    | "517"
+                    | "773"
+                    | "55P03"
+                    | "40001"
+                    | "40P01"
+                    | "53300"
+                    | "57P03"
+            )
+        ),
+        _ => false,
     }
 }
 
@@ -182,24 +240,86 @@ impl From<anyhow::Error> for ApiError {
     fn from(e: anyhow::Error) -> Self {
         match e.downcast::<ApiError>() {
             Ok(api) => api,
-            Err(e) => ApiError::internal(format!("{e:#}")),
+            Err(e) => match e.downcast::<sqlx::Error>() {
+                Ok(db) => db.into(),
+                Err(e) => ApiError::internal(format!("{e:#}")),
+            },
         }
     }
 }
 
-pub use crate::domain::pointer_of;
+/// Longest piece of a client's input an error quotes back (between quotes or backticks).
+pub const MAX_ECHO_CHARS: usize = 64;
+/// Longest detail of any problem.
+pub const MAX_DETAIL_CHARS: usize = 2048;
 
-/// Deserializes JSON, turning syntax errors into 400 and type errors into 422 at the field.
-pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
-    let de = &mut serde_json::Deserializer::from_slice(bytes);
-    match serde_path_to_error::deserialize::<_, T>(de) {
-        Ok(v) => Ok(v),
-        Err(e) => {
-            let pointer = pointer_of(e.path());
-            let inner = e.into_inner();
-            Err(json_error(&inner, pointer))
+/// Shortens what an error message quotes of the input: every quoted run (`"…"` or `` `…` ``)
+/// past [`MAX_ECHO_CHARS`] characters is cut there and marked `…`, and the whole message is
+/// cut at [`MAX_DETAIL_CHARS`]. A 50 MB unknown action name comes back as 64 characters.
+pub fn clip_echoes(detail: String) -> String {
+    if detail.len() <= MAX_ECHO_CHARS {
+        return detail;
+    }
+    let mut out = String::with_capacity(detail.len().min(MAX_DETAIL_CHARS + 8));
+    let mut quote: Option<char> = None;
+    let mut run = 0usize;
+    let mut total = 0usize;
+    for c in detail.chars() {
+        if total >= MAX_DETAIL_CHARS {
+            out.push('…');
+            break;
+        }
+        match quote {
+            Some(q) if c == q => {
+                quote = None;
+                out.push(c);
+                total += 1;
+            }
+            Some(_) => {
+                run += 1;
+                if run <= MAX_ECHO_CHARS {
+                    out.push(c);
+                    total += 1;
+                } else if run == MAX_ECHO_CHARS + 1 {
+                    out.push('…');
+                    total += 1;
+                }
+            }
+            None => {
+                if c == '"' || c == '`' {
+                    quote = Some(c);
+                    run = 0;
+                }
+                out.push(c);
+                total += 1;
+            }
         }
     }
+    out
+}
+
+pub use crate::domain::pointer_of;
+
+/// Deserializes one JSON document strictly: objects where `T` has structs (never their
+/// sequence form, see [`super::extract::strict`]) and nothing after the value but whitespace.
+/// Syntax errors (trailing text included) are 400, type errors 422 at the field.
+pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
+    decode(bytes).map_err(|(e, pointer)| json_error(&e, pointer))
+}
+
+/// [`parse_json`]'s decoding: the value, or the serde error and the pointer it happened at
+/// (empty for one of the syntax).
+pub fn decode<T: serde::de::DeserializeOwned>(
+    bytes: &[u8],
+) -> Result<T, (serde_json::Error, String)> {
+    let mut de = serde_json::Deserializer::from_slice(bytes);
+    let value = serde_path_to_error::deserialize::<_, T>(super::extract::strict::Strict(&mut de))
+        .map_err(|e| {
+        let pointer = pointer_of(e.path());
+        (e.into_inner(), pointer)
+    })?;
+    de.end().map_err(|e| (e, String::new()))?;
+    Ok(value)
 }
 
 /// The problem for a serde_json error found at `pointer`.

@@ -12,7 +12,7 @@ use axum::response::{IntoResponse, Response};
 use axum::Json;
 
 use super::error::{ApiError, ApiResult};
-use super::extract::{JsonBody, PathId, PathKey};
+use super::extract::{Caller, JsonBody, PathId, PathKey};
 use super::AppState;
 use crate::learn::feedback::{parse_choice, Feedback, FeedbackKind, Label, LabelledRollout};
 use crate::learn::rollout::DecisionRef;
@@ -21,11 +21,18 @@ use crate::wire::{
     CreateFeedback, FeedbackCreated, FeedbackSummary, RoundCost, Trajectory, TrajectorySegment,
 };
 
+/// The owner a teacher's route asks for: none for a token of the write scope (a teacher
+/// reviews rollouts that other tokens ran), the caller's own sessions otherwise.
+fn owner_filter(caller: &super::auth::Principal) -> Option<&str> {
+    (caller.scope < crate::store::tokens::Scope::Write).then_some(caller.token_id.as_str())
+}
+
 pub async fn trajectory(
     State(state): State<AppState>,
     PathKey(id): PathKey,
+    Caller(caller): Caller,
 ) -> ApiResult<Json<Trajectory>> {
-    let session = state.sessions.get(&id)?;
+    let session = state.sessions.get(&id, owner_filter(&caller))?;
     let s = session.lock().unwrap();
     let h = s.policy.policy.hierarchy();
     let t = &s.trajectory;
@@ -62,6 +69,7 @@ pub async fn trajectory(
 pub async fn create(
     State(state): State<AppState>,
     PathKey(id): PathKey,
+    Caller(caller): Caller,
     JsonBody(body): JsonBody<CreateFeedback>,
 ) -> ApiResult<Response> {
     let kind = FeedbackKind::from_name(&body.kind).ok_or_else(|| {
@@ -120,7 +128,7 @@ pub async fn create(
 
     // Everything about the session, under its lock; nothing awaits while it is held.
     let (feedback, rollout, policy) = {
-        let session = state.sessions.get(&id)?;
+        let session = state.sessions.get(&id, owner_filter(&caller))?;
         let s = session.lock().unwrap();
         // A session still running is a rollout the client cut off at its horizon: it is
         // judged as it stands (not terminated).

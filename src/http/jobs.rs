@@ -11,7 +11,7 @@ use axum::Json;
 use serde_json::json;
 
 use super::error::{ApiError, ApiResult};
-use super::extract::{JsonBody, Pagination, PathId, Query};
+use super::extract::{Caller, JsonBody, Pagination, PathId, Query};
 use super::{AppState, Page};
 use crate::domain::{Hierarchy, HierarchySpec};
 use crate::envs;
@@ -337,8 +337,13 @@ const EVENTS_POLL: Duration = Duration::from_secs(1);
 /// Server-sent events: `history` first (the job's stored curve, at most
 /// [`History::CAPACITY`] reports, so a late subscriber draws the run from its start), `status` when the status changes, `progress` on
 /// every report while running, and a last `end` event with the final job when it has ended.
-pub async fn events(State(state): State<AppState>, PathId(id): PathId) -> ApiResult<Response> {
+pub async fn events(
+    State(state): State<AppState>,
+    PathId(id): PathId,
+    Caller(caller): Caller,
+) -> ApiResult<Response> {
     let job = fetch(&state, id).await?;
+    let check_every = super::revocation_check(&state.config);
     let rx = state.jobs.subscribe(id);
     let stored = q::progress_history(&state.db.reader, id).await?;
     let history = thin(&stored, History::CAPACITY);
@@ -347,33 +352,48 @@ pub async fn events(State(state): State<AppState>, PathId(id): PathId) -> ApiRes
         id: i64,
         rx: tokio::sync::watch::Receiver<u64>,
         first: Option<JobRow>,
-        /// Progress reports as JSON.
-        history: Vec<String>,
+        /// Progress reports as JSON, until sent.
+        history: Option<Vec<String>>,
         last_status: Option<JobStatus>,
         last_step: Option<usize>,
         ended: bool,
         live: bool,
+        /// The token that opened the stream, looked at again every `check_every`: once it
+        /// is revoked the stream says so in an `error` event and ends.
+        token: String,
+        checked: std::time::Instant,
     }
     let init = S {
         state,
         id,
         rx,
         first: Some(job),
-        history,
+        history: Some(history),
         last_status: None,
         last_step: None,
         ended: false,
         live: true,
+        token: caller.token_id,
+        checked: std::time::Instant::now(),
     };
-    let stream = futures::stream::unfold(init, |mut s| async move {
+    let stream = futures::stream::unfold(init, move |mut s| async move {
         if s.ended {
             return None;
         }
-        if !s.history.is_empty() {
-            let data = format!("[{}]", std::mem::take(&mut s.history).join(","));
+        // First, always: the progress so far (empty for a job that never ran).
+        if let Some(history) = s.history.take() {
+            let data = format!("[{}]", history.join(","));
             return Some((Ok(Event::default().event("history").data(data)), s));
         }
         loop {
+            if s.checked.elapsed() >= check_every {
+                s.checked = std::time::Instant::now();
+                if !matches!(s.state.auth.is_live(&s.token).await, Ok(true)) {
+                    s.ended = true;
+                    let ev = sse(JobEvent::Error("the stream's token was revoked".into()));
+                    return Some((Ok::<_, Infallible>(ev), s));
+                }
+            }
             let job = match s.first.take() {
                 Some(j) => j,
                 None => {

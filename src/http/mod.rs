@@ -20,10 +20,11 @@ pub mod sessions;
 pub mod tokens;
 pub mod traces;
 
-use std::sync::Arc;
+use std::collections::HashMap;
+use std::sync::{Arc, OnceLock};
 
 use axum::extract::{MatchedPath, Request, State};
-use axum::http::Method;
+use axum::http::{header, HeaderValue, Method};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{delete, get, post, MethodRouter};
@@ -68,7 +69,10 @@ impl AppState {
         state_key: serving::StateKey,
     ) -> AppState {
         AppState(Arc::new(Services {
-            auth: Arc::new(auth::Auth::new(db.reader.clone())),
+            auth: Arc::new(auth::Auth::new(
+                db.reader.clone(),
+                revocation_check(&config),
+            )),
             telemetry: crate::telemetry::Telemetry::new(&jobs.metrics),
             policies: Arc::new(serving::PolicyCache::new(config.policy_cache)),
             sessions: Arc::new(serving::Sessions::new(
@@ -84,6 +88,13 @@ impl AppState {
             jobs,
         }))
     }
+}
+
+/// How often a token's liveness is looked at again (the token cache's time, and the check of
+/// open streams and sessions): a third of `config.revocation`, so that a revocation takes
+/// effect within the bound (cache, then the next check, then the stream's poll).
+pub fn revocation_check(config: &Config) -> std::time::Duration {
+    (config.revocation / 3).max(std::time::Duration::from_millis(100))
 }
 
 /// Serving's failures as problems: bad input 422 at its field, a missing policy or session
@@ -317,15 +328,46 @@ async fn guard(State(state): State<AppState>, req: Request, next: Next) -> Respo
     let limit = state.config.request_timeout;
     match tokio::time::timeout(limit, next.run(req)).await {
         Ok(res) => res,
-        Err(_) => ApiError::unavailable(format!(
-            "the request took longer than the limit of {} s",
-            limit.as_secs()
-        ))
+        Err(_) => ApiError::unavailable_retry(
+            format!(
+                "the request took longer than the limit of {} s",
+                limit.as_secs()
+            ),
+            1,
+        )
         .into_response(),
     }
 }
 
-/// Checks the bearer token against the scope the matched route needs.
+/// The methods a served path takes (`HEAD` wherever `GET`) and its `Allow` header value.
+fn allowed_methods(path: &str) -> Option<&'static (Vec<Method>, HeaderValue)> {
+    static MAP: OnceLock<HashMap<&'static str, (Vec<Method>, HeaderValue)>> = OnceLock::new();
+    MAP.get_or_init(|| {
+        let mut by_path: HashMap<&'static str, Vec<Method>> = HashMap::new();
+        for (m, p) in served_routes() {
+            let methods = by_path.entry(p).or_default();
+            if m == Method::GET {
+                methods.push(Method::HEAD);
+            }
+            methods.push(m);
+        }
+        by_path
+            .into_iter()
+            .map(|(p, mut methods)| {
+                methods.sort_by(|a, b| a.as_str().cmp(b.as_str()));
+                methods.dedup();
+                let names: Vec<&str> = methods.iter().map(|m| m.as_str()).collect();
+                let allow = HeaderValue::from_str(&names.join(", ")).expect("method names");
+                (p, (methods, allow))
+            })
+            .collect()
+    })
+    .get(path)
+}
+
+/// Answers 405 with `Allow` for a method the matched path does not take (before any token is
+/// looked at: which methods a route takes is public, in the spec), then checks the bearer
+/// token against the scope the matched route needs.
 async fn authenticate(State(state): State<AppState>, mut req: Request, next: Next) -> Response {
     let Some(path) = req
         .extensions()
@@ -334,6 +376,13 @@ async fn authenticate(State(state): State<AppState>, mut req: Request, next: Nex
     else {
         return next.run(req).await;
     };
+    if let Some((methods, allow)) = allowed_methods(&path) {
+        if !methods.contains(req.method()) {
+            return ApiError::method_not_allowed()
+                .with_header(header::ALLOW, allow.clone())
+                .into_response();
+        }
+    }
     let Some(needed) = required_scope(req.method(), &path) else {
         return next.run(req).await;
     };

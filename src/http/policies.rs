@@ -104,6 +104,12 @@ pub async fn evaluate(
     PathId(id): PathId,
     JsonBody(body): JsonBody<Evaluate>,
 ) -> ApiResult<Json<EvaluationAnswer>> {
+    if body.max_traces == Some(0) {
+        return Err(ApiError::invalid(
+            "/max_traces",
+            "must be at least 1 (leave it out for every trace)",
+        ));
+    }
     let loaded = state.policies.get(&state.db, id).await?;
     let schema = loaded.config().schema.clone();
     let (source, traces) = match (body.dataset_id, body.traces) {

@@ -4,6 +4,11 @@
 //! The rollouts themselves are [`crate::serving`]'s; a step is a few small matrix products: it
 //! runs inline on the request's task (well under a millisecond), so a step costs no thread
 //! hand-off.
+//!
+//! A session belongs to the token that opened it: any other token gets 404 for it, as for a
+//! session that does not exist (a session id is a capability only together with its token).
+//! The teacher's routes on a session (trajectory, feedback) also take any token of the write
+//! scope. A revoked token's sessions are closed within `config.revocation`.
 
 use axum::extract::State;
 use axum::http::{header, StatusCode};
@@ -11,7 +16,7 @@ use axum::response::{IntoResponse, Response};
 use axum::Json;
 
 use super::error::{ApiError, ApiResult};
-use super::extract::{JsonBody, PathId, PathKey};
+use super::extract::{Caller, JsonBody, PathId, PathKey};
 use super::AppState;
 use crate::wire::{
     Act, ActAnswer, BatchAnswer, BatchItem, BatchResult, BatchStep, CreateSession, SessionCreated,
@@ -21,10 +26,11 @@ use crate::wire::{
 pub async fn create(
     State(state): State<AppState>,
     PathId(policy_id): PathId,
+    Caller(caller): Caller,
     JsonBody(body): JsonBody<CreateSession>,
 ) -> ApiResult<Response> {
     let loaded = state.policies.get(&state.db, policy_id).await?;
-    let id = state.sessions.open(loaded, &body.task)?;
+    let id = state.sessions.open(loaded, &caller.token_id, &body.task)?;
     Ok((
         StatusCode::CREATED,
         [(header::LOCATION, format!("/v1/sessions/{id}"))],
@@ -37,9 +43,15 @@ pub async fn create(
         .into_response())
 }
 
-/// Steps one session; `pointer` prefixes field errors (for the batch).
-fn step_session(state: &AppState, id: &str, obs: &[f32], pointer: &str) -> ApiResult<StepAnswer> {
-    let answer = state.sessions.step(id, obs, pointer)?;
+/// Steps one session of `owner`; `pointer` prefixes field errors (for the batch).
+fn step_session(
+    state: &AppState,
+    id: &str,
+    owner: &str,
+    obs: &[f32],
+    pointer: &str,
+) -> ApiResult<StepAnswer> {
+    let answer = state.sessions.step(id, owner, obs, pointer)?;
     state.telemetry.rollout_steps.inc();
     Ok(answer)
 }
@@ -47,16 +59,18 @@ fn step_session(state: &AppState, id: &str, obs: &[f32], pointer: &str) -> ApiRe
 pub async fn step(
     State(state): State<AppState>,
     PathKey(id): PathKey,
+    Caller(caller): Caller,
     JsonBody(body): JsonBody<Step>,
 ) -> ApiResult<Json<StepAnswer>> {
-    step_session(&state, &id, &body.observation, "").map(Json)
+    step_session(&state, &id, &caller.token_id, &body.observation, "").map(Json)
 }
 
 pub async fn get_one(
     State(state): State<AppState>,
     PathKey(id): PathKey,
+    Caller(caller): Caller,
 ) -> ApiResult<Json<SessionInfo>> {
-    let session = state.sessions.get(&id)?;
+    let session = state.sessions.get(&id, Some(&caller.token_id))?;
     let s = session.lock().unwrap();
     Ok(Json(SessionInfo {
         policy_id: s.policy.id,
@@ -68,8 +82,12 @@ pub async fn get_one(
     }))
 }
 
-pub async fn remove(State(state): State<AppState>, PathKey(id): PathKey) -> ApiResult<StatusCode> {
-    if state.sessions.remove(&id) {
+pub async fn remove(
+    State(state): State<AppState>,
+    PathKey(id): PathKey,
+    Caller(caller): Caller,
+) -> ApiResult<StatusCode> {
+    if state.sessions.remove(&id, &caller.token_id) {
         Ok(StatusCode::NO_CONTENT)
     } else {
         Err(ApiError::not_found(format!("no session {id:?}")))
@@ -83,6 +101,7 @@ pub const MAX_BATCH: usize = 1024;
 /// its problem object (with a pointer into the request) instead of an answer.
 pub async fn batch_step(
     State(state): State<AppState>,
+    Caller(caller): Caller,
     JsonBody(body): JsonBody<BatchStep>,
 ) -> ApiResult<Json<BatchAnswer>> {
     if body.steps.len() > MAX_BATCH {
@@ -91,6 +110,7 @@ pub async fn batch_step(
             format!("at most {MAX_BATCH} steps a request"),
         ));
     }
+    let owner = caller.token_id;
     let run = move |state: AppState, items: Vec<BatchItem>| -> Vec<BatchResult> {
         items
             .into_iter()
@@ -99,6 +119,7 @@ pub async fn batch_step(
                 let outcome = step_session(
                     &state,
                     &item.session_id,
+                    &owner,
                     &item.observation,
                     &format!("/steps/{i}"),
                 );

@@ -64,9 +64,18 @@ pub async fn list(State(state): State<AppState>) -> ApiResult<Json<TokenList>> {
     }))
 }
 
+/// Revokes a token: on this server its requests are refused and its sessions closed at once
+/// (its open event streams end within a third of `config.revocation`); on the other servers
+/// of a shared database everything within `config.revocation`. The bootstrap token's
+/// revocation holds across restarts, however `HILT_ADMIN_TOKEN` is set: only a new value
+/// makes a live bootstrap token again.
 pub async fn revoke(State(state): State<AppState>, PathKey(id): PathKey) -> ApiResult<StatusCode> {
     if tokens::revoke(&state.db.writer, &id).await? {
         state.auth.forget(&id);
+        let closed = state.sessions.close_owned_by(&id);
+        if closed > 0 {
+            tracing::info!(token = %id, sessions = closed, "sessions of a revoked token closed");
+        }
         Ok(StatusCode::NO_CONTENT)
     } else {
         Err(ApiError::not_found(format!("no live token {id:?}")))

@@ -14,7 +14,7 @@ use futures::StreamExt;
 use serde_json::json;
 use tokio::sync::mpsc;
 
-use super::error::{json_error, pointer_of, ApiError, ApiResult};
+use super::error::{decode, json_error, ApiError, ApiResult};
 use super::extract::{content_length, media_type, Pagination, PathId, Query};
 use super::{datasets, AppState, Page};
 use crate::domain::{Schema, Trace, TraceSpec};
@@ -42,12 +42,17 @@ fn validate(spec: TraceSpec, schema: &Schema, index: usize) -> ApiResult<PackedT
     Ok(PackedTrace::pack(&trace))
 }
 
-/// Parses one NDJSON line (the `index`-th trace, on 1-based line `line`).
+/// Parses one NDJSON line (the `index`-th trace, on 1-based line `line`): exactly one trace
+/// object, strictly (see [`super::error::decode`]); a second value on the line refuses it.
 fn parse_line(text: &[u8], schema: &Schema, index: usize, line: usize) -> ApiResult<PackedTrace> {
-    let de = &mut serde_json::Deserializer::from_slice(text);
-    let spec: TraceSpec = serde_path_to_error::deserialize(de).map_err(|e| {
-        let pointer = format!("/traces/{index}{}", pointer_of(e.path()));
-        let err = json_error(e.inner(), pointer);
+    let spec: TraceSpec = decode(text).map_err(|(e, at)| {
+        let err = if at.is_empty() && e.is_syntax() && e.to_string().starts_with("trailing") {
+            ApiError::bad_request(format!(
+                "line {line} holds more than one JSON value: one trace a line ({e})"
+            ))
+        } else {
+            json_error(&e, format!("/traces/{index}{at}"))
+        };
         // A syntax error has no field to point at, but the broken trace is known.
         let err = if err.pointer.is_none() {
             err.at(format!("/traces/{index}"))
@@ -72,6 +77,7 @@ fn parse_stream(
                 buf.extend_from_slice(&c);
             }
             let up: UploadTraces = super::error::parse_json(&buf)?;
+            super::extract::require_object(&buf)?;
             drop(buf);
             up.traces
                 .into_iter()

@@ -20,6 +20,8 @@ pub const MAX_TRAJECTORY_STEPS: usize = 4_096;
 /// One rollout in progress, or finished and waiting for feedback.
 pub struct Session {
     pub policy: Arc<Loaded>,
+    /// The id of the token that opened it: only that token may step, read or close it.
+    pub owner: String,
     pub state: RolloutState,
     pub steps: u64,
     pub done: bool,
@@ -83,9 +85,10 @@ impl Sessions {
         self.idle
     }
 
-    /// Starts a rollout of `policy` on `task` and opens a session for it; returns its id.
-    /// A bad task is invalid at `/task…`; [`Error::Capacity`] when the cap is reached.
-    pub fn open(&self, policy: Arc<Loaded>, task: &[f32]) -> Result<String> {
+    /// Starts a rollout of `policy` on `task` and opens a session for it, owned by the token
+    /// `owner`; returns its id. A bad task is invalid at `/task…`; [`Error::Capacity`] when
+    /// the cap is reached.
+    pub fn open(&self, policy: Arc<Loaded>, owner: &str, task: &[f32]) -> Result<String> {
         let state = policy.start(task)?;
         let mut id_bytes = [0u8; 16];
         rand::rng().fill_bytes(&mut id_bytes);
@@ -93,6 +96,7 @@ impl Sessions {
         let now = Instant::now();
         let session = Session {
             policy,
+            owner: owner.to_string(),
             state,
             steps: 0,
             done: false,
@@ -121,19 +125,31 @@ impl Sessions {
         Ok(id)
     }
 
-    pub fn get(&self, id: &str) -> Result<Arc<Mutex<Session>>> {
-        self.map
+    /// Session `id`, if `owner` (a token id) opened it; `None`: whoever opened it. Another
+    /// token's session is not found, as one that does not exist.
+    pub fn get(&self, id: &str, owner: Option<&str>) -> Result<Arc<Mutex<Session>>> {
+        let not_found = || Error::NotFound(format!("no session {id:?} (it may have expired)"));
+        let session = self
+            .map
             .read()
             .unwrap()
             .get(id)
             .cloned()
-            .ok_or_else(|| Error::NotFound(format!("no session {id:?} (it may have expired)")))
+            .ok_or_else(not_found)?;
+        if let Some(owner) = owner {
+            if session.lock().unwrap().owner != owner {
+                return Err(not_found());
+            }
+        }
+        Ok(session)
     }
 
-    /// Steps session `id` on `obs` and records the step in its trajectory; `prefix` is the
-    /// request's path to the step (e.g. `/steps/2` in a batch) for bad observation values.
-    pub fn step(&self, id: &str, obs: &[f32], prefix: &str) -> Result<StepAnswer> {
-        let session = self.get(id)?;
+    /// Steps session `id` (opened by `owner`) on `obs` and records the step in its
+    /// trajectory; `prefix` is the request's path to the step (e.g. `/steps/2` in a batch)
+    /// for bad observation values. A rollout that cannot go on (its step limit reached) ends
+    /// the session: it is `done` from then on.
+    pub fn step(&self, id: &str, owner: &str, obs: &[f32], prefix: &str) -> Result<StepAnswer> {
+        let session = self.get(id, Some(owner))?;
         let mut s = session.lock().unwrap();
         if s.done {
             return Err(Error::Conflict(format!(
@@ -142,7 +158,16 @@ impl Sessions {
         }
         let policy = s.policy.clone();
         let mut decisions = Vec::new();
-        let (answer, result) = policy.step_recorded(&mut s.state, obs, prefix, &mut decisions)?;
+        let (answer, result) = match policy.step_recorded(&mut s.state, obs, prefix, &mut decisions)
+        {
+            Ok(r) => r,
+            Err(e @ Error::Conflict(_)) => {
+                s.done = true;
+                s.last_used = Instant::now();
+                return Err(e);
+            }
+            Err(e) => return Err(e),
+        };
         s.record(obs, &result, decisions);
         s.steps += 1;
         s.done = answer.done;
@@ -150,8 +175,33 @@ impl Sessions {
         Ok(answer)
     }
 
-    pub fn remove(&self, id: &str) -> bool {
-        self.map.write().unwrap().remove(id).is_some()
+    /// Closes session `id` if `owner` opened it.
+    pub fn remove(&self, id: &str, owner: &str) -> bool {
+        let mut map = self.map.write().unwrap();
+        let owned = map
+            .get(id)
+            .is_some_and(|s| s.lock().unwrap().owner == owner);
+        owned && map.remove(id).is_some()
+    }
+
+    /// The tokens that own open sessions.
+    pub fn owners(&self) -> Vec<String> {
+        let map = self.map.read().unwrap();
+        let mut owners: Vec<String> = map
+            .values()
+            .map(|s| s.lock().unwrap().owner.clone())
+            .collect();
+        owners.sort_unstable();
+        owners.dedup();
+        owners
+    }
+
+    /// Closes every session `owner` opened (its token was revoked); returns how many.
+    pub fn close_owned_by(&self, owner: &str) -> usize {
+        let mut map = self.map.write().unwrap();
+        let before = map.len();
+        map.retain(|_, s| s.lock().unwrap().owner != owner);
+        before - map.len()
     }
 
     /// Closes sessions idle for longer than the timeout, and finished ones after their own

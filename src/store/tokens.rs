@@ -125,6 +125,33 @@ pub async fn insert<'e, E: Executor<'e, Database = Any>>(
     Ok(())
 }
 
+/// Stores a token given in full (`HILT_ADMIN_TOKEN`) as [`insert`] does, except that a token
+/// of that id and that very secret that was revoked stays revoked (a revocation holds across
+/// restarts; a new secret makes a live token). Returns whether the token is live.
+pub async fn insert_unless_revoked<'e, E: Executor<'e, Database = Any>>(
+    ex: E,
+    parts: &TokenParts<'_>,
+    scope: Scope,
+    name: &str,
+) -> sqlx::Result<bool> {
+    let revoked: Option<i64> = sqlx::query_scalar(
+        "INSERT INTO tokens (id, secret_hash, scope, name, created_at) VALUES ($1, $2, $3, $4, $5)
+         ON CONFLICT (id) DO UPDATE SET
+             revoked_at = CASE WHEN tokens.secret_hash = excluded.secret_hash
+                 THEN tokens.revoked_at ELSE NULL END,
+             secret_hash = excluded.secret_hash, scope = excluded.scope, name = excluded.name
+         RETURNING revoked_at",
+    )
+    .bind(parts.id)
+    .bind(hash_secret(parts.secret).as_slice())
+    .bind(scope.as_str())
+    .bind(name)
+    .bind(now_ms())
+    .fetch_one(ex)
+    .await?;
+    Ok(revoked.is_none())
+}
+
 /// The stored hash and scope of token `id`, if it exists and is not revoked.
 pub async fn lookup<'e, E: Executor<'e, Database = Any>>(
     ex: E,

@@ -17,7 +17,7 @@ use hilt::wire::{CreateDataset, CreateJob, Dataset, Job, Page, Policy, Uploaded}
 use reqwest::StatusCode;
 use serde_json::Value;
 
-pub const ADMIN: &str = "crash-test-admin-token";
+pub const ADMIN: &str = "crash-test-admin-token-of-at-least-32-chars";
 /// Short leases and backoffs so a restarted server picks a dead worker's job up quickly.
 const LEASE_SECS: &str = "2";
 const BACKOFF_MS: &str = "200";
