@@ -468,6 +468,23 @@ paths:
         job will train on is replayed through it; a misfit is a 422 naming the field
         (`/hierarchy/...`, or `/hierarchy` with `trace_id` and `trace_pointer` for an annotation).
         `hvil` needs a hierarchy; the flat algorithms ignore it.
+
+        Every training parameter is checked here, so that an accepted job does not fail later
+        for a reason that could have been seen now. Model sizes are capped: every width
+        (`php_hidden`, `lstm_hidden`, `hidden`, `mlp`) at most 4096, bc-lstm's `layers` at most
+        16 (`/config/model/<field>`). The job's peak training memory is estimated (parameters
+        times their copies: weights, gradient, Adam's moments, the best model, a checkpoint,
+        one gradient per thread; plus activations of `batch_size` copies of the dataset's
+        longest trace, or of its 8 longest traces at once, times the model's widths; plus the
+        loaded traces) and must fit the worker memory limit (`--worker-memory-mb`, default
+        4096 MiB): past it, a 422 names the model field the parameters grow with, or
+        `/config/batch_size` when a smaller batch fits, or `/dataset_id` when even one copy of
+        the longest trace does not. An `hvil` job's dataset feedback (labelled rollouts) must
+        fit its hierarchy (`/hierarchy`).
+
+        A job whose training fails deterministically (its config, data and seed decide it) fails
+        on that attempt with the reason; failures of the store and deaths of the worker process
+        are retried up to `max_attempts`.
       x-scope: write
       requestBody:
         required: true
@@ -1211,7 +1228,7 @@ components:
         eval_every: {type: integer, minimum: 1, default: 2000}
         patience: {type: integer, minimum: 0, default: 0}
         checkpoint_every: {type: integer, minimum: 1, default: 5000}
-        learning_rate: {type: number, exclusiveMinimum: 0, default: 0.001}
+        learning_rate: {type: number, exclusiveMinimum: 0, maximum: 1, default: 0.001}
         weight_decay: {type: number, minimum: 0, default: 0.001}
         threads: {type: integer, minimum: 1, maximum: 64, default: 1, description: Threads for one job (data-parallel over the batch).}
         restarts: {type: integer, minimum: 1, maximum: 16, default: 1, description: Models trained from different seeds one after the other; the best validation score or else the lowest training objective is kept. steps counts per restart.}
@@ -1224,7 +1241,7 @@ components:
         step: {type: integer}
         total_steps: {type: integer}
         loss: {type: [number, "null"]}
-        kl: {type: [number, "null"]}
+        kl: {type: [number, "null"], description: "hvil only: the KL (negative ELBO) per trace of the last batch; null for the baselines, whose loss is their cross-entropy."}
         validation_exact_match: {type: [number, "null"]}
         best_validation_exact_match: {type: [number, "null"]}
         traces_per_second: {type: [number, "null"]}

@@ -5,6 +5,7 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
 
+use anyhow::Context;
 use clap::Args;
 
 use crate::store::Location;
@@ -58,7 +59,15 @@ pub struct JobArgs {
     /// failure, at most five minutes.
     #[arg(long, env = "HILT_RETRY_BACKOFF_MS", default_value_t = 2_000)]
     pub retry_backoff_ms: u64,
+    /// Memory limit of a training process, in MiB (its data segment: `RLIMIT_DATA`), 0 for
+    /// none. `hilt worker` applies it to itself, `hilt serve` to each worker process it
+    /// supervises; a job is refused at submit when its estimated peak memory exceeds it.
+    #[arg(long, env = "HILT_WORKER_MEMORY_MB", default_value_t = DEFAULT_WORKER_MEMORY_MB)]
+    pub worker_memory_mb: u64,
 }
+
+/// The default memory limit of a training process, in MiB.
+pub const DEFAULT_WORKER_MEMORY_MB: u64 = 4096;
 
 /// `hilt worker` flags: a process that only trains, claiming jobs from the queue that a
 /// `hilt serve` on the same data directory fills.
@@ -107,6 +116,10 @@ pub struct ServeArgs {
     /// (health, metrics and the spec are exempt).
     #[arg(long, env = "HILT_MAX_IN_FLIGHT", default_value_t = 1024)]
     pub max_in_flight: usize,
+    /// Train on tasks of this process instead of in supervised `hilt worker` child
+    /// processes (then a job that exhausts memory takes the server down with it).
+    #[arg(long, env = "HILT_IN_PROCESS_WORKERS")]
+    pub in_process_workers: bool,
 }
 
 /// The configuration in force, derived once from [`ServeArgs`].
@@ -137,6 +150,16 @@ pub struct Config {
     /// Fault injection for the crash tests (`HILT_FAULT_CHECKPOINT_PAUSE_MS`): hold every
     /// checkpoint's write transaction open this long before committing.
     pub fault_checkpoint_pause: Option<Duration>,
+    /// Memory limit of a training process in bytes (`None`: unlimited); submitted jobs must
+    /// fit it.
+    pub worker_memory: Option<u64>,
+    /// The `hilt` executable whose `hilt worker` child processes run the `workers` training
+    /// slots, supervised by this process; `None`: training runs on tasks of this process.
+    pub worker_program: Option<PathBuf>,
+    /// Fault injection for the crash tests (`HILT_FAULT_WORKER_MEMORY_MB`): the memory limit
+    /// given to supervised worker processes instead of `worker_memory` (the submit check
+    /// keeps `worker_memory`), so that a job that passed it can exhaust its child.
+    pub fault_child_memory: Option<u64>,
     /// Policies kept loaded in memory.
     pub policy_cache: usize,
     /// The bootstrap admin token, from `HILT_ADMIN_TOKEN`.
@@ -167,6 +190,16 @@ impl Config {
             admin_token: std::env::var("HILT_ADMIN_TOKEN")
                 .ok()
                 .filter(|t| !t.is_empty()),
+            worker_program: if args.in_process_workers || args.jobs.workers == 0 {
+                None
+            } else {
+                Some(std::env::current_exe().context("locating the hilt executable")?)
+            },
+            fault_child_memory: std::env::var("HILT_FAULT_WORKER_MEMORY_MB")
+                .ok()
+                .and_then(|v| v.parse::<u64>().ok())
+                .filter(|mb| *mb > 0)
+                .map(|mb| mb.saturating_mul(1 << 20)),
             ..Config::for_jobs(args.store, args.jobs)?
         })
     }
@@ -184,6 +217,8 @@ impl Config {
             max_attempts: jobs.max_attempts,
             poll: Duration::from_millis(jobs.poll_ms.max(10)),
             retry_backoff: Duration::from_millis(jobs.retry_backoff_ms),
+            worker_memory: (jobs.worker_memory_mb > 0)
+                .then(|| jobs.worker_memory_mb.saturating_mul(1 << 20)),
             fault_checkpoint_pause: std::env::var("HILT_FAULT_CHECKPOINT_PAUSE_MS")
                 .ok()
                 .and_then(|v| v.parse::<u64>().ok())
@@ -216,6 +251,9 @@ impl Config {
             request_timeout: Duration::from_secs(300),
             max_in_flight: 1024,
             fault_checkpoint_pause: None,
+            worker_memory: Some(DEFAULT_WORKER_MEMORY_MB << 20),
+            worker_program: None,
+            fault_child_memory: None,
             policy_cache: 32,
             admin_token: None,
         }

@@ -443,3 +443,167 @@ async fn a_job_killed_twice_resumes_each_time_from_its_latest_checkpoint_and_fin
     eprintln!("crash/twice: SIGKILL at checkpoints {c1} and {c2}; resumed from {c1}, then {c2}; one policy");
     third.kill();
 }
+
+/// A dataset of a small schema of its own (one observation value, actions `left` and
+/// `right`) holding `traces`, each of the given steps (the last one terminates).
+async fn flat_dataset(h: &Hilt, traces: &[usize]) -> i64 {
+    let (status, v) = h
+        .post(
+            "/v1/datasets",
+            serde_json::json!({"name": "flat", "observation_dim": 1, "actions": ["left", "right"]}),
+        )
+        .await;
+    assert_eq!(status, 201, "{v}");
+    let ds = v["id"].as_i64().unwrap();
+    let lines: Vec<String> = traces
+        .iter()
+        .map(|&steps| {
+            let steps: Vec<serde_json::Value> = (0..steps)
+                .map(|t| {
+                    let action = (t + 1 < steps).then_some(["left", "right"][t % 2]);
+                    serde_json::json!({"observation": [(t % 7) as f32], "action": action})
+                })
+                .collect();
+            serde_json::json!({"steps": steps}).to_string()
+        })
+        .collect();
+    h.upload(ds, lines.join("\n")).await.unwrap();
+    ds
+}
+
+/// Worker processes' memory limit in the probe below: enough to train a small job, not the
+/// activations of a bc-lstm batch on a long trace (which the submit check, against the
+/// default limit of 4 GiB, lets through).
+const LOW_CHILD_MEMORY_MB: &str = "300";
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_that_exhausts_its_worker_process_fails_with_the_reason_and_the_server_serves_throughout(
+) {
+    let dir = tempfile::tempdir().unwrap();
+    let h = Hilt::start(
+        dir.path(),
+        1,
+        &[("HILT_FAULT_WORKER_MEMORY_MB", LOW_CHILD_MEMORY_MB)],
+    );
+    let post = |path: String, body: serde_json::Value| {
+        let h = &h;
+        async move { h.post(&path, body).await }
+    };
+    // A small policy, and a session of it open throughout.
+    let small = flat_dataset(&h, &[20, 30, 40]).await;
+    let (status, v) = post(
+        "/v1/jobs".into(),
+        serde_json::json!({"dataset_id": small, "algorithm": "bc-mlp", "config": {"steps": 40}}),
+    )
+    .await;
+    assert_eq!(status, 202, "{v}");
+    let trained = h
+        .wait_ended(v["id"].as_i64().unwrap(), Duration::from_secs(120))
+        .await;
+    assert_eq!(trained.status, JobStatus::Succeeded, "{trained:?}");
+    assert!(trained.progress.loss.is_some());
+    assert_eq!(trained.progress.kl, None, "bc-mlp has a loss, no KL");
+    let policy = trained.policy_id.unwrap();
+    let open = || async {
+        let (status, v) = post(
+            format!("/v1/policies/{policy}/sessions"),
+            serde_json::json!({"task": []}),
+        )
+        .await;
+        assert_eq!(status, 201, "{v}");
+        v["id"].as_str().unwrap().to_string()
+    };
+    let mut session = open().await;
+    let worker_pid = || {
+        let out = std::process::Command::new("pgrep")
+            .args(["-P", &h.pid().to_string()])
+            .output()
+            .unwrap();
+        String::from_utf8_lossy(&out.stdout).trim().to_string()
+    };
+    let first_child = worker_pid();
+    assert!(!first_child.is_empty(), "the server runs a worker process");
+
+    // A bc-lstm batch of four copies of a 30,000-step trace: past the child's limit.
+    let long = flat_dataset(&h, &[30_000]).await;
+    let (status, v) = post(
+        "/v1/jobs".into(),
+        serde_json::json!({"dataset_id": long, "algorithm": "bc-lstm", "config": {"steps": 8}}),
+    )
+    .await;
+    assert_eq!(status, 202, "{v}");
+    let hog = v["id"].as_i64().unwrap();
+
+    let start = Instant::now();
+    let (mut steps, mut health) = (0, 0);
+    let failed = loop {
+        // The server answers and the session steps while worker processes die.
+        let res = h
+            .http
+            .get(format!("{}/healthz", h.url))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(res.status(), 200);
+        health += 1;
+        let (status, v) = post(
+            format!("/v1/sessions/{session}/step"),
+            serde_json::json!({"observation": [1.0]}),
+        )
+        .await;
+        assert_eq!(status, 200, "{v}");
+        steps += 1;
+        if v["done"] == true {
+            session = open().await;
+        }
+        let j = h.get_job(hog).await;
+        if j.status.is_terminal() {
+            break j;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(180),
+            "the job did not end: {j:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert_eq!(failed.status, JobStatus::Failed, "{failed:?}");
+    assert_eq!(failed.attempt, 3, "every attempt was made: {failed:?}");
+    assert_eq!(failed.failed_attempts, 3);
+    let error = failed.error.clone().unwrap();
+    assert!(
+        error.starts_with("attempt 3: worker process died: killed by signal"),
+        "{error}"
+    );
+    assert!(
+        error.contains(&format!("worker memory limit {LOW_CHILD_MEMORY_MB} MiB")),
+        "{error}"
+    );
+    // The same server process, a new worker process, ready for the next job.
+    assert!(h.child.id() > 0);
+    // Restarted after a delay that doubles while children die young (0.5, 1, 2 s).
+    let restarted = Instant::now();
+    loop {
+        let now = worker_pid();
+        if !now.is_empty() && now != first_child {
+            break;
+        }
+        assert!(
+            restarted.elapsed() < Duration::from_secs(15),
+            "the worker process was not restarted"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let ready = h.get("/readyz").await;
+    assert_eq!(ready["workers"]["alive"], 1, "{ready}");
+    let (status, v) = post(
+        format!("/v1/sessions/{session}/step"),
+        serde_json::json!({"observation": [1.0]}),
+    )
+    .await;
+    assert!(status == 200 || status == 409, "{v}");
+    eprintln!(
+        "crash probe: the job failed after {:.1} s and 3 worker processes died; meanwhile \
+         {health} /healthz and {steps} session steps answered: {error}",
+        start.elapsed().as_secs_f64()
+    );
+}

@@ -655,3 +655,166 @@ async fn concurrent_claimers_take_every_queued_job_exactly_once() {
     assert_eq!(running, vec![("running".to_string(), JOBS as i64)]);
     db.close().await;
 }
+
+/// One NDJSON trace of `steps` steps (the last one terminates) on the schema of
+/// [`flat_dataset`]: one observation value, actions `left` and `right`.
+fn long_trace(steps: usize) -> String {
+    let steps: Vec<Value> = (0..steps)
+        .map(|t| {
+            let action = if t + 1 == steps {
+                Value::Null
+            } else {
+                json!(["left", "right"][t % 2])
+            };
+            json!({"observation": [(t % 7) as f32], "action": action})
+        })
+        .collect();
+    json!({"steps": steps}).to_string()
+}
+
+/// A dataset of a small schema of its own, holding `traces` (NDJSON lines).
+async fn flat_dataset(s: &common::TestServer, traces: &[String]) -> i64 {
+    let a = s
+        .post(
+            "/v1/datasets",
+            &json!({"name": "flat", "observation_dim": 1, "actions": ["left", "right"]}),
+        )
+        .await;
+    assert_eq!(a.status, 201, "{}", String::from_utf8_lossy(&a.body));
+    let ds = a.json()["id"].as_i64().unwrap();
+    let up = s
+        .send(
+            Method::POST,
+            &format!("/v1/datasets/{ds}/traces"),
+            Some(ADMIN),
+            Some("application/x-ndjson"),
+            traces.join("\n").into_bytes(),
+        )
+        .await;
+    assert_eq!(up.status, 201, "{}", String::from_utf8_lossy(&up.body));
+    ds
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_training_parameter_and_the_memory_a_job_needs_are_checked_at_submit() {
+    let s = start_with(|c| c.workers = 0).await;
+    let ds = s.bubblesort_dataset().await;
+    assert_eq!(
+        s.upload_ndjson(ds, &common::short_demos(4, 1)).await.status,
+        201
+    );
+    let at = |algorithm: &str, config: Value| {
+        let body = json!({"dataset_id": ds, "algorithm": algorithm, "preset": "bubblesort",
+                          "config": config});
+        let s = &s;
+        async move { s.post("/v1/jobs", &body).await.problem(422) }
+    };
+    // Each probe of the hardening issue, and its pointer.
+    let probes = [
+        ("hvil", json!({"batch_size": 1025}), "/config/batch_size"),
+        ("hvil", json!({"batch_size": 4096}), "/config/batch_size"),
+        (
+            "hvil",
+            json!({"validation_split": 0.91}),
+            "/config/validation_split",
+        ),
+        (
+            "hvil",
+            json!({"validation_split": 0.99}),
+            "/config/validation_split",
+        ),
+        ("hvil", json!({"model": []}), "/config/model"),
+        ("hvil", json!({"model": "big"}), "/config/model"),
+        (
+            "hvil",
+            json!({"model": {"php_hiden": 8}}),
+            "/config/model/php_hiden",
+        ),
+        (
+            "hvil",
+            json!({"model": {"php_hidden": -3}}),
+            "/config/model/php_hidden",
+        ),
+        (
+            "hvil",
+            json!({"model": {"php_hidden": 100_000_000}}),
+            "/config/model/php_hidden",
+        ),
+        (
+            "hvil",
+            json!({"model": {"lstm_hidden": 4097}}),
+            "/config/model/lstm_hidden",
+        ),
+        (
+            "bc-lstm",
+            json!({"model": {"layers": 17}}),
+            "/config/model/layers",
+        ),
+        (
+            "bc-lstm",
+            json!({"model": {"hidden": 1_000_000}}),
+            "/config/model/hidden",
+        ),
+        (
+            "bc-mlp",
+            json!({"model": {"hidden": 5000}}),
+            "/config/model/hidden",
+        ),
+        (
+            "hvil",
+            json!({"learning_rate": 1e300}),
+            "/config/learning_rate",
+        ),
+        ("hvil", json!({"learning_rate": 0}), "/config/learning_rate"),
+        (
+            "hvil",
+            json!({"learning_rate": -0.1}),
+            "/config/learning_rate",
+        ),
+        (
+            "hvil",
+            json!({"learning_rate": 1.5}),
+            "/config/learning_rate",
+        ),
+    ];
+    for (algorithm, config, pointer) in probes {
+        let p = at(algorithm, config.clone()).await;
+        assert_eq!(p["pointer"], pointer, "{algorithm} {config}: {p}");
+    }
+    // Widths within their caps whose parameters do not fit the worker's memory limit.
+    let p = at("bc-lstm", json!({"model": {"hidden": 4096, "layers": 16}})).await;
+    assert_eq!(p["pointer"], "/config/model/hidden", "{p}");
+    assert!(
+        p["detail"]
+            .as_str()
+            .unwrap()
+            .contains("worker memory limit"),
+        "{p}"
+    );
+
+    // A default bc-lstm job on one trace of 100,000 steps needs gigabytes of activations.
+    let long = flat_dataset(&s, &[long_trace(100_000)]).await;
+    let job = |algorithm: &str, config: Value| json!({"dataset_id": long, "algorithm": algorithm, "config": config});
+    let p = s
+        .post("/v1/jobs", &job("bc-lstm", json!({"steps": 2})))
+        .await
+        .problem(422);
+    assert_eq!(p["pointer"], "/config/batch_size", "{p}");
+    assert!(
+        p["detail"].as_str().unwrap().contains("at most 1 fits"),
+        "{p}"
+    );
+    // A wider model does not fit even one copy of the trace.
+    let wide = json!({"steps": 2, "batch_size": 1, "model": {"hidden": 256}});
+    let p = s.post("/v1/jobs", &job("bc-lstm", wide)).await.problem(422);
+    assert_eq!(p["pointer"], "/dataset_id", "{p}");
+    assert!(
+        p["detail"].as_str().unwrap().contains("100000 steps"),
+        "{p}"
+    );
+    // A smaller model fits the same trace.
+    let small =
+        json!({"steps": 2, "batch_size": 1, "model": {"hidden": 16, "layers": 1, "mlp": 16}});
+    assert_eq!(s.post("/v1/jobs", &job("bc-lstm", small)).await.status, 202);
+    s.stop().await;
+}

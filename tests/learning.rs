@@ -269,7 +269,7 @@ fn cancelling_stops_training_at_the_next_batch() {
     }
     let p = rec.last.unwrap();
     assert_eq!(p.total_steps, 10_000);
-    assert!(p.kl.is_finite() && p.traces_per_second > 0.0);
+    assert!(p.kl.is_some_and(f64::is_finite) && p.traces_per_second > 0.0);
 }
 
 #[test]

@@ -195,3 +195,60 @@ async fn on_postgres_a_job_queued_by_the_server_wakes_an_idle_worker_process_at_
     assert_eq!(done.status, JobStatus::Succeeded, "{done:?}");
     assert_eq!(worker.logged("job claimed"), 1);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_deterministic_training_failure_fails_the_job_on_its_first_attempt_without_a_backtrace() {
+    // Backtraces on in every process this test starts: the job's error must still hold none.
+    std::env::set_var("RUST_BACKTRACE", "1");
+    let dir = tempfile::tempdir().unwrap();
+    let server = Hilt::start(dir.path(), 0, &[]);
+    // BubbleSort's schema without its preset: the dataset knows no hierarchy, so annotations
+    // are checked only against the hierarchy of a job.
+    let schema = serde_json::to_value(hilt::envs::bubblesort::schema()).unwrap();
+    let mut create = serde_json::json!({"name": "no hierarchy"});
+    create
+        .as_object_mut()
+        .unwrap()
+        .extend(schema.as_object().unwrap().clone());
+    let (status, v) = server.post("/v1/datasets", create).await;
+    assert_eq!(status, 201, "{v}");
+    let ds = v["id"].as_i64().unwrap();
+    server
+        .upload(ds, ndjson_lines(&short_demos(6, 3)).join("\n"))
+        .await
+        .unwrap();
+    let job = server.job(ds, config(400, 1)).await;
+
+    // After the job was accepted: a demo whose annotation has the root take every action
+    // itself, which BubbleSort's hierarchy cannot replay. Every attempt would fail on it.
+    let demo = &short_demos(1, 9)[0];
+    let mut line: serde_json::Value =
+        serde_json::from_str(&ndjson_lines(std::slice::from_ref(demo))[0]).unwrap();
+    let steps = line["steps"].as_array().unwrap().clone();
+    let annotation: Vec<serde_json::Value> = steps
+        .iter()
+        .map(|s| match s["action"].as_str() {
+            Some(a) => serde_json::json!([a]),
+            None => serde_json::json!([null]),
+        })
+        .collect();
+    line["annotation"] = serde_json::Value::Array(annotation);
+    server.upload(ds, line.to_string()).await.unwrap();
+
+    let _worker = Worker::start(dir.path(), 1);
+    let done = server.wait_ended(job, Duration::from_secs(120)).await;
+    assert_eq!(done.status, JobStatus::Failed, "{done:?}");
+    assert_eq!(done.attempt, 1, "failed at once, not retried: {done:?}");
+    assert!(done.retry_at.is_none());
+    let error = done.error.unwrap();
+    assert!(
+        error.starts_with("attempt 1: training failed (not retried"),
+        "{error}"
+    );
+    assert!(error.contains("trace"), "{error}");
+    assert!(
+        !error.contains("backtrace") && !error.contains("\n"),
+        "no backtrace in a job's error: {error}"
+    );
+    eprintln!("deterministic failure: {} bytes: {error}", error.len());
+}

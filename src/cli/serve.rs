@@ -1,4 +1,5 @@
-//! `hilt serve`: the HTTP service with its in-process training workers.
+//! `hilt serve`: the HTTP service with its training workers: supervised `hilt worker` child
+//! processes (each under a memory limit), or tasks of this process with `--in-process-workers`.
 
 use anyhow::Context;
 

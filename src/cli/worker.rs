@@ -2,7 +2,9 @@
 //! (the SQLite file in the data directory, or PostgreSQL with `--database-url`: then on any
 //! machine), the one a `hilt serve` (perhaps started with `--workers 0`) fills,
 //! under the same leases, heartbeats, fencing and checkpoints as the server's own workers:
-//! several processes share one queue and each job runs once.
+//! several processes share one queue and each job runs once. It runs under the memory limit
+//! `--worker-memory-mb` (a job past it aborts this process, not a server); `hilt serve
+//! --workers N` starts and supervises N of them (`jobs::supervisor`).
 
 use anyhow::Context;
 use tokio::sync::watch;
@@ -19,6 +21,10 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
     init_tracing();
     let config = std::sync::Arc::new(Config::for_jobs(args.store, args.jobs)?);
     anyhow::ensure!(config.workers >= 1, "--workers must be at least 1");
+    // Before any thread starts: every allocation of this process counts against it.
+    if let Some(bytes) = config.worker_memory {
+        crate::jobs::limit_memory(bytes).context("applying --worker-memory-mb")?;
+    }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()

@@ -16,7 +16,7 @@ use super::{AppState, Page};
 use crate::domain::{Hierarchy, HierarchySpec};
 use crate::envs;
 use crate::jobs::{thin, History};
-use crate::learn::{Algorithm, Progress, TrainConfig};
+use crate::learn::{Algorithm, MemoryRefusal, Progress, TrainConfig};
 use crate::store::jobs::{self as q, CancelOutcome, JobRow, JobStatus};
 use crate::store::{from_json, rfc3339};
 use crate::wire::{CreateJob, Job, JobAttempt, JobEvent, WarmStart};
@@ -132,6 +132,20 @@ pub async fn create(
         }
         None => None,
     };
+    check_memory(&state, &config, algorithm, &dataset, hierarchy.as_ref()).await?;
+    if let (Some(h), true) = (&hierarchy, algorithm.learns_labels()) {
+        let labelled = crate::store::feedback::labelled(&state.db.reader, dataset.id).await?;
+        if let Err(i) = crate::learn::check_labelled(h, &dataset.schema, &labelled) {
+            return Err(ApiError::invalid(
+                "/hierarchy",
+                format!(
+                    "labelled rollout {i} of dataset {} (the teacher's feedback, which {}                      trains on) does not fit this hierarchy: it was given on a policy of                      another one",
+                    dataset.id,
+                    algorithm.name()
+                ),
+            ));
+        }
+    }
     // Annotated traces the job will train on must fit the hierarchy.
     if let Some(h) = hierarchy {
         if dataset.annotated_count > 0 {
@@ -171,6 +185,39 @@ pub async fn create(
         Json(to_json(&job, None)?),
     )
         .into_response())
+}
+
+/// The job's estimated peak memory must fit a worker's memory limit
+/// ([`TrainConfig::check_memory`]): refused at submit rather than aborting its worker.
+async fn check_memory(
+    state: &AppState,
+    config: &TrainConfig,
+    algorithm: Algorithm,
+    dataset: &crate::store::datasets::DatasetRow,
+    hierarchy: Option<&Hierarchy>,
+) -> ApiResult<()> {
+    let Some(limit) = state.config.worker_memory else {
+        return Ok(());
+    };
+    let max_traces = config.max_traces.map_or(i64::MAX, |m| m as i64);
+    let lengths = q::trace_lengths(
+        &state.db.reader,
+        dataset.id,
+        TrainConfig::OBJECTIVE_CHUNK as i64,
+        max_traces,
+    )
+    .await?;
+    match config.check_memory(algorithm, &dataset.schema, hierarchy, &lengths, limit) {
+        Ok(_) => Ok(()),
+        Err(MemoryRefusal::Config(e)) => Err(ApiError::invalid(
+            format!("/config{}", e.pointer),
+            e.message,
+        )),
+        Err(MemoryRefusal::Dataset(m)) => Err(ApiError::invalid(
+            "/dataset_id",
+            format!("dataset {}: {m}", dataset.id),
+        )),
+    }
 }
 
 /// A warm start must come from a policy of the same algorithm, schema and hierarchy: its

@@ -1,9 +1,13 @@
-//! Training jobs: the in-process worker pool over the database's queue, and the live view of
-//! running jobs that the SSE stream and cancel use.
+//! Training jobs: the worker pool over the database's queue (supervised child processes, see
+//! [`supervisor`], or tasks of this process), and the live view of running jobs that the SSE
+//! stream and cancel use.
 //!
 //! Training itself runs on a blocking thread (`spawn_blocking`), never on the async runtime.
 
+mod supervisor;
 mod worker;
+
+pub use supervisor::limit_memory;
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -124,12 +128,17 @@ impl Jobs {
         })
     }
 
-    /// Starts `config.workers` workers; they stop when `shutdown` turns true, after their
-    /// current job has been stopped cooperatively.
+    /// Starts `config.workers` workers: supervised `hilt worker` processes when the
+    /// configuration names the program ([`Config::worker_program`]), else tasks of this
+    /// process. They stop when `shutdown` turns true, after their current job has been
+    /// stopped cooperatively (checkpointed and handed back to the queue).
     pub fn spawn_workers(
         self: &Arc<Self>,
         shutdown: watch::Receiver<bool>,
     ) -> Vec<tokio::task::JoinHandle<()>> {
+        if let Some(program) = &self.config.worker_program {
+            return self.spawn_supervisor(program.clone(), shutdown);
+        }
         // Counted alive from the start, before each task first runs.
         (0..self.config.workers).for_each(|i| self.beat(i));
         let mut handles: Vec<_> = (0..self.config.workers)
@@ -302,7 +311,7 @@ mod tests {
             step,
             total_steps: 100_000,
             loss: 1.0,
-            kl: 1.0,
+            kl: Some(1.0),
             validation_exact_match: None,
             best_validation_exact_match: None,
             traces_per_second: 1.0,

@@ -24,7 +24,7 @@ const IDLE_BEAT: Duration = Duration::from_secs(2);
 const RETRY_CLAIM: Duration = Duration::from_secs(2);
 
 pub(super) async fn run(jobs: Arc<Jobs>, index: usize, mut shutdown: watch::Receiver<bool>) {
-    let worker_id = format!("{}:{}:{index}", hostname(), std::process::id());
+    let worker_id = worker_id(std::process::id(), index);
     tracing::info!(worker = %worker_id, "worker started");
     loop {
         jobs.beat(index);
@@ -67,6 +67,11 @@ async fn idle(jobs: &Jobs, index: usize, shutdown: &mut watch::Receiver<bool>) {
             _ = shutdown.changed() => return,
         }
     }
+}
+
+/// The id a worker claims jobs under: host, process and slot.
+pub(super) fn worker_id(pid: u32, index: usize) -> String {
+    format!("{}:{pid}:{index}", hostname())
 }
 
 fn hostname() -> String {
@@ -248,8 +253,17 @@ async fn run_job(
     jobs.bump(id);
     let prepared = match prepare(jobs, &job).await {
         Ok(p) => p,
+        Err(e) if is_transient(&e) => {
+            let msg = format!(
+                "attempt {attempt}: the job could not start: {}",
+                error_text(&e)
+            );
+            tracing::warn!(job = id, error = %msg, "job cannot start; will retry");
+            fail_attempt(jobs, id, attempt, started, &msg, None).await?;
+            return Ok(());
+        }
         Err(e) => {
-            let msg = format!("{e:#}");
+            let msg = format!("attempt {attempt}: the job cannot run: {}", error_text(&e));
             tracing::warn!(job = id, error = %msg, "job cannot start");
             let failed = (JobStatus::Failed, started);
             end(jobs, id, attempt, failed, Some(&msg), None, None).await?;
@@ -400,10 +414,21 @@ async fn run_job(
             .await?;
             tracing::info!(job = id, step, "job cancelled");
         }
-        Ok(Err(e)) => {
-            let msg = format!("attempt {attempt}: training failed: {e:#}");
-            tracing::warn!(job = id, error = %msg, "training failed");
+        Ok(Err(e)) if is_transient(&e) => {
+            let msg = format!("attempt {attempt}: training failed: {}", error_text(&e));
+            tracing::warn!(job = id, error = %msg, "training failed; will retry");
             fail_attempt(jobs, id, attempt, started, &msg, progress_json).await?;
+        }
+        Ok(Err(e)) => {
+            // Training is deterministic given its config, data and seed: another attempt
+            // would fail the same way, so the job fails now.
+            let msg = format!(
+                "attempt {attempt}: training failed (not retried: it would fail again): {}",
+                error_text(&e)
+            );
+            tracing::warn!(job = id, error = %msg, "training failed");
+            let failed = (JobStatus::Failed, started);
+            end(jobs, id, attempt, failed, Some(&msg), None, progress_json).await?;
         }
         Err(join) => {
             let msg = format!("attempt {attempt}: training panicked: {join}");
@@ -412,6 +437,48 @@ async fn run_job(
         }
     }
     Ok(())
+}
+
+/// Whether an error may not recur on another attempt: the store or the file system failed
+/// (a database restarting, a locked file, a full disk). Every other error of preparing or
+/// training a job is deterministic (its config, data and seed decide it) and permanent.
+fn is_transient(e: &anyhow::Error) -> bool {
+    e.chain()
+        .any(|c| c.is::<sqlx::Error>() || c.is::<std::io::Error>())
+}
+
+/// The error of a job for its `error` field: every cause, outermost first, joined as anyhow's
+/// `{:#}` does, without the backtraces candle embeds in its errors' text when
+/// `RUST_BACKTRACE` is set; at most [`MAX_ERROR_CHARS`] characters.
+pub(crate) fn error_text(e: &anyhow::Error) -> String {
+    let mut parts = Vec::new();
+    for cause in e.chain() {
+        match cause.downcast_ref::<candle_core::Error>() {
+            Some(c) => {
+                parts.push(candle_text(c));
+                break;
+            }
+            None => parts.push(cause.to_string()),
+        }
+    }
+    let text = parts.join(": ");
+    match text.char_indices().nth(MAX_ERROR_CHARS) {
+        Some((at, _)) => format!("{}…", &text[..at]),
+        None => text,
+    }
+}
+
+const MAX_ERROR_CHARS: usize = 2_000;
+
+fn candle_text(e: &candle_core::Error) -> String {
+    use candle_core::Error as E;
+    match e {
+        E::WithBacktrace { inner, .. } => candle_text(inner),
+        E::Context { inner, context } => format!("{context}: {}", candle_text(inner)),
+        E::WithPath { inner, path } => format!("{}: {}", path.display(), candle_text(inner)),
+        E::WrappedContext { wrapped, context } => format!("{context}: {wrapped}"),
+        other => other.to_string(),
+    }
 }
 
 /// A failed attempt: retried after a backoff while attempts are left, else the job fails.
@@ -538,5 +605,36 @@ async fn heartbeat(jobs: &Jobs, run: &RunState, id: i64, attempt: i64) {
         // A failed heartbeat is retried at the next tick; the lease outlives several ticks.
         // Its curve points are lost: the curve has a gap there, the job nothing worse.
         Err(e) => tracing::warn!(job = id, error = %e, "heartbeat failed"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_job_error_holds_every_cause_and_no_backtrace() {
+        let inner = candle_core::Error::Msg("shape mismatch in matmul".into());
+        let candle = candle_core::Error::WithBacktrace {
+            inner: Box::new(inner),
+            backtrace: Box::new(std::backtrace::Backtrace::force_capture()),
+        };
+        assert!(
+            candle.to_string().len() > 200,
+            "candle's text holds the backtrace"
+        );
+        let e = anyhow::Error::new(candle).context("building the model");
+        assert_eq!(
+            error_text(&e),
+            "building the model: shape mismatch in matmul"
+        );
+        assert!(!is_transient(&e), "a model error recurs");
+        let db = anyhow::Error::new(sqlx::Error::PoolTimedOut).context("loading the dataset");
+        assert!(
+            is_transient(&db),
+            "a database that did not answer may answer next time"
+        );
+        let long = anyhow::anyhow!("{}", "x".repeat(10_000));
+        assert_eq!(error_text(&long).chars().count(), MAX_ERROR_CHARS + 1);
     }
 }

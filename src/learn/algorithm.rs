@@ -30,6 +30,18 @@ pub trait AlgorithmModule: Send + Sync + 'static {
     /// Checks `config.model` (`None`: every size takes its default). Pointers are relative to
     /// the model object (`/php_hidden`).
     fn check_model(&self, model: Option<&serde_json::Value>) -> Result<(), FieldError>;
+    /// The size of the model `config.model` (already checked) builds for this schema and
+    /// hierarchy, for the memory check at submit.
+    fn footprint(
+        &self,
+        model: Option<&serde_json::Value>,
+        schema: &Schema,
+        hierarchy: Option<&Hierarchy>,
+    ) -> Result<Footprint, FieldError>;
+    /// Whether its progress reports a KL (HVIL's negative ELBO); the others report only a loss.
+    fn reports_kl(&self) -> bool {
+        false
+    }
     /// The model and loss of one training run (one restart), its weights drawn from
     /// `input.params`.
     fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>>;
@@ -149,6 +161,34 @@ pub fn parse_model<T: Serialize + DeserializeOwned + Default>(
         .map_err(|e| FieldError::new(crate::domain::pointer_of(e.path()), e.inner().to_string()))
 }
 
+/// What a model holds while it trains, for the memory estimate of a job
+/// ([`crate::learn::TrainConfig::check_memory`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Footprint {
+    /// Parameters (f32 each).
+    pub params: u64,
+    /// Floats of activations kept per trace step of a batch for the backward pass.
+    pub per_step: u64,
+    /// The model field the parameters grow with most (`"php_hidden"`), for the error pointer.
+    pub widest: &'static str,
+}
+
+/// The widest layer a model may have.
+pub const MAX_WIDTH: usize = 4096;
+/// The most stacked layers a model may have.
+pub const MAX_LAYERS: usize = 16;
+
+/// Refuses a size above its limit (`sizes`: field name, value and limit).
+pub fn at_most(sizes: &[(&str, usize, usize)]) -> Result<(), FieldError> {
+    match sizes.iter().find(|(_, v, max)| v > max) {
+        Some((name, _, max)) => Err(FieldError::new(
+            format!("/{name}"),
+            format!("must be at most {max}"),
+        )),
+        None => Ok(()),
+    }
+}
+
 /// Refuses a size below 1 (`sizes`: field name and value).
 pub fn at_least_one(sizes: &[(&str, usize)]) -> Result<(), FieldError> {
     match sizes.iter().find(|(_, v)| *v == 0) {
@@ -197,5 +237,10 @@ mod tests {
         assert_eq!(parse_model::<Sizes>(None).unwrap(), Sizes::default());
         let e = at_least_one(&[("hidden", 3), ("layers", 0)]).unwrap_err();
         assert_eq!(e.pointer, "/layers");
+        let e = at_most(&[("hidden", 3, 4), ("layers", 5, 4)]).unwrap_err();
+        assert_eq!(
+            (e.pointer.as_str(), e.message.as_str()),
+            ("/layers", "must be at most 4")
+        );
     }
 }

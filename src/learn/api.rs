@@ -81,8 +81,10 @@ pub struct Progress {
     pub total_steps: usize,
     /// Surrogate loss per trace of the last batch (for HVIL not a metric: watch `kl`).
     pub loss: f64,
-    /// HVIL: the KL (negative ELBO) per trace of the last batch; BC: the cross-entropy.
-    pub kl: f64,
+    /// HVIL: the KL (negative ELBO) per trace of the last batch; absent for an algorithm
+    /// without one (the baselines: their `loss` is the cross-entropy).
+    #[serde(default)]
+    pub kl: Option<f64>,
     /// Exact-match rate on the validation split at the last validation.
     pub validation_exact_match: Option<f64>,
     pub best_validation_exact_match: Option<f64>,
@@ -153,7 +155,9 @@ pub struct TrainMetrics {
     /// Step at which the kept model was saved.
     pub best_step: usize,
     pub final_loss: f64,
-    pub final_kl: f64,
+    /// HVIL's KL of the last batch; absent for the baselines.
+    #[serde(default)]
+    pub final_kl: Option<f64>,
     pub seconds: f64,
     pub traces_per_second: f64,
 }

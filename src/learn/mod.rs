@@ -32,7 +32,7 @@ mod train;
 mod trained;
 
 pub use api::*;
-pub use registry::{Algorithm, ALGORITHMS};
+pub use registry::{check_labelled, Algorithm, MemoryRefusal, TraceLengths, ALGORITHMS};
 pub use train::{train, TrainRequest, TrainResult};
 pub use trained::{
     evaluate, score_trace, Divergence, Policy, PolicyArtifact, PolicyConfig, TraceScore,

@@ -106,7 +106,220 @@ impl<'de> Deserialize<'de> for Algorithm {
     }
 }
 
+/// The lengths of a dataset's traces that bound a job's memory.
+#[derive(Debug, Clone, Default)]
+pub struct TraceLengths {
+    /// The longest traces' steps, longest first (at least [`TrainConfig::OBJECTIVE_CHUNK`] of
+    /// them when the dataset has that many).
+    pub longest: Vec<u64>,
+    /// Steps of all the traces the job loads.
+    pub total: u64,
+}
+
+/// Why a job would not fit its worker's memory: a field of the configuration (relative
+/// pointer) or the dataset itself (its traces are too long even one at a time).
+#[derive(Debug, Clone, PartialEq)]
+pub enum MemoryRefusal {
+    Config(FieldError),
+    Dataset(String),
+}
+
+/// The parameter counts and activation sizes of the built-in models (what each module's
+/// [`AlgorithmModule::footprint`] reports), and the estimate of a job's peak memory.
+pub(crate) mod footprint {
+    use crate::domain::{Hierarchy, Schema};
+    use crate::learn::algorithm::Footprint;
+    use crate::learn::baselines::{bc_lstm::BcLstmConfig, bc_mlp::BcMlpConfig};
+    use crate::learn::hvil::HvilConfig;
+
+    /// A dense layer `i → o`: weights and bias.
+    fn dense(i: u64, o: u64) -> u64 {
+        i * o + o
+    }
+    /// An LSTM layer `i → h`: four gates over input and state.
+    fn lstm(i: u64, h: u64) -> u64 {
+        4 * h * (i + h + 1)
+    }
+
+    pub fn hvil(c: &HvilConfig, schema: &Schema, hierarchy: Option<&Hierarchy>) -> Footprint {
+        let (ph, lh) = (c.php_hidden as u64, c.lstm_hidden as u64);
+        let od = schema.observation_dim() as u64;
+        let Some(h) = hierarchy else {
+            return Footprint {
+                params: 0,
+                per_step: 0,
+                widest: "php_hidden",
+            };
+        };
+        let mut php_params = 0;
+        let mut php_acts = 0;
+        for (k, p) in h.procedures().iter().enumerate() {
+            let f = crate::policy::executor::frame_feature_dim(h, k) as u64;
+            let choices = p.num_choices() as u64;
+            // The generator reads the observation, the posterior the LSTM context.
+            php_params += dense(f + od, ph) + dense(f + 2 * lh, ph) + 2 * dense(ph, choices);
+            // Per decision: inputs, hidden before and after the ReLU, logits, in p and q.
+            php_acts += 2 * (f + od + 2 * lh + 2 * ph + 2 * choices);
+        }
+        let lin =
+            crate::learn::hvil::lstm_input_dim(h.num_actions(), schema.observation_dim()) as u64;
+        let lstm_params = 2 * lstm(lin, lh);
+        Footprint {
+            params: php_params + lstm_params,
+            // Both directions: input, four gates, cell and hidden state; and every procedure's
+            // decision at a step (a step's stack is at most that deep).
+            per_step: 2 * (lin + 6 * lh) + php_acts,
+            widest: if php_params >= lstm_params {
+                "php_hidden"
+            } else {
+                "lstm_hidden"
+            },
+        }
+    }
+
+    pub fn bc_lstm(c: &BcLstmConfig, schema: &Schema) -> Footprint {
+        let (hd, m, layers) = (c.hidden as u64, c.mlp as u64, c.layers as u64);
+        let na = schema.num_actions() as u64 + 1;
+        let input = crate::learn::baselines::bc_lstm::lstm_input_dim(
+            schema.task_dim(),
+            schema.observation_dim(),
+            schema.num_actions(),
+        ) as u64;
+        let lstm_params = lstm(m, hd) + layers.saturating_sub(1) * lstm(hd, hd);
+        let mlp_params = dense(input, m) + dense(hd, m) + dense(m, na);
+        Footprint {
+            params: lstm_params + mlp_params,
+            per_step: input + 2 * m + layers * 6 * hd + 2 * m + 2 * na,
+            widest: if lstm_params >= mlp_params {
+                "hidden"
+            } else {
+                "mlp"
+            },
+        }
+    }
+
+    pub fn bc_mlp(c: &BcMlpConfig, schema: &Schema) -> Footprint {
+        let hd = c.hidden as u64;
+        let input = (schema.task_dim() + schema.observation_dim()) as u64;
+        let na = schema.num_actions() as u64 + 1;
+        Footprint {
+            params: dense(input, hd) + dense(hd, hd) + dense(hd, na),
+            per_step: input + 4 * hd + 2 * na,
+            widest: "hidden",
+        }
+    }
+}
+
+/// Whether the teacher's labels of a dataset fit a job's hierarchy and schema: feedback given
+/// on a policy of another hierarchy names procedures and callees this one does not have. The
+/// same test as HVIL's learner makes (`hvil::HvilAlgorithm::learner`), made at submit.
+/// `Err` holds the index of the first labelled rollout that does not fit.
+pub fn check_labelled(
+    hierarchy: &crate::domain::Hierarchy,
+    schema: &crate::domain::Schema,
+    labelled: &[super::feedback::LabelledRollout],
+) -> Result<(), usize> {
+    let od = schema.observation_dim();
+    for (i, l) in labelled.iter().enumerate() {
+        for (obs, frame, choice) in l.examples() {
+            let fits = frame.proc < hierarchy.procedures().len() && {
+                let p = hierarchy.procedure(frame.proc);
+                frame.arg.len() == p.arg_dim
+                    && frame.last.is_none_or(|c| c < p.callees.len())
+                    && choice.index() < p.num_choices()
+                    && obs.len() == od
+            };
+            if !fits {
+                return Err(i);
+            }
+        }
+    }
+    Ok(())
+}
+
 impl TrainConfig {
+    /// The largest learning rate (Adam's step size: past 1 a step moves every weight by about
+    /// the rate, and training diverges).
+    pub const MAX_LEARNING_RATE: f64 = 1.0;
+    /// The training loop ranks restarts on its objective over all traces in chunks of this
+    /// many (the activations of a chunk are alive at once, as a batch's are).
+    pub const OBJECTIVE_CHUNK: usize = 8;
+    /// Bytes a training process uses before it trains (runtime, threads, connections).
+    pub const BASE_MEMORY: u64 = 128 << 20;
+    /// Copies of the parameters a run holds besides the per-thread gradients: weights,
+    /// gradient, Adam's two moments, the best model kept, a checkpoint being written.
+    pub const PARAM_COPIES: u64 = 6;
+    /// Bytes per activation float of a trace step, counted once per step of the batch and
+    /// once per step of the objective's chunk: the value, its gradient and the temporaries of
+    /// the passes. Measured on bc-lstm (peak RSS of its worker process, 10,000- and
+    /// 20,000-step traces, batches of 1 and 4: 9.7 KB per batch step and 16.6 KB per step of
+    /// the longest trace, for 1,803 floats per step), rounded up: see the README,
+    /// "Reliability".
+    pub const BYTES_PER_ACTIVATION: u64 = 8;
+    /// Bytes per observation float of a loaded trace (stored packed and decoded).
+    pub const BYTES_PER_TRACE_VALUE: u64 = 12;
+
+    /// The estimate of the peak memory of training this configuration on traces of these
+    /// lengths, refused past `limit` bytes; `Ok` holds the estimate.
+    pub fn check_memory(
+        &self,
+        algorithm: Algorithm,
+        schema: &crate::domain::Schema,
+        hierarchy: Option<&crate::domain::Hierarchy>,
+        lengths: &TraceLengths,
+        limit: u64,
+    ) -> Result<u64, MemoryRefusal> {
+        let model = self.model.as_ref();
+        let f = algorithm
+            .module()
+            .footprint(model, schema, hierarchy)
+            .map_err(|e| MemoryRefusal::Config(e.under("/model")))?;
+        let longest = lengths.longest.first().copied().unwrap_or(0);
+        // A batch draws with replacement: the longest trace may fill it. The objective's
+        // chunk of the longest traces comes on top (measured: it is not freed before).
+        let batch_rows = self.batch_size as u64 * longest;
+        let chunk_rows: u64 = lengths.longest.iter().take(Self::OBJECTIVE_CHUNK).sum();
+        let rows = batch_rows.saturating_add(chunk_rows);
+        let params = 4 * f.params * (Self::PARAM_COPIES + self.threads as u64);
+        let per_row = f.per_step * Self::BYTES_PER_ACTIVATION;
+        let data = lengths.total
+            * (schema.observation_dim() + schema.task_dim() + 2) as u64
+            * Self::BYTES_PER_TRACE_VALUE;
+        let fixed = Self::BASE_MEMORY + params + data;
+        let need = fixed.saturating_add(rows.saturating_mul(per_row));
+        if need <= limit {
+            return Ok(need);
+        }
+        let mib = |b: u64| b.div_ceil(1 << 20);
+        let what = format!(
+            "training needs about {} MiB ({} MiB of parameters and optimizer state, {} MiB of              activations for {rows} trace steps at once, {} MiB of loaded traces), past the              worker memory limit of {} MiB",
+            mib(need),
+            mib(params),
+            mib(rows.saturating_mul(per_row)),
+            mib(data),
+            mib(limit)
+        );
+        // What to change: the model when its parameters alone do not fit, else the batch
+        // when a smaller one fits, else the traces are too long for this model.
+        if Self::BASE_MEMORY + params + data > limit || per_row == 0 {
+            return Err(MemoryRefusal::Config(FieldError::new(
+                format!("/model/{}", f.widest),
+                format!("{what}: use a smaller model"),
+            )));
+        }
+        let fits = (limit - fixed) / per_row;
+        if fits >= longest + chunk_rows && self.batch_size > 1 {
+            let batch = ((fits - chunk_rows) / longest.max(1)).max(1);
+            return Err(MemoryRefusal::Config(FieldError::new(
+                "/batch_size",
+                format!("{what}: at most {batch} fits"),
+            )));
+        }
+        Err(MemoryRefusal::Dataset(format!(
+            "{what}: its longest trace has {longest} steps; use a smaller model or shorter traces"
+        )))
+    }
+
     /// The one validation of a training configuration: the trainer's limits, then the
     /// algorithm's own model configuration. Pointers are relative to the configuration
     /// (`/batch_size`, `/model/php_hidden`).
@@ -137,8 +350,14 @@ impl TrainConfig {
         if self.checkpoint_every < 1 {
             return bad("checkpoint_every", "must be at least 1".into());
         }
-        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
-            return bad("learning_rate", "must be a positive number".into());
+        if !(self.learning_rate > 0.0 && self.learning_rate <= Self::MAX_LEARNING_RATE) {
+            return bad(
+                "learning_rate",
+                format!(
+                    "must be a positive number at most {}",
+                    Self::MAX_LEARNING_RATE
+                ),
+            );
         }
         if !(self.weight_decay.is_finite() && self.weight_decay >= 0.0) {
             return bad("weight_decay", "must be zero or positive".into());
@@ -205,10 +424,13 @@ mod tests {
         assert_eq!(at(c(|c| c.threads = 65), hvil), "/threads");
         assert_eq!(at(c(|c| c.restarts = 0), hvil), "/restarts");
         assert_eq!(at(c(|c| c.max_traces = Some(0)), hvil), "/max_traces");
-        assert_eq!(
-            at(c(|c| c.learning_rate = f64::NAN), hvil),
-            "/learning_rate"
-        );
+        for lr in [f64::NAN, f64::INFINITY, 0.0, -1e-3, 1.5, 1e300] {
+            let config = TrainConfig {
+                learning_rate: lr,
+                ..base()
+            };
+            assert_eq!(at(config, hvil), "/learning_rate", "{lr}");
+        }
         let model = |m| TrainConfig {
             model: Some(m),
             ..base()

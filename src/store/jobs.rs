@@ -347,6 +347,49 @@ pub async fn fail_attempt<'e, E: Executor<'e, Database = Any>>(
     Ok(row.map(|r| r.get::<String, _>(0) == "queued"))
 }
 
+/// The steps of the `longest` longest traces among the first `max_traces` of a dataset (the
+/// ones a job loads), longest first, and the steps of all of those.
+pub async fn trace_lengths(
+    pool: &sqlx::Pool<Any>,
+    dataset_id: i64,
+    longest: i64,
+    max_traces: i64,
+) -> sqlx::Result<crate::learn::TraceLengths> {
+    let loaded = "SELECT steps FROM traces WHERE dataset_id = $1 ORDER BY id LIMIT $2";
+    let rows = sqlx::query(&format!(
+        "SELECT CAST(steps AS BIGINT) FROM ({loaded}) t ORDER BY steps DESC LIMIT $3"
+    ))
+    .bind(dataset_id)
+    .bind(max_traces)
+    .bind(longest)
+    .fetch_all(pool)
+    .await?;
+    let total: i64 = sqlx::query_scalar(&format!(
+        "SELECT CAST(coalesce(sum(steps), 0) AS BIGINT) FROM ({loaded}) t"
+    ))
+    .bind(dataset_id)
+    .bind(max_traces)
+    .fetch_one(pool)
+    .await?;
+    Ok(crate::learn::TraceLengths {
+        longest: rows.iter().map(|r| r.get::<i64, _>(0) as u64).collect(),
+        total: total as u64,
+    })
+}
+
+/// `(id, attempt)` of the jobs running under `worker_id`.
+pub async fn running_on<'e, E: Executor<'e, Database = Any>>(
+    ex: E,
+    worker_id: &str,
+) -> sqlx::Result<Vec<(i64, i64)>> {
+    let rows =
+        sqlx::query("SELECT id, attempt FROM jobs WHERE status = 'running' AND worker_id = $1")
+            .bind(worker_id)
+            .fetch_all(ex)
+            .await?;
+    Ok(rows.iter().map(|r| (r.get(0), r.get(1))).collect())
+}
+
 /// Hands a running job back to the queue (graceful shutdown), fenced: no failure is counted
 /// and no backoff applies; the checkpoint stays. False if the fence failed.
 pub async fn release<'e, E: Executor<'e, Database = Any>>(

@@ -25,12 +25,10 @@ enum View {
 /// `ELBO …` for HVIL (its `kl` is the negative ELBO per trace), `loss …` for the baselines.
 fn summary(algorithm: &str, p: &Progress) -> String {
     let mut parts = Vec::new();
-    if let Some(kl) = p.kl {
-        if algorithm == "hvil" {
-            parts.push(format!("ELBO {:.3}", -kl));
-        } else {
-            parts.push(format!("loss {kl:.4}"));
-        }
+    match (p.kl, p.loss) {
+        (Some(kl), _) if algorithm == "hvil" => parts.push(format!("ELBO {:.3}", -kl)),
+        (_, Some(loss)) => parts.push(format!("loss {loss:.4}")),
+        _ => {}
     }
     if let Some(v) = p.validation_exact_match {
         parts.push(format!("val exact match {v:.2}"));
@@ -170,7 +168,7 @@ pub async fn watch(client: &Client, id: i64) -> anyhow::Result<()> {
 /// the stream can fall back from the live progress to the last one stored, a little older.)
 fn newer(p: &Progress, newest: &mut u64) -> bool {
     let step = p.step as u64;
-    if p.kl.is_none() || step <= *newest {
+    if (p.kl.is_none() && p.loss.is_none()) || step <= *newest {
         return false;
     }
     *newest = step;

@@ -256,7 +256,9 @@ function saveCurve(id, c, now = Date.now()) {
 
 /** Records one progress report of `job` (a report repeats the last validation score). */
 function addPoint(id, p, job) {
-  if (!p || !(p.step > 0) || p.kl === null || p.kl === undefined) return;
+  // HVIL's curve is its KL (the negative ELBO); the baselines have none: their loss.
+  const y = (p && p.kl !== null && p.kl !== undefined) ? p.kl : (p && p.loss);
+  if (!p || !(p.step > 0) || y === null || y === undefined) return;
   const c = curveOf(id);
   if (c.attempt !== undefined && job.attempt > c.attempt) {
     // A new attempt resumes from a checkpoint and redoes the steps after it.
@@ -267,7 +269,7 @@ function addPoint(id, p, job) {
   const last = c.loss[c.loss.length - 1];
   // An older report (a listing read before the last event) adds nothing.
   if (last && last[0] >= p.step) return;
-  c.loss.push([p.step, p.kl]);
+  c.loss.push([p.step, y]);
   if (p.validation_exact_match !== null && p.validation_exact_match !== undefined) {
     const every = (job.config && job.config.eval_every) || 1;
     const lastVal = c.val[c.val.length - 1];
@@ -457,7 +459,7 @@ function renderJobs() {
     h("td", {}, h("div", { class: "progress" },
       h("div", { class: "bar" }, fill),
       h("span", { class: "bar-text", text: `${fmtInt(p.step)} / ${fmtInt(p.total_steps)}` }))),
-    h("td", { class: "num", text: fmtNum(p.kl) }),
+    h("td", { class: "num", text: fmtNum(p.kl ?? p.loss) }),
     h("td", { class: "num", text: fmtPct(p.validation_exact_match) }),
     h("td", { class: "num", text: live ? fmtNum(p.traces_per_second) : "–" }),
     h("td", { class: "num", text: live ? fmtDuration(p.eta_seconds) : "–" }),
@@ -583,7 +585,7 @@ function renderPolicies() {
       h("td", { text: datasetName(p.dataset_id), class: "name" }),
       h("td", { class: "num val", text: fmtPct(m.validation_exact_match) }),
       h("td", { class: "num", text: fmtInt(m.steps) }),
-      h("td", { class: "num", text: fmtNum(m.final_kl) }),
+      h("td", { class: "num", text: fmtNum(m.final_kl ?? m.final_loss) }),
       h("td", { text: (m.stop_reason || "–").replace(/_/g, " ") }),
       h("td", { class: "num", text: fmtDuration(m.seconds) }),
       h("td", {}, envOf(p)

@@ -9,7 +9,8 @@ use serde::{Deserialize, Serialize};
 use super::{cross_entropy_sum, greedy, target, BcModel};
 use crate::domain::{ActionId, FieldError, Schema, Trace};
 use crate::learn::algorithm::{
-    at_least_one, parse_model, AlgorithmModule, Learner, LearnerInput, ModelInput, ServedModel,
+    at_least_one, at_most, parse_model, AlgorithmModule, Footprint, Learner, LearnerInput,
+    ModelInput, ServedModel, MAX_LAYERS, MAX_WIDTH,
 };
 use crate::learn::api::{RolloutState, StepResult, MAX_ROLLOUT_STEPS};
 use crate::learn::kernels::Seq;
@@ -199,7 +200,23 @@ impl AlgorithmModule for BcLstmAlgorithm {
         model: Option<&serde_json::Value>,
     ) -> std::result::Result<(), FieldError> {
         let c: BcLstmConfig = parse_model(model)?;
-        at_least_one(&[("hidden", c.hidden), ("layers", c.layers), ("mlp", c.mlp)])
+        at_least_one(&[("hidden", c.hidden), ("layers", c.layers), ("mlp", c.mlp)])?;
+        at_most(&[
+            ("hidden", c.hidden, MAX_WIDTH),
+            ("layers", c.layers, MAX_LAYERS),
+            ("mlp", c.mlp, MAX_WIDTH),
+        ])
+    }
+    fn footprint(
+        &self,
+        model: Option<&serde_json::Value>,
+        schema: &Schema,
+        _: Option<&crate::domain::Hierarchy>,
+    ) -> std::result::Result<Footprint, FieldError> {
+        Ok(crate::learn::registry::footprint::bc_lstm(
+            &parse_model(model)?,
+            schema,
+        ))
     }
     fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>> {
         super::learner::<BcLstm>(input)

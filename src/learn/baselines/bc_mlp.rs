@@ -8,7 +8,8 @@ use serde::{Deserialize, Serialize};
 use super::{cross_entropy_sum, greedy, target, BcModel};
 use crate::domain::{FieldError, Schema, Trace};
 use crate::learn::algorithm::{
-    at_least_one, parse_model, AlgorithmModule, Learner, LearnerInput, ModelInput, ServedModel,
+    at_least_one, at_most, parse_model, AlgorithmModule, Footprint, Learner, LearnerInput,
+    ModelInput, ServedModel, MAX_WIDTH,
 };
 use crate::learn::api::{RolloutState, StepResult, MAX_ROLLOUT_STEPS};
 use crate::learn::lstm::{CpuDense, Dense};
@@ -115,7 +116,19 @@ impl AlgorithmModule for BcMlpAlgorithm {
         model: Option<&serde_json::Value>,
     ) -> std::result::Result<(), FieldError> {
         let c: BcMlpConfig = parse_model(model)?;
-        at_least_one(&[("hidden", c.hidden)])
+        at_least_one(&[("hidden", c.hidden)])?;
+        at_most(&[("hidden", c.hidden, MAX_WIDTH)])
+    }
+    fn footprint(
+        &self,
+        model: Option<&serde_json::Value>,
+        schema: &Schema,
+        _: Option<&crate::domain::Hierarchy>,
+    ) -> std::result::Result<Footprint, FieldError> {
+        Ok(crate::learn::registry::footprint::bc_mlp(
+            &parse_model(model)?,
+            schema,
+        ))
     }
     fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>> {
         super::learner::<BcMlp>(input)

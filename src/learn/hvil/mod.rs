@@ -35,8 +35,8 @@ pub use model::*;
 pub use sampling::*;
 
 use super::algorithm::{
-    at_least_one, parse_model, AlgorithmModule, Learner, LearnerInput, LossOut, ModelInput,
-    ServedModel,
+    at_least_one, at_most, parse_model, AlgorithmModule, Footprint, Learner, LearnerInput, LossOut,
+    ModelInput, ServedModel, MAX_WIDTH,
 };
 use super::params::Params;
 use crate::domain::{FieldError, Trace};
@@ -57,7 +57,26 @@ impl AlgorithmModule for HvilAlgorithm {
     }
     fn check_model(&self, model: Option<&serde_json::Value>) -> Result<(), FieldError> {
         let c: HvilConfig = parse_model(model)?;
-        at_least_one(&[("php_hidden", c.php_hidden), ("lstm_hidden", c.lstm_hidden)])
+        at_least_one(&[("php_hidden", c.php_hidden), ("lstm_hidden", c.lstm_hidden)])?;
+        at_most(&[
+            ("php_hidden", c.php_hidden, MAX_WIDTH),
+            ("lstm_hidden", c.lstm_hidden, MAX_WIDTH),
+        ])
+    }
+    fn footprint(
+        &self,
+        model: Option<&serde_json::Value>,
+        schema: &crate::domain::Schema,
+        hierarchy: Option<&crate::domain::Hierarchy>,
+    ) -> Result<Footprint, FieldError> {
+        Ok(super::registry::footprint::hvil(
+            &parse_model(model)?,
+            schema,
+            hierarchy,
+        ))
+    }
+    fn reports_kl(&self) -> bool {
+        true
     }
     fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>> {
         let LearnerInput {

@@ -250,6 +250,7 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
         None => None,
     };
     let total_steps = c.steps * c.restarts;
+    let reports_kl = req.algorithm.module().reports_kl();
     let mut resume = match req.resume {
         Some(ckpt) => Some(read_checkpoint(ckpt)?),
         None => None,
@@ -355,7 +356,7 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
                 step: global,
                 total_steps,
                 loss,
-                kl,
+                kl: reports_kl.then_some(kl),
                 validation_exact_match: st.last_validation,
                 best_validation_exact_match: best_validation,
                 traces_per_second: rate,
@@ -425,7 +426,7 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
             validation_exact_match: chosen.validation,
             best_step: chosen.best_step,
             final_loss: loss,
-            final_kl: kl,
+            final_kl: reports_kl.then_some(kl),
             seconds,
             traces_per_second: (steps_done - start_step) as f64 / seconds.max(1e-9),
         },
