@@ -75,6 +75,9 @@ fn a_conv_model_learns_which_quadrant_a_bright_pixel_is_in() {
         steps: 3_000,
         seed: 1,
         batch_size: 8,
+        // One block keeps a 5×5 map of where the pixel is (the authors' two blocks pool a
+        // 12×12 image down to one cell).
+        model: Some(json!({"conv": {"blocks": [16], "dense": 64}})),
         ..TrainConfig::default()
     };
     let r = learn::train(

@@ -33,7 +33,7 @@ pub struct BenchTrainArgs {
     pub threads: Vec<usize>,
     /// Measure only the convolutional policy network, on random images of this shape
     /// (`C,H,W`) and 4 actions, instead of the environment's.
-    #[arg(long, value_delimiter = ',', num_args = 3)]
+    #[arg(long, value_delimiter = ',', value_name = "C,H,W")]
     pub image: Option<Vec<usize>>,
     /// Batch size of the convolutional network's measurement.
     #[arg(long, default_value_t = 32)]
