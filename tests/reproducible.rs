@@ -1,5 +1,11 @@
 //! The proof that a restructuring changed no arithmetic: every algorithm, trained from a fixed
 //! seed, gives weights whose sha256 was recorded before the restructuring.
+//!
+//! The bytes depend on the CPU as well as on the code: the matrix kernels under candle pick
+//! their instruction set at run time, and an AVX-512 machine sums in another order than an
+//! AVX2-only one. Each case therefore lists the hash recorded on each kind of machine the
+//! project has run on (AVX2 first, then AVX-512, both from commit 3c3c799); a change of
+//! arithmetic moves the hash on every machine, so it fails wherever the suite runs.
 
 use sha2::{Digest, Sha256};
 
@@ -51,6 +57,14 @@ fn weights(algorithm: Algorithm, config: &TrainConfig) -> String {
     sha256(&finished(run(algorithm, config, &[], None, &mut NoObserver)).weights)
 }
 
+/// `actual` is one of the hashes recorded for this case (one per kind of machine).
+fn assert_recorded(actual: &str, recorded: &[&str]) {
+    assert!(
+        recorded.contains(&actual),
+        "sha256 {actual} is none of the recorded {recorded:?}"
+    );
+}
+
 fn config(steps: usize) -> TrainConfig {
     TrainConfig {
         steps,
@@ -61,25 +75,31 @@ fn config(steps: usize) -> TrainConfig {
 
 #[test]
 fn hvil_trained_from_a_fixed_seed_gives_the_recorded_weights() {
-    assert_eq!(
-        weights(Algorithm::Hvil, &config(200)),
-        "4643165ec9da852b05175e5617c23fb7e38b92c64ebe5f5b4cde34250cb04035"
+    assert_recorded(
+        &weights(Algorithm::Hvil, &config(200)),
+        &[
+            "4643165ec9da852b05175e5617c23fb7e38b92c64ebe5f5b4cde34250cb04035",
+            "526f0f32e81262270d6b04284923cb682239bdeadd739f567f0496e9fb268160",
+        ],
     );
 }
 
 #[test]
 fn bc_lstm_trained_from_a_fixed_seed_gives_the_recorded_weights() {
-    assert_eq!(
-        weights(Algorithm::BcLstm, &config(300)),
-        "fdd2f7c0db66a5bda3a345695c27735d275ef7756009673c97af4d3abf1b2e84"
+    assert_recorded(
+        &weights(Algorithm::BcLstm, &config(300)),
+        &[
+            "fdd2f7c0db66a5bda3a345695c27735d275ef7756009673c97af4d3abf1b2e84",
+            "74bc92a35908d85d0768bdbf7e734c63cb4ac206ec1e851d77ee3af1cc048650",
+        ],
     );
 }
 
 #[test]
 fn bc_mlp_trained_from_a_fixed_seed_gives_the_recorded_weights() {
-    assert_eq!(
-        weights(Algorithm::BcMlp, &config(300)),
-        "4b91825dfc6973c7070967e73636b34dab0a33a58263691428a2eb625ab33b51"
+    assert_recorded(
+        &weights(Algorithm::BcMlp, &config(300)),
+        &["4b91825dfc6973c7070967e73636b34dab0a33a58263691428a2eb625ab33b51"],
     );
 }
 
@@ -94,9 +114,9 @@ fn restarts_validation_and_two_threads_give_the_recorded_weights() {
         model: Some(serde_json::json!({"php_hidden": 8, "lstm_hidden": 16})),
         ..config(120)
     };
-    assert_eq!(
-        weights(Algorithm::Hvil, &c),
-        "9397448989f4728ea850e8785f55ffa5964942dcd1b25fbff712ed17cbba7c67"
+    assert_recorded(
+        &weights(Algorithm::Hvil, &c),
+        &["9397448989f4728ea850e8785f55ffa5964942dcd1b25fbff712ed17cbba7c67"],
     );
 }
 
@@ -142,9 +162,12 @@ fn a_checkpoint_and_a_labelled_warm_retrain_give_the_recorded_bytes() {
     meta.sort();
     let mut bytes = params::to_safetensors(&tensors, None).unwrap();
     bytes.extend(format!("{meta:?}").into_bytes());
-    assert_eq!(
-        sha256(&bytes),
-        "716735d129f990b0d08cd2f510e7b756f15a6cbb83a4261baf0633fd1a7c9575"
+    assert_recorded(
+        &sha256(&bytes),
+        &[
+            "716735d129f990b0d08cd2f510e7b756f15a6cbb83a4261baf0633fd1a7c9575",
+            "d432ba1263f00bcaf157cd78f208b8f7b3563ea25fa87b8251690d4890ad42f4",
+        ],
     );
 
     let first = finished(run(
@@ -168,8 +191,11 @@ fn a_checkpoint_and_a_labelled_warm_retrain_give_the_recorded_bytes() {
         Some(&first),
         &mut NoObserver,
     ));
-    assert_eq!(
-        sha256(&again.weights),
-        "4cb7950f867b3559df30c7a520510032881ec53ab8f7f427948b72f52d1d413a"
+    assert_recorded(
+        &sha256(&again.weights),
+        &[
+            "4cb7950f867b3559df30c7a520510032881ec53ab8f7f427948b72f52d1d413a",
+            "26847f6d6a33336cb34bcda378e33686c2cae55326c9639059dcfc6914090323",
+        ],
     );
 }
