@@ -61,7 +61,7 @@ fn parse_create(body: Value) -> ApiResult<(String, Schema)> {
         }
         None => {
             let spec: SchemaSpec =
-                serde_path_to_error::deserialize(super::extract::strict::Strict(Value::Object(o)))
+                serde_path_to_error::deserialize(super::strict::Strict(Value::Object(o)))
                     .map_err(|e| ApiError::invalid(pointer_of(e.path()), e.inner().to_string()))?;
             Schema::try_from(spec)?
         }

@@ -301,7 +301,7 @@ pub fn clip_echoes(detail: String) -> String {
 pub use crate::domain::pointer_of;
 
 /// Deserializes one JSON document strictly: objects where `T` has structs (never their
-/// sequence form, see [`super::extract::strict`]) and nothing after the value but whitespace.
+/// sequence form, see [`super::strict`]) and nothing after the value but whitespace.
 /// Syntax errors (trailing text included) are 400, type errors 422 at the field.
 pub fn parse_json<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> ApiResult<T> {
     decode(bytes).map_err(|(e, pointer)| json_error(&e, pointer))
@@ -313,11 +313,11 @@ pub fn decode<T: serde::de::DeserializeOwned>(
     bytes: &[u8],
 ) -> Result<T, (serde_json::Error, String)> {
     let mut de = serde_json::Deserializer::from_slice(bytes);
-    let value = serde_path_to_error::deserialize::<_, T>(super::extract::strict::Strict(&mut de))
-        .map_err(|e| {
-        let pointer = pointer_of(e.path());
-        (e.into_inner(), pointer)
-    })?;
+    let value =
+        serde_path_to_error::deserialize::<_, T>(super::strict::Strict(&mut de)).map_err(|e| {
+            let pointer = pointer_of(e.path());
+            (e.into_inner(), pointer)
+        })?;
     de.end().map_err(|e| (e, String::new()))?;
     Ok(value)
 }

@@ -17,6 +17,7 @@ pub mod policies;
 pub mod request_id;
 pub mod server;
 pub mod sessions;
+pub mod strict;
 pub mod tokens;
 pub mod traces;
 

@@ -12,6 +12,7 @@ use candle_nn::VarBuilder;
 use serde::{de::DeserializeOwned, Serialize};
 
 use super::api::{RolloutState, StepResult};
+use super::conv::ConvConfig;
 use super::feedback::LabelledRollout;
 use super::params::Params;
 use crate::domain::{FieldError, Hierarchy, HierarchySpec, Schema, Trace};
@@ -171,6 +172,30 @@ pub struct Footprint {
     pub per_step: u64,
     /// The model field the parameters grow with most (`"php_hidden"`), for the error pointer.
     pub widest: &'static str,
+}
+
+impl Footprint {
+    /// Parameters of a dense layer `i → o`: weights and bias.
+    pub fn dense(i: u64, o: u64) -> u64 {
+        i * o + o
+    }
+    /// Parameters of an LSTM layer `i → h`: four gates over input and state.
+    pub fn lstm(i: u64, h: u64) -> u64 {
+        4 * h * (i + h + 1)
+    }
+    /// What observations cost before the model proper: `(encoder parameters, encoder
+    /// activations per step, observation width downstream)` for `encoders` convolutional
+    /// encoders of `conv` when the schema's observations are images, else nothing and the
+    /// flat vector's width.
+    pub fn observations(conv: &ConvConfig, schema: &Schema, encoders: u64) -> (u64, u64, u64) {
+        match schema.observation_shape() {
+            Some(shape) => {
+                let (params, acts, width) = conv.footprint(shape);
+                (encoders * params, encoders * acts, width)
+            }
+            None => (0, 0, schema.observation_dim() as u64),
+        }
+    }
 }
 
 /// The widest layer a model may have.

@@ -71,6 +71,36 @@ impl ConvConfig {
     pub const MAX_DENSE: usize = 4_096;
 
     /// Checks the sizes; pointers are relative to the `conv` object.
+    /// The encoder's size on images of `shape` (the geometry of [`ConvEncoder::new`]), for a
+    /// job's memory estimate: its parameters, the floats an image keeps for the backward pass
+    /// (im2col columns, each convolution's output before and after the ReLU, the pooled maps,
+    /// the dense layer's), and the width of the embedding.
+    pub fn footprint(&self, shape: ObservationShape) -> (u64, u64, u64) {
+        let [c0, h0, w0] = shape;
+        let (mut ch, mut h, mut w) = (c0 as u64, h0 as u64, w0 as u64);
+        let k = self.kernel as u64;
+        let dense = |i: u64, o: u64| i * o + o;
+        let (mut params, mut acts) = (0u64, 0u64);
+        for &out in &self.blocks {
+            let out = out as u64;
+            for same in [true, false] {
+                let pad = |d: u64| if same || d < k { k / 2 } else { 0 };
+                let (ho, wo) = (h + 2 * pad(h) + 1 - k, w + 2 * pad(w) + 1 - k);
+                let cols = k * k * ch;
+                params += dense(cols, out);
+                acts += ho * wo * (cols + 2 * out);
+                (h, w, ch) = (ho, wo, out);
+            }
+            let (ho, wo) = (h / h.min(2), w / w.min(2));
+            acts += ho * wo * ch;
+            (h, w) = (ho, wo);
+        }
+        let width = self.dense as u64;
+        params += dense(h * w * ch, width);
+        acts += 2 * width;
+        (params, acts, width)
+    }
+
     pub fn check(&self) -> std::result::Result<(), FieldError> {
         if self.blocks.len() > Self::MAX_BLOCKS {
             return Err(FieldError::new(

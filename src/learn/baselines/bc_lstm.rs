@@ -240,10 +240,7 @@ impl AlgorithmModule for BcLstmAlgorithm {
         schema: &Schema,
         _: Option<&crate::domain::Hierarchy>,
     ) -> std::result::Result<Footprint, FieldError> {
-        Ok(crate::learn::registry::footprint::bc_lstm(
-            &parse_model(model)?,
-            schema,
-        ))
+        Ok(footprint(&parse_model(model)?, schema))
     }
     fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>> {
         super::learner::<BcLstm>(input)
@@ -352,5 +349,30 @@ impl ServedModel for ServedBcLstm {
             done: *done,
             stack: Vec::new(),
         })
+    }
+}
+
+/// What a bc-lstm model of `c` holds while it trains on `schema` (the memory estimate of
+/// a job, [`crate::learn::TrainConfig::check_memory`]).
+fn footprint(c: &BcLstmConfig, schema: &Schema) -> Footprint {
+    let (hd, m, layers) = (c.hidden as u64, c.mlp as u64, c.layers as u64);
+    let na = schema.num_actions() as u64 + 1;
+    let (enc_params, enc_acts, od) = Footprint::observations(&c.conv, schema, 1);
+    let input = crate::learn::baselines::bc_lstm::lstm_input_dim(
+        schema.task_dim(),
+        od as usize,
+        schema.num_actions(),
+    ) as u64;
+    let lstm_params = Footprint::lstm(m, hd) + layers.saturating_sub(1) * Footprint::lstm(hd, hd);
+    let mlp_params =
+        Footprint::dense(input, m) + Footprint::dense(hd, m) + Footprint::dense(m, na) + enc_params;
+    Footprint {
+        params: lstm_params + mlp_params,
+        per_step: input + 2 * m + layers * 6 * hd + 2 * m + 2 * na + enc_acts,
+        widest: if lstm_params >= mlp_params {
+            "hidden"
+        } else {
+            "mlp"
+        },
     }
 }

@@ -150,10 +150,7 @@ impl AlgorithmModule for BcMlpAlgorithm {
         schema: &Schema,
         _: Option<&crate::domain::Hierarchy>,
     ) -> std::result::Result<Footprint, FieldError> {
-        Ok(crate::learn::registry::footprint::bc_mlp(
-            &parse_model(model)?,
-            schema,
-        ))
+        Ok(footprint(&parse_model(model)?, schema))
     }
     fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>> {
         super::learner::<BcMlp>(input)
@@ -233,5 +230,22 @@ impl ServedModel for ServedBcMlp {
             done: *done,
             stack: Vec::new(),
         })
+    }
+}
+
+/// What a bc-mlp model of `c` holds while it trains on `schema` (the memory estimate of
+/// a job, [`crate::learn::TrainConfig::check_memory`]).
+fn footprint(c: &BcMlpConfig, schema: &Schema) -> Footprint {
+    let hd = c.hidden as u64;
+    let (enc_params, enc_acts, od) = Footprint::observations(&c.conv, schema, 1);
+    let input = schema.task_dim() as u64 + od;
+    let na = schema.num_actions() as u64 + 1;
+    Footprint {
+        params: enc_params
+            + Footprint::dense(input, hd)
+            + Footprint::dense(hd, hd)
+            + Footprint::dense(hd, na),
+        per_step: input + 4 * hd + 2 * na + enc_acts,
+        widest: "hidden",
     }
 }

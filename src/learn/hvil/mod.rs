@@ -39,7 +39,7 @@ use super::algorithm::{
     ModelInput, ServedModel, MAX_WIDTH,
 };
 use super::params::Params;
-use crate::domain::{FieldError, Trace};
+use crate::domain::{FieldError, Hierarchy, Schema, Trace};
 use crate::policy::executor::Choice;
 
 /// The HVIL algorithm (`"hvil"`): needs a hierarchy, learns from labels.
@@ -70,11 +70,7 @@ impl AlgorithmModule for HvilAlgorithm {
         schema: &crate::domain::Schema,
         hierarchy: Option<&crate::domain::Hierarchy>,
     ) -> Result<Footprint, FieldError> {
-        Ok(super::registry::footprint::hvil(
-            &parse_model(model)?,
-            schema,
-            hierarchy,
-        ))
+        Ok(footprint(&parse_model(model)?, schema, hierarchy))
     }
     fn reports_kl(&self) -> bool {
         true
@@ -247,5 +243,50 @@ impl Learner for HvilLearner<'_> {
                 .transpose()?;
         }
         Ok(())
+    }
+}
+
+/// What an HVIL model of `c` holds while it trains on `schema` (the memory estimate of
+/// a job, [`crate::learn::TrainConfig::check_memory`]).
+fn footprint(c: &HvilConfig, schema: &Schema, hierarchy: Option<&Hierarchy>) -> Footprint {
+    let (ph, lh) = (c.php_hidden as u64, c.lstm_hidden as u64);
+    let Some(h) = hierarchy else {
+        return Footprint {
+            params: 0,
+            per_step: 0,
+            widest: "php_hidden",
+        };
+    };
+    // The generator's encoder (one shared, or one per procedure) and the posterior's.
+    let generators = if c.shared_encoder {
+        1
+    } else {
+        h.procedures().len() as u64
+    };
+    let (enc_params, enc_acts, od) = Footprint::observations(&c.conv, schema, generators + 1);
+    let mut php_params = 0;
+    let mut php_acts = 0;
+    for (k, p) in h.procedures().iter().enumerate() {
+        let f = crate::policy::executor::frame_feature_dim(h, k) as u64;
+        let choices = p.num_choices() as u64;
+        // The generator reads the observation, the posterior the LSTM context.
+        php_params += Footprint::dense(f + od, ph)
+            + Footprint::dense(f + 2 * lh, ph)
+            + 2 * Footprint::dense(ph, choices);
+        // Per decision: inputs, hidden before and after the ReLU, logits, in p and q.
+        php_acts += 2 * (f + od + 2 * lh + 2 * ph + 2 * choices);
+    }
+    let lin = crate::learn::hvil::lstm_input_dim(h.num_actions(), od as usize) as u64;
+    let lstm_params = 2 * Footprint::lstm(lin, lh);
+    Footprint {
+        params: php_params + lstm_params + enc_params,
+        // Both directions: input, four gates, cell and hidden state; and every procedure's
+        // decision at a step (a step's stack is at most that deep).
+        per_step: 2 * (lin + 6 * lh) + php_acts + enc_acts,
+        widest: if php_params >= lstm_params {
+            "php_hidden"
+        } else {
+            "lstm_hidden"
+        },
     }
 }

@@ -51,7 +51,7 @@ from .types import (
     Uploaded,
 )
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # the wrapper is built on demand, for type checkers only a name here
     from .policy import Policy as _Policy
 
 JSON = Any

@@ -26,10 +26,19 @@ nothing between steps.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Protocol, Sequence
 
-if TYPE_CHECKING:
-    from .client import Client
+
+class PolicyClient(Protocol):
+    """What a :class:`Policy` asks of its client: the routes it rolls out through. A
+    :class:`~hilt_client.Client` has them; the wrapper names only this, so the client module
+    and this one do not import each other."""
+
+    def policy_config(self, *args: Any, **kwargs: Any) -> Any: ...
+    def create_session(self, *args: Any, **kwargs: Any) -> Any: ...
+    def delete_session(self, *args: Any, **kwargs: Any) -> Any: ...
+    def step(self, *args: Any, **kwargs: Any) -> Any: ...
+    def act(self, *args: Any, **kwargs: Any) -> Any: ...
 
 
 @dataclass(frozen=True)
@@ -78,7 +87,7 @@ class Policy:
             kept for feedback) or ``"act"`` (state handed back by the client at each step).
     """
 
-    def __init__(self, client: "Client", policy_id: int, *, mode: str = "session") -> None:
+    def __init__(self, client: PolicyClient, policy_id: int, *, mode: str = "session") -> None:
         if mode not in ("session", "act"):
             raise ValueError(f"mode is 'session' or 'act', not {mode!r}")
         self.client = client

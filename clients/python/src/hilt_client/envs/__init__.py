@@ -1,5 +1,2 @@
-"""Environments with their teachers, ported from hilt's built-in ones (``src/envs``)."""
-
-from .bubblesort import BubbleSortEnv, BubbleSortTeacher, BubbleSortTeaching
-
-__all__ = ["BubbleSortEnv", "BubbleSortTeacher", "BubbleSortTeaching"]
+"""Environments with their teachers, ported from hilt's built-in ones: one submodule each
+(``hilt_client.envs.bubblesort``)."""
