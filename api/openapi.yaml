@@ -36,7 +36,7 @@ info:
     wait in the listen backlog. A connection that has not sent a request's line and headers
     within `--header-read-timeout-secs` (default 30; also how long an idle keep-alive
     connection stays open) is closed. A URI past 65,534 bytes is answered 414, a request head
-    (line and headers) past about 400 KB 431, a malformed request line or header 400, all as
+    (line and headers) past 128 KiB 431, a malformed request line or header 400, all as
     problem+json. A method a path does not take is answered 405 with `Allow`, whatever the
     token (or none).
 

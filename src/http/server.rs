@@ -168,6 +168,7 @@ async fn serve(
     builder
         .timer(TokioTimer::new())
         .header_read_timeout(header_read_timeout)
+        .max_buf_size(MAX_HEAD_BYTES)
         .keep_alive(true);
     let mut connections = tokio::task::JoinSet::new();
     loop {
@@ -215,9 +216,14 @@ async fn stopped(stop: &mut watch::Receiver<bool>) {
     let _ = stop.wait_for(|v| *v).await;
 }
 
+/// The most bytes of a request's line and headers read before it is answered 431. Set rather
+/// than hyper's default (about 408 KiB), which is checked only when a read leaves the head
+/// incomplete: a head a little past it that arrives in one read is still served.
+const MAX_HEAD_BYTES: usize = 128 * 1024;
+
 /// A connection's socket, through which hyper's own answers to a request it cannot parse
 /// (400 for a malformed request line or header, 414 for a URI past 65,534 bytes, 431 for a
-/// head past its buffer of about 400 KB), which are empty, go out as problem+json like every
+/// head past [`MAX_HEAD_BYTES`]), which are empty, go out as problem+json like every
 /// other error of the API.
 struct ProblemIo<I> {
     inner: I,
@@ -253,7 +259,7 @@ fn problem_for_automatic(head: &[u8]) -> Option<Vec<u8>> {
         b"431 " => (
             StatusCode::REQUEST_HEADER_FIELDS_TOO_LARGE,
             "header-fields-too-large",
-            "the request's head exceeds the limit of about 400 KB",
+            "the request's head (line and headers) exceeds the limit of 128 KiB",
         ),
         _ => return None,
     };
