@@ -537,7 +537,8 @@ async fn a_request_that_stalls_past_the_time_limit_is_answered_503_and_frees_its
 // Retries.
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_job_whose_training_keeps_failing_is_retried_with_backoff_then_fails_with_its_reason() {
+async fn a_job_whose_worker_died_is_retried_after_the_backoff_and_a_corrupt_checkpoint_fails_it_at_once(
+) {
     let s = start_with(|c| {
         c.max_attempts = 3;
         c.retry_backoff = Duration::from_millis(300);
@@ -586,28 +587,30 @@ async fn a_job_whose_training_keeps_failing_is_retried_with_backoff_then_fails_w
     let done = s
         .wait_job(job.id, Duration::from_secs(60), is_terminal)
         .await;
+    eprintln!("{done:?}");
     assert_eq!(done.status, q::JobStatus::Failed, "{done:?}");
-    assert_eq!(done.failed_attempts, 3);
+    // The dead worker's attempt is retried after the backoff; a checkpoint that cannot be read
+    // fails every resume alike, so the attempt that reads it fails the job at once, with the
+    // reason (deterministic failures are not retried).
     let error = done.error.as_deref().unwrap();
-    assert!(error.starts_with("attempt 3: training failed"), "{error}");
+    assert!(error.starts_with("attempt 2: "), "{error}");
     assert!(error.contains("checkpoint"), "{error}");
     let attempts = done.attempts.as_deref().unwrap();
     let outcomes: Vec<&str> = attempts
         .iter()
         .map(|a| a.outcome.as_deref().unwrap())
         .collect();
-    assert_eq!(outcomes, ["retried", "retried", "failed"]);
+    assert_eq!(outcomes, ["retried", "failed"]);
     assert!(attempts[0]
         .error
         .as_deref()
         .unwrap()
         .contains("lease expired"));
     assert_eq!(attempts[1].resumed_from_step, Some(20));
-    // The waits between attempts grow: 300 ms after the first failure, 600 ms after the second.
+    // The retry waited the backoff: 300 ms after the first failure.
     let rows = q::attempts(&db.reader, job.id).await.unwrap();
     let gap = |i: usize| rows[i + 1].started_at - rows[i].ended_at.unwrap();
     assert!(gap(0) >= 300, "{rows:?}");
-    assert!(gap(1) >= 600, "{rows:?}");
     assert!(done.policy_id.is_none());
     db.close().await;
     s.stop().await;
