@@ -186,8 +186,8 @@ class Jobs(unittest.TestCase):
         seen: List[str] = []
         done = c.wait_job(job["id"], on_event=lambda ev: seen.append(ev["event"]), timeout=120)
         self.assertEqual(done["status"], "succeeded")
-        # A queued job has no stored curve yet: its status first, its end last.
-        self.assertEqual((seen[0], seen[-1]), ("status", "end"))
+        # Every stream starts with the stored curve (empty for a job still queued), ends with its end.
+        self.assertEqual((seen[0], seen[-1]), ("history", "end"))
         # Subscribed once it has ended: the stored curve, then the end.
         late = list(c.job_events(job["id"]))
         self.assertEqual([e["event"] for e in late], ["history", "end"])
