@@ -56,6 +56,22 @@ pub fn feedback(method: Method, expert: &dyn Expert, rollout: &Rollout) -> Vec<F
     }
 }
 
+/// Whether a rollout needed no correction: it passed the full inspection (hg-DAgger), or
+/// every label the teacher gave agrees with the learner's choice (flat DAgger).
+pub fn clean(method: Method, rollout: &Rollout, feedback: &[Feedback]) -> bool {
+    match method {
+        Method::HgDagger => matches!(
+            feedback.first(),
+            Some(Feedback::FullInspection { passed: true })
+        ),
+        _ => feedback.iter().all(|f| {
+            f.labels()
+                .iter()
+                .all(|l| rollout.decision(l.at).is_some_and(|d| d.choice == l.choice))
+        }),
+    }
+}
+
 /// An interactive learner between rounds: the aggregated data, the cost so far, the policy.
 #[derive(Clone)]
 pub struct Interactive {
@@ -160,17 +176,7 @@ impl Interactive {
                 for f in &fb {
                     self.cost.add_feedback(f);
                 }
-                let clean = match self.method {
-                    Method::HgDagger => {
-                        matches!(fb.first(), Some(Feedback::FullInspection { passed: true }))
-                    }
-                    _ => fb.iter().all(|f| {
-                        f.labels()
-                            .iter()
-                            .all(|l| r.decision(l.at).is_some_and(|d| d.choice == l.choice))
-                    }),
-                };
-                passed += usize::from(clean);
+                passed += usize::from(clean(self.method, &r, &fb));
                 self.labelled.extend(aggregate(&r, &fb));
             }
         }

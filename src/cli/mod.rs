@@ -5,6 +5,7 @@ mod driver;
 mod experiment;
 mod gen;
 mod interactive;
+mod remote;
 mod serve;
 mod token;
 mod worker;
@@ -52,6 +53,16 @@ pub enum Command {
     /// Roll a policy out over the session API on a local environment and score it against
     /// the teacher.
     Rollout(client::RolloutArgs),
+    /// Flat DAgger rounds against the server, the teacher a program speaking JSON lines.
+    Dagger(remote::RemoteArgs),
+    /// Hierarchically guided DAgger rounds against the server, the teacher a program
+    /// speaking JSON lines.
+    HgDagger(remote::RemoteArgs),
+    /// Hierarchical behaviour cloning rounds against the server: more demonstrations from
+    /// the teacher program each round.
+    HBc(remote::RemoteArgs),
+    /// A built-in environment's teacher answering the teacher protocol on stdin/stdout.
+    Teacher(remote::builtin::TeacherArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -91,5 +102,11 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Jobs(command) => client::exit_on_error(client::commands::jobs(command)),
         Command::Policies(args) => client::exit_on_error(client::commands::policies(args)),
         Command::Rollout(args) => client::exit_on_error(client::rollout::run(args)),
+        Command::Dagger(args) => client::exit_on_error(remote::run(driver::Method::Dagger, args)),
+        Command::HgDagger(args) => {
+            client::exit_on_error(remote::run(driver::Method::HgDagger, args))
+        }
+        Command::HBc(args) => client::exit_on_error(remote::run(driver::Method::HBc, args)),
+        Command::Teacher(args) => remote::builtin::run(args),
     }
 }

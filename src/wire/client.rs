@@ -11,8 +11,9 @@ use serde::de::DeserializeOwned;
 use serde::Serialize;
 
 use super::{
-    CreateDataset, CreateJob, CreateSession, Dataset, Job, JobEvent, Page, Policy, Problem,
-    SessionCreated, Step, StepAnswer, UploadTraces, Uploaded,
+    CreateDataset, CreateFeedback, CreateJob, CreateSession, Dataset, Evaluate, EvaluationAnswer,
+    FeedbackCreated, FeedbackSummary, Job, JobEvent, Page, Policy, Problem, SessionCreated, Step,
+    StepAnswer, Trajectory, UploadTraces, Uploaded,
 };
 
 /// A client of one server, with one bearer token.
@@ -161,6 +162,18 @@ impl Client {
             .await
     }
 
+    /// `GET /v1/datasets/{id}/traces.ndjson`: the dataset's traces, one a line.
+    pub async fn download_traces(&self, dataset: i64) -> anyhow::Result<String> {
+        self.answer(self.request(
+            Method::GET,
+            &format!("/v1/datasets/{dataset}/traces.ndjson"),
+        ))
+        .await?
+        .text()
+        .await
+        .context("reading the dataset's traces")
+    }
+
     /// `POST /v1/jobs`.
     pub async fn create_job(&self, body: &CreateJob) -> anyhow::Result<Job> {
         self.post("/v1/jobs", body).await
@@ -198,6 +211,48 @@ impl Client {
     /// `DELETE /v1/sessions/{id}`.
     pub async fn close_session(&self, session: &str) -> anyhow::Result<()> {
         self.delete(&format!("/v1/sessions/{session}")).await
+    }
+
+    /// `GET /v1/policies/{id}`.
+    pub async fn policy(&self, id: i64) -> anyhow::Result<Policy> {
+        self.get(&format!("/v1/policies/{id}")).await
+    }
+
+    /// `POST /v1/policies/{id}/evaluate`.
+    pub async fn evaluate(&self, policy: i64, body: &Evaluate) -> anyhow::Result<EvaluationAnswer> {
+        self.post(&format!("/v1/policies/{policy}/evaluate"), body)
+            .await
+    }
+
+    /// `GET /v1/sessions/{id}/trajectory`: the session's recorded rollout.
+    pub async fn trajectory(&self, session: &str) -> anyhow::Result<Trajectory> {
+        self.get(&format!("/v1/sessions/{session}/trajectory"))
+            .await
+    }
+
+    /// `POST /v1/sessions/{id}/finish`: ends a session the client cut off where it stands;
+    /// answers its trajectory.
+    pub async fn finish_session(&self, session: &str) -> anyhow::Result<Trajectory> {
+        self.post(
+            &format!("/v1/sessions/{session}/finish"),
+            &serde_json::json!({}),
+        )
+        .await
+    }
+
+    /// `POST /v1/sessions/{id}/feedback`.
+    pub async fn post_feedback(
+        &self,
+        session: &str,
+        body: &CreateFeedback,
+    ) -> anyhow::Result<FeedbackCreated> {
+        self.post(&format!("/v1/sessions/{session}/feedback"), body)
+            .await
+    }
+
+    /// `GET /v1/datasets/{id}/feedback`: the dataset's expert cost by kind and round.
+    pub async fn feedback_summary(&self, dataset: i64) -> anyhow::Result<FeedbackSummary> {
+        self.get(&format!("/v1/datasets/{dataset}/feedback")).await
     }
 
     /// `GET /v1/jobs/{id}/events`: the job's server-sent events, read as they come.

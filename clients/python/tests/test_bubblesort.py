@@ -19,6 +19,11 @@ from hilt_client.interactive import (
 def rollout_of(values: List[int], never_swap: bool) -> Trajectory:
     """A learner's trajectory (as GET /v1/sessions/{id}/trajectory shows it) with the teacher,
     or a teacher whose bstep never swaps, as the learner."""
+    return Trajectory.from_json(rollout_json(values, never_swap))
+
+
+def rollout_json(values: List[int], never_swap: bool) -> Dict[str, Any]:
+    """:func:`rollout_of` as the server answers it (JSON)."""
     env = bs.BubbleSortEnv()
     env.reset(options={"values": values})
     stack: List[Dict[str, Any]] = [{"name": bs.ROOT, "tau": 0, "last": None}]
@@ -66,11 +71,11 @@ def rollout_of(values: List[int], never_swap: bool) -> Trajectory:
                     open_ = True
             elif open_:
                 segments[-1]["decisions"].append(ref)
-    return Trajectory.from_json({
+    return {
         "session_id": "s", "policy_id": 1, "task": [float(len(values))], "done": True,
         "terminated": True, "truncated": False, "steps": steps, "high_level": high,
         "segments": segments,
-    })
+    }
 
 
 class BubbleSortPort(unittest.TestCase):
