@@ -14,11 +14,13 @@ import unittest
 from pathlib import Path
 from typing import Any, Dict, List
 
+import hilt_client
 from hilt_client.envs import bubblesort as bs
 from hilt_client.teacher import serve
 
-from ._server import REPO
+from ._server import REPO, server
 from .test_bubblesort import rollout_json
+from .test_client import client, demos, trained_hvil
 
 HILT_BIN = os.environ.get("HILT_BIN", str(REPO / "target" / "release" / "hilt"))
 
@@ -89,6 +91,44 @@ class TeacherProtocol(unittest.TestCase):
                     asked += 1
             self.assertGreater(asked, 100)
             self.assertEqual((py.close(), rs.close()), (0, 0))
+
+    @unittest.skipUnless(Path(HILT_BIN).exists(), "needs the hilt binary ($HILT_BIN)")
+    def test_hilt_hg_dagger_with_the_python_teacher_asks_what_the_python_driver_asks(self):
+        c = client()
+        shared = trained_hvil()
+        url, token = server()
+        by: Dict[str, Dict[str, int]] = {}
+        for how in ("cli", "driver"):
+            ds = c.create_dataset(f"py-teacher-{how}", preset="bubblesort")["id"]
+            c.upload_traces(ds, demos(5, seed=3))
+            if how == "driver":
+                (r,) = hilt_client.hg_dagger(
+                    c, bs.BubbleSortTeaching(seed=41), dataset_id=ds, policy_id=shared["policy"],
+                    rounds=1, episodes=3, train={"steps": 60, "seed": 1}, preset="bubblesort",
+                )
+                by[how] = {k: getattr(r.cost, k) for k in by["cli"]}
+            else:
+                with tempfile.TemporaryDirectory() as d:
+                    out = Path(d) / "rounds.jsonl"
+                    teacher = f"{sys.executable} -m hilt_client.teacher bubblesort --seed 41"
+                    run = subprocess.run(
+                        [HILT_BIN, "hg-dagger", "--server", url, "--dataset", str(ds),
+                         "--policy", str(shared["policy"]), "--episodes", "3",
+                         "--round-steps", "60", "--out", str(out), "--teacher", teacher],
+                        env={**os.environ, "HILT_TOKEN": token}, capture_output=True, text=True,
+                    )
+                    self.assertEqual(run.returncode, 0, run.stderr)
+                    start, row = [json.loads(l) for l in out.read_text().splitlines()]
+                self.assertEqual(start["policy_id"], shared["policy"])
+                self.assertEqual(row["round_cost"], row["server_round_cost"])
+                self.assertEqual(row["rollouts"], 3)
+                self.assertEqual(c.get_job(row["job_id"])["warm_start"],
+                                 {"policy_id": shared["policy"]})
+                by[how] = row["round_cost"]
+            server_cost = hilt_client.Cost.from_summary(c.dataset_feedback(ds)["cost"])
+            self.assertEqual({k: getattr(server_cost, k) for k in by[how]}, by[how])
+        self.assertEqual(by["cli"], by["driver"])
+        self.assertEqual(by["cli"]["full_inspections"], 3)
 
     def test_a_request_it_cannot_answer_gets_an_error_and_the_conversation_goes_on(self):
         requests = [
