@@ -180,3 +180,86 @@ async fn a_teacher_that_cannot_answer_stops_the_round_with_its_reason_and_nothin
     assert_eq!((summary.labels, summary.inspections), (0, 0));
     assert_eq!(hilt.policies_of(ds).await.len(), 1, "no retrain");
 }
+
+/// Runs `hilt METHOD` for one round of 3 episodes with the built-in teacher (the instances
+/// after the initial demos); the rows it wrote.
+fn one_round(hilt: &Hilt, dir: &Path, method: &str, ds: i64, p0: i64) -> Vec<Value> {
+    let out = dir.join(format!("{method}.jsonl"));
+    let teacher = format!("{BIN} teacher bubblesort --seed {TEACHING_SEED} --skip {DEMOS}");
+    let (ds_s, p0_s) = (ds.to_string(), p0.to_string());
+    let run = hilt_cli(
+        &hilt.url,
+        &[
+            method,
+            "--teacher",
+            &teacher,
+            "--dataset",
+            &ds_s,
+            "--policy",
+            &p0_s,
+            "--episodes",
+            "3",
+            "--round-steps",
+            "100",
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    );
+    assert!(
+        run.status.success(),
+        "hilt {method} failed: {}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    std::fs::read_to_string(&out)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_remote_dagger_round_posts_one_full_labelling_a_rollout_and_h_bc_uploads_the_teachers_demos(
+) {
+    let dir = tempfile::tempdir().unwrap();
+    let (hilt, ds, p0) = trained(dir.path()).await;
+
+    let rows = one_round(&hilt, dir.path(), "dagger", ds, p0);
+    let round = &rows[1];
+    let summary: FeedbackSummary =
+        serde_json::from_value(hilt.get(&format!("/v1/datasets/{ds}/feedback")).await).unwrap();
+    // One full labelling per rollout, nothing else, costed alike on both sides.
+    assert_eq!(summary.count["full_labels"], 3, "{summary:?}");
+    assert_eq!(summary.inspections, 0);
+    assert!(summary.labels > 0);
+    assert_eq!(round["round_cost"]["full_labels"], summary.labels);
+    assert_eq!(round["round_cost"], round["server_round_cost"]);
+
+    // h-BC on a dataset of its own: the next three instances' demonstrations, uploaded and
+    // counted as their decisions.
+    let hbc = hilt.dataset().await;
+    let demos = bubblesort::generate(DEMOS, TEACHING_SEED);
+    hilt.upload(hbc, ndjson_lines(&demos).join("\n"))
+        .await
+        .unwrap();
+    let rows = one_round(&hilt, dir.path(), "h-bc", hbc, p0);
+    let h = bubblesort::hierarchy();
+    let next = &bubblesort::generate(DEMOS + 3, TEACHING_SEED)[DEMOS..];
+    let labels: u64 = next
+        .iter()
+        .map(|t| demonstration_cost(&h, t).unwrap().labels())
+        .sum();
+    assert_eq!(rows[1]["demos"], 3);
+    assert_eq!(
+        rows[1]["labels"].as_u64().unwrap(),
+        rows[0]["labels"].as_u64().unwrap() + labels
+    );
+    let traces: Value = hilt.get(&format!("/v1/datasets/{hbc}")).await;
+    assert_eq!(traces["trace_count"], (DEMOS + 3) as i64);
+    let policies = hilt.policies_of(hbc).await;
+    assert_eq!(
+        policies.len(),
+        1,
+        "the round's retrain, on the h-BC dataset"
+    );
+    assert_eq!(Some(policies[0].id), rows[1]["policy_id"].as_i64());
+}
