@@ -311,6 +311,44 @@ paths:
               schema: {$ref: "#/components/schemas/Dataset"}
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
+    delete:
+      tags: [datasets]
+      operationId: deleteDataset
+      summary: Delete a dataset with its traces and feedback.
+      description: |
+        The dataset's traces and feedback are deleted; the jobs and policies made from it keep
+        their `dataset_id` (a policy trained on it still serves, and still names it), and every
+        dataset route answers 404 for it from then on. While a job on the dataset is queued or
+        running the answer is 409 and nothing is deleted: cancel the job first.
+      x-scope: write
+      parameters: [{$ref: "#/components/parameters/id"}]
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "204": {description: Deleted.}
+        "401": {$ref: "#/components/responses/Problem"}
+        "403": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+  /v1/traces/{id}:
+    delete:
+      tags: [datasets]
+      operationId: deleteTrace
+      summary: Delete one trace (ids are in the upload's `trace_ids` and the traces listing).
+      description: |
+        The trace leaves its dataset and the dataset's counts. Policies trained on it keep
+        serving. While a job on its dataset is queued or running the answer is 409 and nothing
+        is deleted: cancel the job first.
+      x-scope: write
+      parameters: [{$ref: "#/components/parameters/id"}]
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "204": {description: Deleted.}
+        "401": {$ref: "#/components/responses/Problem"}
+        "403": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
   /v1/datasets/{id}/traces:
     get:
       tags: [datasets]

@@ -1,4 +1,4 @@
-//! `/v1/datasets`: create, list, get.
+//! `/v1/datasets`: create, list, get, delete.
 
 use axum::extract::State;
 use axum::http::{header, StatusCode};
@@ -120,6 +120,35 @@ pub async fn get_one(
     Ok(Json(to_json(&row)))
 }
 
+/// Deletes a dataset with its traces and feedback: 204. Its row stays as a tombstone, so the
+/// jobs and policies made from it keep pointing at it (a policy still serves and still names
+/// its dataset); every dataset route then answers 404. 409 while a job on it is queued or
+/// running (cancel it first): an accepted job must not fail later for lack of data.
+pub async fn remove(State(state): State<AppState>, PathId(id): PathId) -> ApiResult<Response> {
+    let mut tx = state.db.write().await?;
+    if datasets::get(&mut *tx, id).await?.is_none() {
+        return Err(ApiError::not_found(format!("no dataset {id}")));
+    }
+    refuse_while_training(&mut tx, id).await?;
+    crate::store::traces::delete_all(&mut *tx, id).await?;
+    datasets::delete_feedback(&mut *tx, id).await?;
+    datasets::mark_deleted(&mut *tx, id, crate::store::now_ms()).await?;
+    tx.commit().await?;
+    Ok(StatusCode::NO_CONTENT.into_response())
+}
+
+/// 409 when a job on the dataset is queued or running (in the deleting transaction, so no job
+/// is claimed or finished in between on SQLite's single writer).
+pub async fn refuse_while_training(tx: &mut crate::store::WriteTx, id: i64) -> ApiResult<()> {
+    let active = datasets::active_jobs(&mut **tx, id).await?;
+    if active > 0 {
+        return Err(ApiError::conflict(format!(
+            "{active} job(s) on dataset {id} are queued or running: cancel them first"
+        )));
+    }
+    Ok(())
+}
+
 /// The dataset, or 404.
 pub async fn fetch(state: &AppState, id: i64) -> ApiResult<DatasetRow> {
     datasets::get(&state.db.reader, id)
@@ -176,6 +205,7 @@ mod tests {
             step_count: 0,
             annotated_count: 0,
             created_at: 0,
+            hierarchy: None,
         };
         for env in crate::envs::all() {
             let v = to_json(&row(json!({"name": "d", "preset": env.name()})));

@@ -207,7 +207,12 @@ fn routes() -> Routes {
             &[M::GET, M::POST],
             get(datasets::list).post(datasets::create),
         )
-        .at("/v1/datasets/{id}", &[M::GET], get(datasets::get_one))
+        .at(
+            "/v1/datasets/{id}",
+            &[M::GET, M::DELETE],
+            get(datasets::get_one).delete(datasets::remove),
+        )
+        .at("/v1/traces/{id}", &[M::DELETE], delete(traces::remove))
         .at(
             "/v1/datasets/{id}/traces",
             &[M::GET, M::POST],

@@ -1,5 +1,5 @@
 //! `/v1/datasets/{id}/traces`: upload (JSON or NDJSON, streamed, all or nothing), list, and
-//! download as NDJSON.
+//! download as NDJSON; `/v1/traces/{id}`: delete one.
 //!
 //! The body streams into a parser on a blocking thread chunk by chunk; NDJSON lines are parsed,
 //! validated against the dataset's schema and packed as they arrive. Nothing is written unless
@@ -214,6 +214,28 @@ pub async fn list(
     datasets::fetch(&state, id).await?;
     let rows = store::list(&state.db.reader, id, after, limit + 1).await?;
     Ok(Json(Page::from_rows(rows, limit, |t| t.id)))
+}
+
+/// Deletes one trace (204) and takes it off its dataset's counts. 404 when there is no such
+/// trace; 409 while a job on its dataset is queued or running (cancel it first). Policies
+/// trained on it keep serving: a policy holds its weights, not its traces.
+pub async fn remove(State(state): State<AppState>, PathId(id): PathId) -> ApiResult<Response> {
+    let mut tx = state.db.write().await?;
+    let meta = store::meta(&mut *tx, id)
+        .await?
+        .ok_or_else(|| ApiError::not_found(format!("no trace {id}")))?;
+    datasets::refuse_while_training(&mut tx, meta.dataset_id).await?;
+    store::delete(&mut *tx, id).await?;
+    crate::store::datasets::add_counts(
+        &mut *tx,
+        meta.dataset_id,
+        -1,
+        -meta.steps,
+        -i64::from(meta.annotated),
+    )
+    .await?;
+    tx.commit().await?;
+    Ok(StatusCode::NO_CONTENT.into_response())
 }
 
 /// Rows read per page while streaming a download.

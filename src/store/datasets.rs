@@ -1,22 +1,29 @@
-//! Datasets: a name and the schema every trace of it shares, with running counts.
+//! Datasets: a name and the schema every trace of it shares (and, optionally, the hierarchy its
+//! annotated traces are replayed through), with running counts.
+//!
+//! A deleted dataset keeps its row as a tombstone (`deleted_at`), so the jobs and policies that
+//! reference it keep their provenance on both stores; every read here skips tombstones.
 
 use sqlx::{Any, Executor, Row};
 
 use super::{from_json, now_ms};
-use crate::domain::Schema;
+use crate::domain::{HierarchySpec, Schema};
 
 #[derive(Debug, Clone)]
 pub struct DatasetRow {
     pub id: i64,
     pub name: String,
     pub schema: Schema,
+    /// The hierarchy annotated uploads are replayed through, when one was given.
+    pub hierarchy: Option<HierarchySpec>,
     pub trace_count: i64,
     pub step_count: i64,
     pub annotated_count: i64,
     pub created_at: i64,
 }
 
-const COLUMNS: &str = "id, name, schema_json, trace_count, step_count, annotated_count, created_at";
+const COLUMNS: &str =
+    "id, name, schema_json, trace_count, step_count, annotated_count, created_at, hierarchy_json";
 
 fn decode(r: sqlx::any::AnyRow) -> anyhow::Result<DatasetRow> {
     Ok(DatasetRow {
@@ -27,21 +34,39 @@ fn decode(r: sqlx::any::AnyRow) -> anyhow::Result<DatasetRow> {
         step_count: r.get(4),
         annotated_count: r.get(5),
         created_at: r.get(6),
+        hierarchy: r
+            .get::<Option<&str>, _>(7)
+            .map(|t| from_json(t, "dataset hierarchy"))
+            .transpose()?,
     })
 }
 
+/// A new dataset without a hierarchy.
 pub async fn insert<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     name: &str,
     schema: &Schema,
 ) -> anyhow::Result<DatasetRow> {
+    create(ex, name, schema, None).await
+}
+
+/// A new dataset, with the hierarchy its annotated uploads are replayed through if given.
+pub async fn create<'e, E: Executor<'e, Database = Any>>(
+    ex: E,
+    name: &str,
+    schema: &Schema,
+    hierarchy: Option<&HierarchySpec>,
+) -> anyhow::Result<DatasetRow> {
     let created_at = now_ms();
+    let hierarchy = hierarchy.map(serde_json::to_string).transpose()?;
     let row = sqlx::query(&format!(
-        "INSERT INTO datasets (name, schema_json, created_at) VALUES ($1, $2, $3) RETURNING {COLUMNS}"
+        "INSERT INTO datasets (name, schema_json, created_at, hierarchy_json) VALUES ($1, $2, $3, $4)
+         RETURNING {COLUMNS}"
     ))
     .bind(name)
     .bind(serde_json::to_string(schema)?)
     .bind(created_at)
+    .bind(hierarchy)
     .fetch_one(ex)
     .await?;
     decode(row)
@@ -51,10 +76,12 @@ pub async fn get<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     id: i64,
 ) -> anyhow::Result<Option<DatasetRow>> {
-    let row = sqlx::query(&format!("SELECT {COLUMNS} FROM datasets WHERE id = $1"))
-        .bind(id)
-        .fetch_optional(ex)
-        .await?;
+    let row = sqlx::query(&format!(
+        "SELECT {COLUMNS} FROM datasets WHERE id = $1 AND deleted_at IS NULL"
+    ))
+    .bind(id)
+    .fetch_optional(ex)
+    .await?;
     row.map(decode).transpose()
 }
 
@@ -65,7 +92,7 @@ pub async fn list<'e, E: Executor<'e, Database = Any>>(
     limit: i64,
 ) -> anyhow::Result<Vec<DatasetRow>> {
     let rows = sqlx::query(&format!(
-        "SELECT {COLUMNS} FROM datasets WHERE id > $1 ORDER BY id LIMIT $2"
+        "SELECT {COLUMNS} FROM datasets WHERE id > $1 AND deleted_at IS NULL ORDER BY id LIMIT $2"
     ))
     .bind(after)
     .bind(limit)
@@ -93,4 +120,45 @@ pub async fn add_counts<'e, E: Executor<'e, Database = Any>>(
     .execute(ex)
     .await?;
     Ok(())
+}
+
+/// How many jobs on the dataset are queued or running.
+pub async fn active_jobs<'e, E: Executor<'e, Database = Any>>(ex: E, id: i64) -> sqlx::Result<i64> {
+    sqlx::query_scalar(
+        "SELECT COUNT(*) FROM jobs WHERE dataset_id = $1 AND status IN ('queued', 'running')",
+    )
+    .bind(id)
+    .fetch_one(ex)
+    .await
+}
+
+/// Marks a live dataset deleted and zeroes its counts; false when there is no live dataset `id`.
+/// (Its traces and feedback go with [`crate::store::traces::delete_all`] and
+/// [`delete_feedback`], in the same transaction.)
+pub async fn mark_deleted<'e, E: Executor<'e, Database = Any>>(
+    ex: E,
+    id: i64,
+    at: i64,
+) -> sqlx::Result<bool> {
+    let done = sqlx::query(
+        "UPDATE datasets SET deleted_at = $1, trace_count = 0, step_count = 0, annotated_count = 0
+         WHERE id = $2 AND deleted_at IS NULL",
+    )
+    .bind(at)
+    .bind(id)
+    .execute(ex)
+    .await?;
+    Ok(done.rows_affected() == 1)
+}
+
+/// Deletes the feedback recorded on a dataset (its labelled rollouts are training data).
+pub async fn delete_feedback<'e, E: Executor<'e, Database = Any>>(
+    ex: E,
+    id: i64,
+) -> sqlx::Result<u64> {
+    let done = sqlx::query("DELETE FROM feedback WHERE dataset_id = $1")
+        .bind(id)
+        .execute(ex)
+        .await?;
+    Ok(done.rows_affected())
 }

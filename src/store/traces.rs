@@ -151,6 +151,54 @@ pub async fn insert<'e, E: Executor<'e, Database = Any>>(
     .await
 }
 
+/// A stored trace's dataset, steps and whether it is annotated (what deleting it takes off the
+/// dataset's counts).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TraceMeta {
+    pub dataset_id: i64,
+    pub steps: i64,
+    pub annotated: bool,
+}
+
+pub async fn meta<'e, E: Executor<'e, Database = Any>>(
+    ex: E,
+    id: i64,
+) -> sqlx::Result<Option<TraceMeta>> {
+    let row = sqlx::query(
+        "SELECT dataset_id, steps, CASE WHEN annotation IS NULL THEN 0 ELSE 1 END FROM traces
+         WHERE id = $1",
+    )
+    .bind(id)
+    .fetch_optional(ex)
+    .await?;
+    Ok(row.map(|r| TraceMeta {
+        dataset_id: r.get(0),
+        steps: r.get(1),
+        annotated: r.get::<i64, _>(2) != 0,
+    }))
+}
+
+/// Deletes one trace; false when there is none.
+pub async fn delete<'e, E: Executor<'e, Database = Any>>(ex: E, id: i64) -> sqlx::Result<bool> {
+    let done = sqlx::query("DELETE FROM traces WHERE id = $1")
+        .bind(id)
+        .execute(ex)
+        .await?;
+    Ok(done.rows_affected() == 1)
+}
+
+/// Deletes every trace of a dataset.
+pub async fn delete_all<'e, E: Executor<'e, Database = Any>>(
+    ex: E,
+    dataset_id: i64,
+) -> sqlx::Result<u64> {
+    let done = sqlx::query("DELETE FROM traces WHERE dataset_id = $1")
+        .bind(dataset_id)
+        .execute(ex)
+        .await?;
+    Ok(done.rows_affected())
+}
+
 /// A trace's summary for listings.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TraceSummary {
