@@ -274,12 +274,18 @@ paths:
                       required: [name]
                       properties:
                         name: {type: string, minLength: 1, maxLength: 200}
+                        hierarchy: {$ref: "#/components/schemas/DatasetHierarchy"}
                 - type: object
                   required: [name, preset]
                   additionalProperties: false
                   properties:
                     name: {type: string, minLength: 1, maxLength: 200}
                     preset: {enum: [bubblesort, maze]}
+                    hierarchy: {$ref: "#/components/schemas/DatasetHierarchy"}
+            examples:
+              preset_with_its_hierarchy:
+                summary: BubbleSort's schema, annotated uploads replayed through its hierarchy
+                value: {name: bubblesort, preset: bubblesort, hierarchy: bubblesort}
       responses:
         "405": {$ref: "#/components/responses/Problem"}
         "201":
@@ -1251,6 +1257,21 @@ components:
             preset:
               type: [string, "null"]
               description: The built-in environment whose schema this is (null for any other schema).
+            hierarchy:
+              oneOf: [{$ref: "#/components/schemas/Hierarchy"}, {type: "null"}]
+              description: The hierarchy given at creation, which every annotated upload is replayed through (null when none was given).
+    DatasetHierarchy:
+      description: |
+        Optional. The hierarchy the dataset's annotated traces must replay through: a hierarchy
+        object, or a preset's name for that environment's hierarchy; checked against the
+        dataset's schema (422 under `/hierarchy`). Every annotated trace uploaded to the dataset
+        is then replayed through it, and an upload holding one that does not replay is refused
+        whole with 422, the pointer naming the trace, the step and the decision
+        (`/traces/N/annotation/K/J`). Without it, annotated uploads are checked against the
+        schema only, and a job names every annotated trace its hierarchy cannot replay.
+      oneOf:
+        - {enum: [bubblesort, maze]}
+        - {$ref: "#/components/schemas/Hierarchy"}
     DatasetPage:
       type: object
       properties:

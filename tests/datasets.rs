@@ -1,4 +1,5 @@
-//! Deleting traces and datasets against a real server (SQLite, and PostgreSQL on its run): the
+//! Datasets against a real server (SQLite, and PostgreSQL on its run): a dataset given a hierarchy
+//! refuses annotated uploads that do not replay through it. Deleting traces and datasets: the
 //! counts follow, every dataset route forgets a deleted dataset, the policies made from it keep
 //! serving and naming it, and nothing is deleted while a job on the data is queued.
 
@@ -7,6 +8,8 @@ mod common;
 use std::time::Duration;
 
 use common::{is_terminal, short_demos};
+use hilt::domain::DecisionSpec;
+use hilt::envs::bubblesort;
 use hilt::store::jobs::JobStatus;
 use hilt::wire::{Dataset, Job, Policy, Uploaded};
 use serde_json::json;
@@ -174,5 +177,95 @@ async fn nothing_is_deleted_while_a_job_on_the_dataset_is_queued() {
         204
     );
     assert_eq!(s.delete(&format!("/v1/datasets/{ds}")).await.status, 204);
+    s.stop().await;
+}
+
+#[tokio::test]
+async fn a_dataset_with_a_hierarchy_refuses_an_upload_whose_annotation_does_not_replay() {
+    let s = common::start().await;
+    let schema = bubblesort::schema();
+    // A hierarchy that does not fit the schema is refused, and no dataset is made.
+    let p = s
+        .post(
+            "/v1/datasets",
+            &json!({"name": "d", "preset": "bubblesort", "hierarchy": "maze"}),
+        )
+        .await
+        .problem(422);
+    assert!(
+        p["pointer"].as_str().unwrap().starts_with("/hierarchy"),
+        "{p}"
+    );
+    assert!(s.get("/v1/datasets").await.json()["items"]
+        .as_array()
+        .unwrap()
+        .is_empty());
+
+    let made = s
+        .post(
+            "/v1/datasets",
+            &json!({"name": "d", "preset": "bubblesort", "hierarchy": "bubblesort"}),
+        )
+        .await;
+    assert_eq!(made.status, 201, "{}", String::from_utf8_lossy(&made.body));
+    let d: Dataset = made.parse();
+    assert_eq!(d.hierarchy, Some(bubblesort::hierarchy_spec()));
+    let read: Dataset = s.get(&format!("/v1/datasets/{}", d.id)).await.parse();
+    assert_eq!(read.hierarchy, d.hierarchy);
+
+    // Annotated demonstrations of the teacher replay: they go in.
+    let good = bubblesort::generate(2, 4);
+    assert_eq!(s.upload_ndjson(d.id, &good).await.status, 201);
+
+    // One whose root calls what it cannot refuses the whole upload, naming step and decision.
+    let mut bad = bubblesort::generate(1, 5)[0].to_spec(&schema);
+    let ann = bad.annotation.as_mut().unwrap();
+    let first = ann[0].iter().position(Option::is_some).unwrap();
+    ann[0][first] = Some(DecisionSpec::Call("no_such_procedure".into()));
+    let mut body = Vec::new();
+    for spec in [good[0].to_spec(&schema), bad] {
+        serde_json::to_writer(&mut body, &spec).unwrap();
+        body.push(b'\n');
+    }
+    let p = s
+        .send(
+            reqwest::Method::POST,
+            &format!("/v1/datasets/{}/traces", d.id),
+            Some(common::ADMIN),
+            Some("application/x-ndjson"),
+            body.clone(),
+        )
+        .await
+        .problem(422);
+    assert_eq!(
+        p["pointer"],
+        format!("/traces/1/annotation/0/{first}"),
+        "{p}"
+    );
+    assert!(
+        p["detail"]
+            .as_str()
+            .unwrap()
+            .contains(&format!("step 0, decision {first}")),
+        "{p}"
+    );
+    let after: Dataset = s.get(&format!("/v1/datasets/{}", d.id)).await.parse();
+    assert_eq!(
+        after.trace_count, 2,
+        "nothing of the refused upload is stored"
+    );
+
+    // A dataset without a hierarchy takes the same upload (a job then judges it).
+    let plain = s.bubblesort_dataset().await;
+    let a = s
+        .send(
+            reqwest::Method::POST,
+            &format!("/v1/datasets/{plain}/traces"),
+            Some(common::ADMIN),
+            Some("application/x-ndjson"),
+            body,
+        )
+        .await;
+    assert_eq!(a.status, 201, "{}", String::from_utf8_lossy(&a.body));
     s.stop().await;
 }

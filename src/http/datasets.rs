@@ -9,7 +9,7 @@ use serde_json::Value;
 use super::error::{pointer_of, ApiError, ApiResult};
 use super::extract::{JsonBody, Pagination, PathId, Query};
 use super::{AppState, Page};
-use crate::domain::{Schema, SchemaSpec};
+use crate::domain::{Hierarchy, HierarchySpec, Schema, SchemaSpec};
 use crate::envs;
 use crate::store::datasets::{self, DatasetRow};
 use crate::store::rfc3339;
@@ -27,12 +27,40 @@ pub fn to_json(d: &DatasetRow) -> Dataset {
         annotated_count: d.annotated_count,
         created_at: rfc3339(d.created_at),
         preset: envs::with_schema(&d.schema).map(|e| e.name().to_string()),
+        hierarchy: d.hierarchy.clone(),
     }
 }
 
+/// What `POST /v1/datasets` asks for.
+#[derive(Debug)]
+struct NewDataset {
+    name: String,
+    schema: Schema,
+    hierarchy: Option<HierarchySpec>,
+}
+
+/// Reads the optional `"hierarchy"`: a hierarchy object, or a preset's name for that
+/// environment's hierarchy; validated against the dataset's schema (pointers under
+/// `/hierarchy`).
+fn parse_hierarchy(value: Value, schema: &Schema) -> ApiResult<HierarchySpec> {
+    let spec = match value {
+        Value::String(preset) => envs::get(&preset)
+            .ok_or_else(|| unknown_preset(&Value::String(preset)).at("/hierarchy"))?
+            .hierarchy_spec(),
+        other => serde_path_to_error::deserialize(super::strict::Strict(other)).map_err(|e| {
+            ApiError::invalid(
+                format!("/hierarchy{}", pointer_of(e.path())),
+                e.inner().to_string(),
+            )
+        })?,
+    };
+    Hierarchy::new(spec.clone(), schema).map_err(|e| ApiError::from(e.under("/hierarchy")))?;
+    Ok(spec)
+}
+
 /// Reads `{name, observation_dim, actions, task_dim}` or `{name, preset}` (the schema of the
-/// registry's environment of that name).
-fn parse_create(body: Value) -> ApiResult<(String, Schema)> {
+/// registry's environment of that name), either with an optional `hierarchy`.
+fn parse_create(body: Value) -> ApiResult<NewDataset> {
     let Value::Object(mut o) = body else {
         return Err(ApiError::invalid("", "the body must be a JSON object"));
     };
@@ -48,6 +76,7 @@ fn parse_create(body: Value) -> ApiResult<(String, Schema)> {
             format!("must have 1 to {MAX_NAME_CHARS} characters"),
         ));
     }
+    let hierarchy = o.remove("hierarchy");
     let schema = match o.remove("preset") {
         Some(preset) => {
             let env = preset_env(&preset)?;
@@ -66,7 +95,12 @@ fn parse_create(body: Value) -> ApiResult<(String, Schema)> {
             Schema::try_from(spec)?
         }
     };
-    Ok((trimmed.to_string(), schema))
+    let hierarchy = hierarchy.map(|h| parse_hierarchy(h, &schema)).transpose()?;
+    Ok(NewDataset {
+        name: trimmed.to_string(),
+        schema,
+        hierarchy,
+    })
 }
 
 /// The registry's environment named by `"preset"`, or 422 at `/preset` listing the known ones.
@@ -92,8 +126,14 @@ pub async fn create(
     State(state): State<AppState>,
     JsonBody(body): JsonBody<Value>,
 ) -> ApiResult<Response> {
-    let (name, schema) = parse_create(body)?;
-    let row = datasets::insert(&state.db.writer, &name, &schema).await?;
+    let new = parse_create(body)?;
+    let row = datasets::create(
+        &state.db.writer,
+        &new.name,
+        &new.schema,
+        new.hierarchy.as_ref(),
+    )
+    .await?;
     Ok((
         StatusCode::CREATED,
         [(header::LOCATION, format!("/v1/datasets/{}", row.id))],
@@ -179,9 +219,36 @@ mod tests {
 
     #[test]
     fn the_bubblesort_preset_gives_its_schema() {
-        let (name, schema) = parse_create(json!({"name": " bs ", "preset": "bubblesort"})).unwrap();
-        assert_eq!(name, "bs");
-        assert_eq!(schema, crate::envs::bubblesort::schema());
+        let new = parse_create(json!({"name": " bs ", "preset": "bubblesort"})).unwrap();
+        assert_eq!(new.name, "bs");
+        assert_eq!(new.schema, crate::envs::bubblesort::schema());
+        assert_eq!(new.hierarchy, None);
+    }
+
+    #[test]
+    fn a_hierarchy_is_a_presets_name_or_an_object_checked_against_the_schema() {
+        let bs = crate::envs::bubblesort::hierarchy_spec();
+        let new =
+            parse_create(json!({"name": "d", "preset": "bubblesort", "hierarchy": "bubblesort"}))
+                .unwrap();
+        assert_eq!(new.hierarchy.as_ref(), Some(&bs));
+        let new =
+            parse_create(json!({"name": "d", "preset": "bubblesort", "hierarchy": bs})).unwrap();
+        assert_eq!(new.hierarchy, Some(bs));
+        // The maze's hierarchy does not fit BubbleSort's actions.
+        let e = parse_create(json!({"name": "d", "preset": "bubblesort", "hierarchy": "maze"}))
+            .unwrap_err();
+        assert!(
+            e.pointer.as_deref().unwrap().starts_with("/hierarchy"),
+            "{e:?}"
+        );
+        let e = parse_create(json!({"name": "d", "preset": "bubblesort", "hierarchy": "chess"}))
+            .unwrap_err();
+        assert_eq!(e.pointer.as_deref(), Some("/hierarchy"));
+        let e =
+            parse_create(json!({"name": "d", "preset": "bubblesort", "hierarchy": {"root": 1}}))
+                .unwrap_err();
+        assert_eq!(e.pointer.as_deref(), Some("/hierarchy/root"));
     }
 
     #[test]
@@ -200,7 +267,7 @@ mod tests {
         let row = |body| DatasetRow {
             id: 1,
             name: "d".into(),
-            schema: parse_create(body).unwrap().1,
+            schema: parse_create(body).unwrap().schema,
             trace_count: 0,
             step_count: 0,
             annotated_count: 0,

@@ -17,7 +17,7 @@ use tokio::sync::mpsc;
 use super::error::{decode, json_error, ApiError, ApiResult};
 use super::extract::{content_length, media_type, Pagination, PathId, Query};
 use super::{datasets, AppState, Page};
-use crate::domain::{Schema, Trace, TraceSpec};
+use crate::domain::{Hierarchy, Schema, Trace, TraceSpec};
 use crate::store::traces::{self as store, PackedTrace};
 use crate::wire::{UploadTraces, Uploaded};
 
@@ -35,16 +35,69 @@ enum Format {
     Ndjson,
 }
 
-/// Validates one parsed trace; the pointer is put under `/traces/{index}`.
-fn validate(spec: TraceSpec, schema: &Schema, index: usize) -> ApiResult<PackedTrace> {
-    let trace = Trace::parse(spec, schema)
-        .map_err(|e| ApiError::from(e.under(&format!("/traces/{index}"))))?;
+/// What every trace of an upload is checked against: the dataset's schema and, when the
+/// dataset has one, the hierarchy its annotations must replay through.
+pub struct Rules {
+    pub schema: Schema,
+    pub hierarchy: Option<Hierarchy>,
+}
+
+impl Rules {
+    /// The dataset's rules (its stored hierarchy was validated against its schema when made).
+    pub fn of(dataset: &crate::store::datasets::DatasetRow) -> ApiResult<Rules> {
+        let hierarchy = dataset
+            .hierarchy
+            .clone()
+            .map(|spec| Hierarchy::new(spec, &dataset.schema))
+            .transpose()
+            .map_err(|e| ApiError::internal(format!("dataset {}'s hierarchy: {e}", dataset.id)))?;
+        Ok(Rules {
+            schema: dataset.schema.clone(),
+            hierarchy,
+        })
+    }
+}
+
+/// Validates one parsed trace; the pointer is put under `/traces/{index}`. An annotated trace
+/// of a dataset with a hierarchy must replay through it: else the pointer names the step and
+/// the decision (`/traces/{index}/annotation/{step}/{decision}`).
+fn validate(spec: TraceSpec, rules: &Rules, index: usize) -> ApiResult<PackedTrace> {
+    let under = format!("/traces/{index}");
+    let trace = Trace::parse(spec, &rules.schema).map_err(|e| ApiError::from(e.under(&under)))?;
+    if let (Some(h), true) = (&rules.hierarchy, trace.annotation().is_some()) {
+        crate::policy::replay_annotation(h, &trace).map_err(|e| {
+            let e = e.under(&under);
+            let at = describe_decision(&e.pointer, &under);
+            ApiError::invalid(
+                e.pointer.clone(),
+                format!(
+                    "the annotation does not replay through the dataset's hierarchy{at}: {}",
+                    e.message
+                ),
+            )
+        })?;
+    }
     Ok(PackedTrace::pack(&trace))
+}
+
+/// ` at step K, decision J` for a pointer `{under}/annotation/K/J` (what is known of it).
+fn describe_decision(pointer: &str, under: &str) -> String {
+    let mut parts = pointer
+        .strip_prefix(under)
+        .and_then(|p| p.strip_prefix("/annotation/"))
+        .unwrap_or("")
+        .split('/')
+        .filter(|p| !p.is_empty());
+    match (parts.next(), parts.next()) {
+        (Some(k), Some(j)) => format!(" at step {k}, decision {j}"),
+        (Some(k), None) => format!(" at step {k}"),
+        _ => String::new(),
+    }
 }
 
 /// Parses one NDJSON line (the `index`-th trace, on 1-based line `line`): exactly one trace
 /// object, strictly (see [`super::error::decode`]); a second value on the line refuses it.
-fn parse_line(text: &[u8], schema: &Schema, index: usize, line: usize) -> ApiResult<PackedTrace> {
+fn parse_line(text: &[u8], rules: &Rules, index: usize, line: usize) -> ApiResult<PackedTrace> {
     let spec: TraceSpec = decode(text).map_err(|(e, at)| {
         let err = if at.is_empty() && e.is_syntax() && e.to_string().starts_with("trailing") {
             ApiError::bad_request(format!(
@@ -61,13 +114,13 @@ fn parse_line(text: &[u8], schema: &Schema, index: usize, line: usize) -> ApiRes
         };
         err.with_extension("line", json!(line))
     })?;
-    validate(spec, schema, index).map_err(|e| e.with_extension("line", json!(line)))
+    validate(spec, rules, index).map_err(|e| e.with_extension("line", json!(line)))
 }
 
 /// The blocking side of an upload: reads chunks until the channel closes.
 fn parse_stream(
     format: Format,
-    schema: Schema,
+    rules: Rules,
     mut chunks: mpsc::Receiver<bytes::Bytes>,
 ) -> ApiResult<Vec<PackedTrace>> {
     match format {
@@ -82,7 +135,7 @@ fn parse_stream(
             up.traces
                 .into_iter()
                 .enumerate()
-                .map(|(i, t)| validate(t, &schema, i))
+                .map(|(i, t)| validate(t, &rules, i))
                 .collect()
         }
         Format::Ndjson => {
@@ -95,7 +148,7 @@ fn parse_stream(
                     return Ok(());
                 }
                 let index = out.len();
-                out.push(parse_line(trimmed, &schema, index, line_no)?);
+                out.push(parse_line(trimmed, &rules, index, line_no)?);
                 Ok::<(), ApiError>(())
             };
             while let Some(chunk) = chunks.blocking_recv() {
@@ -145,8 +198,8 @@ pub async fn upload(
     let dataset = datasets::fetch(&state, id).await?;
 
     let (tx, rx) = mpsc::channel::<bytes::Bytes>(32);
-    let schema = dataset.schema.clone();
-    let parser = tokio::task::spawn_blocking(move || parse_stream(format, schema, rx));
+    let rules = Rules::of(&dataset)?;
+    let parser = tokio::task::spawn_blocking(move || parse_stream(format, rules, rx));
     let mut body = req.into_body().into_data_stream();
     let mut received = 0usize;
     let mut read_error = None;
@@ -303,12 +356,76 @@ mod tests {
     use crate::envs::bubblesort;
 
     fn feed(format: Format, parts: Vec<&[u8]>) -> ApiResult<Vec<PackedTrace>> {
+        feed_with(format, parts_rules(None), parts)
+    }
+
+    fn parts_rules(hierarchy: Option<Hierarchy>) -> Rules {
+        Rules {
+            schema: bubblesort::schema(),
+            hierarchy,
+        }
+    }
+
+    fn feed_with(format: Format, rules: Rules, parts: Vec<&[u8]>) -> ApiResult<Vec<PackedTrace>> {
         let (tx, rx) = mpsc::channel(parts.len().max(1));
         for p in parts {
             tx.try_send(bytes::Bytes::copy_from_slice(p)).unwrap();
         }
         drop(tx);
-        parse_stream(format, bubblesort::schema(), rx)
+        parse_stream(format, rules, rx)
+    }
+
+    #[test]
+    fn an_annotation_the_hierarchy_cannot_replay_names_the_trace_step_and_decision() {
+        let schema = bubblesort::schema();
+        let h = Hierarchy::new(bubblesort::hierarchy_spec(), &schema).unwrap();
+        let good = bubblesort::generate(1, 1)[0].to_spec(&schema);
+        let mut bad = bubblesort::generate(1, 2)[0].to_spec(&schema);
+        // The root calls a procedure that is not among its callees.
+        let ann = bad.annotation.as_mut().unwrap();
+        let first = ann[0].iter().position(Option::is_some).unwrap();
+        ann[0][first] = Some(crate::domain::DecisionSpec::Call(
+            "no_such_procedure".into(),
+        ));
+        let text = format!(
+            "{}\n{}\n",
+            serde_json::to_string(&good).unwrap(),
+            serde_json::to_string(&bad).unwrap()
+        );
+        let e = feed_with(
+            Format::Ndjson,
+            parts_rules(Some(h.clone())),
+            vec![text.as_bytes()],
+        )
+        .unwrap_err();
+        assert_eq!(e.status, StatusCode::UNPROCESSABLE_ENTITY);
+        assert_eq!(
+            e.pointer.as_deref(),
+            Some(format!("/traces/1/annotation/0/{first}").as_str())
+        );
+        assert!(
+            e.detail.contains(&format!("step 0, decision {first}")),
+            "{}",
+            e.detail
+        );
+        assert_eq!(e.extensions["line"], 2);
+        // Without a hierarchy the same upload goes in; unannotated traces need none.
+        assert_eq!(
+            feed(Format::Ndjson, vec![text.as_bytes()]).unwrap().len(),
+            2
+        );
+        let plain = serde_json::to_string(
+            &bubblesort::generate(1, 3)[0]
+                .without_annotation()
+                .to_spec(&schema),
+        )
+        .unwrap();
+        assert_eq!(
+            feed_with(Format::Ndjson, parts_rules(Some(h)), vec![plain.as_bytes()])
+                .unwrap()
+                .len(),
+            1
+        );
     }
 
     #[test]

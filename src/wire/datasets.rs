@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::domain::{Schema, SchemaSpec, TraceSpec};
+use crate::domain::{HierarchySpec, Schema, SchemaSpec, TraceSpec};
 
 pub use crate::store::traces::TraceSummary;
 
@@ -51,6 +51,9 @@ pub struct Dataset {
     pub created_at: String,
     /// The built-in environment whose schema this is (the dashboard loads its drawing module).
     pub preset: Option<String>,
+    /// The hierarchy its annotated uploads are replayed through (given at creation), if any.
+    #[serde(default)]
+    pub hierarchy: Option<HierarchySpec>,
 }
 
 /// `POST /v1/datasets/{id}/traces` as `application/json` (NDJSON sends one [`TraceSpec`] a
