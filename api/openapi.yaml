@@ -535,7 +535,9 @@ paths:
       description: |
         The hierarchy is validated against the dataset's schema, and every annotated trace the
         job will train on is replayed through it; a misfit is a 422 naming the field
-        (`/hierarchy/...`, or `/hierarchy` with `trace_id` and `trace_pointer` for an annotation).
+        (`/hierarchy/...`, or `/hierarchy` with `trace_id` and `trace_pointer` for the first
+        annotation that does not replay and `traces`, a list of `{trace_id, pointer, detail}`
+        naming every one).
         `hvil` needs a hierarchy; the flat algorithms ignore it.
 
         Every training parameter is checked here, so that an accepted job does not fail later

@@ -338,6 +338,10 @@ async fn a_job_is_validated_before_it_is_queued_naming_the_field() {
         "{p}"
     );
     assert!(p["trace_id"].is_i64());
+    // Every annotated trace is named, not just the first.
+    let named = p["traces"].as_array().unwrap();
+    assert_eq!(named.len() as i64, annotated_count(s, ds).await, "{p}");
+    assert_eq!(named[0]["trace_id"], p["trace_id"]);
 
     // The flat baselines need no hierarchy; defaults fill the config.
     let a = job(json!({"dataset_id": ds, "algorithm": "bc-mlp"})).await;
@@ -817,4 +821,11 @@ async fn every_training_parameter_and_the_memory_a_job_needs_are_checked_at_subm
         json!({"steps": 2, "batch_size": 1, "model": {"hidden": 16, "layers": 1, "mlp": 16}});
     assert_eq!(s.post("/v1/jobs", &job("bc-lstm", small)).await.status, 202);
     s.stop().await;
+}
+
+/// How many annotated traces a dataset holds.
+async fn annotated_count(s: &common::TestServer, ds: i64) -> i64 {
+    s.get(&format!("/v1/datasets/{ds}")).await.json()["annotated_count"]
+        .as_i64()
+        .unwrap()
 }

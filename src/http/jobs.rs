@@ -269,25 +269,43 @@ async fn check_annotations(
     .await?;
     let schema = schema.clone();
     tokio::task::spawn_blocking(move || {
+        // Every annotated trace that does not replay is named, not just the first.
+        let mut misfits = Vec::new();
         for (index, (trace_id, packed)) in rows.iter().enumerate() {
             if packed.annotation.is_none() {
                 continue;
             }
             let trace = packed.to_trace(&schema)?;
             if let Err(e) = crate::policy::replay_annotation(&h, &trace) {
-                return Err(ApiError::invalid(
-                    "/hierarchy",
-                    format!(
-                        "trace {trace_id} (number {index} of the dataset) has an annotation the \
-                         hierarchy cannot replay: {}: {}",
-                        e.pointer, e.message
-                    ),
-                )
-                .with_extension("trace_id", json!(trace_id))
-                .with_extension("trace_pointer", json!(e.pointer)));
+                misfits.push((*trace_id, index, e));
             }
         }
-        Ok(())
+        let Some((first_id, first_index, first)) = misfits.first() else {
+            return Ok(());
+        };
+        let ids: Vec<String> = misfits.iter().map(|(id, ..)| id.to_string()).collect();
+        Err(ApiError::invalid(
+            "/hierarchy",
+            format!(
+                "{} trace(s) have an annotation the hierarchy cannot replay (ids {}); the first, \
+                 trace {first_id} (number {first_index} of the dataset): {}: {}",
+                misfits.len(),
+                ids.join(", "),
+                first.pointer,
+                first.message
+            ),
+        )
+        .with_extension("trace_id", json!(first_id))
+        .with_extension("trace_pointer", json!(first.pointer))
+        .with_extension(
+            "traces",
+            json!(misfits
+                .iter()
+                .map(
+                    |(id, _, e)| json!({"trace_id": id, "pointer": e.pointer, "detail": e.message})
+                )
+                .collect::<Vec<_>>()),
+        ))
     })
     .await
     .map_err(ApiError::internal)?
