@@ -40,9 +40,10 @@ info:
     problem+json. A method a path does not take is answered 405 with `Allow`, whatever the
     token (or none).
 
-    A busy database (SQLite locked by another writer past its 10 s busy timeout, a PostgreSQL
-    lock or connection limit) is answered 503 with `Retry-After`, as is a request past the time
-    limit.
+    A busy database is answered 503 with `Retry-After`, as is a request past the time limit: a
+    request waits at most `--db-lock-wait-ms` (default 2,000) for a lock another writer holds
+    (SQLite's busy timeout, PostgreSQL's `lock_timeout`), and a PostgreSQL connection limit is
+    busy too.
 
     Revocation holds within `--revocation-secs` (default 30 s) on every server of a database:
     the token's requests are refused (401), its open job event streams end with an `error`

@@ -1,5 +1,5 @@
 //! The service's configuration, read once at start (flags, with `HILT_*` environment variables
-//! as fallbacks) and shared read-only from then on.
+//! as fallbacks, every one a clap field here) and shared read-only from then on.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -64,6 +64,14 @@ pub struct JobArgs {
     /// supervises; a job is refused at submit when its estimated peak memory exceeds it.
     #[arg(long, env = "HILT_WORKER_MEMORY_MB", default_value_t = DEFAULT_WORKER_MEMORY_MB)]
     pub worker_memory_mb: u64,
+    /// Fault injection for the crash tests: hold every checkpoint's write transaction open
+    /// this many milliseconds before committing.
+    #[arg(long, env = "HILT_FAULT_CHECKPOINT_PAUSE_MS", hide = true)]
+    pub fault_checkpoint_pause_ms: Option<u64>,
+    /// Fault injection for the hardening tests: training panics at its first progress report
+    /// at or past this step.
+    #[arg(long, env = "HILT_FAULT_PANIC_AT_STEP", hide = true)]
+    pub fault_panic_at_step: Option<usize>,
 }
 
 /// The default memory limit of a training process, in MiB.
@@ -132,6 +140,21 @@ pub struct ServeArgs {
     /// processes (then a job that exhausts memory takes the server down with it).
     #[arg(long, env = "HILT_IN_PROCESS_WORKERS")]
     pub in_process_workers: bool,
+    /// Milliseconds a request waits for a database lock another writer holds (SQLite's busy
+    /// timeout, PostgreSQL's `lock_timeout`) before it is answered 503 with `Retry-After`.
+    /// Training workers wait longer (10 s on SQLite, without end on PostgreSQL).
+    #[arg(long, env = "HILT_DB_LOCK_WAIT_MS", default_value_t = 2_000)]
+    pub db_lock_wait_ms: u64,
+    /// The bootstrap admin token (at least 32 characters); unset, hilt makes one and writes
+    /// it to `<data-dir>/admin-token`. Prefer the environment variable: a flag's value shows
+    /// in `ps`.
+    #[arg(long, env = "HILT_ADMIN_TOKEN", hide_env_values = true)]
+    pub admin_token: Option<String>,
+    /// Fault injection for the crash tests: the memory limit, in MiB, given to supervised
+    /// worker processes instead of --worker-memory-mb (the submit check keeps that one), so
+    /// that a job that passed it can exhaust its child.
+    #[arg(long, env = "HILT_FAULT_WORKER_MEMORY_MB", hide = true)]
+    pub fault_worker_memory_mb: Option<u64>,
 }
 
 /// The shortest `HILT_ADMIN_TOKEN` taken (it guards every admin route).
@@ -179,9 +202,14 @@ pub struct Config {
     pub header_read_timeout: Duration,
     /// Bound on how long a revoked token keeps working (requests, streams, sessions).
     pub revocation: Duration,
+    /// How long a request waits for a database lock before it is answered 503.
+    pub db_lock_wait: Duration,
     /// Fault injection for the crash tests (`HILT_FAULT_CHECKPOINT_PAUSE_MS`): hold every
     /// checkpoint's write transaction open this long before committing.
     pub fault_checkpoint_pause: Option<Duration>,
+    /// Fault injection for the hardening tests (`HILT_FAULT_PANIC_AT_STEP`): training panics
+    /// at its first progress report at or past this step.
+    pub fault_panic_at_step: Option<usize>,
     /// Memory limit of a training process in bytes (`None`: unlimited); submitted jobs must
     /// fit it.
     pub worker_memory: Option<u64>,
@@ -221,9 +249,7 @@ impl Config {
             args.revocation_secs >= 1,
             "--revocation-secs must be at least 1"
         );
-        let admin_token = std::env::var("HILT_ADMIN_TOKEN")
-            .ok()
-            .filter(|t| !t.is_empty());
+        let admin_token = args.admin_token.filter(|t| !t.is_empty());
         if let Some(t) = &admin_token {
             check_admin_token(t)?;
         }
@@ -240,15 +266,15 @@ impl Config {
             max_connections: args.max_connections,
             header_read_timeout: Duration::from_secs(args.header_read_timeout_secs),
             revocation: Duration::from_secs(args.revocation_secs),
+            db_lock_wait: Duration::from_millis(args.db_lock_wait_ms),
             admin_token,
             worker_program: if args.in_process_workers || args.jobs.workers == 0 {
                 None
             } else {
                 Some(std::env::current_exe().context("locating the hilt executable")?)
             },
-            fault_child_memory: std::env::var("HILT_FAULT_WORKER_MEMORY_MB")
-                .ok()
-                .and_then(|v| v.parse::<u64>().ok())
+            fault_child_memory: args
+                .fault_worker_memory_mb
                 .filter(|mb| *mb > 0)
                 .map(|mb| mb.saturating_mul(1 << 20)),
             ..Config::for_jobs(args.store, args.jobs)?
@@ -270,11 +296,11 @@ impl Config {
             retry_backoff: Duration::from_millis(jobs.retry_backoff_ms),
             worker_memory: (jobs.worker_memory_mb > 0)
                 .then(|| jobs.worker_memory_mb.saturating_mul(1 << 20)),
-            fault_checkpoint_pause: std::env::var("HILT_FAULT_CHECKPOINT_PAUSE_MS")
-                .ok()
-                .and_then(|v| v.parse::<u64>().ok())
+            fault_checkpoint_pause: jobs
+                .fault_checkpoint_pause_ms
                 .filter(|ms| *ms > 0)
                 .map(Duration::from_millis),
+            fault_panic_at_step: jobs.fault_panic_at_step,
             database: store.location()?,
             ..Config::for_data_dir(store.data_dir)
         })
@@ -304,7 +330,9 @@ impl Config {
             max_connections: 900,
             header_read_timeout: Duration::from_secs(30),
             revocation: Duration::from_secs(30),
+            db_lock_wait: Duration::from_secs(2),
             fault_checkpoint_pause: None,
+            fault_panic_at_step: None,
             worker_memory: Some(DEFAULT_WORKER_MEMORY_MB << 20),
             worker_program: None,
             fault_child_memory: None,

@@ -1,5 +1,7 @@
-//! Hardening of the HTTP layer, probed as an adversarial token-holder would, against a real
-//! server on a real port (and the real binary where start-up is the point): strict parsing
+//! Hardening, probed as an adversarial token-holder would, each probe against the release
+//! binary (`hilt serve` as a child process on a real port, see `common/child.rs`): training
+//! that cannot take serving down (a panic fails its job at once; the probe of a worker process
+//! that dies is `crash.rs`'s last), every training parameter checked at submit, strict parsing
 //! (one trace a line, nothing after a JSON body, objects where the spec says objects, short
 //! echoes in errors), connection limits (header-read timeout, connection cap, problem+json on
 //! the statuses hyper itself answers, 405 with `Allow`), revocation that holds (event streams
@@ -12,59 +14,25 @@ mod common;
 
 use std::time::{Duration, Instant};
 
-use common::{is_terminal, start, start_with, TestServer, ADMIN};
+use common::child::Binary;
+use common::{is_terminal, valid_trace, Http, ADMIN};
 use hilt::envs::bubblesort;
+use hilt::store::jobs::JobStatus;
 use reqwest::Method;
 use serde_json::{json, Value};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
+/// `hilt serve` with no training workers, and these flags.
+fn serve(args: &[&str]) -> Binary {
+    Binary::start(0, args, &[])
+}
+
 fn trace_json(seed: u64) -> String {
-    let t = &bubblesort::generate(1, seed)[0];
-    serde_json::to_string(&t.to_spec(&bubblesort::schema())).unwrap()
-}
-
-async fn upload(s: &TestServer, ds: i64, content_type: &str, body: Vec<u8>) -> common::Answer {
-    s.send(
-        Method::POST,
-        &format!("/v1/datasets/{ds}/traces"),
-        Some(ADMIN),
-        Some(content_type),
-        body,
-    )
-    .await
-}
-
-async fn trace_count(s: &TestServer, ds: i64) -> i64 {
-    s.get(&format!("/v1/datasets/{ds}")).await.json()["trace_count"]
-        .as_i64()
-        .unwrap()
-}
-
-async fn post_raw(s: &TestServer, path: &str, token: &str, body: &str) -> common::Answer {
-    s.send(
-        Method::POST,
-        path,
-        Some(token),
-        Some("application/json"),
-        body.as_bytes().to_vec(),
-    )
-    .await
-}
-
-async fn token(s: &TestServer, scope: &str) -> (String, String) {
-    let a = s
-        .post("/v1/tokens", &json!({"scope": scope, "name": scope}))
-        .await;
-    assert_eq!(a.status, 201);
-    let v = a.json();
-    (
-        v["token"].as_str().unwrap().to_string(),
-        v["id"].as_str().unwrap().to_string(),
-    )
+    valid_trace(seed).to_string()
 }
 
 /// A bc-mlp policy trained for a few steps on short demos: (dataset, policy).
-async fn quick_policy(s: &TestServer) -> (i64, i64) {
+async fn quick_policy(s: &Http) -> (i64, i64) {
     let ds = s.bubblesort_dataset().await;
     assert_eq!(
         s.upload_ndjson(ds, &common::short_demos(8, 1)).await.status,
@@ -83,22 +51,22 @@ async fn quick_policy(s: &TestServer) -> (i64, i64) {
 }
 
 /// Opens a session of `policy` with `token`; returns its id.
-async fn open_session(s: &TestServer, policy: i64, token: &str) -> String {
+async fn open_session(s: &Http, policy: i64, token: &str) -> String {
     let task = bubblesort::Env::new(vec![2, 1]).task();
-    let a = post_raw(
-        s,
-        &format!("/v1/policies/{policy}/sessions"),
-        token,
-        &json!({ "task": task }).to_string(),
-    )
-    .await;
+    let a = s
+        .post_raw(
+            &format!("/v1/policies/{policy}/sessions"),
+            token,
+            &json!({ "task": task }).to_string(),
+        )
+        .await;
     assert_eq!(a.status, 201, "{}", String::from_utf8_lossy(&a.body));
     a.json()["id"].as_str().unwrap().to_string()
 }
 
 /// Sends raw bytes on a fresh connection and reads the whole answer (the server closes).
-async fn raw(s: &TestServer, request: &[u8]) -> (u16, String, Vec<u8>) {
-    let mut sock = tokio::net::TcpStream::connect(s.server.addr).await.unwrap();
+async fn raw(s: &Http, request: &[u8]) -> (u16, String, Vec<u8>) {
+    let mut sock = tokio::net::TcpStream::connect(s.addr()).await.unwrap();
     let _ = sock.write_all(request).await;
     let mut out = Vec::new();
     let _ = tokio::time::timeout(Duration::from_secs(10), sock.read_to_end(&mut out)).await;
@@ -125,11 +93,289 @@ fn assert_problem(status: u16, head: &str, body: &[u8], want: u16) -> Value {
 }
 
 // ---------------------------------------------------------------------------------------------
+// Training cannot take serving down; every training parameter is checked at submit.
+
+#[tokio::test]
+async fn a_panic_in_training_fails_its_job_at_once_with_the_message_and_no_backtrace() {
+    // Backtraces on in the server and its worker process: the job's error must hold none.
+    let s = Binary::start(
+        1,
+        &[],
+        &[("HILT_FAULT_PANIC_AT_STEP", "3"), ("RUST_BACKTRACE", "1")],
+    );
+    let ds = s.bubblesort_dataset().await;
+    assert_eq!(
+        s.upload_ndjson(ds, &common::short_demos(4, 1)).await.status,
+        201
+    );
+    let a = s
+        .post(
+            "/v1/jobs",
+            &json!({"dataset_id": ds, "algorithm": "bc-mlp", "config": {"steps": 20}}),
+        )
+        .await;
+    assert_eq!(a.status, 202, "{}", String::from_utf8_lossy(&a.body));
+    let id = a.json()["id"].as_i64().unwrap();
+    let started = Instant::now();
+    let done = s.wait_job(id, Duration::from_secs(120), is_terminal).await;
+    let took = started.elapsed();
+    assert_eq!(done.status, JobStatus::Failed, "{done:?}");
+    assert_eq!(done.attempt, 1, "failed at once, not retried: {done:?}");
+    assert!(done.retry_at.is_none());
+    let error = done.error.unwrap();
+    // The first progress report at or past step 3.
+    assert!(
+        error.starts_with(
+            "attempt 1: training panicked (not retried: it would panic again): \
+             fault injection: training panics at step "
+        ),
+        "{error}"
+    );
+    assert!(
+        !error.contains("backtrace") && !error.contains('\n'),
+        "{error}"
+    );
+    // The panic unwound its training thread, not the worker process.
+    assert_eq!(s.hilt.logged("worker process died"), 0);
+    assert_eq!(s.get("/healthz").await.status, 200);
+    eprintln!("a panic in training: the job failed on attempt 1 after {took:?}: {error}");
+    s.stop();
+}
+
+/// One NDJSON trace of `steps` steps (the last one terminates) on the schema of
+/// [`flat_dataset`]: one observation value, actions `left` and `right`.
+fn long_trace(steps: usize) -> String {
+    let steps: Vec<Value> = (0..steps)
+        .map(|t| {
+            let action = if t + 1 == steps {
+                Value::Null
+            } else {
+                json!(["left", "right"][t % 2])
+            };
+            json!({"observation": [(t % 7) as f32], "action": action})
+        })
+        .collect();
+    json!({"steps": steps}).to_string()
+}
+
+/// A dataset of a small schema of its own, holding `traces` (NDJSON lines).
+async fn flat_dataset(s: &Http, traces: &[String]) -> i64 {
+    let a = s
+        .post(
+            "/v1/datasets",
+            &json!({"name": "flat", "observation_dim": 1, "actions": ["left", "right"]}),
+        )
+        .await;
+    assert_eq!(a.status, 201, "{}", String::from_utf8_lossy(&a.body));
+    let ds = a.json()["id"].as_i64().unwrap();
+    let up = s
+        .upload(ds, "application/x-ndjson", traces.join("\n").into_bytes())
+        .await;
+    assert_eq!(up.status, 201, "{}", String::from_utf8_lossy(&up.body));
+    ds
+}
+
+#[tokio::test]
+async fn every_training_parameter_and_the_memory_a_job_needs_are_checked_at_submit() {
+    let s = serve(&[]);
+    let ds = s.bubblesort_dataset().await;
+    assert_eq!(
+        s.upload_ndjson(ds, &common::short_demos(4, 1)).await.status,
+        201
+    );
+    let at = |algorithm: &str, config: Value| {
+        let body = json!({"dataset_id": ds, "algorithm": algorithm, "preset": "bubblesort",
+                          "config": config});
+        let s = &s;
+        async move { s.post("/v1/jobs", &body).await.problem(422) }
+    };
+    // Each probe of the hardening issue, and its pointer.
+    let probes = [
+        ("hvil", json!({"batch_size": 1025}), "/config/batch_size"),
+        ("hvil", json!({"batch_size": 4096}), "/config/batch_size"),
+        (
+            "hvil",
+            json!({"validation_split": 0.91}),
+            "/config/validation_split",
+        ),
+        (
+            "hvil",
+            json!({"validation_split": 0.99}),
+            "/config/validation_split",
+        ),
+        ("hvil", json!({"model": []}), "/config/model"),
+        ("hvil", json!({"model": "big"}), "/config/model"),
+        (
+            "hvil",
+            json!({"model": {"php_hiden": 8}}),
+            "/config/model/php_hiden",
+        ),
+        (
+            "hvil",
+            json!({"model": {"php_hidden": -3}}),
+            "/config/model/php_hidden",
+        ),
+        (
+            "hvil",
+            json!({"model": {"php_hidden": 100_000_000}}),
+            "/config/model/php_hidden",
+        ),
+        (
+            "hvil",
+            json!({"model": {"lstm_hidden": 4097}}),
+            "/config/model/lstm_hidden",
+        ),
+        (
+            "bc-lstm",
+            json!({"model": {"layers": 17}}),
+            "/config/model/layers",
+        ),
+        (
+            "bc-lstm",
+            json!({"model": {"hidden": 1_000_000}}),
+            "/config/model/hidden",
+        ),
+        (
+            "bc-mlp",
+            json!({"model": {"hidden": 5000}}),
+            "/config/model/hidden",
+        ),
+        (
+            "hvil",
+            json!({"learning_rate": 1e300}),
+            "/config/learning_rate",
+        ),
+        ("hvil", json!({"learning_rate": 0}), "/config/learning_rate"),
+        (
+            "hvil",
+            json!({"learning_rate": -0.1}),
+            "/config/learning_rate",
+        ),
+        (
+            "hvil",
+            json!({"learning_rate": 1.5}),
+            "/config/learning_rate",
+        ),
+    ];
+    for (algorithm, config, pointer) in probes {
+        let p = at(algorithm, config.clone()).await;
+        assert_eq!(p["pointer"], pointer, "{algorithm} {config}: {p}");
+    }
+    // Widths within their caps whose parameters do not fit the worker's memory limit.
+    let p = at("bc-lstm", json!({"model": {"hidden": 4096, "layers": 16}})).await;
+    assert_eq!(p["pointer"], "/config/model/hidden", "{p}");
+    assert!(
+        p["detail"]
+            .as_str()
+            .unwrap()
+            .contains("worker memory limit"),
+        "{p}"
+    );
+
+    // A default bc-lstm job on one trace of 100,000 steps needs gigabytes of activations.
+    let long = flat_dataset(&s, &[long_trace(100_000)]).await;
+    let job = |algorithm: &str, config: Value| json!({"dataset_id": long, "algorithm": algorithm, "config": config});
+    let p = s
+        .post("/v1/jobs", &job("bc-lstm", json!({"steps": 2})))
+        .await
+        .problem(422);
+    assert_eq!(p["pointer"], "/config/batch_size", "{p}");
+    assert!(
+        p["detail"].as_str().unwrap().contains("at most 1 fits"),
+        "{p}"
+    );
+    // A wider model does not fit even one copy of the trace.
+    let wide = json!({"steps": 2, "batch_size": 1, "model": {"hidden": 256}});
+    let p = s.post("/v1/jobs", &job("bc-lstm", wide)).await.problem(422);
+    assert_eq!(p["pointer"], "/dataset_id", "{p}");
+    assert!(
+        p["detail"].as_str().unwrap().contains("100000 steps"),
+        "{p}"
+    );
+    // A smaller model fits the same trace.
+    let small =
+        json!({"steps": 2, "batch_size": 1, "model": {"hidden": 16, "layers": 1, "mlp": 16}});
+    assert_eq!(s.post("/v1/jobs", &job("bc-lstm", small)).await.status, 202);
+    s.stop();
+}
+
+#[tokio::test]
+async fn feedback_that_does_not_fit_a_later_jobs_hierarchy_refuses_that_job_at_submit() {
+    let s = Binary::start(1, &[], &[]);
+    let ds = s.bubblesort_dataset().await;
+    assert_eq!(
+        s.upload_ndjson(ds, &common::short_demos(4, 2)).await.status,
+        201
+    );
+    let hvil = |extra: Value| {
+        let mut body = json!({"dataset_id": ds, "algorithm": "hvil", "config": {"steps": 20}});
+        body.as_object_mut()
+            .unwrap()
+            .extend(extra.as_object().unwrap().clone());
+        body
+    };
+    let a = s
+        .post("/v1/jobs", &hvil(json!({"preset": "bubblesort"})))
+        .await;
+    assert_eq!(a.status, 202, "{}", String::from_utf8_lossy(&a.body));
+    let job = s
+        .wait_job(
+            a.json()["id"].as_i64().unwrap(),
+            Duration::from_secs(120),
+            is_terminal,
+        )
+        .await;
+    let policy = job.policy_id.expect("the job made a policy");
+    // One step of a rollout, and the teacher's label of its second decision (the procedure
+    // under the root: `bubble` or `resetptr`).
+    let sid = open_session(&s, policy, ADMIN).await;
+    let env = bubblesort::Env::new(vec![2, 1]);
+    let step = s
+        .post(
+            &format!("/v1/sessions/{sid}/step"),
+            &json!({"observation": env.observation()}),
+        )
+        .await
+        .json();
+    let choice = match step["stack"][1].as_str() {
+        Some("bubble") => "bstep",
+        Some("resetptr") => "lshift",
+        other => panic!("the root calls a procedure: {other:?} in {step}"),
+    };
+    let feedback = json!({"dataset_id": ds, "round": 1, "kind": "full_labels",
+                          "labels": [{"step": 0, "decision": 1, "choice": choice}]});
+    let a = s
+        .post(&format!("/v1/sessions/{sid}/feedback"), &feedback)
+        .await;
+    assert_eq!(a.status, 201, "{}", String::from_utf8_lossy(&a.body));
+    // A later job of a flat hierarchy (one procedure calling every action): the label of a
+    // procedure it does not have cannot train it.
+    let flat = json!({"hierarchy": {"root": "main", "procedures": [
+        {"name": "main", "calls": bubblesort::ACTIONS}]}});
+    let p = s.post("/v1/jobs", &hvil(flat)).await.problem(422);
+    assert_eq!(p["pointer"], "/hierarchy", "{p}");
+    assert!(
+        p["detail"]
+            .as_str()
+            .unwrap()
+            .contains("does not fit this hierarchy"),
+        "{p}"
+    );
+    let listed = s.get("/v1/jobs").await.json();
+    assert_eq!(
+        listed["items"].as_array().unwrap().len(),
+        1,
+        "nothing queued"
+    );
+    s.stop();
+}
+
+// ---------------------------------------------------------------------------------------------
 // Strict parsing.
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[tokio::test]
 async fn an_ndjson_line_with_two_traces_or_trailing_garbage_is_refused_whole_naming_the_line() {
-    let s = start().await;
+    let s = serve(&[]);
     let ds = s.bubblesort_dataset().await;
     let (t1, t2) = (trace_json(1), trace_json(2));
     for (second_line, what) in [
@@ -138,28 +384,30 @@ async fn an_ndjson_line_with_two_traces_or_trailing_garbage_is_refused_whole_nam
         (format!("{t1}{{}}"), "a trace and an empty object"),
     ] {
         let body = format!("{t1}\n{second_line}\n{t2}\n");
-        let a = upload(&s, ds, "application/x-ndjson", body.into_bytes()).await;
+        let a = s
+            .upload(ds, "application/x-ndjson", body.into_bytes())
+            .await;
         let p = a.problem(400);
         assert_eq!(p["line"], 2, "{what}: {p}");
         assert_eq!(p["pointer"], "/traces/1", "{what}: {p}");
     }
-    assert_eq!(trace_count(&s, ds).await, 0, "nothing stored");
+    assert_eq!(s.trace_count(ds).await, 0, "nothing stored");
     // Sanity: the same traces one a line are taken.
-    let ok = upload(
-        &s,
-        ds,
-        "application/x-ndjson",
-        format!("{t1}\n{t2}\n").into_bytes(),
-    )
-    .await;
+    let ok = s
+        .upload(
+            ds,
+            "application/x-ndjson",
+            format!("{t1}\n{t2}\n").into_bytes(),
+        )
+        .await;
     assert_eq!(ok.status, 201);
     assert_eq!(ok.json()["inserted"], 2);
-    s.stop().await;
+    s.stop();
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[tokio::test]
 async fn a_json_body_with_trailing_text_is_refused_on_every_json_route() {
-    let s = start().await;
+    let s = serve(&[]);
     let ds = s.bubblesort_dataset().await;
     let t = trace_json(3);
     let routes: Vec<(String, String)> = vec![
@@ -206,7 +454,7 @@ async fn a_json_body_with_trailing_text_is_refused_on_every_json_route() {
     ];
     for (path, body) in &routes {
         for tail in [" x", " {}", "{}", " []", " 1", ","] {
-            let a = post_raw(&s, path, ADMIN, &format!("{body}{tail}")).await;
+            let a = s.post_raw(path, ADMIN, &format!("{body}{tail}")).await;
             let p = a.problem(400);
             assert!(
                 p["detail"].as_str().unwrap().contains("trailing"),
@@ -214,7 +462,7 @@ async fn a_json_body_with_trailing_text_is_refused_on_every_json_route() {
             );
         }
         // Trailing whitespace is fine: the body is read up to its end.
-        let a = post_raw(&s, path, ADMIN, &format!("{body} \n\t ")).await;
+        let a = s.post_raw(path, ADMIN, &format!("{body} \n\t ")).await;
         assert_ne!(
             a.status,
             400,
@@ -223,60 +471,56 @@ async fn a_json_body_with_trailing_text_is_refused_on_every_json_route() {
         );
     }
     assert_eq!(
-        trace_count(&s, ds).await,
+        s.trace_count(ds).await,
         1,
         "only the whitespace one went in"
     );
-    s.stop().await;
+    s.stop();
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[tokio::test]
 async fn a_json_array_where_the_spec_says_an_object_is_refused_at_its_pointer() {
-    let s = start().await;
+    let s = serve(&[]);
     let ds = s.bubblesort_dataset().await;
     let spec = bubblesort::generate(1, 4)[0].to_spec(&bubblesort::schema());
     let v = serde_json::to_value(&spec).unwrap();
     // The trace in its sequence form: [task, steps, ...].
     let as_array = json!([v["task"], v["steps"]]);
-    let a = upload(
-        &s,
-        ds,
-        "application/x-ndjson",
-        format!("{as_array}\n").into_bytes(),
-    )
-    .await;
+    let a = s
+        .upload(
+            ds,
+            "application/x-ndjson",
+            format!("{as_array}\n").into_bytes(),
+        )
+        .await;
     let p = a.problem(422);
     assert_eq!(p["pointer"], "/traces/0", "{p}");
     assert_eq!(p["line"], 1);
     // A step given as an array, inside an otherwise good trace.
     let mut w = v.clone();
     w["steps"][2] = json!([w["steps"][2]["observation"], w["steps"][2]["action"]]);
-    let a = upload(
-        &s,
-        ds,
-        "application/x-ndjson",
-        format!("{w}\n").into_bytes(),
-    )
-    .await;
+    let a = s
+        .upload(ds, "application/x-ndjson", format!("{w}\n").into_bytes())
+        .await;
     assert_eq!(a.problem(422)["pointer"], "/traces/0/steps/2");
     // The JSON upload: a trace as an array, and the body itself as an array.
-    let a = upload(
-        &s,
-        ds,
-        "application/json",
-        json!({ "traces": [as_array] }).to_string().into_bytes(),
-    )
-    .await;
+    let a = s
+        .upload(
+            ds,
+            "application/json",
+            json!({ "traces": [as_array] }).to_string().into_bytes(),
+        )
+        .await;
     assert_eq!(a.problem(422)["pointer"], "/traces/0");
-    let a = upload(
-        &s,
-        ds,
-        "application/json",
-        json!([[v]]).to_string().into_bytes(),
-    )
-    .await;
+    let a = s
+        .upload(
+            ds,
+            "application/json",
+            json!([[v]]).to_string().into_bytes(),
+        )
+        .await;
     assert_eq!(a.problem(422)["pointer"], "");
-    assert_eq!(trace_count(&s, ds).await, 0, "nothing stored");
+    assert_eq!(s.trace_count(ds).await, 0, "nothing stored");
     // Bodies of other routes as arrays, and a batch item as an array.
     for (path, body) in [
         ("/v1/datasets", json!(["x", "bubblesort"])),
@@ -286,24 +530,25 @@ async fn a_json_array_where_the_spec_says_an_object_is_refused_at_its_pointer() 
         ("/v1/policies/1/evaluate", json!([ds])),
         ("/v1/jobs", json!([ds, "bc-mlp"])),
     ] {
-        let a = post_raw(&s, path, ADMIN, &body.to_string()).await;
+        let a = s.post_raw(path, ADMIN, &body.to_string()).await;
         assert_eq!(a.problem(422)["pointer"], "", "{path}");
     }
-    let a = post_raw(
-        &s,
-        "/v1/sessions/batch",
-        ADMIN,
-        &json!({"steps": [["abc", [0.0]]]}).to_string(),
-    )
-    .await;
+    let a = s
+        .post_raw(
+            "/v1/sessions/batch",
+            ADMIN,
+            &json!({"steps": [["abc", [0.0]]]}).to_string(),
+        )
+        .await;
     assert_eq!(a.problem(422)["pointer"], "/steps/0");
-    let a = post_raw(
-        &s,
-        "/v1/datasets",
-        ADMIN,
-        &json!({"name": "x", "observation_dim": 2, "actions": ["a"], "hierarchy": []}).to_string(),
-    )
-    .await;
+    let a = s
+        .post_raw(
+            "/v1/datasets",
+            ADMIN,
+            &json!({"name": "x", "observation_dim": 2, "actions": ["a"], "hierarchy": []})
+                .to_string(),
+        )
+        .await;
     assert_eq!(a.status, 422, "{}", String::from_utf8_lossy(&a.body));
     let listed = s.get("/v1/datasets").await.json();
     assert_eq!(
@@ -311,19 +556,19 @@ async fn a_json_array_where_the_spec_says_an_object_is_refused_at_its_pointer() 
         1,
         "no dataset made"
     );
-    s.stop().await;
+    s.stop();
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[tokio::test]
 async fn a_50_mb_bad_action_name_comes_back_as_a_short_echo() {
-    let s = start().await;
+    let s = serve(&[]);
     let ds = s.bubblesort_dataset().await;
     let mut v: Value = serde_json::from_str(&trace_json(5)).unwrap();
     let huge = "x".repeat(50 * 1024 * 1024);
     v["steps"][0]["action"] = json!(huge);
     let body = format!("{v}\n").into_bytes();
     let sent = body.len();
-    let a = upload(&s, ds, "application/x-ndjson", body).await;
+    let a = s.upload(ds, "application/x-ndjson", body).await;
     let p = a.problem(422);
     assert_eq!(p["pointer"], "/traces/0/steps/0/action", "{p}");
     let detail = p["detail"].as_str().unwrap();
@@ -340,27 +585,51 @@ async fn a_50_mb_bad_action_name_comes_back_as_a_short_echo() {
     // An unknown field of a huge name (serde's own message) is cut the same way.
     let mut w: Value = serde_json::from_str(&trace_json(6)).unwrap();
     w[&"y".repeat(1_000_000)] = json!(1);
-    let a = upload(
-        &s,
-        ds,
-        "application/x-ndjson",
-        format!("{w}\n").into_bytes(),
-    )
-    .await;
+    let a = s
+        .upload(ds, "application/x-ndjson", format!("{w}\n").into_bytes())
+        .await;
     assert_eq!(a.status, 422);
     assert!(a.body.len() < 4096, "{} bytes", a.body.len());
-    s.stop().await;
+    s.stop();
 }
 
 // ---------------------------------------------------------------------------------------------
 // Connection limits.
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn sockets_that_never_finish_their_headers_are_closed_at_the_header_read_timeout() {
-    let s = start_with(|c| c.header_read_timeout = Duration::from_secs(1)).await;
+/// Sets the open-file limit of process `pid` (as `ulimit -n` would have at its start).
+fn limit_descriptors(pid: u32, n: u64) {
+    let limit = libc::rlimit {
+        rlim_cur: n as libc::rlim_t,
+        rlim_max: n as libc::rlim_t,
+    };
+    // SAFETY: prlimit reads the struct it is given; the old limit is not asked for.
+    let r = unsafe {
+        libc::prlimit(
+            pid as libc::pid_t,
+            libc::RLIMIT_NOFILE,
+            &limit,
+            std::ptr::null_mut(),
+        )
+    };
+    assert_eq!(r, 0, "{}", std::io::Error::last_os_error());
+}
+
+#[tokio::test]
+async fn three_hundred_half_open_sockets_under_a_low_descriptor_limit_are_closed_and_healthz_answers(
+) {
+    // The issue's probe: 300 sockets that never finish their request heads, on a server
+    // limited to 256 descriptors. The connection cap keeps it below that limit (the rest
+    // wait in the listen backlog) and the header-read timeout closes each stalled one.
+    let s = serve(&[
+        "--header-read-timeout-secs",
+        "1",
+        "--max-connections",
+        "128",
+    ]);
+    limit_descriptors(s.hilt.pid(), 256);
     let mut socks = Vec::new();
-    for _ in 0..300 {
-        let mut sock = tokio::net::TcpStream::connect(s.server.addr).await.unwrap();
+    for _ in 0..250 {
+        let mut sock = tokio::net::TcpStream::connect(s.addr()).await.unwrap();
         sock.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Slow: ")
             .await
             .unwrap();
@@ -368,9 +637,15 @@ async fn sockets_that_never_finish_their_headers_are_closed_at_the_header_read_t
     }
     // And some that send nothing at all.
     for _ in 0..50 {
-        socks.push(tokio::net::TcpStream::connect(s.server.addr).await.unwrap());
+        socks.push(tokio::net::TcpStream::connect(s.addr()).await.unwrap());
     }
     let started = Instant::now();
+    // A health check on a new connection, behind the 300 in the backlog: served once the
+    // timeout has freed slots.
+    let health = s.get("/healthz").await;
+    let healthy_after = started.elapsed();
+    assert_eq!(health.status, 200);
+    assert!(healthy_after < Duration::from_secs(5), "{healthy_after:?}");
     let mut closed = 0;
     for mut sock in socks {
         let mut buf = [0u8; 64];
@@ -384,37 +659,33 @@ async fn sockets_that_never_finish_their_headers_are_closed_at_the_header_read_t
         }
     }
     let took = started.elapsed();
-    assert_eq!(closed, 350, "every stalled socket was closed");
-    assert!(took < Duration::from_secs(5), "{took:?}");
-    eprintln!("header timeout: 350 stalled sockets closed within {took:?} (timeout 1 s)");
-    assert_eq!(s.get("/healthz").await.status, 200);
-    s.stop().await;
+    assert_eq!(closed, 300, "every stalled socket was closed");
+    assert!(took < Duration::from_secs(6), "{took:?}");
+    assert_eq!(
+        s.hilt.logged("accept error"),
+        0,
+        "it never ran out of descriptors"
+    );
+    eprintln!(
+        "header timeout: 300 stalled sockets (cap 128, 256 descriptors) closed within \
+         {took:?} (timeout 1 s); /healthz answered after {healthy_after:?}"
+    );
+    s.stop();
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[tokio::test]
 async fn past_the_connection_cap_new_connections_wait_and_are_served_once_slots_free() {
-    let s = start_with(|c| {
-        c.max_connections = 16;
-        c.header_read_timeout = Duration::from_secs(2);
-    })
-    .await;
+    let s = serve(&["--max-connections", "16", "--header-read-timeout-secs", "2"]);
     let mut stalled = Vec::new();
     for _ in 0..16 {
-        let mut sock = tokio::net::TcpStream::connect(s.server.addr).await.unwrap();
+        let mut sock = tokio::net::TcpStream::connect(s.addr()).await.unwrap();
         sock.write_all(b"GET /healthz HTTP/1.1\r\n").await.unwrap();
         stalled.push(sock);
     }
     tokio::time::sleep(Duration::from_millis(200)).await;
     let started = Instant::now();
-    let a = s
-        .send(
-            Method::GET,
-            "/healthz",
-            None,
-            None,
-            b"".to_vec(), // a fresh connection of reqwest's pool
-        )
-        .await;
+    // A fresh connection of reqwest's pool.
+    let a = s.get("/healthz").await;
     let waited = started.elapsed();
     assert_eq!(a.status, 200);
     assert!(
@@ -424,12 +695,12 @@ async fn past_the_connection_cap_new_connections_wait_and_are_served_once_slots_
     assert!(waited < Duration::from_secs(6), "{waited:?}");
     eprintln!("connection cap 16: a 17th connection served after {waited:?}");
     drop(stalled);
-    s.stop().await;
+    s.stop();
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[tokio::test]
 async fn the_statuses_hyper_answers_itself_are_problem_json() {
-    let s = start().await;
+    let s = serve(&[]);
     let long_uri = format!("GET /{} HTTP/1.1\r\nHost: x\r\n\r\n", "a".repeat(70_000));
     let (status, head, body) = raw(&s, long_uri.as_bytes()).await;
     assert_problem(status, &head, &body, 414);
@@ -448,13 +719,13 @@ async fn the_statuses_hyper_answers_itself_are_problem_json() {
     )
     .await;
     assert_eq!(status, 200, "{head}");
-    s.stop().await;
+    s.stop();
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[tokio::test]
 async fn an_unsupported_method_is_405_with_allow_whatever_the_tokens_scope() {
-    let s = start().await;
-    let (read, _) = token(&s, "read").await;
+    let s = serve(&[]);
+    let (read, _) = s.token("read").await;
     for (method, path, allow) in [
         (Method::DELETE, "/v1/datasets", "GET, HEAD, POST"),
         (Method::PUT, "/v1/jobs/1", "GET, HEAD"),
@@ -476,7 +747,7 @@ async fn an_unsupported_method_is_405_with_allow_whatever_the_tokens_scope() {
             assert_eq!(a.headers["allow"], allow, "{method} {path}");
         }
     }
-    s.stop().await;
+    s.stop();
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -508,14 +779,10 @@ async fn read_events(
     out
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[tokio::test]
 async fn an_event_stream_ends_within_the_revocation_bound_once_its_token_is_revoked() {
     let bound = Duration::from_secs(3);
-    let s = start_with(|c| {
-        c.workers = 0;
-        c.revocation = bound;
-    })
-    .await;
+    let s = serve(&["--revocation-secs", "3"]);
     let ds = s.bubblesort_dataset().await;
     assert_eq!(
         s.upload_ndjson(ds, &common::short_demos(2, 1)).await.status,
@@ -530,7 +797,7 @@ async fn an_event_stream_ends_within_the_revocation_bound_once_its_token_is_revo
         .json()["id"]
         .as_i64()
         .unwrap();
-    let (read, read_id) = token(&s, "read").await;
+    let (read, read_id) = s.token("read").await;
     let res = s
         .http
         .get(format!("{}/v1/jobs/{job}/events", s.url))
@@ -557,25 +824,34 @@ async fn an_event_stream_ends_within_the_revocation_bound_once_its_token_is_revo
     let took = at.duration_since(revoked);
     assert!(took <= bound + Duration::from_millis(500), "{took:?}");
     eprintln!("revocation: the stream ended {took:?} after the revocation (bound {bound:?})");
-    s.stop().await;
+    s.stop();
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+/// The server's `hilt_sessions_open` gauge.
+async fn sessions_open(s: &Http) -> u64 {
+    let text = String::from_utf8(s.get("/metrics").await.body).unwrap();
+    text.lines()
+        .find_map(|l| l.strip_prefix("hilt_sessions_open "))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no hilt_sessions_open in /metrics: {text}"))
+}
+
+#[tokio::test]
 async fn sessions_are_bound_to_their_token_and_closed_within_the_bound_once_it_is_revoked() {
     let bound = Duration::from_secs(3);
-    let s = start_with(|c| c.revocation = bound).await;
+    let s = Binary::start(1, &["--revocation-secs", "3"], &[]);
     let (_, policy) = quick_policy(&s).await;
-    let (read_a, id_a) = token(&s, "read").await;
-    let (read_b, _) = token(&s, "read").await;
-    let (write, _) = token(&s, "write").await;
+    let (read_a, id_a) = s.token("read").await;
+    let (read_b, _) = s.token("read").await;
+    let (write, _) = s.token("write").await;
     let sid = open_session(&s, policy, &read_a).await;
     let obs = bubblesort::Env::new(vec![2, 1]).observation();
     let step = json!({ "observation": obs }).to_string();
     let step_path = format!("/v1/sessions/{sid}/step");
-    assert_eq!(post_raw(&s, &step_path, &read_a, &step).await.status, 200);
+    assert_eq!(s.post_raw(&step_path, &read_a, &step).await.status, 200);
     // Another token, even an admin one, does not find it.
     for other in [read_b.as_str(), ADMIN] {
-        post_raw(&s, &step_path, other, &step).await.problem(404);
+        s.post_raw(&step_path, other, &step).await.problem(404);
         let a = s
             .send(
                 Method::GET,
@@ -597,7 +873,7 @@ async fn sessions_are_bound_to_their_token_and_closed_within_the_bound_once_it_i
             .await;
         a.problem(404);
         let batch = json!({"steps": [{"session_id": sid, "observation": obs}]}).to_string();
-        let a = post_raw(&s, "/v1/sessions/batch", other, &batch).await;
+        let a = s.post_raw("/v1/sessions/batch", other, &batch).await;
         assert_eq!(a.json()["results"][0]["error"]["status"], 404);
     }
     // A teacher (write scope) may read its trajectory; another read token may not.
@@ -622,15 +898,16 @@ async fn sessions_are_bound_to_their_token_and_closed_within_the_bound_once_it_i
         .await;
     a.problem(404);
     // Revoked in the database (as another server would): the session is closed within the
-    // bound, before the token's own requests could tell.
+    // bound, before the token's own requests could tell (the server's gauge of open sessions
+    // says when).
+    assert_eq!(sessions_open(&s).await, 1);
     let db = s.open_db().await;
     assert!(hilt::store::tokens::revoke(&db.writer, &id_a)
         .await
         .unwrap());
     let revoked = Instant::now();
     loop {
-        let open = s.server.state.sessions.get(&sid, None).is_ok();
-        if !open {
+        if sessions_open(&s).await == 0 {
             break;
         }
         assert!(
@@ -641,59 +918,54 @@ async fn sessions_are_bound_to_their_token_and_closed_within_the_bound_once_it_i
     }
     let took = revoked.elapsed();
     eprintln!("revocation: the session closed {took:?} after the revocation (bound {bound:?})");
-    post_raw(&s, &step_path, &read_a, &step).await.problem(401);
-    s.stop().await;
+    s.post_raw(&step_path, &read_a, &step).await.problem(401);
+    s.stop();
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[tokio::test]
 async fn revoking_the_bootstrap_token_holds_across_a_restart_until_a_new_value_is_set() {
     let dir = tempfile::tempdir().unwrap();
     let admin = "a-bootstrap-token-of-more-than-32-characters";
-    let config = |token: &str| {
-        let mut c = hilt::config::Config::for_data_dir(dir.path());
-        c.database = common::pg::location(dir.path());
-        c.admin_token = Some(token.into());
-        c
+    let start =
+        |token: &str| common::child::Hilt::start(dir.path(), 0, &[("HILT_ADMIN_TOKEN", token)]);
+    let status = |h: &common::child::Hilt, token: &str| {
+        let req = h
+            .http
+            .get(format!("{}/v1/tokens", h.url))
+            .bearer_auth(token);
+        async move { req.send().await.unwrap().status() }
     };
-    let http = reqwest::Client::new();
-    let status = |url: String, token: String| {
-        let http = http.clone();
-        async move {
-            http.get(format!("{url}/v1/tokens"))
-                .bearer_auth(token)
-                .send()
-                .await
-                .unwrap()
-                .status()
-        }
-    };
-    let server = hilt::http::server::start(config(admin)).await.unwrap();
-    assert_eq!(status(server.url(), admin.into()).await, 200);
-    let res = http
-        .delete(format!("{}/v1/tokens/bootstrap", server.url()))
+    let h = start(admin);
+    assert_eq!(status(&h, admin).await, 200);
+    let res = h
+        .http
+        .delete(format!("{}/v1/tokens/bootstrap", h.url))
         .bearer_auth(admin)
         .send()
         .await
         .unwrap();
     assert_eq!(res.status(), 204);
-    assert_eq!(status(server.url(), admin.into()).await, 401);
-    server.shutdown().await.unwrap();
+    assert_eq!(status(&h, admin).await, 401);
+    assert!(h.terminate().0.success());
 
-    let server = hilt::http::server::start(config(admin)).await.unwrap();
-    assert_eq!(server.bootstrap, hilt::http::auth::Bootstrap::Revoked);
+    let h = start(admin);
     assert_eq!(
-        status(server.url(), admin.into()).await,
+        h.logged("admin token: HILT_ADMIN_TOKEN was revoked and stays revoked"),
+        1
+    );
+    assert_eq!(
+        status(&h, admin).await,
         401,
         "still revoked after a restart"
     );
-    server.shutdown().await.unwrap();
+    assert!(h.terminate().0.success());
 
     let fresh = "a-new-bootstrap-token-of-more-than-32-characters";
-    let server = hilt::http::server::start(config(fresh)).await.unwrap();
-    assert_eq!(server.bootstrap, hilt::http::auth::Bootstrap::FromEnv);
-    assert_eq!(status(server.url(), fresh.into()).await, 200);
-    assert_eq!(status(server.url(), admin.into()).await, 401);
-    server.shutdown().await.unwrap();
+    let h = start(fresh);
+    assert_eq!(h.logged("admin token: the one in HILT_ADMIN_TOKEN"), 1);
+    assert_eq!(status(&h, fresh).await, 200);
+    assert_eq!(status(&h, admin).await, 401);
+    assert!(h.terminate().0.success());
 }
 
 #[test]
@@ -717,9 +989,9 @@ fn a_short_admin_token_refuses_to_start_with_a_clear_message() {
 // ---------------------------------------------------------------------------------------------
 // The smaller items.
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[tokio::test]
 async fn the_event_stream_of_a_queued_or_cancelled_job_starts_with_its_history() {
-    let s = start_with(|c| c.workers = 0).await;
+    let s = serve(&[]);
     let ds = s.bubblesort_dataset().await;
     assert_eq!(
         s.upload_ndjson(ds, &common::short_demos(2, 1)).await.status,
@@ -755,12 +1027,12 @@ async fn the_event_stream_of_a_queued_or_cancelled_job_starts_with_its_history()
     let cancelled = read_events(open().await, Duration::from_secs(5), "end").await;
     let names: Vec<&str> = cancelled.iter().map(|e| e.0.as_str()).collect();
     assert_eq!(names, ["history", "end"]);
-    s.stop().await;
+    s.stop();
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[tokio::test]
 async fn evaluate_with_max_traces_0_points_at_max_traces() {
-    let s = start().await;
+    let s = serve(&[]);
     let ds = s.bubblesort_dataset().await;
     let a = s
         .post(
@@ -769,12 +1041,12 @@ async fn evaluate_with_max_traces_0_points_at_max_traces() {
         )
         .await;
     assert_eq!(a.problem(422)["pointer"], "/max_traces");
-    s.stop().await;
+    s.stop();
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[tokio::test]
 async fn a_session_past_its_step_limit_reports_done() {
-    let s = start().await;
+    let s = Binary::start(1, &[], &[]);
     let (_, policy) = quick_policy(&s).await;
     let sid = open_session(&s, policy, ADMIN).await;
     // An observation the policy keeps acting on (never its end action) until the limit.
@@ -785,7 +1057,7 @@ async fn a_session_past_its_step_limit_reports_done() {
     let mut steps = 0usize;
     let mut refused = None;
     while steps <= limit && refused.is_none() {
-        let a = post_raw(&s, "/v1/sessions/batch", ADMIN, &batch).await;
+        let a = s.post_raw("/v1/sessions/batch", ADMIN, &batch).await;
         assert_eq!(a.status, 200);
         for r in a.json()["results"].as_array().unwrap() {
             if r["ok"] == true {
@@ -809,26 +1081,27 @@ async fn a_session_past_its_step_limit_reports_done() {
     }
     let info = s.get(&format!("/v1/sessions/{sid}")).await.json();
     assert_eq!(info["done"], true, "{info}");
-    let a = post_raw(
-        &s,
-        &format!("/v1/sessions/{sid}/step"),
-        ADMIN,
-        &json!({ "observation": obs }).to_string(),
-    )
-    .await;
+    let a = s
+        .post_raw(
+            &format!("/v1/sessions/{sid}/step"),
+            ADMIN,
+            &json!({ "observation": obs }).to_string(),
+        )
+        .await;
     assert!(a.problem(409)["detail"]
         .as_str()
         .unwrap()
         .contains("terminated"));
-    s.stop().await;
+    s.stop();
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[tokio::test]
 async fn a_locked_database_is_answered_503_with_retry_after() {
-    let s = start_with(|c| c.request_timeout = Duration::from_secs(15)).await;
+    // The default bound on a request's wait for a lock (--db-lock-wait-ms, 2 s).
+    let s = serve(&[]);
     let hold = if let Some(url) = common::pg::database_url(s.dir.path()) {
-        // PostgreSQL waits on a lock without end: the request time limit answers (shortened
-        // here by holding the lock past it).
+        // PostgreSQL: the server's request connections wait for a lock at most their
+        // lock_timeout (the same --db-lock-wait-ms).
         let pool = sqlx::postgres::PgPoolOptions::new()
             .max_connections(1)
             .connect(&url)
@@ -841,7 +1114,8 @@ async fn a_locked_database_is_answered_503_with_retry_after() {
             .unwrap();
         Box::new((tx, pool)) as Box<dyn std::any::Any + Send>
     } else {
-        // SQLite: another process's write transaction holds the file past the busy timeout.
+        // SQLite: another process's write transaction holds the file past the request
+        // connections' busy timeout.
         let path = s.dir.path().join(hilt::store::DB_FILE);
         assert!(path.exists(), "{path:?}");
         let pool = sqlx::sqlite::SqlitePoolOptions::new()
@@ -866,7 +1140,9 @@ async fn a_locked_database_is_answered_503_with_retry_after() {
     let took = started.elapsed();
     a.problem(503);
     assert_eq!(a.headers["retry-after"], "1");
-    eprintln!("a locked database: 503 with Retry-After after {took:?}");
+    assert!(took >= Duration::from_millis(1900), "it waited: {took:?}");
+    assert!(took < Duration::from_millis(3500), "{took:?}");
+    eprintln!("a locked database: 503 with Retry-After after {took:?} (lock wait 2 s)");
     drop(hold);
     assert_eq!(
         s.post(
@@ -877,5 +1153,5 @@ async fn a_locked_database_is_answered_503_with_retry_after() {
         .status,
         201
     );
-    s.stop().await;
+    s.stop();
 }

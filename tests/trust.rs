@@ -7,7 +7,7 @@ mod common;
 
 use std::time::{Duration, Instant};
 
-use common::{is_terminal, start, start_with, TestServer, ADMIN};
+use common::{is_terminal, start, start_with, valid_trace, TestServer, ADMIN};
 use hilt::domain::{Trace, TraceSpec};
 use hilt::envs::bubblesort;
 use hilt::store::jobs as q;
@@ -67,12 +67,6 @@ fn parse(value: &Value) -> Result<Trace, String> {
         );
         e.pointer
     })
-}
-
-/// A valid BubbleSort trace as JSON.
-fn valid_trace(seed: u64) -> Value {
-    let t = &bubblesort::generate(1, seed)[0];
-    serde_json::to_value(t.to_spec(&bubblesort::schema())).unwrap()
 }
 
 proptest! {
@@ -160,23 +154,6 @@ fn ndjson(values: &[Value]) -> Vec<u8> {
     out
 }
 
-async fn upload(s: &TestServer, ds: i64, content_type: &str, body: Vec<u8>) -> common::Answer {
-    s.send(
-        Method::POST,
-        &format!("/v1/datasets/{ds}/traces"),
-        Some(ADMIN),
-        Some(content_type),
-        body,
-    )
-    .await
-}
-
-async fn trace_count(s: &TestServer, ds: i64) -> i64 {
-    s.get(&format!("/v1/datasets/{ds}")).await.json()["trace_count"]
-        .as_i64()
-        .unwrap()
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ndjson_with_one_broken_line_is_refused_whole_naming_the_line_and_trace() {
     let s = start().await;
@@ -199,7 +176,7 @@ async fn ndjson_with_one_broken_line_is_refused_whole_naming_the_line_and_trace(
             _ => lines[k] = b"[[[[[[[[[[1]]]]]]]]]]".to_vec(),
         }
         let body = lines.join(&b'\n');
-        let a = upload(&s, ds, "application/x-ndjson", body).await;
+        let a = s.upload(ds, "application/x-ndjson", body).await;
         let status = a.status.as_u16();
         assert!(status == 400 || status == 422, "{a:?}");
         let p = a.problem(status);
@@ -213,7 +190,7 @@ async fn ndjson_with_one_broken_line_is_refused_whole_naming_the_line_and_trace(
         cases += 1;
     }
     assert_eq!(
-        trace_count(&s, ds).await,
+        s.trace_count(ds).await,
         0,
         "nothing of a refused upload is kept"
     );
@@ -242,7 +219,7 @@ async fn deeply_nested_and_malformed_json_bodies_are_400s_not_crashes() {
             br#"{"traces": [], "extra": 1}"#.to_vec(),
         ),
     ] {
-        let a = upload(&s, ds, ct, body).await;
+        let a = s.upload(ds, ct, body).await;
         assert!(a.status.is_client_error(), "{a:?}");
         a.problem(a.status.as_u16());
     }
@@ -339,7 +316,7 @@ async fn oversized_bodies_are_413_and_wrong_content_types_are_415() {
         "application/xml",
         "multipart/form-data; boundary=x",
     ] {
-        upload(&s, ds, ct, one.clone()).await.problem(415);
+        s.upload(ds, ct, one.clone()).await.problem(415);
     }
     s.send(
         Method::POST,
@@ -359,12 +336,9 @@ async fn oversized_bodies_are_413_and_wrong_content_types_are_415() {
     )
     .await
     .problem(415);
-    assert_eq!(trace_count(&s, ds).await, 0);
+    assert_eq!(s.trace_count(ds).await, 0);
     // Within the limits the same upload goes in.
-    assert_eq!(
-        upload(&s, ds, "application/x-ndjson", one).await.status,
-        201
-    );
+    assert_eq!(s.upload(ds, "application/x-ndjson", one).await.status, 201);
     s.stop().await;
 }
 
@@ -377,22 +351,14 @@ fn concrete(path: &str) -> String {
         .replace("{module}", &format!("{}.js", hilt::envs::names()[0]))
 }
 
-async fn token(s: &TestServer, scope: &str) -> String {
-    let a = s
-        .post("/v1/tokens", &json!({"scope": scope, "name": scope}))
-        .await;
-    assert_eq!(a.status, 201);
-    a.json()["token"].as_str().unwrap().to_string()
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_protected_route_answers_401_without_a_valid_token_and_403_below_its_scope() {
     use hilt::store::tokens::Scope;
     let s = start().await;
     let ds = s.bubblesort_dataset().await;
     assert_eq!(ds, 1);
-    let read = token(&s, "read").await;
-    let write = token(&s, "write").await;
+    let read = s.token("read").await.0;
+    let write = s.token("write").await.0;
     let (mut unauthorized, mut forbidden) = (0, 0);
     let mut classes = std::collections::BTreeSet::new();
     for (method, pattern) in hilt::http::served_routes() {

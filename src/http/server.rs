@@ -24,21 +24,35 @@ pub struct Server {
     shutdown: watch::Sender<bool>,
     http: JoinHandle<std::io::Result<()>>,
     workers: Vec<JoinHandle<()>>,
+    /// The job system's own pools, when it has workers (see [`start`]).
+    jobs_db: Option<Db>,
 }
 
 /// Read connections in the pool.
 const READERS: u32 = 4;
+/// Read connections of the job system's own pools (workers read their job's dataset).
+const JOB_READERS: u32 = 2;
 
 /// Opens the store, makes sure an admin token exists, starts the workers and the listener.
 pub async fn start(config: Config) -> anyhow::Result<Server> {
     let config = Arc::new(config);
     // On PostgreSQL too: the admin token file and the session key live there.
     crate::store::create_data_dir(&config.data_dir)?;
-    let db = Db::connect(&config.database, READERS).await?;
+    // Request handlers wait at most `db_lock_wait` for a lock (then answer 503 with
+    // Retry-After); the job system's writes (checkpoints, outcomes, the supervisor's record of
+    // a dead worker) go through pools of their own that wait as long as a worker's do.
+    let db = Db::connect_with(&config.database, READERS, Some(config.db_lock_wait)).await?;
     let bootstrap = bootstrap(&db, &config.data_dir, config.admin_token.as_deref()).await?;
     let key = StateKey::load_or_create(&config.data_dir)?;
     let db_name = db.describe();
-    let jobs = Jobs::new(db.clone(), config.clone());
+    let jobs_db = match config.workers {
+        0 => None,
+        _ => Some(Db::connect(&config.database, JOB_READERS).await?),
+    };
+    let jobs = Jobs::new(
+        jobs_db.clone().unwrap_or_else(|| db.clone()),
+        config.clone(),
+    );
     let state = AppState::new(config.clone(), db, jobs.clone(), key);
     let (shutdown, shutdown_rx) = watch::channel(false);
     let workers = jobs.spawn_workers(shutdown_rx.clone());
@@ -112,6 +126,7 @@ pub async fn start(config: Config) -> anyhow::Result<Server> {
         shutdown,
         http,
         workers,
+        jobs_db,
     })
 }
 
@@ -143,6 +158,9 @@ impl Server {
             }
         }
         self.state.db.close().await;
+        if let Some(db) = self.jobs_db {
+            db.close().await;
+        }
         Ok(())
     }
 }

@@ -209,12 +209,25 @@ impl Slot {
                     .to_string(),
             )
             .env_remove("HILT_DATABASE_URL")
+            // A training process has no use for the admin token.
+            .env_remove("HILT_ADMIN_TOKEN")
+            .env_remove("HILT_FAULT_CHECKPOINT_PAUSE_MS")
+            .env_remove("HILT_FAULT_PANIC_AT_STEP")
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(Stdio::piped());
         // Through the environment, not argv: a URL's password stays out of `ps`.
         if let Location::Postgres(url) = &c.database {
             cmd.env("HILT_DATABASE_URL", url);
+        }
+        if let Some(pause) = c.fault_checkpoint_pause {
+            cmd.env(
+                "HILT_FAULT_CHECKPOINT_PAUSE_MS",
+                pause.as_millis().to_string(),
+            );
+        }
+        if let Some(step) = c.fault_panic_at_step {
+            cmd.env("HILT_FAULT_PANIC_AT_STEP", step.to_string());
         }
         #[cfg(target_os = "linux")]
         {

@@ -197,6 +197,13 @@ struct Observer {
 
 impl TrainObserver for Observer {
     fn progress(&mut self, progress: &Progress) -> Control {
+        if let Some(at) = self.jobs.config.fault_panic_at_step {
+            assert!(
+                progress.step < at,
+                "fault injection: training panics at step {}",
+                progress.step
+            );
+        }
         self.run.record(progress);
         self.jobs.bump(self.job_id);
         if self.run.should_stop() {
@@ -430,8 +437,20 @@ async fn run_job(
             let failed = (JobStatus::Failed, started);
             end(jobs, id, attempt, failed, Some(&msg), None, progress_json).await?;
         }
+        Err(join) if join.is_panic() => {
+            // A panic is a bug that the same config, data and seed reach again: the job fails
+            // now, with the panic's message (its backtrace, if any, went to the log only).
+            let msg = format!(
+                "attempt {attempt}: training panicked (not retried: it would panic again): {}",
+                panic_text(join.into_panic())
+            );
+            tracing::error!(job = id, error = %msg, "training panicked");
+            let failed = (JobStatus::Failed, started);
+            end(jobs, id, attempt, failed, Some(&msg), None, progress_json).await?;
+        }
         Err(join) => {
-            let msg = format!("attempt {attempt}: training panicked: {join}");
+            // The training task was cancelled (the runtime is going down): try again later.
+            let msg = format!("attempt {attempt}: training stopped: {join}");
             tracing::error!(job = id, error = %msg);
             fail_attempt(jobs, id, attempt, started, &msg, progress_json).await?;
         }
@@ -469,6 +488,23 @@ pub(crate) fn error_text(e: &anyhow::Error) -> String {
 }
 
 const MAX_ERROR_CHARS: usize = 2_000;
+
+/// A panic's message (`panic!`'s payload is a `&str` or a `String`), on one line, at most
+/// [`MAX_ERROR_CHARS`] characters.
+fn panic_text(payload: Box<dyn std::any::Any + Send>) -> String {
+    let text = if let Some(s) = payload.downcast_ref::<&str>() {
+        s.to_string()
+    } else if let Some(s) = payload.downcast_ref::<String>() {
+        s.clone()
+    } else {
+        "a panic without a message".to_string()
+    };
+    let line = text.split_whitespace().collect::<Vec<_>>().join(" ");
+    match line.char_indices().nth(MAX_ERROR_CHARS) {
+        Some((at, _)) => format!("{}…", &line[..at]),
+        None => line,
+    }
+}
 
 fn candle_text(e: &candle_core::Error) -> String {
     use candle_core::Error as E;
@@ -633,6 +669,15 @@ mod tests {
         assert!(
             is_transient(&db),
             "a database that did not answer may answer next time"
+        );
+        assert_eq!(
+            panic_text(Box::new("index out of bounds:\n  the len is 3")),
+            "index out of bounds: the len is 3"
+        );
+        assert_eq!(
+            panic_text(Box::new(format!("step {}", 7))),
+            "step 7",
+            "a formatted panic's payload is a String"
         );
         let long = anyhow::anyhow!("{}", "x".repeat(10_000));
         assert_eq!(error_text(&long).chars().count(), MAX_ERROR_CHARS + 1);

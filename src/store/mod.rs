@@ -34,10 +34,16 @@ pub const DB_FILE: &str = "hilt.sqlite";
 static SQLITE_MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations/sqlite");
 static POSTGRES_MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations/postgres");
 
-/// Pragmas of every SQLite connection. FULL: a write acknowledged to a client survives a power
-/// cut, not only a crash.
-const SQLITE_PRAGMAS: &str = "PRAGMA foreign_keys = ON; PRAGMA busy_timeout = 10000;
+/// Pragmas of every SQLite connection (besides its busy timeout). FULL: a write acknowledged to
+/// a client survives a power cut, not only a crash.
+const SQLITE_PRAGMAS: &str = "PRAGMA foreign_keys = ON;
     PRAGMA synchronous = FULL; PRAGMA temp_store = memory; PRAGMA cache_size = -32000;";
+
+/// How long a connection of [`Db::connect`] waits for SQLite's write lock (its busy timeout):
+/// long enough that a training worker's checkpoint or outcome outlasts another process's write.
+/// Request handlers wait less ([`Db::connect_with`], the server's `--db-lock-wait-ms`) and
+/// answer 503 with `Retry-After` instead.
+pub const SQLITE_BUSY_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// The LISTEN/NOTIFY channel of the job queue (see `migrations/postgres/0001_init.sql`).
 pub const JOBS_CHANNEL: &str = "hilt_jobs";
@@ -127,13 +133,16 @@ fn sqlite_url(path: &Path, mode: &str) -> String {
     url
 }
 
-fn sqlite_pool(max: u32) -> AnyPoolOptions {
+fn sqlite_pool(max: u32, busy: Duration) -> AnyPoolOptions {
+    let busy = format!("PRAGMA busy_timeout = {};", busy.as_millis());
     AnyPoolOptions::new()
         .max_connections(max)
         .acquire_timeout(Duration::from_secs(30))
-        .after_connect(|conn, _| {
+        .after_connect(move |conn, _| {
+            let busy = busy.clone();
             Box::pin(async move {
                 conn.execute(SQLITE_PRAGMAS).await?;
+                conn.execute(busy.as_str()).await?;
                 Ok(())
             })
         })
@@ -142,14 +151,41 @@ fn sqlite_pool(max: u32) -> AnyPoolOptions {
 impl Db {
     /// Opens the database at `location` and applies its migrations. `readers`: SQLite's read
     /// connections; a PostgreSQL pool gets `readers + 2` connections.
+    /// A lock another writer holds is waited for [`SQLITE_BUSY_TIMEOUT`] on SQLite and
+    /// without end on PostgreSQL: the connections of a process that trains.
     pub async fn connect(location: &Location, readers: u32) -> anyhow::Result<Db> {
+        Db::connect_with(location, readers, None).await
+    }
+
+    /// As [`Db::connect`], except that a statement waits at most `lock_wait` for a lock
+    /// (SQLite's busy timeout, PostgreSQL's `lock_timeout`), then fails with a busy error
+    /// (which the HTTP layer answers 503 with `Retry-After`): the connections of request
+    /// handlers, whose clients should hear promptly that the database is busy.
+    pub async fn connect_with(
+        location: &Location,
+        readers: u32,
+        lock_wait: Option<Duration>,
+    ) -> anyhow::Result<Db> {
         match location {
-            Location::DataDir(dir) => Db::open(dir, readers).await,
+            Location::DataDir(dir) => {
+                Db::open_with(dir, readers, lock_wait.unwrap_or(SQLITE_BUSY_TIMEOUT)).await
+            }
             Location::Postgres(url) => {
                 sqlx::any::install_default_drivers();
+                let set_lock_timeout =
+                    lock_wait.map(|w| format!("SET lock_timeout = {}", w.as_millis().max(1)));
                 let pool = AnyPoolOptions::new()
                     .max_connections(readers.max(1) + 2)
                     .acquire_timeout(Duration::from_secs(30))
+                    .after_connect(move |conn, _| {
+                        let set = set_lock_timeout.clone();
+                        Box::pin(async move {
+                            if let Some(set) = set {
+                                conn.execute(set.as_str()).await?;
+                            }
+                            Ok(())
+                        })
+                    })
                     .connect(url)
                     .await
                     .with_context(|| format!("connecting to {}", redact(url)))?;
@@ -169,10 +205,14 @@ impl Db {
 
     /// Opens (creating if needed) the SQLite database in `data_dir` and applies the migrations.
     pub async fn open(data_dir: &Path, readers: u32) -> anyhow::Result<Db> {
+        Db::open_with(data_dir, readers, SQLITE_BUSY_TIMEOUT).await
+    }
+
+    async fn open_with(data_dir: &Path, readers: u32, busy: Duration) -> anyhow::Result<Db> {
         sqlx::any::install_default_drivers();
         create_data_dir(data_dir)?;
         let path = data_dir.join(DB_FILE);
-        let writer = sqlite_pool(1)
+        let writer = sqlite_pool(1, busy)
             .min_connections(1)
             .connect(&sqlite_url(&path, "rwc"))
             .await
@@ -195,7 +235,7 @@ impl Db {
                 restrict(&p, 0o600);
             }
         }
-        let reader = sqlite_pool(readers.max(1))
+        let reader = sqlite_pool(readers.max(1), busy)
             .connect(&sqlite_url(&path, "ro"))
             .await
             .with_context(|| format!("opening {} for reading", path.display()))?;

@@ -8,6 +8,8 @@ use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+#[path = "http.rs"]
+pub mod http;
 #[path = "pg.rs"]
 pub mod pg;
 
@@ -26,7 +28,7 @@ const BACKOFF_MS: &str = "200";
 pub struct Hilt {
     pub child: Child,
     pub api: Api,
-    /// Everything it wrote to stderr (its log), line by line.
+    /// Everything it wrote (its log on stderr, and stdout), line by line.
     pub log: Arc<Mutex<Vec<String>>>,
 }
 
@@ -286,7 +288,7 @@ fn hilt_command(subcommand: &str, dir: &Path, workers: usize) -> Command {
     cmd
 }
 
-/// Spawns `cmd` with its stderr collected line by line, and waits (at most a minute) for the
+/// Spawns `cmd` with its stderr and stdout collected line by line, and waits (at most a minute) for the
 /// stdout line that starts with `ready`; returns the rest of that line.
 fn spawn_until(mut cmd: Command, ready: &'static str) -> (Child, Arc<Mutex<Vec<String>>>, String) {
     let mut child = cmd.spawn().expect("the hilt binary starts");
@@ -302,13 +304,17 @@ fn spawn_until(mut cmd: Command, ready: &'static str) -> (Child, Arc<Mutex<Vec<S
     }
     let stdout = child.stdout.take().unwrap();
     let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            if let Some(rest) = line.strip_prefix(ready) {
-                let _ = tx.send(rest.trim().to_string());
+    {
+        let log = log.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                log.lock().unwrap().push(line.clone());
+                if let Some(rest) = line.strip_prefix(ready) {
+                    let _ = tx.send(rest.trim().to_string());
+                }
             }
-        }
-    });
+        });
+    }
     let rest = rx
         .recv_timeout(Duration::from_secs(60))
         .unwrap_or_else(|_| panic!("hilt did not start: {:?}", log.lock().unwrap()));
@@ -321,6 +327,42 @@ fn count_lines(log: &Mutex<Vec<String>>, needle: &str) -> usize {
         .iter()
         .filter(|l| l.contains(needle))
         .count()
+}
+
+/// `hilt serve` as a child process on a temporary data directory of its own, with a client
+/// whose answers are read whole: the server of the hardening tests.
+pub struct Binary {
+    pub hilt: Hilt,
+    pub dir: tempfile::TempDir,
+    client: http::Http,
+}
+
+impl Binary {
+    /// Starts `hilt serve --workers <workers>` with extra flags and environment.
+    pub fn start(workers: usize, args: &[&str], env: &[(&str, &str)]) -> Binary {
+        let dir = tempfile::tempdir().unwrap();
+        let hilt = Hilt::start_with(dir.path(), workers, args, env);
+        let client = http::Http::new(hilt.url.clone());
+        Binary { hilt, dir, client }
+    }
+
+    /// The server's database, opened a second time (as another server of it would).
+    pub async fn open_db(&self) -> hilt::store::Db {
+        pg::open(self.dir.path()).await
+    }
+
+    /// SIGTERM: asserts that the server shuts down cleanly.
+    pub fn stop(self) {
+        let (status, took) = self.hilt.terminate();
+        assert!(status.success(), "hilt exited with {status} after {took:?}");
+    }
+}
+
+impl std::ops::Deref for Binary {
+    type Target = http::Http;
+    fn deref(&self) -> &http::Http {
+        &self.client
+    }
 }
 
 /// A `hilt worker` child process: trains jobs from the queue of a data directory.

@@ -1,67 +1,30 @@
 //! A real server on port 0 with a temporary data directory (and its own PostgreSQL database
-//! on the PostgreSQL run, see `pg.rs`), and a small client for it.
+//! on the PostgreSQL run, see `pg.rs`), and a small client for it ([`Http`], shared with the
+//! tests of the `hilt serve` binary, see `child.rs`).
 #![allow(dead_code)]
-
-use std::time::{Duration, Instant};
 
 #[path = "child.rs"]
 pub mod child;
-pub use child::pg;
+// Not every test uses every helper (as `dead_code` above).
+#[allow(unused_imports)]
+pub use child::http::{valid_trace, Http};
+#[allow(unused_imports)]
+pub use child::{pg, short_demos, ADMIN};
 
 use hilt::config::Config;
-use hilt::envs::bubblesort;
 use hilt::http::server::{self, Server};
-use hilt::wire::{CreateDataset, Dataset, Job};
-use reqwest::{Method, StatusCode};
-use serde::de::DeserializeOwned;
-use serde_json::Value;
-
-pub const ADMIN: &str = "test-admin-token";
+use hilt::wire::Job;
 
 pub struct TestServer {
     pub server: Server,
-    pub url: String,
-    pub http: reqwest::Client,
     pub dir: tempfile::TempDir,
+    client: Http,
 }
 
-/// A response read whole.
-#[derive(Debug)]
-pub struct Answer {
-    pub status: StatusCode,
-    pub content_type: String,
-    pub headers: reqwest::header::HeaderMap,
-    pub body: Vec<u8>,
-}
-
-impl Answer {
-    pub fn json(&self) -> Value {
-        serde_json::from_slice(&self.body)
-            .unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&self.body)))
-    }
-    /// The body as a wire type.
-    pub fn parse<T: DeserializeOwned>(&self) -> T {
-        serde_json::from_slice(&self.body).unwrap_or_else(|e| {
-            panic!(
-                "not the expected body ({e}): {}",
-                String::from_utf8_lossy(&self.body)
-            )
-        })
-    }
-    /// Asserts a problem+json answer with this status and returns it.
-    pub fn problem(&self, status: u16) -> Value {
-        assert_eq!(
-            self.status.as_u16(),
-            status,
-            "{}",
-            String::from_utf8_lossy(&self.body)
-        );
-        assert_eq!(self.content_type, "application/problem+json");
-        let p = self.json();
-        assert_eq!(p["status"], status);
-        assert!(p["type"].as_str().unwrap().starts_with("urn:hilt:problem:"));
-        assert!(p["detail"].as_str().is_some_and(|d| !d.is_empty()));
-        p
+impl std::ops::Deref for TestServer {
+    type Target = Http;
+    fn deref(&self) -> &Http {
+        &self.client
     }
 }
 
@@ -77,9 +40,8 @@ pub async fn start_with(tune: impl FnOnce(&mut Config)) -> TestServer {
     tune(&mut config);
     let server = server::start(config).await.expect("the server starts");
     TestServer {
-        url: server.url(),
+        client: Http::new(server.url()),
         server,
-        http: reqwest::Client::new(),
         dir,
     }
 }
@@ -87,116 +49,7 @@ pub async fn start_with(tune: impl FnOnce(&mut Config)) -> TestServer {
 impl TestServer {
     /// The server's database, opened a second time (for tests that look at its rows).
     pub async fn open_db(&self) -> hilt::store::Db {
-        hilt::store::Db::connect(&pg::location(self.dir.path()), 1)
-            .await
-            .unwrap()
-    }
-
-    pub async fn send(
-        &self,
-        method: Method,
-        path: &str,
-        token: Option<&str>,
-        content_type: Option<&str>,
-        body: Vec<u8>,
-    ) -> Answer {
-        let mut req = self.http.request(method, format!("{}{path}", self.url));
-        if let Some(t) = token {
-            req = req.bearer_auth(t);
-        }
-        if let Some(ct) = content_type {
-            req = req.header("content-type", ct);
-        }
-        let res = req
-            .body(body)
-            .send()
-            .await
-            .expect("the request is answered");
-        let status = res.status();
-        let headers = res.headers().clone();
-        let content_type = headers
-            .get("content-type")
-            .map(|v| v.to_str().unwrap().to_string())
-            .unwrap_or_default();
-        let body = res.bytes().await.unwrap().to_vec();
-        Answer {
-            status,
-            content_type,
-            headers,
-            body,
-        }
-    }
-
-    pub async fn get(&self, path: &str) -> Answer {
-        self.send(Method::GET, path, Some(ADMIN), None, Vec::new())
-            .await
-    }
-
-    /// A typed client of this server (the admin token).
-    pub fn client(&self) -> hilt::wire::Client {
-        hilt::wire::Client::with_http(self.http.clone(), &self.url, ADMIN).unwrap()
-    }
-
-    pub async fn post<B: serde::Serialize + ?Sized>(&self, path: &str, body: &B) -> Answer {
-        self.send(
-            Method::POST,
-            path,
-            Some(ADMIN),
-            Some("application/json"),
-            serde_json::to_vec(body).unwrap(),
-        )
-        .await
-    }
-
-    pub async fn delete(&self, path: &str) -> Answer {
-        self.send(Method::DELETE, path, Some(ADMIN), None, Vec::new())
-            .await
-    }
-
-    /// A BubbleSort dataset; returns its id.
-    pub async fn bubblesort_dataset(&self) -> i64 {
-        let a = self
-            .post(
-                "/v1/datasets",
-                &CreateDataset::preset("bubblesort", "bubblesort"),
-            )
-            .await;
-        assert_eq!(a.status, 201, "{}", String::from_utf8_lossy(&a.body));
-        a.parse::<Dataset>().id
-    }
-
-    /// Uploads traces as NDJSON; returns the answer.
-    pub async fn upload_ndjson(&self, dataset: i64, traces: &[hilt::domain::Trace]) -> Answer {
-        let schema = bubblesort::schema();
-        let mut body = Vec::new();
-        for t in traces {
-            serde_json::to_writer(&mut body, &t.to_spec(&schema)).unwrap();
-            body.push(b'\n');
-        }
-        self.send(
-            Method::POST,
-            &format!("/v1/datasets/{dataset}/traces"),
-            Some(ADMIN),
-            Some("application/x-ndjson"),
-            body,
-        )
-        .await
-    }
-
-    /// Polls a job until `done(job)` holds, for at most `limit`.
-    pub async fn wait_job(&self, id: i64, limit: Duration, done: impl Fn(&Job) -> bool) -> Job {
-        let start = Instant::now();
-        loop {
-            let j: Job = self.get(&format!("/v1/jobs/{id}")).await.parse();
-            if done(&j) {
-                return j;
-            }
-            assert!(
-                start.elapsed() < limit,
-                "job {id} did not get there in time: {j:?}"
-            );
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
+        pg::open(self.dir.path()).await
     }
 
     pub async fn stop(self) {
@@ -205,19 +58,6 @@ impl TestServer {
             .await
             .expect("the server stops cleanly");
     }
-}
-
-/// Short BubbleSort demos (arrays of 2 and 3 values), as the learning tests make them.
-pub fn short_demos(count: usize, seed: u64) -> Vec<hilt::domain::Trace> {
-    use rand::Rng;
-    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(seed);
-    (0..count)
-        .map(|_| {
-            let n = rng.random_range(2..=3);
-            let values = (0..n).map(|_| rng.random_range(0..10u8)).collect();
-            bubblesort::demonstrate(bubblesort::Env::new(values)).without_annotation()
-        })
-        .collect()
 }
 
 pub fn is_terminal(j: &Job) -> bool {

@@ -29,6 +29,12 @@ pub fn location(dir: &Path) -> Location {
     }
 }
 
+/// The database of the data directory `dir` (a server's), opened a second time: for tests
+/// that look at its rows or change them as another server of it would.
+pub async fn open(dir: &Path) -> hilt::store::Db {
+    hilt::store::Db::connect(&location(dir), 1).await.unwrap()
+}
+
 /// The URL of `dir`'s database on the PostgreSQL run (created on first use).
 pub fn database_url(dir: &Path) -> Option<String> {
     let server = server()?;
