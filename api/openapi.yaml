@@ -461,6 +461,241 @@ paths:
                         cost: {$ref: "#/components/schemas/FeedbackCost"}
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
+  /v1/datasets/{id}/aliases:
+    get:
+      tags: [policies]
+      operationId: listAliases
+      summary: The dataset's policy aliases, by name.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}]
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "200":
+          description: Every alias of the dataset.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  items: {type: array, items: {$ref: "#/components/schemas/Alias"}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+  /v1/datasets/{id}/aliases/{name}:
+    get:
+      tags: [policies]
+      operationId: getAlias
+      summary: The policy an alias points at.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}, {$ref: "#/components/parameters/alias"}]
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "200":
+          description: The alias.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Alias"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+    put:
+      tags: [policies]
+      operationId: moveAlias
+      summary: Point an alias at a policy of the dataset's lineage (creating it).
+      description: |
+        A named alias (e.g. `production`) lets a deployed client roll out "the dataset's
+        current policy" without changing its configuration: sessions, `act` and evaluation
+        take the alias in place of a policy id. The move is one atomic statement, recorded in
+        the alias's history with the token that moved it (id and name), when, and from which
+        policy to which. Pointing it where it points already records nothing (200). The
+        policy must have been trained on this dataset (422 at `/policy_id`). A name is 1 to
+        64 letters, digits, `.`, `_` or `-`, starting with a letter or a digit (400).
+      x-scope: write
+      parameters: [{$ref: "#/components/parameters/id"}, {$ref: "#/components/parameters/alias"}]
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              required: [policy_id]
+              additionalProperties: false
+              properties:
+                policy_id: {type: integer}
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "413": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "201":
+          description: Created, pointing at the policy.
+          headers:
+            Location: {schema: {type: string}}
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Alias"}
+        "200":
+          description: Moved (or it pointed there already).
+          headers:
+            Location: {schema: {type: string}}
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Alias"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "403": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "415": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /v1/datasets/{id}/aliases/{name}/history:
+    get:
+      tags: [policies]
+      operationId: getAliasHistory
+      summary: Every move of an alias, newest first.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}, {$ref: "#/components/parameters/alias"}]
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "200":
+          description: The moves.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  dataset_id: {type: integer}
+                  name: {type: string}
+                  moves:
+                    type: array
+                    items:
+                      type: object
+                      required: [id, from_policy_id, to_policy_id, token_id, token_name, moved_at]
+                      properties:
+                        id: {type: integer}
+                        from_policy_id: {type: [integer, "null"], description: "null: this move created the alias."}
+                        to_policy_id: {type: integer}
+                        token_id: {type: string, description: The id of the token that moved it.}
+                        token_name: {type: string}
+                        moved_at: {type: string, format: date-time}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+  /v1/datasets/{id}/aliases/{name}/sessions:
+    post:
+      tags: [rollout]
+      operationId: createAliasSession
+      summary: Start a rollout session of the policy an alias points at.
+      description: As createSession on the alias's policy; the session keeps that policy when the alias moves.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}, {$ref: "#/components/parameters/alias"}]
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              additionalProperties: false
+              properties:
+                task: {type: array, items: {type: number}}
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "413": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "201":
+          description: Opened.
+          headers:
+            Location: {schema: {type: string}}
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  id: {type: string}
+                  policy_id: {type: integer}
+                  idle_timeout_seconds: {type: integer}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "415": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
+  /v1/datasets/{id}/aliases/{name}/act:
+    post:
+      tags: [rollout]
+      operationId: actAlias
+      summary: Stateless rollout step of the policy an alias points at.
+      description: |
+        As act on the alias's policy. An episode started before the alias moved goes on with
+        the policy it started on (one of the alias's last 16 targets), named in `policy_id`.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}, {$ref: "#/components/parameters/alias"}]
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              required: [observation]
+              additionalProperties: false
+              properties:
+                state: {type: [string, "null"]}
+                task: {type: [array, "null"], items: {type: number}}
+                observation: {type: array, items: {type: number}}
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "413": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "200":
+          description: The action and the next state.
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - {$ref: "#/components/schemas/StepAnswer"}
+                  - type: object
+                    properties:
+                      state: {type: string}
+                      policy_id: {type: integer}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+        "415": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /v1/datasets/{id}/aliases/{name}/evaluate:
+    post:
+      tags: [policies]
+      operationId: evaluateAlias
+      summary: Evaluate the policy an alias points at (as evaluatePolicy).
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}, {$ref: "#/components/parameters/alias"}]
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              additionalProperties: false
+              properties:
+                dataset_id: {type: [integer, "null"]}
+                max_traces: {type: [integer, "null"], minimum: 1}
+                traces: {type: [array, "null"], items: {$ref: "#/components/schemas/Trace"}}
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "413": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "200":
+          description: The evaluation, naming the policy evaluated.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  policy_id: {type: integer}
+                  traces: {type: integer}
+                  exact_match: {type: number}
+                  per_step_accuracy: {type: number}
+                  structure_recovery: {type: [number, "null"]}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "415": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
   /v1/jobs:
     get:
       tags: [jobs]
@@ -771,6 +1006,7 @@ paths:
                   - type: object
                     properties:
                       state: {type: string}
+                      policy_id: {type: integer, description: "The policy that took the step (through an alias: the one the episode started on)."}
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
@@ -825,11 +1061,19 @@ paths:
         routes. Its trajectory and feedback also take any token of the write scope (a teacher
         reviewing rollouts a robot's token ran). A session whose rollout cannot go on (its step
         limit of 100,000 reached) is `done`.
+
+        A session's rollout state lives on the server that opened it. A session that server
+        no longer holds (it restarted, another server sharing the database holds it, or it
+        idled out before it finished) is answered 410 with type
+        `urn:hilt:problem:episode-must-restart`, here and on its step: open a new session and
+        restart the episode. Session ids are recorded in the database and never handed out
+        twice, across restarts and servers.
       x-scope: read
       parameters: [{$ref: "#/components/parameters/key"}]
       responses:
         "405": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
+        "410": {$ref: "#/components/responses/Problem"}
         "200":
           description: The session.
           content:
@@ -861,6 +1105,11 @@ paths:
       tags: [rollout]
       operationId: step
       summary: Feed one observation; get the policy's action.
+      description: |
+        The step that finishes the session (`done`, or 409 when its rollout cannot go on)
+        writes its recorded trajectory to the database before it is answered. 410: the
+        server does not hold the session's rollout state (see getSession): the episode must
+        restart.
       x-scope: read
       parameters: [{$ref: "#/components/parameters/key"}]
       requestBody:
@@ -885,6 +1134,7 @@ paths:
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
+        "410": {$ref: "#/components/responses/Problem"}
         "415": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
   /v1/sessions/batch:
@@ -945,8 +1195,9 @@ paths:
         action was taken and every call-stack decision (depth 0 is the root) with the frame it
         was taken in. `high_level` lists the root's decisions; `segments` what the root
         delegated (one per root call: its decisions and the step control came back). At most
-        4,096 steps are recorded (`truncated` past that). A finished session is kept for an
-        hour for feedback.
+        4,096 steps are recorded (`truncated` past that). A running session's trajectory is
+        read from its server as it stands; a finished one's from the database, on any server
+        sharing it and after a restart. 410: an unfinished session its server no longer holds.
       x-scope: read
       parameters: [{$ref: "#/components/parameters/key"}]
       responses:
@@ -959,6 +1210,31 @@ paths:
               schema: {$ref: "#/components/schemas/Trajectory"}
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
+        "410": {$ref: "#/components/responses/Problem"}
+  /v1/sessions/{id}/finish:
+    post:
+      tags: [interactive]
+      operationId: finishSession
+      summary: End a session where it stands and store its trajectory.
+      description: |
+        For a rollout the client cuts off (its horizon, or its environment ended the episode
+        before the policy stopped): the session is `done` from then on, not `terminated`, and
+        its trajectory is written to the database, so it takes feedback. A finished session
+        is left as it is (idempotent). Answers the trajectory. Takes the session's own token
+        or any token of the write scope; no request body.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/key"}]
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "200":
+          description: The finished trajectory.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Trajectory"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "410": {$ref: "#/components/responses/Problem"}
   /v1/sessions/{id}/feedback:
     post:
       tags: [interactive]
@@ -971,8 +1247,16 @@ paths:
         (did `segment` reach its subgoal: `passed`). A label names a decision of the trajectory
         (`step`, `decision`) and the teacher's `choice` for that frame: a callee's name, or
         `null` to return. Cost: one per label, one per inspection. Labels become training data
-        of the dataset's `hvil` jobs. A session still running is judged as it stands (a rollout
-        the client cut off).
+        of the dataset's `hvil` jobs (a job's `feedback_rounds` picks rounds).
+
+        Feedback is on finished sessions only: one still running is refused 409 (finish it
+        with `POST /v1/sessions/{id}/finish` to judge it as it stands). A finished session's
+        trajectory is in the database, so its feedback works after a restart and on any
+        server sharing the database.
+
+        Idempotent by a natural key: feedback identical to one stored on the session (the
+        same `dataset_id`, `round`, `kind`, `passed`, `segment` and `labels`, omitted fields
+        as their defaults) is stored once; the repeat answers the stored one with 200.
       x-scope: write
       parameters: [{$ref: "#/components/parameters/key"}]
       requestBody:
@@ -1010,17 +1294,14 @@ paths:
             Location: {schema: {type: string}}
           content:
             application/json:
-              schema:
-                type: object
-                properties:
-                  id: {type: integer}
-                  dataset_id: {type: integer}
-                  session_id: {type: string}
-                  policy_id: {type: integer}
-                  round: {type: integer}
-                  kind: {type: string}
-                  cost: {type: integer}
-                  labels: {type: integer}
+              schema: {$ref: "#/components/schemas/FeedbackStored"}
+        "200":
+          description: Identical feedback was stored already; this is it.
+          headers:
+            Location: {schema: {type: string}}
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/FeedbackStored"}
         "401": {$ref: "#/components/responses/Problem"}
         "403": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
@@ -1130,6 +1411,12 @@ components:
       in: path
       required: true
       schema: {type: string}
+    alias:
+      name: name
+      in: path
+      required: true
+      description: The alias's name.
+      schema: {$ref: "#/components/schemas/AliasName"}
     limit:
       name: limit
       in: query
@@ -1283,6 +1570,13 @@ components:
         weight_decay: {type: number, minimum: 0, default: 0.001}
         threads: {type: integer, minimum: 1, maximum: 64, default: 1, description: Threads for one job (data-parallel over the batch).}
         restarts: {type: integer, minimum: 1, maximum: 16, default: 1, description: Models trained from different seeds one after the other; the best validation score or else the lowest training objective is kept. steps counts per restart.}
+        feedback_rounds:
+          type: [array, "null"]
+          minItems: 1
+          maxItems: 1000
+          uniqueItems: true
+          items: {type: integer, minimum: 0}
+          description: "Train on the teacher's feedback of these interactive rounds only (omitted or null: every round). Checked at submit: 1 to 1,000 distinct rounds, each >= 0."
         model:
           type: [object, "null"]
           description: "Model sizes, algorithm-specific; omitted fields take the paper's values, unknown fields are refused, sizes are at least 1. hvil: php_hidden (16), lstm_hidden (32), score_baseline (false), shared_encoder (true: the generator's procedures share one convolutional encoder; false: each has its own); bc-lstm: hidden (64), layers (4), mlp (64); bc-mlp: hidden (64). Every algorithm: conv, the convolutional encoder of image observations, used when the dataset's schema has an observation_shape: {blocks: [32, 64] (output channels of each block of two kernel x kernel convolutions, the first padded and the second not, then a 2x2 max-pool; at most 6 blocks of 1 to 512), kernel: 3 (odd, at most 9), dense: 256 (the embedding's width, 1 to 4096)}."
@@ -1377,6 +1671,31 @@ components:
       properties:
         items: {type: array, items: {$ref: "#/components/schemas/Policy"}}
         next_cursor: {type: [string, "null"]}
+    FeedbackStored:
+      type: object
+      properties:
+        id: {type: integer}
+        dataset_id: {type: integer}
+        session_id: {type: string}
+        policy_id: {type: integer}
+        round: {type: integer}
+        kind: {type: string}
+        cost: {type: integer}
+        labels: {type: integer}
+    Alias:
+      type: object
+      required: [dataset_id, name, policy_id, previous_policy_id, moves, moved_at]
+      properties:
+        dataset_id: {type: integer}
+        name: {$ref: "#/components/schemas/AliasName"}
+        policy_id: {type: integer}
+        previous_policy_id: {type: [integer, "null"], description: "Where it pointed before its last move; null: that move created it."}
+        moves: {type: integer, minimum: 1, description: "Moves so far, its creation included."}
+        moved_at: {type: string, format: date-time}
+    AliasName:
+      type: string
+      pattern: "^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
+      examples: [production]
     FeedbackCost:
       type: object
       properties:

@@ -35,7 +35,8 @@ async fn trained(s: &common::TestServer, extra: Value) -> (i64, i64, Job) {
     (ds, done.policy_id.unwrap(), done)
 }
 
-/// Runs one episode over `/step` from `values`, stopping at the teacher's own length.
+/// Runs one episode over `/step` from `values`, stopping at the teacher's own length, and
+/// finishes the session there (a no-op when the policy stopped by itself).
 async fn roll_out(s: &common::TestServer, policy: i64, values: &[u8]) -> String {
     let mut env = Env::new(values.to_vec());
     let a = s
@@ -59,6 +60,10 @@ async fn roll_out(s: &common::TestServer, policy: i64, values: &[u8]) -> String 
             None => break,
         }
     }
+    let f = s
+        .post(&format!("/v1/sessions/{id}/finish"), &json!({}))
+        .await;
+    assert_eq!(f.status, 200, "{}", String::from_utf8_lossy(&f.body));
     id
 }
 
@@ -304,7 +309,11 @@ async fn a_finished_session_outlives_its_idle_timeout_for_feedback_while_an_idle
         .unwrap()
         .to_string();
     tokio::time::sleep(Duration::from_secs(3)).await;
-    assert_eq!(s.get(&format!("/v1/sessions/{idle}")).await.status, 404);
+    // The idle one's rollout state is gone: its episode must restart.
+    assert_eq!(
+        s.get(&format!("/v1/sessions/{idle}")).await.problem(410)["type"],
+        "urn:hilt:problem:episode-must-restart"
+    );
     assert_eq!(s.get(&format!("/v1/sessions/{finished}")).await.status, 200);
     let a = s
         .post(
@@ -313,5 +322,122 @@ async fn a_finished_session_outlives_its_idle_timeout_for_feedback_while_an_idle
         )
         .await;
     assert_eq!(a.status, 201, "{}", String::from_utf8_lossy(&a.body));
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn feedback_on_an_unfinished_session_is_refused_and_identical_feedback_is_stored_once() {
+    let s = start().await;
+    let (ds, policy, _) = trained(&s, json!({})).await;
+    let env = Env::new(vec![3, 1, 2]);
+    let a = s
+        .post(
+            &format!("/v1/policies/{policy}/sessions"),
+            &json!({"task": env.task()}),
+        )
+        .await;
+    let id = a.json()["id"].as_str().unwrap().to_string();
+    let step = s
+        .post(
+            &format!("/v1/sessions/{id}/step"),
+            &json!({"observation": env.observation()}),
+        )
+        .await;
+    assert_eq!(step.status, 200);
+    let inspection =
+        json!({"dataset_id": ds, "round": 2, "kind": "full_inspection", "passed": false});
+    let p = s
+        .post(&format!("/v1/sessions/{id}/feedback"), &inspection)
+        .await
+        .problem(409);
+    assert!(
+        p["detail"].as_str().unwrap().contains("has not finished"),
+        "{p}"
+    );
+    let summary = s.get(&format!("/v1/datasets/{ds}/feedback")).await.json();
+    assert_eq!(summary["inspections"], 0, "nothing stored");
+
+    let f = s
+        .post(&format!("/v1/sessions/{id}/finish"), &json!({}))
+        .await;
+    assert_eq!(f.status, 200);
+    assert_eq!(f.json()["steps"].as_array().unwrap().len(), 1);
+    let first = s
+        .post(&format!("/v1/sessions/{id}/feedback"), &inspection)
+        .await;
+    assert_eq!(first.status, 201);
+    // The same again, with `round` spelt the same and a field left to its default: the
+    // stored one is answered, 200, and nothing is added.
+    let again = s
+        .post(&format!("/v1/sessions/{id}/feedback"), &inspection)
+        .await;
+    assert_eq!(again.status, 200);
+    assert_eq!(again.json(), first.json());
+    let other = s
+        .post(
+            &format!("/v1/sessions/{id}/feedback"),
+            &json!({"dataset_id": ds, "round": 3, "kind": "full_inspection", "passed": false}),
+        )
+        .await;
+    assert_eq!(other.status, 201);
+    assert_ne!(other.json()["id"], first.json()["id"]);
+    let summary = s.get(&format!("/v1/datasets/{ds}/feedback")).await.json();
+    assert_eq!(summary["count"]["full_inspection"], 2);
+    assert_eq!(summary["inspections"], 2);
+    // Once finished, the session takes no more steps.
+    let step = s
+        .post(
+            &format!("/v1/sessions/{id}/step"),
+            &json!({"observation": env.observation()}),
+        )
+        .await;
+    step.problem(409);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_trains_on_the_feedback_of_the_chosen_rounds_only() {
+    let s = start().await;
+    let (ds, policy, _) = trained(&s, json!({})).await;
+    // Full labels on one rollout in each of rounds 1, 2 and 3.
+    for (round, values) in [(1, &[3u8, 1, 2][..]), (2, &[2, 1]), (3, &[2, 3, 1])] {
+        let id = roll_out(&s, policy, values).await;
+        let (rollout, _) = trajectory(&s, &id).await;
+        let judge = Judge::new(Env::new(values.to_vec()));
+        let labels = hilt::learn::feedback::dagger_feedback(&judge, &rollout);
+        let a = s
+            .post(
+                &format!("/v1/sessions/{id}/feedback"),
+                &feedback_json(&labels[0], &rollout, ds, round),
+            )
+            .await;
+        assert_eq!(a.status, 201, "{}", String::from_utf8_lossy(&a.body));
+    }
+    let job = |rounds: Value| {
+        json!({"dataset_id": ds, "algorithm": "hvil", "preset": "bubblesort",
+               "config": {"steps": 100, "seed": 4, "feedback_rounds": rounds}})
+    };
+    for (rounds, pointer) in [
+        (json!([]), "/config/feedback_rounds"),
+        (json!([1, -2]), "/config/feedback_rounds/1"),
+        (json!([2, 2]), "/config/feedback_rounds/1"),
+    ] {
+        let p = s.post("/v1/jobs", &job(rounds.clone())).await.problem(422);
+        assert_eq!(p["pointer"], pointer, "{rounds} → {p}");
+    }
+    let a = s.post("/v1/jobs", &job(json!([1, 3]))).await;
+    assert_eq!(a.status, 202, "{}", String::from_utf8_lossy(&a.body));
+    let id = a.json()["id"].as_i64().unwrap();
+    let done = s.wait_job(id, Duration::from_secs(300), is_terminal).await;
+    assert_eq!(done.status, JobStatus::Succeeded, "{done:?}");
+    let p = s
+        .get(&format!("/v1/policies/{}", done.policy_id.unwrap()))
+        .await
+        .json();
+    assert_eq!(
+        p["metrics"]["train_traces"], 6,
+        "the 4 demos and the labelled rollouts of rounds 1 and 3: {p}"
+    );
+    assert_eq!(p["train_config"]["feedback_rounds"], json!([1, 3]));
     s.stop().await;
 }

@@ -32,10 +32,36 @@ pub async fn trajectory(
     PathKey(id): PathKey,
     Caller(caller): Caller,
 ) -> ApiResult<Json<Trajectory>> {
-    let session = state.sessions.get(&id, owner_filter(&caller))?;
-    let s = session.lock().unwrap();
-    let h = s.policy.policy.hierarchy();
-    let t = &s.trajectory;
+    let recorded = state
+        .sessions
+        .recorded(&state.db, &state.policies, &id, owner_filter(&caller), true)
+        .await?;
+    Ok(Json(view(id, &recorded)))
+}
+
+/// Ends a session where it stands (a rollout the client cut off at its horizon) and stores
+/// its trajectory; a finished one is left as it is. Answers the trajectory.
+pub async fn finish(
+    State(state): State<AppState>,
+    PathKey(id): PathKey,
+    Caller(caller): Caller,
+) -> ApiResult<Json<Trajectory>> {
+    let owner = owner_filter(&caller);
+    match state.sessions.finish(&state.db, &id, owner).await {
+        Ok(()) | Err(crate::serving::Error::NotFound(_)) => {}
+        Err(e) => return Err(e.into()),
+    }
+    let recorded = state
+        .sessions
+        .recorded(&state.db, &state.policies, &id, owner, true)
+        .await?;
+    Ok(Json(view(id, &recorded)))
+}
+
+/// The API's view of a recorded rollout.
+fn view(id: String, r: &crate::serving::Recorded) -> Trajectory {
+    let h = r.policy.policy.hierarchy();
+    let t = &r.rollout;
     let segments: Vec<TrajectorySegment> = t
         .segments()
         .iter()
@@ -53,17 +79,17 @@ pub async fn trajectory(
             }
         })
         .collect();
-    Ok(Json(Trajectory {
-        session_id: id.clone(),
-        policy_id: s.policy.id,
+    Trajectory {
+        session_id: id,
+        policy_id: r.policy.id,
         task: t.task.clone(),
-        done: s.done,
+        done: r.done,
         terminated: t.terminated,
-        truncated: s.truncated,
-        steps: t.view(h, &s.policy.config().schema),
+        truncated: r.truncated,
+        steps: t.view(h, &r.policy.config().schema),
         high_level: t.high_level(),
         segments,
-    }))
+    }
 }
 
 pub async fn create(
@@ -126,12 +152,20 @@ pub async fn create(
         _ => {}
     }
 
-    // Everything about the session, under its lock; nothing awaits while it is held.
+    // The finished rollout: from this server, or from the database (after a restart, or
+    // on another server). An unfinished one is refused.
+    let recorded = state
+        .sessions
+        .recorded(
+            &state.db,
+            &state.policies,
+            &id,
+            owner_filter(&caller),
+            false,
+        )
+        .await?;
     let (feedback, rollout, policy) = {
-        let session = state.sessions.get(&id, owner_filter(&caller))?;
-        let s = session.lock().unwrap();
-        // A session still running is a rollout the client cut off at its horizon: it is
-        // judged as it stands (not terminated).
+        let s = &recorded;
         if s.truncated {
             return Err(ApiError::conflict(format!(
                 "session {id} ran past {} steps: its trajectory is incomplete",
@@ -153,7 +187,7 @@ pub async fn create(
                         step: l.step,
                         decision: l.decision,
                     };
-                    let d = s.trajectory.decision(at).ok_or_else(|| {
+                    let d = s.rollout.decision(at).ok_or_else(|| {
                         ApiError::invalid(
                             format!("/labels/{i}/decision"),
                             format!(
@@ -179,14 +213,14 @@ pub async fn create(
             FeedbackKind::LowLevelInspection => Feedback::LowLevelInspection { segment, passed },
         };
         if let Some(h) = s.policy.policy.hierarchy() {
-            feedback.validate(&s.trajectory, h)?;
+            feedback.validate(&s.rollout, h)?;
         } else if low {
             return Err(ApiError::invalid(
                 "/segment",
                 "a flat policy's rollout has no segments",
             ));
         }
-        (feedback, s.trajectory.clone(), s.policy.clone())
+        (feedback, s.rollout.clone(), s.policy.clone())
     };
 
     let dataset = crate::store::datasets::get(&state.db.reader, body.dataset_id)
@@ -211,7 +245,8 @@ pub async fn create(
         .expect("a labelled rollout serialises")
     });
     let cost = feedback.cost() as i64;
-    let (fid, _) = store::insert(
+    let fingerprint = fingerprint(&body);
+    let (fid, _, fresh) = store::insert(
         &state.db.writer,
         &store::NewFeedback {
             dataset_id: dataset.id,
@@ -223,11 +258,18 @@ pub async fn create(
             passed: inspection.then_some(body.passed.unwrap_or(false)),
             segment: body.segment.map(|s| s as i64),
             labelled_json: labelled_json.as_deref(),
+            fingerprint: &fingerprint,
         },
     )
     .await?;
+    // Identical feedback repeated is stored once: the repeat answers the stored one, 200.
+    let status = if fresh {
+        StatusCode::CREATED
+    } else {
+        StatusCode::OK
+    };
     Ok((
-        StatusCode::CREATED,
+        status,
         [(
             header::LOCATION,
             format!("/v1/datasets/{}/feedback", dataset.id),
@@ -244,6 +286,17 @@ pub async fn create(
         }),
     )
         .into_response())
+}
+
+/// The natural key of a piece of feedback on a session: SHA-256 of the request as the server
+/// read it (every field, in a fixed order, omitted ones as their defaults), hex.
+fn fingerprint(body: &CreateFeedback) -> String {
+    use sha2::{Digest, Sha256};
+    let canonical = serde_json::to_vec(body).expect("a feedback request serialises");
+    Sha256::digest(&canonical)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
 /// Cost by kind, overall and per round.

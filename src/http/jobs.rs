@@ -134,7 +134,12 @@ pub async fn create(
     };
     check_memory(&state, &config, algorithm, &dataset, hierarchy.as_ref()).await?;
     if let (Some(h), true) = (&hierarchy, algorithm.learns_labels()) {
-        let labelled = crate::store::feedback::labelled(&state.db.reader, dataset.id).await?;
+        let labelled = crate::store::feedback::labelled(
+            &state.db.reader,
+            dataset.id,
+            config.feedback_rounds.as_deref(),
+        )
+        .await?;
         if let Err(i) = crate::learn::check_labelled(h, &dataset.schema, &labelled) {
             return Err(ApiError::invalid(
                 "/hierarchy",

@@ -106,6 +106,9 @@ impl From<serving::Error> for ApiError {
             serving::Error::NotFound(m) => ApiError::not_found(m),
             serving::Error::Invalid(field) => field.into(),
             serving::Error::Conflict(m) => ApiError::conflict(m),
+            serving::Error::Gone(m) => {
+                ApiError::new(axum::http::StatusCode::GONE, "episode-must-restart", m)
+            }
             serving::Error::Capacity {
                 message,
                 retry_after_secs,
@@ -140,13 +143,17 @@ pub const PUBLIC: [&str; 9] = [
 /// The scope a route needs; `None` for the public routes.
 pub fn required_scope(method: &Method, path: &str) -> Option<Scope> {
     // Rollouts and evaluations change no stored data: a read token may run them.
-    const ROLLOUT: [&str; 6] = [
+    const ROLLOUT: [&str; 10] = [
         "/v1/policies/{id}/sessions",
         "/v1/policies/{id}/act",
         "/v1/policies/{id}/evaluate",
         "/v1/sessions/{id}/step",
+        "/v1/sessions/{id}/finish",
         "/v1/sessions/{id}",
         "/v1/sessions/batch",
+        "/v1/datasets/{id}/aliases/{name}/sessions",
+        "/v1/datasets/{id}/aliases/{name}/act",
+        "/v1/datasets/{id}/aliases/{name}/evaluate",
     ];
     if PUBLIC.contains(&path) {
         None
@@ -224,6 +231,36 @@ fn routes() -> Routes {
             get(policies::list_for_dataset),
         )
         .at(
+            "/v1/datasets/{id}/aliases",
+            &[M::GET],
+            get(policies::list_aliases),
+        )
+        .at(
+            "/v1/datasets/{id}/aliases/{name}",
+            &[M::GET, M::PUT],
+            get(policies::get_alias).put(policies::put_alias),
+        )
+        .at(
+            "/v1/datasets/{id}/aliases/{name}/history",
+            &[M::GET],
+            get(policies::alias_history),
+        )
+        .at(
+            "/v1/datasets/{id}/aliases/{name}/sessions",
+            &[M::POST],
+            post(policies::alias_sessions),
+        )
+        .at(
+            "/v1/datasets/{id}/aliases/{name}/act",
+            &[M::POST],
+            post(policies::alias_act),
+        )
+        .at(
+            "/v1/datasets/{id}/aliases/{name}/evaluate",
+            &[M::POST],
+            post(policies::alias_evaluate),
+        )
+        .at(
             "/v1/jobs",
             &[M::GET, M::POST],
             get(jobs::list).post(jobs::create),
@@ -260,6 +297,11 @@ fn routes() -> Routes {
             get(sessions::get_one).delete(sessions::remove),
         )
         .at("/v1/sessions/{id}/step", &[M::POST], post(sessions::step))
+        .at(
+            "/v1/sessions/{id}/finish",
+            &[M::POST],
+            post(feedback::finish),
+        )
         .at("/v1/sessions/batch", &[M::POST], post(sessions::batch_step))
         .at(
             "/v1/sessions/{id}/trajectory",

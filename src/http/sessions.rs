@@ -18,6 +18,7 @@ use axum::Json;
 use super::error::{ApiError, ApiResult};
 use super::extract::{Caller, JsonBody, PathId, PathKey};
 use super::AppState;
+use crate::serving;
 use crate::wire::{
     Act, ActAnswer, BatchAnswer, BatchItem, BatchResult, BatchStep, CreateSession, SessionCreated,
     SessionInfo, Step, StepAnswer,
@@ -29,8 +30,21 @@ pub async fn create(
     Caller(caller): Caller,
     JsonBody(body): JsonBody<CreateSession>,
 ) -> ApiResult<Response> {
+    open_on(&state, policy_id, &caller.token_id, body).await
+}
+
+/// Opens a session of policy `policy_id` for the token `owner`.
+pub(super) async fn open_on(
+    state: &AppState,
+    policy_id: i64,
+    owner: &str,
+    body: CreateSession,
+) -> ApiResult<Response> {
     let loaded = state.policies.get(&state.db, policy_id).await?;
-    let id = state.sessions.open(loaded, &caller.token_id, &body.task)?;
+    let id = state
+        .sessions
+        .open(&state.db, loaded, owner, &body.task)
+        .await?;
     Ok((
         StatusCode::CREATED,
         [(header::LOCATION, format!("/v1/sessions/{id}"))],
@@ -43,17 +57,47 @@ pub async fn create(
         .into_response())
 }
 
-/// Steps one session of `owner`; `pointer` prefixes field errors (for the batch).
+/// Steps one session of `owner`; `pointer` prefixes field errors (for the batch). Runs
+/// inline: no database on the way.
 fn step_session(
     state: &AppState,
     id: &str,
     owner: &str,
     obs: &[f32],
     pointer: &str,
-) -> ApiResult<StepAnswer> {
+) -> serving::Result<StepAnswer> {
     let answer = state.sessions.step(id, owner, obs, pointer)?;
     state.telemetry.rollout_steps.inc();
     Ok(answer)
+}
+
+/// After a step: a session that finished has its trajectory stored before the answer goes
+/// out; a session not here is explained from the database (lost: the episode must restart).
+async fn settle(
+    state: &AppState,
+    id: &str,
+    owner: &str,
+    outcome: serving::Result<StepAnswer>,
+) -> ApiResult<StepAnswer> {
+    match outcome {
+        Ok(answer) => {
+            if answer.done {
+                state.sessions.store(&state.db, id).await?;
+            }
+            Ok(answer)
+        }
+        Err(e @ serving::Error::Conflict(_)) => {
+            // The rollout cannot go on: it has ended, and is stored as finished.
+            state.sessions.store(&state.db, id).await?;
+            Err(e.into())
+        }
+        Err(serving::Error::NotFound(_)) => Err(state
+            .sessions
+            .missing(&state.db, id, Some(owner))
+            .await
+            .into()),
+        Err(e) => Err(e.into()),
+    }
 }
 
 pub async fn step(
@@ -62,7 +106,10 @@ pub async fn step(
     Caller(caller): Caller,
     JsonBody(body): JsonBody<Step>,
 ) -> ApiResult<Json<StepAnswer>> {
-    step_session(&state, &id, &caller.token_id, &body.observation, "").map(Json)
+    let outcome = step_session(&state, &id, &caller.token_id, &body.observation, "");
+    settle(&state, &id, &caller.token_id, outcome)
+        .await
+        .map(Json)
 }
 
 pub async fn get_one(
@@ -70,7 +117,16 @@ pub async fn get_one(
     PathKey(id): PathKey,
     Caller(caller): Caller,
 ) -> ApiResult<Json<SessionInfo>> {
-    let session = state.sessions.get(&id, Some(&caller.token_id))?;
+    let session = match state.sessions.get(&id, Some(&caller.token_id)) {
+        Ok(session) => session,
+        Err(_) => {
+            return Err(state
+                .sessions
+                .missing(&state.db, &id, Some(&caller.token_id))
+                .await
+                .into())
+        }
+    };
     let s = session.lock().unwrap();
     Ok(Json(SessionInfo {
         policy_id: s.policy.id,
@@ -87,7 +143,11 @@ pub async fn remove(
     PathKey(id): PathKey,
     Caller(caller): Caller,
 ) -> ApiResult<StatusCode> {
-    if state.sessions.remove(&id, &caller.token_id) {
+    if state
+        .sessions
+        .close(&state.db, &id, &caller.token_id)
+        .await?
+    {
         Ok(StatusCode::NO_CONTENT)
     } else {
         Err(ApiError::not_found(format!("no session {id:?}")))
@@ -111,31 +171,41 @@ pub async fn batch_step(
         ));
     }
     let owner = caller.token_id;
-    let run = move |state: AppState, items: Vec<BatchItem>| -> Vec<BatchResult> {
-        items
-            .into_iter()
-            .enumerate()
-            .map(|(i, item)| {
-                let outcome = step_session(
-                    &state,
-                    &item.session_id,
-                    &owner,
-                    &item.observation,
-                    &format!("/steps/{i}"),
-                );
-                BatchResult::of(item.session_id, outcome.map_err(|e| e.problem()))
-            })
-            .collect()
+    type Outcome = (String, serving::Result<StepAnswer>);
+    let run = {
+        let owner = owner.clone();
+        move |state: AppState, items: Vec<BatchItem>| -> Vec<Outcome> {
+            items
+                .into_iter()
+                .enumerate()
+                .map(|(i, item)| {
+                    let outcome = step_session(
+                        &state,
+                        &item.session_id,
+                        &owner,
+                        &item.observation,
+                        &format!("/steps/{i}"),
+                    );
+                    (item.session_id, outcome)
+                })
+                .collect()
+        }
     };
     // A large batch is real work: keep it off the async threads.
-    let results = if body.steps.len() > 16 {
+    let outcomes = if body.steps.len() > 16 {
         let st = state.clone();
         tokio::task::spawn_blocking(move || run(st, body.steps))
             .await
             .map_err(ApiError::internal)?
     } else {
-        run(state, body.steps)
+        run(state.clone(), body.steps)
     };
+    // The sessions that finished are stored before the answer.
+    let mut results = Vec::with_capacity(outcomes.len());
+    for (id, outcome) in outcomes {
+        let settled = settle(&state, &id, &owner, outcome).await;
+        results.push(BatchResult::of(id, settled.map_err(|e| e.problem())));
+    }
     Ok(Json(BatchAnswer { results }))
 }
 
@@ -145,21 +215,49 @@ pub async fn act(
     PathId(policy_id): PathId,
     JsonBody(body): JsonBody<Act>,
 ) -> ApiResult<Json<ActAnswer>> {
-    let loaded = state.policies.get(&state.db, policy_id).await?;
-    let mut rollout = match (body.state, body.task) {
+    act_on(&state, policy_id, &[], body).await
+}
+
+/// A stateless step of policy `policy_id`; a state may also be one sealed for a policy of
+/// `earlier` (those an alias pointed at before): the episode goes on with the policy it
+/// started on, as a session's does.
+pub(super) async fn act_on(
+    state: &AppState,
+    policy_id: i64,
+    earlier: &[i64],
+    body: Act,
+) -> ApiResult<Json<ActAnswer>> {
+    let current = state.policies.get(&state.db, policy_id).await?;
+    let (loaded, mut rollout) = match (body.state, body.task) {
         (Some(_), Some(_)) => {
             return Err(ApiError::invalid(
                 "/task",
                 "give either a state (to go on) or a task (to start), not both",
             ))
         }
-        (Some(sealed), None) => state.state_key.open(policy_id, &sealed)?,
-        (None, task) => loaded.start(&task.unwrap_or_default())?,
+        (Some(sealed), None) => match state.state_key.open(policy_id, &sealed) {
+            Ok(rollout) => (current, rollout),
+            Err(e) => {
+                let started_on = earlier
+                    .iter()
+                    .find_map(|&p| state.state_key.open(p, &sealed).ok().map(|r| (p, r)));
+                match started_on {
+                    Some((p, rollout)) => (state.policies.get(&state.db, p).await?, rollout),
+                    None => return Err(e.into()),
+                }
+            }
+        },
+        (None, task) => {
+            let rollout = current.start(&task.unwrap_or_default())?;
+            (current, rollout)
+        }
     };
+    let policy_id = loaded.id;
     let answer = loaded.step(&mut rollout, &body.observation)?;
     state.telemetry.rollout_steps.inc();
     Ok(Json(ActAnswer {
         answer,
         state: state.state_key.seal(policy_id, &rollout),
+        policy_id,
     }))
 }

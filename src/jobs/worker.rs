@@ -154,7 +154,12 @@ async fn prepare(jobs: &Jobs, job: &JobRow) -> anyhow::Result<Prepared> {
         tracing::info!(job = job.id, step = c.step, "resuming from checkpoint");
     }
     let labelled = if algorithm.learns_labels() {
-        crate::store::feedback::labelled(&jobs.db.reader, job.dataset_id).await?
+        crate::store::feedback::labelled(
+            &jobs.db.reader,
+            job.dataset_id,
+            config.feedback_rounds.as_deref(),
+        )
+        .await?
     } else {
         Vec::new()
     };

@@ -40,6 +40,10 @@ pub struct TrainConfig {
     /// Model sizes, algorithm-specific (e.g. `{"php_hidden": 16, "lstm_hidden": 32}` for
     /// HVIL); omitted fields take the paper's values.
     pub model: Option<serde_json::Value>,
+    /// Train on the teacher's feedback of these interactive rounds only (`None`: of every
+    /// round); at most [`TrainConfig::MAX_FEEDBACK_ROUNDS`] distinct rounds, each >= 0.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub feedback_rounds: Option<Vec<i64>>,
 }
 
 impl TrainConfig {
@@ -51,6 +55,8 @@ impl TrainConfig {
     pub const MAX_THREADS: usize = 64;
     /// The most restarts one job runs.
     pub const MAX_RESTARTS: usize = 16;
+    /// The most rounds `feedback_rounds` names.
+    pub const MAX_FEEDBACK_ROUNDS: usize = 1_000;
 }
 
 impl Default for TrainConfig {
@@ -69,6 +75,7 @@ impl Default for TrainConfig {
             threads: 1,
             restarts: 1,
             model: None,
+            feedback_rounds: None,
         }
     }
 }

@@ -282,6 +282,32 @@ impl TrainConfig {
         if !(1..=TrainConfig::MAX_RESTARTS).contains(&self.restarts) {
             return bad("restarts", between(1, TrainConfig::MAX_RESTARTS));
         }
+        if let Some(rounds) = &self.feedback_rounds {
+            if rounds.is_empty() || rounds.len() > TrainConfig::MAX_FEEDBACK_ROUNDS {
+                return bad(
+                    "feedback_rounds",
+                    format!(
+                        "names 1 to {} rounds (omit it to train on every round)",
+                        TrainConfig::MAX_FEEDBACK_ROUNDS
+                    ),
+                );
+            }
+            let mut seen = std::collections::HashSet::new();
+            for (i, &r) in rounds.iter().enumerate() {
+                if r < 0 {
+                    return bad(
+                        &format!("feedback_rounds/{i}"),
+                        "must be zero or positive".into(),
+                    );
+                }
+                if !seen.insert(r) {
+                    return bad(
+                        &format!("feedback_rounds/{i}"),
+                        format!("round {r} is named twice"),
+                    );
+                }
+            }
+        }
         algorithm
             .module()
             .check_model(self.model.as_ref())

@@ -15,7 +15,7 @@ pub mod state;
 
 pub use crate::wire::StepAnswer;
 pub use cache::{Loaded, PolicyCache};
-pub use sessions::{Session, Sessions, MAX_TRAJECTORY_STEPS};
+pub use sessions::{Recorded, Session, Sessions, MAX_TRAJECTORY_STEPS};
 pub use state::StateKey;
 
 use crate::domain::FieldError;
@@ -32,6 +32,10 @@ pub enum Error {
     /// The input fits, but not the rollout's current state (e.g. the episode is over).
     #[error("{0}")]
     Conflict(String),
+    /// The session's rollout state is gone (its server restarted, another server holds it):
+    /// the episode must restart.
+    #[error("{0}")]
+    Gone(String),
     /// A capacity limit (open sessions) is reached; worth retrying after `retry_after_secs`.
     #[error("{message}")]
     Capacity {

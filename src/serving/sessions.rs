@@ -1,6 +1,14 @@
 //! Open rollouts: sessions capped in number, closed when idle, each recording its trajectory
 //! (observations, actions and call-stack decisions, as learn's rollout types) for the
 //! teacher's feedback.
+//!
+//! A session's rollout state lives in this process's memory only (a step is a few matrix
+//! products; it never waits for the database). Its id and, once it finishes, its recorded
+//! trajectory are in the database ([`crate::store::rollouts`]): the id is never handed out
+//! twice, across restarts and servers sharing the database; the trajectory is written before
+//! the finishing answer is sent, so feedback on it works after a restart or on another server.
+//! A session whose server restarted (or that another server holds) is answered as lost
+//! ([`Error::Gone`]): its episode must restart.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, RwLock};
@@ -8,10 +16,11 @@ use std::time::{Duration, Instant};
 
 use rand::RngCore;
 
-use super::{Error, Loaded, Result, StepAnswer};
+use super::{Error, Loaded, PolicyCache, Result, StepAnswer};
 use crate::learn::rollout::{Rollout, RolloutStep};
 use crate::learn::{RolloutState, StepResult};
 use crate::policy::executor::RecordedDecision;
+use crate::store::{rollouts as store, Db};
 
 /// Most steps of a session's trajectory kept for feedback; a longer rollout goes on, but its
 /// trajectory is marked truncated and takes no feedback.
@@ -31,6 +40,8 @@ pub struct Session {
     pub trajectory: Rollout,
     /// More steps than [`MAX_TRAJECTORY_STEPS`] were taken: the trajectory is incomplete.
     pub truncated: bool,
+    /// The finished trajectory is in the database.
+    pub stored: bool,
 }
 
 impl Session {
@@ -52,6 +63,21 @@ impl Session {
         });
         self.trajectory.terminated = result.done;
     }
+}
+
+/// A session's recorded rollout and the policy that ran it.
+pub struct Recorded {
+    pub policy: Arc<Loaded>,
+    pub rollout: Rollout,
+    pub done: bool,
+    pub truncated: bool,
+}
+
+fn unfinished(id: &str) -> Error {
+    Error::Conflict(format!(
+        "session {id} has not finished: feedback is on finished rollouts (step it until the \
+         policy stops, or POST /v1/sessions/{id}/finish to end it where it stands)"
+    ))
 }
 
 /// Open sessions, capped in number, closed when idle.
@@ -88,11 +114,27 @@ impl Sessions {
     /// Starts a rollout of `policy` on `task` and opens a session for it, owned by the token
     /// `owner`; returns its id. A bad task is invalid at `/task…`; [`Error::Capacity`] when
     /// the cap is reached.
-    pub fn open(&self, policy: Arc<Loaded>, owner: &str, task: &[f32]) -> Result<String> {
+    /// The id is recorded in `db` first: one taken already (by this or another server, now or
+    /// before a restart) is never handed out again.
+    pub async fn open(
+        &self,
+        db: &Db,
+        policy: Arc<Loaded>,
+        owner: &str,
+        task: &[f32],
+    ) -> Result<String> {
         let state = policy.start(task)?;
-        let mut id_bytes = [0u8; 16];
-        rand::rng().fill_bytes(&mut id_bytes);
-        let id: String = id_bytes.iter().map(|b| format!("{b:02x}")).collect();
+        if self.map.read().unwrap().len() >= self.capacity {
+            return Err(self.full());
+        }
+        let id = loop {
+            let mut id_bytes = [0u8; 16];
+            rand::rng().fill_bytes(&mut id_bytes);
+            let id: String = id_bytes.iter().map(|b| format!("{b:02x}")).collect();
+            if store::open(&db.writer, &id, policy.id, owner).await? {
+                break id;
+            }
+        };
         let now = Instant::now();
         let session = Session {
             policy,
@@ -108,21 +150,26 @@ impl Sessions {
                 terminated: false,
             },
             truncated: false,
+            stored: false,
         };
         let mut map = self.map.write().unwrap();
         if map.len() >= self.capacity {
-            return Err(Error::Capacity {
-                message: format!(
-                    "the server holds its limit of {} open sessions: delete finished ones \
-                     (idle ones close after {} s)",
-                    self.capacity,
-                    self.idle.as_secs()
-                ),
-                retry_after_secs: 5,
-            });
+            return Err(self.full());
         }
         map.insert(id.clone(), Arc::new(Mutex::new(session)));
         Ok(id)
+    }
+
+    fn full(&self) -> Error {
+        Error::Capacity {
+            message: format!(
+                "the server holds its limit of {} open sessions: delete finished ones \
+                 (idle ones close after {} s)",
+                self.capacity,
+                self.idle.as_secs()
+            ),
+            retry_after_secs: 5,
+        }
     }
 
     /// Session `id`, if `owner` (a token id) opened it; `None`: whoever opened it. Another
@@ -175,7 +222,141 @@ impl Sessions {
         Ok(answer)
     }
 
-    /// Closes session `id` if `owner` opened it.
+    /// Ends session `id` (opened by `owner`, `None`: by anyone) where it stands, if it has not
+    /// ended: a rollout the client cut off at its horizon (not terminated). Its trajectory is
+    /// stored as a finished one's.
+    pub async fn finish(&self, db: &Db, id: &str, owner: Option<&str>) -> Result<()> {
+        {
+            let session = self.get(id, owner)?;
+            let mut s = session.lock().unwrap();
+            s.done = true;
+            s.last_used = Instant::now();
+        }
+        self.store(db, id).await
+    }
+
+    /// Writes session `id`'s trajectory to `db` if it has finished and is not stored yet
+    /// (idempotent); call it before answering the step that finished it. A session no longer
+    /// here (closed meanwhile) is left as it is.
+    pub async fn store(&self, db: &Db, id: &str) -> Result<()> {
+        let Some(session) = self.map.read().unwrap().get(id).cloned() else {
+            return Ok(());
+        };
+        let snapshot = {
+            let s = session.lock().unwrap();
+            (s.done && !s.stored).then(|| (s.steps, s.truncated, s.trajectory.clone()))
+        };
+        let Some((steps, truncated, rollout)) = snapshot else {
+            return Ok(());
+        };
+        let json = serde_json::to_string(&rollout).expect("a rollout serialises");
+        store::finish(
+            &db.writer,
+            id,
+            steps as i64,
+            rollout.terminated,
+            truncated,
+            &json,
+        )
+        .await?;
+        session.lock().unwrap().stored = true;
+        Ok(())
+    }
+
+    /// Why session `id` is not here, from the database: never opened (or another token's):
+    /// [`Error::NotFound`]; finished (and closed since): [`Error::Conflict`]; opened but not
+    /// finished (its server restarted, another server holds it, or it idled out):
+    /// [`Error::Gone`], the episode must restart.
+    pub async fn missing(&self, db: &Db, id: &str, owner: Option<&str>) -> Error {
+        let not_found = || Error::NotFound(format!("no session {id:?}"));
+        let row = match store::get(&db.reader, id).await {
+            Ok(Some(row)) if owner.is_none_or(|o| o == row.owner) => row,
+            Ok(_) => return not_found(),
+            Err(e) => return e.into(),
+        };
+        match row.finished {
+            None if row.closed => Error::NotFound(format!("session {id} was closed")),
+            Some(_) => Error::Conflict(format!(
+                "session {id} has finished and is closed: start a new one (its trajectory \
+                 takes feedback at /v1/sessions/{id}/trajectory and /feedback)"
+            )),
+            None => Error::Gone(format!(
+                "the episode must restart: session {id} holds no rollout state on this server \
+                 (its server restarted, another server sharing the database holds it, or it \
+                 idled out); open a new session and start the episode again"
+            )),
+        }
+    }
+
+    /// Session `id`'s recorded rollout (opened by `owner`, `None`: anyone's): from this
+    /// server while it is here, from the database otherwise (after a restart, or from
+    /// another server). An unfinished session's is a [`Error::Conflict`] unless `live` asks
+    /// for it as it stands.
+    pub async fn recorded(
+        &self,
+        db: &Db,
+        cache: &PolicyCache,
+        id: &str,
+        owner: Option<&str>,
+        live: bool,
+    ) -> Result<Recorded> {
+        if let Ok(session) = self.get(id, owner) {
+            let (done, recorded) = {
+                let s = session.lock().unwrap();
+                let recorded = Recorded {
+                    policy: s.policy.clone(),
+                    rollout: s.trajectory.clone(),
+                    done: s.done,
+                    truncated: s.truncated,
+                };
+                (s.done, recorded)
+            };
+            if !done && !live {
+                return Err(unfinished(id));
+            }
+            if done {
+                self.store(db, id).await?;
+            }
+            return Ok(recorded);
+        }
+        let row = store::get(&db.reader, id).await?;
+        let Some(row) = row.filter(|r| owner.is_none_or(|o| o == r.owner)) else {
+            return Err(Error::NotFound(format!(
+                "no session {id:?} (it may have expired)"
+            )));
+        };
+        let Some(finished) = row.finished else {
+            return Err(if live {
+                self.missing(db, id, owner).await
+            } else {
+                unfinished(id)
+            });
+        };
+        let rollout: Rollout =
+            crate::store::from_json(&finished.rollout_json, "rollout").map_err(Error::Internal)?;
+        Ok(Recorded {
+            policy: cache.get(db, row.policy_id).await?,
+            rollout,
+            done: true,
+            truncated: finished.truncated,
+        })
+    }
+
+    /// Closes session `id` if `owner` opened it, and records that in `db` (a step on it is
+    /// then not found, not lost). A finished one's trajectory is stored first.
+    pub async fn close(&self, db: &Db, id: &str, owner: &str) -> Result<bool> {
+        if self.get(id, Some(owner)).is_err() {
+            return Ok(false);
+        }
+        self.store(db, id).await?;
+        let closed = self.remove(id, owner);
+        if closed {
+            store::close(&db.writer, id).await?;
+        }
+        Ok(closed)
+    }
+
+    /// Closes session `id` if `owner` opened it (in memory only: see [`Sessions::close`]).
     pub fn remove(&self, id: &str, owner: &str) -> bool {
         let mut map = self.map.write().unwrap();
         let owned = map

@@ -17,17 +17,23 @@ pub struct NewFeedback<'a> {
     pub passed: Option<bool>,
     pub segment: Option<i64>,
     pub labelled_json: Option<&'a str>,
+    /// What makes two pieces of feedback on the session identical (a hash of the request):
+    /// the second is not stored.
+    pub fingerprint: &'a str,
 }
 
-pub async fn insert<'e, E: Executor<'e, Database = Any>>(
+/// Stores the feedback unless identical feedback on the session (same fingerprint) is stored
+/// already. Returns the stored row's `(id, created_at)` and whether this call stored it.
+pub async fn insert<'e, E: Executor<'e, Database = Any> + Copy>(
     ex: E,
     f: &NewFeedback<'_>,
-) -> sqlx::Result<(i64, i64)> {
+) -> sqlx::Result<(i64, i64, bool)> {
     let now = now_ms();
     let row = sqlx::query(
         "INSERT INTO feedback (dataset_id, round, session_id, policy_id, kind, cost, passed,
-             segment, labelled_json, created_at)
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10) RETURNING id, created_at",
+             segment, labelled_json, created_at, fingerprint)
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11)
+         ON CONFLICT (session_id, fingerprint) DO NOTHING RETURNING id, created_at",
     )
     .bind(f.dataset_id)
     .bind(f.round)
@@ -39,9 +45,20 @@ pub async fn insert<'e, E: Executor<'e, Database = Any>>(
     .bind(f.segment)
     .bind(f.labelled_json)
     .bind(now)
+    .bind(f.fingerprint)
+    .fetch_optional(ex)
+    .await?;
+    if let Some(row) = row {
+        return Ok((row.get(0), row.get(1), true));
+    }
+    let row = sqlx::query(
+        "SELECT id, created_at FROM feedback WHERE session_id = $1 AND fingerprint = $2",
+    )
+    .bind(f.session_id)
+    .bind(f.fingerprint)
     .fetch_one(ex)
     .await?;
-    Ok((row.get(0), row.get(1)))
+    Ok((row.get(0), row.get(1), false))
 }
 
 /// Per round and kind: pieces of feedback and their summed cost.
@@ -66,19 +83,22 @@ pub async fn summary<'e, E: Executor<'e, Database = Any>>(
         .collect()
 }
 
-/// Every labelled rollout of the dataset, oldest first: what its jobs aggregate.
+/// Every labelled rollout of the dataset (of the given rounds only, when `rounds` names
+/// some), oldest first: what its jobs aggregate.
 pub async fn labelled<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     dataset_id: i64,
+    rounds: Option<&[i64]>,
 ) -> anyhow::Result<Vec<LabelledRollout>> {
     let rows = sqlx::query(
-        "SELECT labelled_json FROM feedback WHERE dataset_id = $1 AND labelled_json IS NOT NULL
-         ORDER BY id",
+        "SELECT round, labelled_json FROM feedback
+         WHERE dataset_id = $1 AND labelled_json IS NOT NULL ORDER BY id",
     )
     .bind(dataset_id)
     .fetch_all(ex)
     .await?;
     rows.into_iter()
-        .map(|r| super::from_json(r.get::<&str, _>(0), "labelled rollout"))
+        .filter(|r| rounds.is_none_or(|rs| rs.contains(&r.get::<i64, _>(0))))
+        .map(|r| super::from_json(r.get::<&str, _>(1), "labelled rollout"))
         .collect()
 }

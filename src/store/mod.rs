@@ -17,6 +17,7 @@ pub mod datasets;
 pub mod feedback;
 pub mod jobs;
 pub mod policies;
+pub mod rollouts;
 pub mod tokens;
 pub mod traces;
 

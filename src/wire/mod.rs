@@ -28,7 +28,10 @@ pub use feedback::{
 };
 pub use health::{Health, Ready, Workers};
 pub use jobs::{CreateJob, Job, JobAttempt, JobEvent, Progress, WarmStart};
-pub use policies::{Evaluate, EvaluationAnswer, EvaluationSource, Policy, PolicyLinks};
+pub use policies::{
+    Alias, AliasHistory, AliasList, AliasMove, Evaluate, EvaluationAnswer, EvaluationSource,
+    MoveAlias, Policy, PolicyLinks,
+};
 pub use problem::{FieldProblem, Problem};
 pub use sessions::{
     Act, ActAnswer, BatchAnswer, BatchItem, BatchResult, BatchStep, CreateSession, SessionCreated,
@@ -101,9 +104,12 @@ mod tests {
     fn the_act_answer_is_the_step_answer_and_its_state() {
         let a: ActAnswer = round_trip(json!({
             "action": "swap", "arg": 2, "done": false, "stack": ["sort"], "state": "s.m",
+            "policy_id": 4,
         }));
-        assert_eq!(a.answer.arg, Some(2));
-        round_trip::<ActAnswer>(json!({"action": null, "done": true, "stack": [], "state": "s"}));
+        assert_eq!((a.answer.arg, a.policy_id), (Some(2), 4));
+        round_trip::<ActAnswer>(
+            json!({"action": null, "done": true, "stack": [], "state": "s", "policy_id": 1}),
+        );
     }
 
     #[test]

@@ -83,3 +83,49 @@ impl EvaluationSource {
 pub enum RequestSource {
     Request,
 }
+
+/// `PUT /v1/datasets/{id}/aliases/{name}`: point the alias at this policy of the dataset.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MoveAlias {
+    pub policy_id: i64,
+}
+
+/// A named alias (e.g. `production`) of a dataset's lineage and the policy it points at.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Alias {
+    pub dataset_id: i64,
+    pub name: String,
+    pub policy_id: i64,
+    /// Where it pointed before its last move (`null`: that move created it).
+    pub previous_policy_id: Option<i64>,
+    /// Moves so far, its creation included.
+    pub moves: i64,
+    pub moved_at: String,
+}
+
+/// `GET /v1/datasets/{id}/aliases`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AliasList {
+    pub items: Vec<Alias>,
+}
+
+/// One move of an alias: who (the token), when, from which policy to which.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AliasMove {
+    pub id: i64,
+    pub from_policy_id: Option<i64>,
+    pub to_policy_id: i64,
+    /// The id and name of the token that moved it.
+    pub token_id: String,
+    pub token_name: String,
+    pub moved_at: String,
+}
+
+/// `GET /v1/datasets/{id}/aliases/{name}/history`: every move, newest first.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AliasHistory {
+    pub dataset_id: i64,
+    pub name: String,
+    pub moves: Vec<AliasMove>,
+}

@@ -121,4 +121,6 @@ pub struct ActAnswer {
     #[serde(flatten)]
     pub answer: StepAnswer,
     pub state: String,
+    /// The policy that took the step (through an alias: the one the episode started on).
+    pub policy_id: i64,
 }

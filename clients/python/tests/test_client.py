@@ -161,7 +161,11 @@ class Problems(unittest.TestCase):
             "createSession": "create_session", "act": "act", "evaluatePolicy": "evaluate",
             "getSession": "get_session", "deleteSession": "delete_session", "step": "step",
             "batchStep": "batch_step", "getTrajectory": "trajectory",
-            "postFeedback": "post_feedback", "listTokens": "list_tokens",
+            "postFeedback": "post_feedback", "finishSession": "finish_session",
+            "listAliases": "list_aliases", "getAlias": "get_alias", "moveAlias": "move_alias",
+            "getAliasHistory": "alias_history", "createAliasSession": "create_alias_session",
+            "actAlias": "act_alias", "evaluateAlias": "evaluate_alias",
+            "listTokens": "list_tokens",
             "createToken": "create_token", "revokeToken": "revoke_token",
         }
         ops = {
@@ -380,6 +384,78 @@ class Interactive(unittest.TestCase):
                                episodes=1, train={"steps": 10})
         self.assertEqual(e.exception.status, 422)
         self.assertEqual(e.exception.pointer, "/labels/0/choice")
+
+    def test_feedback_waits_for_a_finished_rollout_and_identical_feedback_is_stored_once(self):
+        c = client()
+        shared = trained_hvil()
+        ds = c.create_dataset("py-once", preset="bubblesort")["id"]
+        env = bs.BubbleSortEnv()
+        obs, info = env.reset(options={"values": [3, 1, 2]})
+        sid = c.create_session(shared["policy"], info["task"])["id"]
+        c.step(sid, obs)
+        inspection = dict(dataset_id=ds, kind="full_inspection", passed=False, round=4)
+        with self.assertRaises(Problem) as e:
+            c.post_feedback(sid, **inspection)
+        self.assertEqual(e.exception.status, 409)
+        self.assertIn("finish", e.exception.detail)
+        traj = c.finish_session(sid)
+        self.assertEqual((traj["done"], traj["terminated"], len(traj["steps"])), (True, False, 1))
+        first = c.post_feedback(sid, **inspection)
+        again = c.post_feedback(sid, **inspection)
+        self.assertEqual(again, first)
+        other = c.post_feedback(sid, **dict(inspection, round=5))
+        self.assertNotEqual(other["id"], first["id"])
+        self.assertEqual(c.dataset_feedback(ds)["count"]["full_inspection"], 2)
+        c.delete_session(sid)
+
+    def test_an_alias_follows_each_round_and_serves_sessions_act_and_evaluation(self):
+        c = client()
+        shared = trained_hvil()
+        ds = c.create_dataset("py-alias", preset="bubblesort")["id"]
+        c.upload_traces(ds, demos(5, seed=3))
+        first = c.train(ds, "hvil", preset="bubblesort", config={"steps": 40, "seed": 2})
+        created = c.move_alias(ds, "production", first["policy_id"])
+        self.assertEqual((created["policy_id"], created["previous_policy_id"]),
+                         (first["policy_id"], None))
+        rounds = hilt_client.hg_dagger(
+            c, bs.BubbleSortTeaching(seed=44), dataset_id=ds, policy_id=first["policy_id"],
+            rounds=2, episodes=1, train={"steps": 30, "seed": 5}, preset="bubblesort",
+            alias="production",
+        )
+        newest = rounds[-1].policy_id
+        alias = c.get_alias(ds, "production")
+        self.assertEqual((alias["policy_id"], alias["moves"]), (newest, 3))
+        self.assertEqual(alias["previous_policy_id"], rounds[0].policy_id)
+        history = c.alias_history(ds, "production")
+        self.assertEqual([(m["from_policy_id"], m["to_policy_id"]) for m in history], [
+            (rounds[0].policy_id, newest),
+            (first["policy_id"], rounds[0].policy_id),
+            (None, first["policy_id"]),
+        ])
+        self.assertTrue(all(m["token_id"] and m["moved_at"] for m in history))
+        self.assertEqual([a["name"] for a in c.list_aliases(ds)], ["production"])
+        # Sessions, act and evaluation through the alias roll out its newest policy.
+        env = bs.BubbleSortEnv()
+        obs, info = env.reset(options={"values": [2, 1]})
+        self.assertEqual(c.create_alias_session(ds, "production", info["task"])["policy_id"],
+                         newest)
+        started = c.act_alias(ds, "production", obs, task=info["task"])
+        self.assertEqual(started["policy_id"], newest)
+        self.assertEqual(started["action"], c.act(newest, obs, task=info["task"])["action"])
+        evaluation = c.evaluate_alias(ds, "production", on_dataset=ds)
+        self.assertEqual(evaluation["policy_id"], newest)
+        # An episode begun before a move goes on with the policy it began on.
+        c.move_alias(ds, "production", first["policy_id"])
+        obs, *_ = env.step(bs.ACTIONS.index(started["action"]))
+        self.assertEqual(c.act_alias(ds, "production", obs, state=started["state"])["policy_id"],
+                         newest)
+        # A policy of another dataset's lineage is refused, naming the field.
+        with self.assertRaises(Problem) as e:
+            c.move_alias(ds, "production", shared["policy"])
+        self.assertEqual((e.exception.status, e.exception.pointer), (422, "/policy_id"))
+        with self.assertRaises(Problem) as e:
+            c.get_alias(ds, "staging")
+        self.assertEqual(e.exception.status, 404)
 
     def test_the_python_teacher_makes_the_traces_hilt_gen_makes(self):
         out = subprocess.run(

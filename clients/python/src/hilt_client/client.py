@@ -32,6 +32,8 @@ from typing import (
 from .errors import JobFailed, Problem, Timeout, UploadError
 from .types import (
     ActAnswer,
+    Alias,
+    AliasMove,
     BatchResult,
     Dataset,
     Evaluation,
@@ -582,14 +584,73 @@ class Client:
     ) -> Evaluation:
         """``POST /v1/policies/{id}/evaluate``: exact match, per-step accuracy and structure
         recovery on a dataset's traces or on the given ones."""
-        body: Dict[str, Any] = {}
-        if dataset_id is not None:
-            body["dataset_id"] = int(dataset_id)
-        if traces is not None:
-            body["traces"] = list(traces)
-        if max_traces is not None:
-            body["max_traces"] = int(max_traces)
-        return self._json("POST", f"/v1/policies/{int(policy_id)}/evaluate", json_body=body)
+        return self._json(
+            "POST", f"/v1/policies/{int(policy_id)}/evaluate",
+            json_body=_evaluate_body(dataset_id, traces, max_traces),
+        )
+
+    # ---------------------------------------------------------------- aliases
+
+    def list_aliases(self, dataset_id: int) -> List[Alias]:
+        """``GET /v1/datasets/{id}/aliases``: the dataset's policy aliases, by name."""
+        return self._json("GET", f"/v1/datasets/{int(dataset_id)}/aliases")["items"]
+
+    def get_alias(self, dataset_id: int, name: str) -> Alias:
+        """``GET /v1/datasets/{id}/aliases/{name}``: the policy the alias points at."""
+        return self._json("GET", _alias(dataset_id, name))
+
+    def move_alias(self, dataset_id: int, name: str, policy_id: int) -> Alias:
+        """``PUT /v1/datasets/{id}/aliases/{name}``: point the alias (e.g. ``production``) at
+        ``policy_id``, a policy of the dataset, creating it if need be. Atomic; recorded in
+        its history with this client's token."""
+        return self._json(
+            "PUT", _alias(dataset_id, name), json_body={"policy_id": int(policy_id)}
+        )
+
+    def alias_history(self, dataset_id: int, name: str) -> List[AliasMove]:
+        """``GET /v1/datasets/{id}/aliases/{name}/history``: every move, newest first."""
+        return self._json("GET", _alias(dataset_id, name) + "/history")["moves"]
+
+    def create_alias_session(
+        self, dataset_id: int, name: str, task: Optional[Sequence[float]] = None
+    ) -> SessionCreated:
+        """``POST /v1/datasets/{id}/aliases/{name}/sessions``: a session of the policy the
+        alias points at now (it keeps that policy when the alias moves)."""
+        body = {"task": [float(x) for x in task]} if task is not None else {}
+        return self._json("POST", _alias(dataset_id, name) + "/sessions", json_body=body)
+
+    def act_alias(
+        self,
+        dataset_id: int,
+        name: str,
+        observation: Sequence[float],
+        *,
+        task: Optional[Sequence[float]] = None,
+        state: Optional[str] = None,
+    ) -> ActAnswer:
+        """``POST /v1/datasets/{id}/aliases/{name}/act``: :meth:`act` on the policy the alias
+        points at; an episode started before it moved goes on with its first policy (the
+        answer's ``policy_id``)."""
+        return self._json(
+            "POST", _alias(dataset_id, name) + "/act",
+            json_body=_act_body(observation, task, state),
+        )
+
+    def evaluate_alias(
+        self,
+        dataset_id: int,
+        name: str,
+        *,
+        on_dataset: Optional[int] = None,
+        traces: Optional[Sequence[Mapping[str, Any]]] = None,
+        max_traces: Optional[int] = None,
+    ) -> Evaluation:
+        """``POST /v1/datasets/{id}/aliases/{name}/evaluate``: :meth:`evaluate` on the policy
+        the alias points at (``on_dataset``: the dataset whose traces it is scored on)."""
+        return self._json(
+            "POST", _alias(dataset_id, name) + "/evaluate",
+            json_body=_evaluate_body(on_dataset, traces, max_traces),
+        )
 
     def policy(self, policy_id: int, *, mode: str = "session") -> "_Policy":
         """A :class:`~hilt_client.Policy` wrapper acting from observations (see there)."""
@@ -644,12 +705,10 @@ class Client:
     ) -> ActAnswer:
         """``POST /v1/policies/{id}/act``: a stateless step. Start with ``task``, go on with
         the ``state`` of the previous answer (opaque, signed, for this policy only)."""
-        body: Dict[str, Any] = {"observation": [float(x) for x in observation]}
-        if state is not None:
-            body["state"] = state
-        elif task is not None:
-            body["task"] = [float(x) for x in task]
-        return self._json("POST", f"/v1/policies/{int(policy_id)}/act", json_body=body)
+        return self._json(
+            "POST", f"/v1/policies/{int(policy_id)}/act",
+            json_body=_act_body(observation, task, state),
+        )
 
     # ---------------------------------------------------------------- interactive
 
@@ -658,6 +717,12 @@ class Client:
         call stacks, decisions, high-level decisions and segments (see
         :class:`hilt_client.interactive.Trajectory` for a typed view)."""
         return self._json("GET", f"/v1/sessions/{_key(session_id)}/trajectory")
+
+    def finish_session(self, session_id: str) -> Dict[str, Any]:
+        """``POST /v1/sessions/{id}/finish``: end a session where it stands (a rollout cut off
+        at the client's horizon: done, not terminated) and store its trajectory, which it
+        answers; a finished session is left as it is. Feedback takes finished sessions only."""
+        return self._json("POST", f"/v1/sessions/{_key(session_id)}/finish")
 
     def post_feedback(
         self,
@@ -674,7 +739,8 @@ class Client:
         ``dataset_id`` with its cost. Inspections (``full_inspection``,
         ``low_level_inspection``) take ``passed``; label kinds take ``labels``
         (``{"step", "decision", "choice"}``, choice ``None`` to return); low-level kinds
-        name their ``segment``."""
+        name their ``segment``. The session must have finished (else 409). Identical
+        feedback repeated is stored once: the repeat answers the stored one."""
         body: Dict[str, Any] = {"dataset_id": int(dataset_id), "kind": kind, "round": int(round)}
         if passed is not None:
             body["passed"] = bool(passed)
@@ -707,6 +773,36 @@ class Client:
     def with_token(self, token: str) -> "Client":
         """A client of the same server with another token."""
         return Client(self.server, token, timeout=self.timeout)
+
+
+def _alias(dataset_id: int, name: str) -> str:
+    return f"/v1/datasets/{int(dataset_id)}/aliases/{_key(name)}"
+
+
+def _act_body(
+    observation: Sequence[float], task: Optional[Sequence[float]], state: Optional[str]
+) -> Dict[str, Any]:
+    body: Dict[str, Any] = {"observation": [float(x) for x in observation]}
+    if state is not None:
+        body["state"] = state
+    elif task is not None:
+        body["task"] = [float(x) for x in task]
+    return body
+
+
+def _evaluate_body(
+    dataset_id: Optional[int],
+    traces: Optional[Sequence[Mapping[str, Any]]],
+    max_traces: Optional[int],
+) -> Dict[str, Any]:
+    body: Dict[str, Any] = {}
+    if dataset_id is not None:
+        body["dataset_id"] = int(dataset_id)
+    if traces is not None:
+        body["traces"] = list(traces)
+    if max_traces is not None:
+        body["max_traces"] = int(max_traces)
+    return body
 
 
 def _key(s: str) -> str:

@@ -391,9 +391,10 @@ class Teaching(Protocol):
 def roll_out(
     client: "Client", policy_id: int, instance: Instance, *, actions: Optional[Sequence[str]] = None
 ) -> Trajectory:
-    """Rolls ``policy_id`` out on ``instance`` over a session and returns its trajectory; the
-    session stays open (for feedback). Stops when the policy terminates, the env ends the
-    episode, the horizon is reached (the rollout is then cut, not terminated) or the server
+    """Rolls ``policy_id`` out on ``instance`` over a session and returns its trajectory,
+    finished (stored by the server, ready for feedback; the session stays open until
+    deleted). Stops when the policy terminates, the env ends the episode, the horizon is
+    reached (the rollout is then finished where it stands: cut, not terminated) or the server
     answers a step 409 (the policy cannot go on, e.g. its step limit: the in-process rollout
     stops there too). Any other refusal (a bad observation: 422) is raised."""
     if actions is None:
@@ -414,10 +415,12 @@ def roll_out(
         action = answer.get("action")
         if action is None:
             break
+        if answer.get("done"):
+            break
         obs, _, terminated, truncated, _ = instance.env.step(index[action])
         if terminated or truncated:
             break
-    return Trajectory.from_json(client.trajectory(sid))
+    return Trajectory.from_json(client.finish_session(sid))
 
 
 @dataclass
@@ -440,6 +443,8 @@ class RoundResult:
     labelled: int = 0
     #: Demonstrations added (h-BC).
     demos: int = 0
+    #: The alias moved to ``policy_id`` after the round (``None``: none was given).
+    alias: Optional[str] = None
 
 
 FeedbackFn = Callable[[Any, Trajectory], List[Feedback]]
@@ -461,6 +466,7 @@ def _interactive_rounds(
     first_round: int,
     on_round: Optional[Callable[[RoundResult], None]],
     seed_for_round: Optional[Callable[[int], int]],
+    alias: Optional[str],
 ) -> List[RoundResult]:
     cfg = client.policy_config(policy_id)
     actions = [a if isinstance(a, str) else a["name"] for a in cfg["schema"]["actions"]]
@@ -497,9 +503,11 @@ def _interactive_rounds(
         job = _retrain(client, dataset_id, policy_id, train, preset, hierarchy, r, seed_for_round)
         result = RoundResult(
             method, r, policy_id, job["policy_id"], job["id"], episodes, passed, cost, ids,
-            labelled=labelled,
+            labelled=labelled, alias=alias,
         )
         policy_id = int(job["policy_id"])
+        if alias is not None:
+            client.move_alias(dataset_id, alias, policy_id)
         results.append(result)
         if on_round is not None:
             on_round(result)
@@ -545,6 +553,7 @@ def dagger(
     first_round: int = 1,
     on_round: Optional[Callable[[RoundResult], None]] = None,
     seed_for_round: Optional[Callable[[int], int]] = None,
+    alias: Optional[str] = None,
 ) -> List[RoundResult]:
     """Flat DAgger rounds with a client-side teacher.
 
@@ -553,7 +562,9 @@ def dagger(
     with the round number), then a warm retrain (``train``: the TrainConfig, default 2,000
     items; ``seed_for_round(round)`` sets its seed) of an ``hvil`` job from the current
     policy, whose policy the next round rolls out. ``preset`` or ``hierarchy`` names the
-    job's hierarchy (default: the policy's own). Returns one :class:`RoundResult` a round.
+    job's hierarchy (default: the policy's own). ``alias`` (e.g. ``"production"``): moved to
+    each round's new policy once it is trained, so deployed clients that roll out through the
+    alias get it without a change of configuration. Returns one :class:`RoundResult` a round.
     """
     return _interactive_rounds(
         "dagger",
@@ -570,6 +581,7 @@ def dagger(
         first_round=first_round,
         on_round=on_round,
         seed_for_round=seed_for_round,
+        alias=alias,
     )
 
 
@@ -587,6 +599,7 @@ def hg_dagger(
     first_round: int = 1,
     on_round: Optional[Callable[[RoundResult], None]] = None,
     seed_for_round: Optional[Callable[[int], int]] = None,
+    alias: Optional[str] = None,
 ) -> List[RoundResult]:
     """Hierarchically guided DAgger rounds (Le et al. 2018, Algorithm 2) with a client-side
     teacher: as :func:`dagger`, with :func:`hg_dagger_feedback` instead of labelling every
@@ -606,6 +619,7 @@ def hg_dagger(
         first_round=first_round,
         on_round=on_round,
         seed_for_round=seed_for_round,
+        alias=alias,
     )
 
 
@@ -644,6 +658,7 @@ def h_bc(
     first_round: int = 1,
     on_round: Optional[Callable[[RoundResult], None]] = None,
     seed_for_round: Optional[Callable[[int], int]] = None,
+    alias: Optional[str] = None,
 ) -> List[RoundResult]:
     """Hierarchical behaviour cloning rounds, the baseline: ``episodes`` more annotated
     demonstrations uploaded each round (their decisions counted as labels; ``procedures``:
@@ -661,9 +676,12 @@ def h_bc(
             client.upload_traces(dataset_id, demos)
         job = _retrain(client, dataset_id, policy_id, train, preset, hierarchy, r, seed_for_round)
         result = RoundResult(
-            "h-bc", r, policy_id, job["policy_id"], job["id"], 0, 0, cost, demos=len(demos)
+            "h-bc", r, policy_id, job["policy_id"], job["id"], 0, 0, cost, demos=len(demos),
+            alias=alias,
         )
         policy_id = int(job["policy_id"])
+        if alias is not None:
+            client.move_alias(dataset_id, alias, policy_id)
         results.append(result)
         if on_round is not None:
             on_round(result)

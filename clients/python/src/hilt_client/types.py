@@ -148,6 +148,8 @@ class StepAnswer(TypedDict, total=False):
 
 class ActAnswer(StepAnswer, total=False):
     state: str
+    #: The policy that took the step (through an alias: the one the episode started on).
+    policy_id: int
 
 
 class BatchResult(TypedDict, total=False):
@@ -181,6 +183,29 @@ class FeedbackCreated(TypedDict):
     kind: str
     cost: int
     labels: int
+
+
+class Alias(TypedDict):
+    """A named alias (e.g. ``production``) of a dataset's lineage."""
+
+    dataset_id: int
+    name: str
+    policy_id: int
+    #: Where it pointed before its last move (``None``: that move created it).
+    previous_policy_id: Optional[int]
+    moves: int
+    moved_at: str
+
+
+class AliasMove(TypedDict):
+    """One move of an alias: who (the token), when, from which policy to which."""
+
+    id: int
+    from_policy_id: Optional[int]
+    to_policy_id: int
+    token_id: str
+    token_name: str
+    moved_at: str
 
 
 class FeedbackSummary(TypedDict):
