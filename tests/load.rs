@@ -301,7 +301,8 @@ async fn sessions_step_without_errors_beside_uploads_and_training_and_memory_sta
         .send()
         .await
         .unwrap();
-    assert_eq!(res.status(), 404, "an idle session expired");
+    // Its rollout state is gone: its episode must restart.
+    assert_eq!(res.status(), 410, "an idle session expired");
     let (status, _) = post(
         &h.api,
         &format!("/v1/policies/{policy}/sessions"),
