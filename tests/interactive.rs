@@ -441,3 +441,53 @@ async fn a_job_trains_on_the_feedback_of_the_chosen_rounds_only() {
     assert_eq!(p["train_config"]["feedback_rounds"], json!([1, 3]));
     s.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_finished_by_a_batch_step_is_in_the_database_when_the_answer_arrives() {
+    let s = start().await;
+    let (_, policy, _) = trained(&s, json!({})).await;
+    let mut env = Env::new(vec![2, 1]);
+    let id = s
+        .post(
+            &format!("/v1/policies/{policy}/sessions"),
+            &json!({"task": env.task()}),
+        )
+        .await
+        .json()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let db = s.open_db().await;
+    let mut steps = 0;
+    loop {
+        let a = s
+            .post(
+                "/v1/sessions/batch",
+                &json!({"steps": [{"session_id": id, "observation": env.observation()}]}),
+            )
+            .await
+            .json();
+        let r = &a["results"][0]["result"];
+        steps += 1;
+        let row = hilt::store::rollouts::get(&db.reader, &id)
+            .await
+            .unwrap()
+            .unwrap();
+        if r["done"] == true {
+            let finished = row.finished.expect("stored before the answer");
+            assert_eq!(finished.steps, steps);
+            assert!(finished.terminated);
+            break;
+        }
+        assert!(row.finished.is_none());
+        assert!(steps < 100, "the policy sorts [2, 1]");
+        env.act(
+            bubblesort::ACTIONS
+                .iter()
+                .position(|a| r["action"] == *a)
+                .unwrap(),
+        );
+    }
+    db.close().await;
+    s.stop().await;
+}

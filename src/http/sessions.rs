@@ -120,11 +120,17 @@ pub async fn get_one(
     let session = match state.sessions.get(&id, Some(&caller.token_id)) {
         Ok(session) => session,
         Err(_) => {
-            return Err(state
-                .sessions
-                .missing(&state.db, &id, Some(&caller.token_id))
-                .await
-                .into())
+            // A finished session closed since is not found here (its trajectory still is).
+            return Err(
+                match state
+                    .sessions
+                    .missing(&state.db, &id, Some(&caller.token_id))
+                    .await
+                {
+                    serving::Error::Conflict(m) => ApiError::not_found(m),
+                    e => e.into(),
+                },
+            );
         }
     };
     let s = session.lock().unwrap();
