@@ -7,16 +7,18 @@
 
 use std::collections::HashMap;
 
-use candle_core::Tensor;
+use candle_core::{Device, Module, Tensor, D};
 use candle_nn::VarBuilder;
 use serde::{de::DeserializeOwned, Serialize};
 
 use super::api::{RolloutState, StepResult};
 use super::conv::ConvConfig;
 use super::feedback::LabelledRollout;
+use super::kernels;
+use super::lstm::{CpuDense, Dense};
 use super::params::Params;
 use crate::domain::{FieldError, Hierarchy, HierarchySpec, Schema, Trace};
-use crate::policy::executor::RecordedDecision;
+use crate::policy::executor::{Choice, RecordedDecision};
 
 /// One training method: its name, its model configuration, its learner and its served model.
 pub trait AlgorithmModule: Send + Sync + 'static {
@@ -196,6 +198,176 @@ impl Footprint {
             None => (0, 0, schema.observation_dim() as u64),
         }
     }
+}
+
+/// Whether the teacher's labels of a dataset fit a job's hierarchy and schema: feedback given
+/// on a policy of another hierarchy names procedures and callees this one does not have, or
+/// arguments its callees do not take. HVIL's learner makes this test, and the HTTP API makes
+/// it at submit. `Err` holds the index of the first labelled rollout that does not fit.
+pub fn check_labelled(
+    hierarchy: &Hierarchy,
+    schema: &Schema,
+    labelled: &[LabelledRollout],
+) -> Result<(), usize> {
+    let od = schema.observation_dim();
+    for (i, l) in labelled.iter().enumerate() {
+        for (obs, frame, choice) in l.examples() {
+            let fits = frame.proc < hierarchy.procedures().len() && {
+                let p = hierarchy.procedure(frame.proc);
+                frame.arg.len() == p.arg_dim
+                    && frame.last.is_none_or(|c| c < p.callees.len())
+                    && choice.index() < p.num_choices()
+                    && obs.len() == od
+                    && match choice {
+                        Choice::Terminate => true,
+                        Choice::Call { callee, arg } => {
+                            let size = hierarchy.callee_arg_size(p.callees[callee]);
+                            arg.map_or(size == 0, |v| v < size)
+                        }
+                    }
+            };
+            if !fits {
+                return Err(i);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The categorical arguments of a softmax's classes (a procedure's callees, a flat model's
+/// actions): one linear layer from the network's row to every class's argument logits side by
+/// side. Class `c` owns its own slice of the output, so the argument is conditioned on the
+/// class chosen. Built only when some class takes an argument, so that a model without
+/// arguments draws no weights for it.
+#[derive(Debug, Clone)]
+pub struct ArgHead {
+    dense: Dense,
+    slices: ArgSlices,
+}
+
+/// Where each class's argument logits sit in an [`ArgHead`]'s output: `(offset, size)`, size 0
+/// for a class without an argument.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ArgSlices(Vec<(usize, usize)>);
+
+impl ArgSlices {
+    pub fn new(sizes: &[u32]) -> ArgSlices {
+        let mut off = 0;
+        ArgSlices(
+            sizes
+                .iter()
+                .map(|&s| {
+                    let at = (off, s as usize);
+                    off += s as usize;
+                    at
+                })
+                .collect(),
+        )
+    }
+    /// Total width: the sum of the argument sizes.
+    pub fn width(&self) -> usize {
+        self.0.last().map_or(0, |&(o, s)| o + s)
+    }
+    /// `(offset, size)` of class `c`'s argument; `None` if it takes none.
+    pub fn get(&self, c: usize) -> Option<(usize, usize)> {
+        self.0.get(c).copied().filter(|&(_, s)| s > 0)
+    }
+    /// The classes that take an argument, with their slices.
+    pub fn with_args(&self) -> impl Iterator<Item = (usize, usize, usize)> + '_ {
+        self.0
+            .iter()
+            .enumerate()
+            .filter(|(_, &(_, s))| s > 0)
+            .map(|(c, &(o, s))| (c, o, s))
+    }
+}
+
+impl ArgHead {
+    /// The head over `input`-wide rows for classes taking `sizes` values (0: none); `None`
+    /// (and no weights drawn) when no class takes an argument.
+    pub fn new(input: usize, sizes: &[u32], vb: VarBuilder) -> candle_core::Result<Option<Self>> {
+        let slices = ArgSlices::new(sizes);
+        if slices.width() == 0 {
+            return Ok(None);
+        }
+        Ok(Some(ArgHead {
+            dense: Dense::new(input, slices.width(), vb)?,
+            slices,
+        }))
+    }
+    pub fn slices(&self) -> &ArgSlices {
+        &self.slices
+    }
+    /// `x`: `n × input` → argument logits `n × width` (every class's slice, unnormalised).
+    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.dense.forward(x)
+    }
+    /// `logits` (`n × width`) normalised slice by slice: `log p(v | c)` at `offset(c) + v`.
+    pub fn log_probs(&self, logits: &Tensor) -> candle_core::Result<Tensor> {
+        let parts = self
+            .slices
+            .with_args()
+            .map(|(_, o, s)| candle_nn::ops::log_softmax(&logits.narrow(1, o, s)?, D::Minus1))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Tensor::cat(&parts, 1)
+    }
+    /// `−Σ log p(v_r | c_r)` over `labels` `(row of x, class, argument)` (every class taking an
+    /// argument).
+    pub fn nll(&self, x: &Tensor, labels: &[(u32, usize, u32)]) -> candle_core::Result<Tensor> {
+        let dev = Device::Cpu;
+        let rows: Vec<u32> = labels.iter().map(|l| l.0).collect();
+        let idx: Vec<u32> = labels
+            .iter()
+            .map(|&(_, c, v)| {
+                let (o, _) = self.slices.get(c).expect("a class with an argument");
+                (o as u32) + v
+            })
+            .collect();
+        let n = labels.len();
+        let x = x.index_select(&Tensor::from_vec(rows, n, &dev)?, 0)?;
+        let logp = self.log_probs(&self.forward(&x)?)?;
+        logp.gather(&Tensor::from_vec(idx, (n, 1), &dev)?, 1)?
+            .sum_all()?
+            .neg()
+    }
+    pub fn to_cpu(&self) -> candle_core::Result<CpuArgHead> {
+        Ok(CpuArgHead {
+            dense: self.dense.to_cpu()?,
+            slices: self.slices.clone(),
+        })
+    }
+}
+
+/// An [`ArgHead`]'s weights as plain vectors.
+#[derive(Debug, Clone)]
+pub struct CpuArgHead {
+    dense: CpuDense,
+    pub slices: ArgSlices,
+}
+
+impl CpuArgHead {
+    /// Argument logits of every class for one row.
+    pub fn logits(&self, x: &[f32]) -> Vec<f32> {
+        let mut y = vec![0.0; self.dense.out_dim()];
+        self.dense.apply(x, &mut y);
+        y
+    }
+    /// The most likely argument of class `c` on row `x` (`None`: it takes none).
+    pub fn greedy(&self, x: &[f32], c: usize) -> Option<u32> {
+        let (o, s) = self.slices.get(c)?;
+        let y = self.logits(x);
+        Some(kernels::argmax_masked(&y[o..o + s], &vec![true; s]) as u32)
+    }
+}
+
+/// Footprint of an argument head over `input`-wide rows for classes of `sizes`: parameters
+/// and activations per decision (logits and their log-probabilities).
+pub fn arg_footprint(input: u64, sizes: impl IntoIterator<Item = u32>) -> (u64, u64) {
+    let width: u64 = sizes.into_iter().map(u64::from).sum();
+    if width == 0 {
+        return (0, 0);
+    }
+    (Footprint::dense(input, width), 2 * width)
 }
 
 /// The widest layer a model may have.

@@ -15,6 +15,9 @@ use super::baselines::{bc_lstm::BcLstmAlgorithm, bc_mlp::BcMlpAlgorithm};
 use super::hvil::HvilAlgorithm;
 use crate::domain::FieldError;
 
+/// At submit, the HTTP API checks labels as HVIL's learner does.
+pub use super::algorithm::check_labelled;
+
 /// Every algorithm, in the order error messages list them.
 pub static ALGORITHMS: &[&dyn AlgorithmModule] =
     &[&HvilAlgorithm, &BcLstmAlgorithm, &BcMlpAlgorithm];
@@ -122,33 +125,6 @@ pub struct TraceLengths {
 pub enum MemoryRefusal {
     Config(FieldError),
     Dataset(String),
-}
-
-/// Whether the teacher's labels of a dataset fit a job's hierarchy and schema: feedback given
-/// on a policy of another hierarchy names procedures and callees this one does not have. The
-/// same test as HVIL's learner makes (`hvil::HvilAlgorithm::learner`), made at submit.
-/// `Err` holds the index of the first labelled rollout that does not fit.
-pub fn check_labelled(
-    hierarchy: &crate::domain::Hierarchy,
-    schema: &crate::domain::Schema,
-    labelled: &[super::feedback::LabelledRollout],
-) -> Result<(), usize> {
-    let od = schema.observation_dim();
-    for (i, l) in labelled.iter().enumerate() {
-        for (obs, frame, choice) in l.examples() {
-            let fits = frame.proc < hierarchy.procedures().len() && {
-                let p = hierarchy.procedure(frame.proc);
-                frame.arg.len() == p.arg_dim
-                    && frame.last.is_none_or(|c| c < p.callees.len())
-                    && choice.index() < p.num_choices()
-                    && obs.len() == od
-            };
-            if !fits {
-                return Err(i);
-            }
-        }
-    }
-    Ok(())
 }
 
 impl TrainConfig {

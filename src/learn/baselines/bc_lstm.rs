@@ -6,10 +6,10 @@ use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use super::{cross_entropy_sum, greedy, target, BcModel};
+use super::{arg_head, arg_head_footprint, arg_nll, cross_entropy_sum, greedy, target, BcModel};
 use crate::domain::{ActionId, FieldError, Schema, Trace};
 use crate::learn::algorithm::{
-    at_least_one, at_most, parse_model, AlgorithmModule, Footprint, Learner, LearnerInput,
+    at_least_one, at_most, AlgorithmModule, ArgHead, CpuArgHead, Footprint, Learner, LearnerInput,
     ModelInput, ServedModel, MAX_LAYERS, MAX_WIDTH,
 };
 use crate::learn::api::{RolloutState, StepResult, MAX_ROLLOUT_STEPS};
@@ -63,7 +63,8 @@ pub fn lstm_input_dim(task_dim: usize, obs_dim: usize, num_actions: usize) -> us
 }
 
 /// The paper's RNN baseline: MLP in, stacked LSTM, MLP out; `o_t` embedded by the
-/// convolutional encoder when observations are images.
+/// convolutional encoder when observations are images; the actions' arguments from the output
+/// MLP's hidden layer.
 pub struct BcLstm {
     pub cfg: BcLstmConfig,
     obs: ObsInput,
@@ -71,6 +72,7 @@ pub struct BcLstm {
     layers: Vec<LstmLayer>,
     post: Dense,
     out: Dense,
+    args: Option<ArgHead>,
     num_actions: usize,
     in_dim: usize,
 }
@@ -91,6 +93,7 @@ impl BcLstm {
             input: Dense::new(in_dim, cfg.mlp, vb.pp("input"))?,
             post: Dense::new(cfg.hidden, cfg.mlp, vb.pp("post"))?,
             out: Dense::new(cfg.mlp, num_actions + 1, vb.pp("out"))?,
+            args: arg_head(cfg.mlp, schema, vb)?,
             layers,
             num_actions,
             in_dim,
@@ -142,8 +145,12 @@ impl BcLstm {
         for layer in &self.layers {
             h = layer.forward(&h, &seqs, false)?;
         }
-        let logits = self.out.forward(&self.post.forward(&h)?.relu()?)?;
-        cross_entropy_sum(&logits, &targets)
+        let post = self.post.forward(&h)?.relu()?;
+        let ce = cross_entropy_sum(&self.out.forward(&post)?, &targets)?;
+        match &self.args {
+            None => Ok(ce),
+            Some(head) => ce + arg_nll(head, &post, traces)?,
+        }
     }
 
     pub fn to_cpu(&self) -> Result<CpuBcLstm> {
@@ -157,6 +164,7 @@ impl BcLstm {
                 .collect::<Result<_>>()?,
             post: self.post.to_cpu()?,
             out: self.out.to_cpu()?,
+            args: self.args.as_ref().map(ArgHead::to_cpu).transpose()?,
             num_actions: self.num_actions,
         })
     }
@@ -169,6 +177,7 @@ pub struct CpuBcLstm {
     layers: Vec<CpuLstm>,
     post: CpuDense,
     out: CpuDense,
+    args: Option<CpuArgHead>,
     num_actions: usize,
 }
 
@@ -178,15 +187,30 @@ impl CpuBcLstm {
         self.layers.iter().map(|l| l.hidden).sum()
     }
 
-    /// One step: updates the state, returns the logits over actions and termination.
-    pub fn step(
+    /// One step: updates the state, returns the greedy action (`None`: termination) and its
+    /// argument.
+    pub fn act(
         &self,
         task: &[f32],
         obs: &[f32],
         prev: Option<ActionId>,
         h: &mut [f32],
         c: &mut [f32],
-    ) -> Vec<f32> {
+    ) -> (Option<ActionId>, Option<u32>) {
+        let (logits, post) = self.forward(task, obs, prev, h, c);
+        let action = greedy(&logits, self.num_actions);
+        (action, super::greedy_arg(self.args.as_ref(), &post, action))
+    }
+
+    /// One step: logits over actions and termination, and the output MLP's hidden layer.
+    fn forward(
+        &self,
+        task: &[f32],
+        obs: &[f32],
+        prev: Option<ActionId>,
+        h: &mut [f32],
+        c: &mut [f32],
+    ) -> (Vec<f32>, Vec<f32>) {
         let mut x = Vec::new();
         push_lstm_input(task, &self.obs.embed(obs), prev, self.num_actions, &mut x);
         let mut z = vec![0.0; self.input.out_dim()];
@@ -207,7 +231,7 @@ impl CpuBcLstm {
         p.iter_mut().for_each(|v| *v = v.max(0.0));
         let mut y = vec![0.0; self.out.out_dim()];
         self.out.apply(&p, &mut y);
-        y
+        (y, p)
     }
 }
 
@@ -225,14 +249,7 @@ impl AlgorithmModule for BcLstmAlgorithm {
         &self,
         model: Option<&serde_json::Value>,
     ) -> std::result::Result<(), FieldError> {
-        let c: BcLstmConfig = parse_model(model)?;
-        at_least_one(&[("hidden", c.hidden), ("layers", c.layers), ("mlp", c.mlp)])?;
-        at_most(&[
-            ("hidden", c.hidden, MAX_WIDTH),
-            ("layers", c.layers, MAX_LAYERS),
-            ("mlp", c.mlp, MAX_WIDTH),
-        ])?;
-        c.conv.check().map_err(|e| e.under("/conv"))
+        super::check_model::<BcLstm>(model)
     }
     fn footprint(
         &self,
@@ -240,7 +257,7 @@ impl AlgorithmModule for BcLstmAlgorithm {
         schema: &Schema,
         _: Option<&crate::domain::Hierarchy>,
     ) -> std::result::Result<Footprint, FieldError> {
-        Ok(footprint(&parse_model(model)?, schema))
+        super::footprint::<BcLstm>(model, schema)
     }
     fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>> {
         super::learner::<BcLstm>(input)
@@ -258,6 +275,18 @@ impl AlgorithmModule for BcLstmAlgorithm {
 
 impl BcModel for BcLstm {
     type Config = BcLstmConfig;
+    fn check(c: &BcLstmConfig) -> std::result::Result<(), FieldError> {
+        at_least_one(&[("hidden", c.hidden), ("layers", c.layers), ("mlp", c.mlp)])?;
+        at_most(&[
+            ("hidden", c.hidden, MAX_WIDTH),
+            ("layers", c.layers, MAX_LAYERS),
+            ("mlp", c.mlp, MAX_WIDTH),
+        ])?;
+        c.conv.check().map_err(|e| e.under("/conv"))
+    }
+    fn footprint(c: &BcLstmConfig, schema: &Schema) -> Footprint {
+        footprint(c, schema)
+    }
     fn build(cfg: BcLstmConfig, s: &Schema, vb: VarBuilder) -> Result<Self> {
         BcLstm::new(cfg, s, vb)
     }
@@ -338,14 +367,13 @@ impl ServedModel for ServedBcLstm {
         if *steps >= MAX_ROLLOUT_STEPS {
             bail!("the episode exceeded its limit of {MAX_ROLLOUT_STEPS} steps");
         }
-        let logits = self.cpu.step(task, observation, *prev_action, h, c);
-        let action = greedy(&logits, self.num_actions);
+        let (action, arg) = self.cpu.act(task, observation, *prev_action, h, c);
         *prev_action = action;
         *steps += 1;
         *done = action.is_none();
         Ok(StepResult {
             action,
-            arg: None,
+            arg,
             done: *done,
             stack: Vec::new(),
         })
@@ -364,11 +392,15 @@ fn footprint(c: &BcLstmConfig, schema: &Schema) -> Footprint {
         schema.num_actions(),
     ) as u64;
     let lstm_params = Footprint::lstm(m, hd) + layers.saturating_sub(1) * Footprint::lstm(hd, hd);
-    let mlp_params =
-        Footprint::dense(input, m) + Footprint::dense(hd, m) + Footprint::dense(m, na) + enc_params;
+    let (arg_params, arg_acts) = arg_head_footprint(m, schema);
+    let mlp_params = Footprint::dense(input, m)
+        + Footprint::dense(hd, m)
+        + Footprint::dense(m, na)
+        + enc_params
+        + arg_params;
     Footprint {
         params: lstm_params + mlp_params,
-        per_step: input + 2 * m + layers * 6 * hd + 2 * m + 2 * na + enc_acts,
+        per_step: input + 2 * m + layers * 6 * hd + 2 * m + 2 * na + enc_acts + arg_acts,
         widest: if lstm_params >= mlp_params {
             "hidden"
         } else {

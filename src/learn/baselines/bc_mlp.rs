@@ -5,10 +5,10 @@ use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use super::{cross_entropy_sum, greedy, target, BcModel};
+use super::{arg_head, arg_head_footprint, arg_nll, cross_entropy_sum, greedy, target, BcModel};
 use crate::domain::{FieldError, Schema, Trace};
 use crate::learn::algorithm::{
-    at_least_one, at_most, parse_model, AlgorithmModule, Footprint, Learner, LearnerInput,
+    at_least_one, at_most, AlgorithmModule, ArgHead, CpuArgHead, Footprint, Learner, LearnerInput,
     ModelInput, ServedModel, MAX_WIDTH,
 };
 use crate::learn::api::{RolloutState, StepResult, MAX_ROLLOUT_STEPS};
@@ -34,13 +34,15 @@ impl Default for BcMlpConfig {
 }
 
 /// The reactive baseline: `[task ‖ o_t] → hidden → hidden → A + 1`, `o_t` embedded by the
-/// convolutional encoder when observations are images.
+/// convolutional encoder when observations are images; the actions' arguments from the second
+/// hidden layer.
 pub struct BcMlp {
     pub cfg: BcMlpConfig,
     obs: ObsInput,
     l1: Dense,
     l2: Dense,
     out: Dense,
+    args: Option<ArgHead>,
     num_actions: usize,
     in_dim: usize,
 }
@@ -55,6 +57,7 @@ impl BcMlp {
             l1: Dense::new(in_dim, cfg.hidden, vb.pp("l1"))?,
             l2: Dense::new(cfg.hidden, cfg.hidden, vb.pp("l2"))?,
             out: Dense::new(cfg.hidden, num_actions + 1, vb.pp("out"))?,
+            args: arg_head(cfg.hidden, schema, vb)?,
             num_actions,
             in_dim,
             cfg,
@@ -89,7 +92,11 @@ impl BcMlp {
             Tensor::cat(&[task, self.obs.forward(&obs)?], 1)?
         };
         let h = self.l2.forward(&self.l1.forward(&x)?.relu()?)?.relu()?;
-        cross_entropy_sum(&self.out.forward(&h)?, &targets)
+        let ce = cross_entropy_sum(&self.out.forward(&h)?, &targets)?;
+        match &self.args {
+            None => Ok(ce),
+            Some(head) => ce + arg_nll(head, &h, traces)?,
+        }
     }
 
     pub fn to_cpu(&self) -> Result<CpuBcMlp> {
@@ -98,6 +105,7 @@ impl BcMlp {
             l1: self.l1.to_cpu()?,
             l2: self.l2.to_cpu()?,
             out: self.out.to_cpu()?,
+            args: self.args.as_ref().map(ArgHead::to_cpu).transpose()?,
         })
     }
 }
@@ -107,10 +115,27 @@ pub struct CpuBcMlp {
     l1: CpuDense,
     l2: CpuDense,
     out: CpuDense,
+    args: Option<CpuArgHead>,
 }
 
 impl CpuBcMlp {
-    pub fn logits(&self, task: &[f32], obs: &[f32]) -> Vec<f32> {
+    /// The greedy action (`None`: termination) and its argument.
+    pub fn act(
+        &self,
+        task: &[f32],
+        obs: &[f32],
+        num_actions: usize,
+    ) -> (Option<usize>, Option<u32>) {
+        let (logits, hidden) = self.forward(task, obs);
+        let action = greedy(&logits, num_actions);
+        (
+            action,
+            super::greedy_arg(self.args.as_ref(), &hidden, action),
+        )
+    }
+
+    /// Logits over actions and termination, and the last hidden layer.
+    fn forward(&self, task: &[f32], obs: &[f32]) -> (Vec<f32>, Vec<f32>) {
         let obs = self.obs.embed(obs);
         let x: Vec<f32> = task.iter().chain(obs.iter()).copied().collect();
         let mut a = vec![0.0; self.l1.out_dim()];
@@ -121,7 +146,7 @@ impl CpuBcMlp {
         b.iter_mut().for_each(|v| *v = v.max(0.0));
         let mut y = vec![0.0; self.out.out_dim()];
         self.out.apply(&b, &mut y);
-        y
+        (y, b)
     }
 }
 
@@ -139,10 +164,7 @@ impl AlgorithmModule for BcMlpAlgorithm {
         &self,
         model: Option<&serde_json::Value>,
     ) -> std::result::Result<(), FieldError> {
-        let c: BcMlpConfig = parse_model(model)?;
-        at_least_one(&[("hidden", c.hidden)])?;
-        at_most(&[("hidden", c.hidden, MAX_WIDTH)])?;
-        c.conv.check().map_err(|e| e.under("/conv"))
+        super::check_model::<BcMlp>(model)
     }
     fn footprint(
         &self,
@@ -150,7 +172,7 @@ impl AlgorithmModule for BcMlpAlgorithm {
         schema: &Schema,
         _: Option<&crate::domain::Hierarchy>,
     ) -> std::result::Result<Footprint, FieldError> {
-        Ok(footprint(&parse_model(model)?, schema))
+        super::footprint::<BcMlp>(model, schema)
     }
     fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>> {
         super::learner::<BcMlp>(input)
@@ -168,6 +190,14 @@ impl AlgorithmModule for BcMlpAlgorithm {
 
 impl BcModel for BcMlp {
     type Config = BcMlpConfig;
+    fn check(c: &BcMlpConfig) -> std::result::Result<(), FieldError> {
+        at_least_one(&[("hidden", c.hidden)])?;
+        at_most(&[("hidden", c.hidden, MAX_WIDTH)])?;
+        c.conv.check().map_err(|e| e.under("/conv"))
+    }
+    fn footprint(c: &BcMlpConfig, schema: &Schema) -> Footprint {
+        footprint(c, schema)
+    }
     fn build(cfg: BcMlpConfig, s: &Schema, vb: VarBuilder) -> Result<Self> {
         BcMlp::new(cfg, s, vb)
     }
@@ -220,13 +250,12 @@ impl ServedModel for ServedBcMlp {
         if *steps >= MAX_ROLLOUT_STEPS {
             bail!("the episode exceeded its limit of {MAX_ROLLOUT_STEPS} steps");
         }
-        let logits = self.cpu.logits(task, observation);
-        let action = greedy(&logits, self.num_actions);
+        let (action, arg) = self.cpu.act(task, observation, self.num_actions);
         *steps += 1;
         *done = action.is_none();
         Ok(StepResult {
             action,
-            arg: None,
+            arg,
             done: *done,
             stack: Vec::new(),
         })
@@ -240,12 +269,14 @@ fn footprint(c: &BcMlpConfig, schema: &Schema) -> Footprint {
     let (enc_params, enc_acts, od) = Footprint::observations(&c.conv, schema, 1);
     let input = schema.task_dim() as u64 + od;
     let na = schema.num_actions() as u64 + 1;
+    let (arg_params, arg_acts) = arg_head_footprint(hd, schema);
     Footprint {
         params: enc_params
             + Footprint::dense(input, hd)
             + Footprint::dense(hd, hd)
-            + Footprint::dense(hd, na),
-        per_step: input + 4 * hd + 2 * na + enc_acts,
+            + Footprint::dense(hd, na)
+            + arg_params,
+        per_step: input + 4 * hd + 2 * na + enc_acts + arg_acts,
         widest: "hidden",
     }
 }

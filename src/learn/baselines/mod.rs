@@ -1,6 +1,8 @@
 //! Flat behaviour-cloning baselines: the paper's end-to-end RNN ([`bc_lstm`], `bc-lstm`) and a
 //! reactive MLP ([`bc_mlp`], `bc-mlp`). Both predict a softmax over the actions and termination
-//! (index `A`) and train on a summed cross-entropy over whole traces; this module holds what
+//! (index `A`) and, when actions take arguments, each such action's argument from its own
+//! slice of an argument head (conditioned on the action); they train on a summed
+//! cross-entropy over whole traces (`−log p(a_t) − log p(v_t | a_t)`). This module holds what
 //! they share.
 
 pub mod bc_lstm;
@@ -10,10 +12,13 @@ use anyhow::{ensure, Context};
 use candle_core::{Device, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
-use super::algorithm::{parse_model, Learner, LearnerInput, LossOut, ModelInput};
+use super::algorithm::{
+    arg_footprint, parse_model, ArgHead, CpuArgHead, Footprint, Learner, LearnerInput, LossOut,
+    ModelInput,
+};
 use super::kernels;
 use super::params::Params;
-use crate::domain::{ActionId, Schema, Trace};
+use crate::domain::{ActionId, FieldError, Schema, Trace};
 
 pub use bc_lstm::{BcLstm, BcLstmConfig, CpuBcLstm};
 pub use bc_mlp::{BcMlp, BcMlpConfig, CpuBcMlp};
@@ -37,14 +42,80 @@ pub fn greedy(logits: &[f32], num_actions: usize) -> Option<ActionId> {
     (i < num_actions).then_some(i)
 }
 
+/// The argument head of a flat model: over its last hidden layer (`input` wide), a slice per
+/// action that takes an argument. `None` when no action does (no weights are drawn).
+pub(super) fn arg_head(input: usize, schema: &Schema, vb: VarBuilder) -> Result<Option<ArgHead>> {
+    let sizes: Vec<u32> = (0..schema.num_actions())
+        .map(|a| schema.arg_choices(a))
+        .collect();
+    ArgHead::new(input, &sizes, vb.pp("args"))
+}
+
+/// `−Σ log p(v_t | a_t)` over the argument-taking steps of `traces`, packed row after row as
+/// the models pack them; `hidden` is the head's input, one row per step.
+pub(super) fn arg_nll(head: &ArgHead, hidden: &Tensor, traces: &[&Trace]) -> Result<Tensor> {
+    let mut labels = Vec::new();
+    let mut row = 0u32;
+    for tr in traces {
+        for t in 0..tr.len() {
+            if let (Some(a), Some(v)) = (tr.action(t), tr.action_arg(t)) {
+                labels.push((row, a, v));
+            }
+            row += 1;
+        }
+    }
+    if labels.is_empty() {
+        return Tensor::new(0f32, &Device::Cpu);
+    }
+    head.nll(hidden, &labels)
+}
+
+/// The greedy argument of `action` from the head's input row `hidden` (`None`: termination,
+/// or an action without an argument).
+pub(super) fn greedy_arg(
+    head: Option<&CpuArgHead>,
+    hidden: &[f32],
+    action: Option<ActionId>,
+) -> Option<u32> {
+    head?.greedy(hidden, action?)
+}
+
+/// The footprint of a flat model's argument head over `input`-wide rows.
+pub(super) fn arg_head_footprint(input: u64, schema: &Schema) -> (u64, u64) {
+    arg_footprint(
+        input,
+        (0..schema.num_actions()).map(|a| schema.arg_choices(a)),
+    )
+}
+
 /// A flat model: a summed cross-entropy over whole traces.
 pub(super) trait BcModel: Sync + Sized {
     /// Its sizes, `config.model` of a job and the `model` of a policy's configuration.
     type Config: serde::Serialize + serde::de::DeserializeOwned + Default;
+    /// Checks the sizes of a parsed configuration (pointers relative to the model object).
+    fn check(cfg: &Self::Config) -> std::result::Result<(), FieldError>;
+    /// What the model of `cfg` holds while it trains on `schema` (the memory estimate of a
+    /// job, [`crate::learn::TrainConfig::check_memory`]).
+    fn footprint(cfg: &Self::Config, schema: &Schema) -> Footprint;
     /// The model for `schema`'s task, observations and actions, its weights from `vb`.
     fn build(cfg: Self::Config, schema: &Schema, vb: VarBuilder) -> Result<Self>;
     fn loss(&self, traces: &[&Trace]) -> Result<Tensor>;
     fn config(&self) -> &Self::Config;
+}
+
+/// Either baseline's [`check_model`](super::algorithm::AlgorithmModule::check_model).
+pub(super) fn check_model<M: BcModel>(
+    model: Option<&serde_json::Value>,
+) -> std::result::Result<(), FieldError> {
+    M::check(&parse_model(model)?)
+}
+
+/// Either baseline's [`footprint`](super::algorithm::AlgorithmModule::footprint).
+pub(super) fn footprint<M: BcModel>(
+    model: Option<&serde_json::Value>,
+    schema: &Schema,
+) -> std::result::Result<Footprint, FieldError> {
+    Ok(M::footprint(&parse_model(model)?, schema))
 }
 
 /// Either baseline's learner: no labelled rollouts, the model built from `config.model`.

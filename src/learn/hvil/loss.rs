@@ -62,6 +62,12 @@ struct Group {
     mask_p: Vec<f32>,
     mask_q: Vec<f32>,
     choices: Vec<u32>,
+    /// Procedures whose callees take arguments: the posterior's additive argument mask, and
+    /// per decision the chosen argument's position in the head's output (0 when the chosen
+    /// callee takes none) and whether it has one (1.0 / 0.0).
+    arg_mask_q: Vec<f32>,
+    arg_index: Vec<u32>,
+    has_arg: Vec<f32>,
 }
 
 fn mask_add(allowed: &[bool]) -> impl Iterator<Item = f32> + '_ {
@@ -79,6 +85,53 @@ fn generator_allowed(model: &HvilModel, r: &Recorded) -> Vec<bool> {
 /// (`n × choices` → `n`).
 pub fn analytic_kl(logq: &Tensor, logp: &Tensor) -> Result<Tensor> {
     (logq.exp()? * (logq - logp)?)?.sum(D::Minus1)
+}
+
+/// The argument terms of one procedure's decisions (`n` each), for a procedure whose callees
+/// take arguments: the decision is the pair (callee `c`, argument `v`), so its one-step KL
+/// gains `Σ_c q(c) · KL(q(v | c) ‖ p(v | c))` and its log-probabilities `log q(v | c)` and
+/// `log p(v | c)` of the chosen pair.
+struct ArgTerms {
+    kl: Tensor,
+    logq_z: Tensor,
+    logp_z: Tensor,
+}
+
+impl ArgTerms {
+    fn of(
+        model: &HvilModel,
+        k: usize,
+        g: &Group,
+        xp: &Tensor,
+        xq: &Tensor,
+        logq: &Tensor,
+    ) -> Result<Option<ArgTerms>> {
+        let (Some(hp), Some(hq)) = (&model.generator[k].args, &model.posterior[k].args) else {
+            return Ok(None);
+        };
+        let dev = Device::Cpu;
+        let n = g.ids.len();
+        let w = hp.slices().width();
+        let mask = Tensor::from_slice(&g.arg_mask_q, (n, w), &dev)?;
+        let ap = hp.log_probs(&hp.forward(xp)?)?;
+        let aq = hq.log_probs(&(hq.forward(xq)? + mask)?)?;
+        let mut kl: Option<Tensor> = None;
+        for (c, o, size) in hp.slices().with_args() {
+            let q_c = logq.narrow(1, 1 + c, 1)?.squeeze(1)?.exp()?;
+            let term = (q_c * analytic_kl(&aq.narrow(1, o, size)?, &ap.narrow(1, o, size)?)?)?;
+            kl = Some(match kl {
+                None => term,
+                Some(t) => (t + term)?,
+            });
+        }
+        let idx = Tensor::from_slice(&g.arg_index, (n, 1), &dev)?;
+        let has = Tensor::from_slice(&g.has_arg, n, &dev)?;
+        Ok(Some(ArgTerms {
+            kl: kl.expect("a procedure with an argument head has a callee with an argument"),
+            logq_z: (aq.gather(&idx, 1)?.squeeze(1)? * &has)?,
+            logp_z: (ap.gather(&idx, 1)?.squeeze(1)? * has)?,
+        }))
+    }
 }
 
 /// Computes the batched loss on sampled (or annotated) call stacks.
@@ -108,6 +161,9 @@ pub fn batch_loss(
             mask_p: Vec::new(),
             mask_q: Vec::new(),
             choices: Vec::new(),
+            arg_mask_q: Vec::new(),
+            arg_index: Vec::new(),
+            has_arg: Vec::new(),
         })
         .collect();
     for (id, (_, row, _, r)) in batch.decisions.iter().enumerate() {
@@ -118,6 +174,20 @@ pub fn batch_loss(
         g.mask_p.extend(mask_add(&generator_allowed(model, r)));
         g.mask_q.extend(mask_add(&r.mask_q));
         g.choices.push(r.choice as u32);
+        if let Some(head) = &model.generator[r.proc].args {
+            g.arg_mask_q.extend(mask_add(&r.arg_mask_q));
+            let at = r.choice.checked_sub(1).and_then(|c| head.slices().get(c));
+            match (at, r.arg) {
+                (Some((o, _)), Some(v)) => {
+                    g.arg_index.push(o as u32 + v);
+                    g.has_arg.push(1.0);
+                }
+                _ => {
+                    g.arg_index.push(0);
+                    g.has_arg.push(0.0);
+                }
+            }
+        }
     }
 
     let mut kls = Vec::new();
@@ -147,8 +217,14 @@ pub fn batch_loss(
         let logq = candle_nn::ops::log_softmax(&lq, D::Minus1)?;
         let kl = analytic_kl(&logq, &logp)?;
         let idx = Tensor::from_slice(&g.choices, (n, 1), &dev)?;
-        logq_zs.push(logq.gather(&idx, 1)?.squeeze(1)?);
-        logp_zs.push(logp.gather(&idx, 1)?.squeeze(1)?);
+        let logq_z = logq.gather(&idx, 1)?.squeeze(1)?;
+        let logp_z = logp.gather(&idx, 1)?.squeeze(1)?;
+        let (kl, logq_z, logp_z) = match ArgTerms::of(model, k, g, &xp, &xq, &logq)? {
+            None => (kl, logq_z, logp_z),
+            Some(a) => ((kl + a.kl)?, (logq_z + a.logq_z)?, (logp_z + a.logp_z)?),
+        };
+        logq_zs.push(logq_z);
+        logp_zs.push(logp_z);
         kls.push(kl);
         order.extend_from_slice(&g.ids);
     }
@@ -268,7 +344,24 @@ pub fn labelled_loss(model: &HvilModel, labels: &[LabelledDecision]) -> Result<T
         let logits = (model.generator[k].forward(&xs)? + Tensor::from_vec(mask, (n, c), &dev)?)?;
         let logp = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
         let idx = Tensor::from_vec(choices, (n, 1), &dev)?;
-        let nll = logp.gather(&idx, 1)?.sum_all()?.neg()?;
+        let mut nll = logp.gather(&idx, 1)?.sum_all()?.neg()?;
+        // The labelled arguments: `−log p(v | c)` of every call that takes one.
+        if let Some(head) = &model.generator[k].args {
+            let args: Vec<(u32, usize, u32)> = mine
+                .iter()
+                .enumerate()
+                .filter_map(|(j, (_, _, choice))| match *choice {
+                    Choice::Call {
+                        callee,
+                        arg: Some(v),
+                    } => Some((j as u32, callee, v)),
+                    _ => None,
+                })
+                .collect();
+            if !args.is_empty() {
+                nll = (nll + head.nll(&xs, &args)?)?;
+            }
+        }
         total = Some(match total {
             None => nll,
             Some(t) => (t + nll)?,
@@ -326,11 +419,28 @@ pub fn sequential_loss(
         let lq = (model.posterior[r.proc].forward(&xq)? + Tensor::from_vec(mq, (1, c), &dev)?)?;
         let logp = candle_nn::ops::log_softmax(&lp, D::Minus1)?;
         let logq = candle_nn::ops::log_softmax(&lq, D::Minus1)?;
-        let logq_z = logq.narrow(1, r.choice, 1)?.sum_all()?;
-        let logp_z = logp.narrow(1, r.choice, 1)?.sum_all()?;
+        let mut logq_z = logq.narrow(1, r.choice, 1)?.sum_all()?;
+        let mut logp_z = logp.narrow(1, r.choice, 1)?.sum_all()?;
+        let mut kl = analytic_kl(&logq, &logp)?.sum_all()?;
+        let heads = (&model.generator[r.proc].args, &model.posterior[r.proc].args);
+        if let (Some(hp), Some(hq)) = heads {
+            let w = hp.slices().width();
+            let mask: Vec<f32> = mask_add(&r.arg_mask_q).collect();
+            let ap = hp.log_probs(&hp.forward(&xp)?)?;
+            let aq = hq.log_probs(&(hq.forward(&xq)? + Tensor::from_vec(mask, (1, w), &dev)?)?)?;
+            for (c, o, size) in hp.slices().with_args() {
+                let q_c = logq.narrow(1, 1 + c, 1)?.sum_all()?.exp()?;
+                let kl_c = analytic_kl(&aq.narrow(1, o, size)?, &ap.narrow(1, o, size)?)?;
+                kl = (kl + (q_c * kl_c.sum_all()?)?)?;
+                if r.choice == 1 + c {
+                    let v = o + r.arg.expect("a callee with an argument was given one") as usize;
+                    logq_z = (logq_z + aq.narrow(1, v, 1)?.sum_all()?)?;
+                    logp_z = (logp_z + ap.narrow(1, v, 1)?.sum_all()?)?;
+                }
+            }
+        }
         match kind {
             DecisionKind::Sampled => {
-                let kl = analytic_kl(&logq, &logp)?.sum_all()?;
                 let kl_v = kl.to_scalar::<f32>()?;
                 kls.push(kl_v);
                 // KL_i.detach() · Σ_{j<i, same trace} log q(z_j)

@@ -27,7 +27,7 @@ mod tests;
 use std::collections::HashMap;
 use std::sync::Mutex;
 
-use anyhow::{ensure, Context};
+use anyhow::Context;
 use candle_core::Tensor;
 
 pub use loss::*;
@@ -35,8 +35,8 @@ pub use model::*;
 pub use sampling::*;
 
 use super::algorithm::{
-    at_least_one, at_most, parse_model, AlgorithmModule, Footprint, Learner, LearnerInput, LossOut,
-    ModelInput, ServedModel, MAX_WIDTH,
+    arg_footprint, at_least_one, at_most, check_labelled, parse_model, AlgorithmModule, Footprint,
+    Learner, LearnerInput, LossOut, ModelInput, ServedModel, MAX_WIDTH,
 };
 use super::params::Params;
 use crate::domain::{FieldError, Hierarchy, Schema, Trace};
@@ -85,7 +85,6 @@ impl AlgorithmModule for HvilAlgorithm {
             params,
             vb,
         } = input;
-        let od = schema.observation_dim();
         let h = hierarchy.context("HVIL needs a hierarchy")?.clone();
         let annotations = traces
             .iter()
@@ -100,25 +99,12 @@ impl AlgorithmModule for HvilAlgorithm {
         let cfg: HvilConfig = parse_model(model).context("config.model")?;
         let model = HvilModel::for_schema(cfg, h, schema, vb)?;
         let baselines = Mutex::new(ScoreBaselines::new(traces.len()));
+        // Labels recorded under another hierarchy would index past this model's networks.
+        if let Err(i) = check_labelled(&model.hierarchy, schema, labelled) {
+            anyhow::bail!("labelled rollout {i} does not fit the job's hierarchy and schema");
+        }
         let labelled: Vec<Vec<LabelledDecision>> =
             labelled.iter().map(|l| l.examples().collect()).collect();
-        // Labels recorded under another hierarchy would index past this model's networks.
-        let h = &model.hierarchy;
-        for (i, examples) in labelled.iter().enumerate() {
-            for (obs, frame, choice) in examples {
-                let fits = frame.proc < h.procedures().len() && {
-                    let p = h.procedure(frame.proc);
-                    frame.arg.len() == p.arg_dim
-                        && frame.last.is_none_or(|c| c < p.callees.len())
-                        && choice.index() < p.num_choices()
-                        && obs.len() == od
-                };
-                ensure!(
-                    fits,
-                    "labelled rollout {i} does not fit the job's hierarchy and schema"
-                );
-            }
-        }
         Ok(Box::new(HvilLearner {
             model,
             params,
@@ -178,7 +164,7 @@ impl Learner for HvilLearner<'_> {
         let cpu = self.model.to_cpu()?;
         let traces: Vec<&Trace> = batch.iter().map(|&i| self.traces[i]).collect();
         let ann: Vec<_> = batch.iter().map(|&i| self.annotations[i].clone()).collect();
-        let packed = Packed::new(&traces, self.model.hierarchy.num_actions());
+        let packed = Packed::new(&traces, &self.model.hierarchy);
         let ctx = self.model.packed_context(&packed)?;
         let ctx_values = ctx.flatten_all()?.to_vec1::<f32>()?;
         let decisions = sample_batch(&self.model, &cpu, &traces, &packed, &ctx_values, rng, &ann)?;
@@ -275,8 +261,14 @@ fn footprint(c: &HvilConfig, schema: &Schema, hierarchy: Option<&Hierarchy>) -> 
             + 2 * Footprint::dense(ph, choices);
         // Per decision: inputs, hidden before and after the ReLU, logits, in p and q.
         php_acts += 2 * (f + od + 2 * lh + 2 * ph + 2 * choices);
+        // The argument heads of p and q, when callees take arguments.
+        let sizes = callee_arg_sizes(h, k);
+        let (gp, ga) = arg_footprint(f + od, sizes.iter().copied());
+        let (qp, qa) = arg_footprint(f + 2 * lh, sizes);
+        php_params += gp + qp;
+        php_acts += ga + qa;
     }
-    let lin = crate::learn::hvil::lstm_input_dim(h.num_actions(), od as usize) as u64;
+    let lin = lstm_input_dim(h.num_actions(), max_action_arg(h), od as usize) as u64;
     let lstm_params = 2 * Footprint::lstm(lin, lh);
     Footprint {
         params: php_params + lstm_params + enc_params,

@@ -6,7 +6,8 @@ use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use crate::domain::{Hierarchy, ObservationShape, Schema, Trace};
+use crate::domain::{Callee, Hierarchy, ObservationShape, Schema, Trace};
+use crate::learn::algorithm::{ArgHead, CpuArgHead};
 use crate::learn::conv::{ConvConfig, ConvEncoder, CpuConv};
 use crate::learn::kernels::Seq;
 use crate::learn::lstm::{CpuDense, CpuLstm, Dense, LstmLayer};
@@ -44,18 +45,30 @@ impl Default for HvilConfig {
     }
 }
 
-/// One parametrized hierarchical procedure: `[features ‖ context] → hidden → choices`.
+/// One parametrized hierarchical procedure: `[features ‖ context] → hidden → choices`, and,
+/// when some callee takes an argument, the argument head: a linear layer from the same input
+/// to every such callee's argument logits (as the authors' code: no hidden layer), the
+/// argument conditioned on the callee chosen.
 #[derive(Debug, Clone)]
 pub struct Php {
     hidden: Dense,
     out: Dense,
+    pub args: Option<ArgHead>,
 }
 
 impl Php {
-    pub fn new(input: usize, hidden: usize, choices: usize, vb: VarBuilder) -> Result<Self> {
+    /// `arg_sizes`: per callee, the values its argument takes (0: none).
+    pub fn new(
+        input: usize,
+        hidden: usize,
+        choices: usize,
+        arg_sizes: &[u32],
+        vb: VarBuilder,
+    ) -> Result<Self> {
         Ok(Php {
             hidden: Dense::new(input, hidden, vb.pp("hidden"))?,
             out: Dense::new(hidden, choices, vb.pp("out"))?,
+            args: ArgHead::new(input, arg_sizes, vb.pp("args"))?,
         })
     }
 
@@ -68,6 +81,7 @@ impl Php {
         Ok(CpuPhp {
             hidden: self.hidden.to_cpu()?,
             out: self.out.to_cpu()?,
+            args: self.args.as_ref().map(ArgHead::to_cpu).transpose()?,
         })
     }
 }
@@ -77,6 +91,7 @@ impl Php {
 pub struct CpuPhp {
     hidden: CpuDense,
     out: CpuDense,
+    pub args: Option<CpuArgHead>,
 }
 
 impl CpuPhp {
@@ -107,14 +122,29 @@ pub struct HvilModel {
     lstm_bwd: LstmLayer,
 }
 
-/// Width of the posterior LSTM's input row: previous action (with "none"), `o_t`, and `a_t`
-/// (with "terminate").
-pub fn lstm_input_dim(num_actions: usize, observation_dim: usize) -> usize {
-    2 * (num_actions + 1) + observation_dim
+/// Width of the posterior LSTM's input row: previous action (with "none"), `o_t`, `a_t`
+/// (with "terminate") and `a_t`'s argument one-hot (`max_arg` wide: the most values an
+/// action's argument takes, 0 when no action takes one).
+pub fn lstm_input_dim(num_actions: usize, max_arg: usize, observation_dim: usize) -> usize {
+    2 * (num_actions + 1) + observation_dim + max_arg
+}
+
+/// The most values an action's argument takes in `h`'s schema (0: no action takes one).
+pub fn max_action_arg(h: &Hierarchy) -> usize {
+    (0..h.num_actions())
+        .map(|a| h.callee_arg_size(Callee::Action(a)) as usize)
+        .max()
+        .unwrap_or(0)
+}
+
+/// Per callee of procedure `k`, the values its argument takes (0: none).
+pub fn callee_arg_sizes(h: &Hierarchy, k: usize) -> Vec<u32> {
+    let p = h.procedure(k);
+    p.callees.iter().map(|&c| h.callee_arg_size(c)).collect()
 }
 
 /// Appends the posterior LSTM's input rows for `trace` to `out`.
-pub fn push_lstm_inputs(trace: &Trace, num_actions: usize, out: &mut Vec<f32>) {
+pub fn push_lstm_inputs(trace: &Trace, num_actions: usize, max_arg: usize, out: &mut Vec<f32>) {
     let a1 = num_actions + 1;
     for t in 0..trace.len() {
         let start = out.len();
@@ -129,6 +159,13 @@ pub fn push_lstm_inputs(trace: &Trace, num_actions: usize, out: &mut Vec<f32>) {
         let start = out.len();
         out.resize(start + a1, 0.0);
         out[start + trace.action(t).unwrap_or(num_actions)] = 1.0;
+        if max_arg > 0 {
+            let start = out.len();
+            out.resize(start + max_arg, 0.0);
+            if let Some(v) = trace.action_arg(t) {
+                out[start + v as usize] = 1.0;
+            }
+        }
     }
 }
 
@@ -162,18 +199,6 @@ impl HvilModel {
         shape: Option<ObservationShape>,
         vb: VarBuilder,
     ) -> Result<Self> {
-        if let Some((p, c)) = hierarchy.procedures().iter().find_map(|p| {
-            p.callees
-                .iter()
-                .find(|&&c| hierarchy.callee_arg_size(c) > 0)
-                .map(|&c| (p, c))
-        }) {
-            candle_core::bail!(
-                "HVIL does not yet learn callee arguments: procedure {:?} calls {:?}, which takes one",
-                p.name,
-                hierarchy.callee_name(c)
-            );
-        }
         let ctx = 2 * cfg.lstm_hidden;
         let na = hierarchy.num_actions();
         // Encoders first: flat observations create none, so their weights are drawn as before.
@@ -200,20 +225,23 @@ impl HvilModel {
         for (k, p) in hierarchy.procedures().iter().enumerate() {
             let f = executor::frame_feature_dim(&hierarchy, k);
             let choices = p.num_choices();
+            let args = callee_arg_sizes(&hierarchy, k);
             generator.push(Php::new(
                 f + obs_width,
                 cfg.php_hidden,
                 choices,
+                &args,
                 vb.pp("generator").pp(&p.name),
             )?);
             posterior.push(Php::new(
                 f + ctx,
                 cfg.php_hidden,
                 choices,
+                &args,
                 vb.pp("posterior").pp(&p.name),
             )?);
         }
-        let lin = lstm_input_dim(na, obs_width);
+        let lin = lstm_input_dim(na, max_action_arg(&hierarchy), obs_width);
         Ok(HvilModel {
             generator_encoders,
             posterior_encoder,
@@ -249,7 +277,7 @@ impl HvilModel {
             &[
                 x.narrow(1, 0, a1)?,
                 enc.forward(&obs)?,
-                x.narrow(1, a1 + od, a1)?,
+                x.narrow(1, a1 + od, lin - a1 - od)?,
             ],
             1,
         )?;
@@ -306,7 +334,15 @@ impl HvilModel {
                 .as_ref()
                 .map(ConvEncoder::to_cpu)
                 .transpose()?,
-            lstm_split: (self.hierarchy.num_actions() + 1, self.observation_dim),
+            lstm_split: (
+                self.hierarchy.num_actions() + 1,
+                self.observation_dim,
+                lstm_input_dim(
+                    self.hierarchy.num_actions(),
+                    max_action_arg(&self.hierarchy),
+                    self.observation_dim,
+                ),
+            ),
             lstm_fwd: self.lstm_fwd.to_cpu()?,
             lstm_bwd: self.lstm_bwd.to_cpu()?,
         })
@@ -321,8 +357,9 @@ pub struct CpuHvil {
     /// The generator's encoders (none, one shared, or one per procedure).
     pub generator_encoders: Vec<CpuConv>,
     posterior_encoder: Option<CpuConv>,
-    /// `(A + 1, observation_dim)`: where a raw LSTM input row holds its observation.
-    lstm_split: (usize, usize),
+    /// `(A + 1, observation_dim, row width)`: where a raw LSTM input row holds its
+    /// observation.
+    lstm_split: (usize, usize, usize),
     lstm_fwd: CpuLstm,
     lstm_bwd: CpuLstm,
 }
@@ -335,9 +372,9 @@ impl CpuHvil {
         let x = match &self.posterior_encoder {
             None => x,
             Some(enc) => {
-                let (a1, od) = self.lstm_split;
+                let (a1, od, width) = self.lstm_split;
                 embedded = x
-                    .chunks_exact(2 * a1 + od)
+                    .chunks_exact(width)
                     .flat_map(|r| {
                         let mut row = r[..a1].to_vec();
                         row.extend(enc.embed(&r[a1..a1 + od]));
@@ -372,7 +409,8 @@ pub struct Packed {
 }
 
 impl Packed {
-    pub fn new(traces: &[&Trace], num_actions: usize) -> Self {
+    pub fn new(traces: &[&Trace], h: &Hierarchy) -> Self {
+        let (num_actions, max_arg) = (h.num_actions(), max_action_arg(h));
         let mut seqs = Vec::with_capacity(traces.len());
         let mut observations = Vec::new();
         let mut lstm_inputs = Vec::new();
@@ -384,7 +422,7 @@ impl Packed {
             });
             rows += t.len();
             observations.extend_from_slice(t.observations());
-            push_lstm_inputs(t, num_actions, &mut lstm_inputs);
+            push_lstm_inputs(t, num_actions, max_arg, &mut lstm_inputs);
         }
         Packed {
             seqs,

@@ -5,7 +5,8 @@
 use rand::Rng;
 
 use super::model::{CpuHvil, CpuPhp, HvilModel, Packed};
-use crate::domain::{Hierarchy, ProcId, Trace};
+use crate::domain::{Callee, Hierarchy, ProcId, Trace};
+use crate::learn::algorithm::CpuArgHead;
 use crate::learn::conv::CpuConv;
 use crate::learn::kernels;
 use crate::policy::executor::{self, CallStack, Choice, Decider, Frame, Guide};
@@ -21,6 +22,9 @@ pub struct PhpDecider<'a> {
     pub rng: Option<&'a mut rand::rngs::StdRng>,
     /// Every decision taken, if recording.
     pub record: Option<&'a mut Vec<Recorded>>,
+    /// The observed argument of the step's action (the posterior on a trace): the action
+    /// callee the masks allow takes it. `None`: the argument is chosen.
+    pub action_arg: Option<u32>,
     /// Image observations: `input` is the raw observation, which these encoders (one shared,
     /// or one per procedure) embed, once per step and encoder, before a PHP reads it.
     encoders: &'a [CpuConv],
@@ -37,6 +41,37 @@ pub struct Recorded {
     pub features: Vec<f32>,
     pub choice: usize,
     pub mask_q: Vec<bool>,
+    /// The chosen callee's argument, if it takes one.
+    pub arg: Option<u32>,
+    /// The posterior's mask over the argument head's output (every callee's slice; empty when
+    /// no callee of the procedure takes an argument): see [`arg_mask`].
+    pub arg_mask_q: Vec<bool>,
+}
+
+/// Which arguments the posterior may choose, slice by slice of `head`: an action callee the
+/// choice mask allows takes the observed argument `action_arg` (when given); every other
+/// argument is free (a procedure's argument is latent).
+pub fn arg_mask(
+    h: &Hierarchy,
+    proc: ProcId,
+    head: Option<&CpuArgHead>,
+    mask: &[bool],
+    action_arg: Option<u32>,
+) -> Vec<bool> {
+    let Some(head) = head else {
+        return Vec::new();
+    };
+    let mut m = vec![true; head.slices.width()];
+    let p = h.procedure(proc);
+    if let Some(v) = action_arg {
+        for (c, o, size) in head.slices.with_args() {
+            if matches!(p.callees[c], Callee::Action(_)) && mask[1 + c] {
+                m[o..o + size].iter_mut().for_each(|x| *x = false);
+                m[o + v as usize] = true;
+            }
+        }
+    }
+    m
 }
 
 impl<'a> PhpDecider<'a> {
@@ -47,6 +82,7 @@ impl<'a> PhpDecider<'a> {
             input,
             rng: None,
             record: None,
+            action_arg: None,
             encoders: &[],
             embedded: Vec::new(),
             scratch: Vec::new(),
@@ -79,10 +115,26 @@ impl Decider for PhpDecider<'_> {
             }
         };
         self.scratch.extend_from_slice(input);
-        let logits = self.phps[f.proc].logits(&self.scratch);
+        let phps = self.phps;
+        let php = &phps[f.proc];
+        let logits = php.logits(&self.scratch);
         let index = match self.rng.as_deref_mut() {
             None => kernels::argmax_masked(&logits, mask),
             Some(rng) => sample_masked(&logits, mask, rng),
+        };
+        let head = php.args.as_ref();
+        let arg_mask_q = arg_mask(self.h, f.proc, head, mask, self.action_arg);
+        // The chosen callee's argument, from its slice of the argument head.
+        let arg = match (head, index.checked_sub(1)) {
+            (Some(head), Some(c)) => head.slices.get(c).map(|(o, size)| {
+                let y = head.logits(&self.scratch);
+                let (y, m) = (&y[o..o + size], &arg_mask_q[o..o + size]);
+                (match self.rng.as_deref_mut() {
+                    None => kernels::argmax_masked(y, m),
+                    Some(rng) => sample_masked(y, m, rng),
+                }) as u32
+            }),
+            _ => None,
         };
         if let Some(rec) = self.record.as_deref_mut() {
             rec.push(Recorded {
@@ -91,9 +143,11 @@ impl Decider for PhpDecider<'_> {
                 features: self.scratch[..nf].to_vec(),
                 choice: index,
                 mask_q: mask.to_vec(),
+                arg,
+                arg_mask_q,
             });
         }
-        Ok(Choice::from_index(index, None))
+        Ok(Choice::from_index(index, arg))
     }
 }
 
@@ -167,12 +221,15 @@ pub fn sample_batch(
                     let mut d = PhpDecider::new(h, &cpu.posterior, &ctx[row * cw..(row + 1) * cw]);
                     d.rng = Some(rng);
                     d.record = Some(&mut rec);
+                    d.action_arg = trace.action_arg(t);
                     stack.run_step(h, guide, &mut d)?;
                     DecisionKind::Sampled
                 }
                 Some(choices) => {
                     let mut d = Replayed {
                         h,
+                        phps: &cpu.posterior,
+                        action_arg: trace.action_arg(t),
                         choices: &choices[t],
                         next: 0,
                         record: &mut rec,
@@ -190,6 +247,9 @@ pub fn sample_batch(
 /// Replays known choices, recording them like sampled ones.
 struct Replayed<'a> {
     h: &'a Hierarchy,
+    /// The posterior's PHPs (for the shape of their argument heads).
+    phps: &'a [CpuPhp],
+    action_arg: Option<u32>,
     choices: &'a [Choice],
     next: usize,
     record: &'a mut Vec<Recorded>,
@@ -210,6 +270,17 @@ impl Decider for Replayed<'_> {
             features,
             choice: c.index(),
             mask_q: mask.to_vec(),
+            arg: match c {
+                Choice::Call { arg, .. } => arg,
+                Choice::Terminate => None,
+            },
+            arg_mask_q: arg_mask(
+                self.h,
+                f.proc,
+                self.phps[f.proc].args.as_ref(),
+                mask,
+                self.action_arg,
+            ),
         });
         Ok(c)
     }

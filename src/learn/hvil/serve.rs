@@ -100,7 +100,7 @@ impl ServedModel for ServedHvil {
         for trace in traces.iter().filter(|t| t.annotation().is_some()) {
             let choices =
                 crate::policy::replay_annotation(h, trace).map_err(|e| anyhow::anyhow!("{e}"))?;
-            let packed = Packed::new(&[trace], h.num_actions());
+            let packed = Packed::new(&[trace], h);
             let ctx = cpu.context(&packed.lstm_inputs, &packed.seqs);
             let cw = ctx.len() / trace.len();
             let mut teacher = CallStack::new(h, trace.task(), trace.len());
@@ -109,9 +109,16 @@ impl ServedModel for ServedHvil {
                 let guide = Guide::Observed(trace.action(t));
                 teacher.run_step(h, guide, &mut Fixed(&choices[t], 0))?;
                 let mut d = PhpDecider::new(h, &cpu.posterior, &ctx[t * cw..(t + 1) * cw]);
+                d.action_arg = trace.action_arg(t);
                 map.run_step(h, guide, &mut d)?;
                 total += 1;
-                let procs = |s: &CallStack| s.frames().iter().map(|f| f.proc).collect::<Vec<_>>();
+                // The procedures and their arguments (the root's is the task, the same).
+                let procs = |s: &CallStack| {
+                    s.frames()
+                        .iter()
+                        .map(|f| (f.proc, f.arg.clone()))
+                        .collect::<Vec<_>>()
+                };
                 same += usize::from(procs(&teacher) == procs(&map));
             }
         }

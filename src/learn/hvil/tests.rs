@@ -60,9 +60,61 @@ fn tiny() -> (Schema, Hierarchy, Vec<Trace>) {
     (schema, h, traces)
 }
 
+/// A hierarchy whose callees take arguments: `top{go, put}`, `go(2){l, r}`, where `put`
+/// takes one of 3 values; traces without annotations.
+fn tiny_args() -> (Schema, Hierarchy, Vec<Trace>) {
+    let a = |n: &str, arg_choices| ActionSpec {
+        name: n.into(),
+        arg_choices,
+    };
+    let schema = Schema::new(2, vec![a("l", 0), a("r", 0), a("put", 3)], 1).unwrap();
+    let spec: HierarchySpec = serde_json::from_value(serde_json::json!({
+        "root": "top",
+        "procedures": [
+            {"name": "top", "calls": ["go", "put"], "clocked": true},
+            {"name": "go", "calls": ["l", "r"], "arg_size": 2}
+        ]
+    }))
+    .unwrap();
+    let h = Hierarchy::new(spec, &schema).unwrap();
+    let traces = [
+        r#"[["r",null],["r",null],["put",2],["l",null]]"#,
+        r#"[["put",0],["l",null],["l",null],["put",1],["r",null]]"#,
+    ]
+    .iter()
+    .map(|acts| arg_trace(&schema, acts, None))
+    .collect();
+    (schema, h, traces)
+}
+
+/// A trace of `tiny_args`'s schema: `acts` is a JSON list of `[action, arg]`.
+fn arg_trace(schema: &Schema, acts: &str, annotation: Option<&str>) -> Trace {
+    let acts: Vec<(String, Option<u32>)> = serde_json::from_str(acts).unwrap();
+    let mut steps: Vec<StepSpec> = acts
+        .iter()
+        .enumerate()
+        .map(|(i, (a, arg))| StepSpec {
+            observation: vec![i as f32 * 0.3, 1.0 - i as f32 * 0.1],
+            action: Some(a.clone()),
+            arg: *arg,
+        })
+        .collect();
+    steps.push(StepSpec {
+        observation: vec![0.5, 0.5],
+        action: None,
+        arg: None,
+    });
+    let spec = TraceSpec {
+        task: vec![0.5],
+        steps,
+        annotation: annotation.map(|a| serde_json::from_str(a).unwrap()),
+    };
+    Trace::parse(spec, schema).unwrap()
+}
+
 fn sampled(model: &HvilModel, traces: &[Trace], seed: u64) -> (Packed, BatchDecisions) {
     let refs: Vec<&Trace> = traces.iter().collect();
-    let packed = Packed::new(&refs, model.hierarchy.num_actions());
+    let packed = Packed::new(&refs, &model.hierarchy);
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let cpu = model.to_cpu().unwrap();
     let none = vec![None; refs.len()];
@@ -110,7 +162,7 @@ fn the_batched_loss_equals_the_decision_by_decision_loss() {
     // One annotated trace, so both kinds of decision are compared.
     traces[1] = bubblesort::generate(2, 9).pop().unwrap();
     let refs: Vec<&Trace> = traces.iter().collect();
-    let packed = Packed::new(&refs, 5);
+    let packed = Packed::new(&refs, &model.hierarchy);
     let mut rng = rand::rngs::StdRng::seed_from_u64(1);
     let cpu = model.to_cpu().unwrap();
     let ann: Vec<_> = traces
@@ -147,7 +199,19 @@ fn the_batched_loss_equals_the_decision_by_decision_loss() {
 #[test]
 fn the_loss_gradient_matches_finite_differences_on_a_tiny_hierarchy() {
     let (schema, h, traces) = tiny();
-    let (params, vb) = Params::seeded(11);
+    check_gradients(&schema, h, &traces, 11);
+}
+
+#[test]
+fn the_loss_gradient_matches_finite_differences_with_latent_and_observed_arguments() {
+    let (schema, h, traces) = tiny_args();
+    // A seed whose ReLUs sit clear of their kinks at every decision (with some seeds a hidden
+    // unit's input is within the step of zero, and a central difference straddles the kink).
+    check_gradients(&schema, h, &traces, 12);
+}
+
+fn check_gradients(schema: &Schema, h: Hierarchy, traces: &[Trace], seed: u64) {
+    let (params, vb) = Params::seeded(seed);
     let model = HvilModel::new(
         HvilConfig {
             php_hidden: 6,
@@ -160,7 +224,7 @@ fn the_loss_gradient_matches_finite_differences_on_a_tiny_hierarchy() {
         vb,
     )
     .unwrap();
-    let (packed, d) = sampled(&model, &traces, 2);
+    let (packed, d) = sampled(&model, traces, 2);
     // Hold the score-function weights fixed at their sampled values, as the estimator does.
     let (_, kls) = sequential_loss(&model, &packed, &d).unwrap();
     let w = score_weights(&d, &kls);
@@ -216,6 +280,7 @@ fn the_loss_gradient_matches_finite_differences_on_a_tiny_hierarchy() {
             let down = loss_at();
             set(base[j]);
             let fd = (up - down) / (2.0 * f64::from(eps));
+
             let an = g.as_ref().map_or(0.0, |g| f64::from(g[j]));
             assert!(
                 (fd - an).abs() <= 2e-2 * fd.abs().max(an.abs()).max(0.1),
@@ -296,4 +361,152 @@ fn future_kl_sums_the_kl_of_every_later_step_of_its_trace() {
     )
     .unwrap();
     assert_eq!(with.kl_sum, out.kl_sum);
+}
+
+#[test]
+fn the_batched_loss_equals_the_decision_by_decision_loss_with_arguments() {
+    let (schema, h, mut traces) = tiny_args();
+    traces.push(arg_trace(
+        &schema,
+        r#"[["r",null],["r",null],["put",2],["l",null]]"#,
+        Some(r#"[[["go",1],"r"],["r"],[null,["put",2]],[["go",0],"l"],[null,null]]"#),
+    ));
+    let (_, vb) = Params::seeded(21);
+    let model = HvilModel::new(HvilConfig::default(), h, 2, vb).unwrap();
+    let refs: Vec<&Trace> = traces.iter().collect();
+    let packed = Packed::new(&refs, &model.hierarchy);
+    let ann: Vec<_> = traces
+        .iter()
+        .map(|t| {
+            t.annotation()
+                .map(|_| crate::policy::replay_annotation(&model.hierarchy, t).unwrap())
+        })
+        .collect();
+    let cpu = model.to_cpu().unwrap();
+    let ctx = model.packed_context(&packed).unwrap();
+    let ctx_v = ctx.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(4);
+    let d = sample_batch(&model, &cpu, &refs, &packed, &ctx_v, &mut rng, &ann).unwrap();
+    // Latent arguments were sampled for `go`, observed ones given to `put`.
+    assert!(d
+        .decisions
+        .iter()
+        .any(|x| x.3.arg.is_some() && x.2 == DecisionKind::Sampled));
+    let batched = batch_loss(&model, &packed, &ctx, &d, None, None).unwrap();
+    let (seq, kls) = sequential_loss(&model, &packed, &d).unwrap();
+    let (b, q) = (
+        batched.loss.to_scalar::<f32>().unwrap(),
+        seq.to_scalar::<f32>().unwrap(),
+    );
+    assert!(
+        ((b - q) / q.abs().max(1.0)).abs() < 1e-5,
+        "batched {b} vs sequential {q}"
+    );
+    let sampled_kl: f32 = kls.iter().sum();
+    let annotated_nll = batched.kl_sum - f64::from(sampled_kl);
+    assert!(annotated_nll > 0.0, "{annotated_nll}");
+}
+
+/// `log softmax(logits)` over the allowed entries, in f64 (`None` where masked).
+fn log_softmax_masked(logits: &[f32], allowed: &[bool]) -> Vec<Option<f64>> {
+    let max = logits
+        .iter()
+        .zip(allowed)
+        .filter(|(_, &a)| a)
+        .map(|(&l, _)| f64::from(l))
+        .fold(f64::NEG_INFINITY, f64::max);
+    let z: f64 = logits
+        .iter()
+        .zip(allowed)
+        .filter(|(_, &a)| a)
+        .map(|(&l, _)| (f64::from(l) - max).exp())
+        .sum();
+    logits
+        .iter()
+        .zip(allowed)
+        .map(|(&l, &a)| a.then(|| f64::from(l) - max - z.ln()))
+        .collect()
+}
+
+/// `KL(q ‖ p)` of two masked log-distributions (q's support within p's).
+fn kl_of(lq: &[Option<f64>], lp: &[Option<f64>]) -> f64 {
+    lq.iter()
+        .zip(lp)
+        .filter_map(|(q, p)| q.map(|q| q.exp() * (q - p.expect("q's support is p's"))))
+        .sum()
+}
+
+#[test]
+fn the_argument_terms_match_a_hand_computation() {
+    let (schema, h, _) = tiny_args();
+    let acts = r#"[["r",null],["r",null],["put",2],["l",null]]"#;
+    let annotated = arg_trace(
+        &schema,
+        acts,
+        Some(r#"[[["go",1],"r"],["r"],[null,["put",2]],[["go",0],"l"],[null,null]]"#),
+    );
+    let (_, vb) = Params::seeded(8);
+    let model = HvilModel::new(HvilConfig::default(), h, 2, vb).unwrap();
+    let cpu = model.to_cpu().unwrap();
+    let h = &model.hierarchy;
+    for trace in [annotated.clone(), annotated.without_annotation()] {
+        let refs = [&trace];
+        let packed = Packed::new(&refs, h);
+        let ann = [trace
+            .annotation()
+            .map(|_| crate::policy::replay_annotation(h, &trace).unwrap())];
+        let ctx = model.packed_context(&packed).unwrap();
+        let ctx_v = ctx.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(2);
+        let d = sample_batch(&model, &cpu, &refs, &packed, &ctx_v, &mut rng, &ann).unwrap();
+        let out = batch_loss(&model, &packed, &ctx, &d, None, None).unwrap();
+        // By hand, decision by decision, from the plain-Rust copies of the networks.
+        let cw = 2 * model.cfg.lstm_hidden;
+        let (mut kl_sum, mut supervised, mut arg_terms) = (0.0f64, 0.0f64, 0);
+        for (_, row, kind, r) in &d.decisions {
+            let mut xp = r.features.clone();
+            xp.extend_from_slice(trace.observation(*row));
+            let mut xq = r.features.clone();
+            xq.extend_from_slice(&ctx_v[row * cw..(row + 1) * cw]);
+            let (gp, gq) = (&cpu.generator[r.proc], &cpu.posterior[r.proc]);
+            let mut allowed_p = vec![true; r.mask_q.len()];
+            allowed_p[0] = !r.fresh;
+            let lp = log_softmax_masked(&gp.logits(&xp), &allowed_p);
+            let lq = log_softmax_masked(&gq.logits(&xq), &r.mask_q);
+            let (mut kl, mut logp_z, mut logq_z) = (
+                kl_of(&lq, &lp),
+                lp[r.choice].unwrap(),
+                lq[r.choice].unwrap(),
+            );
+            if let (Some(ap), Some(aq)) = (&gp.args, &gq.args) {
+                let (yp, yq) = (ap.logits(&xp), aq.logits(&xq));
+                for (c, o, size) in ap.slices.with_args() {
+                    let lpa = log_softmax_masked(&yp[o..o + size], &vec![true; size]);
+                    let lqa = log_softmax_masked(&yq[o..o + size], &r.arg_mask_q[o..o + size]);
+                    kl += lq[1 + c].map_or(0.0, f64::exp) * kl_of(&lqa, &lpa);
+                    if r.choice == 1 + c {
+                        let v = r.arg.unwrap() as usize;
+                        logp_z += lpa[v].unwrap();
+                        logq_z += lqa[v].unwrap();
+                        arg_terms += 1;
+                    }
+                }
+            }
+            match kind {
+                DecisionKind::Sampled => kl_sum += kl,
+                DecisionKind::Annotated => {
+                    kl_sum -= logp_z;
+                    supervised -= logp_z + logq_z;
+                }
+            }
+        }
+        // Every call of `go` (at least two) and the call of `put` carry an argument.
+        assert!(arg_terms >= 3, "{arg_terms}");
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-4 * b.abs().max(1.0);
+        assert!(close(out.kl_sum, kl_sum), "{} vs {kl_sum}", out.kl_sum);
+        if trace.annotation().is_some() {
+            let loss = f64::from(out.loss.to_scalar::<f32>().unwrap());
+            assert!(close(loss, supervised), "{loss} vs {supervised}");
+        }
+    }
 }
