@@ -1197,7 +1197,18 @@ components:
                 required: [name]
                 properties:
                   name: {$ref: "#/components/schemas/Name"}
-                  arg_choices: {type: integer, minimum: 0}
+                  arg_choices:
+                    type: integer
+                    minimum: 0
+                    maximum: 1024
+                    default: 0
+                    description: |
+                      Values of the action's categorical argument (0: it takes none). Every
+                      step taking the action gives its `arg`; every algorithm learns it:
+                      `hvil` from an argument head of each procedure calling the action (the
+                      argument conditioned on the call), `bc-mlp` and `bc-lstm` from an
+                      argument head on their last hidden layer (conditioned on the action).
+                      A rollout's step answers it in `arg`.
         task_dim: {type: integer, minimum: 0, default: 0}
     Dataset:
       allOf:
@@ -1235,7 +1246,7 @@ components:
             properties:
               observation: {type: array, items: {type: number}}
               action: {type: [string, "null"]}
-              arg: {type: integer, minimum: 0}
+              arg: {type: integer, minimum: 0, description: "The action's argument, in `0..arg_choices`: required for an action that takes one, refused for one that does not."}
         annotation:
           type: array
           description: |
@@ -1265,7 +1276,19 @@ components:
               name: {$ref: "#/components/schemas/Name"}
               calls: {type: array, items: {$ref: "#/components/schemas/Name"}}
               clocked: {type: boolean, default: false}
-              arg_size: {type: integer, minimum: 0}
+              arg_size:
+                type: integer
+                minimum: 0
+                maximum: 256
+                default: 0
+                description: |
+                  Values of the procedure's categorical argument (0: none; the root takes the
+                  task vector instead and must leave this 0). A caller chooses the argument
+                  with the call (HVIL's argument head, conditioned on the callee) and the
+                  procedure reads it one-hot beside its frame. On unannotated traces HVIL
+                  infers it with the rest of the call stack (the posterior chooses callee and
+                  argument together); an annotation gives it as `["name", arg]` and it is
+                  supervised.
     TrainConfig:
       type: object
       additionalProperties: false
@@ -1435,6 +1458,6 @@ components:
       required: [action, done, stack]
       properties:
         action: {type: [string, "null"], description: "The action's name; null for termination."}
-        arg: {type: integer}
+        arg: {type: integer, description: "The action's argument, for an action that takes one (absent otherwise)."}
         done: {type: boolean}
         stack: {type: array, items: {type: string}, description: "Procedure names, root first."}

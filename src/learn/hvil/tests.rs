@@ -510,3 +510,32 @@ fn the_argument_terms_match_a_hand_computation() {
         }
     }
 }
+
+#[test]
+fn the_memory_footprint_counts_the_argument_heads() {
+    use crate::learn::algorithm::AlgorithmModule;
+    use crate::learn::baselines::bc_mlp::BcMlpAlgorithm;
+    let (schema, h, _) = tiny_args();
+    let (params, vb) = Params::seeded(1);
+    HvilModel::new(HvilConfig::default(), h.clone(), 2, vb).unwrap();
+    let with = HvilAlgorithm.footprint(None, &schema, Some(&h)).unwrap();
+    // The estimate holds every weight the model draws, its argument heads among them.
+    assert_eq!(with.params, params.count() as u64);
+    let plain = |s: &Schema| {
+        let (params, vb) = Params::seeded(1);
+        crate::learn::baselines::BcMlp::new(Default::default(), s, vb).unwrap();
+        (
+            params.count() as u64,
+            BcMlpAlgorithm.footprint(None, s, None).unwrap(),
+        )
+    };
+    let (count, f) = plain(&schema);
+    assert_eq!(f.params, count);
+    let (_, tiny_h, _) = tiny();
+    let without = HvilAlgorithm
+        .footprint(None, &tiny().0, Some(&tiny_h))
+        .unwrap();
+    assert!(with.per_step > without.per_step, "{with:?} vs {without:?}");
+    let (_, f_plain) = plain(&tiny().0);
+    assert!(f.params > f_plain.params && f.per_step > f_plain.per_step);
+}
