@@ -8,6 +8,11 @@
 //! - Loss per unannotated trace: sample the call stack from `q` (no gradient), then at every
 //!   decision the analytic one-step `KL(q‖p)`, plus the sequential score-function term
 //!   `Σ_i KL_i.detach() · Σ_{j<i} log q(z_j)`; annotated decisions: `−log p(z) − log q(z)`.
+//! - Arguments: where callees take a categorical argument, each PHP has an argument head (a
+//!   slice per such callee, so the argument is conditioned on the callee) and a decision `z` is
+//!   the pair (callee, argument): its KL gains `Σ_c q(c) KL(q(v | c) ‖ p(v | c))`, its `log q(z)`
+//!   and `log p(z)` the argument's. A procedure's argument is latent (sampled by `q`), an
+//!   action's observed (`q` is held to it), an annotation's supervised.
 //!
 //! Batching: sampling runs in plain Rust on copies of the posterior's weights; once a batch's
 //! call stacks are known, every decision's inputs are known, so each procedure's `p` and `q`
