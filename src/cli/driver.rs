@@ -5,15 +5,16 @@
 use anyhow::bail;
 use serde::{Deserialize, Serialize};
 
-use crate::domain::{Hierarchy, Schema, Trace};
+use crate::domain::{Callee, Decision, Hierarchy, Schema, Trace};
 use crate::learn::feedback::{
-    aggregate, dagger_feedback, demonstration_cost, hg_dagger_feedback, Cost, Feedback,
+    aggregate, dagger_feedback, demonstration_cost, hg_dagger_feedback, Cost, Feedback, Label,
     LabelledRollout,
 };
 use crate::learn::rollout::{Expert, Rollout, Teaching};
 use crate::learn::{
     self, Algorithm, NoObserver, Policy, PolicyArtifact, TrainConfig, TrainRequest, TrainResult,
 };
+use crate::policy::executor::Choice;
 
 /// How a round spends the teacher's effort.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -23,8 +24,10 @@ pub enum Method {
     HBc,
     /// Flat DAgger: every decision of every rollout labelled.
     Dagger,
-    /// Hierarchically guided DAgger (Le et al.'s Algorithm 2).
+    /// Hierarchically guided DAgger (Le et al.'s Algorithm 2, as the paper writes it).
     HgDagger,
+    /// hg-DAgger with the labelling rule of Le et al.'s code ([`authors_hg_dagger_feedback`]).
+    HgDaggerAuthors,
 }
 
 impl Method {
@@ -33,6 +36,7 @@ impl Method {
             Method::HBc => "h-bc",
             Method::Dagger => "dagger",
             Method::HgDagger => "hg-dagger",
+            Method::HgDaggerAuthors => "hg-dagger-authors",
         }
     }
 }
@@ -40,10 +44,17 @@ impl Method {
 impl std::str::FromStr for Method {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        [Method::HBc, Method::Dagger, Method::HgDagger]
-            .into_iter()
-            .find(|m| m.name() == s)
-            .ok_or_else(|| format!("unknown method {s:?} (expected h-bc, dagger or hg-dagger)"))
+        [
+            Method::HBc,
+            Method::Dagger,
+            Method::HgDagger,
+            Method::HgDaggerAuthors,
+        ]
+        .into_iter()
+        .find(|m| m.name() == s)
+        .ok_or_else(|| {
+            format!("unknown method {s:?} (expected h-bc, dagger, hg-dagger or hg-dagger-authors)")
+        })
     }
 }
 
@@ -53,6 +64,115 @@ pub fn feedback(method: Method, expert: &dyn Expert, rollout: &Rollout) -> Vec<F
         Method::HBc => Vec::new(),
         Method::Dagger => dagger_feedback(expert, rollout),
         Method::HgDagger => hg_dagger_feedback(expert, rollout),
+        Method::HgDaggerAuthors => authors_hg_dagger_feedback(expert, rollout),
+    }
+}
+
+/// hg-DAgger's feedback as Le et al.'s code gives it: nothing more than a full inspection if
+/// the episode succeeded; else the high-level labels of every root decision, a low-level
+/// inspection of every segment whose subgoal agrees with the teacher's, and the low-level
+/// labels of each of those that fails it (Algorithm 2 as written stops at the first
+/// disagreement or the first failed segment). Their per-state condition inside a failed
+/// segment (a label only where the teacher's own subgoal is still the learner's) is not
+/// applied: the [`Expert`] answers for the frames of a rollout only.
+pub fn authors_hg_dagger_feedback(expert: &dyn Expert, rollout: &Rollout) -> Vec<Feedback> {
+    let passed = expert.inspect_full(rollout);
+    let mut out = vec![Feedback::FullInspection { passed }];
+    if passed {
+        return out;
+    }
+    let high: Vec<Label> = rollout
+        .high_level()
+        .into_iter()
+        .map(|at| Label {
+            at,
+            choice: expert.label(rollout, at),
+        })
+        .collect();
+    let mut low = Vec::new();
+    for (i, seg) in rollout.segments().iter().enumerate() {
+        let agrees = high.iter().any(|l| {
+            l.at == seg.root
+                && l.choice
+                    == Choice::Call {
+                        callee: seg.callee,
+                        arg: None,
+                    }
+        });
+        if !agrees {
+            continue;
+        }
+        let ok = expert.inspect_low(rollout, seg);
+        low.push(Feedback::LowLevelInspection {
+            segment: i,
+            passed: ok,
+        });
+        if !ok && !seg.decisions.is_empty() {
+            low.push(Feedback::LowLevelLabels {
+                segment: i,
+                labels: seg
+                    .decisions
+                    .iter()
+                    .map(|&at| Label {
+                        at,
+                        choice: expert.label(rollout, at),
+                    })
+                    .collect(),
+            });
+        }
+    }
+    if !high.is_empty() {
+        out.push(Feedback::HighLevelLabels { labels: high });
+    }
+    out.extend(low);
+    out
+}
+
+/// Expert cost counted as Le et al. count it: one high-level label per subgoal the teacher
+/// names (a call of a procedure), one low-level label per primitive action it names (a call of
+/// an action). A termination is free: the subgoals' termination predicates `β_g` are part of
+/// the hierarchy the teacher hands over (their code trains its termination networks on them),
+/// and a flat policy's only termination is the goal.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LabelCount {
+    pub high_level: u64,
+    pub low_level: u64,
+}
+
+impl LabelCount {
+    pub fn total(&self) -> u64 {
+        self.high_level + self.low_level
+    }
+
+    fn add_callee(&mut self, callee: Callee) {
+        match callee {
+            Callee::Proc(_) => self.high_level += 1,
+            Callee::Action(_) => self.low_level += 1,
+        }
+    }
+
+    /// Adds the decisions of an annotated demonstration (`HierDemo`).
+    pub fn add_demonstration(&mut self, h: &Hierarchy, trace: &Trace) {
+        for step in trace.annotation().map_or(&[][..], |a| &a.steps[..]) {
+            for d in step {
+                if let Decision::Call { name, .. } = d {
+                    if h.proc_id(name).is_some() {
+                        self.high_level += 1;
+                    } else {
+                        self.low_level += 1;
+                    }
+                }
+            }
+        }
+    }
+
+    /// Adds the labels of `feedback` on `rollout`.
+    pub fn add_labels(&mut self, h: &Hierarchy, rollout: &Rollout, feedback: &[Feedback]) {
+        for l in feedback.iter().flat_map(|f| f.labels()) {
+            if let (Choice::Call { callee, .. }, Some(d)) = (l.choice, rollout.decision(l.at)) {
+                self.add_callee(h.procedure(d.frame.proc).callees[callee]);
+            }
+        }
     }
 }
 
@@ -63,6 +183,8 @@ pub struct Interactive {
     pub demos: Vec<Trace>,
     pub labelled: Vec<LabelledRollout>,
     pub cost: Cost,
+    /// The labels of `cost` counted as Le et al. count them.
+    pub counted: LabelCount,
     pub policy: PolicyArtifact,
     /// Rounds run after the initial behaviour cloning.
     pub rounds: usize,
@@ -86,10 +208,31 @@ fn train_hvil(
     config: &TrainConfig,
     warm: Option<&PolicyArtifact>,
 ) -> anyhow::Result<PolicyArtifact> {
-    let req = TrainRequest {
-        algorithm: Algorithm::Hvil,
+    fit(
+        Algorithm::Hvil,
         schema,
-        hierarchy: Some(h),
+        Some(h),
+        demos,
+        labelled,
+        config,
+        warm,
+    )
+}
+
+/// Trains `algorithm` on `demos` and the labels of `labelled`, warm from `warm` if given.
+pub fn fit(
+    algorithm: Algorithm,
+    schema: &Schema,
+    h: Option<&Hierarchy>,
+    demos: &[Trace],
+    labelled: &[LabelledRollout],
+    config: &TrainConfig,
+    warm: Option<&PolicyArtifact>,
+) -> anyhow::Result<PolicyArtifact> {
+    let req = TrainRequest {
+        algorithm,
+        schema,
+        hierarchy: h,
         traces: demos,
         config,
         resume: None,
@@ -115,10 +258,12 @@ impl Interactive {
     ) -> anyhow::Result<Interactive> {
         let demos: Vec<Trace> = (0..demos).map(|_| teaching.demonstrate()).collect();
         let mut cost = Cost::default();
+        let mut counted = LabelCount::default();
         for d in &demos {
             let c = demonstration_cost(h, d).map_err(|e| anyhow::anyhow!("{e}"))?;
             cost.high_level_labels += c.high_level_labels;
             cost.low_level_labels += c.low_level_labels;
+            counted.add_demonstration(h, d);
         }
         let policy = train_hvil(schema, h, &demos, &[], config, None)?;
         Ok(Interactive {
@@ -126,6 +271,7 @@ impl Interactive {
             demos,
             labelled: Vec::new(),
             cost,
+            counted,
             policy,
             rounds: 0,
         })
@@ -149,6 +295,7 @@ impl Interactive {
                 let c = demonstration_cost(h, &d).map_err(|e| anyhow::anyhow!("{e}"))?;
                 self.cost.high_level_labels += c.high_level_labels;
                 self.cost.low_level_labels += c.low_level_labels;
+                self.counted.add_demonstration(h, &d);
                 self.demos.push(d);
             }
         } else {
@@ -160,8 +307,9 @@ impl Interactive {
                 for f in &fb {
                     self.cost.add_feedback(f);
                 }
+                self.counted.add_labels(h, &r, &fb);
                 let clean = match self.method {
-                    Method::HgDagger => {
+                    Method::HgDagger | Method::HgDaggerAuthors => {
                         matches!(fb.first(), Some(Feedback::FullInspection { passed: true }))
                     }
                     _ => fb.iter().all(|f| {

@@ -405,11 +405,13 @@ fn write_csv(path: &std::path::Path, runs: &[Run]) -> Result<()> {
 }
 
 /// Line colours of the experiment plots, one per algorithm or method.
-pub(crate) const PALETTE: [plotters::style::RGBColor; 4] = [
+pub(crate) const PALETTE: [plotters::style::RGBColor; 6] = [
     plotters::style::RGBColor(31, 119, 180),
     plotters::style::RGBColor(214, 39, 40),
     plotters::style::RGBColor(44, 160, 44),
     plotters::style::RGBColor(148, 103, 189),
+    plotters::style::RGBColor(255, 127, 14),
+    plotters::style::RGBColor(23, 190, 207),
 ];
 
 /// The axes every experiment plot shares: exact match (0–1) against `x` from 0 to `max_x`,

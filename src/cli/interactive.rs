@@ -75,21 +75,19 @@ struct Row {
 }
 
 /// Exact match and per-step accuracy on the test traces, and task success (the full
-/// inspection hg-DAgger asks for: the policy's own rollout reaches the goal) on their
-/// instances, each rollout cut at the length of the teacher's demonstration.
+/// inspection hg-DAgger asks for: the policy's own rollout, up to the environment's episode
+/// limit, achieves the task) on their instances.
 fn evaluate(state: &Interactive, env: &dyn Environment, test: &[Trace]) -> Result<(f64, f64, f64)> {
     let policy = learn::Policy::load(&state.policy)?;
     let e = learn::evaluate(&policy, test)?;
     // Fresh instances each time: a rollout consumes its episode.
-    let mut instances = env.instances(test.len(), TEST_SEED);
+    let instances = env.instances(test.len(), TEST_SEED);
+    let n = instances.len().max(1);
     let mut solved = 0;
-    for instance in &mut instances {
-        let horizon = instance.demonstration.len();
-        let r = policy.rollout(&mut *instance.episode, horizon)?;
-        solved += usize::from(instance.judge.inspect_full(&r));
+    for instance in instances {
+        solved += usize::from(env.success(&policy, instance)?);
     }
-    let success = solved as f64 / instances.len().max(1) as f64;
-    Ok((e.exact_match, e.per_step_accuracy, success))
+    Ok((e.exact_match, e.per_step_accuracy, solved as f64 / n as f64))
 }
 
 pub fn run(args: InteractiveArgs) -> Result<()> {
@@ -197,7 +195,7 @@ fn teaching_seed(seed: u64) -> u64 {
 }
 
 /// Runs `f` over `items` on `jobs` threads; the results in item order.
-fn parallel<I: Send, T: Send>(
+pub(super) fn parallel<I: Send, T: Send>(
     items: Vec<I>,
     jobs: usize,
     f: impl Fn(I) -> Result<T> + Sync,

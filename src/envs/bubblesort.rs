@@ -7,12 +7,9 @@
 use rand::{Rng, SeedableRng};
 
 use crate::domain::ActionId;
-use crate::domain::{
-    ActionSpec, Annotation, Decision, Hierarchy, HierarchySpec, ProcedureSpec, Schema, StepSpec,
-    Trace, TraceSpec,
-};
+use crate::domain::{ActionSpec, Hierarchy, HierarchySpec, ProcedureSpec, Schema, Trace};
 use crate::learn::rollout::{DecisionRef, Episode, Expert, Rollout, Segment};
-use crate::policy::executor::{CallStack, Choice, Decider, Event, Frame, Guide, StepOutcome};
+use crate::policy::executor::{CallStack, Choice, Event, Frame};
 
 pub const ACTIONS: [&str; 5] = ["ptr1left", "ptr1right", "ptr2left", "ptr2right", "swap"];
 pub const OBSERVATION_DIM: usize = 22;
@@ -141,14 +138,6 @@ impl Env {
     }
 }
 
-/// The teacher's hierarchical program, one decision at a time.
-struct Teacher<'a> {
-    env: &'a Env,
-    h: &'a Hierarchy,
-    /// Decisions of the current step, for the annotation.
-    decisions: Vec<Decision>,
-}
-
 /// The teacher's decision for frame `f` in state `env`. Reactive on `(env, frame)`, so it can
 /// answer for any frame of any stack — the learner's too, which is how it labels rollouts.
 pub fn teacher_choice(env: &Env, h: &Hierarchy, f: &Frame) -> anyhow::Result<Choice> {
@@ -194,82 +183,17 @@ pub fn teacher_choice(env: &Env, h: &Hierarchy, f: &Frame) -> anyhow::Result<Cho
     })
 }
 
-impl Decider for Teacher<'_> {
-    fn decide(&mut self, _stack: &CallStack, f: &Frame, _mask: &[bool]) -> anyhow::Result<Choice> {
-        let choice = teacher_choice(self.env, self.h, f)?;
-        self.decisions.push(match choice {
-            Choice::Terminate => Decision::Return,
-            Choice::Call { callee, arg } => Decision::Call {
-                name: self
-                    .h
-                    .callee_name(self.h.procedure(f.proc).callees[callee])
-                    .to_string(),
-                arg,
-            },
-        });
-        Ok(choice)
-    }
-}
-
 /// Runs the teacher on `env` and returns its annotated demonstration.
 pub fn demonstrate(env: Env) -> Trace {
     demonstrate_noisy(env, 0.0, &mut rand::rngs::StdRng::seed_from_u64(0))
 }
 
-/// DART (Laskey et al. 2017): the teacher demonstrates on `env`, but at each step, with
-/// probability `noise`, the environment executes a uniformly random action instead of the
-/// teacher's. The trace records the teacher's *intended* action and decisions; the next
-/// observation is the one the *executed* action led to. So the trace stays valid — its
-/// annotation replays through the executor, which never looks at the environment — and a
-/// learner sees the states after a slip, each with the teacher's action from there.
+/// The teacher's demonstration on `env` with DART noise `noise` (see [`super::demo::record`]).
 pub fn demonstrate_noisy(mut env: Env, noise: f64, rng: &mut impl Rng) -> Trace {
     let h = hierarchy();
-    let schema = schema();
-    let mut stack = CallStack::new(&h, &env.task(), usize::MAX);
-    let mut steps = Vec::new();
-    let mut annotation = Vec::new();
-    let task = env.task();
-    loop {
-        let observation = env.observation().to_vec();
-        let mut teacher = Teacher {
-            env: &env,
-            h: &h,
-            decisions: Vec::new(),
-        };
-        let outcome = stack
-            .run_step(&h, Guide::Free, &mut teacher)
-            .expect("the teacher's program respects the hierarchy");
-        annotation.push(teacher.decisions);
-        match outcome {
-            StepOutcome::Act { action, .. } => {
-                steps.push(StepSpec {
-                    observation,
-                    action: Some(ACTIONS[action].to_string()),
-                    arg: None,
-                });
-                let executed = if noise > 0.0 && rng.random_bool(noise.min(1.0)) {
-                    rng.random_range(0..ACTIONS.len())
-                } else {
-                    action
-                };
-                env.act(executed);
-            }
-            StepOutcome::Finished => {
-                steps.push(StepSpec {
-                    observation,
-                    action: None,
-                    arg: None,
-                });
-                break;
-            }
-        }
-    }
-    let spec = TraceSpec {
-        task,
-        steps,
-        annotation: Some(Annotation { steps: annotation }.to_spec()),
-    };
-    Trace::parse(spec, &schema).expect("the teacher's traces are valid")
+    super::demo::record(&mut env, &h, &schema(), usize::MAX, noise, rng, |env, f| {
+        teacher_choice(env, &h, f)
+    })
 }
 
 /// `count` annotated teacher demonstrations on random instances drawn from `seed`.
@@ -467,6 +391,8 @@ fn run_teacher_to_end(values: Vec<u8>) -> (Trace, Env) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::domain::Decision;
+    use crate::policy::executor::{Decider, Guide, StepOutcome};
 
     #[test]
     fn teacher_traces_have_the_papers_length_and_end_sorted() {

@@ -39,12 +39,9 @@ use std::sync::Arc;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 
-use crate::domain::{
-    ActionId, ActionSpec, Annotation, Decision, Hierarchy, HierarchySpec, ProcedureSpec, Schema,
-    StepSpec, Trace, TraceSpec,
-};
+use crate::domain::{ActionId, ActionSpec, Hierarchy, HierarchySpec, ProcedureSpec, Schema, Trace};
 use crate::learn::rollout::{DecisionRef, Episode, Expert, Rollout, Segment};
-use crate::policy::executor::{CallStack, Choice, Decider, Frame, Guide, StepOutcome};
+use crate::policy::executor::{Choice, Frame};
 
 pub const SIZE: usize = 17;
 pub const CELLS: usize = SIZE * SIZE;
@@ -55,6 +52,8 @@ pub const ACTIONS: [&str; 4] = ["north", "south", "west", "east"];
 /// The root's callees, in the order of the authors' macro actions (N0 S1 W2 E3 Stay4).
 pub const OPTIONS: [&str; 5] = ["go_north", "go_south", "go_west", "go_east", "stay"];
 pub const ROOT: &str = "navigate";
+/// The one procedure of [`flat_hierarchy`].
+pub const FLAT_ROOT: &str = "act";
 pub const STAY: usize = 4;
 pub const CORNERS: [Pos; 4] = [(1, 1), (1, 15), (15, 1), (15, 15)];
 pub const SEGMENTS: usize = 24;
@@ -530,11 +529,38 @@ pub fn hierarchy() -> Hierarchy {
     Hierarchy::new(hierarchy_spec(), &schema()).expect("the maze hierarchy is valid")
 }
 
+/// The flat policy of Le et al.'s flat baselines: one procedure, [`FLAT_ROOT`], calling the
+/// four actions (unclocked, as the maze's procedures are).
+pub fn flat_hierarchy_spec() -> HierarchySpec {
+    HierarchySpec {
+        root: FLAT_ROOT.into(),
+        procedures: vec![ProcedureSpec {
+            name: FLAT_ROOT.into(),
+            calls: ACTIONS.iter().map(|a| a.to_string()).collect(),
+            clocked: false,
+            arg_size: 0,
+        }],
+    }
+}
+
+pub fn flat_hierarchy() -> Hierarchy {
+    Hierarchy::new(flat_hierarchy_spec(), &schema()).expect("the flat maze hierarchy is valid")
+}
+
 /// The teacher's decision for frame `f` with the agent in `env` (whose trail gives where the
-/// frame's option started: `f.tau` steps ago, each of an option's steps being an action).
+/// frame's option started: `f.tau` steps ago, each of an option's steps being an action), in
+/// the maze's hierarchy or the [flat](flat_hierarchy) one (whose root calls the expert's
+/// action and terminates on the goal).
 pub fn teacher_choice(env: &Env, plan: &Plan, h: &Hierarchy, f: &Frame) -> Choice {
     let call = |callee: usize| Choice::Call { callee, arg: None };
     let name = h.procedure(f.proc).name.as_str();
+    if name == FLAT_ROOT {
+        return if env.at_goal() && f.tau > 0 {
+            Choice::Terminate
+        } else {
+            call(env.expert_action(plan))
+        };
+    }
     if name == ROOT {
         return if env.at_goal() && f.tau > 0 {
             Choice::Terminate
@@ -555,94 +581,27 @@ pub fn teacher_choice(env: &Env, plan: &Plan, h: &Hierarchy, f: &Frame) -> Choic
     }
 }
 
-/// The teacher as a decider, recording its decisions for the annotation.
-struct Teacher<'a> {
-    env: &'a Env,
-    plan: &'a Plan,
-    h: &'a Hierarchy,
-    decisions: Vec<Decision>,
-}
-
-impl Decider for Teacher<'_> {
-    fn decide(&mut self, _: &CallStack, f: &Frame, _: &[bool]) -> anyhow::Result<Choice> {
-        let choice = teacher_choice(self.env, self.plan, self.h, f);
-        self.decisions.push(match choice {
-            Choice::Terminate => Decision::Return,
-            Choice::Call { callee, arg } => Decision::Call {
-                name: self
-                    .h
-                    .callee_name(self.h.procedure(f.proc).callees[callee])
-                    .to_string(),
-                arg,
-            },
-        });
-        Ok(choice)
-    }
-}
-
 /// The teacher's annotated demonstration on `map` (with `plan`). With DART noise `noise` the
 /// environment executes a uniformly random action instead of the teacher's with that
 /// probability per step, and the trace records the teacher's intended action (see
-/// `bubblesort::demonstrate_noisy`); a demonstration that has not reached the goal after
-/// [`HORIZON`] actions ends there (only possible with noise).
+/// [`super::demo::record`]); a demonstration that has not reached the goal after [`HORIZON`]
+/// actions ends there (only possible with noise).
 pub fn demonstrate(map: &Arc<Map>, plan: &Plan, noise: f64, rng: &mut impl Rng) -> Trace {
-    let h = hierarchy();
+    demonstrate_in(&hierarchy(), map, plan, noise, rng)
+}
+
+/// [`demonstrate`] through hierarchy `h`: the maze's own or [`flat_hierarchy`].
+pub fn demonstrate_in(
+    h: &Hierarchy,
+    map: &Arc<Map>,
+    plan: &Plan,
+    noise: f64,
+    rng: &mut impl Rng,
+) -> Trace {
     let mut env = Env::new(map.clone());
-    let mut stack = CallStack::new(&h, &[], HORIZON);
-    let mut steps = Vec::new();
-    let mut annotation = Vec::new();
-    loop {
-        let observation = env.observation();
-        if env.steps() == HORIZON {
-            // Cut off: every open frame returns.
-            annotation.push(vec![Decision::Return; stack.frames().len()]);
-            steps.push(StepSpec {
-                observation,
-                action: None,
-                arg: None,
-            });
-            break;
-        }
-        let mut teacher = Teacher {
-            env: &env,
-            plan,
-            h: &h,
-            decisions: Vec::new(),
-        };
-        let outcome = stack
-            .run_step(&h, Guide::Free, &mut teacher)
-            .expect("the teacher's program respects the hierarchy");
-        annotation.push(teacher.decisions);
-        match outcome {
-            StepOutcome::Act { action, .. } => {
-                steps.push(StepSpec {
-                    observation,
-                    action: Some(ACTIONS[action].to_string()),
-                    arg: None,
-                });
-                let executed = if noise > 0.0 && rng.random_bool(noise.min(1.0)) {
-                    rng.random_range(0..ACTIONS.len())
-                } else {
-                    action
-                };
-                env.act(executed);
-            }
-            StepOutcome::Finished => {
-                steps.push(StepSpec {
-                    observation,
-                    action: None,
-                    arg: None,
-                });
-                break;
-            }
-        }
-    }
-    let spec = TraceSpec {
-        task: Vec::new(),
-        steps,
-        annotation: Some(Annotation { steps: annotation }.to_spec()),
-    };
-    Trace::parse(spec, &schema()).expect("the teacher's traces are valid")
+    super::demo::record(&mut env, h, &schema(), HORIZON, noise, rng, |env, f| {
+        Ok(teacher_choice(env, plan, h, f))
+    })
 }
 
 /// Map `i` of `seed` with its plan.
@@ -694,10 +653,15 @@ pub struct Judge {
 
 impl Judge {
     pub fn new(map: Arc<Map>, plan: Arc<Plan>) -> Judge {
+        Judge::in_hierarchy(hierarchy(), map, plan)
+    }
+
+    /// The judge of rollouts of policies over `h`: the maze's hierarchy or [`flat_hierarchy`].
+    pub fn in_hierarchy(h: Hierarchy, map: Arc<Map>, plan: Arc<Plan>) -> Judge {
         Judge {
             start: Env::new(map),
             plan,
-            h: hierarchy(),
+            h,
         }
     }
 
@@ -742,11 +706,27 @@ impl Expert for Judge {
 pub struct Teaching {
     seed: u64,
     next: u64,
+    h: Hierarchy,
 }
 
 impl Teaching {
     pub fn new(seed: u64) -> Teaching {
-        Teaching { seed, next: 0 }
+        Teaching {
+            seed,
+            next: 0,
+            h: hierarchy(),
+        }
+    }
+    /// The teacher for policies over `h` (the maze's hierarchy or [`flat_hierarchy`]): its
+    /// demonstrations are annotated in `h`, its judges label frames of `h`.
+    pub fn in_hierarchy(mut self, h: Hierarchy) -> Teaching {
+        self.h = h;
+        self
+    }
+    /// Starts at map `first` of the seed instead of map 0.
+    pub fn starting_at(mut self, first: u64) -> Teaching {
+        self.next = first;
+        self
     }
     fn next_map(&mut self) -> (Arc<Map>, Arc<Plan>) {
         self.next += 1;
@@ -759,13 +739,14 @@ impl crate::learn::rollout::Teaching for Teaching {
         let (map, plan) = self.next_map();
         (
             Box::new(Env::new(map.clone())),
-            Box::new(Judge::new(map, plan)),
+            Box::new(Judge::in_hierarchy(self.h.clone(), map, plan)),
             HORIZON,
         )
     }
     fn demonstrate(&mut self) -> Trace {
         let (map, plan) = self.next_map();
-        demonstrate(&map, &plan, 0.0, &mut rand::rngs::StdRng::seed_from_u64(0))
+        let rng = &mut rand::rngs::StdRng::seed_from_u64(0);
+        demonstrate_in(&self.h, &map, &plan, 0.0, rng)
     }
 }
 
@@ -793,6 +774,9 @@ impl super::Environment for Maze {
     }
     fn generate(&self, count: usize, seed: u64, noise: f64) -> Vec<Trace> {
         generate(count, seed, noise)
+    }
+    fn episode_limit(&self, _: &Trace) -> usize {
+        HORIZON
     }
     fn teaching(&self, seed: u64) -> Box<dyn crate::learn::rollout::Teaching> {
         Box::new(Teaching::new(seed))
@@ -823,9 +807,10 @@ impl super::Environment for Maze {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::domain::Decision;
     use crate::learn::feedback::{hg_dagger_feedback, Feedback};
     use crate::learn::rollout::RolloutStep;
-    use crate::policy::executor::Recording;
+    use crate::policy::executor::{CallStack, Decider, Guide, Recording, StepOutcome};
 
     fn maps(seed: u64, count: u64) -> impl Iterator<Item = Map> {
         (0..count).map(move |i| Map::draw(seed, i))
@@ -1173,6 +1158,58 @@ mod tests {
         for f in &fb {
             f.validate(&bad, &h).unwrap();
         }
+    }
+
+    #[test]
+    fn the_flat_teacher_takes_the_same_actions_one_decision_a_step_and_judges_flat_rollouts() {
+        let flat = flat_hierarchy();
+        for i in 0..5 {
+            let map = Arc::new(Map::draw(TRAIN_SEED, i));
+            let plan = Plan::new(&map);
+            let rng = &mut rand::rngs::StdRng::seed_from_u64(0);
+            let t = demonstrate_in(&flat, &map, &plan, 0.0, rng);
+            let rng = &mut rand::rngs::StdRng::seed_from_u64(0);
+            let deep = demonstrate(&map, &plan, 0.0, rng);
+            assert_eq!(t.without_annotation(), deep.without_annotation());
+            crate::policy::replay_annotation(&flat, &t).unwrap();
+            let steps = &t.annotation().unwrap().steps;
+            assert!(steps.iter().all(|s| s.len() == 1));
+            assert_eq!(steps.last().unwrap(), &vec![Decision::Return]);
+        }
+        // The flat judge's labels of the teacher's own flat rollout are its decisions.
+        let map = Arc::new(Map::draw(TEST_SEED, 2));
+        let plan = Arc::new(Plan::new(&map));
+        let judge = Judge::in_hierarchy(flat.clone(), map.clone(), plan.clone());
+        let mut env = Env::new(map.clone());
+        let mut steps = Vec::new();
+        while !env.at_goal() {
+            let a = env.expert_action(&plan);
+            steps.push(a);
+            env.act(a);
+        }
+        let trace = demonstrate_in(
+            &flat,
+            &map,
+            &plan,
+            0.0,
+            &mut rand::rngs::StdRng::seed_from_u64(0),
+        );
+        assert_eq!(trace.actions(), &steps[..]);
+        let mut teaching = Teaching::new(TEST_SEED).in_hierarchy(flat).starting_at(2);
+        let first = crate::learn::rollout::Teaching::demonstrate(&mut teaching);
+        assert_eq!(first, trace);
+        assert!(judge.inspect_full(&Rollout {
+            task: Vec::new(),
+            steps: steps
+                .iter()
+                .map(|&a| RolloutStep {
+                    observation: Vec::new(),
+                    action: Some(a),
+                    decisions: Vec::new(),
+                })
+                .collect(),
+            terminated: false,
+        }));
     }
 
     #[test]

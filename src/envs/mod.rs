@@ -8,8 +8,10 @@
 
 use crate::domain::{Hierarchy, HierarchySpec, Schema, Trace};
 use crate::learn::rollout::{Episode, Expert, Teaching};
+use crate::learn::Policy;
 
 pub mod bubblesort;
+pub mod demo;
 pub mod maze;
 
 /// Every built-in environment, in the order the CLI and error messages list them.
@@ -37,6 +39,23 @@ pub trait Environment: Send + Sync + 'static {
     /// `count` annotated teacher demonstrations on random instances, deterministic in `seed`;
     /// `noise` > 0 injects DART noise (the instances stay those of `noise` = 0).
     fn generate(&self, count: usize, seed: u64, noise: f64) -> Vec<Trace>;
+    /// The most steps a rollout on an instance may take, given the teacher's demonstration on
+    /// it: the episode limit. The default is the demonstration's length, for tasks such as
+    /// BubbleSort where a longer rollout cannot be right; the maze has a fixed one.
+    fn episode_limit(&self, demonstration: &Trace) -> usize {
+        demonstration.len()
+    }
+    /// Whether `policy`, rolled out on `instance` up to the [episode
+    /// limit](Self::episode_limit), achieves the task (the judge's full inspection).
+    fn success(&self, policy: &Policy, instance: Instance) -> anyhow::Result<bool> {
+        let Instance {
+            mut episode,
+            demonstration,
+            judge,
+        } = instance;
+        let rollout = policy.rollout(&mut *episode, self.episode_limit(&demonstration))?;
+        Ok(judge.inspect_full(&rollout))
+    }
     /// Random instances with the teacher and its judge, for the interactive drivers.
     fn teaching(&self, seed: u64) -> Box<dyn Teaching>;
     /// The `count` instances [`generate`](Self::generate) demonstrates for `seed`, each with

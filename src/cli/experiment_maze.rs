@@ -1,0 +1,513 @@
+//! `hilt experiment maze`: Le et al.'s (2018) maze benchmark — success on held-out maps
+//! against expert cost (high- plus low-level labels, counted as they count them) for flat BC,
+//! h-BC, flat DAgger and hg-DAgger, and beyond the paper HVIL from unannotated demonstrations
+//! and bc-lstm at the same label counts.
+//!
+//! The schedule (the authors refit one epoch over the whole aggregate after every episode, for
+//! 1,000 rounds: hours on two cores) is a list of cumulative episode counts (`--schedule`):
+//! every method starts from the first count's teacher demonstrations, and at every later count
+//! has gathered that many episodes (demonstrations for the behaviour-cloning methods, the
+//! learner's own rollouts with the teacher's feedback for the DAgger ones), refits warm from
+//! its last policy for `--epochs` passes over everything aggregated, and is evaluated.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use clap::{Args, ValueEnum};
+
+use super::driver::{fit, Interactive, LabelCount, Method};
+use crate::domain::{Hierarchy, Schema, Trace};
+use crate::envs::maze;
+use crate::envs::Environment;
+use crate::learn::rollout::Teaching;
+use crate::learn::{self, Algorithm, PolicyArtifact, TrainConfig};
+
+/// The methods of the comparison.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, ValueEnum)]
+pub enum MazeMethod {
+    /// Flat behaviour cloning: a flat policy on the teacher's demonstrations.
+    FlatBc,
+    /// Hierarchical behaviour cloning on annotated demonstrations (Algorithm 1).
+    HBc,
+    /// Flat DAgger: a flat policy, every state of its rollouts labelled.
+    FlatDagger,
+    /// Hierarchically guided DAgger (Algorithm 2 with the authors' labelling rule).
+    HgDagger,
+    /// HVIL on the same demonstrations as flat BC, without their annotation.
+    Hvil,
+    /// bc-lstm on the same demonstrations as flat BC.
+    BcLstm,
+}
+
+impl MazeMethod {
+    const ALL: [MazeMethod; 6] = [
+        MazeMethod::FlatBc,
+        MazeMethod::HBc,
+        MazeMethod::FlatDagger,
+        MazeMethod::HgDagger,
+        MazeMethod::Hvil,
+        MazeMethod::BcLstm,
+    ];
+    pub fn name(&self) -> &'static str {
+        match self {
+            MazeMethod::FlatBc => "flat-bc",
+            MazeMethod::HBc => "h-bc",
+            MazeMethod::FlatDagger => "flat-dagger",
+            MazeMethod::HgDagger => "hg-dagger",
+            MazeMethod::Hvil => "hvil",
+            MazeMethod::BcLstm => "bc-lstm",
+        }
+    }
+    /// The interactive driver's method and whether the policy is flat, for the four of the
+    /// paper.
+    fn driver(&self) -> Option<(Method, bool)> {
+        match self {
+            MazeMethod::FlatBc => Some((Method::HBc, true)),
+            MazeMethod::HBc => Some((Method::HBc, false)),
+            MazeMethod::FlatDagger => Some((Method::Dagger, true)),
+            MazeMethod::HgDagger => Some((Method::HgDaggerAuthors, false)),
+            MazeMethod::Hvil | MazeMethod::BcLstm => None,
+        }
+    }
+}
+
+/// The observation encoder of every policy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Encoder {
+    /// The 867 floats through the procedures' dense layers (the schema without its shape).
+    Flat,
+    /// The image through a convolutional encoder (`--conv`; the default: the authors' stack).
+    Conv,
+}
+
+#[derive(Args, Debug)]
+pub struct MazeArgs {
+    /// Seeds (each: its own training maps, model initialisation and sampling).
+    #[arg(long, default_value_t = 3)]
+    pub seeds: u64,
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "flat-bc,h-bc,flat-dagger,hg-dagger,hvil,bc-lstm"
+    )]
+    pub methods: Vec<MazeMethod>,
+    /// Cumulative episodes at which every method refits and is evaluated; the first are the
+    /// teacher's demonstrations every method starts from (DAgger's warm start).
+    #[arg(long, value_delimiter = ',', default_value = "20,40,80,140,220,320")]
+    pub schedule: Vec<usize>,
+    /// Passes over the aggregate (traces and labelled rollouts) per refit.
+    #[arg(long, default_value_t = 4.0)]
+    pub epochs: f64,
+    /// Fewest training items of a refit.
+    #[arg(long, default_value_t = 200)]
+    pub min_steps: usize,
+    /// Training items per batch.
+    #[arg(long, default_value_t = 8)]
+    pub batch: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    pub learning_rate: f64,
+    #[arg(long, value_enum, default_value = "flat")]
+    pub encoder: Encoder,
+    /// Hidden units of HVIL's procedures (and the flat policy's).
+    #[arg(long, default_value_t = 64)]
+    pub php_hidden: usize,
+    /// The convolutional encoder as JSON (`--encoder conv`), e.g. `{"blocks": [16], "dense": 64}`.
+    #[arg(long, value_parser = parse_json)]
+    pub conv: Option<serde_json::Value>,
+    /// Held-out test maps (seed 1's first ones).
+    #[arg(long, default_value_t = 100)]
+    pub test: usize,
+    /// Runs at once (one core each).
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
+    /// Where `maze.csv` and `maze.svg` go.
+    #[arg(long, default_value = "results")]
+    pub out: PathBuf,
+}
+
+fn parse_json(s: &str) -> Result<serde_json::Value, String> {
+    serde_json::from_str(s).map_err(|e| e.to_string())
+}
+
+#[derive(Debug, Clone)]
+struct Row {
+    method: MazeMethod,
+    seed: u64,
+    /// Episodes so far: demonstrations and the learner's rollouts.
+    episodes: usize,
+    labels: LabelCount,
+    /// The learner's rollouts of the last round that needed no labels.
+    passed: usize,
+    success: f64,
+    /// Per-step accuracy on the teacher's demonstrations on the test maps.
+    accuracy: f64,
+    /// Wall time of the run so far.
+    seconds: f64,
+}
+
+/// The first training map of experiment seed `seed` (each seed walks the 1,000 training maps
+/// from its own place).
+fn first_map(seed: u64) -> u64 {
+    seed * 333
+}
+
+pub fn run(args: MazeArgs) -> Result<()> {
+    anyhow::ensure!(
+        !args.schedule.is_empty(),
+        "--schedule needs at least one count"
+    );
+    anyhow::ensure!(
+        args.schedule.windows(2).all(|w| w[0] < w[1]),
+        "--schedule must increase"
+    );
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let image = maze::schema();
+    let schema = match args.encoder {
+        Encoder::Conv => image,
+        Encoder::Flat => Schema::new(image.observation_dim(), image.actions().to_vec(), 0)?,
+    };
+    let csv = args.out.join("maze.csv");
+    let rows: Mutex<Vec<Row>> = Mutex::new(Vec::new());
+    let started = Instant::now();
+    let tasks: Vec<(u64, MazeMethod)> = (0..args.seeds)
+        .flat_map(|s| args.methods.iter().map(move |&m| (s, m)))
+        .collect();
+    println!(
+        "{} runs: {} × {} seeds, schedule {:?}, {} encoder, {} at once",
+        tasks.len(),
+        args.methods
+            .iter()
+            .map(|m| m.name())
+            .collect::<Vec<_>>()
+            .join(","),
+        args.seeds,
+        args.schedule,
+        match args.encoder {
+            Encoder::Flat => "flat",
+            Encoder::Conv => "conv",
+        },
+        args.jobs
+    );
+    super::interactive::parallel(tasks, args.jobs, |(seed, method)| {
+        run_one(&args, &schema, seed, method, &mut |row| {
+            println!(
+                "{} seed {} at {} episodes: {} labels ({} HI + {} LO) → success {:.2}, per-step {:.3} ({:.0} s)",
+                row.method.name(),
+                row.seed,
+                row.episodes,
+                row.labels.total(),
+                row.labels.high_level,
+                row.labels.low_level,
+                row.success,
+                row.accuracy,
+                row.seconds
+            );
+            let mut r = rows.lock().expect("rows");
+            r.push(row);
+            write_csv(&csv, &r)
+        })
+    })?;
+    let rows = rows.into_inner().expect("rows");
+    println!("\nall runs in {:.0} s\n", started.elapsed().as_secs_f64());
+    print_table(&rows, &args.methods, &args.schedule);
+    plot(&args.out.join("maze.svg"), &rows, &args.methods)?;
+    println!("\nwrote {} and maze.svg", csv.display());
+    Ok(())
+}
+
+fn config(args: &MazeArgs, seed: u64, round: usize, items: usize) -> TrainConfig {
+    let mut model = serde_json::json!({});
+    if let Some(conv) = &args.conv {
+        model["conv"] = conv.clone();
+    }
+    TrainConfig {
+        steps: ((args.epochs * items as f64).ceil() as usize).max(args.min_steps),
+        batch_size: args.batch,
+        seed: seed * 1_000 + round as u64,
+        learning_rate: args.learning_rate,
+        model: Some(model),
+        ..TrainConfig::default()
+    }
+}
+
+/// The model settings of `algorithm` (HVIL: procedure width; bc-lstm: its defaults), with the
+/// convolutional encoder's if given.
+fn with_model(mut c: TrainConfig, args: &MazeArgs, algorithm: Algorithm) -> TrainConfig {
+    let m = c.model.get_or_insert_with(|| serde_json::json!({}));
+    if algorithm == Algorithm::Hvil {
+        m["php_hidden"] = args.php_hidden.into();
+    }
+    c
+}
+
+/// One method on one seed, reporting a row per point of the schedule.
+fn run_one(
+    args: &MazeArgs,
+    schema: &Schema,
+    seed: u64,
+    method: MazeMethod,
+    report: &mut dyn FnMut(Row) -> Result<()>,
+) -> Result<()> {
+    let started = Instant::now();
+    let env = crate::envs::get("maze").context("no maze in the registry")?;
+    let teaching = |h: Hierarchy| {
+        maze::Teaching::new(maze::TRAIN_SEED)
+            .in_hierarchy(h)
+            .starting_at(first_map(seed))
+    };
+    if let Some((driver, flat)) = method.driver() {
+        let h = if flat {
+            maze::flat_hierarchy()
+        } else {
+            maze::hierarchy()
+        };
+        let mut teaching = teaching(h.clone());
+        let first = args.schedule[0];
+        let cfg =
+            |round, items| with_model(config(args, seed, round, items), args, Algorithm::Hvil);
+        let mut state =
+            Interactive::start(driver, schema, &h, &mut teaching, first, &cfg(0, first))?;
+        let mut passed = 0;
+        for (round, &episodes) in args.schedule.iter().enumerate() {
+            if round > 0 {
+                let new = episodes - args.schedule[round - 1];
+                // The aggregate after this round: its demonstrations and labelled rollouts.
+                let items = state.demos.len() + state.labelled.len() + new;
+                passed = state
+                    .round(schema, &h, &mut teaching, new, &cfg(round, items))?
+                    .passed;
+            }
+            let (success, accuracy) = success(env, &state.policy, args.test)?;
+            report(Row {
+                method,
+                seed,
+                episodes,
+                labels: state.counted,
+                passed,
+                success,
+                accuracy,
+                seconds: started.elapsed().as_secs_f64(),
+            })?;
+        }
+        return Ok(());
+    }
+    // HVIL and bc-lstm: the demonstrations flat BC gets, without their annotation, and the
+    // same cost (one low-level label per action).
+    let (algorithm, h) = match method {
+        MazeMethod::Hvil => (Algorithm::Hvil, Some(maze::hierarchy())),
+        _ => (Algorithm::BcLstm, None),
+    };
+    let mut teaching = teaching(maze::flat_hierarchy());
+    let mut demos: Vec<Trace> = Vec::new();
+    let mut labels = LabelCount::default();
+    let flat = maze::flat_hierarchy();
+    let mut policy: Option<PolicyArtifact> = None;
+    for (round, &episodes) in args.schedule.iter().enumerate() {
+        while demos.len() < episodes {
+            let d = teaching.demonstrate();
+            labels.add_demonstration(&flat, &d);
+            demos.push(d.without_annotation());
+        }
+        let cfg = with_model(config(args, seed, round, demos.len()), args, algorithm);
+        let trained = fit(
+            algorithm,
+            schema,
+            h.as_ref(),
+            &demos,
+            &[],
+            &cfg,
+            policy.as_ref(),
+        )?;
+        let (success, accuracy) = success(env, &trained, args.test)?;
+        report(Row {
+            method,
+            seed,
+            episodes,
+            labels,
+            passed: 0,
+            success,
+            accuracy,
+            seconds: started.elapsed().as_secs_f64(),
+        })?;
+        policy = Some(trained);
+    }
+    Ok(())
+}
+
+/// The fraction of the first `test` held-out maps (seed [`maze::TEST_SEED`]) on which the
+/// policy reaches the goal within the episode limit, and its per-step accuracy on the
+/// teacher's demonstrations there.
+fn success(env: &dyn Environment, policy: &PolicyArtifact, test: usize) -> Result<(f64, f64)> {
+    let policy = learn::Policy::load(policy)?;
+    let instances = env.instances(test, maze::TEST_SEED);
+    let demos: Vec<Trace> = instances
+        .iter()
+        .map(|i| i.demonstration.without_annotation())
+        .collect();
+    let accuracy = learn::evaluate(&policy, &demos)?.per_step_accuracy;
+    let mut reached = 0;
+    for instance in instances {
+        reached += usize::from(env.success(&policy, instance)?);
+    }
+    Ok((reached as f64 / test.max(1) as f64, accuracy))
+}
+
+fn write_csv(path: &Path, rows: &[Row]) -> Result<()> {
+    let mut rows = rows.to_vec();
+    rows.sort_by_key(|r| (r.method.name(), r.seed, r.episodes));
+    let tmp = path.with_extension("csv.tmp");
+    let mut f = std::io::BufWriter::new(std::fs::File::create(&tmp)?);
+    writeln!(
+        f,
+        "method,seed,episodes,labels,high_level_labels,low_level_labels,rollouts_passed,success,\
+         per_step_accuracy,seconds"
+    )?;
+    for r in &rows {
+        writeln!(
+            f,
+            "{},{},{},{},{},{},{},{:.4},{:.4},{:.1}",
+            r.method.name(),
+            r.seed,
+            r.episodes,
+            r.labels.total(),
+            r.labels.high_level,
+            r.labels.low_level,
+            r.passed,
+            r.success,
+            r.accuracy,
+            r.seconds
+        )?;
+    }
+    f.flush()?;
+    drop(f);
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}
+
+/// Per method and schedule point: mean labels, success mean [min, max] over seeds.
+struct Cell {
+    method: MazeMethod,
+    episodes: usize,
+    labels: f64,
+    mean: f64,
+    min: f64,
+    max: f64,
+    seeds: usize,
+}
+
+fn summarize(rows: &[Row], methods: &[MazeMethod]) -> Vec<Cell> {
+    let mut out = Vec::new();
+    for &m in methods {
+        let mut points: Vec<usize> = rows
+            .iter()
+            .filter(|r| r.method == m)
+            .map(|r| r.episodes)
+            .collect();
+        points.sort_unstable();
+        points.dedup();
+        for episodes in points {
+            let rs: Vec<&Row> = rows
+                .iter()
+                .filter(|r| r.method == m && r.episodes == episodes)
+                .collect();
+            let n = rs.len() as f64;
+            let s = rs.iter().map(|r| r.success);
+            out.push(Cell {
+                method: m,
+                episodes,
+                labels: rs.iter().map(|r| r.labels.total() as f64).sum::<f64>() / n,
+                mean: s.clone().sum::<f64>() / n,
+                min: s.clone().fold(f64::INFINITY, f64::min),
+                max: s.fold(f64::NEG_INFINITY, f64::max),
+                seeds: rs.len(),
+            });
+        }
+    }
+    out
+}
+
+fn print_table(rows: &[Row], methods: &[MazeMethod], schedule: &[usize]) {
+    print!("| episodes |");
+    for m in methods {
+        print!(" {} |", m.name());
+    }
+    println!();
+    print!("|---:|");
+    for _ in methods {
+        print!("---|");
+    }
+    println!();
+    let cells = summarize(rows, methods);
+    for &e in schedule {
+        print!("| {e} |");
+        for &m in methods {
+            match cells.iter().find(|c| c.method == m && c.episodes == e) {
+                Some(c) => print!(
+                    " {:.2} [{:.2}, {:.2}] @ {:.0}{} |",
+                    c.mean,
+                    c.min,
+                    c.max,
+                    c.labels,
+                    if c.seeds < 3 {
+                        format!(" ({} seeds)", c.seeds)
+                    } else {
+                        String::new()
+                    }
+                ),
+                None => print!(" - |"),
+            }
+        }
+        println!();
+    }
+    println!("(success mean [min, max] over seeds @ mean labels, HI + LO)");
+}
+
+fn plot(path: &Path, rows: &[Row], methods: &[MazeMethod]) -> Result<()> {
+    use plotters::prelude::*;
+    let summary = summarize(rows, methods);
+    let max_x = rows
+        .iter()
+        .map(|r| r.labels.total() as f64)
+        .fold(1.0, f64::max);
+    let root = SVGBackend::new(path, (720, 480)).into_drawing_area();
+    let mut chart = super::experiment::exact_match_chart(
+        &root,
+        "Maze: success on held-out maps against expert cost",
+        max_x,
+        "expert cost: labels (high-level + low-level, as Le et al. count them)",
+        "success rate (line: mean over seeds; dots: seeds)",
+    )?;
+    for (i, m) in methods.iter().enumerate() {
+        let index = MazeMethod::ALL.iter().position(|a| a == m).unwrap_or(i);
+        let color = super::experiment::PALETTE[index % super::experiment::PALETTE.len()];
+        let cells: Vec<&Cell> = summary.iter().filter(|c| c.method == *m).collect();
+        chart
+            .draw_series(LineSeries::new(
+                cells.iter().map(|c| (c.labels, c.mean)),
+                color.stroke_width(2),
+            ))?
+            .label(m.name())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+            });
+        chart.draw_series(rows.iter().filter(|r| r.method == *m).map(|r| {
+            Circle::new(
+                (r.labels.total() as f64, r.success),
+                3,
+                color.mix(0.5).filled(),
+            )
+        }))?;
+    }
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE)
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()?;
+    root.present()?;
+    Ok(())
+}
