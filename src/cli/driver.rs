@@ -392,4 +392,55 @@ mod tests {
         assert_eq!(data[0].examples().count() as u64, fb[0].cost());
         train_hvil(&schema, &h, &[], &data, &cfg, Some(&first)).unwrap();
     }
+
+    #[test]
+    fn the_authors_rule_labels_every_failed_segment_of_a_right_subgoal_and_counts_labels_as_le_et_al(
+    ) {
+        let values = [3, 1, 2];
+        let h = bubblesort::hierarchy();
+        // The teacher as a learner, except that its `bstep` never swaps.
+        let r = bubblesort::tests::rollout_of(&values, true);
+        let judge = bubblesort::Judge::new(bubblesort::Env::new(values.to_vec()));
+        let failed = |fb: &[Feedback]| -> Vec<usize> {
+            fb.iter()
+                .filter_map(|f| match f {
+                    Feedback::LowLevelLabels { segment, .. } => Some(*segment),
+                    _ => None,
+                })
+                .collect()
+        };
+        // Algorithm 2 as written stops at the first failed pass; the authors' rule labels
+        // every bubble pass (none swaps, each fails), never a resetptr (each passes).
+        let written = hg_dagger_feedback(&judge, &r);
+        let authors = authors_hg_dagger_feedback(&judge, &r);
+        assert_eq!(failed(&written), vec![0]);
+        assert_eq!(failed(&authors), vec![0, 2]);
+        assert_eq!(authors[0], Feedback::FullInspection { passed: false });
+        for f in &authors {
+            f.validate(&r, &h).unwrap();
+        }
+        // Counted as Le et al.: a call of a procedure is a high-level label, a call of an
+        // action a low-level one, a termination is free.
+        let mut counted = LabelCount::default();
+        counted.add_labels(&h, &r, &authors);
+        let (mut procs, mut actions) = (0, 0);
+        for l in authors.iter().flat_map(|f| f.labels()) {
+            let d = r.decision(l.at).unwrap();
+            if let Choice::Call { callee, .. } = l.choice {
+                match h.procedure(d.frame.proc).callees[callee] {
+                    Callee::Proc(_) => procs += 1,
+                    Callee::Action(_) => actions += 1,
+                }
+            }
+        }
+        assert_eq!((counted.high_level, counted.low_level), (procs, actions));
+        assert!(counted.total() < authors.iter().map(|f| f.cost()).sum::<u64>());
+        // A demonstration: its calls, not its returns.
+        let demo = bubblesort::demonstrate(bubblesort::Env::new(values.to_vec()));
+        let mut d = LabelCount::default();
+        d.add_demonstration(&h, &demo);
+        assert_eq!(d.low_level as usize, demo.actions().len());
+        let c = demonstration_cost(&h, &demo).unwrap();
+        assert!(d.total() < c.labels());
+    }
 }

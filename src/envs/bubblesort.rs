@@ -389,7 +389,7 @@ fn run_teacher_to_end(values: Vec<u8>) -> (Trace, Env) {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::domain::Decision;
     use crate::policy::executor::{Decider, Guide, StepOutcome};
@@ -457,7 +457,7 @@ mod tests {
     }
 
     /// A learner's rollout, with the teacher (or its buggy twin) as the learner.
-    fn rollout_of(values: &[u8], never_swap: bool) -> Rollout {
+    pub(crate) fn rollout_of(values: &[u8], never_swap: bool) -> Rollout {
         let h = hierarchy();
         let mut env = Env::new(values.to_vec());
         let mut stack = CallStack::new(&h, &env.task(), 1_000);
