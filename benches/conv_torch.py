@@ -1,13 +1,17 @@
 #!/usr/bin/env python3
-"""The convolutional policy network of `hilt bench train` in PyTorch, for a side-by-side figure.
+"""The convolutional policy network of `hilt bench train --env maze` in PyTorch, side by side.
 
 Le et al.'s maze network as hilt builds it (src/learn/conv.rs): two 3x3 convolutions of 32 (the
 first padded, the second not), a 2x2 max-pool, the same with 64, a dense layer of 256, ReLU after
 each, then a dense softmax over the actions; Adam 5e-4, batch 32, random images and labels,
-one CPU thread. Prints samples per second, like `hilt bench train --image 3,17,17`.
+one CPU thread (intra-op; the backward runs on the calling thread). Prints samples per second
+in the format of hilt's line. `--profile` prints which kernels run (torch 2.15's CPU wheel:
+oneDNN's `mkldnn_convolution` forward and backward, MKL's sgemm for the dense layers; it loads
+no OpenBLAS, so the machine's OPENBLAS_* variables do not reach it).
 
-    pip install torch numpy   # the PyPI wheel
-    python3 benches/conv_torch.py --image 3,17,17 --batch 32 --samples 6400
+    pip install torch   # the PyPI wheel
+    python3 benches/conv_torch.py --image 3,17,17 --actions 4 --batch 32 --samples 6400
+    bash benches/conv_vs_torch.sh   # hilt and this, back to back, twice, with the ratio
 """
 
 import argparse
@@ -33,11 +37,12 @@ def network(c, h, w, actions):
 
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("--image", default="3,17,17")
+    p.add_argument("--image", default="3,17,17", help="C,H,W")
     p.add_argument("--actions", type=int, default=4)
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--samples", type=int, default=6400)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--profile", action="store_true", help="print the kernels that ran")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(1)
@@ -58,6 +63,13 @@ def main():
 
     for _ in range(3):
         step()
+    if a.profile:
+        from torch.profiler import ProfilerActivity, profile
+
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            for _ in range(20):
+                step()
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
     steps = -(-a.samples // a.batch)
     start = time.perf_counter()
     for _ in range(steps):
@@ -65,7 +77,7 @@ def main():
     secs = time.perf_counter() - start
     params = sum(p.numel() for p in net.parameters())
     print(
-        f"pytorch {torch.__version__} conv policy network [{c}, {h}, {w}] -> {a.actions} "
+        f"pytorch {torch.__version__} conv policy network [{c}, {h}, {w}] → {a.actions} "
         f"({params} parameters): {steps * a.batch / secs:.0f} samples/s "
         f"(batch {a.batch}, {torch.get_num_threads()} threads, {steps * a.batch} samples; loss {last:.3f})"
     )

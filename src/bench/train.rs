@@ -1,14 +1,15 @@
 //! `hilt bench train`: training throughput on a built-in environment (`--env`) at batch 4;
-//! and, when the environment's observations are images (or `--image C,H,W` asks for a
-//! synthetic image schema), the convolutional policy network's training throughput in samples
-//! per second on one thread (`benches/conv_torch.py` is the same network in PyTorch).
+//! and, when the environment's observations are images (`--env maze`), the convolutional
+//! policy network's training throughput in samples per second on one thread, on the teacher's
+//! observations (`benches/conv_torch.py` is the same network in PyTorch,
+//! `benches/conv_vs_torch.sh` runs the two back to back and prints the ratio).
 
 use anyhow::Result;
 use clap::Args;
 
 use rand::{Rng, SeedableRng};
 
-use crate::domain::ObservationShape;
+use crate::domain::{ObservationShape, Trace};
 use crate::envs::env_arg;
 use crate::envs::Environment;
 use crate::learn::conv::{ConvConfig, ConvEncoder};
@@ -22,19 +23,20 @@ pub struct BenchTrainArgs {
     pub env: &'static dyn Environment,
     #[arg(long, value_delimiter = ',', default_value = "hvil,bc-lstm")]
     pub algorithms: Vec<Algorithm>,
-    /// Training traces per measurement.
-    #[arg(long, default_value_t = 4_000)]
-    pub steps: usize,
+    /// Training traces per measurement (default 4,000; 100 where observations are images,
+    /// whose traces cost far more).
+    #[arg(long)]
+    pub steps: Option<usize>,
     /// Demonstrations to draw batches from.
     #[arg(long, default_value_t = 40)]
     pub demos: usize,
     /// Thread counts to measure (data-parallel over the batch), comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,2")]
     pub threads: Vec<usize>,
-    /// Measure only the convolutional policy network, on random images of this shape
-    /// (`C,H,W`) and 4 actions, instead of the environment's.
-    #[arg(long, value_delimiter = ',', value_name = "C,H,W")]
-    pub image: Option<Vec<usize>>,
+    /// Only the convolutional policy network's throughput (an environment with image
+    /// observations), not the algorithms'.
+    #[arg(long)]
+    pub conv_only: bool,
     /// Batch size of the convolutional network's measurement.
     #[arg(long, default_value_t = 32)]
     pub conv_batch: usize,
@@ -44,19 +46,6 @@ pub struct BenchTrainArgs {
 }
 
 pub fn run(args: BenchTrainArgs) -> Result<()> {
-    if let Some(image) = &args.image {
-        let shape: ObservationShape = image
-            .as_slice()
-            .try_into()
-            .map_err(|_| anyhow::anyhow!("--image takes C,H,W"))?;
-        let len: usize = shape.iter().product();
-        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
-        let images: Vec<f32> = (0..256 * len)
-            .map(|_| rng.random_range(-1.0..1.0))
-            .collect();
-        let labels: Vec<u32> = (0..256).map(|_| rng.random_range(0..4)).collect();
-        return conv_throughput(shape, 4, &images, &labels, &args);
-    }
     let env = args.env;
     let schema = env.schema();
     let hierarchy = env.hierarchy();
@@ -71,18 +60,30 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
         .sum();
     let steps: usize = demos.iter().map(|t| t.len()).sum();
     let demos: Vec<_> = demos.into_iter().map(|t| t.without_annotation()).collect();
+    let image = schema.observation_shape();
+    anyhow::ensure!(
+        image.is_some() || !args.conv_only,
+        "--conv-only: {} has no image observations",
+        env.name()
+    );
+    if let (Some(shape), true) = (image, args.conv_only) {
+        return conv_policy_network(shape, schema.num_actions(), &demos, &args);
+    }
+    let traces = args
+        .steps
+        .unwrap_or(if image.is_some() { 100 } else { 4_000 });
     println!(
         "{}, {} demos ({:.0} steps and {:.0} call-stack decisions per trace), batch 4, {} traces per run",
         env.title(),
         args.demos,
         steps as f64 / args.demos as f64,
         decisions as f64 / args.demos as f64,
-        args.steps
+        traces
     );
     for &threads in &args.threads {
         for &algorithm in &args.algorithms {
             let config = TrainConfig {
-                steps: args.steps,
+                steps: traces,
                 threads,
                 seed: 1,
                 ..TrainConfig::default()
@@ -129,21 +130,30 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
             );
         }
     }
-    if let Some(shape) = schema.observation_shape() {
-        // The policy network on the demonstrations' observations, labelled with their actions
-        // (termination steps left out).
-        let (mut images, mut labels) = (Vec::new(), Vec::new());
-        for t in &demos {
-            for i in 0..t.len() {
-                if let Some(a) = t.action(i) {
-                    images.extend_from_slice(t.observation(i));
-                    labels.push(a as u32);
-                }
-            }
-        }
-        conv_throughput(shape, schema.num_actions(), &images, &labels, &args)?;
+    if let Some(shape) = image {
+        conv_policy_network(shape, schema.num_actions(), &demos, &args)?;
     }
     Ok(())
+}
+
+/// The policy network on the demonstrations' observations, labelled with their actions
+/// (termination steps left out).
+fn conv_policy_network(
+    shape: ObservationShape,
+    num_actions: usize,
+    demos: &[Trace],
+    args: &BenchTrainArgs,
+) -> Result<()> {
+    let (mut images, mut labels) = (Vec::new(), Vec::new());
+    for t in demos {
+        for i in 0..t.len() {
+            if let Some(a) = t.action(i) {
+                images.extend_from_slice(t.observation(i));
+                labels.push(a as u32);
+            }
+        }
+    }
+    conv_throughput(shape, num_actions, &images, &labels, args)
 }
 
 /// Trains the policy network (the convolutional encoder, then a dense softmax over the

@@ -7,37 +7,49 @@
 //! the dense layer reads `2·2·64 = 256` values. (The authors' dropout is left out: training
 //! here is deterministic given the seed.) [`ConvConfig`] sizes it (`config.model.conv`).
 //!
-//! How it runs: a convolution is `im2col` (a custom candle op with a hand-written `col2im`
-//! backward) followed by one matmul over every output pixel of the batch, so the gradient of
-//! the weights is a matmul too; activations stay channel-last (`(n·h·w) × c`), which is what
-//! the matmul produces and the next `im2col` reads; the max-pool is a custom op as well. The
-//! first `im2col` reads the observation in the schema's channel-first order directly.
+//! How it runs: each convolution and its ReLU is one candle op ([`ConvRelu`], on input,
+//! weights and bias) written by hand, because candle's own ops spent most of a training step
+//! outside the arithmetic (`perf record` of `hilt bench train`: 28% in gemm's microkernel, ~20%
+//! in page faults and zeroing of fresh per-batch buffers, ~13% in candle's elementwise ops for
+//! the bias, the ReLU and their gradients). The forward pass takes the batch in chunks of
+//! images whose `im2col` patches fit the L2 cache, writes the bias into the output and adds
+//! `patches · W` to it with the `gemm` crate (candle's own matmul kernels, called directly), then
+//! applies the ReLU in place. The backward pass, chunk by chunk again, masks the gradient with
+//! the ReLU, sums it for the bias, recomputes the chunk's patches for `dW += patchesᵀ · dZ`,
+//! and (when the input needs one) computes `dZ · Wᵀ` and sums it back onto the input
+//! (`col2im`). Buffers are per thread and reused. Activations stay channel-last
+//! (`(n·h·w) × c`); the first `im2col` reads the observation in the schema's channel-first
+//! order directly; the max-pool is a custom op as well, and the dense layer is a 1×1
+//! convolution of a one-pixel image through the same op. Summation orders are fixed, so a seed
+//! gives the same weights bit for bit.
 //!
 //! Any shape works: an unpadded convolution whose input is smaller than the kernel in a
 //! dimension is padded in that dimension instead, and a pool over a dimension of 1 keeps it.
 //!
-//! Serving: [`CpuConv`] runs the same layers in plain Rust for one observation (im2col, then
-//! the row kernel every served model uses, `kernels::affine`), without candle's per-op
-//! dispatch and allocation, so serving needs no candle tensors at all (a test checks it
-//! against the candle forward to 1e-5). Measured over HTTP (`hilt serve`, one worker, a
-//! `[3, 17, 17]` schema, the `Server-Timing` of 200 steps, on this 2-core machine under a load
-//! of ~8): a bc-mlp step takes 1.38 ms p50 in the server, an HVIL step (shared encoder)
-//! 2.28 ms; the same request with a one-value-short observation, refused after its 866 floats
-//! are parsed, 0.16 ms / 0.35 ms. JSON parsing is thus at most ~12–15% of a step: the
-//! encoder dominates, and the step API keeps plain JSON floats (no compact form).
+//! Serving: [`CpuConv`] runs the same kernels on one observation without candle tensors (a
+//! test checks it against the candle forward to 1e-5). Measured over HTTP (`hilt serve`, one
+//! worker, a `[3, 17, 17]` schema, the `Server-Timing` of 200 steps, on this 2-core machine
+//! under a load of ~8, before these kernels): a bc-mlp step took 1.38 ms p50 in the server, an
+//! HVIL step (shared encoder) 2.28 ms; the same request with a one-value-short observation,
+//! refused after its 866 floats are parsed, 0.16 ms / 0.35 ms. JSON parsing is thus at most
+//! ~12–15% of a step: the encoder dominates, and the step API keeps plain JSON floats.
 //!
-//! Training throughput (`hilt bench train --image 3,17,17` beside
-//! `python3 benches/conv_torch.py --image 3,17,17`, the same network, Adam, batch 32, one
-//! thread, run one after the other under the same load): 118–120 samples/s here against
-//! PyTorch 2.15's 332. A profile puts ~28% in gemm's microkernel, ~13% in candle's elementwise
-//! ops (ReLU's backward, bias and gradient sums) and ~20% in page faults and zeroing of the
-//! large per-batch buffers: fusing bias+ReLU into the ops and reusing buffers is the next step.
+//! Training throughput: `bash benches/conv_vs_torch.sh` runs `hilt bench train --env maze
+//! --conv-only` (the policy network: this encoder and a dense softmax over the 4 actions, Adam
+//! 5e-4, batch 32, one thread, on the teacher's observations) and `benches/conv_torch.py`
+//! (the same network in PyTorch 2.15, oneDNN convolutions) back to back. Under a load of ~12
+//! on this 2-core machine: hilt 508–519 samples/s, PyTorch 386–433 (before these kernels:
+//! hilt 174 against PyTorch's 362).
 
-use candle_core::{CpuStorage, CustomOp1, Layout, Module, Result, Shape, Tensor};
-use candle_nn::VarBuilder;
+use std::cell::RefCell;
+use std::ops::Range;
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Storage, Tensor};
+use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use super::lstm::{CpuDense, Dense};
+use super::kernels::{self, Mat};
+use super::lstm::CpuDense;
 use crate::domain::{FieldError, ObservationShape, Schema};
 
 /// Sizes of the convolutional encoder (`config.model.conv`), used when the dataset's schema
@@ -181,54 +193,196 @@ impl ConvGeom {
             ((b * self.h + y) * self.w + x) * self.c + ch
         }
     }
-    /// Calls `f(input index, column index)` for every in-bounds tap of output row `(oy, ox)`.
-    #[inline(always)]
-    fn taps(&self, b: usize, oy: usize, ox: usize, mut f: impl FnMut(usize, usize)) {
-        for ky in 0..self.k {
-            let Some(iy) = (oy + ky).checked_sub(self.ph).filter(|&y| y < self.h) else {
-                continue;
-            };
-            for kx in 0..self.k {
-                let Some(ix) = (ox + kx).checked_sub(self.pw).filter(|&x| x < self.w) else {
-                    continue;
-                };
-                let col = (ky * self.k + kx) * self.c;
-                for ch in 0..self.c {
-                    f(self.at(b, iy, ix, ch), col + ch);
+}
+
+/// Images `images` of `x` → their patches in `out` (one row per output pixel, columns ordered
+/// `(ky, kx, c)`, zero where the kernel overhangs the padding).
+fn im2col_into(x: &[f32], g: &ConvGeom, images: Range<usize>, out: &mut [f32]) {
+    let (cols, c) = (g.cols(), g.c);
+    let mut rows = out.chunks_exact_mut(cols);
+    for b in images {
+        for oy in 0..g.ho {
+            for ox in 0..g.wo {
+                let row = rows.next().expect("im2col: output too small");
+                for ky in 0..g.k {
+                    let iy = (oy + ky).wrapping_sub(g.ph);
+                    for kx in 0..g.k {
+                        let ix = (ox + kx).wrapping_sub(g.pw);
+                        let dst = &mut row[(ky * g.k + kx) * c..][..c];
+                        if iy >= g.h || ix >= g.w {
+                            dst.fill(0.0);
+                        } else if g.chw {
+                            for (ch, d) in dst.iter_mut().enumerate() {
+                                *d = x[g.at(b, iy, ix, ch)];
+                            }
+                        } else {
+                            let i = g.at(b, iy, ix, 0);
+                            dst.copy_from_slice(&x[i..i + c]);
+                        }
+                    }
                 }
             }
         }
     }
 }
 
-/// `x` (`n` images) → `(n·ho·wo) × (k·k·c)` patches, columns ordered `(ky, kx, c)`.
-fn im2col(x: &[f32], g: &ConvGeom, n: usize) -> Vec<f32> {
-    let cols = g.cols();
-    let mut out = vec![0.0f32; n * g.ho * g.wo * cols];
-    for b in 0..n {
+/// The adjoint of [`im2col_into`]: adds the patch gradients `dcols` of `images` onto `dx`.
+fn col2im_add(dcols: &[f32], g: &ConvGeom, images: Range<usize>, dx: &mut [f32]) {
+    let (cols, c) = (g.cols(), g.c);
+    let mut rows = dcols.chunks_exact(cols);
+    for b in images {
         for oy in 0..g.ho {
             for ox in 0..g.wo {
-                let row = &mut out[((b * g.ho + oy) * g.wo + ox) * cols..][..cols];
-                g.taps(b, oy, ox, |i, c| row[c] = x[i]);
+                let row = rows.next().expect("col2im: patches too few");
+                for ky in 0..g.k {
+                    let iy = (oy + ky).wrapping_sub(g.ph);
+                    if iy >= g.h {
+                        continue;
+                    }
+                    for kx in 0..g.k {
+                        let ix = (ox + kx).wrapping_sub(g.pw);
+                        if ix >= g.w {
+                            continue;
+                        }
+                        let src = &row[(ky * g.k + kx) * c..][..c];
+                        if g.chw {
+                            for (ch, v) in src.iter().enumerate() {
+                                dx[g.at(b, iy, ix, ch)] += v;
+                            }
+                        } else {
+                            let i = g.at(b, iy, ix, 0);
+                            for (d, v) in dx[i..i + c].iter_mut().zip(src) {
+                                *d += v;
+                            }
+                        }
+                    }
+                }
             }
         }
     }
-    out
 }
 
-/// The adjoint of [`im2col`]: sums patch gradients back onto the input.
-fn col2im(dcols: &[f32], g: &ConvGeom, n: usize) -> Vec<f32> {
-    let cols = g.cols();
-    let mut dx = vec![0.0f32; n * g.in_len()];
-    for b in 0..n {
-        for oy in 0..g.ho {
-            for ox in 0..g.wo {
-                let row = &dcols[((b * g.ho + oy) * g.wo + ox) * cols..][..cols];
-                g.taps(b, oy, ox, |i, c| dx[i] += row[c]);
+/// Patches per chunk of images: the chunk's `im2col` buffer stays within ~256 KiB (the L2
+/// cache), whatever the batch.
+const CHUNK_FLOATS: usize = 64 * 1024;
+
+impl ConvGeom {
+    /// Images per chunk.
+    fn chunk(&self) -> usize {
+        (CHUNK_FLOATS / (self.ho * self.wo * self.cols()).max(1)).max(1)
+    }
+}
+
+/// Per-thread buffers reused from batch to batch (the patches of a chunk, their gradient, the
+/// gradient before the ReLU): reallocating and zeroing them per call cost as much as the
+/// matmuls.
+#[derive(Default)]
+struct Scratch {
+    cols: Vec<f32>,
+    dcols: Vec<f32>,
+    dz: Vec<f32>,
+}
+
+thread_local! {
+    static SCRATCH: RefCell<Scratch> = RefCell::default();
+}
+
+fn sized(v: &mut Vec<f32>, len: usize) -> &mut [f32] {
+    if v.len() < len {
+        v.resize(len, 0.0);
+    }
+    &mut v[..len]
+}
+
+/// `relu(im2col(x)·w + b)` for the `n` images of `x` (`w`: `k·k·c × out`): `(n·ho·wo) × out`,
+/// channel-last. Chunk by chunk, so that the patches are read back from the cache.
+fn conv_relu(x: &[f32], g: &ConvGeom, w: &[f32], bias: &[f32], n: usize) -> Vec<f32> {
+    let (k, o, per) = (g.cols(), bias.len(), g.ho * g.wo);
+    let mut y = Vec::with_capacity(n * per * o);
+    for _ in 0..n * per {
+        y.extend_from_slice(bias);
+    }
+    SCRATCH.with_borrow_mut(|s| {
+        for b0 in (0..n).step_by(g.chunk()) {
+            let b1 = (b0 + g.chunk()).min(n);
+            let rows = (b1 - b0) * per;
+            let cols = sized(&mut s.cols, rows * k);
+            im2col_into(x, g, b0..b1, cols);
+            let yc = &mut y[b0 * per * o..b1 * per * o];
+            kernels::gemm(rows, o, k, yc, true, Mat::rows(cols, k), Mat::rows(w, o));
+            yc.iter_mut().for_each(|v| *v = v.max(0.0));
+        }
+    });
+    y
+}
+
+/// Gradients of [`conv_relu`] given its output `y` and the loss gradient `dy` there: for the
+/// input (when `need_dx`), the weights and the bias.
+struct ConvGrads {
+    dx: Option<Vec<f32>>,
+    dw: Vec<f32>,
+    db: Vec<f32>,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn conv_relu_backward(
+    x: &[f32],
+    g: &ConvGeom,
+    w: &[f32],
+    o: usize,
+    y: &[f32],
+    dy: &[f32],
+    n: usize,
+    need_dx: bool,
+) -> ConvGrads {
+    let (k, per) = (g.cols(), g.ho * g.wo);
+    let mut dw = vec![0.0f32; k * o];
+    let mut db = vec![0.0f32; o];
+    let mut dx = need_dx.then(|| vec![0.0f32; x.len()]);
+    SCRATCH.with_borrow_mut(|s| {
+        for b0 in (0..n).step_by(g.chunk()) {
+            let b1 = (b0 + g.chunk()).min(n);
+            let rows = (b1 - b0) * per;
+            let range = b0 * per * o..b1 * per * o;
+            // Through the ReLU: the gradient where the output is positive.
+            let dz = sized(&mut s.dz, rows * o);
+            for ((d, &yv), &gv) in dz.iter_mut().zip(&y[range.clone()]).zip(&dy[range]) {
+                *d = if yv > 0.0 { gv } else { 0.0 };
+            }
+            for row in dz.chunks_exact(o) {
+                for (b, v) in db.iter_mut().zip(row) {
+                    *b += v;
+                }
+            }
+            let cols = sized(&mut s.cols, rows * k);
+            im2col_into(x, g, b0..b1, cols);
+            // dW += patchesᵀ · dZ
+            kernels::gemm(
+                k,
+                o,
+                rows,
+                &mut dw,
+                true,
+                Mat::transposed(cols, k),
+                Mat::rows(dz, o),
+            );
+            if let Some(dx) = &mut dx {
+                // dPatches = dZ · Wᵀ, summed back onto the input.
+                let dcols = sized(&mut s.dcols, rows * k);
+                kernels::gemm(
+                    rows,
+                    k,
+                    o,
+                    dcols,
+                    false,
+                    Mat::rows(dz, o),
+                    Mat::transposed(w, o),
+                );
+                col2im_add(dcols, g, b0..b1, dx);
             }
         }
-    }
-    dx
+    });
+    ConvGrads { dx, dw, db }
 }
 
 fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
@@ -241,32 +395,77 @@ fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]
     Ok(&v[a..b])
 }
 
-/// [`im2col`] as a candle op, its backward [`col2im`].
-struct Im2Col(ConvGeom);
+/// Calls `f` on the values of a contiguous f32 CPU tensor, without copying them.
+fn with_values<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+    let (storage, layout) = t.storage_and_layout();
+    let Storage::Cpu(s) = &*storage else {
+        candle_core::bail!("conv: {what} must be on the CPU")
+    };
+    f(contiguous(s, layout, what)?)
+}
 
-impl CustomOp1 for Im2Col {
+/// A convolution and its ReLU as one candle op on (input, weights, bias), so that the forward
+/// pass writes each output once and the backward pass is two matmuls per chunk of images.
+struct ConvRelu(ConvGeom);
+
+impl CustomOp3 for ConvRelu {
     fn name(&self) -> &'static str {
-        "im2col"
+        "conv-relu"
     }
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
         let g = &self.0;
-        let x = contiguous(s, l, "input")?;
+        let x = contiguous(s1, l1, "input")?;
+        let w = contiguous(s2, l2, "weights")?;
+        let b = contiguous(s3, l3, "bias")?;
         let n = x.len() / g.in_len();
-        if n * g.in_len() != x.len() {
-            candle_core::bail!("im2col: input of {} values for {g:?}", x.len());
+        if n * g.in_len() != x.len() || w.len() != g.cols() * b.len() {
+            candle_core::bail!(
+                "conv: input of {} values, weights of {}, bias of {} for {g:?}",
+                x.len(),
+                w.len(),
+                b.len()
+            );
         }
-        let out = im2col(x, g, n);
-        Ok((
-            CpuStorage::F32(out),
-            Shape::from((n * g.ho * g.wo, g.cols())),
-        ))
+        let y = conv_relu(x, g, w, b, n);
+        Ok((CpuStorage::F32(y), Shape::from((n * g.ho * g.wo, b.len()))))
     }
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let g = &self.0;
-        let n = arg.elem_count() / g.in_len();
-        let d = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let dx = col2im(&d, g, n);
-        Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
+        let (n, o) = (x.elem_count() / g.in_len(), b.elem_count());
+        let grad = grad.contiguous()?;
+        // The observations of the first layer need no gradient: skip its col2im.
+        let need_dx = x.track_op();
+        let r = with_values(x, "input", |xv| {
+            with_values(w, "weights", |wv| {
+                with_values(res, "output", |yv| {
+                    with_values(&grad, "gradient", |dy| {
+                        Ok(conv_relu_backward(xv, g, wv, o, yv, dy, n, need_dx))
+                    })
+                })
+            })
+        })?;
+        let dev = x.device();
+        Ok((
+            r.dx.map(|d| Tensor::from_vec(d, x.shape(), dev))
+                .transpose()?,
+            Some(Tensor::from_vec(r.dw, w.shape(), dev)?),
+            Some(Tensor::from_vec(r.db, b.shape(), dev)?),
+        ))
     }
 }
 
@@ -338,19 +537,48 @@ impl CustomOp1 for MaxPool {
     }
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         let g = &self.0;
-        let x = arg.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let d = grad.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let n = x.len() / (g.h * g.w * g.c);
-        let mut dx = vec![0.0f32; x.len()];
-        g.argmax(&x, n, |o, i| dx[i] += d[o]);
+        let grad = grad.contiguous()?;
+        let dx = with_values(arg, "input", |x| {
+            with_values(&grad, "gradient", |d| {
+                let n = x.len() / (g.h * g.w * g.c);
+                let mut dx = vec![0.0f32; x.len()];
+                g.argmax(x, n, |o, i| dx[i] += d[o]);
+                Ok(dx)
+            })
+        })?;
         Ok(Some(Tensor::from_vec(dx, arg.shape(), arg.device())?))
     }
 }
 
-/// One layer of the stack.
+/// A layer's weights (`in × out`) and bias, PyTorch's default initialisation
+/// (`U(±1/√fan_in)`), drawn as [`Dense`](super::lstm::Dense) draws them.
+#[derive(Debug, Clone)]
+struct Weights {
+    w: Tensor,
+    b: Tensor,
+}
+
+impl Weights {
+    fn new(input: usize, output: usize, vb: VarBuilder) -> Result<Self> {
+        let k = 1.0 / (input.max(1) as f64).sqrt();
+        let init = Init::Uniform { lo: -k, up: k };
+        Ok(Weights {
+            w: vb.get_with_hints((input, output), "w", init)?,
+            b: vb.get_with_hints(output, "b", init)?,
+        })
+    }
+    fn to_cpu(&self) -> Result<CpuDense> {
+        Ok(CpuDense {
+            w: self.w.flatten_all()?.to_vec1()?,
+            b: self.b.to_vec1()?,
+        })
+    }
+}
+
+/// One layer of the stack; the dense layer is a 1×1 convolution of a one-pixel image.
 #[derive(Debug, Clone)]
 enum Layer {
-    Conv(ConvGeom, Dense),
+    Conv(ConvGeom, Weights),
     Pool(PoolGeom),
 }
 
@@ -359,9 +587,6 @@ enum Layer {
 #[derive(Debug, Clone)]
 pub struct ConvEncoder {
     layers: Vec<Layer>,
-    dense: Dense,
-    /// Values per image after the last block.
-    flat: usize,
     out: usize,
     in_len: usize,
 }
@@ -370,6 +595,7 @@ impl ConvEncoder {
     /// The stack for images of `shape`, weights `conv{i}.w`/`.b` and `dense.w`/`.b` under `vb`
     /// (PyTorch's default initialisation, `U(±1/√fan_in)`).
     pub fn new(cfg: &ConvConfig, shape: ObservationShape, vb: VarBuilder) -> Result<Self> {
+        kernels::keep_freed_memory();
         let [c0, h0, w0] = shape;
         let (mut h, mut w, mut c) = (h0, w0, c0);
         let mut layers = Vec::new();
@@ -377,7 +603,7 @@ impl ConvEncoder {
         for &out in &cfg.blocks {
             for same in [true, false] {
                 let g = ConvGeom::new(h, w, c, cfg.kernel, same, conv == 0);
-                let d = Dense::new(g.cols(), out, vb.pp(format!("conv{conv}")))?;
+                let d = Weights::new(g.cols(), out, vb.pp(format!("conv{conv}")))?;
                 layers.push(Layer::Conv(g, d));
                 (h, w, c) = (g.ho, g.wo, out);
                 conv += 1;
@@ -387,10 +613,14 @@ impl ConvEncoder {
             (h, w) = (p.ho, p.wo);
         }
         let flat = h * w * c;
+        // Channel-last `(y, x, c)` values are the dense layer's input as they are.
+        let g = ConvGeom::new(1, 1, flat, 1, true, false);
+        layers.push(Layer::Conv(
+            g,
+            Weights::new(flat, cfg.dense, vb.pp("dense"))?,
+        ));
         Ok(ConvEncoder {
             layers,
-            dense: Dense::new(flat, cfg.dense, vb.pp("dense"))?,
-            flat,
             out: cfg.dense,
             in_len: c0 * h0 * w0,
         })
@@ -415,11 +645,11 @@ impl ConvEncoder {
         let mut h = x.contiguous()?;
         for layer in &self.layers {
             h = match layer {
-                Layer::Conv(g, d) => d.forward(&h.apply_op1(Im2Col(*g))?)?.relu()?,
-                Layer::Pool(p) => h.contiguous()?.apply_op1(MaxPool(*p))?,
+                Layer::Conv(g, d) => h.apply_op3(&d.w, &d.b, ConvRelu(*g))?,
+                Layer::Pool(p) => h.apply_op1(MaxPool(*p))?,
             };
         }
-        self.dense.forward(&h.reshape((n, self.flat))?)?.relu()
+        h.reshape((n, self.out))
     }
 
     /// Plain-Rust weights for serving.
@@ -434,10 +664,7 @@ impl ConvEncoder {
                 })
             })
             .collect::<Result<_>>()?;
-        Ok(CpuConv {
-            layers,
-            dense: self.dense.to_cpu()?,
-        })
+        Ok(CpuConv { layers })
     }
 }
 
@@ -447,11 +674,11 @@ enum CpuLayer {
     Pool(PoolGeom),
 }
 
-/// The encoder's weights as plain vectors: one observation at a time, for serving.
+/// The encoder's weights as plain vectors: one observation at a time, for serving, through
+/// the training forward's own kernels.
 #[derive(Debug, Clone)]
 pub struct CpuConv {
     layers: Vec<CpuLayer>,
-    dense: CpuDense,
 }
 
 impl CpuConv {
@@ -460,16 +687,7 @@ impl CpuConv {
         let mut h = obs.to_vec();
         for layer in &self.layers {
             h = match layer {
-                CpuLayer::Conv(g, d) => {
-                    let cols = im2col(&h, g, 1);
-                    let (k, o) = (g.cols(), d.out_dim());
-                    let mut y = vec![0.0f32; g.ho * g.wo * o];
-                    for (x, y) in cols.chunks_exact(k).zip(y.chunks_exact_mut(o)) {
-                        d.apply(x, y);
-                    }
-                    y.iter_mut().for_each(|v| *v = v.max(0.0));
-                    y
-                }
+                CpuLayer::Conv(g, d) => conv_relu(&h, g, &d.w, &d.b, 1),
                 CpuLayer::Pool(p) => {
                     let mut y = vec![0.0f32; p.ho * p.wo * p.c];
                     p.argmax(&h, 1, |o, i| y[o] = h[i]);
@@ -477,10 +695,7 @@ impl CpuConv {
                 }
             };
         }
-        let mut e = vec![0.0f32; self.dense.out_dim()];
-        self.dense.apply(&h, &mut e);
-        e.iter_mut().for_each(|v| *v = v.max(0.0));
-        e
+        h
     }
 }
 
@@ -560,7 +775,10 @@ mod tests {
     fn the_authors_stack_maps_a_17_by_17_image_to_256_values_through_a_2_by_2_grid() {
         let (_, vb) = Params::seeded(1);
         let e = ConvEncoder::new(&ConvConfig::default(), [3, 17, 17], vb).unwrap();
-        assert_eq!(e.flat, 2 * 2 * 64);
+        let Some(Layer::Conv(dense, _)) = e.layers.last() else {
+            panic!("the stack ends in the dense layer")
+        };
+        assert_eq!(dense.c, 2 * 2 * 64);
         let y = e.forward(&images(5, 867, 2)).unwrap();
         assert_eq!(y.dims(), &[5, 256]);
         // Any shape works, down to a single pixel.
@@ -611,7 +829,8 @@ mod tests {
                 .map(|_| rng.random_range(-1.0..1.0))
                 .collect();
             let b = vec![0.5, -0.5, 0.1];
-            let cols = im2col(&x, &g, 1);
+            let mut cols = vec![0.0; g.ho * g.wo * g.cols()];
+            im2col_into(&x, &g, 0..1, &mut cols);
             let d = CpuDense {
                 w: w.clone(),
                 b: b.clone(),

@@ -5,6 +5,9 @@
 //! Each kernel body is written once, `#[inline(always)]`, and compiled twice: for the baseline
 //! target and with AVX2+FMA, picked at run time. The transcendental functions are polynomial
 //! approximations written in plain arithmetic so that the loops vectorise (libm's `expf` does not).
+//!
+//! [`gemm`] is a safe, single-threaded entry to the `gemm` crate's matrix product for the
+//! convolution layers (`conv.rs`), which call it on raw buffers inside their candle ops.
 
 use std::sync::OnceLock;
 
@@ -58,6 +61,24 @@ impl Drop for DenormalsGuard {
         unsafe {
             std::arch::asm!("ldmxcsr [{}]", in(reg) &self.previous, options(nostack));
         }
+    }
+}
+
+/// Keeps freed memory in the process (glibc's allocator) instead of returning it to the system
+/// after every batch: by default glibc maps blocks over a threshold afresh and trims the heap
+/// top when it is free, so the convolution layers' large per-batch buffers were faulted in and
+/// zeroed by the kernel on every batch (~20% of a training step, `perf record`). Blocks below
+/// 32 MiB then come from the heap, and up to 64 MiB of free heap top is kept. Once per process;
+/// a no-op on other allocators.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        // SAFETY: mallopt only sets allocator parameters; it takes the allocator's own lock.
+        ONCE.call_once(|| unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, 64 << 20);
+        });
     }
 }
 
@@ -372,6 +393,81 @@ pub fn affine(x: &[f32], w: &[f32], b: &[f32], y: &mut [f32]) {
                 *yv += xk * wv;
             }
         }
+    }
+}
+
+/// A matrix operand of [`gemm`]: `data[r·rs + c·cs]` is element `(r, c)`, so a transpose is
+/// the same data with the strides swapped.
+#[derive(Clone, Copy)]
+pub struct Mat<'a> {
+    pub data: &'a [f32],
+    pub rs: usize,
+    pub cs: usize,
+}
+
+impl<'a> Mat<'a> {
+    /// Row-major `rows × cols`.
+    pub fn rows(data: &'a [f32], cols: usize) -> Self {
+        Mat {
+            data,
+            rs: cols,
+            cs: 1,
+        }
+    }
+    /// The transpose of row-major `rows × cols` (so `cols × rows`).
+    pub fn transposed(data: &'a [f32], cols: usize) -> Self {
+        Mat {
+            data,
+            rs: 1,
+            cs: cols,
+        }
+    }
+    fn fits(&self, rows: usize, cols: usize) -> bool {
+        rows == 0 || cols == 0 || (rows - 1) * self.rs + (cols - 1) * self.cs < self.data.len()
+    }
+}
+
+/// `c = a·b` (`accumulate`: `c += a·b`) for `a`: `m × k`, `b`: `k × n` and `c` row-major
+/// `m × n`, on this thread, with the `gemm` crate's kernels (those candle's matmul runs). Its
+/// result depends only on the shapes, so a fixed sequence of calls is deterministic.
+pub fn gemm(m: usize, n: usize, k: usize, c: &mut [f32], accumulate: bool, a: Mat, b: Mat) {
+    assert!(
+        c.len() >= m * n && a.fits(m, k) && b.fits(k, n),
+        "gemm: operands too small"
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            c[..m * n].fill(0.0);
+        }
+        return;
+    }
+    // SAFETY: every index the kernel reads or writes was checked to be in bounds above, and
+    // `c` does not alias `a` or `b` (it is borrowed mutably).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            a.data.as_ptr(),
+            a.cs as isize,
+            a.rs as isize,
+            b.data.as_ptr(),
+            b.cs as isize,
+            b.rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
     }
 }
 
