@@ -5,7 +5,7 @@ Le et al.'s maze network as hilt builds it (src/learn/conv.rs): two 3x3 convolut
 first padded, the second not), a 2x2 max-pool, the same with 64, a dense layer of 256, ReLU after
 each, then a dense softmax over the actions; Adam 5e-4, batch 32, random images and labels,
 one CPU thread (intra-op; the backward runs on the calling thread). Prints samples per second
-in the format of hilt's line. `--profile` prints which kernels run (torch 2.15's CPU wheel:
+and per CPU-second (less moved by the load of a shared machine), in the format of hilt's line. `--profile` prints which kernels run (torch 2.15's CPU wheel:
 oneDNN's `mkldnn_convolution` forward and backward, MKL's sgemm for the dense layers; it loads
 no OpenBLAS, so the machine's OPENBLAS_* variables do not reach it).
 
@@ -71,14 +71,16 @@ def main():
                 step()
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
     steps = -(-a.samples // a.batch)
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     for _ in range(steps):
         last = step()
     secs = time.perf_counter() - start
+    cpu = time.process_time() - cpu_start
     params = sum(p.numel() for p in net.parameters())
     print(
         f"pytorch {torch.__version__} conv policy network [{c}, {h}, {w}] → {a.actions} "
-        f"({params} parameters): {steps * a.batch / secs:.0f} samples/s "
+        f"({params} parameters): {steps * a.batch / secs:.0f} samples/s, "
+        f"{steps * a.batch / cpu:.0f} per CPU-second "
         f"(batch {a.batch}, {torch.get_num_threads()} threads, {steps * a.batch} samples; loss {last:.3f})"
     )
 

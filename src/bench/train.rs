@@ -80,12 +80,35 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
         decisions as f64 / args.demos as f64,
         traces
     );
+    // On images, HVIL twice: its procedures sharing one generator encoder (the default), and
+    // one encoder per procedure.
+    let mut runs: Vec<(Algorithm, Option<serde_json::Value>, &str)> = Vec::new();
+    for &algorithm in &args.algorithms {
+        match (algorithm == Algorithm::Hvil, image) {
+            (true, Some(_)) => {
+                runs.push((
+                    algorithm,
+                    None,
+                    " (conv encoders, shared by the procedures)",
+                ));
+                runs.push((
+                    algorithm,
+                    Some(serde_json::json!({"shared_encoder": false})),
+                    " (conv encoders, one per procedure)",
+                ));
+            }
+            (_, Some(_)) => runs.push((algorithm, None, " (conv encoders)")),
+            (_, None) => runs.push((algorithm, None, "")),
+        }
+    }
     for &threads in &args.threads {
-        for &algorithm in &args.algorithms {
+        for (algorithm, model, label) in &runs {
+            let algorithm = *algorithm;
             let config = TrainConfig {
                 steps: traces,
                 threads,
                 seed: 1,
+                model: model.clone(),
                 ..TrainConfig::default()
             };
             let r = learn::train(
@@ -116,13 +139,8 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
                 "step"
             };
             println!(
-                "{}{}: {:.1} traces/s ({} thread{}, {:.2} µs per {unit})",
+                "{}{label}: {:.1} traces/s ({} thread{}, {:.2} µs per {unit})",
                 algorithm.name(),
-                if schema.observation_shape().is_some() {
-                    " (conv encoders)"
-                } else {
-                    ""
-                },
                 metrics.traces_per_second,
                 threads,
                 if threads == 1 { "" } else { "s" },
@@ -197,19 +215,33 @@ fn conv_throughput(
         step(&mut adam)?;
     }
     let steps = args.conv_samples.div_ceil(batch);
-    let start = std::time::Instant::now();
+    let (start, cpu_start) = (std::time::Instant::now(), cpu_seconds());
     let mut last = 0.0;
     for _ in 0..steps {
         last = step(&mut adam)?;
     }
     let secs = start.elapsed().as_secs_f64();
+    let cpu = cpu_seconds() - cpu_start;
     println!(
-        "conv policy network {shape:?} → {num_actions} ({} parameters): {:.0} samples/s \
-         (batch {batch}, {} threads, {} samples; loss {last:.3})",
+        "conv policy network {shape:?} → {num_actions} ({} parameters): {:.0} samples/s, \
+         {:.0} per CPU-second (batch {batch}, {} threads, {} samples; loss {last:.3})",
         params.count(),
         (steps * batch) as f64 / secs,
+        (steps * batch) as f64 / cpu,
         candle_core::utils::get_num_threads(),
         steps * batch,
     );
     Ok(())
+}
+
+/// CPU time of this process so far: on a shared machine, a rate per CPU-second moves less with
+/// the load than one per second (`benches/conv_torch.py` prints both too).
+fn cpu_seconds() -> f64 {
+    let mut t = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `t` is a valid timespec for the call to fill.
+    unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut t) };
+    t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9
 }

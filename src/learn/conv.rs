@@ -37,9 +37,13 @@
 //! Training throughput: `bash benches/conv_vs_torch.sh` runs `hilt bench train --env maze
 //! --conv-only` (the policy network: this encoder and a dense softmax over the 4 actions, Adam
 //! 5e-4, batch 32, one thread, on the teacher's observations) and `benches/conv_torch.py`
-//! (the same network in PyTorch 2.15, oneDNN convolutions) back to back. Under a load of ~12
-//! on this 2-core machine: hilt 508–519 samples/s, PyTorch 386–433 (before these kernels:
-//! hilt 174 against PyTorch's 362).
+//! (the same network in PyTorch 2.15's CPU wheel: oneDNN convolutions, MKL) back to back,
+//! twice. Under a load of ~11 on this 2-core machine: hilt 774 and 751 samples/s (1,955 and
+//! 1,980 per CPU-second), PyTorch 604 and 581 (1,512 and 1,481): 1.28–1.34×. At batch 128:
+//! 1,500 against 1,308 per CPU-second (1.15×). Before these kernels, hilt's candle ops gave 155
+//! samples/s where PyTorch gave 362–433 under the same load. Chunks of 16K or 256K floats
+//! instead of 64K measured slower. What is left (`perf record`): ~55% in gemm's microkernel,
+//! ~12% in `im2col`/`col2im`, ~4% in the max-pool, ~3% in Adam.
 
 use std::cell::RefCell;
 use std::ops::Range;
@@ -195,6 +199,35 @@ impl ConvGeom {
     }
 }
 
+/// `dst = src` for the few channels of one tap, in 8-float blocks: `copy_from_slice` calls
+/// `memmove`, whose call cost as much as the copy (~5% of a training step).
+#[inline(always)]
+fn copy(dst: &mut [f32], src: &[f32]) {
+    let (d8, d) = dst.as_chunks_mut::<8>();
+    let (s8, s) = src.as_chunks::<8>();
+    for (d, s) in d8.iter_mut().zip(s8) {
+        *d = *s;
+    }
+    for (d, s) in d.iter_mut().zip(s) {
+        *d = *s;
+    }
+}
+
+/// `dst += src`, in 8-float blocks.
+#[inline(always)]
+fn add(dst: &mut [f32], src: &[f32]) {
+    let (d8, d) = dst.as_chunks_mut::<8>();
+    let (s8, s) = src.as_chunks::<8>();
+    for (d, s) in d8.iter_mut().zip(s8) {
+        for (d, s) in d.iter_mut().zip(s) {
+            *d += s;
+        }
+    }
+    for (d, s) in d.iter_mut().zip(s) {
+        *d += s;
+    }
+}
+
 /// Images `images` of `x` → their patches in `out` (one row per output pixel, columns ordered
 /// `(ky, kx, c)`, zero where the kernel overhangs the padding).
 fn im2col_into(x: &[f32], g: &ConvGeom, images: Range<usize>, out: &mut [f32]) {
@@ -217,7 +250,7 @@ fn im2col_into(x: &[f32], g: &ConvGeom, images: Range<usize>, out: &mut [f32]) {
                             }
                         } else {
                             let i = g.at(b, iy, ix, 0);
-                            dst.copy_from_slice(&x[i..i + c]);
+                            copy(dst, &x[i..i + c]);
                         }
                     }
                 }
@@ -251,9 +284,7 @@ fn col2im_add(dcols: &[f32], g: &ConvGeom, images: Range<usize>, dx: &mut [f32])
                             }
                         } else {
                             let i = g.at(b, iy, ix, 0);
-                            for (d, v) in dx[i..i + c].iter_mut().zip(src) {
-                                *d += v;
-                            }
+                            add(&mut dx[i..i + c], src);
                         }
                     }
                 }
