@@ -27,12 +27,13 @@
 //! dimension is padded in that dimension instead, and a pool over a dimension of 1 keeps it.
 //!
 //! Serving: [`CpuConv`] runs the same kernels on one observation without candle tensors (a
-//! test checks it against the candle forward to 1e-5). Measured over HTTP (`hilt serve`, one
-//! worker, a `[3, 17, 17]` schema, the `Server-Timing` of 200 steps, on this 2-core machine
-//! under a load of ~8, before these kernels): a bc-mlp step took 1.38 ms p50 in the server, an
-//! HVIL step (shared encoder) 2.28 ms; the same request with a one-value-short observation,
-//! refused after its 866 floats are parsed, 0.16 ms / 0.35 ms. JSON parsing is thus at most
-//! ~12–15% of a step: the encoder dominates, and the step API keeps plain JSON floats.
+//! test checks it against the candle forward to 1e-5). `hilt bench serve --env maze
+//! --concurrency 1 --train-steps 40` (an HVIL policy, shared encoder, JSON-float observations)
+//! under a load of ~11: a step takes 239 µs p50 in the server (582 µs before these kernels,
+//! measured right before it). A `perf record` of the step phase (client and server in one
+//! process) puts ~50% in the encoder (gemm, `im2col`, the max-pool) and ~8% in deserialising
+//! the request (serde_json's number parsing, serde_path_to_error): the step API keeps plain
+//! JSON floats.
 //!
 //! Training throughput: `bash benches/conv_vs_torch.sh` runs `hilt bench train --env maze
 //! --conv-only` (the policy network: this encoder and a dense softmax over the 4 actions, Adam
@@ -40,7 +41,8 @@
 //! (the same network in PyTorch 2.15's CPU wheel: oneDNN convolutions, MKL) back to back,
 //! twice. Under a load of ~11 on this 2-core machine: hilt 774 and 751 samples/s (1,955 and
 //! 1,980 per CPU-second), PyTorch 604 and 581 (1,512 and 1,481): 1.28–1.34×. At batch 128:
-//! 1,500 against 1,308 per CPU-second (1.15×). Before these kernels, hilt's candle ops gave 155
+//! 1,500 against 1,308 per CPU-second (1.15×). Two more rounds (load ~12): hilt 1,818 and
+//! 1,659 per CPU-second against 1,601 and 1,298 (1.14–1.28×; per second 0.96–1.34×). Before these kernels, hilt's candle ops gave 155
 //! samples/s where PyTorch gave 362–433 under the same load. Chunks of 16K or 256K floats
 //! instead of 64K measured slower. What is left (`perf record`): ~55% in gemm's microkernel,
 //! ~12% in `im2col`/`col2im`, ~4% in the max-pool, ~3% in Adam.
