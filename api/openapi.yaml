@@ -1074,7 +1074,7 @@ paths:
       responses:
         "405": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
-        "410": {$ref: "#/components/responses/Problem"}
+        "410": {$ref: "#/components/responses/EpisodeMustRestart"}
         "200":
           description: The session.
           content:
@@ -1135,7 +1135,7 @@ paths:
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
-        "410": {$ref: "#/components/responses/Problem"}
+        "410": {$ref: "#/components/responses/EpisodeMustRestart"}
         "415": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
   /v1/sessions/batch:
@@ -1211,7 +1211,7 @@ paths:
               schema: {$ref: "#/components/schemas/Trajectory"}
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
-        "410": {$ref: "#/components/responses/Problem"}
+        "410": {$ref: "#/components/responses/EpisodeMustRestart"}
   /v1/sessions/{id}/finish:
     post:
       tags: [interactive]
@@ -1235,7 +1235,7 @@ paths:
               schema: {$ref: "#/components/schemas/Trajectory"}
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
-        "410": {$ref: "#/components/responses/Problem"}
+        "410": {$ref: "#/components/responses/EpisodeMustRestart"}
   /v1/sessions/{id}/feedback:
     post:
       tags: [interactive]
@@ -1433,6 +1433,29 @@ components:
       content:
         application/problem+json:
           schema: {$ref: "#/components/schemas/Problem"}
+    EpisodeMustRestart:
+      description: >-
+        The session is lost: the server that held its rollout state restarted, another server
+        sharing the database holds it, or it idled out before it finished. Open a new session
+        and restart the episode.
+      content:
+        application/problem+json:
+          schema:
+            allOf:
+              - {$ref: "#/components/schemas/Problem"}
+              - type: object
+                properties:
+                  type: {const: "urn:hilt:problem:episode-must-restart"}
+                  title: {const: "Episode must restart"}
+                  status: {const: 410}
+          example:
+            type: "urn:hilt:problem:episode-must-restart"
+            title: "Episode must restart"
+            status: 410
+            detail: >-
+              the episode must restart: session 0f3c9a5e7b2d41a8c6e09d1f2b7a4c53 holds no rollout state on
+              this server (its server restarted, another server sharing the database holds it,
+              or it idled out); open a new session and start the episode again
   schemas:
     Workers:
       type: object

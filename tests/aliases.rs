@@ -38,7 +38,7 @@ async fn dataset_with_demos(s: &TestServer) -> i64 {
     ds
 }
 
-async fn put(s: &TestServer, token: &str, path: &str, body: Value) -> common::Answer {
+async fn put(s: &TestServer, token: &str, path: &str, body: Value) -> common::child::http::Answer {
     s.send(
         Method::PUT,
         path,

@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use common::{is_terminal, start};
 use hilt::envs::bubblesort::{self, Env, Judge};
-use hilt::learn::feedback::{choice_name, hg_dagger_feedback, Cost, Feedback, StepView};
+use hilt::learn::feedback::{aggregate, choice_name, hg_dagger_feedback, Cost, Feedback, StepView};
 use hilt::learn::rollout::Rollout;
 use hilt::store::jobs::JobStatus;
 use hilt::wire::Job;
@@ -114,7 +114,7 @@ async fn a_full_hg_dagger_round_runs_over_http_and_warm_retrains_a_new_policy() 
     // Round 1: roll out, let the built-in teacher judge each trajectory, send its feedback.
     let episodes: [&[u8]; 3] = [&[3, 1, 2], &[5, 3, 4, 1], &[7, 2, 9, 4, 1]];
     let mut cost = Cost::default();
-    let mut labelled = 0;
+    let (mut labelled, mut pieces) = (0, 0);
     for values in episodes {
         let id = roll_out(&s, first, values).await;
         let (rollout, t) = trajectory(&s, &id).await;
@@ -130,7 +130,11 @@ async fn a_full_hg_dagger_round_runs_over_http_and_warm_retrains_a_new_policy() 
             .iter()
             .all(|st| st["stack"][0] == "bubblesort" || st["action"].is_null()));
         let judge = Judge::new(Env::new(values.to_vec()));
-        for f in hg_dagger_feedback(&judge, &rollout) {
+        let feedback = hg_dagger_feedback(&judge, &rollout);
+        // A session's labelled feedback trains as one labelled rollout, as the in-process
+        // drivers aggregate it, however many requests carried it.
+        labelled += usize::from(aggregate(&rollout, &feedback).is_some());
+        for f in feedback {
             let a = s
                 .post(
                     &format!("/v1/sessions/{id}/feedback"),
@@ -144,9 +148,13 @@ async fn a_full_hg_dagger_round_runs_over_http_and_warm_retrains_a_new_policy() 
             assert_eq!(stored["round"], 1);
             assert_eq!(stored["session_id"], id);
             cost.add_feedback(&f);
-            labelled += usize::from(!f.labels().is_empty());
+            pieces += usize::from(!f.labels().is_empty());
         }
     }
+    assert!(
+        pieces > labelled,
+        "some session had high- and low-level labels, posted apart: {pieces} pieces"
+    );
     assert!(
         labelled > 0,
         "a policy from 4 short demos should fail a longer array"
@@ -188,7 +196,7 @@ async fn a_full_hg_dagger_round_runs_over_http_and_warm_retrains_a_new_policy() 
     assert_eq!(
         p["metrics"]["train_traces"],
         4 + labelled,
-        "the demos and every labelled rollout trained: {p}"
+        "the demos and one labelled rollout per session with labels trained: {p}"
     );
     // The new policy rolls out.
     let id = roll_out(&s, second, &[2, 1]).await;
@@ -310,10 +318,9 @@ async fn a_finished_session_outlives_its_idle_timeout_for_feedback_while_an_idle
         .to_string();
     tokio::time::sleep(Duration::from_secs(3)).await;
     // The idle one's rollout state is gone: its episode must restart.
-    assert_eq!(
-        s.get(&format!("/v1/sessions/{idle}")).await.problem(410)["type"],
-        "urn:hilt:problem:episode-must-restart"
-    );
+    let p = s.get(&format!("/v1/sessions/{idle}")).await.problem(410);
+    assert_eq!(p["type"], "urn:hilt:problem:episode-must-restart");
+    assert_eq!(p["title"], "Episode must restart", "{p}");
     assert_eq!(s.get(&format!("/v1/sessions/{finished}")).await.status, 200);
     let a = s
         .post(

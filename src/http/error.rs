@@ -12,6 +12,10 @@ use crate::domain::FieldError;
 
 pub const PROBLEM_JSON: &str = "application/problem+json";
 
+/// Problem kinds whose title is their own, not their status's reason: a 410 for a lost
+/// session tells the client what to do, where "Gone" would not.
+pub const KIND_TITLES: &[(&str, &str)] = &[("episode-must-restart", "Episode must restart")];
+
 #[derive(Debug, Clone)]
 pub struct ApiError {
     pub status: StatusCode,
@@ -143,8 +147,14 @@ impl ApiError {
         self
     }
 
+    /// The problem's title: the status's reason, or the kind's own title where one says more
+    /// ([`KIND_TITLES`]).
     pub fn title(&self) -> &'static str {
-        self.status.canonical_reason().unwrap_or("Error")
+        KIND_TITLES
+            .iter()
+            .find(|(k, _)| *k == self.kind)
+            .map(|(_, t)| *t)
+            .unwrap_or_else(|| self.status.canonical_reason().unwrap_or("Error"))
     }
 
     /// The problem object.

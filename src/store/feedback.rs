@@ -83,22 +83,39 @@ pub async fn summary<'e, E: Executor<'e, Database = Any>>(
         .collect()
 }
 
-/// Every labelled rollout of the dataset (of the given rounds only, when `rounds` names
-/// some), oldest first: what its jobs aggregate.
+/// The dataset's labelled rollouts (of the given rounds only, when `rounds` names some): what
+/// its jobs aggregate. All labelled feedback on one session is one labelled rollout, its
+/// labels in the order they were posted, as the in-process drivers aggregate a rollout's
+/// feedback ([`crate::learn::feedback::aggregate`]): a training item is a rollout, not a
+/// request. Sessions come in the order of their first labelled feedback.
 pub async fn labelled<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     dataset_id: i64,
     rounds: Option<&[i64]>,
 ) -> anyhow::Result<Vec<LabelledRollout>> {
     let rows = sqlx::query(
-        "SELECT round, labelled_json FROM feedback
+        "SELECT round, session_id, labelled_json FROM feedback
          WHERE dataset_id = $1 AND labelled_json IS NOT NULL ORDER BY id",
     )
     .bind(dataset_id)
     .fetch_all(ex)
     .await?;
-    rows.into_iter()
-        .filter(|r| rounds.is_none_or(|rs| rs.contains(&r.get::<i64, _>(0))))
-        .map(|r| super::from_json(r.get::<&str, _>(1), "labelled rollout"))
-        .collect()
+    let mut out: Vec<LabelledRollout> = Vec::new();
+    let mut by_session: std::collections::HashMap<String, usize> = Default::default();
+    for r in rows {
+        if rounds.is_some_and(|rs| !rs.contains(&r.get::<i64, _>(0))) {
+            continue;
+        }
+        let piece: LabelledRollout = super::from_json(r.get::<&str, _>(2), "labelled rollout")?;
+        match by_session.entry(r.get::<String, _>(1)) {
+            std::collections::hash_map::Entry::Occupied(e) => {
+                out[*e.get()].labels.extend(piece.labels)
+            }
+            std::collections::hash_map::Entry::Vacant(e) => {
+                e.insert(out.len());
+                out.push(piece);
+            }
+        }
+    }
+    Ok(out)
 }
