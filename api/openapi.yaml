@@ -1286,7 +1286,29 @@ components:
         restarts: {type: integer, minimum: 1, maximum: 16, default: 1, description: Models trained from different seeds one after the other; the best validation score or else the lowest training objective is kept. steps counts per restart.}
         model:
           type: [object, "null"]
-          description: "Model sizes, algorithm-specific; omitted fields take the paper's values, unknown fields are refused, sizes are at least 1. hvil: php_hidden (16), lstm_hidden (32), score_baseline (false), shared_encoder (true: the generator's procedures share one convolutional encoder; false: each has its own); bc-lstm: hidden (64), layers (4), mlp (64); bc-mlp: hidden (64). Every algorithm: conv, the convolutional encoder of image observations, used when the dataset's schema has an observation_shape: {blocks: [32, 64] (output channels of each block of two kernel x kernel convolutions, the first padded and the second not, then a 2x2 max-pool; at most 6 blocks of 1 to 512), kernel: 3 (odd, at most 9), dense: 256 (the embedding's width, 1 to 4096)}."
+          description: |
+            Model sizes, algorithm-specific. Omitted fields take these defaults (the papers'
+            where they give one); unknown fields are refused; sizes are at least 1. A job whose
+            `training_fit.underfits` is true usually wants a larger size here.
+
+            - **hvil** (`src/learn/hvil/model.rs`):
+              `php_hidden` (16): hidden units of every procedure's MLP (`[features ‖ context] →
+              hidden → choices`), the size that decides whether the policy fits its demos;
+              `lstm_hidden` (32): units of each direction of the posterior's bidirectional LSTM;
+              `score_baseline` (false): subtract a running mean of the KL still to come from the
+              score-function weights (unbiased, lower variance; off in the authors' method);
+              `shared_encoder` (true): the generator's procedures share one convolutional
+              encoder (false: each has its own); `conv` (below).
+            - **bc-lstm** (`src/learn/baselines/bc_lstm.rs`): `hidden` (64): units of every
+              LSTM layer; `layers` (4): stacked LSTM layers; `mlp` (64): units of the input and
+              output MLPs; `conv` (below).
+            - **bc-mlp** (`src/learn/baselines/bc_mlp.rs`): `hidden` (64): units of both hidden
+              layers of `[task ‖ o_t] → hidden → hidden → actions + 1`; `conv` (below).
+            - **conv**, every algorithm (`src/learn/conv.rs`), used only when the dataset's
+              schema has an `observation_shape`: `blocks` ([32, 64]): output channels of each
+              block of two `kernel × kernel` convolutions (the first padded, the second not)
+              and a 2×2 max-pool, at most 6 blocks of 1 to 512; `kernel` (3): odd, at most 9;
+              `dense` (256): the embedding's width, 1 to 4096.
     Progress:
       type: object
       properties:
@@ -1343,6 +1365,28 @@ components:
         started_at: {type: [string, "null"], format: date-time}
         finished_at: {type: [string, "null"], format: date-time}
         heartbeat_at: {type: [string, "null"], format: date-time}
+        training_fit:
+          oneOf: [{$ref: "#/components/schemas/TrainingFit"}, {type: "null"}]
+          description: A succeeded job's policy on its own training demos; null before the job succeeds (and for a job trained on labelled rollouts only).
+    TrainingFit:
+      type: object
+      required: [traces, exact_match, per_step_accuracy, underfits, warning]
+      description: |
+        How well the kept policy reproduces its own training demos, measured when the job
+        finishes on the first 200 traces of its training split (the validation split excluded),
+        running the policy on each trace's observations as `POST /v1/policies/{id}/evaluate`
+        does. A policy that reproduces fewer than 90% of them exactly **underfits**: it lacks
+        the capacity or the training to imitate even the demos it saw, and held-out figures will
+        be no better. Try a larger model (`config.model.php_hidden` for hvil, whose default of
+        16 was chosen for BubbleSort; `hidden` for the baselines), more `steps`, or `restarts`
+        (HVIL has local optima). A bc-mlp policy also underfits any task whose actions depend on
+        more than the current observation: it is reactive.
+      properties:
+        traces: {type: integer, minimum: 1, description: Training traces evaluated.}
+        exact_match: {type: number, minimum: 0, maximum: 1, description: Fraction of them the policy reproduces exactly, termination included.}
+        per_step_accuracy: {type: number, minimum: 0, maximum: 1, description: Fraction of their steps whose action the policy predicts.}
+        underfits: {type: boolean, description: exact_match is below 0.9.}
+        warning: {type: [string, "null"], description: What underfitting means here and what to try; null when the policy fits.}
     JobAttempt:
       type: object
       required: [attempt, started_at, outcome]

@@ -27,13 +27,16 @@ fn check_config(c: &TrainConfig, algorithm: Algorithm) -> ApiResult<()> {
         .map_err(|e| ApiError::invalid(format!("/config{}", e.pointer), e.message))
 }
 
+/// The last progress the job stored (a finished job's carries its training fit).
+fn stored_progress(job: &JobRow) -> Option<Progress> {
+    job.progress_json
+        .as_deref()
+        .and_then(|t| serde_json::from_str::<Progress>(t).ok())
+}
+
 /// The job's progress object: the last reported one, or zeros before the first report.
 fn progress_json(job: &JobRow, live: Option<Progress>) -> crate::wire::Progress {
-    let stored = job
-        .progress_json
-        .as_deref()
-        .and_then(|t| serde_json::from_str::<Progress>(t).ok());
-    match live.or(stored) {
+    match live.or_else(|| stored_progress(job)) {
         Some(p) => p.into(),
         None => {
             let total = serde_json::from_str::<TrainConfig>(&job.config_json)
@@ -75,6 +78,7 @@ pub fn to_json(job: &JobRow, live: Option<Progress>) -> ApiResult<Job> {
         started_at: job.started_at.map(rfc3339),
         finished_at: job.finished_at.map(rfc3339),
         heartbeat_at: job.heartbeat_at.map(rfc3339),
+        training_fit: stored_progress(job).and_then(|p| p.training_fit),
         attempts: None,
     })
 }
@@ -139,7 +143,9 @@ pub async fn create(
             return Err(ApiError::invalid(
                 "/hierarchy",
                 format!(
-                    "labelled rollout {i} of dataset {} (the teacher's feedback, which {}                      trains on) does not fit this hierarchy: it was given on a policy of                      another one",
+                    "labelled rollout {i} of dataset {} (the teacher's feedback, which {} \
+                     trains on) does not fit this hierarchy: it was given on a policy of \
+                     another one",
                     dataset.id,
                     algorithm.name()
                 ),

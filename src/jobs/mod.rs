@@ -316,6 +316,7 @@ mod tests {
             best_validation_exact_match: None,
             traces_per_second: 1.0,
             eta_seconds: 1.0,
+            training_fit: None,
         }
     }
 

@@ -12,7 +12,7 @@ use super::{Jobs, RunState};
 use crate::domain::{Hierarchy, HierarchySpec};
 use crate::learn::{
     self, Algorithm, Checkpoint, Control, Progress, TrainConfig, TrainObserver, TrainRequest,
-    TrainResult,
+    TrainResult, TrainingFit,
 };
 use crate::store::jobs::{self as q, JobRow, JobStatus};
 use crate::store::{datasets, policies, traces};
@@ -314,7 +314,12 @@ async fn run_job(
             labelled: &p.labelled,
             warm_start: p.warm_start.as_ref(),
         };
-        learn::train(req, &mut observer)
+        let result = learn::train(req, &mut observer)?;
+        let fit = match &result {
+            TrainResult::Finished { policy, .. } => training_fit(&p, policy)?,
+            TrainResult::Cancelled { .. } => None,
+        };
+        anyhow::Ok((result, fit))
     });
 
     // Heartbeat until training returns.
@@ -339,12 +344,21 @@ async fn run_job(
     jobs.running.lock().unwrap().remove(&id);
     // The last reports join the curve before the job ends (fenced: a lost attempt writes none).
     heartbeat(jobs, &run, id, attempt).await;
-    let progress_json = run
-        .latest
-        .lock()
-        .unwrap()
-        .as_ref()
-        .map(|p| serde_json::to_string(p).expect("progress serialises"));
+    let mut fit = None;
+    let outcome = outcome.map(|r| {
+        r.map(|(result, f)| {
+            fit = f;
+            result
+        })
+    });
+    // A finished job's last report carries the policy's fit to its own training demos.
+    let progress_json = run.latest.lock().unwrap().as_ref().map(|p| {
+        let p = Progress {
+            training_fit: fit.clone(),
+            ..p.clone()
+        };
+        serde_json::to_string(&p).expect("progress serialises")
+    });
     let progress_json = progress_json.as_deref();
 
     if run.lost.load(Ordering::Relaxed) {
@@ -461,6 +475,33 @@ async fn run_job(
 /// Whether an error may not recur on another attempt: the store or the file system failed
 /// (a database restarting, a locked file, a full disk). Every other error of preparing or
 /// training a job is deterministic (its config, data and seed decide it) and permanent.
+/// How well the trained policy reproduces (a bounded sample of) its own training demos: the
+/// training split exactly as `train` drew it, labelled rollouts aside.
+/// None when the job trained on labelled rollouts only.
+fn training_fit(
+    p: &Prepared,
+    artifact: &learn::PolicyArtifact,
+) -> anyhow::Result<Option<TrainingFit>> {
+    let policy = learn::Policy::load(artifact)?;
+    let (train_set, _) = learn::training_split(&p.traces, &p.config, true)?;
+    let sample = &train_set[..train_set.len().min(TrainingFit::MAX_TRACES)];
+    if sample.is_empty() {
+        return Ok(None);
+    }
+    let (mut exact, mut correct, mut steps) = (0, 0, 0);
+    for trace in sample {
+        let s = learn::score_trace(&policy, trace)?;
+        exact += usize::from(s.exact);
+        correct += s.correct_steps;
+        steps += trace.len();
+    }
+    Ok(Some(TrainingFit::new(
+        sample.len(),
+        exact as f64 / sample.len() as f64,
+        correct as f64 / steps.max(1) as f64,
+    )))
+}
+
 fn is_transient(e: &anyhow::Error) -> bool {
     e.chain()
         .any(|c| c.is::<sqlx::Error>() || c.is::<std::io::Error>())

@@ -90,6 +90,52 @@ pub struct Progress {
     pub best_validation_exact_match: Option<f64>,
     pub traces_per_second: f64,
     pub eta_seconds: f64,
+    /// Set on a finished job's last report only: how well the kept policy reproduces its own
+    /// training demos (see [`TrainingFit`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub training_fit: Option<TrainingFit>,
+}
+
+/// How well a trained policy reproduces its own training demos (a bounded sample of them),
+/// with a warning when it underfits.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainingFit {
+    /// Training traces evaluated (the first [`TrainingFit::MAX_TRACES`] of the training split).
+    pub traces: usize,
+    pub exact_match: f64,
+    pub per_step_accuracy: f64,
+    /// True when `exact_match` is below [`TrainingFit::UNDERFIT_BELOW`].
+    pub underfits: bool,
+    /// What underfitting means and what to try; absent when the policy fits.
+    pub warning: Option<String>,
+}
+
+impl TrainingFit {
+    /// The most training traces evaluated after a job (evaluation is a rollout per trace).
+    pub const MAX_TRACES: usize = 200;
+    /// A policy that reproduces fewer of its own training demos than this underfits.
+    pub const UNDERFIT_BELOW: f64 = 0.9;
+
+    /// The fit of a policy evaluated on `traces` of its training demos.
+    pub fn new(traces: usize, exact_match: f64, per_step_accuracy: f64) -> TrainingFit {
+        let underfits = exact_match < Self::UNDERFIT_BELOW;
+        let warning = underfits.then(|| {
+            format!(
+                "the policy underfits: it reproduces only {:.0}% of {traces} of its own training \
+                 demos exactly (below {:.0}%); try a larger model (config.model: php_hidden \
+                 for hvil, lstm_hidden or hidden for the baselines), more steps, or restarts",
+                exact_match * 100.0,
+                Self::UNDERFIT_BELOW * 100.0
+            )
+        });
+        TrainingFit {
+            traces,
+            exact_match,
+            per_step_accuracy,
+            underfits,
+            warning,
+        }
+    }
 }
 
 /// What an observer tells the training loop after each report.

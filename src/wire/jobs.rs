@@ -126,6 +126,10 @@ pub struct Job {
     pub started_at: Option<String>,
     pub finished_at: Option<String>,
     pub heartbeat_at: Option<String>,
+    /// A succeeded job's policy on its own training demos, with a warning when it underfits;
+    /// null before the job succeeds.
+    #[serde(default)]
+    pub training_fit: Option<crate::learn::TrainingFit>,
     /// The history of its attempts: `GET /v1/jobs/{id}` only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub attempts: Option<Vec<JobAttempt>>,
@@ -224,6 +228,7 @@ mod tests {
             best_validation_exact_match: Some(0.5),
             traces_per_second: 700.0,
             eta_seconds: f64::NAN,
+            training_fit: None,
         };
         let stored = serde_json::to_string(&p).unwrap();
         let read: Progress = serde_json::from_str(&stored).unwrap();

@@ -230,20 +230,28 @@ fn dash<T: ToString>(v: Option<T>) -> String {
 
 fn print_jobs(jobs: &[Job]) -> anyhow::Result<()> {
     println!(
-        "{:>5}  {:<10}  {:<8}  {:>7}  {:>15}  {:>6}  error",
-        "id", "status", "algo", "dataset", "step", "policy"
+        "{:>5}  {:<10}  {:<8}  {:>7}  {:>15}  {:>6}  {:>4}  error",
+        "id", "status", "algo", "dataset", "step", "policy", "fit"
     );
     for j in jobs {
         let p = &j.progress;
+        let fit = j.training_fit.as_ref();
+        // An underfitting policy is flagged where an error would be.
+        let note = match (&j.error, fit) {
+            (Some(e), _) => e.as_str(),
+            (None, Some(f)) if f.underfits => "underfits its training demos",
+            _ => "",
+        };
         println!(
-            "{:>5}  {:<10}  {:<8}  {:>7}  {:>15}  {:>6}  {}",
+            "{:>5}  {:<10}  {:<8}  {:>7}  {:>15}  {:>6}  {:>4}  {}",
             j.id,
             j.status.as_str(),
             j.algorithm,
             j.dataset_id,
             format!("{}/{}", p.step, p.total_steps),
             dash(j.policy_id),
-            j.error.as_deref().unwrap_or(""),
+            dash(fit.map(|f| format!("{:.2}", f.exact_match))),
+            note,
         );
     }
     Ok(())

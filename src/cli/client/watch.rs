@@ -186,10 +186,23 @@ fn ended(id: i64, job: &Job) -> anyhow::Result<()> {
         let policy = job
             .policy_id
             .map_or_else(|| "null".to_string(), |p| p.to_string());
+        let fit = job
+            .training_fit
+            .as_ref()
+            .map(|f| {
+                format!(
+                    ", training exact match {:.2} on {} demos",
+                    f.exact_match, f.traces
+                )
+            })
+            .unwrap_or_default();
         println!(
-            "job {id} succeeded: policy {policy} (step {}/{}{val})",
+            "job {id} succeeded: policy {policy} (step {}/{}{val}{fit})",
             m.step, m.total_steps
         );
+        if let Some(warning) = job.training_fit.as_ref().and_then(|f| f.warning.as_ref()) {
+            eprintln!("warning: {warning}");
+        }
         Ok(())
     } else {
         let why = job

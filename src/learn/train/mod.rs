@@ -168,7 +168,7 @@ fn gradients(
 }
 
 /// Splits the traces into training and validation sets, deterministically from the seed.
-fn split<'a>(
+pub(crate) fn split<'a>(
     traces: &'a [Trace],
     c: &TrainConfig,
     has_labels: bool,
@@ -361,6 +361,7 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
                 best_validation_exact_match: best_validation,
                 traces_per_second: rate,
                 eta_seconds: (total_steps - global) as f64 / rate.max(1e-9),
+                training_fit: None,
             };
             match observer.progress(&progress) {
                 Control::Continue => {}
