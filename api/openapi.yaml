@@ -1242,7 +1242,24 @@ components:
           description: |
             The teacher's call-stack decisions, one list per step: a procedure or action name,
             `[name, arg]`, or null (the top procedure returns). Each step's list ends with its
-            action; the final step's holds only returns.
+            action; the final step's holds only returns, one per frame still open.
+
+            - The frames the previous action leaves open stay open: a procedure that returns
+              after the previous step's action returns at the start of *this* step's list
+              (`[null, "grab"]`: the frame that took the last action returns, then its caller
+              takes `grab`).
+            - A procedure cannot return before its first step: a frame opened in this list must
+              call something (a procedure or an action) before a `null` can close it.
+            - A step takes at most `2 × depth + 1` decisions (returns up to the root, then calls
+              down to an action), `depth` being the hierarchy's longest chain of procedures.
+            - The root never returns before the final step.
+
+            Three levels (`tidy` calls `move_one`; `move_one` calls `walk`, `grab`, `put`;
+            `walk` calls `step`), for the actions `step, step, grab, step, put, null`:
+            `[["move_one","walk","step"], ["step"], [null,"grab"], ["walk","step"], [null,"put"], [null,null]]`.
+            Annotations are replayed against the job's hierarchy when a job is created; one that
+            does not replay is refused (422) with `trace_id` and `trace_pointer`, e.g.
+            `/annotation/3/1` for a `walk` returning before its first step.
           items:
             type: array
             items:

@@ -98,3 +98,80 @@ async fn a_policy_that_cannot_fit_its_demos_is_warned_and_one_that_fits_is_not()
     );
     assert!(warning.contains("php_hidden"), "{warning}");
 }
+
+/// The README's "Your own task" walk-through, as written there.
+const TIDY_DEMO: &str = r#"{"task":[1],"steps":[{"observation":[0,0],"action":"step"},{"observation":[1,0],"action":"step"},{"observation":[2,0],"action":"grab"},{"observation":[2,1],"action":"step"},{"observation":[1,1],"action":"put"},{"observation":[1,0],"action":null}],"annotation":[["move_one","walk","step"],["step"],[null,"grab"],["walk","step"],[null,"put"],[null,null]]}"#;
+
+fn tidy_job(dataset: i64) -> Value {
+    json!({"dataset_id": dataset, "algorithm": "hvil", "config": {"steps": 40},
+           "hierarchy": {"root": "tidy", "procedures": [
+               {"name": "tidy", "calls": ["move_one"]},
+               {"name": "move_one", "calls": ["walk", "grab", "put"]},
+               {"name": "walk", "calls": ["step"]}]}})
+}
+
+async fn tidy_dataset(s: &Hilt, name: &str) -> i64 {
+    let (status, v) = s
+        .post(
+            "/v1/datasets",
+            json!({"name": name, "observation_dim": 2, "actions": ["step", "grab", "put"],
+                   "task_dim": 1}),
+        )
+        .await;
+    assert_eq!(status, 201, "{v}");
+    v["id"].as_i64().unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_readmes_own_task_walk_through_trains_and_refuses_a_return_before_a_first_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = Hilt::start(dir.path(), 1, &[]);
+
+    let tidy = tidy_dataset(&s, "tidy").await;
+    let ids = s.upload(tidy, format!("{TIDY_DEMO}\n")).await.unwrap();
+    assert_eq!(ids.len(), 1);
+    let (status, v) = s.post("/v1/jobs", tidy_job(tidy)).await;
+    assert_eq!(status, 202, "the three-level annotation replays: {v}");
+    let id = v["id"].as_i64().unwrap();
+    let job = s.wait_ended(id, Duration::from_secs(300)).await;
+    assert_eq!(job.status.as_str(), "succeeded", "{job:?}");
+    let fit = job.training_fit.expect("a succeeded job reports its fit");
+    assert_eq!(fit.traces, 1);
+    assert!(
+        fit.underfits,
+        "one demo seen 40 times is not learnt: {fit:?}"
+    );
+    assert!(fit.warning.unwrap().starts_with("the policy underfits"));
+
+    // `walk` returning before its first step, at step 3.
+    let bad = tidy_dataset(&s, "tidy-bad").await;
+    let demo = TIDY_DEMO.replace(r#"["walk","step"]"#, r#"["walk",null,"step"]"#);
+    // Refused when the job is created, or already at upload where the dataset knows its
+    // hierarchy: either way with the place in the trace.
+    let res = reqwest::Client::new()
+        .post(format!("{}/v1/datasets/{bad}/traces", s.url))
+        .bearer_auth(common::ADMIN)
+        .header("content-type", "application/x-ndjson")
+        .body(format!("{demo}\n"))
+        .send()
+        .await
+        .unwrap();
+    let (status, v) = if res.status() == 201 {
+        s.post("/v1/jobs", tidy_job(bad)).await
+    } else {
+        let status = res.status();
+        (
+            status,
+            serde_json::from_slice(&res.bytes().await.unwrap()).unwrap(),
+        )
+    };
+    assert_eq!(status, 422, "{v}");
+    assert!(v.to_string().contains("/annotation/3/1"), "{v}");
+    assert!(
+        v["detail"]
+            .as_str()
+            .unwrap()
+            .contains(r#"decision Return of procedure "walk" is not allowed here"#),
+        "{v}"
+    );
+}
