@@ -130,18 +130,45 @@ async fn the_readmes_own_task_walk_through_trains_and_refuses_a_return_before_a_
     let tidy = tidy_dataset(&s, "tidy").await;
     let ids = s.upload(tidy, format!("{TIDY_DEMO}\n")).await.unwrap();
     assert_eq!(ids.len(), 1);
+    let plain = TIDY_DEMO
+        .split(r#","annotation""#)
+        .next()
+        .unwrap()
+        .to_string()
+        + "}";
+    assert_eq!(s.upload(tidy, format!("{plain}\n")).await.unwrap().len(), 1);
     let (status, v) = s.post("/v1/jobs", tidy_job(tidy)).await;
     assert_eq!(status, 202, "the three-level annotation replays: {v}");
     let id = v["id"].as_i64().unwrap();
     let job = s.wait_ended(id, Duration::from_secs(300)).await;
     assert_eq!(job.status.as_str(), "succeeded", "{job:?}");
     let fit = job.training_fit.expect("a succeeded job reports its fit");
-    assert_eq!(fit.traces, 1);
+    assert_eq!(fit.traces, 2);
     assert!(
         fit.underfits,
-        "one demo seen 40 times is not learnt: {fit:?}"
+        "two demos and 40 traces are not learnt: {fit:?}"
     );
     assert!(fit.warning.unwrap().starts_with("the policy underfits"));
+
+    // Roll it out: its first step goes down the three levels to an action.
+    let policy = job.policy_id.unwrap();
+    let (status, session) = s
+        .post(
+            &format!("/v1/policies/{policy}/sessions"),
+            json!({"task": [1]}),
+        )
+        .await;
+    assert_eq!(status, 201, "{session}");
+    let sid = session["id"].as_str().unwrap();
+    let (status, step) = s
+        .post(
+            &format!("/v1/sessions/{sid}/step"),
+            json!({"observation": [0, 0]}),
+        )
+        .await;
+    assert_eq!(status, 200, "{step}");
+    assert_eq!(step["stack"][0], "tidy", "{step}");
+    assert_eq!(step["done"], false, "{step}");
 
     // `walk` returning before its first step, at step 3.
     let bad = tidy_dataset(&s, "tidy-bad").await;
