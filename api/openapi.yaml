@@ -40,9 +40,10 @@ info:
     problem+json. A method a path does not take is answered 405 with `Allow`, whatever the
     token (or none).
 
-    A busy database (SQLite locked by another writer past its 10 s busy timeout, a PostgreSQL
-    lock or connection limit) is answered 503 with `Retry-After`, as is a request past the time
-    limit.
+    A busy database is answered 503 with `Retry-After`, as is a request past the time limit: a
+    request waits at most `--db-lock-wait-ms` (default 2,000) for a lock another writer holds
+    (SQLite's busy timeout, PostgreSQL's `lock_timeout`), and a PostgreSQL connection limit is
+    busy too.
 
     Revocation holds within `--revocation-secs` (default 30 s) on every server of a database:
     the token's requests are refused (401), its open job event streams end with an `error`
@@ -505,6 +506,241 @@ paths:
                         cost: {$ref: "#/components/schemas/FeedbackCost"}
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
+  /v1/datasets/{id}/aliases:
+    get:
+      tags: [policies]
+      operationId: listAliases
+      summary: The dataset's policy aliases, by name.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}]
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "200":
+          description: Every alias of the dataset.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  items: {type: array, items: {$ref: "#/components/schemas/Alias"}}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+  /v1/datasets/{id}/aliases/{name}:
+    get:
+      tags: [policies]
+      operationId: getAlias
+      summary: The policy an alias points at.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}, {$ref: "#/components/parameters/alias"}]
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "200":
+          description: The alias.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Alias"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+    put:
+      tags: [policies]
+      operationId: moveAlias
+      summary: Point an alias at a policy of the dataset's lineage (creating it).
+      description: |
+        A named alias (e.g. `production`) lets a deployed client roll out "the dataset's
+        current policy" without changing its configuration: sessions, `act` and evaluation
+        take the alias in place of a policy id. The move is one atomic statement, recorded in
+        the alias's history with the token that moved it (id and name), when, and from which
+        policy to which. Pointing it where it points already records nothing (200). The
+        policy must have been trained on this dataset (422 at `/policy_id`). A name is 1 to
+        64 letters, digits, `.`, `_` or `-`, starting with a letter or a digit (400).
+      x-scope: write
+      parameters: [{$ref: "#/components/parameters/id"}, {$ref: "#/components/parameters/alias"}]
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              required: [policy_id]
+              additionalProperties: false
+              properties:
+                policy_id: {type: integer}
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "413": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "201":
+          description: Created, pointing at the policy.
+          headers:
+            Location: {schema: {type: string}}
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Alias"}
+        "200":
+          description: Moved (or it pointed there already).
+          headers:
+            Location: {schema: {type: string}}
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Alias"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "403": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "415": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /v1/datasets/{id}/aliases/{name}/history:
+    get:
+      tags: [policies]
+      operationId: getAliasHistory
+      summary: Every move of an alias, newest first.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}, {$ref: "#/components/parameters/alias"}]
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "200":
+          description: The moves.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  dataset_id: {type: integer}
+                  name: {type: string}
+                  moves:
+                    type: array
+                    items:
+                      type: object
+                      required: [id, from_policy_id, to_policy_id, token_id, token_name, moved_at]
+                      properties:
+                        id: {type: integer}
+                        from_policy_id: {type: [integer, "null"], description: "null: this move created the alias."}
+                        to_policy_id: {type: integer}
+                        token_id: {type: string, description: The id of the token that moved it.}
+                        token_name: {type: string}
+                        moved_at: {type: string, format: date-time}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+  /v1/datasets/{id}/aliases/{name}/sessions:
+    post:
+      tags: [rollout]
+      operationId: createAliasSession
+      summary: Start a rollout session of the policy an alias points at.
+      description: As createSession on the alias's policy; the session keeps that policy when the alias moves.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}, {$ref: "#/components/parameters/alias"}]
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              additionalProperties: false
+              properties:
+                task: {type: array, items: {type: number}}
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "413": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "201":
+          description: Opened.
+          headers:
+            Location: {schema: {type: string}}
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  id: {type: string}
+                  policy_id: {type: integer}
+                  idle_timeout_seconds: {type: integer}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "415": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
+  /v1/datasets/{id}/aliases/{name}/act:
+    post:
+      tags: [rollout]
+      operationId: actAlias
+      summary: Stateless rollout step of the policy an alias points at.
+      description: |
+        As act on the alias's policy. An episode started before the alias moved goes on with
+        the policy it started on (one of the alias's last 16 targets), named in `policy_id`.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}, {$ref: "#/components/parameters/alias"}]
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              required: [observation]
+              additionalProperties: false
+              properties:
+                state: {type: [string, "null"]}
+                task: {type: [array, "null"], items: {type: number}}
+                observation: {type: array, items: {type: number}}
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "413": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "200":
+          description: The action and the next state.
+          content:
+            application/json:
+              schema:
+                allOf:
+                  - {$ref: "#/components/schemas/StepAnswer"}
+                  - type: object
+                    properties:
+                      state: {type: string}
+                      policy_id: {type: integer}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+        "415": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+  /v1/datasets/{id}/aliases/{name}/evaluate:
+    post:
+      tags: [policies]
+      operationId: evaluateAlias
+      summary: Evaluate the policy an alias points at (as evaluatePolicy).
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/id"}, {$ref: "#/components/parameters/alias"}]
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              additionalProperties: false
+              properties:
+                dataset_id: {type: [integer, "null"]}
+                max_traces: {type: [integer, "null"], minimum: 1}
+                traces: {type: [array, "null"], items: {$ref: "#/components/schemas/Trace"}}
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "413": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "200":
+          description: The evaluation, naming the policy evaluated.
+          content:
+            application/json:
+              schema:
+                type: object
+                properties:
+                  policy_id: {type: integer}
+                  traces: {type: integer}
+                  exact_match: {type: number}
+                  per_step_accuracy: {type: number}
+                  structure_recovery: {type: [number, "null"]}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "415": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
   /v1/jobs:
     get:
       tags: [jobs]
@@ -817,6 +1053,7 @@ paths:
                   - type: object
                     properties:
                       state: {type: string}
+                      policy_id: {type: integer, description: "The policy that took the step (through an alias: the one the episode started on)."}
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
@@ -871,11 +1108,19 @@ paths:
         routes. Its trajectory and feedback also take any token of the write scope (a teacher
         reviewing rollouts a robot's token ran). A session whose rollout cannot go on (its step
         limit of 100,000 reached) is `done`.
+
+        A session's rollout state lives on the server that opened it. A session that server
+        no longer holds (it restarted, another server sharing the database holds it, or it
+        idled out before it finished) is answered 410 with type
+        `urn:hilt:problem:episode-must-restart`, here and on its step: open a new session and
+        restart the episode. Session ids are recorded in the database and never handed out
+        twice, across restarts and servers.
       x-scope: read
       parameters: [{$ref: "#/components/parameters/key"}]
       responses:
         "405": {$ref: "#/components/responses/Problem"}
         "400": {$ref: "#/components/responses/Problem"}
+        "410": {$ref: "#/components/responses/EpisodeMustRestart"}
         "200":
           description: The session.
           content:
@@ -907,6 +1152,11 @@ paths:
       tags: [rollout]
       operationId: step
       summary: Feed one observation; get the policy's action.
+      description: |
+        The step that finishes the session (`done`, or 409 when its rollout cannot go on)
+        writes its recorded trajectory to the database before it is answered. 410: the
+        server does not hold the session's rollout state (see getSession): the episode must
+        restart.
       x-scope: read
       parameters: [{$ref: "#/components/parameters/key"}]
       requestBody:
@@ -931,6 +1181,7 @@ paths:
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
+        "410": {$ref: "#/components/responses/EpisodeMustRestart"}
         "415": {$ref: "#/components/responses/Problem"}
         "422": {$ref: "#/components/responses/Problem"}
   /v1/sessions/batch:
@@ -991,8 +1242,9 @@ paths:
         action was taken and every call-stack decision (depth 0 is the root) with the frame it
         was taken in. `high_level` lists the root's decisions; `segments` what the root
         delegated (one per root call: its decisions and the step control came back). At most
-        4,096 steps are recorded (`truncated` past that). A finished session is kept for an
-        hour for feedback.
+        4,096 steps are recorded (`truncated` past that). A running session's trajectory is
+        read from its server as it stands; a finished one's from the database, on any server
+        sharing it and after a restart. 410: an unfinished session its server no longer holds.
       x-scope: read
       parameters: [{$ref: "#/components/parameters/key"}]
       responses:
@@ -1005,6 +1257,31 @@ paths:
               schema: {$ref: "#/components/schemas/Trajectory"}
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
+        "410": {$ref: "#/components/responses/EpisodeMustRestart"}
+  /v1/sessions/{id}/finish:
+    post:
+      tags: [interactive]
+      operationId: finishSession
+      summary: End a session where it stands and store its trajectory.
+      description: |
+        For a rollout the client cuts off (its horizon, or its environment ended the episode
+        before the policy stopped): the session is `done` from then on, not `terminated`, and
+        its trajectory is written to the database, so it takes feedback. A finished session
+        is left as it is (idempotent). Answers the trajectory. Takes the session's own token
+        or any token of the write scope; no request body.
+      x-scope: read
+      parameters: [{$ref: "#/components/parameters/key"}]
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "200":
+          description: The finished trajectory.
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/Trajectory"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "410": {$ref: "#/components/responses/EpisodeMustRestart"}
   /v1/sessions/{id}/feedback:
     post:
       tags: [interactive]
@@ -1017,8 +1294,16 @@ paths:
         (did `segment` reach its subgoal: `passed`). A label names a decision of the trajectory
         (`step`, `decision`) and the teacher's `choice` for that frame: a callee's name, or
         `null` to return. Cost: one per label, one per inspection. Labels become training data
-        of the dataset's `hvil` jobs. A session still running is judged as it stands (a rollout
-        the client cut off).
+        of the dataset's `hvil` jobs (a job's `feedback_rounds` picks rounds).
+
+        Feedback is on finished sessions only: one still running is refused 409 (finish it
+        with `POST /v1/sessions/{id}/finish` to judge it as it stands). A finished session's
+        trajectory is in the database, so its feedback works after a restart and on any
+        server sharing the database.
+
+        Idempotent by a natural key: feedback identical to one stored on the session (the
+        same `dataset_id`, `round`, `kind`, `passed`, `segment` and `labels`, omitted fields
+        as their defaults) is stored once; the repeat answers the stored one with 200.
       x-scope: write
       parameters: [{$ref: "#/components/parameters/key"}]
       requestBody:
@@ -1056,17 +1341,14 @@ paths:
             Location: {schema: {type: string}}
           content:
             application/json:
-              schema:
-                type: object
-                properties:
-                  id: {type: integer}
-                  dataset_id: {type: integer}
-                  session_id: {type: string}
-                  policy_id: {type: integer}
-                  round: {type: integer}
-                  kind: {type: string}
-                  cost: {type: integer}
-                  labels: {type: integer}
+              schema: {$ref: "#/components/schemas/FeedbackStored"}
+        "200":
+          description: Identical feedback was stored already; this is it.
+          headers:
+            Location: {schema: {type: string}}
+          content:
+            application/json:
+              schema: {$ref: "#/components/schemas/FeedbackStored"}
         "401": {$ref: "#/components/responses/Problem"}
         "403": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
@@ -1176,6 +1458,12 @@ components:
       in: path
       required: true
       schema: {type: string}
+    alias:
+      name: name
+      in: path
+      required: true
+      description: The alias's name.
+      schema: {$ref: "#/components/schemas/AliasName"}
     limit:
       name: limit
       in: query
@@ -1191,6 +1479,29 @@ components:
       content:
         application/problem+json:
           schema: {$ref: "#/components/schemas/Problem"}
+    EpisodeMustRestart:
+      description: >-
+        The session is lost: the server that held its rollout state restarted, another server
+        sharing the database holds it, or it idled out before it finished. Open a new session
+        and restart the episode.
+      content:
+        application/problem+json:
+          schema:
+            allOf:
+              - {$ref: "#/components/schemas/Problem"}
+              - type: object
+                properties:
+                  type: {const: "urn:hilt:problem:episode-must-restart"}
+                  title: {const: "Episode must restart"}
+                  status: {const: 410}
+          example:
+            type: "urn:hilt:problem:episode-must-restart"
+            title: "Episode must restart"
+            status: 410
+            detail: >-
+              the episode must restart: session 0f3c9a5e7b2d41a8c6e09d1f2b7a4c53 holds no rollout state on
+              this server (its server restarted, another server sharing the database holds it,
+              or it idled out); open a new session and start the episode again
   schemas:
     Workers:
       type: object
@@ -1243,7 +1554,18 @@ components:
                 required: [name]
                 properties:
                   name: {$ref: "#/components/schemas/Name"}
-                  arg_choices: {type: integer, minimum: 0}
+                  arg_choices:
+                    type: integer
+                    minimum: 0
+                    maximum: 1024
+                    default: 0
+                    description: |
+                      Values of the action's categorical argument (0: it takes none). Every
+                      step taking the action gives its `arg`; every algorithm learns it:
+                      `hvil` from an argument head of each procedure calling the action (the
+                      argument conditioned on the call), `bc-mlp` and `bc-lstm` from an
+                      argument head on their last hidden layer (conditioned on the action).
+                      A rollout's step answers it in `arg`.
         task_dim: {type: integer, minimum: 0, default: 0}
     Dataset:
       allOf:
@@ -1296,13 +1618,30 @@ components:
             properties:
               observation: {type: array, items: {type: number}}
               action: {type: [string, "null"]}
-              arg: {type: integer, minimum: 0}
+              arg: {type: integer, minimum: 0, description: "The action's argument, in `0..arg_choices`: required for an action that takes one, refused for one that does not."}
         annotation:
           type: array
           description: |
             The teacher's call-stack decisions, one list per step: a procedure or action name,
             `[name, arg]`, or null (the top procedure returns). Each step's list ends with its
-            action; the final step's holds only returns.
+            action; the final step's holds only returns, one per frame still open.
+
+            - The frames the previous action leaves open stay open: a procedure that returns
+              after the previous step's action returns at the start of *this* step's list
+              (`[null, "grab"]`: the frame that took the last action returns, then its caller
+              takes `grab`).
+            - A procedure cannot return before its first step: a frame opened in this list must
+              call something (a procedure or an action) before a `null` can close it.
+            - A step takes at most `2 × depth + 1` decisions (returns up to the root, then calls
+              down to an action), `depth` being the hierarchy's longest chain of procedures.
+            - The root never returns before the final step.
+
+            Three levels (`tidy` calls `move_one`; `move_one` calls `walk`, `grab`, `put`;
+            `walk` calls `step`), for the actions `step, step, grab, step, put, null`:
+            `[["move_one","walk","step"], ["step"], [null,"grab"], ["walk","step"], [null,"put"], [null,null]]`.
+            Annotations are replayed against the job's hierarchy when a job is created; one that
+            does not replay is refused (422) with `trace_id` and `trace_pointer`, e.g.
+            `/annotation/3/1` for a `walk` returning before its first step.
           items:
             type: array
             items:
@@ -1326,7 +1665,19 @@ components:
               name: {$ref: "#/components/schemas/Name"}
               calls: {type: array, items: {$ref: "#/components/schemas/Name"}}
               clocked: {type: boolean, default: false}
-              arg_size: {type: integer, minimum: 0}
+              arg_size:
+                type: integer
+                minimum: 0
+                maximum: 256
+                default: 0
+                description: |
+                  Values of the procedure's categorical argument (0: none; the root takes the
+                  task vector instead and must leave this 0). A caller chooses the argument
+                  with the call (HVIL's argument head, conditioned on the callee) and the
+                  procedure reads it one-hot beside its frame. On unannotated traces HVIL
+                  infers it with the rest of the call stack (the posterior chooses callee and
+                  argument together); an annotation gives it as `["name", arg]` and it is
+                  supervised.
     TrainConfig:
       type: object
       additionalProperties: false
@@ -1344,9 +1695,38 @@ components:
         weight_decay: {type: number, minimum: 0, default: 0.001}
         threads: {type: integer, minimum: 1, maximum: 64, default: 1, description: Threads for one job (data-parallel over the batch).}
         restarts: {type: integer, minimum: 1, maximum: 16, default: 1, description: Models trained from different seeds one after the other; the best validation score or else the lowest training objective is kept. steps counts per restart.}
+        feedback_rounds:
+          type: [array, "null"]
+          minItems: 1
+          maxItems: 1000
+          uniqueItems: true
+          items: {type: integer, minimum: 0}
+          description: "Train on the teacher's feedback of these interactive rounds only (omitted or null: every round). Checked at submit: 1 to 1,000 distinct rounds, each >= 0."
         model:
           type: [object, "null"]
-          description: "Model sizes, algorithm-specific; omitted fields take the paper's values, unknown fields are refused, sizes are at least 1. hvil: php_hidden (16), lstm_hidden (32), score_baseline (false), shared_encoder (true: the generator's procedures share one convolutional encoder; false: each has its own); bc-lstm: hidden (64), layers (4), mlp (64); bc-mlp: hidden (64). Every algorithm: conv, the convolutional encoder of image observations, used when the dataset's schema has an observation_shape: {blocks: [32, 64] (output channels of each block of two kernel x kernel convolutions, the first padded and the second not, then a 2x2 max-pool; at most 6 blocks of 1 to 512), kernel: 3 (odd, at most 9), dense: 256 (the embedding's width, 1 to 4096)}."
+          description: |
+            Model sizes, algorithm-specific. Omitted fields take these defaults (the papers'
+            where they give one); unknown fields are refused; sizes are at least 1. A job whose
+            `training_fit.underfits` is true usually wants a larger size here.
+
+            - **hvil** (`src/learn/hvil/model.rs`):
+              `php_hidden` (16): hidden units of every procedure's MLP (`[features ‖ context] →
+              hidden → choices`), the size that decides whether the policy fits its demos;
+              `lstm_hidden` (32): units of each direction of the posterior's bidirectional LSTM;
+              `score_baseline` (false): subtract a running mean of the KL still to come from the
+              score-function weights (unbiased, lower variance; off in the authors' method);
+              `shared_encoder` (true): the generator's procedures share one convolutional
+              encoder (false: each has its own); `conv` (below).
+            - **bc-lstm** (`src/learn/baselines/bc_lstm.rs`): `hidden` (64): units of every
+              LSTM layer; `layers` (4): stacked LSTM layers; `mlp` (64): units of the input and
+              output MLPs; `conv` (below).
+            - **bc-mlp** (`src/learn/baselines/bc_mlp.rs`): `hidden` (64): units of both hidden
+              layers of `[task ‖ o_t] → hidden → hidden → actions + 1`; `conv` (below).
+            - **conv**, every algorithm (`src/learn/conv.rs`), used only when the dataset's
+              schema has an `observation_shape`: `blocks` ([32, 64]): output channels of each
+              block of two `kernel × kernel` convolutions (the first padded, the second not)
+              and a 2×2 max-pool, at most 6 blocks of 1 to 512; `kernel` (3): odd, at most 9;
+              `dense` (256): the embedding's width, 1 to 4096.
     Progress:
       type: object
       properties:
@@ -1403,6 +1783,28 @@ components:
         started_at: {type: [string, "null"], format: date-time}
         finished_at: {type: [string, "null"], format: date-time}
         heartbeat_at: {type: [string, "null"], format: date-time}
+        training_fit:
+          oneOf: [{$ref: "#/components/schemas/TrainingFit"}, {type: "null"}]
+          description: A succeeded job's policy on its own training demos; null before the job succeeds (and for a job trained on labelled rollouts only).
+    TrainingFit:
+      type: object
+      required: [traces, exact_match, per_step_accuracy, underfits, warning]
+      description: |
+        How well the kept policy reproduces its own training demos, measured when the job
+        finishes on the first 200 traces of its training split (the validation split excluded),
+        running the policy on each trace's observations as `POST /v1/policies/{id}/evaluate`
+        does. A policy that reproduces fewer than 90% of them exactly **underfits**: it lacks
+        the capacity or the training to imitate even the demos it saw, and held-out figures will
+        be no better. Try a larger model (`config.model.php_hidden` for hvil, whose default of
+        16 was chosen for BubbleSort; `hidden` for the baselines), more `steps`, or `restarts`
+        (HVIL has local optima). A bc-mlp policy also underfits any task whose actions depend on
+        more than the current observation: it is reactive.
+      properties:
+        traces: {type: integer, minimum: 1, description: Training traces evaluated.}
+        exact_match: {type: number, minimum: 0, maximum: 1, description: Fraction of them the policy reproduces exactly, termination included.}
+        per_step_accuracy: {type: number, minimum: 0, maximum: 1, description: Fraction of their steps whose action the policy predicts.}
+        underfits: {type: boolean, description: exact_match is below 0.9.}
+        warning: {type: [string, "null"], description: What underfitting means here and what to try; null when the policy fits.}
     JobAttempt:
       type: object
       required: [attempt, started_at, outcome]
@@ -1438,6 +1840,31 @@ components:
       properties:
         items: {type: array, items: {$ref: "#/components/schemas/Policy"}}
         next_cursor: {type: [string, "null"]}
+    FeedbackStored:
+      type: object
+      properties:
+        id: {type: integer}
+        dataset_id: {type: integer}
+        session_id: {type: string}
+        policy_id: {type: integer}
+        round: {type: integer}
+        kind: {type: string}
+        cost: {type: integer}
+        labels: {type: integer}
+    Alias:
+      type: object
+      required: [dataset_id, name, policy_id, previous_policy_id, moves, moved_at]
+      properties:
+        dataset_id: {type: integer}
+        name: {$ref: "#/components/schemas/AliasName"}
+        policy_id: {type: integer}
+        previous_policy_id: {type: [integer, "null"], description: "Where it pointed before its last move; null: that move created it."}
+        moves: {type: integer, minimum: 1, description: "Moves so far, its creation included."}
+        moved_at: {type: string, format: date-time}
+    AliasName:
+      type: string
+      pattern: "^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$"
+      examples: [production]
     FeedbackCost:
       type: object
       properties:
@@ -1496,6 +1923,6 @@ components:
       required: [action, done, stack]
       properties:
         action: {type: [string, "null"], description: "The action's name; null for termination."}
-        arg: {type: integer}
+        arg: {type: integer, description: "The action's argument, for an action that takes one (absent otherwise)."}
         done: {type: boolean}
         stack: {type: array, items: {type: string}, description: "Procedure names, root first."}

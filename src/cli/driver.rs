@@ -5,15 +5,16 @@
 use anyhow::bail;
 use serde::{Deserialize, Serialize};
 
-use crate::domain::{Hierarchy, Schema, Trace};
+use crate::domain::{Callee, Decision, Hierarchy, Schema, Trace};
 use crate::learn::feedback::{
-    aggregate, dagger_feedback, demonstration_cost, hg_dagger_feedback, Cost, Feedback,
+    aggregate, dagger_feedback, demonstration_cost, hg_dagger_feedback, Cost, Feedback, Label,
     LabelledRollout,
 };
 use crate::learn::rollout::{Expert, Rollout, Teaching};
 use crate::learn::{
     self, Algorithm, NoObserver, Policy, PolicyArtifact, TrainConfig, TrainRequest, TrainResult,
 };
+use crate::policy::executor::Choice;
 
 /// How a round spends the teacher's effort.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -23,8 +24,10 @@ pub enum Method {
     HBc,
     /// Flat DAgger: every decision of every rollout labelled.
     Dagger,
-    /// Hierarchically guided DAgger (Le et al.'s Algorithm 2).
+    /// Hierarchically guided DAgger (Le et al.'s Algorithm 2, as the paper writes it).
     HgDagger,
+    /// hg-DAgger with the labelling rule of Le et al.'s code ([`authors_hg_dagger_feedback`]).
+    HgDaggerAuthors,
 }
 
 impl Method {
@@ -33,6 +36,7 @@ impl Method {
             Method::HBc => "h-bc",
             Method::Dagger => "dagger",
             Method::HgDagger => "hg-dagger",
+            Method::HgDaggerAuthors => "hg-dagger-authors",
         }
     }
 }
@@ -40,10 +44,17 @@ impl Method {
 impl std::str::FromStr for Method {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        [Method::HBc, Method::Dagger, Method::HgDagger]
-            .into_iter()
-            .find(|m| m.name() == s)
-            .ok_or_else(|| format!("unknown method {s:?} (expected h-bc, dagger or hg-dagger)"))
+        [
+            Method::HBc,
+            Method::Dagger,
+            Method::HgDagger,
+            Method::HgDaggerAuthors,
+        ]
+        .into_iter()
+        .find(|m| m.name() == s)
+        .ok_or_else(|| {
+            format!("unknown method {s:?} (expected h-bc, dagger, hg-dagger or hg-dagger-authors)")
+        })
     }
 }
 
@@ -53,6 +64,115 @@ pub fn feedback(method: Method, expert: &dyn Expert, rollout: &Rollout) -> Vec<F
         Method::HBc => Vec::new(),
         Method::Dagger => dagger_feedback(expert, rollout),
         Method::HgDagger => hg_dagger_feedback(expert, rollout),
+        Method::HgDaggerAuthors => authors_hg_dagger_feedback(expert, rollout),
+    }
+}
+
+/// hg-DAgger's feedback as Le et al.'s code gives it: nothing more than a full inspection if
+/// the episode succeeded; else the high-level labels of every root decision, a low-level
+/// inspection of every segment whose subgoal agrees with the teacher's, and the low-level
+/// labels of each of those that fails it (Algorithm 2 as written stops at the first
+/// disagreement or the first failed segment). Their per-state condition inside a failed
+/// segment (a label only where the teacher's own subgoal is still the learner's) is not
+/// applied: the [`Expert`] answers for the frames of a rollout only.
+pub fn authors_hg_dagger_feedback(expert: &dyn Expert, rollout: &Rollout) -> Vec<Feedback> {
+    let passed = expert.inspect_full(rollout);
+    let mut out = vec![Feedback::FullInspection { passed }];
+    if passed {
+        return out;
+    }
+    let high: Vec<Label> = rollout
+        .high_level()
+        .into_iter()
+        .map(|at| Label {
+            at,
+            choice: expert.label(rollout, at),
+        })
+        .collect();
+    let mut low = Vec::new();
+    for (i, seg) in rollout.segments().iter().enumerate() {
+        let agrees = high.iter().any(|l| {
+            l.at == seg.root
+                && l.choice
+                    == Choice::Call {
+                        callee: seg.callee,
+                        arg: None,
+                    }
+        });
+        if !agrees {
+            continue;
+        }
+        let ok = expert.inspect_low(rollout, seg);
+        low.push(Feedback::LowLevelInspection {
+            segment: i,
+            passed: ok,
+        });
+        if !ok && !seg.decisions.is_empty() {
+            low.push(Feedback::LowLevelLabels {
+                segment: i,
+                labels: seg
+                    .decisions
+                    .iter()
+                    .map(|&at| Label {
+                        at,
+                        choice: expert.label(rollout, at),
+                    })
+                    .collect(),
+            });
+        }
+    }
+    if !high.is_empty() {
+        out.push(Feedback::HighLevelLabels { labels: high });
+    }
+    out.extend(low);
+    out
+}
+
+/// Expert cost counted as Le et al. count it: one high-level label per subgoal the teacher
+/// names (a call of a procedure), one low-level label per primitive action it names (a call of
+/// an action). A termination is free: the subgoals' termination predicates `β_g` are part of
+/// the hierarchy the teacher hands over (their code trains its termination networks on them),
+/// and a flat policy's only termination is the goal.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LabelCount {
+    pub high_level: u64,
+    pub low_level: u64,
+}
+
+impl LabelCount {
+    pub fn total(&self) -> u64 {
+        self.high_level + self.low_level
+    }
+
+    fn add_callee(&mut self, callee: Callee) {
+        match callee {
+            Callee::Proc(_) => self.high_level += 1,
+            Callee::Action(_) => self.low_level += 1,
+        }
+    }
+
+    /// Adds the decisions of an annotated demonstration (`HierDemo`).
+    pub fn add_demonstration(&mut self, h: &Hierarchy, trace: &Trace) {
+        for step in trace.annotation().map_or(&[][..], |a| &a.steps[..]) {
+            for d in step {
+                if let Decision::Call { name, .. } = d {
+                    if h.proc_id(name).is_some() {
+                        self.high_level += 1;
+                    } else {
+                        self.low_level += 1;
+                    }
+                }
+            }
+        }
+    }
+
+    /// Adds the labels of `feedback` on `rollout`.
+    pub fn add_labels(&mut self, h: &Hierarchy, rollout: &Rollout, feedback: &[Feedback]) {
+        for l in feedback.iter().flat_map(|f| f.labels()) {
+            if let (Choice::Call { callee, .. }, Some(d)) = (l.choice, rollout.decision(l.at)) {
+                self.add_callee(h.procedure(d.frame.proc).callees[callee]);
+            }
+        }
     }
 }
 
@@ -60,7 +180,7 @@ pub fn feedback(method: Method, expert: &dyn Expert, rollout: &Rollout) -> Vec<F
 /// every label the teacher gave agrees with the learner's choice (flat DAgger).
 pub fn clean(method: Method, rollout: &Rollout, feedback: &[Feedback]) -> bool {
     match method {
-        Method::HgDagger => matches!(
+        Method::HgDagger | Method::HgDaggerAuthors => matches!(
             feedback.first(),
             Some(Feedback::FullInspection { passed: true })
         ),
@@ -79,6 +199,8 @@ pub struct Interactive {
     pub demos: Vec<Trace>,
     pub labelled: Vec<LabelledRollout>,
     pub cost: Cost,
+    /// The labels of `cost` counted as Le et al. count them.
+    pub counted: LabelCount,
     pub policy: PolicyArtifact,
     /// Rounds run after the initial behaviour cloning.
     pub rounds: usize,
@@ -102,10 +224,31 @@ fn train_hvil(
     config: &TrainConfig,
     warm: Option<&PolicyArtifact>,
 ) -> anyhow::Result<PolicyArtifact> {
-    let req = TrainRequest {
-        algorithm: Algorithm::Hvil,
+    fit(
+        Algorithm::Hvil,
         schema,
-        hierarchy: Some(h),
+        Some(h),
+        demos,
+        labelled,
+        config,
+        warm,
+    )
+}
+
+/// Trains `algorithm` on `demos` and the labels of `labelled`, warm from `warm` if given.
+pub fn fit(
+    algorithm: Algorithm,
+    schema: &Schema,
+    h: Option<&Hierarchy>,
+    demos: &[Trace],
+    labelled: &[LabelledRollout],
+    config: &TrainConfig,
+    warm: Option<&PolicyArtifact>,
+) -> anyhow::Result<PolicyArtifact> {
+    let req = TrainRequest {
+        algorithm,
+        schema,
+        hierarchy: h,
         traces: demos,
         config,
         resume: None,
@@ -131,10 +274,12 @@ impl Interactive {
     ) -> anyhow::Result<Interactive> {
         let demos: Vec<Trace> = (0..demos).map(|_| teaching.demonstrate()).collect();
         let mut cost = Cost::default();
+        let mut counted = LabelCount::default();
         for d in &demos {
             let c = demonstration_cost(h, d).map_err(|e| anyhow::anyhow!("{e}"))?;
             cost.high_level_labels += c.high_level_labels;
             cost.low_level_labels += c.low_level_labels;
+            counted.add_demonstration(h, d);
         }
         let policy = train_hvil(schema, h, &demos, &[], config, None)?;
         Ok(Interactive {
@@ -142,6 +287,7 @@ impl Interactive {
             demos,
             labelled: Vec::new(),
             cost,
+            counted,
             policy,
             rounds: 0,
         })
@@ -165,6 +311,7 @@ impl Interactive {
                 let c = demonstration_cost(h, &d).map_err(|e| anyhow::anyhow!("{e}"))?;
                 self.cost.high_level_labels += c.high_level_labels;
                 self.cost.low_level_labels += c.low_level_labels;
+                self.counted.add_demonstration(h, &d);
                 self.demos.push(d);
             }
         } else {
@@ -176,6 +323,7 @@ impl Interactive {
                 for f in &fb {
                     self.cost.add_feedback(f);
                 }
+                self.counted.add_labels(h, &r, &fb);
                 passed += usize::from(clean(self.method, &r, &fb));
                 self.labelled.extend(aggregate(&r, &fb));
             }
@@ -249,5 +397,56 @@ mod tests {
         let data: Vec<LabelledRollout> = aggregate(&r, &fb).into_iter().collect();
         assert_eq!(data[0].examples().count() as u64, fb[0].cost());
         train_hvil(&schema, &h, &[], &data, &cfg, Some(&first)).unwrap();
+    }
+
+    #[test]
+    fn the_authors_rule_labels_every_failed_segment_of_a_right_subgoal_and_counts_labels_as_le_et_al(
+    ) {
+        let values = [3, 1, 2];
+        let h = bubblesort::hierarchy();
+        // The teacher as a learner, except that its `bstep` never swaps.
+        let r = bubblesort::tests::rollout_of(&values, true);
+        let judge = bubblesort::Judge::new(bubblesort::Env::new(values.to_vec()));
+        let failed = |fb: &[Feedback]| -> Vec<usize> {
+            fb.iter()
+                .filter_map(|f| match f {
+                    Feedback::LowLevelLabels { segment, .. } => Some(*segment),
+                    _ => None,
+                })
+                .collect()
+        };
+        // Algorithm 2 as written stops at the first failed pass; the authors' rule labels
+        // every bubble pass (none swaps, each fails), never a resetptr (each passes).
+        let written = hg_dagger_feedback(&judge, &r);
+        let authors = authors_hg_dagger_feedback(&judge, &r);
+        assert_eq!(failed(&written), vec![0]);
+        assert_eq!(failed(&authors), vec![0, 2]);
+        assert_eq!(authors[0], Feedback::FullInspection { passed: false });
+        for f in &authors {
+            f.validate(&r, &h).unwrap();
+        }
+        // Counted as Le et al.: a call of a procedure is a high-level label, a call of an
+        // action a low-level one, a termination is free.
+        let mut counted = LabelCount::default();
+        counted.add_labels(&h, &r, &authors);
+        let (mut procs, mut actions) = (0, 0);
+        for l in authors.iter().flat_map(|f| f.labels()) {
+            let d = r.decision(l.at).unwrap();
+            if let Choice::Call { callee, .. } = l.choice {
+                match h.procedure(d.frame.proc).callees[callee] {
+                    Callee::Proc(_) => procs += 1,
+                    Callee::Action(_) => actions += 1,
+                }
+            }
+        }
+        assert_eq!((counted.high_level, counted.low_level), (procs, actions));
+        assert!(counted.total() < authors.iter().map(|f| f.cost()).sum::<u64>());
+        // A demonstration: its calls, not its returns.
+        let demo = bubblesort::demonstrate(bubblesort::Env::new(values.to_vec()));
+        let mut d = LabelCount::default();
+        d.add_demonstration(&h, &demo);
+        assert_eq!(d.low_level as usize, demo.actions().len());
+        let c = demonstration_cost(&h, &demo).unwrap();
+        assert!(d.total() < c.labels());
     }
 }

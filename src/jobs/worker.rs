@@ -12,7 +12,7 @@ use super::{Jobs, RunState};
 use crate::domain::{Hierarchy, HierarchySpec};
 use crate::learn::{
     self, Algorithm, Checkpoint, Control, Progress, TrainConfig, TrainObserver, TrainRequest,
-    TrainResult,
+    TrainResult, TrainingFit,
 };
 use crate::store::jobs::{self as q, JobRow, JobStatus};
 use crate::store::{datasets, policies, traces};
@@ -154,7 +154,12 @@ async fn prepare(jobs: &Jobs, job: &JobRow) -> anyhow::Result<Prepared> {
         tracing::info!(job = job.id, step = c.step, "resuming from checkpoint");
     }
     let labelled = if algorithm.learns_labels() {
-        crate::store::feedback::labelled(&jobs.db.reader, job.dataset_id).await?
+        crate::store::feedback::labelled(
+            &jobs.db.reader,
+            job.dataset_id,
+            config.feedback_rounds.as_deref(),
+        )
+        .await?
     } else {
         Vec::new()
     };
@@ -197,6 +202,13 @@ struct Observer {
 
 impl TrainObserver for Observer {
     fn progress(&mut self, progress: &Progress) -> Control {
+        if let Some(at) = self.jobs.config.fault_panic_at_step {
+            assert!(
+                progress.step < at,
+                "fault injection: training panics at step {}",
+                progress.step
+            );
+        }
         self.run.record(progress);
         self.jobs.bump(self.job_id);
         if self.run.should_stop() {
@@ -307,7 +319,12 @@ async fn run_job(
             labelled: &p.labelled,
             warm_start: p.warm_start.as_ref(),
         };
-        learn::train(req, &mut observer)
+        let result = learn::train(req, &mut observer)?;
+        let fit = match &result {
+            TrainResult::Finished { policy, .. } => training_fit(&p, policy)?,
+            TrainResult::Cancelled { .. } => None,
+        };
+        anyhow::Ok((result, fit))
     });
 
     // Heartbeat until training returns.
@@ -332,12 +349,21 @@ async fn run_job(
     jobs.running.lock().unwrap().remove(&id);
     // The last reports join the curve before the job ends (fenced: a lost attempt writes none).
     heartbeat(jobs, &run, id, attempt).await;
-    let progress_json = run
-        .latest
-        .lock()
-        .unwrap()
-        .as_ref()
-        .map(|p| serde_json::to_string(p).expect("progress serialises"));
+    let mut fit = None;
+    let outcome = outcome.map(|r| {
+        r.map(|(result, f)| {
+            fit = f;
+            result
+        })
+    });
+    // A finished job's last report carries the policy's fit to its own training demos.
+    let progress_json = run.latest.lock().unwrap().as_ref().map(|p| {
+        let p = Progress {
+            training_fit: fit.clone(),
+            ..p.clone()
+        };
+        serde_json::to_string(&p).expect("progress serialises")
+    });
     let progress_json = progress_json.as_deref();
 
     if run.lost.load(Ordering::Relaxed) {
@@ -430,8 +456,20 @@ async fn run_job(
             let failed = (JobStatus::Failed, started);
             end(jobs, id, attempt, failed, Some(&msg), None, progress_json).await?;
         }
+        Err(join) if join.is_panic() => {
+            // A panic is a bug that the same config, data and seed reach again: the job fails
+            // now, with the panic's message (its backtrace, if any, went to the log only).
+            let msg = format!(
+                "attempt {attempt}: training panicked (not retried: it would panic again): {}",
+                panic_text(join.into_panic())
+            );
+            tracing::error!(job = id, error = %msg, "training panicked");
+            let failed = (JobStatus::Failed, started);
+            end(jobs, id, attempt, failed, Some(&msg), None, progress_json).await?;
+        }
         Err(join) => {
-            let msg = format!("attempt {attempt}: training panicked: {join}");
+            // The training task was cancelled (the runtime is going down): try again later.
+            let msg = format!("attempt {attempt}: training stopped: {join}");
             tracing::error!(job = id, error = %msg);
             fail_attempt(jobs, id, attempt, started, &msg, progress_json).await?;
         }
@@ -442,6 +480,33 @@ async fn run_job(
 /// Whether an error may not recur on another attempt: the store or the file system failed
 /// (a database restarting, a locked file, a full disk). Every other error of preparing or
 /// training a job is deterministic (its config, data and seed decide it) and permanent.
+/// How well the trained policy reproduces (a bounded sample of) its own training demos: the
+/// training split exactly as `train` drew it, labelled rollouts aside.
+/// None when the job trained on labelled rollouts only.
+fn training_fit(
+    p: &Prepared,
+    artifact: &learn::PolicyArtifact,
+) -> anyhow::Result<Option<TrainingFit>> {
+    let policy = learn::Policy::load(artifact)?;
+    let (train_set, _) = learn::training_split(&p.traces, &p.config, true)?;
+    let sample = &train_set[..train_set.len().min(TrainingFit::MAX_TRACES)];
+    if sample.is_empty() {
+        return Ok(None);
+    }
+    let (mut exact, mut correct, mut steps) = (0, 0, 0);
+    for trace in sample {
+        let s = learn::score_trace(&policy, trace)?;
+        exact += usize::from(s.exact);
+        correct += s.correct_steps;
+        steps += trace.len();
+    }
+    Ok(Some(TrainingFit::new(
+        sample.len(),
+        exact as f64 / sample.len() as f64,
+        correct as f64 / steps.max(1) as f64,
+    )))
+}
+
 fn is_transient(e: &anyhow::Error) -> bool {
     e.chain()
         .any(|c| c.is::<sqlx::Error>() || c.is::<std::io::Error>())
@@ -469,6 +534,23 @@ pub(crate) fn error_text(e: &anyhow::Error) -> String {
 }
 
 const MAX_ERROR_CHARS: usize = 2_000;
+
+/// A panic's message (`panic!`'s payload is a `&str` or a `String`), on one line, at most
+/// [`MAX_ERROR_CHARS`] characters.
+fn panic_text(payload: Box<dyn std::any::Any + Send>) -> String {
+    let text = if let Some(s) = payload.downcast_ref::<&str>() {
+        s.to_string()
+    } else if let Some(s) = payload.downcast_ref::<String>() {
+        s.clone()
+    } else {
+        "a panic without a message".to_string()
+    };
+    let line = text.split_whitespace().collect::<Vec<_>>().join(" ");
+    match line.char_indices().nth(MAX_ERROR_CHARS) {
+        Some((at, _)) => format!("{}…", &line[..at]),
+        None => line,
+    }
+}
 
 fn candle_text(e: &candle_core::Error) -> String {
     use candle_core::Error as E;
@@ -633,6 +715,15 @@ mod tests {
         assert!(
             is_transient(&db),
             "a database that did not answer may answer next time"
+        );
+        assert_eq!(
+            panic_text(Box::new("index out of bounds:\n  the len is 3")),
+            "index out of bounds: the len is 3"
+        );
+        assert_eq!(
+            panic_text(Box::new(format!("step {}", 7))),
+            "step 7",
+            "a formatted panic's payload is a String"
         );
         let long = anyhow::anyhow!("{}", "x".repeat(10_000));
         assert_eq!(error_text(&long).chars().count(), MAX_ERROR_CHARS + 1);

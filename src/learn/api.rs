@@ -40,6 +40,10 @@ pub struct TrainConfig {
     /// Model sizes, algorithm-specific (e.g. `{"php_hidden": 16, "lstm_hidden": 32}` for
     /// HVIL); omitted fields take the paper's values.
     pub model: Option<serde_json::Value>,
+    /// Train on the teacher's feedback of these interactive rounds only (`None`: of every
+    /// round); at most [`TrainConfig::MAX_FEEDBACK_ROUNDS`] distinct rounds, each >= 0.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub feedback_rounds: Option<Vec<i64>>,
 }
 
 impl TrainConfig {
@@ -51,6 +55,8 @@ impl TrainConfig {
     pub const MAX_THREADS: usize = 64;
     /// The most restarts one job runs.
     pub const MAX_RESTARTS: usize = 16;
+    /// The most rounds `feedback_rounds` names.
+    pub const MAX_FEEDBACK_ROUNDS: usize = 1_000;
 }
 
 impl Default for TrainConfig {
@@ -69,6 +75,7 @@ impl Default for TrainConfig {
             threads: 1,
             restarts: 1,
             model: None,
+            feedback_rounds: None,
         }
     }
 }
@@ -90,6 +97,52 @@ pub struct Progress {
     pub best_validation_exact_match: Option<f64>,
     pub traces_per_second: f64,
     pub eta_seconds: f64,
+    /// Set on a finished job's last report only: how well the kept policy reproduces its own
+    /// training demos (see [`TrainingFit`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub training_fit: Option<TrainingFit>,
+}
+
+/// How well a trained policy reproduces its own training demos (a bounded sample of them),
+/// with a warning when it underfits.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainingFit {
+    /// Training traces evaluated (the first [`TrainingFit::MAX_TRACES`] of the training split).
+    pub traces: usize,
+    pub exact_match: f64,
+    pub per_step_accuracy: f64,
+    /// True when `exact_match` is below [`TrainingFit::UNDERFIT_BELOW`].
+    pub underfits: bool,
+    /// What underfitting means and what to try; absent when the policy fits.
+    pub warning: Option<String>,
+}
+
+impl TrainingFit {
+    /// The most training traces evaluated after a job (evaluation is a rollout per trace).
+    pub const MAX_TRACES: usize = 200;
+    /// A policy that reproduces fewer of its own training demos than this underfits.
+    pub const UNDERFIT_BELOW: f64 = 0.9;
+
+    /// The fit of a policy evaluated on `traces` of its training demos.
+    pub fn new(traces: usize, exact_match: f64, per_step_accuracy: f64) -> TrainingFit {
+        let underfits = exact_match < Self::UNDERFIT_BELOW;
+        let warning = underfits.then(|| {
+            format!(
+                "the policy underfits: it reproduces only {:.0}% of {traces} of its own training \
+                 demos exactly (below {:.0}%); try a larger model (config.model: php_hidden \
+                 for hvil, lstm_hidden or hidden for the baselines), more steps, or restarts",
+                exact_match * 100.0,
+                Self::UNDERFIT_BELOW * 100.0
+            )
+        });
+        TrainingFit {
+            traces,
+            exact_match,
+            per_step_accuracy,
+            underfits,
+            warning,
+        }
+    }
 }
 
 /// What an observer tells the training loop after each report.
