@@ -275,12 +275,18 @@ paths:
                       required: [name]
                       properties:
                         name: {type: string, minLength: 1, maxLength: 200}
+                        hierarchy: {$ref: "#/components/schemas/DatasetHierarchy"}
                 - type: object
                   required: [name, preset]
                   additionalProperties: false
                   properties:
                     name: {type: string, minLength: 1, maxLength: 200}
                     preset: {enum: [bubblesort, maze]}
+                    hierarchy: {$ref: "#/components/schemas/DatasetHierarchy"}
+            examples:
+              preset_with_its_hierarchy:
+                summary: BubbleSort's schema, annotated uploads replayed through its hierarchy
+                value: {name: bubblesort, preset: bubblesort, hierarchy: bubblesort}
       responses:
         "405": {$ref: "#/components/responses/Problem"}
         "201":
@@ -312,6 +318,44 @@ paths:
               schema: {$ref: "#/components/schemas/Dataset"}
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
+    delete:
+      tags: [datasets]
+      operationId: deleteDataset
+      summary: Delete a dataset with its traces and feedback.
+      description: |
+        The dataset's traces and feedback are deleted; the jobs and policies made from it keep
+        their `dataset_id` (a policy trained on it still serves, and still names it), and every
+        dataset route answers 404 for it from then on. While a job on the dataset is queued or
+        running the answer is 409 and nothing is deleted: cancel the job first.
+      x-scope: write
+      parameters: [{$ref: "#/components/parameters/id"}]
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "204": {description: Deleted.}
+        "401": {$ref: "#/components/responses/Problem"}
+        "403": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+  /v1/traces/{id}:
+    delete:
+      tags: [datasets]
+      operationId: deleteTrace
+      summary: Delete one trace (ids are in the upload's `trace_ids` and the traces listing).
+      description: |
+        The trace leaves its dataset and the dataset's counts. Policies trained on it keep
+        serving. While a job on its dataset is queued or running the answer is 409 and nothing
+        is deleted: cancel the job first.
+      x-scope: write
+      parameters: [{$ref: "#/components/parameters/id"}]
+      responses:
+        "405": {$ref: "#/components/responses/Problem"}
+        "400": {$ref: "#/components/responses/Problem"}
+        "204": {description: Deleted.}
+        "401": {$ref: "#/components/responses/Problem"}
+        "403": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
   /v1/datasets/{id}/traces:
     get:
       tags: [datasets]
@@ -727,7 +771,9 @@ paths:
       description: |
         The hierarchy is validated against the dataset's schema, and every annotated trace the
         job will train on is replayed through it; a misfit is a 422 naming the field
-        (`/hierarchy/...`, or `/hierarchy` with `trace_id` and `trace_pointer` for an annotation).
+        (`/hierarchy/...`, or `/hierarchy` with `trace_id` and `trace_pointer` for the first
+        annotation that does not replay and `traces`, a list of `{trace_id, pointer, detail}`
+        naming every one).
         `hvil` needs a hierarchy; the flat algorithms ignore it.
 
         Every training parameter is checked here, so that an accepted job does not fail later
@@ -1535,6 +1581,21 @@ components:
             preset:
               type: [string, "null"]
               description: The built-in environment whose schema this is (null for any other schema).
+            hierarchy:
+              oneOf: [{$ref: "#/components/schemas/Hierarchy"}, {type: "null"}]
+              description: The hierarchy given at creation, which every annotated upload is replayed through (null when none was given).
+    DatasetHierarchy:
+      description: |
+        Optional. The hierarchy the dataset's annotated traces must replay through: a hierarchy
+        object, or a preset's name for that environment's hierarchy; checked against the
+        dataset's schema (422 under `/hierarchy`). Every annotated trace uploaded to the dataset
+        is then replayed through it, and an upload holding one that does not replay is refused
+        whole with 422, the pointer naming the trace, the step and the decision
+        (`/traces/N/annotation/K/J`). Without it, annotated uploads are checked against the
+        schema only, and a job names every annotated trace its hierarchy cannot replay.
+      oneOf:
+        - {enum: [bubblesort, maze]}
+        - {$ref: "#/components/schemas/Hierarchy"}
     DatasetPage:
       type: object
       properties:

@@ -1,4 +1,4 @@
-//! `/v1/datasets`: create, list, get.
+//! `/v1/datasets`: create, list, get, delete.
 
 use axum::extract::State;
 use axum::http::{header, StatusCode};
@@ -9,7 +9,7 @@ use serde_json::Value;
 use super::error::{pointer_of, ApiError, ApiResult};
 use super::extract::{JsonBody, Pagination, PathId, Query};
 use super::{AppState, Page};
-use crate::domain::{Schema, SchemaSpec};
+use crate::domain::{Hierarchy, HierarchySpec, Schema, SchemaSpec};
 use crate::envs;
 use crate::store::datasets::{self, DatasetRow};
 use crate::store::rfc3339;
@@ -27,12 +27,40 @@ pub fn to_json(d: &DatasetRow) -> Dataset {
         annotated_count: d.annotated_count,
         created_at: rfc3339(d.created_at),
         preset: envs::with_schema(&d.schema).map(|e| e.name().to_string()),
+        hierarchy: d.hierarchy.clone(),
     }
 }
 
+/// What `POST /v1/datasets` asks for.
+#[derive(Debug)]
+struct NewDataset {
+    name: String,
+    schema: Schema,
+    hierarchy: Option<HierarchySpec>,
+}
+
+/// Reads the optional `"hierarchy"`: a hierarchy object, or a preset's name for that
+/// environment's hierarchy; validated against the dataset's schema (pointers under
+/// `/hierarchy`).
+fn parse_hierarchy(value: Value, schema: &Schema) -> ApiResult<HierarchySpec> {
+    let spec = match value {
+        Value::String(preset) => envs::get(&preset)
+            .ok_or_else(|| unknown_preset(&Value::String(preset)).at("/hierarchy"))?
+            .hierarchy_spec(),
+        other => serde_path_to_error::deserialize(super::strict::Strict(other)).map_err(|e| {
+            ApiError::invalid(
+                format!("/hierarchy{}", pointer_of(e.path())),
+                e.inner().to_string(),
+            )
+        })?,
+    };
+    Hierarchy::new(spec.clone(), schema).map_err(|e| ApiError::from(e.under("/hierarchy")))?;
+    Ok(spec)
+}
+
 /// Reads `{name, observation_dim, actions, task_dim}` or `{name, preset}` (the schema of the
-/// registry's environment of that name).
-fn parse_create(body: Value) -> ApiResult<(String, Schema)> {
+/// registry's environment of that name), either with an optional `hierarchy`.
+fn parse_create(body: Value) -> ApiResult<NewDataset> {
     let Value::Object(mut o) = body else {
         return Err(ApiError::invalid("", "the body must be a JSON object"));
     };
@@ -48,6 +76,7 @@ fn parse_create(body: Value) -> ApiResult<(String, Schema)> {
             format!("must have 1 to {MAX_NAME_CHARS} characters"),
         ));
     }
+    let hierarchy = o.remove("hierarchy");
     let schema = match o.remove("preset") {
         Some(preset) => {
             let env = preset_env(&preset)?;
@@ -66,7 +95,12 @@ fn parse_create(body: Value) -> ApiResult<(String, Schema)> {
             Schema::try_from(spec)?
         }
     };
-    Ok((trimmed.to_string(), schema))
+    let hierarchy = hierarchy.map(|h| parse_hierarchy(h, &schema)).transpose()?;
+    Ok(NewDataset {
+        name: trimmed.to_string(),
+        schema,
+        hierarchy,
+    })
 }
 
 /// The registry's environment named by `"preset"`, or 422 at `/preset` listing the known ones.
@@ -92,8 +126,14 @@ pub async fn create(
     State(state): State<AppState>,
     JsonBody(body): JsonBody<Value>,
 ) -> ApiResult<Response> {
-    let (name, schema) = parse_create(body)?;
-    let row = datasets::insert(&state.db.writer, &name, &schema).await?;
+    let new = parse_create(body)?;
+    let row = datasets::create(
+        &state.db.writer,
+        &new.name,
+        &new.schema,
+        new.hierarchy.as_ref(),
+    )
+    .await?;
     Ok((
         StatusCode::CREATED,
         [(header::LOCATION, format!("/v1/datasets/{}", row.id))],
@@ -118,6 +158,35 @@ pub async fn get_one(
 ) -> ApiResult<Json<Dataset>> {
     let row = fetch(&state, id).await?;
     Ok(Json(to_json(&row)))
+}
+
+/// Deletes a dataset with its traces and feedback: 204. Its row stays as a tombstone, so the
+/// jobs and policies made from it keep pointing at it (a policy still serves and still names
+/// its dataset); every dataset route then answers 404. 409 while a job on it is queued or
+/// running (cancel it first): an accepted job must not fail later for lack of data.
+pub async fn remove(State(state): State<AppState>, PathId(id): PathId) -> ApiResult<Response> {
+    let mut tx = state.db.write().await?;
+    if datasets::get(&mut *tx, id).await?.is_none() {
+        return Err(ApiError::not_found(format!("no dataset {id}")));
+    }
+    refuse_while_training(&mut tx, id).await?;
+    crate::store::traces::delete_all(&mut *tx, id).await?;
+    datasets::delete_feedback(&mut *tx, id).await?;
+    datasets::mark_deleted(&mut *tx, id, crate::store::now_ms()).await?;
+    tx.commit().await?;
+    Ok(StatusCode::NO_CONTENT.into_response())
+}
+
+/// 409 when a job on the dataset is queued or running (in the deleting transaction, so no job
+/// is claimed or finished in between on SQLite's single writer).
+pub async fn refuse_while_training(tx: &mut crate::store::WriteTx, id: i64) -> ApiResult<()> {
+    let active = datasets::active_jobs(&mut **tx, id).await?;
+    if active > 0 {
+        return Err(ApiError::conflict(format!(
+            "{active} job(s) on dataset {id} are queued or running: cancel them first"
+        )));
+    }
+    Ok(())
 }
 
 /// The dataset, or 404.
@@ -150,9 +219,36 @@ mod tests {
 
     #[test]
     fn the_bubblesort_preset_gives_its_schema() {
-        let (name, schema) = parse_create(json!({"name": " bs ", "preset": "bubblesort"})).unwrap();
-        assert_eq!(name, "bs");
-        assert_eq!(schema, crate::envs::bubblesort::schema());
+        let new = parse_create(json!({"name": " bs ", "preset": "bubblesort"})).unwrap();
+        assert_eq!(new.name, "bs");
+        assert_eq!(new.schema, crate::envs::bubblesort::schema());
+        assert_eq!(new.hierarchy, None);
+    }
+
+    #[test]
+    fn a_hierarchy_is_a_presets_name_or_an_object_checked_against_the_schema() {
+        let bs = crate::envs::bubblesort::hierarchy_spec();
+        let new =
+            parse_create(json!({"name": "d", "preset": "bubblesort", "hierarchy": "bubblesort"}))
+                .unwrap();
+        assert_eq!(new.hierarchy.as_ref(), Some(&bs));
+        let new =
+            parse_create(json!({"name": "d", "preset": "bubblesort", "hierarchy": bs})).unwrap();
+        assert_eq!(new.hierarchy, Some(bs));
+        // The maze's hierarchy does not fit BubbleSort's actions.
+        let e = parse_create(json!({"name": "d", "preset": "bubblesort", "hierarchy": "maze"}))
+            .unwrap_err();
+        assert!(
+            e.pointer.as_deref().unwrap().starts_with("/hierarchy"),
+            "{e:?}"
+        );
+        let e = parse_create(json!({"name": "d", "preset": "bubblesort", "hierarchy": "chess"}))
+            .unwrap_err();
+        assert_eq!(e.pointer.as_deref(), Some("/hierarchy"));
+        let e =
+            parse_create(json!({"name": "d", "preset": "bubblesort", "hierarchy": {"root": 1}}))
+                .unwrap_err();
+        assert_eq!(e.pointer.as_deref(), Some("/hierarchy/root"));
     }
 
     #[test]
@@ -171,11 +267,12 @@ mod tests {
         let row = |body| DatasetRow {
             id: 1,
             name: "d".into(),
-            schema: parse_create(body).unwrap().1,
+            schema: parse_create(body).unwrap().schema,
             trace_count: 0,
             step_count: 0,
             annotated_count: 0,
             created_at: 0,
+            hierarchy: None,
         };
         for env in crate::envs::all() {
             let v = to_json(&row(json!({"name": "d", "preset": env.name()})));
