@@ -6,8 +6,8 @@ session's recorded trajectory, asks the **teacher** (any object with the four me
 (stored in the dataset with its cost) and retrains the policy from its predecessor's weights
 on the dataset's traces plus every labelled rollout.
 
-The protocol mirrors hilt's in-process drivers (``src/learn/feedback.rs``,
-``src/cli/driver.rs``), and cost is counted as the server counts it: one unit per label, one
+The protocol mirrors hilt's in-process drivers (the Rust ``learn::feedback`` module and the
+CLI's interactive driver), and cost is counted as the server counts it: one unit per label, one
 per inspection (each posted piece's ``cost`` is checked against the server's).
 
 - **flat DAgger** (:func:`dagger`): the teacher labels every decision of every rollout
