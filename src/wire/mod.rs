@@ -82,7 +82,7 @@ mod tests {
         let d: Dataset = round_trip(json!({
             "id": 3, "name": "bs", "observation_dim": 2, "actions": ["a", {"name": "b", "arg_choices": 4}],
             "task_dim": 1, "trace_count": 0, "step_count": 0, "annotated_count": 0,
-            "created_at": "2026-01-01T00:00:00Z", "preset": null,
+            "created_at": "2026-01-01T00:00:00Z", "preset": null, "hierarchy": null,
         }));
         assert_eq!(d.schema.observation_dim(), 2);
     }
