@@ -15,7 +15,7 @@ use hilt::envs::bubblesort;
 use hilt::learn::feedback::demonstration_cost;
 use hilt::learn::TrainConfig;
 use hilt::store::jobs::JobStatus;
-use hilt::wire::{FeedbackSummary, Job, Policy};
+use hilt::wire::{Alias, AliasHistory, FeedbackSummary, Job, Policy};
 use serde_json::Value;
 
 const BIN: &str = env!("CARGO_BIN_EXE_hilt");
@@ -44,6 +44,24 @@ async fn trained(dir: &Path) -> (Hilt, i64, i64) {
     (hilt, ds, policy)
 }
 
+/// The moves of dataset `ds`'s alias `production`, newest first: (from, to).
+async fn production_moves(hilt: &Hilt, ds: i64) -> Vec<(Option<i64>, i64)> {
+    let history: AliasHistory = serde_json::from_value(
+        hilt.get(&format!("/v1/datasets/{ds}/aliases/production/history"))
+            .await,
+    )
+    .unwrap();
+    assert_eq!(
+        (history.dataset_id, history.name.as_str()),
+        (ds, "production")
+    );
+    history
+        .moves
+        .iter()
+        .map(|m| (m.from_policy_id, m.to_policy_id))
+        .collect()
+}
+
 fn hilt_cli(server: &str, args: &[&str]) -> Output {
     Command::new(BIN)
         .args(args)
@@ -55,7 +73,8 @@ fn hilt_cli(server: &str, args: &[&str]) -> Output {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_remote_hg_dagger_round_stores_the_teachers_feedback_at_the_servers_cost_and_retrains() {
+async fn a_remote_hg_dagger_round_stores_the_teachers_feedback_at_the_servers_cost_retrains_and_moves_the_alias(
+) {
     let dir = tempfile::tempdir().unwrap();
     let (hilt, ds, p0) = trained(dir.path()).await;
     let out = dir.path().join("rounds.jsonl");
@@ -81,6 +100,8 @@ async fn a_remote_hg_dagger_round_stores_the_teachers_feedback_at_the_servers_co
             &ds_s,
             "--out",
             out.to_str().unwrap(),
+            "--alias",
+            "production",
         ],
     );
     let stderr = String::from_utf8_lossy(&run.stderr);
@@ -150,6 +171,20 @@ async fn a_remote_hg_dagger_round_stores_the_teachers_feedback_at_the_servers_co
     assert_eq!(job.config.seed, 1, "round 1 of seed 0: 1000·0 + 1");
     let em = round["exact_match"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&em), "{em}");
+
+    // p0 is a policy of the dataset: the alias pointed at it for the rollouts, then moved to
+    // the retrained policy, and its history records both moves, newest first.
+    let alias: Alias = serde_json::from_value(
+        hilt.get(&format!("/v1/datasets/{ds}/aliases/production"))
+            .await,
+    )
+    .unwrap();
+    assert_eq!((alias.policy_id, alias.previous_policy_id), (p1, Some(p0)));
+    assert_eq!(alias.moves, 2);
+    assert_eq!(
+        production_moves(&hilt, ds).await,
+        vec![(Some(p0), p1), (None, p0)]
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -182,8 +217,15 @@ async fn a_teacher_that_cannot_answer_stops_the_round_with_its_reason_and_nothin
 }
 
 /// Runs `hilt METHOD` for one round of 3 episodes with the built-in teacher (the instances
-/// after the initial demos); the rows it wrote.
-fn one_round(hilt: &Hilt, dir: &Path, method: &str, ds: i64, p0: i64) -> Vec<Value> {
+/// after the initial demos) and the `extra` arguments; the rows it wrote.
+fn one_round(
+    hilt: &Hilt,
+    dir: &Path,
+    method: &str,
+    ds: i64,
+    p0: i64,
+    extra: &[&str],
+) -> Vec<Value> {
     let out = dir.join(format!("{method}.jsonl"));
     let teacher = format!("{BIN} teacher bubblesort --seed {TEACHING_SEED} --skip {DEMOS}");
     let (ds_s, p0_s) = (ds.to_string(), p0.to_string());
@@ -203,7 +245,11 @@ fn one_round(hilt: &Hilt, dir: &Path, method: &str, ds: i64, p0: i64) -> Vec<Val
             "100",
             "--out",
             out.to_str().unwrap(),
-        ],
+        ]
+        .iter()
+        .chain(extra)
+        .copied()
+        .collect::<Vec<_>>(),
     );
     assert!(
         run.status.success(),
@@ -223,7 +269,7 @@ async fn a_remote_dagger_round_posts_one_full_labelling_a_rollout_and_h_bc_uploa
     let dir = tempfile::tempdir().unwrap();
     let (hilt, ds, p0) = trained(dir.path()).await;
 
-    let rows = one_round(&hilt, dir.path(), "dagger", ds, p0);
+    let rows = one_round(&hilt, dir.path(), "dagger", ds, p0, &[]);
     let round = &rows[1];
     let summary: FeedbackSummary =
         serde_json::from_value(hilt.get(&format!("/v1/datasets/{ds}/feedback")).await).unwrap();
@@ -241,7 +287,14 @@ async fn a_remote_dagger_round_posts_one_full_labelling_a_rollout_and_h_bc_uploa
     hilt.upload(hbc, ndjson_lines(&demos).join("\n"))
         .await
         .unwrap();
-    let rows = one_round(&hilt, dir.path(), "h-bc", hbc, p0);
+    let rows = one_round(
+        &hilt,
+        dir.path(),
+        "h-bc",
+        hbc,
+        p0,
+        &["--alias", "production"],
+    );
     let h = bubblesort::hierarchy();
     let next = &bubblesort::generate(DEMOS + 3, TEACHING_SEED)[DEMOS..];
     let labels: u64 = next
@@ -262,4 +315,9 @@ async fn a_remote_dagger_round_posts_one_full_labelling_a_rollout_and_h_bc_uploa
         "the round's retrain, on the h-BC dataset"
     );
     assert_eq!(Some(policies[0].id), rows[1]["policy_id"].as_i64());
+    // p0 was trained on the other dataset, so the alias starts at the round's retrain.
+    assert_eq!(
+        production_moves(&hilt, hbc).await,
+        vec![(None, policies[0].id)]
+    );
 }

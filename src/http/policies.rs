@@ -201,7 +201,7 @@ pub const MAX_ALIAS_CHARS: usize = 64;
 
 /// An alias name: 1 to 64 ASCII letters, digits, `.`, `_` or `-`, starting with a letter or
 /// a digit (e.g. `production`).
-fn valid_alias_name(name: &str) -> bool {
+pub fn valid_alias_name(name: &str) -> bool {
     let mut chars = name.chars();
     chars.next().is_some_and(|c| c.is_ascii_alphanumeric())
         && name.len() <= MAX_ALIAS_CHARS

@@ -11,9 +11,9 @@ use serde::de::DeserializeOwned;
 use serde::Serialize;
 
 use super::{
-    CreateDataset, CreateFeedback, CreateJob, CreateSession, Dataset, Evaluate, EvaluationAnswer,
-    FeedbackCreated, FeedbackSummary, Job, JobEvent, Page, Policy, Problem, SessionCreated, Step,
-    StepAnswer, Trajectory, UploadTraces, Uploaded,
+    Alias, AliasHistory, CreateDataset, CreateFeedback, CreateJob, CreateSession, Dataset,
+    Evaluate, EvaluationAnswer, FeedbackCreated, FeedbackSummary, Job, JobEvent, MoveAlias, Page,
+    Policy, Problem, SessionCreated, Step, StepAnswer, Trajectory, UploadTraces, Uploaded,
 };
 
 /// A client of one server, with one bearer token.
@@ -200,6 +200,46 @@ impl Client {
     ) -> anyhow::Result<SessionCreated> {
         self.post(&format!("/v1/policies/{policy}/sessions"), body)
             .await
+    }
+
+    /// `PUT /v1/datasets/{id}/aliases/{name}`: points the alias at `policy` (a policy trained
+    /// on the dataset), creating it; the server records the move (none if it points there).
+    pub async fn move_alias(&self, dataset: i64, name: &str, policy: i64) -> anyhow::Result<Alias> {
+        self.send(
+            self.request(
+                Method::PUT,
+                &format!("/v1/datasets/{dataset}/aliases/{name}"),
+            )
+            .json(&MoveAlias { policy_id: policy }),
+        )
+        .await
+    }
+
+    /// `GET /v1/datasets/{id}/aliases/{name}`.
+    pub async fn alias(&self, dataset: i64, name: &str) -> anyhow::Result<Alias> {
+        self.get(&format!("/v1/datasets/{dataset}/aliases/{name}"))
+            .await
+    }
+
+    /// `GET /v1/datasets/{id}/aliases/{name}/history`: every move, newest first.
+    pub async fn alias_history(&self, dataset: i64, name: &str) -> anyhow::Result<AliasHistory> {
+        self.get(&format!("/v1/datasets/{dataset}/aliases/{name}/history"))
+            .await
+    }
+
+    /// `POST /v1/datasets/{id}/aliases/{name}/sessions`: a session of the policy the alias
+    /// points at now.
+    pub async fn open_alias_session(
+        &self,
+        dataset: i64,
+        name: &str,
+        body: &CreateSession,
+    ) -> anyhow::Result<SessionCreated> {
+        self.post(
+            &format!("/v1/datasets/{dataset}/aliases/{name}/sessions"),
+            body,
+        )
+        .await
     }
 
     /// `POST /v1/sessions/{id}/step`.

@@ -73,6 +73,14 @@ pub struct RemoteArgs {
     /// Also write one JSON object a round here (JSON lines).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// An alias of the dataset (e.g. `production`), created if need be: rounds roll out
+    /// through it, and after each round's retrain it moves to the new policy, so that a
+    /// client using the alias gets the newest policy. The server only lets an alias point at a
+    /// policy trained on the dataset: if `--policy` is one, the alias moves to it first;
+    /// otherwise the first round rolls out `--policy` by its id and the alias starts at the
+    /// first retrain.
+    #[arg(long)]
+    pub alias: Option<String>,
 }
 
 /// What one round did (a line of `--out`); round `first_round - 1` is the start.
@@ -102,6 +110,14 @@ pub struct RoundRow {
 
 pub fn run(method: Method, args: RemoteArgs) -> Result<()> {
     ensure!(args.first_round >= 1, "--first-round must be at least 1");
+    if let Some(alias) = &args.alias {
+        ensure!(
+            crate::http::policies::valid_alias_name(alias),
+            "--alias {alias:?}: an alias name is 1 to {} letters, digits, '.', '_' or '-', \
+             starting with a letter or a digit",
+            crate::http::policies::MAX_ALIAS_CHARS
+        );
+    }
     let client = args.conn.client()?;
     let mut teacher = TeacherProcess::spawn(&args.teacher)?;
     block_on(async move {
@@ -211,18 +227,28 @@ async fn roll_out(
     client: &Client,
     teacher: &mut TeacherProcess,
     policy: i64,
+    through: Option<(i64, &str)>,
     h: &Hierarchy,
 ) -> Result<(String, crate::wire::Trajectory, Rollout)> {
     let instance: protocol::Instance = teacher.ask(&Request::Reset)?;
-    let session = client
-        .open_session(
-            policy,
-            &CreateSession {
-                task: instance.task.clone(),
-            },
-        )
-        .await?
-        .id;
+    let body = CreateSession {
+        task: instance.task.clone(),
+    };
+    let session = match through {
+        None => client.open_session(policy, &body).await?.id,
+        Some((dataset, alias)) => {
+            let created = client.open_alias_session(dataset, alias, &body).await?;
+            if created.policy_id != policy {
+                client.close_session(&created.id).await?;
+                bail!(
+                    "alias {alias:?} of dataset {dataset} points at policy {}, not at policy \
+                     {policy} this run moved it to: something else moved it",
+                    created.policy_id
+                );
+            }
+            created.id
+        }
+    };
     let mut observation = instance.observation;
     let mut steps = 0;
     let mut terminated = false;
@@ -312,6 +338,20 @@ async fn drive(
         None => None,
     };
     let mut policy = args.policy;
+    // Whether the alias points at `policy` (the rollouts then go through it).
+    let mut aliased = false;
+    if let Some(alias) = &args.alias {
+        if client.policy(policy).await?.dataset_id == dataset {
+            client.move_alias(dataset, alias, policy).await?;
+            aliased = true;
+        } else {
+            eprintln!(
+                "note: policy {policy} was not trained on dataset {dataset}: round {} rolls it \
+                 out by its id, alias {alias:?} starts at its retrain",
+                args.first_round
+            );
+        }
+    }
     let mut rows = Vec::new();
     let last = args.first_round + args.rounds as i64;
     for round in args.first_round - 1..last {
@@ -353,9 +393,14 @@ async fn drive(
                         .await?;
                 }
             } else {
+                let through = args
+                    .alias
+                    .as_deref()
+                    .filter(|_| aliased)
+                    .map(|a| (dataset, a));
                 for _ in 0..args.episodes {
                     let (session, trajectory, rollout) =
-                        roll_out(client, teacher, policy, &h).await?;
+                        roll_out(client, teacher, policy, through, &h).await?;
                     let feedback = {
                         let expert = RemoteExpert::new(teacher, &h, &trajectory, &rollout)?;
                         let fb = driver::feedback(method, &expert, &rollout);
@@ -409,6 +454,10 @@ async fn drive(
                 .with_context(|| format!("job {} succeeded without a policy", done.id))?;
             row.job_id = Some(done.id);
             row.policy_id = policy;
+            if let Some(alias) = &args.alias {
+                client.move_alias(dataset, alias, policy).await?;
+                aliased = true;
+            }
         }
         row.labels = cost.labels();
         row.inspections = cost.inspections();
