@@ -342,6 +342,11 @@ async fn feedback_that_does_not_fit_a_later_jobs_hierarchy_refuses_that_job_at_s
         Some("resetptr") => "lshift",
         other => panic!("the root calls a procedure: {other:?} in {step}"),
     };
+    // Feedback is on finished rollouts: end this one where it stands.
+    let f = s
+        .post(&format!("/v1/sessions/{sid}/finish"), &json!({}))
+        .await;
+    assert_eq!(f.status, 200, "{}", String::from_utf8_lossy(&f.body));
     let feedback = json!({"dataset_id": ds, "round": 1, "kind": "full_labels",
                           "labels": [{"step": 0, "decision": 1, "choice": choice}]});
     let a = s

@@ -70,6 +70,21 @@ class Datasets(unittest.TestCase):
         self.assertEqual(ids, sorted(ids))
         self.assertTrue(set(made + [own["id"]]) <= set(ids))
 
+    def test_a_deleted_trace_leaves_the_counts_and_a_deleted_dataset_answers_404(self):
+        c = client()
+        ds = c.create_dataset("py-delete", preset="bubblesort", hierarchy="bubblesort")["id"]
+        self.assertIsNotNone(c.get_dataset(ds)["hierarchy"])
+        up = c.upload_traces(ds, demos(3, seed=13))
+        c.delete_trace(up["trace_ids"][0])
+        self.assertEqual(c.get_dataset(ds)["trace_count"], 2)
+        with self.assertRaises(Problem) as e:
+            c.delete_trace(up["trace_ids"][0])
+        self.assertEqual(e.exception.status, 404)
+        c.delete_dataset(ds)
+        with self.assertRaises(Problem) as e:
+            c.get_dataset(ds)
+        self.assertEqual(e.exception.status, 404)
+
     def test_a_generator_of_traces_uploads_in_bounded_batches_and_downloads_identically(self):
         c = client()
         ds = c.create_dataset("py-upload", preset="bubblesort")["id"]
@@ -153,6 +168,7 @@ class Problems(unittest.TestCase):
             "dashboardEnvModule": "dashboard_asset", "listDatasets": "list_datasets",
             "createDataset": "create_dataset", "getDataset": "get_dataset",
             "listTraces": "list_traces", "uploadTraces": "upload_traces",
+            "deleteDataset": "delete_dataset", "deleteTrace": "delete_trace",
             "downloadTraces": "download_traces", "listDatasetPolicies": "dataset_policies",
             "getDatasetFeedback": "dataset_feedback", "listJobs": "list_jobs",
             "createJob": "create_job", "getJob": "get_job", "cancelJob": "cancel_job",

@@ -300,11 +300,15 @@ class Client:
         observation_dim: Optional[int] = None,
         actions: Optional[Sequence[Union[str, Mapping[str, Any]]]] = None,
         task_dim: Optional[int] = None,
+        hierarchy: Union[None, str, Mapping[str, Any]] = None,
     ) -> Dataset:
         """``POST /v1/datasets``: a dataset with a built-in schema (``preset="bubblesort"``)
         or its own (``observation_dim``, ``actions``: names or ``{"name", "arg_choices"}``,
-        ``task_dim``)."""
+        ``task_dim``). With a ``hierarchy`` (``{"root", "procedures"}`` or a preset's name),
+        annotated uploads are replayed through it and refused whole when one does not fit."""
         body: Dict[str, Any] = {"name": name}
+        if hierarchy is not None:
+            body["hierarchy"] = hierarchy if isinstance(hierarchy, str) else dict(hierarchy)
         if preset is not None:
             body["preset"] = preset
         if observation_dim is not None:
@@ -318,6 +322,17 @@ class Client:
     def get_dataset(self, dataset_id: int) -> Dataset:
         """``GET /v1/datasets/{id}``: the dataset with its trace and step counts."""
         return self._json("GET", f"/v1/datasets/{int(dataset_id)}")
+
+    def delete_dataset(self, dataset_id: int) -> None:
+        """``DELETE /v1/datasets/{id}``: delete the dataset, its traces and its feedback
+        (policies trained on it keep serving and keep its id). 409 while a job on it is
+        queued or running."""
+        self.request("DELETE", f"/v1/datasets/{int(dataset_id)}")
+
+    def delete_trace(self, trace_id: int) -> None:
+        """``DELETE /v1/traces/{id}``: delete one trace (409 while a job on its dataset is
+        queued or running)."""
+        self.request("DELETE", f"/v1/traces/{int(trace_id)}")
 
     def list_traces(
         self, dataset_id: int, *, limit: Optional[int] = None, cursor: Optional[str] = None
