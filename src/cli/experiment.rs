@@ -452,6 +452,35 @@ pub(crate) fn exact_match_chart<'a, 'b>(
     Ok(chart)
 }
 
+/// One method of a plot against expert cost: its mean over seeds as a labelled line, each
+/// seed's run as a faint dot (the interactive and maze experiments draw the same figure).
+pub(crate) fn draw_mean_and_seeds(
+    chart: &mut plotters::prelude::ChartContext<
+        '_,
+        plotters::prelude::SVGBackend<'_>,
+        plotters::prelude::Cartesian2d<
+            plotters::coord::types::RangedCoordf64,
+            plotters::coord::types::RangedCoordf64,
+        >,
+    >,
+    name: &str,
+    color: plotters::style::RGBColor,
+    means: Vec<(f64, f64)>,
+    seeds: Vec<(f64, f64)>,
+) -> Result<()> {
+    use plotters::prelude::*;
+    chart
+        .draw_series(LineSeries::new(means, color.stroke_width(2)))?
+        .label(name)
+        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+    chart.draw_series(
+        seeds
+            .into_iter()
+            .map(|p| Circle::new(p, 3, color.mix(0.5).filled())),
+    )?;
+    Ok(())
+}
+
 fn plot(
     env: &dyn Environment,
     path: &std::path::Path,

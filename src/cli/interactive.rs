@@ -364,23 +364,20 @@ fn plot(
     )?;
     for (i, m) in methods.iter().enumerate() {
         let color = super::experiment::PALETTE[i % super::experiment::PALETTE.len()];
-        let cells: Vec<&Cell> = summary.iter().filter(|c| c.method == *m).collect();
-        chart
-            .draw_series(LineSeries::new(
-                cells.iter().map(|c| (c.labels, c.mean)),
-                color.stroke_width(2),
-            ))?
-            .label(m.name())
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
-            });
-        chart.draw_series(rows.iter().filter(|r| r.method == *m).map(|r| {
-            Circle::new(
-                (r.cost.labels() as f64, r.exact_match),
-                3,
-                color.mix(0.5).filled(),
-            )
-        }))?;
+        super::experiment::draw_mean_and_seeds(
+            &mut chart,
+            m.name(),
+            color,
+            summary
+                .iter()
+                .filter(|c| c.method == *m)
+                .map(|c| (c.labels, c.mean))
+                .collect(),
+            rows.iter()
+                .filter(|r| r.method == *m)
+                .map(|r| (r.cost.labels() as f64, r.exact_match))
+                .collect(),
+        )?;
     }
     chart
         .configure_series_labels()
