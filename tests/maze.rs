@@ -64,13 +64,28 @@ fn bc_mlp_fits_a_few_generated_maps_well_above_chance() {
         learning_rate: 3e-3,
         ..TrainConfig::default()
     };
+    let policy = fit(Algorithm::BcMlp, &schema, &demos, &config);
+    let eval = learn::evaluate(&policy, &demos).unwrap();
+    eprintln!("bc-mlp on 6 maps: {eval:?}");
+    // Chance is 1/5 per step (4 actions and termination).
+    assert!(eval.per_step_accuracy > 0.8, "{eval:?}");
+}
+
+/// `algorithm` trained on `demos` (HVIL in the maze's hierarchy).
+fn fit(
+    algorithm: Algorithm,
+    schema: &Schema,
+    demos: &[Trace],
+    config: &TrainConfig,
+) -> learn::Policy {
+    let h = maze::hierarchy();
     let result = learn::train(
         TrainRequest {
-            algorithm: Algorithm::BcMlp,
-            schema: &schema,
-            hierarchy: None,
-            traces: &demos,
-            config: &config,
+            algorithm,
+            schema,
+            hierarchy: (algorithm == Algorithm::Hvil).then_some(&h),
+            traces: demos,
+            config,
             resume: None,
             labelled: &[],
             warm_start: None,
@@ -81,9 +96,52 @@ fn bc_mlp_fits_a_few_generated_maps_well_above_chance() {
     let TrainResult::Finished { policy, .. } = result else {
         panic!("cancelled")
     };
-    let policy = learn::Policy::load(&policy).unwrap();
+    learn::Policy::load(&policy).unwrap()
+}
+
+#[test]
+fn h_bc_with_the_convolutional_encoder_fits_a_few_maps_from_their_images() {
+    // The image schema: every procedure reads the 3×17×17 image through one shared small
+    // convolutional encoder. Few gradient steps leave it at chance (the benchmark's first
+    // figures); at Adam 3e-3 and a batch of two it fits the maps.
+    let schema = maze::schema();
+    let demos = maze::generate(6, 0, 0.0);
+    let config = TrainConfig {
+        steps: 2_400,
+        seed: 3,
+        batch_size: 2,
+        learning_rate: 3e-3,
+        model: Some(serde_json::json!({
+            "php_hidden": 64,
+            "conv": {"blocks": [16, 32], "dense": 128}
+        })),
+        ..TrainConfig::default()
+    };
+    let policy = fit(Algorithm::Hvil, &schema, &demos, &config);
     let eval = learn::evaluate(&policy, &demos).unwrap();
-    eprintln!("bc-mlp on 6 maps: {eval:?}");
-    // Chance is 1/5 per step (4 actions and termination).
-    assert!(eval.per_step_accuracy > 0.8, "{eval:?}");
+    eprintln!("h-bc, conv encoder, on 6 maps: {eval:?}");
+    assert!(eval.per_step_accuracy > 0.95, "{eval:?}");
+}
+
+#[test]
+fn bc_lstm_learns_the_maze_well_above_chance_given_the_steps() {
+    // The benchmark's bc-lstm sat at chance (0.25) for want of gradient steps, not a bug: the
+    // same network on the flat 867 floats fits a few maps.
+    let image = maze::schema();
+    let schema = Schema::new(image.observation_dim(), image.actions().to_vec(), 0).unwrap();
+    let demos: Vec<Trace> = maze::generate(6, 0, 0.0)
+        .into_iter()
+        .map(|t| t.without_annotation())
+        .collect();
+    let config = TrainConfig {
+        steps: 2_400,
+        seed: 3,
+        batch_size: 2,
+        learning_rate: 3e-3,
+        ..TrainConfig::default()
+    };
+    let policy = fit(Algorithm::BcLstm, &schema, &demos, &config);
+    let eval = learn::evaluate(&policy, &demos).unwrap();
+    eprintln!("bc-lstm on 6 maps: {eval:?}");
+    assert!(eval.per_step_accuracy > 0.6, "{eval:?}");
 }

@@ -204,7 +204,14 @@ pub struct Interactive {
     pub policy: PolicyArtifact,
     /// Rounds run after the initial behaviour cloning.
     pub rounds: usize,
+    /// What every retrain sees of the aggregate (e.g. the maze's symmetric copies of it);
+    /// `None`: the aggregate as it is.
+    pub augment: Option<Augment>,
 }
+
+/// Maps the aggregate (demonstrations, labelled rollouts) to the training set of a retrain.
+pub type Augment =
+    fn(&Schema, &Hierarchy, &[Trace], &[LabelledRollout]) -> (Vec<Trace>, Vec<LabelledRollout>);
 
 /// What one round did.
 #[derive(Debug, Clone, PartialEq)]
@@ -216,7 +223,9 @@ pub struct RoundReport {
     pub labels: u64,
 }
 
+/// HVIL on the aggregate, through `augment` when given, warm from `warm` if given.
 fn train_hvil(
+    augment: Option<Augment>,
     schema: &Schema,
     h: &Hierarchy,
     demos: &[Trace],
@@ -224,6 +233,14 @@ fn train_hvil(
     config: &TrainConfig,
     warm: Option<&PolicyArtifact>,
 ) -> anyhow::Result<PolicyArtifact> {
+    let copies;
+    let (demos, labelled) = match augment {
+        None => (demos, labelled),
+        Some(f) => {
+            copies = f(schema, h, demos, labelled);
+            (&copies.0[..], &copies.1[..])
+        }
+    };
     fit(
         Algorithm::Hvil,
         schema,
@@ -272,6 +289,19 @@ impl Interactive {
         demos: usize,
         config: &TrainConfig,
     ) -> anyhow::Result<Interactive> {
+        Self::start_augmented(method, schema, h, teaching, demos, config, None)
+    }
+
+    /// [`Interactive::start`], every retrain of this learner through `augment`.
+    pub fn start_augmented(
+        method: Method,
+        schema: &Schema,
+        h: &Hierarchy,
+        teaching: &mut dyn Teaching,
+        demos: usize,
+        config: &TrainConfig,
+        augment: Option<Augment>,
+    ) -> anyhow::Result<Interactive> {
         let demos: Vec<Trace> = (0..demos).map(|_| teaching.demonstrate()).collect();
         let mut cost = Cost::default();
         let mut counted = LabelCount::default();
@@ -281,7 +311,7 @@ impl Interactive {
             cost.low_level_labels += c.low_level_labels;
             counted.add_demonstration(h, d);
         }
-        let policy = train_hvil(schema, h, &demos, &[], config, None)?;
+        let policy = train_hvil(augment, schema, h, &demos, &[], config, None)?;
         Ok(Interactive {
             method,
             demos,
@@ -290,6 +320,7 @@ impl Interactive {
             counted,
             policy,
             rounds: 0,
+            augment,
         })
     }
 
@@ -329,6 +360,7 @@ impl Interactive {
             }
         }
         self.policy = train_hvil(
+            self.augment,
             schema,
             h,
             &self.demos,
@@ -360,7 +392,7 @@ mod tests {
             steps: 40,
             ..TrainConfig::default()
         };
-        let first = train_hvil(&schema, &h, &demos, &[], &cfg, None).unwrap();
+        let first = train_hvil(None, &schema, &h, &demos, &[], &cfg, None).unwrap();
         // A retrain that can barely move keeps the warm weights, not a fresh seed's.
         let still = TrainConfig {
             steps: 1,
@@ -368,8 +400,8 @@ mod tests {
             seed: 77,
             ..TrainConfig::default()
         };
-        let again = train_hvil(&schema, &h, &demos, &[], &still, Some(&first)).unwrap();
-        let fresh = train_hvil(&schema, &h, &demos, &[], &still, None).unwrap();
+        let again = train_hvil(None, &schema, &h, &demos, &[], &still, Some(&first)).unwrap();
+        let fresh = train_hvil(None, &schema, &h, &demos, &[], &still, None).unwrap();
         let diff = |a: &crate::learn::PolicyArtifact, b: &crate::learn::PolicyArtifact| {
             let (ta, _) = params::from_safetensors(&a.weights).unwrap();
             let (tb, _) = params::from_safetensors(&b.weights).unwrap();
@@ -396,7 +428,7 @@ mod tests {
         let fb = dagger_feedback(&judge, &r);
         let data: Vec<LabelledRollout> = aggregate(&r, &fb).into_iter().collect();
         assert_eq!(data[0].examples().count() as u64, fb[0].cost());
-        train_hvil(&schema, &h, &[], &data, &cfg, Some(&first)).unwrap();
+        train_hvil(None, &schema, &h, &[], &data, &cfg, Some(&first)).unwrap();
     }
 
     #[test]

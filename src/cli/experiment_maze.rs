@@ -117,6 +117,10 @@ pub struct MazeArgs {
     /// The convolutional encoder as JSON (`--encoder conv`), e.g. `{"blocks": [16], "dense": 64}`.
     #[arg(long, value_parser = parse_json)]
     pub conv: Option<serde_json::Value>,
+    /// Train every method on the aggregate and its images under the maze's eight symmetries
+    /// (the same labels; a refit's gradient steps are still counted on the aggregate).
+    #[arg(long)]
+    pub symmetries: bool,
     /// Held-out test maps (seed 1's first ones).
     #[arg(long, default_value_t = 100)]
     pub test: usize,
@@ -269,8 +273,17 @@ fn run_one(
         let first = args.schedule[0];
         let cfg =
             |round, items| with_model(config(args, seed, round, items), args, Algorithm::Hvil);
-        let mut state =
-            Interactive::start(driver, schema, &h, &mut teaching, first, &cfg(0, first))?;
+        let augment: Option<super::driver::Augment> =
+            args.symmetries.then_some(maze::with_symmetric_copies);
+        let mut state = Interactive::start_augmented(
+            driver,
+            schema,
+            &h,
+            &mut teaching,
+            first,
+            &cfg(0, first),
+            augment,
+        )?;
         let mut passed = 0;
         for (round, &episodes) in args.schedule.iter().enumerate() {
             if round > 0 {
@@ -313,11 +326,18 @@ fn run_one(
             demos.push(d.without_annotation());
         }
         let cfg = with_model(config(args, seed, round, demos.len()), args, algorithm);
+        let copies;
+        let train = if args.symmetries {
+            copies = maze::with_symmetric_copies(schema, &flat, &demos, &[]).0;
+            &copies
+        } else {
+            &demos
+        };
         let trained = fit(
             algorithm,
             schema,
             h.as_ref(),
-            &demos,
+            train,
             &[],
             &cfg,
             policy.as_ref(),

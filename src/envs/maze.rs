@@ -804,6 +804,181 @@ impl super::Environment for Maze {
     }
 }
 
+/// One of the maze's eight symmetries (the square's dihedral group): a transpose `(x, y) →
+/// (y, x)` if `transpose`, then the mirror images `x → 16 − x`, `y → 16 − y`. Each maps the
+/// fixed wall layout onto itself, corners onto corners, and the first cell inside a
+/// neighbouring room onto the first cell inside the image room, so a teacher demonstration
+/// mapped through it is a demonstration on the image map (its directions, options and
+/// observations mapped alike; the teacher's N, S, W, E tie-break is the only thing not mapped).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Symmetry {
+    pub transpose: bool,
+    pub flip_x: bool,
+    pub flip_y: bool,
+}
+
+impl Symmetry {
+    /// All eight, the identity first.
+    pub fn all() -> [Symmetry; 8] {
+        let mut out = [Symmetry {
+            transpose: false,
+            flip_x: false,
+            flip_y: false,
+        }; 8];
+        for (i, s) in out.iter_mut().enumerate() {
+            *s = Symmetry {
+                transpose: i & 4 != 0,
+                flip_x: i & 1 != 0,
+                flip_y: i & 2 != 0,
+            };
+        }
+        out
+    }
+
+    /// The image of cell `(x, y)`.
+    pub fn cell(&self, (x, y): Pos) -> Pos {
+        let (x, y) = if self.transpose { (y, x) } else { (x, y) };
+        let m = SIZE - 1;
+        (
+            if self.flip_x { m - x } else { x },
+            if self.flip_y { m - y } else { y },
+        )
+    }
+
+    /// The image of direction `a` (an index of [`ACTIONS`] and of the first four [`OPTIONS`]).
+    pub fn direction(&self, a: usize) -> usize {
+        let (dx, dy) = MOVES[a];
+        let (dx, dy) = if self.transpose { (dy, dx) } else { (dx, dy) };
+        let d = (
+            if self.flip_x { -dx } else { dx },
+            if self.flip_y { -dy } else { dy },
+        );
+        MOVES.iter().position(|&m| m == d).expect("a direction")
+    }
+
+    /// The image of an observation (`[c][x][y]`).
+    pub fn observation(&self, o: &[f32]) -> Vec<f32> {
+        let mut out = vec![0.0; o.len()];
+        for c in 0..3 {
+            for x in 0..SIZE {
+                for y in 0..SIZE {
+                    out[c * CELLS + cell(self.cell((x, y)))] = o[c * CELLS + cell((x, y))];
+                }
+            }
+        }
+        out
+    }
+
+    /// The image of a callee name: an action's or an option's direction mapped, any other
+    /// name kept.
+    fn name<'a>(&self, n: &'a str) -> &'a str {
+        if let Some(a) = ACTIONS.iter().position(|&x| x == n) {
+            return ACTIONS[self.direction(a)];
+        }
+        match OPTIONS[..4].iter().position(|&x| x == n) {
+            Some(o) => OPTIONS[self.direction(o)],
+            None => n,
+        }
+    }
+
+    /// The image of a trace (its observations, actions and annotation) under `schema`.
+    pub fn trace(&self, t: &Trace, schema: &Schema) -> Trace {
+        let mut spec = t.to_spec(schema);
+        for step in &mut spec.steps {
+            step.observation = self.observation(&step.observation);
+            if let Some(a) = &mut step.action {
+                let image = self.name(a).to_string();
+                *a = image;
+            }
+        }
+        if let Some(ann) = &mut spec.annotation {
+            for d in ann.iter_mut().flatten().flatten() {
+                match d {
+                    crate::domain::DecisionSpec::Call(n)
+                    | crate::domain::DecisionSpec::CallWithArg(n, _) => {
+                        let image = self.name(n).to_string();
+                        *n = image;
+                    }
+                }
+            }
+        }
+        Trace::parse(spec, schema).expect("the image of a maze trace is a maze trace")
+    }
+
+    /// The image of callee `c` of procedure `proc` of `h`, as a callee index of the image
+    /// procedure.
+    fn callee(&self, h: &Hierarchy, proc: usize, c: usize) -> usize {
+        let p = h.procedure(proc);
+        let name = self.name(h.callee_name(p.callees[c]));
+        let image = h.procedure(self.proc(h, proc));
+        image
+            .callees
+            .iter()
+            .position(|&k| h.callee_name(k) == name)
+            .expect("the image procedure calls the image callee")
+    }
+
+    fn proc(&self, h: &Hierarchy, proc: usize) -> usize {
+        h.proc_id(self.name(&h.procedure(proc).name))
+            .expect("the image of a procedure is a procedure")
+    }
+
+    fn choice(&self, h: &Hierarchy, proc: usize, c: Choice) -> Choice {
+        match c {
+            Choice::Call { callee, arg } => Choice::Call {
+                callee: self.callee(h, proc, callee),
+                arg,
+            },
+            Choice::Terminate => Choice::Terminate,
+        }
+    }
+
+    /// The image of a labelled rollout of a policy over `h`.
+    pub fn labelled(
+        &self,
+        l: &crate::learn::feedback::LabelledRollout,
+        h: &Hierarchy,
+    ) -> crate::learn::feedback::LabelledRollout {
+        let mut out = l.clone();
+        for step in &mut out.rollout.steps {
+            step.observation = self.observation(&step.observation);
+            step.action = step.action.map(|a| self.direction(a));
+            for d in &mut step.decisions {
+                let proc = d.frame.proc;
+                d.choice = self.choice(h, proc, d.choice);
+                d.frame.last = d.frame.last.map(|c| self.callee(h, proc, c));
+                d.frame.proc = self.proc(h, proc);
+            }
+        }
+        for (label, original) in out.labels.iter_mut().zip(&l.labels) {
+            if let Some(d) = l.rollout.decision(original.at) {
+                label.choice = self.choice(h, d.frame.proc, original.choice);
+            }
+        }
+        out
+    }
+}
+
+/// Every demonstration and labelled rollout with its images under the maze's eight
+/// symmetries (the originals first): the same teacher labels, eight times the maps.
+pub fn with_symmetric_copies(
+    schema: &Schema,
+    h: &Hierarchy,
+    demos: &[Trace],
+    labelled: &[crate::learn::feedback::LabelledRollout],
+) -> (Vec<Trace>, Vec<crate::learn::feedback::LabelledRollout>) {
+    let all = Symmetry::all();
+    let demos = all
+        .iter()
+        .flat_map(|s| demos.iter().map(move |t| s.trace(t, schema)))
+        .collect();
+    let labelled = all
+        .iter()
+        .flat_map(|s| labelled.iter().map(move |l| s.labelled(l, h)))
+        .collect();
+    (demos, labelled)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -996,6 +1171,89 @@ mod tests {
             (50..=400).contains(lo) && (50..=400).contains(hi),
             "{lo}–{hi}"
         );
+    }
+
+    /// The agent's cell in an observation.
+    fn agent(o: &[f32]) -> Pos {
+        let c = (0..CELLS).find(|&c| o[c] > 0.0).expect("an agent");
+        (c / SIZE, c % SIZE)
+    }
+
+    #[test]
+    fn a_demonstrations_images_under_the_eight_symmetries_replay_and_walk_the_image_path() {
+        let h = hierarchy();
+        let schema = schema();
+        let demo = generate(1, 0, 0.0).remove(0);
+        let all = Symmetry::all();
+        assert_eq!(all[0].cell((3, 5)), (3, 5));
+        let images: std::collections::HashSet<Pos> = all.iter().map(|s| s.cell((1, 2))).collect();
+        assert_eq!(images.len(), 8);
+        for s in all {
+            let img = s.trace(&demo, &schema);
+            crate::policy::replay_annotation(&h, &img).unwrap();
+            assert_eq!(img.len(), demo.len());
+            for t in 0..demo.len() {
+                assert_eq!(
+                    agent(img.observation(t)),
+                    s.cell(agent(demo.observation(t)))
+                );
+                assert_eq!(img.action(t), demo.action(t).map(|a| s.direction(a)));
+                // Walls stay walls: the fixed layout maps onto itself.
+                let wall = |o: &[f32], p: Pos| o[CELLS + cell(p)] == 1.0;
+                assert!(
+                    (0..SIZE)
+                        .all(|i| wall(img.observation(t), (0, i))
+                            && wall(img.observation(t), (i, 16)))
+                );
+                if let (Some(a), true) = (img.action(t), t + 1 < img.len()) {
+                    let here = agent(img.observation(t));
+                    assert_eq!(Some(agent(img.observation(t + 1))), step_to(here, a));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_labelled_rollouts_images_keep_every_label_on_its_image_decision() {
+        let h = hierarchy();
+        let map = Arc::new(Map::draw(TEST_SEED, 3));
+        let plan = Arc::new(Plan::new(&map));
+        let judge = Judge::new(map.clone(), plan.clone());
+        let r = rollout_of(&map, |env, f| teacher_choice(env, &plan, &h, f));
+        let fb = crate::learn::feedback::dagger_feedback(&judge, &r);
+        let l = crate::learn::feedback::aggregate(&r, &fb).expect("labels");
+        let flip_y = Symmetry {
+            transpose: false,
+            flip_x: false,
+            flip_y: true,
+        };
+        for s in Symmetry::all() {
+            let img = s.labelled(&l, &h);
+            assert_eq!(img.labels.len(), l.labels.len());
+            // The teacher's labels were its own choices, and stay those of the image.
+            for label in &img.labels {
+                assert_eq!(img.rollout.decision(label.at).unwrap().choice, label.choice);
+            }
+            let first = |l: &crate::learn::feedback::LabelledRollout| l.labels[0].choice;
+            let Choice::Call { callee, .. } = first(&l) else {
+                panic!("the root calls an option first")
+            };
+            if s == flip_y {
+                // North and south swap (`go_north` ↔ `go_south`).
+                let want = [1, 0, 2, 3, 4][callee];
+                assert_eq!(
+                    first(&img),
+                    Choice::Call {
+                        callee: want,
+                        arg: None
+                    }
+                );
+            }
+            for (a, b) in img.rollout.steps.iter().zip(&r.steps) {
+                assert_eq!(agent(&a.observation), s.cell(agent(&b.observation)));
+                assert_eq!(a.action, b.action.map(|x| s.direction(x)));
+            }
+        }
     }
 
     /// The executor run by `decide` on `map` as a learner's rollout.

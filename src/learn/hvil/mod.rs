@@ -33,7 +33,7 @@ use std::collections::HashMap;
 use std::sync::Mutex;
 
 use anyhow::Context;
-use candle_core::Tensor;
+use candle_core::{DType, Device, Tensor};
 
 pub use loss::*;
 pub use model::*;
@@ -170,7 +170,15 @@ impl Learner for HvilLearner<'_> {
         let traces: Vec<&Trace> = batch.iter().map(|&i| self.traces[i]).collect();
         let ann: Vec<_> = batch.iter().map(|&i| self.annotations[i].clone()).collect();
         let packed = Packed::new(&traces, &self.model.hierarchy);
-        let ctx = self.model.packed_context(&packed)?;
+        // A batch of annotated traces samples nothing: its posterior reads a zero context
+        // instead of running the LSTM and (for images) the posterior's encoder, half the cost
+        // of an image batch. The generator's loss and gradient are the same.
+        let ctx = if ann.iter().all(Option::is_some) {
+            let width = 2 * self.model.cfg.lstm_hidden;
+            Tensor::zeros((packed.rows, width), DType::F32, &Device::Cpu)?
+        } else {
+            self.model.packed_context(&packed)?
+        };
         let ctx_values = ctx.flatten_all()?.to_vec1::<f32>()?;
         let decisions = sample_batch(&self.model, &cpu, &traces, &packed, &ctx_values, rng, &ann)?;
         let baselines: Option<Vec<Option<Vec<f32>>>> = self.model.cfg.score_baseline.then(|| {
