@@ -10,7 +10,7 @@
 //! - `api`: the plain types (training configuration, progress, checkpoints, rollout state).
 //! - [`rollout`], [`feedback`]: a learner's rollouts, and a teacher's feedback on them.
 //! - [`algorithm`]: the trait an algorithm implements ([`algorithm::AlgorithmModule`]).
-//! - [`hvil`], [`baselines`]: the algorithms.
+//! - [`hvil`], [`baselines`]: the algorithms; [`hgq`]: hg-DAgger/Q's Q-learning pieces.
 //! - `registry`: the one list of algorithms, the [`Algorithm`] name, and
 //!   [`TrainConfig::validate`].
 //! - `trained`: a loaded [`Policy`], rollouts and evaluation.
@@ -24,6 +24,7 @@ mod api;
 pub mod baselines;
 pub mod conv;
 pub mod feedback;
+pub mod hgq;
 pub mod hvil;
 pub mod kernels;
 pub mod lstm;
