@@ -40,16 +40,20 @@ pub enum MazeMethod {
     Hvil,
     /// bc-lstm on the same demonstrations as flat BC.
     BcLstm,
+    /// hg-DAgger/Q (Algorithm 3): high-level labels only, the options by Q-learning
+    /// (`super::hgq`).
+    HgDaggerQ,
 }
 
 impl MazeMethod {
-    const ALL: [MazeMethod; 6] = [
+    const ALL: [MazeMethod; 7] = [
         MazeMethod::FlatBc,
         MazeMethod::HBc,
         MazeMethod::FlatDagger,
         MazeMethod::HgDagger,
         MazeMethod::Hvil,
         MazeMethod::BcLstm,
+        MazeMethod::HgDaggerQ,
     ];
     pub fn name(&self) -> &'static str {
         match self {
@@ -59,6 +63,7 @@ impl MazeMethod {
             MazeMethod::HgDagger => "hg-dagger",
             MazeMethod::Hvil => "hvil",
             MazeMethod::BcLstm => "bc-lstm",
+            MazeMethod::HgDaggerQ => "hg-dagger-q",
         }
     }
     /// The interactive driver's method and whether the policy is flat, for the four of the
@@ -69,7 +74,7 @@ impl MazeMethod {
             MazeMethod::HBc => Some((Method::HBc, false)),
             MazeMethod::FlatDagger => Some((Method::Dagger, true)),
             MazeMethod::HgDagger => Some((Method::HgDaggerAuthors, false)),
-            MazeMethod::Hvil | MazeMethod::BcLstm => None,
+            MazeMethod::Hvil | MazeMethod::BcLstm | MazeMethod::HgDaggerQ => None,
         }
     }
 }
@@ -123,6 +128,9 @@ pub struct MazeArgs {
     /// Runs at once (one core each).
     #[arg(long, default_value_t = 2)]
     pub jobs: usize,
+    /// hg-DAgger/Q's settings as JSON (`learn::hgq::HgqConfig`; the defaults where absent).
+    #[arg(long, value_parser = parse_json)]
+    pub hgq: Option<serde_json::Value>,
     /// Where `maze.csv` and `maze.svg` go.
     #[arg(long, default_value = "results")]
     pub out: PathBuf,
@@ -215,6 +223,9 @@ pub fn run(args: MazeArgs) -> Result<()> {
     println!("\nall runs in {:.0} s\n", started.elapsed().as_secs_f64());
     print_table(&rows, &args.methods, &args.schedule);
     plot(&args.out.join("maze.svg"), &rows, &args.methods)?;
+    if args.methods.contains(&MazeMethod::HgDaggerQ) {
+        super::hgq::figure(&args.out)?;
+    }
     println!("\nwrote {} and maze.svg", csv.display());
     Ok(())
 }
@@ -253,6 +264,23 @@ fn run_one(
     report: &mut dyn FnMut(Row) -> Result<()>,
 ) -> Result<()> {
     let started = Instant::now();
+    if method == MazeMethod::HgDaggerQ {
+        return super::hgq::run_maze_method(args, seed, first_map(seed), &mut |p| {
+            report(Row {
+                method,
+                seed,
+                episodes: p.episodes,
+                labels: LabelCount {
+                    high_level: p.high_level_labels,
+                    low_level: 0,
+                },
+                passed: 0,
+                success: p.success,
+                accuracy: p.high_level_accuracy,
+                seconds: p.seconds,
+            })
+        });
+    }
     let env = crate::envs::get("maze").context("no maze in the registry")?;
     let teaching = |h: Hierarchy| {
         maze::Teaching::new(maze::TRAIN_SEED)

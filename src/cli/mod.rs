@@ -5,6 +5,7 @@ mod driver;
 mod experiment;
 mod experiment_maze;
 mod gen;
+mod hgq;
 mod interactive;
 mod remote;
 mod serve;
