@@ -120,6 +120,8 @@ pub struct Run<'a> {
     /// paths on the first `schedule[0]` training maps (their low-level actions are not used),
     /// as every other method of the experiment starts from those demonstrations.
     pub warm_start: bool,
+    /// [`HgDaggerQ::teacher_chooses`]: the teacher picks the training episodes' subgoals.
+    pub teacher_subgoals: bool,
 }
 
 /// hg-DAgger/Q on one seed, reporting at each schedule point (cumulative training episodes).
@@ -127,6 +129,7 @@ pub fn run_one(run: &Run, seed: u64, report: &mut dyn FnMut(Point) -> Result<()>
     let started = Instant::now();
     let schema: Schema = maze::schema();
     let mut learner = HgDaggerQ::new(run.config.clone(), &schema, maze::OPTIONS.len(), seed)?;
+    learner.teacher_chooses = run.teacher_subgoals;
     let rng = &mut rand::rngs::StdRng::seed_from_u64(seed ^ 0x4847_5144);
     let (mut labels, mut samples, mut done) = (0u64, 0u64, 0usize);
     let test: Vec<(Arc<Map>, Arc<Plan>)> = (0..run.test as u64)
@@ -204,7 +207,7 @@ pub const TRAP_PENALTY: f32 = 1.0;
 
 /// `hilt experiment maze`'s hg-DAgger/Q on `seed` from training map `first_map`: its
 /// schedule, its held-out maps, `--hgq` (an [`HgqConfig`] plus `trap_penalty` and
-/// `warm_start`, true by default); every point
+/// `warm_start`, true by default, and `teacher_subgoals`, false); every point
 /// is reported and rewrites `hgq.csv`.
 pub fn run_maze_method(
     args: &super::experiment_maze::MazeArgs,
@@ -221,6 +224,15 @@ pub fn run_maze_method(
         Some(v) => v.as_bool().context("--hgq: warm_start must be a boolean")?,
         None => true,
     };
+    let teacher_subgoals = match json
+        .as_object_mut()
+        .and_then(|o| o.remove("teacher_subgoals"))
+    {
+        Some(v) => v
+            .as_bool()
+            .context("--hgq: teacher_subgoals must be a boolean")?,
+        None => false,
+    };
     let config: HgqConfig = crate::learn::algorithm::parse_model(Some(&json))
         .map_err(|e| anyhow::anyhow!("--hgq{}: {}", e.pointer, e.message))?;
     config
@@ -233,6 +245,7 @@ pub fn run_maze_method(
         config,
         trap_penalty,
         warm_start,
+        teacher_subgoals,
     };
     run_one(&run, seed, &mut |p| {
         report(&p)?;

@@ -183,6 +183,9 @@ pub struct HgDaggerQ {
     pub meta: MetaController,
     pub options: Vec<OptionLearner>,
     pub episodes: u64,
+    /// A diagnostic of the low level alone: training episodes follow the teacher's subgoals
+    /// instead of the meta-controller's (so every segment agrees and enters its buffer).
+    pub teacher_chooses: bool,
 }
 
 impl HgDaggerQ {
@@ -198,6 +201,7 @@ impl HgDaggerQ {
             meta,
             options,
             episodes: 0,
+            teacher_chooses: false,
         })
     }
 
@@ -249,8 +253,12 @@ impl HgDaggerQ {
         let mut report = EpisodeReport::default();
         while !env.over() {
             let obs: Arc<[f32]> = Arc::from(env.observation());
-            let chosen = self.meta.choose(&obs)?;
             let teacher = env.teacher_subgoal();
+            let chosen = if self.teacher_chooses {
+                teacher
+            } else {
+                self.meta.choose(&obs)?
+            };
             let (transitions, reached) = self.run_option(env, chosen, true, rng)?;
             report.samples += transitions.len() as u64;
             sigma.push(Segment {
