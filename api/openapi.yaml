@@ -640,6 +640,10 @@ paths:
               additionalProperties: false
               properties:
                 task: {type: array, items: {type: number}}
+                sample:
+                  type: boolean
+                  default: false
+                  description: "Continuous actions: draw each step's value from the policy's (squashed) Gaussian instead of answering its mean (the default, deterministic)."
       responses:
         "405": {$ref: "#/components/responses/Problem"}
         "413": {$ref: "#/components/responses/Problem"}
@@ -737,6 +741,7 @@ paths:
                   exact_match: {type: number}
                   per_step_accuracy: {type: number}
                   structure_recovery: {type: [number, "null"]}
+                  value_mse: {type: number, description: "Continuous actions: the mean squared error of the policy's values, per component, at the steps where it took the trace's continuous action (absent when none was reached). Such a step matches only when every component is within 0.1 of the trace's value, as a fraction of the half-width of its bounds (absolute for an unbounded component)."}
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "415": {$ref: "#/components/responses/Problem"}
@@ -996,6 +1001,10 @@ paths:
               additionalProperties: false
               properties:
                 task: {type: array, items: {type: number}}
+                sample:
+                  type: boolean
+                  default: false
+                  description: "Continuous actions: draw each step's value from the policy's (squashed) Gaussian instead of answering its mean (the default, deterministic)."
       responses:
         "405": {$ref: "#/components/responses/Problem"}
         "413": {$ref: "#/components/responses/Problem"}
@@ -1093,6 +1102,7 @@ paths:
                   exact_match: {type: number}
                   per_step_accuracy: {type: number}
                   structure_recovery: {type: [number, "null"]}
+                  value_mse: {type: number, description: "Continuous actions: the mean squared error of the policy's values, per component, at the steps where it took the trace's continuous action (absent when none was reached). Such a step matches only when every component is within 0.1 of the trace's value, as a fraction of the half-width of its bounds (absolute for an unbounded component)."}
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "415": {$ref: "#/components/responses/Problem"}
@@ -1566,6 +1576,24 @@ components:
                       argument conditioned on the call), `bc-mlp` and `bc-lstm` from an
                       argument head on their last hidden layer (conditioned on the action).
                       A rollout's step answers it in `arg`.
+                  continuous:
+                    type: object
+                    required: [dim]
+                    additionalProperties: false
+                    description: |
+                      A continuous action: every step taking it gives its `value`, `dim`
+                      finite numbers within `[low[k], high[k]]` (both bounds given, or neither
+                      for unbounded values). Not together with `arg_choices`. Every algorithm
+                      learns it from a diagonal Gaussian, tanh-squashed into the bounds, whose
+                      log-likelihood joins the action's: `hvil` from a value head of each
+                      procedure calling the action, `bc-mlp` and `bc-lstm` from one on their
+                      last hidden layer. A rollout's step answers it in `value` (the mean,
+                      unless the session was created with `sample`).
+                    properties:
+                      dim: {type: integer, minimum: 1, maximum: 256}
+                      low: {type: array, items: {type: number}}
+                      high: {type: array, items: {type: number}}
+                    example: {dim: 2, low: [-1, -1], high: [1, 1]}
         task_dim: {type: integer, minimum: 0, default: 0}
     Dataset:
       allOf:
@@ -1619,6 +1647,7 @@ components:
               observation: {type: array, items: {type: number}}
               action: {type: [string, "null"]}
               arg: {type: integer, minimum: 0, description: "The action's argument, in `0..arg_choices`: required for an action that takes one, refused for one that does not."}
+              value: {type: array, items: {type: number}, description: "The continuous action's value: exactly its `dim` finite numbers, each within its bounds; required for a continuous action, refused for any other step (422 at `/traces/N/steps/T/value[/K]`)."}
         annotation:
           type: array
           description: |
@@ -1924,5 +1953,6 @@ components:
       properties:
         action: {type: [string, "null"], description: "The action's name; null for termination."}
         arg: {type: integer, description: "The action's argument, for an action that takes one (absent otherwise)."}
+        value: {type: array, items: {type: number}, description: "The continuous action's value, within its bounds (absent for other actions): the Gaussian's squashed mean, or a draw from it in a session created with `sample`."}
         done: {type: boolean}
         stack: {type: array, items: {type: string}, description: "Procedure names, root first."}

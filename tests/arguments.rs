@@ -47,6 +47,7 @@ fn go_demo(ks: &[u32]) -> Trace {
             observation: obs.clone(),
             action: Some(a.into()),
             arg: None,
+            value: None,
         };
         steps.extend([step(&cue, "wait"), step(&blank, act), step(&blank, act)]);
         let mut first = if i == 0 { vec![] } else { vec![json!(null)] };
@@ -57,6 +58,7 @@ fn go_demo(ks: &[u32]) -> Trace {
         observation: blank,
         action: None,
         arg: None,
+        value: None,
     });
     annotation.push(json!([null, null]));
     let spec = TraceSpec {

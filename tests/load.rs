@@ -70,7 +70,16 @@ async fn session_loop(
         let trace = &episodes[e % episodes.len()];
         e += 1;
         let task = trace.task().to_vec();
-        let id = match client.open_session(policy, &CreateSession { task }).await {
+        let id = match client
+            .open_session(
+                policy,
+                &CreateSession {
+                    task,
+                    ..Default::default()
+                },
+            )
+            .await
+        {
             Ok(session) => session.id,
             Err(err) => {
                 tally.errors.push(format!("create: {err:#}"));
@@ -274,7 +283,10 @@ async fn sessions_step_without_errors_beside_uploads_and_training_and_memory_sta
         let (status, v) = post(
             &h.api,
             &format!("/v1/policies/{policy}/sessions"),
-            &CreateSession { task: vec![2.0] },
+            &CreateSession {
+                task: vec![2.0],
+                ..Default::default()
+            },
         )
         .await
         .unwrap();

@@ -215,7 +215,13 @@ async fn bench(args: &BenchServeArgs, dir: PathBuf) -> Result<()> {
     // Load it once before measuring, in a session of its own.
     let task = env.episodes(u64::MAX).next().context("no episode")?.task();
     client
-        .open_session(policy_id, &CreateSession { task })
+        .open_session(
+            policy_id,
+            &CreateSession {
+                task,
+                ..Default::default()
+            },
+        )
         .await
         .with_context(|| format!("policy {policy_id}"))?;
 
@@ -388,7 +394,15 @@ async fn measure_steps(
                         break;
                     };
                     let task = episode.task();
-                    let Ok(session) = client.open_session(policy, &CreateSession { task }).await
+                    let Ok(session) = client
+                        .open_session(
+                            policy,
+                            &CreateSession {
+                                task,
+                                ..Default::default()
+                            },
+                        )
+                        .await
                     else {
                         errors += 1;
                         continue;

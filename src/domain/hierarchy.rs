@@ -1,7 +1,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::schema::check_name;
-use super::{ActionId, FieldError, Schema};
+use super::{ActionId, ContinuousSpec, FieldError, Schema};
 
 /// Index of a procedure in a [`Hierarchy`].
 pub type ProcId = usize;
@@ -83,6 +83,8 @@ pub struct Hierarchy {
     action_args: Vec<u32>,
     /// Name of every action (from the schema).
     action_names: Vec<String>,
+    /// The value of every continuous action (from the schema; `None`: not continuous).
+    action_values: Vec<Option<ContinuousSpec>>,
 }
 
 impl Hierarchy {
@@ -276,6 +278,7 @@ impl Hierarchy {
             root,
             action_args: (0..na).map(|a| schema.arg_choices(a)).collect(),
             action_names: (0..na).map(|a| schema.action_name(a).to_string()).collect(),
+            action_values: (0..na).map(|a| schema.continuous(a).cloned()).collect(),
         })
     }
 
@@ -321,6 +324,17 @@ impl Hierarchy {
     pub fn action_name(&self, a: ActionId) -> &str {
         &self.action_names[a]
     }
+    /// The value of action `a` when it is continuous.
+    pub fn action_value(&self, a: ActionId) -> Option<&ContinuousSpec> {
+        self.action_values[a].as_ref()
+    }
+    /// The value a callee takes when it is a continuous action.
+    pub fn callee_value(&self, c: Callee) -> Option<&ContinuousSpec> {
+        match c {
+            Callee::Action(a) => self.action_value(a),
+            Callee::Proc(_) => None,
+        }
+    }
     /// The name of a callee: a procedure's or an action's.
     pub fn callee_name(&self, c: Callee) -> &str {
         match c {
@@ -343,10 +357,7 @@ mod tests {
     use crate::domain::ActionSpec;
 
     fn schema() -> Schema {
-        let a = |n: &str| ActionSpec {
-            name: n.into(),
-            arg_choices: 0,
-        };
+        let a = ActionSpec::named;
         Schema::new(1, vec![a("l"), a("r")], 0).unwrap()
     }
 

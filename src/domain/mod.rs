@@ -8,7 +8,9 @@ mod schema;
 mod trace;
 
 pub use hierarchy::{Callee, Hierarchy, HierarchySpec, ProcId, Procedure, ProcedureSpec};
-pub use schema::{ActionId, ActionSpec, ObservationShape, Schema, SchemaSpec};
+pub use schema::{
+    ActionId, ActionSpec, ContinuousSpec, ObservationShape, Schema, SchemaSpec, MAX_VALUE_DIM,
+};
 pub use trace::{Annotation, Decision, DecisionSpec, StepSpec, Trace, TraceSpec, MAX_TRACE_STEPS};
 
 /// A validation failure that names the field it is about.

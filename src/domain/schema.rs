@@ -6,12 +6,101 @@ use super::FieldError;
 pub type ActionId = usize;
 
 /// An elementary action: a name and, optionally, a categorical argument with `arg_choices`
-/// values (`0` means the action takes no argument).
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+/// values (`0` means the action takes no argument) or a continuous value (a real vector, see
+/// [`ContinuousSpec`]); not both.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ActionSpec {
     pub name: String,
     #[serde(default, skip_serializing_if = "is_zero")]
     pub arg_choices: u32,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub continuous: Option<ContinuousSpec>,
+}
+
+impl ActionSpec {
+    /// An action without argument or value.
+    pub fn named(name: impl Into<String>) -> ActionSpec {
+        ActionSpec {
+            name: name.into(),
+            arg_choices: 0,
+            continuous: None,
+        }
+    }
+}
+
+/// The value of a continuous action: `dim` reals, each within `[low[k], high[k]]` when the
+/// bounds are given (both or neither; absent: unbounded).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ContinuousSpec {
+    pub dim: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub low: Option<Vec<f32>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub high: Option<Vec<f32>>,
+}
+
+impl ContinuousSpec {
+    /// `(low, high)` of component `k`, `None` when unbounded.
+    pub fn bounds(&self, k: usize) -> Option<(f32, f32)> {
+        match (&self.low, &self.high) {
+            (Some(l), Some(h)) => Some((l[k], h[k])),
+            _ => None,
+        }
+    }
+
+    /// Checks the spec (pointers relative to the spec object).
+    fn check(&self) -> Result<(), FieldError> {
+        if self.dim == 0 || self.dim > MAX_VALUE_DIM {
+            return Err(FieldError::new(
+                "/dim",
+                format!("must be between 1 and {MAX_VALUE_DIM}"),
+            ));
+        }
+        match (&self.low, &self.high) {
+            (None, None) => return Ok(()),
+            (Some(_), None) => {
+                return Err(FieldError::new(
+                    "/high",
+                    "low and high come together (give both, or neither for unbounded values)",
+                ))
+            }
+            (None, Some(_)) => {
+                return Err(FieldError::new(
+                    "/low",
+                    "low and high come together (give both, or neither for unbounded values)",
+                ))
+            }
+            (Some(_), Some(_)) => {}
+        }
+        for (name, v) in [("low", &self.low), ("high", &self.high)] {
+            let v = v.as_deref().unwrap_or_default();
+            if v.len() != self.dim {
+                return Err(FieldError::new(
+                    format!("/{name}"),
+                    format!("has {} values, dim is {}", v.len(), self.dim),
+                ));
+            }
+            if let Some(k) = v.iter().position(|x| !x.is_finite()) {
+                return Err(FieldError::new(
+                    format!("/{name}/{k}"),
+                    "must be a finite number within the range of a 32-bit float \
+                     (leave low and high out for unbounded values)",
+                ));
+            }
+        }
+        for k in 0..self.dim {
+            let (l, h) = self.bounds(k).expect("both bounds are given");
+            if l >= h {
+                return Err(FieldError::new(
+                    format!("/high/{k}"),
+                    format!("must be greater than low ({l}), it is {h}"),
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 fn is_zero(v: &u32) -> bool {
@@ -66,6 +155,8 @@ pub const MAX_ACTIONS: usize = 1_024;
 pub const MAX_TASK_DIM: usize = 4_096;
 pub const MAX_ARG_CHOICES: u32 = 1_024;
 pub const MAX_NAME_LEN: usize = 64;
+/// The most components a continuous action's value has.
+pub const MAX_VALUE_DIM: usize = 256;
 
 /// A name usable for an action or a procedure: non-empty, short, `[A-Za-z0-9_.-]`.
 pub(crate) fn check_name(name: &str, pointer: &str) -> Result<(), FieldError> {
@@ -118,6 +209,17 @@ impl Schema {
                     format!("/actions/{i}/arg_choices"),
                     format!("must be at most {MAX_ARG_CHOICES}"),
                 ));
+            }
+            if let Some(c) = &a.continuous {
+                if a.arg_choices > 0 {
+                    return Err(FieldError::new(
+                        format!("/actions/{i}/continuous"),
+                        "an action takes a categorical argument (arg_choices) or a continuous \
+                         value, not both",
+                    ));
+                }
+                c.check()
+                    .map_err(|e| e.under(&format!("/actions/{i}/continuous")))?;
             }
             if actions[..i].iter().any(|b| b.name == a.name) {
                 return Err(FieldError::new(
@@ -180,6 +282,18 @@ impl Schema {
     pub fn arg_choices(&self, a: ActionId) -> u32 {
         self.actions[a].arg_choices
     }
+    /// The value of action `a` when it is continuous.
+    pub fn continuous(&self, a: ActionId) -> Option<&ContinuousSpec> {
+        self.actions[a].continuous.as_ref()
+    }
+    /// Components of action `a`'s value (0: not continuous).
+    pub fn value_dim(&self, a: ActionId) -> usize {
+        self.continuous(a).map_or(0, |c| c.dim)
+    }
+    /// Whether some action is continuous.
+    pub fn has_continuous(&self) -> bool {
+        self.actions.iter().any(|a| a.continuous.is_some())
+    }
 }
 
 /// Each entry at least 1, the product within [`MAX_OBSERVATION_DIM`].
@@ -233,10 +347,7 @@ impl TryFrom<SchemaSpec> for Schema {
             .actions
             .into_iter()
             .map(|a| match a {
-                ActionInput::Name(name) => ActionSpec {
-                    name,
-                    arg_choices: 0,
-                },
+                ActionInput::Name(name) => ActionSpec::named(name),
                 ActionInput::Full(spec) => spec,
             })
             .collect();
@@ -257,7 +368,7 @@ impl From<Schema> for SchemaSpec {
                 .actions
                 .into_iter()
                 .map(|a| {
-                    if a.arg_choices == 0 {
+                    if a.arg_choices == 0 && a.continuous.is_none() {
                         ActionInput::Name(a.name)
                     } else {
                         ActionInput::Full(a)
@@ -288,35 +399,14 @@ mod tests {
 
     #[test]
     fn schema_rejects_duplicate_actions_naming_the_second() {
-        let e = Schema::new(
-            2,
-            vec![
-                ActionSpec {
-                    name: "x".into(),
-                    arg_choices: 0,
-                },
-                ActionSpec {
-                    name: "x".into(),
-                    arg_choices: 0,
-                },
-            ],
-            0,
-        )
-        .unwrap_err();
+        let e =
+            Schema::new(2, vec![ActionSpec::named("x"), ActionSpec::named("x")], 0).unwrap_err();
         assert_eq!(e.pointer, "/actions/1");
     }
 
     #[test]
     fn schema_rejects_zero_observation_dim() {
-        let e = Schema::new(
-            0,
-            vec![ActionSpec {
-                name: "x".into(),
-                arg_choices: 0,
-            }],
-            0,
-        )
-        .unwrap_err();
+        let e = Schema::new(0, vec![ActionSpec::named("x")], 0).unwrap_err();
         assert_eq!(e.pointer, "/observation_dim");
     }
 
@@ -345,15 +435,7 @@ mod tests {
 
     #[test]
     fn a_schema_without_a_shape_serialises_as_before() {
-        let s = Schema::new(
-            2,
-            vec![ActionSpec {
-                name: "a".into(),
-                arg_choices: 0,
-            }],
-            1,
-        )
-        .unwrap();
+        let s = Schema::new(2, vec![ActionSpec::named("a")], 1).unwrap();
         assert_eq!(
             serde_json::to_string(&s).unwrap(),
             r#"{"observation_dim":2,"actions":["a"],"task_dim":1}"#
@@ -388,5 +470,63 @@ mod tests {
             "/observation_shape"
         );
         assert_eq!(at(serde_json::json!({"actions": a})), "/observation_dim");
+    }
+
+    #[test]
+    fn a_continuous_action_parses_and_round_trips() {
+        let v = serde_json::json!({"observation_dim": 2, "actions": [
+            "stop", {"name": "move", "continuous": {"dim": 2, "low": [-1.0, -1.0], "high": [1.0, 0.5]}},
+            {"name": "push", "continuous": {"dim": 1}}]});
+        let s = parse(v.clone()).unwrap();
+        assert_eq!(s.value_dim(0), 0);
+        assert_eq!(s.value_dim(1), 2);
+        assert_eq!(s.continuous(1).unwrap().bounds(1), Some((-1.0, 0.5)));
+        assert_eq!(s.continuous(2).unwrap().bounds(0), None);
+        assert!(s.has_continuous());
+        let back = serde_json::to_value(&s).unwrap();
+        assert_eq!(back["actions"], v["actions"]);
+    }
+
+    #[test]
+    fn a_bad_continuous_action_is_refused_with_a_pointer() {
+        let at = |c: serde_json::Value| {
+            let v = serde_json::json!({"observation_dim": 2, "actions": ["stop", c]});
+            parse(v).unwrap_err().pointer
+        };
+        let cont = |c: serde_json::Value| serde_json::json!({"name": "move", "continuous": c});
+        assert_eq!(
+            at(cont(serde_json::json!({"dim": 0}))),
+            "/actions/1/continuous/dim"
+        );
+        assert_eq!(
+            at(cont(serde_json::json!({"dim": 257}))),
+            "/actions/1/continuous/dim"
+        );
+        assert_eq!(
+            at(cont(serde_json::json!({"dim": 2, "low": [0, 0]}))),
+            "/actions/1/continuous/high"
+        );
+        assert_eq!(
+            at(cont(
+                serde_json::json!({"dim": 2, "low": [0], "high": [1, 1]})
+            )),
+            "/actions/1/continuous/low"
+        );
+        assert_eq!(
+            at(cont(
+                serde_json::json!({"dim": 2, "low": [0, 1e39], "high": [1, 1]})
+            )),
+            "/actions/1/continuous/low/1"
+        );
+        assert_eq!(
+            at(cont(
+                serde_json::json!({"dim": 2, "low": [0, 1], "high": [1, 1]})
+            )),
+            "/actions/1/continuous/high/1"
+        );
+        assert_eq!(
+            at(serde_json::json!({"name": "move", "arg_choices": 3, "continuous": {"dim": 1}})),
+            "/actions/1/continuous"
+        );
     }
 }

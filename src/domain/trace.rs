@@ -14,6 +14,10 @@ pub struct StepSpec {
     /// The action's categorical argument, for actions that take one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub arg: Option<u32>,
+    /// The action's value, for continuous actions: exactly its `dim` values, within its
+    /// bounds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub value: Option<Vec<f32>>,
 }
 
 /// One call-stack decision of an annotation as written in JSON: `null` (the top procedure
@@ -87,6 +91,8 @@ pub struct Trace {
     actions: Vec<ActionId>,
     /// Argument of each action (`None` for actions that take none).
     action_args: Vec<Option<u32>>,
+    /// Value of each action (`None` for actions that are not continuous).
+    action_values: Vec<Option<Vec<f32>>>,
     annotation: Option<Annotation>,
 }
 
@@ -132,6 +138,7 @@ impl Trace {
         let mut observations = Vec::with_capacity(n * obs_dim);
         let mut actions = Vec::with_capacity(n - 1);
         let mut action_args = Vec::with_capacity(n - 1);
+        let mut action_values = Vec::with_capacity(n - 1);
         for (t, step) in spec.steps.iter().enumerate() {
             if step.observation.len() != obs_dim {
                 return Err(FieldError::new(
@@ -158,6 +165,12 @@ impl Trace {
                         return Err(FieldError::new(
                             format!("/steps/{t}/arg"),
                             "the termination step takes no argument",
+                        ));
+                    }
+                    if step.value.is_some() {
+                        return Err(FieldError::new(
+                            format!("/steps/{t}/value"),
+                            "the termination step takes no value",
                         ));
                     }
                 }
@@ -203,8 +216,10 @@ impl Trace {
                         }
                         (Some(_), _) => {}
                     }
+                    check_value(schema, a, step.value.as_deref(), t)?;
                     actions.push(a);
                     action_args.push(step.arg);
+                    action_values.push(step.value.clone());
                 }
             }
         }
@@ -218,6 +233,7 @@ impl Trace {
             observation_dim: obs_dim,
             actions,
             action_args,
+            action_values,
             annotation,
         })
     }
@@ -229,6 +245,7 @@ impl Trace {
                 observation: self.observation(t).to_vec(),
                 action: self.action(t).map(|a| schema.action_name(a).to_string()),
                 arg: self.action_arg(t),
+                value: self.action_value(t).map(<[f32]>::to_vec),
             })
             .collect();
         let annotation = self.annotation.as_ref().map(Annotation::to_spec);
@@ -274,6 +291,14 @@ impl Trace {
     pub fn action_args(&self) -> &[Option<u32>] {
         &self.action_args
     }
+    /// The value of step `t`'s action when it is continuous.
+    pub fn action_value(&self, t: usize) -> Option<&[f32]> {
+        self.action_values.get(t).and_then(|v| v.as_deref())
+    }
+    /// Whether some step takes a continuous action.
+    pub fn has_values(&self) -> bool {
+        self.action_values.iter().any(Option::is_some)
+    }
     pub fn annotation(&self) -> Option<&Annotation> {
         self.annotation.as_ref()
     }
@@ -282,6 +307,52 @@ impl Trace {
         Trace {
             annotation: None,
             ..self.clone()
+        }
+    }
+}
+
+/// A step's `value`: present exactly when its action is continuous, `dim` finite values within
+/// the action's bounds.
+fn check_value(
+    schema: &Schema,
+    a: ActionId,
+    value: Option<&[f32]>,
+    t: usize,
+) -> Result<(), FieldError> {
+    let pointer = format!("/steps/{t}/value");
+    let name = schema.action_name(a);
+    match (schema.continuous(a), value) {
+        (None, None) => Ok(()),
+        (None, Some(_)) => Err(FieldError::new(
+            pointer,
+            format!("action {name:?} is not continuous: it takes no value"),
+        )),
+        (Some(c), None) => Err(FieldError::new(
+            pointer,
+            format!(
+                "action {name:?} is continuous: the step needs its value ({} numbers)",
+                c.dim
+            ),
+        )),
+        (Some(c), Some(v)) => {
+            if v.len() != c.dim {
+                return Err(FieldError::new(
+                    pointer,
+                    format!("has {} values, action {name:?} has dim {}", v.len(), c.dim),
+                ));
+            }
+            check_finite(v, || pointer.clone())?;
+            for (k, &x) in v.iter().enumerate() {
+                if let Some((lo, hi)) = c.bounds(k) {
+                    if !(lo..=hi).contains(&x) {
+                        return Err(FieldError::new(
+                            format!("{pointer}/{k}"),
+                            format!("{x} is outside action {name:?}'s bounds [{lo}, {hi}]"),
+                        ));
+                    }
+                }
+            }
+            Ok(())
         }
     }
 }
@@ -355,13 +426,18 @@ mod tests {
         Schema::new(
             2,
             vec![
+                ActionSpec::named("left"),
                 ActionSpec {
-                    name: "left".into(),
-                    arg_choices: 0,
+                    arg_choices: 3,
+                    ..ActionSpec::named("put")
                 },
                 ActionSpec {
-                    name: "put".into(),
-                    arg_choices: 3,
+                    continuous: Some(crate::domain::ContinuousSpec {
+                        dim: 2,
+                        low: Some(vec![-1.0, -1.0]),
+                        high: Some(vec![1.0, 1.0]),
+                    }),
+                    ..ActionSpec::named("move")
                 },
             ],
             1,
@@ -454,5 +530,35 @@ mod tests {
         )
         .unwrap_err();
         assert_eq!(e.pointer, "/task");
+    }
+
+    #[test]
+    fn a_continuous_step_carries_its_value_within_bounds() {
+        let ok = r#"{"task":[1],"steps":[{"observation":[0,0],"action":"move","value":[0.5,-1]},
+            {"observation":[0,0],"action":"left"},{"observation":[0,0],"action":null}],
+            "annotation":[["go","move"],["left"],[null,null]]}"#;
+        let t = parse(ok).unwrap();
+        assert_eq!(t.action_value(0), Some(&[0.5f32, -1.0][..]));
+        assert_eq!(t.action_value(1), None);
+        assert!(t.has_values());
+        assert_eq!(Trace::parse(t.to_spec(&schema()), &schema()).unwrap(), t);
+        let at = |steps: &str| {
+            let json = format!(
+                r#"{{"task":[1],"steps":[{steps},{{"observation":[0,0],"action":null}}]}}"#
+            );
+            parse(&json).unwrap_err().pointer
+        };
+        let step = |rest: &str| format!(r#"{{"observation":[0,0],"action":{rest}}}"#);
+        assert_eq!(at(&step(r#""move""#)), "/steps/0/value");
+        assert_eq!(at(&step(r#""move","value":[0]"#)), "/steps/0/value");
+        assert_eq!(at(&step(r#""move","value":[0,1.5]"#)), "/steps/0/value/1");
+        assert_eq!(at(&step(r#""move","value":[1e39,0]"#)), "/steps/0/value/0");
+        assert_eq!(at(&step(r#""left","value":[0,0]"#)), "/steps/0/value");
+        let e = parse(
+            r#"{"task":[1],"steps":[{"observation":[0,0],"action":"left"},
+            {"observation":[0,0],"action":null,"value":[0,0]}]}"#,
+        )
+        .unwrap_err();
+        assert_eq!(e.pointer, "/steps/1/value");
     }
 }

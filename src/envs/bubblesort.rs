@@ -19,13 +19,7 @@ pub const MAX_LEN: usize = 9;
 pub fn schema() -> Schema {
     Schema::new(
         OBSERVATION_DIM,
-        ACTIONS
-            .iter()
-            .map(|a| ActionSpec {
-                name: a.to_string(),
-                arg_choices: 0,
-            })
-            .collect(),
+        ACTIONS.iter().map(|a| ActionSpec::named(*a)).collect(),
         1,
     )
     .expect("the BubbleSort schema is valid")
@@ -484,6 +478,7 @@ pub(crate) mod tests {
                 observation,
                 action: outcome.action(),
                 decisions,
+                value: None,
             });
             match outcome {
                 StepOutcome::Act { action, .. } => env.act(action),

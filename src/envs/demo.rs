@@ -67,6 +67,7 @@ pub fn record<E: Episode>(
                 observation,
                 action: None,
                 arg: None,
+                value: None,
             });
             break;
         }
@@ -86,6 +87,7 @@ pub fn record<E: Episode>(
                     observation,
                     action: Some(schema.action_name(action).to_string()),
                     arg: None,
+                    value: None,
                 });
                 let executed = if noise > 0.0 && rng.random_bool(noise.min(1.0)) {
                     rng.random_range(0..schema.actions().len())
@@ -99,6 +101,7 @@ pub fn record<E: Episode>(
                     observation,
                     action: None,
                     arg: None,
+                    value: None,
                 });
                 break;
             }

@@ -495,13 +495,7 @@ pub fn option_done(option: usize, from: Pos, at: Pos) -> bool {
 pub fn schema() -> Schema {
     Schema::new(
         OBSERVATION_DIM,
-        ACTIONS
-            .iter()
-            .map(|a| ActionSpec {
-                name: a.to_string(),
-                arg_choices: 0,
-            })
-            .collect(),
+        ACTIONS.iter().map(|a| ActionSpec::named(*a)).collect(),
         0,
     )
     .and_then(|s| s.with_observation_shape([3, SIZE, SIZE]))
@@ -1028,6 +1022,7 @@ mod tests {
                 observation,
                 action: outcome.action(),
                 decisions,
+                value: None,
             });
             match outcome {
                 StepOutcome::Act { action, .. } => env.act(action),
@@ -1206,6 +1201,7 @@ mod tests {
                     observation: Vec::new(),
                     action: Some(a),
                     decisions: Vec::new(),
+                    value: None,
                 })
                 .collect(),
             terminated: false,

@@ -43,7 +43,7 @@ pub(super) async fn open_on(
     let loaded = state.policies.get(&state.db, policy_id).await?;
     let id = state
         .sessions
-        .open(&state.db, loaded, owner, &body.task)
+        .open(&state.db, loaded, owner, &body.task, body.sample)
         .await?;
     Ok((
         StatusCode::CREATED,

@@ -124,12 +124,14 @@ pub trait ServedModel: Send + Sync {
     /// Checks that a state handed back by a client fits this model.
     fn check_state(&self, state: &RolloutState) -> anyhow::Result<()>;
     /// Feeds one observation and returns the greedy action; appends the call-stack decisions
-    /// the step took to `record` when given (none for flat models).
+    /// the step took to `record` when given (none for flat models). A continuous action's
+    /// value is its Gaussian's (squashed) mean, or, with `noise`, a draw from it.
     fn step(
         &self,
         state: &mut RolloutState,
         observation: &[f32],
         record: Option<&mut Vec<RecordedDecision>>,
+        noise: Option<&mut dyn rand::RngCore>,
     ) -> anyhow::Result<StepResult>;
     /// On annotated traces, for hierarchical models: the fraction of steps whose MAP
     /// posterior call stack equals the teacher's (`None`: not measured).

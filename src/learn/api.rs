@@ -246,6 +246,8 @@ pub struct StepResult {
     /// The action taken, `None` for termination.
     pub action: Option<ActionId>,
     pub arg: Option<u32>,
+    /// The value of a continuous action.
+    pub value: Option<Vec<f32>>,
     /// True once the policy has terminated.
     pub done: bool,
     /// The call stack after the step (procedure names, root first); empty for flat policies.
@@ -263,4 +265,11 @@ pub struct Evaluation {
     /// On annotated traces, hierarchical policies only: fraction of steps whose MAP posterior
     /// call stack equals the teacher's.
     pub structure_recovery: Option<f64>,
+    /// Continuous actions: the mean squared error of the policy's values (per component, at
+    /// the steps where it took the trace's continuous action, running on the trace's
+    /// observations); absent when no such step was reached. A step counts as matching (for
+    /// exact match and accuracy) only when each component is within
+    /// [`crate::learn::VALUE_TOLERANCE`] of the trace's value.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub value_mse: Option<f64>,
 }

@@ -214,6 +214,12 @@ pub fn parse_choice(
         .iter()
         .position(|&c| h.callee_name(c) == name)
         .ok_or_else(|| format!("procedure {:?} cannot call {name:?}", p.name))?;
+    if h.callee_value(p.callees[callee]).is_some() {
+        return Err(format!(
+            "{name:?} is a continuous action: a label carries no value, so labels cannot choose \
+             it (upload a demonstration of the step instead)"
+        ));
+    }
     Ok(Choice::Call { callee, arg })
 }
 
@@ -540,6 +546,7 @@ impl Rollout {
                 observation: s.observation.clone(),
                 action,
                 decisions,
+                value: None,
             });
         }
         Ok(Rollout {

@@ -22,6 +22,7 @@
 pub mod algorithm;
 mod api;
 pub mod baselines;
+pub mod continuous;
 pub mod conv;
 pub mod feedback;
 pub mod hvil;
@@ -39,4 +40,5 @@ pub(crate) use train::split as training_split;
 pub use train::{train, TrainRequest, TrainResult};
 pub use trained::{
     evaluate, score_trace, Divergence, Policy, PolicyArtifact, PolicyConfig, TraceScore,
+    VALUE_TOLERANCE,
 };

@@ -19,6 +19,9 @@ pub struct RolloutStep {
     pub action: Option<ActionId>,
     /// The call-stack decisions of the step, the action's last.
     pub decisions: Vec<RecordedDecision>,
+    /// The value of a continuous action.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub value: Option<Vec<f32>>,
 }
 
 /// A learner's finished (or cut-off) episode.

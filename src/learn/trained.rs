@@ -108,7 +108,7 @@ impl Policy {
     /// `/observation/{i}`; every other failure (the episode is over, a state of another kind
     /// of policy, the step limit) is a plain error.
     pub fn step(&self, state: &mut RolloutState, observation: &[f32]) -> Result<StepResult> {
-        self.step_inner(state, observation, None)
+        self.step_inner(state, observation, None, None)
     }
 
     /// As [`Policy::step`], and appends the call-stack decisions the step took to `record`
@@ -119,7 +119,19 @@ impl Policy {
         observation: &[f32],
         record: &mut Vec<RecordedDecision>,
     ) -> Result<StepResult> {
-        self.step_inner(state, observation, Some(record))
+        self.step_inner(state, observation, Some(record), None)
+    }
+
+    /// As [`Policy::step_recorded`]; with `noise`, a continuous action's value is drawn from
+    /// the policy's Gaussian instead of being its mean.
+    pub fn step_sampled(
+        &self,
+        state: &mut RolloutState,
+        observation: &[f32],
+        record: &mut Vec<RecordedDecision>,
+        noise: Option<&mut dyn rand::RngCore>,
+    ) -> Result<StepResult> {
+        self.step_inner(state, observation, Some(record), noise)
     }
 
     fn step_inner(
@@ -127,10 +139,11 @@ impl Policy {
         state: &mut RolloutState,
         observation: &[f32],
         record: Option<&mut Vec<RecordedDecision>>,
+        noise: Option<&mut dyn rand::RngCore>,
     ) -> Result<StepResult> {
         let want = self.config.schema.observation_dim();
         check_input(observation, want, "observation", "observation_dim")?;
-        self.model.step(state, observation, record)
+        self.model.step(state, observation, record, noise)
     }
 
     /// Runs the policy greedily on `env` for at most `horizon` steps, recording every
@@ -151,6 +164,7 @@ impl Policy {
                 observation,
                 action: r.action,
                 decisions,
+                value: r.value.clone(),
             });
             match r.action {
                 Some(a) => env.act(a, r.arg),
@@ -188,6 +202,9 @@ pub struct TraceScore {
     pub correct_steps: usize,
     /// The first step at which the policy left the trace, if it did.
     pub divergence: Option<Divergence>,
+    /// At each step where the policy took the trace's continuous action: the mean squared
+    /// error of its value.
+    pub value_errors: Vec<f64>,
 }
 
 /// Where a rollout first departed from a trace: what the teacher did, what the policy did,
@@ -208,13 +225,35 @@ pub fn score_trace(policy: &Policy, trace: &Trace) -> Result<TraceScore> {
     let mut state = policy.start(trace.task())?;
     let mut correct = 0;
     let mut divergence = None;
+    let mut value_errors = Vec::new();
     for t in 0..trace.len() {
         if is_done(&state) {
             break;
         }
         let before = stack_names(policy, &state);
         match policy.step(&mut state, trace.observation(t)) {
-            Ok(r) if r.action == trace.action(t) && r.arg == trace.action_arg(t) => correct += 1,
+            Ok(r) if r.action == trace.action(t) && r.arg == trace.action_arg(t) => {
+                match (r.action, r.value.as_deref(), trace.action_value(t)) {
+                    (Some(a), Some(got), Some(want)) => {
+                        let spec = policy.config.schema.continuous(a).expect("continuous");
+                        let (sq, ok) = value_error(spec, got, want);
+                        value_errors.push(sq);
+                        if !ok {
+                            divergence.get_or_insert(Divergence {
+                                step: t,
+                                expected: trace.action(t),
+                                got: r.action,
+                                stack: r.stack,
+                                error: None,
+                            });
+                            continue;
+                        }
+                    }
+                    (_, None, None) => {}
+                    _ => anyhow::bail!("the policy's value does not fit the trace's action"),
+                }
+                correct += 1
+            }
             Ok(r) => {
                 divergence.get_or_insert(Divergence {
                     step: t,
@@ -248,10 +287,32 @@ pub fn score_trace(policy: &Policy, trace: &Trace) -> Result<TraceScore> {
         });
     }
     Ok(TraceScore {
-        exact: correct == trace.len(),
+        exact: correct == trace.len() && divergence.is_none(),
         correct_steps: correct,
         divergence,
+        value_errors,
     })
+}
+
+/// How far a continuous action's value may be from the demonstrated one, per component, for
+/// the step to count as matching: this fraction of the half-width of the component's bounds,
+/// or this absolute difference for an unbounded component.
+pub const VALUE_TOLERANCE: f32 = 0.1;
+
+/// The mean squared error of `got` against `want` over the components, and whether every
+/// component is within [`VALUE_TOLERANCE`].
+fn value_error(spec: &crate::domain::ContinuousSpec, got: &[f32], want: &[f32]) -> (f64, bool) {
+    let mut sq = 0.0;
+    let mut ok = true;
+    for (k, (&g, &w)) in got.iter().zip(want).enumerate() {
+        let d = g - w;
+        sq += f64::from(d * d);
+        let tol = spec.bounds(k).map_or(VALUE_TOLERANCE, |(lo, hi)| {
+            VALUE_TOLERANCE * (hi - lo) / 2.0
+        });
+        ok &= d.abs() <= tol;
+    }
+    (sq / got.len().max(1) as f64, ok)
 }
 
 /// Exact match, per-step accuracy and (for hierarchical policies on annotated traces)
@@ -260,11 +321,13 @@ pub fn evaluate(policy: &Policy, traces: &[Trace]) -> Result<Evaluation> {
     let mut exact = 0;
     let mut correct = 0;
     let mut steps = 0;
+    let mut value_errors = Vec::new();
     for trace in traces {
         let s = score_trace(policy, trace)?;
         exact += usize::from(s.exact);
         correct += s.correct_steps;
         steps += trace.len();
+        value_errors.extend(s.value_errors);
     }
     let structure_recovery = policy.model.structure_recovery(traces)?;
     let n = traces.len().max(1) as f64;
@@ -273,6 +336,8 @@ pub fn evaluate(policy: &Policy, traces: &[Trace]) -> Result<Evaluation> {
         exact_match: exact as f64 / n,
         per_step_accuracy: correct as f64 / steps.max(1) as f64,
         structure_recovery,
+        value_mse: (!value_errors.is_empty())
+            .then(|| value_errors.iter().sum::<f64>() / value_errors.len() as f64),
     })
 }
 

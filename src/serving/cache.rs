@@ -34,18 +34,20 @@ impl Loaded {
             .map_err(|e| refused(e, "", "the policy cannot start a rollout"))
     }
 
-    /// One greedy step, as the API answers it, its call-stack decisions appended to `record`;
-    /// bad observation values are invalid at `<prefix>/observation…`.
+    /// One step, as the API answers it, its call-stack decisions appended to `record`;
+    /// bad observation values are invalid at `<prefix>/observation…`. Greedy, but for a
+    /// continuous action's value drawn with `noise` when given.
     pub fn step_recorded(
         &self,
         state: &mut RolloutState,
         obs: &[f32],
         prefix: &str,
         record: &mut Vec<RecordedDecision>,
+        noise: Option<&mut dyn rand::RngCore>,
     ) -> Result<(StepAnswer, StepResult)> {
         let r = self
             .policy
-            .step_recorded(state, obs, record)
+            .step_sampled(state, obs, record, noise)
             .map_err(|e| refused(e, prefix, "the rollout cannot go on"))?;
         Ok((self.answer(r.clone()), r))
     }
@@ -65,6 +67,7 @@ impl Loaded {
                 .action
                 .map(|a| self.config().schema.action_name(a).to_string()),
             arg: r.arg,
+            value: r.value,
             done: r.done,
             stack: r.stack,
         }

@@ -42,6 +42,8 @@ pub struct Session {
     pub truncated: bool,
     /// The finished trajectory is in the database.
     pub stored: bool,
+    /// Created with `sample`: continuous values are drawn from this generator.
+    pub noise: Option<rand::rngs::StdRng>,
 }
 
 impl Session {
@@ -60,6 +62,7 @@ impl Session {
             observation: observation.to_vec(),
             action: result.action,
             decisions,
+            value: result.value.clone(),
         });
         self.trajectory.terminated = result.done;
     }
@@ -122,6 +125,7 @@ impl Sessions {
         policy: Arc<Loaded>,
         owner: &str,
         task: &[f32],
+        sample: bool,
     ) -> Result<String> {
         let state = policy.start(task)?;
         if self.map.read().unwrap().len() >= self.capacity {
@@ -151,6 +155,8 @@ impl Sessions {
             },
             truncated: false,
             stored: false,
+            noise: sample
+                .then(|| <rand::rngs::StdRng as rand::SeedableRng>::from_rng(&mut rand::rng())),
         };
         let mut map = self.map.write().unwrap();
         if map.len() >= self.capacity {
@@ -205,16 +211,18 @@ impl Sessions {
         }
         let policy = s.policy.clone();
         let mut decisions = Vec::new();
-        let (answer, result) = match policy.step_recorded(&mut s.state, obs, prefix, &mut decisions)
-        {
-            Ok(r) => r,
-            Err(e @ Error::Conflict(_)) => {
-                s.done = true;
-                s.last_used = Instant::now();
-                return Err(e);
-            }
-            Err(e) => return Err(e),
-        };
+        let s = &mut *s;
+        let noise = s.noise.as_mut().map(|r| r as &mut dyn RngCore);
+        let (answer, result) =
+            match policy.step_recorded(&mut s.state, obs, prefix, &mut decisions, noise) {
+                Ok(r) => r,
+                Err(e @ Error::Conflict(_)) => {
+                    s.done = true;
+                    s.last_used = Instant::now();
+                    return Err(e);
+                }
+                Err(e) => return Err(e),
+            };
         s.record(obs, &result, decisions);
         s.steps += 1;
         s.done = answer.done;

@@ -3,6 +3,7 @@
 //! Packing is exact: f32 values are stored bit for bit, so a trace read back and written as
 //! JSON is the same text `Trace::to_spec` gives.
 
+use anyhow::Context;
 use sqlx::{Any, Executor, Row};
 
 use crate::domain::{Schema, StepSpec, Trace, TraceSpec};
@@ -18,6 +19,8 @@ pub struct PackedTrace {
     pub observations: Vec<u8>,
     pub actions: Vec<u8>,
     pub args: Option<Vec<u8>>,
+    /// The continuous steps' values, packed step after step (see migration 0008).
+    pub values: Option<Vec<u8>>,
     pub annotation: Option<String>,
 }
 
@@ -58,12 +61,21 @@ impl PackedTrace {
         let annotation = trace
             .annotation()
             .map(|a| serde_json::to_string(&a.to_spec()).expect("an annotation serialises"));
+        let values = trace.has_values().then(|| {
+            let all: Vec<f32> = (0..trace.len())
+                .filter_map(|t| trace.action_value(t))
+                .flatten()
+                .copied()
+                .collect();
+            pack_f32(&all)
+        });
         PackedTrace {
             steps: trace.len() as i64,
             task: pack_f32(trace.task()),
             observations: pack_f32(trace.observations()),
             actions,
             args,
+            values,
             annotation,
         }
     }
@@ -91,24 +103,42 @@ impl PackedTrace {
             }
             None => vec![None; steps - 1],
         };
+        let values = match &self.values {
+            Some(b) => unpack_f32(b)?,
+            None => Vec::new(),
+        };
+        let mut next_value = 0;
         let mut out = Vec::with_capacity(steps);
         for t in 0..steps {
-            let (action, arg) = if t + 1 < steps {
+            let (action, arg, value) = if t + 1 < steps {
                 let a = u16::from_le_bytes([self.actions[2 * t], self.actions[2 * t + 1]]) as usize;
                 anyhow::ensure!(
                     a < schema.num_actions(),
                     "stored action {a} is not in the schema"
                 );
-                (Some(schema.action_name(a).to_string()), args[t])
+                let value = match schema.value_dim(a) {
+                    0 => None,
+                    d => {
+                        let v = values.get(next_value..next_value + d);
+                        next_value += d;
+                        Some(v.context("stored values do not fit the schema")?.to_vec())
+                    }
+                };
+                (Some(schema.action_name(a).to_string()), args[t], value)
             } else {
-                (None, None)
+                (None, None, None)
             };
             out.push(StepSpec {
                 observation: obs[t * dim..(t + 1) * dim].to_vec(),
                 action,
                 arg,
+                value,
             });
         }
+        anyhow::ensure!(
+            next_value == values.len(),
+            "stored values do not fit the schema"
+        );
         let annotation = self
             .annotation
             .as_deref()
@@ -136,8 +166,8 @@ pub async fn insert<'e, E: Executor<'e, Database = Any>>(
     created_at: i64,
 ) -> sqlx::Result<i64> {
     sqlx::query_scalar(
-        "INSERT INTO traces (dataset_id, steps, task, observations, actions, args, annotation, created_at)
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8) RETURNING id",
+        "INSERT INTO traces (dataset_id, steps, task, observations, actions, args, annotation, created_at, vals)
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9) RETURNING id",
     )
     .bind(dataset_id)
     .bind(t.steps)
@@ -147,6 +177,7 @@ pub async fn insert<'e, E: Executor<'e, Database = Any>>(
     .bind(&t.args)
     .bind(&t.annotation)
     .bind(created_at)
+    .bind(&t.values)
     .fetch_one(ex)
     .await
 }
@@ -243,7 +274,7 @@ pub async fn fetch_packed<'e, E: Executor<'e, Database = Any>>(
     limit: i64,
 ) -> sqlx::Result<Vec<(i64, PackedTrace)>> {
     let rows = sqlx::query(
-        "SELECT id, steps, task, observations, actions, args, annotation FROM traces
+        "SELECT id, steps, task, observations, actions, args, annotation, vals FROM traces
          WHERE dataset_id = $1 AND id > $2 ORDER BY id LIMIT $3",
     )
     .bind(dataset_id)
@@ -263,6 +294,7 @@ pub async fn fetch_packed<'e, E: Executor<'e, Database = Any>>(
                     actions: r.get(4),
                     args: r.get(5),
                     annotation: r.get(6),
+                    values: r.get(7),
                 },
             )
         })
@@ -324,5 +356,24 @@ mod tests {
         assert_eq!(back, spec);
         assert_eq!(back.steps[0].observation[0].to_bits(), 1e-38f32.to_bits());
         assert!(back.task[0].is_sign_negative());
+    }
+
+    #[test]
+    fn continuous_values_survive_packing() {
+        let schema: Schema = serde_json::from_str(
+            r#"{"observation_dim":1,"actions":["stop",{"name":"move","continuous":{"dim":2}}]}"#,
+        )
+        .unwrap();
+        let spec: TraceSpec = serde_json::from_str(
+            r#"{"steps":[{"observation":[0],"action":"move","value":[0.1,-3e20]},
+               {"observation":[1],"action":"stop"},{"observation":[2],"action":"move","value":[1e-40,2]},
+               {"observation":[0],"action":null}]}"#,
+        )
+        .unwrap();
+        let trace = Trace::parse(spec.clone(), &schema).unwrap();
+        let packed = PackedTrace::pack(&trace);
+        assert_eq!(packed.values.as_ref().map(Vec::len), Some(16));
+        assert_eq!(packed.to_spec(&schema).unwrap(), spec);
+        assert_eq!(packed.to_trace(&schema).unwrap(), trace);
     }
 }

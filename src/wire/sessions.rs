@@ -12,6 +12,10 @@ pub struct CreateSession {
     /// The task vector (`task_dim` values; empty for a schema without one).
     #[serde(default)]
     pub task: Vec<f32>,
+    /// Continuous actions: draw each value from the policy's Gaussian instead of answering
+    /// its mean (the default, deterministic).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub sample: bool,
 }
 
 /// The session opened.
@@ -36,6 +40,9 @@ pub struct StepAnswer {
     pub action: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none", default)]
     pub arg: Option<u32>,
+    /// The value of a continuous action (its `dim` numbers, within its bounds).
+    #[serde(skip_serializing_if = "Option::is_none", default)]
+    pub value: Option<Vec<f32>>,
     pub done: bool,
     /// Procedure names, root first.
     pub stack: Vec<String>,

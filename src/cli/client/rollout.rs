@@ -57,7 +57,13 @@ async fn episode(
     let limit = 2 * teacher.len() + 10;
     let task = episode.task();
     let session = client
-        .open_session(policy, &CreateSession { task: task.clone() })
+        .open_session(
+            policy,
+            &CreateSession {
+                task: task.clone(),
+                ..Default::default()
+            },
+        )
         .await?;
     let sid = session.id.as_str();
     let mut steps = Vec::new();
@@ -84,6 +90,7 @@ async fn episode(
             observation,
             action,
             decisions: Vec::new(),
+            value: None,
         });
         match action {
             None => {

@@ -233,6 +233,7 @@ async fn roll_out(
     let instance: protocol::Instance = teacher.ask(&Request::Reset)?;
     let body = CreateSession {
         task: instance.task.clone(),
+        ..Default::default()
     };
     let session = match through {
         None => client.open_session(policy, &body).await?.id,

@@ -6,13 +6,17 @@ use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use super::{arg_head, arg_head_footprint, arg_nll, cross_entropy_sum, greedy, target, BcModel};
+use super::{
+    arg_head, arg_head_footprint, arg_nll, cross_entropy_sum, greedy, target, value_head,
+    value_nll, BcModel,
+};
 use crate::domain::{ActionId, FieldError, Schema, Trace};
 use crate::learn::algorithm::{
     at_least_one, at_most, AlgorithmModule, ArgHead, CpuArgHead, Footprint, Learner, LearnerInput,
     ModelInput, ServedModel, MAX_LAYERS, MAX_WIDTH,
 };
 use crate::learn::api::{RolloutState, StepResult, MAX_ROLLOUT_STEPS};
+use crate::learn::continuous::{CpuValueHead, ValueHead, ValueStd};
 use crate::learn::conv::{ConvConfig, CpuObsInput, ObsInput};
 use crate::learn::kernels::Seq;
 use crate::learn::lstm::{CpuDense, CpuLstm, Dense, LstmLayer};
@@ -29,6 +33,8 @@ pub struct BcLstmConfig {
     pub mlp: usize,
     /// The encoder of image observations (used when the schema has an observation shape).
     pub conv: ConvConfig,
+    /// Continuous actions: the standard deviation of the value head (see [`ValueStd`]).
+    pub value_std: ValueStd,
 }
 
 impl Default for BcLstmConfig {
@@ -38,6 +44,7 @@ impl Default for BcLstmConfig {
             layers: 4,
             mlp: 64,
             conv: ConvConfig::default(),
+            value_std: ValueStd::Global,
         }
     }
 }
@@ -73,6 +80,7 @@ pub struct BcLstm {
     post: Dense,
     out: Dense,
     args: Option<ArgHead>,
+    values: Option<ValueHead>,
     num_actions: usize,
     in_dim: usize,
 }
@@ -93,7 +101,8 @@ impl BcLstm {
             input: Dense::new(in_dim, cfg.mlp, vb.pp("input"))?,
             post: Dense::new(cfg.hidden, cfg.mlp, vb.pp("post"))?,
             out: Dense::new(cfg.mlp, num_actions + 1, vb.pp("out"))?,
-            args: arg_head(cfg.mlp, schema, vb)?,
+            args: arg_head(cfg.mlp, schema, vb.clone())?,
+            values: value_head(cfg.mlp, schema, cfg.value_std, vb)?,
             layers,
             num_actions,
             in_dim,
@@ -146,11 +155,14 @@ impl BcLstm {
             h = layer.forward(&h, &seqs, false)?;
         }
         let post = self.post.forward(&h)?.relu()?;
-        let ce = cross_entropy_sum(&self.out.forward(&post)?, &targets)?;
-        match &self.args {
-            None => Ok(ce),
-            Some(head) => ce + arg_nll(head, &post, traces)?,
+        let mut loss = cross_entropy_sum(&self.out.forward(&post)?, &targets)?;
+        if let Some(head) = &self.args {
+            loss = (loss + arg_nll(head, &post, traces)?)?;
         }
+        if let Some(head) = &self.values {
+            loss = (loss + value_nll(head, &post, traces)?)?;
+        }
+        Ok(loss)
     }
 
     pub fn to_cpu(&self) -> Result<CpuBcLstm> {
@@ -165,6 +177,7 @@ impl BcLstm {
             post: self.post.to_cpu()?,
             out: self.out.to_cpu()?,
             args: self.args.as_ref().map(ArgHead::to_cpu).transpose()?,
+            values: self.values.as_ref().map(ValueHead::to_cpu).transpose()?,
             num_actions: self.num_actions,
         })
     }
@@ -178,6 +191,7 @@ pub struct CpuBcLstm {
     post: CpuDense,
     out: CpuDense,
     args: Option<CpuArgHead>,
+    values: Option<CpuValueHead>,
     num_actions: usize,
 }
 
@@ -187,19 +201,23 @@ impl CpuBcLstm {
         self.layers.iter().map(|l| l.hidden).sum()
     }
 
-    /// One step: updates the state, returns the greedy action (`None`: termination) and its
-    /// argument.
+    /// One step: updates the state, returns the greedy action (`None`: termination), its
+    /// argument and its value (the mean, or a draw with `noise`).
     pub fn act(
         &self,
         task: &[f32],
         obs: &[f32],
         prev: Option<ActionId>,
-        h: &mut [f32],
-        c: &mut [f32],
-    ) -> (Option<ActionId>, Option<u32>) {
+        (h, c): (&mut [f32], &mut [f32]),
+        noise: Option<&mut dyn rand::RngCore>,
+    ) -> super::bc_mlp::FlatAct {
         let (logits, post) = self.forward(task, obs, prev, h, c);
         let action = greedy(&logits, self.num_actions);
-        (action, super::greedy_arg(self.args.as_ref(), &post, action))
+        (
+            action,
+            super::greedy_arg(self.args.as_ref(), &post, action),
+            super::value_of(self.values.as_ref(), &post, action, noise),
+        )
     }
 
     /// One step: logits over actions and termination, and the output MLP's hidden layer.
@@ -349,6 +367,7 @@ impl ServedModel for ServedBcLstm {
         state: &mut RolloutState,
         observation: &[f32],
         _: Option<&mut Vec<RecordedDecision>>,
+        noise: Option<&mut dyn rand::RngCore>,
     ) -> anyhow::Result<StepResult> {
         let RolloutState::Recurrent {
             task,
@@ -367,13 +386,14 @@ impl ServedModel for ServedBcLstm {
         if *steps >= MAX_ROLLOUT_STEPS {
             bail!("the episode exceeded its limit of {MAX_ROLLOUT_STEPS} steps");
         }
-        let (action, arg) = self.cpu.act(task, observation, *prev_action, h, c);
+        let (action, arg, value) = self.cpu.act(task, observation, *prev_action, (h, c), noise);
         *prev_action = action;
         *steps += 1;
         *done = action.is_none();
         Ok(StepResult {
             action,
             arg,
+            value,
             done: *done,
             stack: Vec::new(),
         })
@@ -393,14 +413,23 @@ fn footprint(c: &BcLstmConfig, schema: &Schema) -> Footprint {
     ) as u64;
     let lstm_params = Footprint::lstm(m, hd) + layers.saturating_sub(1) * Footprint::lstm(hd, hd);
     let (arg_params, arg_acts) = arg_head_footprint(m, schema);
+    let (value_params, value_acts) = super::value_head_footprint(m, schema, c.value_std);
     let mlp_params = Footprint::dense(input, m)
         + Footprint::dense(hd, m)
         + Footprint::dense(m, na)
         + enc_params
-        + arg_params;
+        + arg_params
+        + value_params;
     Footprint {
         params: lstm_params + mlp_params,
-        per_step: input + 2 * m + layers * 6 * hd + 2 * m + 2 * na + enc_acts + arg_acts,
+        per_step: input
+            + 2 * m
+            + layers * 6 * hd
+            + 2 * m
+            + 2 * na
+            + enc_acts
+            + arg_acts
+            + value_acts,
         widest: if lstm_params >= mlp_params {
             "hidden"
         } else {

@@ -5,13 +5,17 @@ use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-use super::{arg_head, arg_head_footprint, arg_nll, cross_entropy_sum, greedy, target, BcModel};
+use super::{
+    arg_head, arg_head_footprint, arg_nll, cross_entropy_sum, greedy, target, value_head,
+    value_nll, BcModel,
+};
 use crate::domain::{FieldError, Schema, Trace};
 use crate::learn::algorithm::{
     at_least_one, at_most, AlgorithmModule, ArgHead, CpuArgHead, Footprint, Learner, LearnerInput,
     ModelInput, ServedModel, MAX_WIDTH,
 };
 use crate::learn::api::{RolloutState, StepResult, MAX_ROLLOUT_STEPS};
+use crate::learn::continuous::{CpuValueHead, ValueHead, ValueStd};
 use crate::learn::conv::{ConvConfig, CpuObsInput, ObsInput};
 use crate::learn::lstm::{CpuDense, Dense};
 use crate::policy::executor::RecordedDecision;
@@ -22,6 +26,8 @@ pub struct BcMlpConfig {
     pub hidden: usize,
     /// The encoder of image observations (used when the schema has an observation shape).
     pub conv: ConvConfig,
+    /// Continuous actions: the standard deviation of the value head (see [`ValueStd`]).
+    pub value_std: ValueStd,
 }
 
 impl Default for BcMlpConfig {
@@ -29,6 +35,7 @@ impl Default for BcMlpConfig {
         BcMlpConfig {
             hidden: 64,
             conv: ConvConfig::default(),
+            value_std: ValueStd::Global,
         }
     }
 }
@@ -43,6 +50,7 @@ pub struct BcMlp {
     l2: Dense,
     out: Dense,
     args: Option<ArgHead>,
+    values: Option<ValueHead>,
     num_actions: usize,
     in_dim: usize,
 }
@@ -57,7 +65,8 @@ impl BcMlp {
             l1: Dense::new(in_dim, cfg.hidden, vb.pp("l1"))?,
             l2: Dense::new(cfg.hidden, cfg.hidden, vb.pp("l2"))?,
             out: Dense::new(cfg.hidden, num_actions + 1, vb.pp("out"))?,
-            args: arg_head(cfg.hidden, schema, vb)?,
+            args: arg_head(cfg.hidden, schema, vb.clone())?,
+            values: value_head(cfg.hidden, schema, cfg.value_std, vb)?,
             num_actions,
             in_dim,
             cfg,
@@ -92,11 +101,14 @@ impl BcMlp {
             Tensor::cat(&[task, self.obs.forward(&obs)?], 1)?
         };
         let h = self.l2.forward(&self.l1.forward(&x)?.relu()?)?.relu()?;
-        let ce = cross_entropy_sum(&self.out.forward(&h)?, &targets)?;
-        match &self.args {
-            None => Ok(ce),
-            Some(head) => ce + arg_nll(head, &h, traces)?,
+        let mut loss = cross_entropy_sum(&self.out.forward(&h)?, &targets)?;
+        if let Some(head) = &self.args {
+            loss = (loss + arg_nll(head, &h, traces)?)?;
         }
+        if let Some(head) = &self.values {
+            loss = (loss + value_nll(head, &h, traces)?)?;
+        }
+        Ok(loss)
     }
 
     pub fn to_cpu(&self) -> Result<CpuBcMlp> {
@@ -106,6 +118,7 @@ impl BcMlp {
             l2: self.l2.to_cpu()?,
             out: self.out.to_cpu()?,
             args: self.args.as_ref().map(ArgHead::to_cpu).transpose()?,
+            values: self.values.as_ref().map(ValueHead::to_cpu).transpose()?,
         })
     }
 }
@@ -116,21 +129,28 @@ pub struct CpuBcMlp {
     l2: CpuDense,
     out: CpuDense,
     args: Option<CpuArgHead>,
+    values: Option<CpuValueHead>,
 }
 
+/// A flat model's greedy action (`None`: termination), its argument and its value.
+pub type FlatAct = (Option<usize>, Option<u32>, Option<Vec<f32>>);
+
 impl CpuBcMlp {
-    /// The greedy action (`None`: termination) and its argument.
+    /// The greedy action (`None`: termination), its argument and its value (the mean, or a
+    /// draw with `noise`).
     pub fn act(
         &self,
         task: &[f32],
         obs: &[f32],
         num_actions: usize,
-    ) -> (Option<usize>, Option<u32>) {
+        noise: Option<&mut dyn rand::RngCore>,
+    ) -> FlatAct {
         let (logits, hidden) = self.forward(task, obs);
         let action = greedy(&logits, num_actions);
         (
             action,
             super::greedy_arg(self.args.as_ref(), &hidden, action),
+            super::value_of(self.values.as_ref(), &hidden, action, noise),
         )
     }
 
@@ -240,6 +260,7 @@ impl ServedModel for ServedBcMlp {
         state: &mut RolloutState,
         observation: &[f32],
         _: Option<&mut Vec<RecordedDecision>>,
+        noise: Option<&mut dyn rand::RngCore>,
     ) -> anyhow::Result<StepResult> {
         let RolloutState::Reactive { task, steps, done } = state else {
             bail!("the state is of another kind of policy");
@@ -250,12 +271,13 @@ impl ServedModel for ServedBcMlp {
         if *steps >= MAX_ROLLOUT_STEPS {
             bail!("the episode exceeded its limit of {MAX_ROLLOUT_STEPS} steps");
         }
-        let (action, arg) = self.cpu.act(task, observation, self.num_actions);
+        let (action, arg, value) = self.cpu.act(task, observation, self.num_actions, noise);
         *steps += 1;
         *done = action.is_none();
         Ok(StepResult {
             action,
             arg,
+            value,
             done: *done,
             stack: Vec::new(),
         })
@@ -270,13 +292,15 @@ fn footprint(c: &BcMlpConfig, schema: &Schema) -> Footprint {
     let input = schema.task_dim() as u64 + od;
     let na = schema.num_actions() as u64 + 1;
     let (arg_params, arg_acts) = arg_head_footprint(hd, schema);
+    let (value_params, value_acts) = super::value_head_footprint(hd, schema, c.value_std);
     Footprint {
         params: enc_params
             + Footprint::dense(input, hd)
             + Footprint::dense(hd, hd)
             + Footprint::dense(hd, na)
-            + arg_params,
-        per_step: input + 4 * hd + 2 * na + enc_acts + arg_acts,
+            + arg_params
+            + value_params,
+        per_step: input + 4 * hd + 2 * na + enc_acts + arg_acts + value_acts,
         widest: "hidden",
     }
 }

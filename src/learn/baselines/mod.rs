@@ -16,6 +16,7 @@ use super::algorithm::{
     arg_footprint, parse_model, ArgHead, CpuArgHead, Footprint, Learner, LearnerInput, LossOut,
     ModelInput,
 };
+use super::continuous::{value_footprint, CpuValueHead, ValueHead, ValueStd};
 use super::kernels;
 use super::params::Params;
 use crate::domain::{ActionId, FieldError, Schema, Trace};
@@ -78,6 +79,52 @@ pub(super) fn greedy_arg(
     action: Option<ActionId>,
 ) -> Option<u32> {
     head?.greedy(hidden, action?)
+}
+
+/// The value head of a flat model: over its last hidden layer (`input` wide), a Gaussian per
+/// continuous action. `None` when no action is continuous (no weights are drawn).
+pub(super) fn value_head(
+    input: usize,
+    schema: &Schema,
+    std: ValueStd,
+    vb: VarBuilder,
+) -> Result<Option<ValueHead>> {
+    let classes: Vec<_> = (0..schema.num_actions())
+        .map(|a| schema.continuous(a))
+        .collect();
+    ValueHead::new(input, &classes, std, vb.pp("values"))
+}
+
+/// `−Σ log p(y_t | a_t)` over the continuous steps of `traces`, packed row after row as the
+/// models pack them; `hidden` is the head's input, one row per step.
+pub(super) fn value_nll(head: &ValueHead, hidden: &Tensor, traces: &[&Trace]) -> Result<Tensor> {
+    let targets: Vec<_> = traces
+        .iter()
+        .flat_map(|tr| (0..tr.len()).map(|t| Some((tr.action(t)?, tr.action_value(t)?))))
+        .collect();
+    if targets.iter().all(Option::is_none) {
+        return Tensor::new(0f32, &Device::Cpu);
+    }
+    head.nll_rows(hidden, &targets)?.sum_all()
+}
+
+/// The value of `action` from the head's input row `hidden`: its mean, or a draw with `noise`
+/// (`None`: termination, or an action that is not continuous).
+pub(super) fn value_of(
+    head: Option<&CpuValueHead>,
+    hidden: &[f32],
+    action: Option<ActionId>,
+    noise: Option<&mut dyn rand::RngCore>,
+) -> Option<Vec<f32>> {
+    head?.value(hidden, action?, noise)
+}
+
+/// The footprint of a flat model's value head over `input`-wide rows.
+pub(super) fn value_head_footprint(input: u64, schema: &Schema, std: ValueStd) -> (u64, u64) {
+    let width = (0..schema.num_actions())
+        .map(|a| schema.value_dim(a) as u64)
+        .sum();
+    value_footprint(input, width, std)
 }
 
 /// The footprint of a flat model's argument head over `input`-wide rows.

@@ -6,6 +6,7 @@ use candle_core::{Device, Result, Tensor, D};
 
 use super::model::{HvilModel, Packed};
 use super::sampling::{BatchDecisions, DecisionKind, Recorded};
+use super::values::value_terms;
 use crate::policy::executor::{self, Choice, Frame};
 
 /// Masked logits get this value: large enough to vanish, finite so `0 · log 0` stays 0.
@@ -223,6 +224,10 @@ pub fn batch_loss(
             None => (kl, logq_z, logp_z),
             Some(a) => ((kl + a.kl)?, (logq_z + a.logq_z)?, (logp_z + a.logp_z)?),
         };
+        let (kl, logp_z) = match value_terms(model, k, &g.rows, &g.choices, packed, &xp, &logq)? {
+            None => (kl, logp_z),
+            Some(v) => ((kl + v.kl)?, (logp_z + v.logp_z)?),
+        };
         logq_zs.push(logq_z);
         logp_zs.push(logp_z);
         kls.push(kl);
@@ -438,6 +443,11 @@ pub fn sequential_loss(
                     logp_z = (logp_z + ap.narrow(1, v, 1)?.sum_all()?)?;
                 }
             }
+        }
+        let one = [*row as u32];
+        if let Some(v) = value_terms(model, r.proc, &one, &[r.choice as u32], packed, &xp, &logq)? {
+            kl = (kl + v.kl.sum_all()?)?;
+            logp_z = (logp_z + v.logp_z.sum_all()?)?;
         }
         match kind {
             DecisionKind::Sampled => {

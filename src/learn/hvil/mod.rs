@@ -28,6 +28,7 @@ mod sampling;
 mod serve;
 #[cfg(test)]
 mod tests;
+mod values;
 
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -272,8 +273,17 @@ fn footprint(c: &HvilConfig, schema: &Schema, hierarchy: Option<&Hierarchy>) -> 
         let (qp, qa) = arg_footprint(f + 2 * lh, sizes);
         php_params += gp + qp;
         php_acts += ga + qa;
+        // The generator's value head, when callees are continuous actions.
+        let width = callee_values(h, k)
+            .iter()
+            .flatten()
+            .map(|c| c.dim as u64)
+            .sum();
+        let (vp, va) = crate::learn::continuous::value_footprint(f + od + ph, width, c.value_std);
+        php_params += vp;
+        php_acts += va;
     }
-    let lin = lstm_input_dim(h.num_actions(), max_action_arg(h), od as usize) as u64;
+    let lin = lstm_input_dim(h.num_actions(), action_extra(h), od as usize) as u64;
     let lstm_params = 2 * Footprint::lstm(lin, lh);
     Footprint {
         params: php_params + lstm_params + enc_params,

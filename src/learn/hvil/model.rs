@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::domain::{Callee, Hierarchy, ObservationShape, Schema, Trace};
 use crate::learn::algorithm::{ArgHead, CpuArgHead};
+use crate::learn::continuous::{CpuValueHead, Squash, ValueHead, ValueStd};
 use crate::learn::conv::{ConvConfig, ConvEncoder, CpuConv};
 use crate::learn::kernels::Seq;
 use crate::learn::lstm::{CpuDense, CpuLstm, Dense, LstmLayer};
@@ -31,6 +32,9 @@ pub struct HvilConfig {
     pub conv: ConvConfig,
     /// Whether the generator's procedures share one encoder (`true`) or each has its own.
     pub shared_encoder: bool,
+    /// Continuous actions: the standard deviation of a generator's value heads (see
+    /// [`ValueStd`]).
+    pub value_std: ValueStd,
 }
 
 impl Default for HvilConfig {
@@ -41,6 +45,7 @@ impl Default for HvilConfig {
             score_baseline: false,
             conv: ConvConfig::default(),
             shared_encoder: true,
+            value_std: ValueStd::Global,
         }
     }
 }
@@ -49,26 +54,34 @@ impl Default for HvilConfig {
 /// when some callee takes an argument, the argument head: a linear layer from the same input
 /// to every such callee's argument logits (as the authors' code: no hidden layer), the
 /// argument conditioned on the callee chosen.
+///
+/// A generator's PHP whose callees include continuous actions also has a value head
+/// ([`ValueHead`]), one Gaussian per such callee, over `[input ‖ relu(hidden)]`: the linear
+/// path reads the input as the argument head does, the hidden layer adds a nonlinear one.
 #[derive(Debug, Clone)]
 pub struct Php {
     hidden: Dense,
     out: Dense,
     pub args: Option<ArgHead>,
+    pub values: Option<ValueHead>,
 }
 
 impl Php {
-    /// `arg_sizes`: per callee, the values its argument takes (0: none).
+    /// `arg_sizes`: per callee, the values its argument takes (0: none); `values`: per callee,
+    /// its continuous value (empty: no value head, as for the posterior).
     pub fn new(
         input: usize,
         hidden: usize,
         choices: usize,
         arg_sizes: &[u32],
+        values: (&[Option<&crate::domain::ContinuousSpec>], ValueStd),
         vb: VarBuilder,
     ) -> Result<Self> {
         Ok(Php {
             hidden: Dense::new(input, hidden, vb.pp("hidden"))?,
             out: Dense::new(hidden, choices, vb.pp("out"))?,
             args: ArgHead::new(input, arg_sizes, vb.pp("args"))?,
+            values: ValueHead::new(input + hidden, values.0, values.1, vb.pp("values"))?,
         })
     }
 
@@ -77,11 +90,17 @@ impl Php {
         self.out.forward(&self.hidden.forward(x)?.relu()?)
     }
 
+    /// The value head's input for `x` (`n × input`): `[x ‖ relu(hidden(x))]`.
+    pub fn value_input(&self, x: &Tensor) -> Result<Tensor> {
+        Tensor::cat(&[x, &self.hidden.forward(x)?.relu()?], 1)
+    }
+
     pub fn to_cpu(&self) -> Result<CpuPhp> {
         Ok(CpuPhp {
             hidden: self.hidden.to_cpu()?,
             out: self.out.to_cpu()?,
             args: self.args.as_ref().map(ArgHead::to_cpu).transpose()?,
+            values: self.values.as_ref().map(ValueHead::to_cpu).transpose()?,
         })
     }
 }
@@ -92,9 +111,28 @@ pub struct CpuPhp {
     hidden: CpuDense,
     out: CpuDense,
     pub args: Option<CpuArgHead>,
+    pub values: Option<CpuValueHead>,
 }
 
 impl CpuPhp {
+    /// Callee `c`'s value on input row `x` (greedy, or drawn with `rng`); `None` unless `c`
+    /// is a continuous action.
+    pub fn value(
+        &self,
+        x: &[f32],
+        c: usize,
+        rng: Option<&mut dyn rand::RngCore>,
+    ) -> Option<Vec<f32>> {
+        let head = self.values.as_ref()?;
+        head.layout.get(c)?;
+        let mut row = x.to_vec();
+        let start = row.len();
+        row.resize(start + self.hidden.out_dim(), 0.0);
+        self.hidden.apply(x, &mut row[start..]);
+        row[start..].iter_mut().for_each(|v| *v = v.max(0.0));
+        head.value(&row, c, rng)
+    }
+
     /// Logits for one input row.
     pub fn logits(&self, x: &[f32]) -> Vec<f32> {
         let mut h = vec![0.0; self.hidden.out_dim()];
@@ -123,10 +161,34 @@ pub struct HvilModel {
 }
 
 /// Width of the posterior LSTM's input row: previous action (with "none"), `o_t`, `a_t`
-/// (with "terminate") and `a_t`'s argument one-hot (`max_arg` wide: the most values an
-/// action's argument takes, 0 when no action takes one).
-pub fn lstm_input_dim(num_actions: usize, max_arg: usize, observation_dim: usize) -> usize {
-    2 * (num_actions + 1) + observation_dim + max_arg
+/// (with "terminate") and `a_t`'s argument one-hot and value (`extra` wide: the most values
+/// an action's argument takes plus the most components an action's value has,
+/// [`action_extra`]).
+pub fn lstm_input_dim(num_actions: usize, extra: usize, observation_dim: usize) -> usize {
+    2 * (num_actions + 1) + observation_dim + extra
+}
+
+/// The most components a continuous action's value has in `h`'s schema (0: none is).
+pub fn max_action_value(h: &Hierarchy) -> usize {
+    (0..h.num_actions())
+        .filter_map(|a| h.action_value(a).map(|c| c.dim))
+        .max()
+        .unwrap_or(0)
+}
+
+/// The width of the posterior LSTM's input for the step's action beyond its one-hot: its
+/// argument's one-hot and its value.
+pub fn action_extra(h: &Hierarchy) -> usize {
+    max_action_arg(h) + max_action_value(h)
+}
+
+/// Per callee of procedure `k`, its continuous value (`None`: not a continuous action).
+pub fn callee_values(h: &Hierarchy, k: usize) -> Vec<Option<&crate::domain::ContinuousSpec>> {
+    h.procedure(k)
+        .callees
+        .iter()
+        .map(|&c| h.callee_value(c))
+        .collect()
 }
 
 /// The most values an action's argument takes in `h`'s schema (0: no action takes one).
@@ -144,7 +206,9 @@ pub fn callee_arg_sizes(h: &Hierarchy, k: usize) -> Vec<u32> {
 }
 
 /// Appends the posterior LSTM's input rows for `trace` to `out`.
-pub fn push_lstm_inputs(trace: &Trace, num_actions: usize, max_arg: usize, out: &mut Vec<f32>) {
+pub fn push_lstm_inputs(trace: &Trace, h: &Hierarchy, out: &mut Vec<f32>) {
+    let (num_actions, max_arg, max_value) =
+        (h.num_actions(), max_action_arg(h), max_action_value(h));
     let a1 = num_actions + 1;
     for t in 0..trace.len() {
         let start = out.len();
@@ -164,6 +228,19 @@ pub fn push_lstm_inputs(trace: &Trace, num_actions: usize, max_arg: usize, out: 
             out.resize(start + max_arg, 0.0);
             if let Some(v) = trace.action_arg(t) {
                 out[start + v as usize] = 1.0;
+            }
+        }
+        if max_value > 0 {
+            // The observed value, normalised into [-1, 1] where bounded.
+            let start = out.len();
+            out.resize(start + max_value, 0.0);
+            if let (Some(a), Some(v)) = (trace.action(t), trace.action_value(t)) {
+                let spec = h
+                    .action_value(a)
+                    .expect("a value is of a continuous action");
+                for (k, &y) in v.iter().enumerate() {
+                    out[start + k] = Squash::of(spec, k).normalise(y);
+                }
             }
         }
     }
@@ -226,11 +303,13 @@ impl HvilModel {
             let f = executor::frame_feature_dim(&hierarchy, k);
             let choices = p.num_choices();
             let args = callee_arg_sizes(&hierarchy, k);
+            let values = callee_values(&hierarchy, k);
             generator.push(Php::new(
                 f + obs_width,
                 cfg.php_hidden,
                 choices,
                 &args,
+                (&values, cfg.value_std),
                 vb.pp("generator").pp(&p.name),
             )?);
             posterior.push(Php::new(
@@ -238,10 +317,11 @@ impl HvilModel {
                 cfg.php_hidden,
                 choices,
                 &args,
+                (&[], cfg.value_std),
                 vb.pp("posterior").pp(&p.name),
             )?);
         }
-        let lin = lstm_input_dim(na, max_action_arg(&hierarchy), obs_width);
+        let lin = lstm_input_dim(na, action_extra(&hierarchy), obs_width);
         Ok(HvilModel {
             generator_encoders,
             posterior_encoder,
@@ -339,7 +419,7 @@ impl HvilModel {
                 self.observation_dim,
                 lstm_input_dim(
                     self.hierarchy.num_actions(),
-                    max_action_arg(&self.hierarchy),
+                    action_extra(&self.hierarchy),
                     self.observation_dim,
                 ),
             ),
@@ -401,6 +481,9 @@ impl CpuHvil {
 /// The traces of a batch, packed row after row.
 pub struct Packed {
     pub seqs: Vec<Seq>,
+    /// Per row: the step's action and, for a continuous one, its value (`None` at the final
+    /// step).
+    pub actions: Vec<Option<(crate::domain::ActionId, Option<Vec<f32>>)>>,
     /// `rows × observation_dim`.
     pub observations: Vec<f32>,
     /// `rows × lstm_input_dim`.
@@ -410,8 +493,8 @@ pub struct Packed {
 
 impl Packed {
     pub fn new(traces: &[&Trace], h: &Hierarchy) -> Self {
-        let (num_actions, max_arg) = (h.num_actions(), max_action_arg(h));
         let mut seqs = Vec::with_capacity(traces.len());
+        let mut actions = Vec::new();
         let mut observations = Vec::new();
         let mut lstm_inputs = Vec::new();
         let mut rows = 0;
@@ -422,10 +505,15 @@ impl Packed {
             });
             rows += t.len();
             observations.extend_from_slice(t.observations());
-            push_lstm_inputs(t, num_actions, max_arg, &mut lstm_inputs);
+            push_lstm_inputs(t, h, &mut lstm_inputs);
+            actions.extend((0..t.len()).map(|s| {
+                t.action(s)
+                    .map(|a| (a, t.action_value(s).map(<[f32]>::to_vec)))
+            }));
         }
         Packed {
             seqs,
+            actions,
             observations,
             lstm_inputs,
             rows,

@@ -34,6 +34,31 @@ impl ServedHvil {
     }
 }
 
+impl ServedHvil {
+    /// The value of the continuous action `choice` took in `frame` on `observation`.
+    fn value(
+        &self,
+        frame: &Frame,
+        choice: &Choice,
+        observation: &[f32],
+        noise: Option<&mut dyn rand::RngCore>,
+    ) -> Result<Vec<f32>> {
+        let mut x = Vec::new();
+        crate::policy::executor::push_frame_features(&self.hierarchy, frame, &mut x);
+        match self.cpu.generator_encoders.len() {
+            0 => x.extend_from_slice(observation),
+            1 => x.extend(self.cpu.generator_encoders[0].embed(observation)),
+            _ => x.extend(self.cpu.generator_encoders[frame.proc].embed(observation)),
+        }
+        let Choice::Call { callee, .. } = *choice else {
+            bail!("a termination takes no value");
+        };
+        self.cpu.generator[frame.proc]
+            .value(&x, callee, noise)
+            .context("the procedure has no value head for its continuous callee")
+    }
+}
+
 impl ServedModel for ServedHvil {
     fn hierarchy(&self) -> Option<&Hierarchy> {
         Some(&self.hierarchy)
@@ -57,6 +82,7 @@ impl ServedModel for ServedHvil {
         state: &mut RolloutState,
         observation: &[f32],
         record: Option<&mut Vec<RecordedDecision>>,
+        noise: Option<&mut dyn rand::RngCore>,
     ) -> Result<StepResult> {
         let RolloutState::Stack { stack } = state else {
             bail!("the state is of another kind of policy");
@@ -66,17 +92,33 @@ impl ServedModel for ServedHvil {
             bail!("the episode is over: the policy has terminated");
         }
         let d = PhpDecider::generator(h, &self.cpu, observation);
-        let outcome = match record {
-            None => stack.run_step(h, Guide::Free, &mut { d })?,
-            Some(out) => stack.run_step(h, Guide::Free, &mut Recording { inner: d, out })?,
-        };
+        // The decisions are recorded in any case: a continuous action's value is drawn in the
+        // frame that took it, as it was before the action.
+        let mut own = Vec::new();
+        let out = record.unwrap_or(&mut own);
+        let from = out.len();
+        let outcome = stack.run_step(
+            h,
+            Guide::Free,
+            &mut Recording {
+                inner: d,
+                out: &mut *out,
+            },
+        )?;
         let (action, arg) = match outcome {
             StepOutcome::Act { action, arg } => (Some(action), arg),
             StepOutcome::Finished => (None, None),
         };
+        let value = match (action, out[from..].last()) {
+            (Some(a), Some(last)) if h.action_value(a).is_some() => {
+                Some(self.value(&last.frame, &last.choice, observation, noise)?)
+            }
+            _ => None,
+        };
         Ok(StepResult {
             action,
             arg,
+            value,
             done: stack.is_finished(),
             stack: stack.names(h),
         })

@@ -12,10 +12,7 @@ use crate::learn::params::Params;
 use rand::SeedableRng;
 
 fn tiny() -> (Schema, Hierarchy, Vec<Trace>) {
-    let a = |n: &str| ActionSpec {
-        name: n.into(),
-        arg_choices: 0,
-    };
+    let a = ActionSpec::named;
     let schema = Schema::new(2, vec![a("l"), a("r")], 1).unwrap();
     let p = |name: &str, calls: &[&str], clocked| ProcedureSpec {
         name: name.into(),
@@ -39,12 +36,14 @@ fn tiny() -> (Schema, Hierarchy, Vec<Trace>) {
                 observation: vec![i as f32 * 0.1, 1.0 - i as f32 * 0.2],
                 action: Some(a.to_string()),
                 arg: None,
+                value: None,
             })
             .collect();
         steps.push(StepSpec {
             observation: vec![0.5, 0.5],
             action: None,
             arg: None,
+            value: None,
         });
         Trace::parse(
             TraceSpec {
@@ -64,8 +63,8 @@ fn tiny() -> (Schema, Hierarchy, Vec<Trace>) {
 /// takes one of 3 values; traces without annotations.
 fn tiny_args() -> (Schema, Hierarchy, Vec<Trace>) {
     let a = |n: &str, arg_choices| ActionSpec {
-        name: n.into(),
         arg_choices,
+        ..ActionSpec::named(n)
     };
     let schema = Schema::new(2, vec![a("l", 0), a("r", 0), a("put", 3)], 1).unwrap();
     let spec: HierarchySpec = serde_json::from_value(serde_json::json!({
@@ -97,12 +96,14 @@ fn arg_trace(schema: &Schema, acts: &str, annotation: Option<&str>) -> Trace {
             observation: vec![i as f32 * 0.3, 1.0 - i as f32 * 0.1],
             action: Some(a.clone()),
             arg: *arg,
+            value: None,
         })
         .collect();
     steps.push(StepSpec {
         observation: vec![0.5, 0.5],
         action: None,
         arg: None,
+        value: None,
     });
     let spec = TraceSpec {
         task: vec![0.5],
@@ -110,6 +111,30 @@ fn arg_trace(schema: &Schema, acts: &str, annotation: Option<&str>) -> Trace {
         annotation: annotation.map(|a| serde_json::from_str(a).unwrap()),
     };
     Trace::parse(spec, schema).unwrap()
+}
+
+/// Call stacks of `traces` from the posterior, the annotated ones replayed; the packed batch
+/// and its posterior context.
+fn sampled_with_annotations(
+    model: &HvilModel,
+    traces: &[Trace],
+    seed: u64,
+) -> (Packed, Tensor, BatchDecisions) {
+    let refs: Vec<&Trace> = traces.iter().collect();
+    let packed = Packed::new(&refs, &model.hierarchy);
+    let ann: Vec<_> = traces
+        .iter()
+        .map(|t| {
+            t.annotation()
+                .map(|_| crate::policy::replay_annotation(&model.hierarchy, t).unwrap())
+        })
+        .collect();
+    let cpu = model.to_cpu().unwrap();
+    let ctx = model.packed_context(&packed).unwrap();
+    let ctx_v = ctx.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let d = sample_batch(model, &cpu, &refs, &packed, &ctx_v, &mut rng, &ann).unwrap();
+    (packed, ctx, d)
 }
 
 fn sampled(model: &HvilModel, traces: &[Trace], seed: u64) -> (Packed, BatchDecisions) {
@@ -373,20 +398,7 @@ fn the_batched_loss_equals_the_decision_by_decision_loss_with_arguments() {
     ));
     let (_, vb) = Params::seeded(21);
     let model = HvilModel::new(HvilConfig::default(), h, 2, vb).unwrap();
-    let refs: Vec<&Trace> = traces.iter().collect();
-    let packed = Packed::new(&refs, &model.hierarchy);
-    let ann: Vec<_> = traces
-        .iter()
-        .map(|t| {
-            t.annotation()
-                .map(|_| crate::policy::replay_annotation(&model.hierarchy, t).unwrap())
-        })
-        .collect();
-    let cpu = model.to_cpu().unwrap();
-    let ctx = model.packed_context(&packed).unwrap();
-    let ctx_v = ctx.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let mut rng = rand::rngs::StdRng::seed_from_u64(4);
-    let d = sample_batch(&model, &cpu, &refs, &packed, &ctx_v, &mut rng, &ann).unwrap();
+    let (packed, ctx, d) = sampled_with_annotations(&model, &traces, 4);
     // Latent arguments were sampled for `go`, observed ones given to `put`.
     assert!(d
         .decisions
@@ -538,4 +550,73 @@ fn the_memory_footprint_counts_the_argument_heads() {
     assert!(with.per_step > without.per_step, "{with:?} vs {without:?}");
     let (_, f_plain) = plain(&tiny().0);
     assert!(f.params > f_plain.params && f.per_step > f_plain.per_step);
+}
+
+/// A continuous schema: `move` (1-D, within [-1, 1]) and `stop`; `top{go, stop}`,
+/// `go{move}`; an unannotated trace (one value on the bound), and an annotated one.
+fn tiny_continuous() -> (Schema, Hierarchy, Vec<Trace>) {
+    let schema: Schema = serde_json::from_value(serde_json::json!({
+        "observation_dim": 2, "task_dim": 1, "actions": [
+            {"name": "move", "continuous": {"dim": 1, "low": [-1.0], "high": [1.0]}}, "stop"]}))
+    .unwrap();
+    let spec: HierarchySpec = serde_json::from_value(serde_json::json!({
+        "root": "top", "procedures": [
+            {"name": "top", "calls": ["go", "stop"], "clocked": true},
+            {"name": "go", "calls": ["move"]}]}))
+    .unwrap();
+    let h = Hierarchy::new(spec, &schema).unwrap();
+    let traces = [
+        r#"{"task":[0.5],"steps":[{"observation":[-1,0.5],"action":"move","value":[1.0]},
+            {"observation":[0.2,0.5],"action":"move","value":[0.3]},
+            {"observation":[0.5,0.5],"action":"stop"},{"observation":[0.5,0.5],"action":null}]}"#,
+        r#"{"task":[0.5],"steps":[{"observation":[0.9,-0.2],"action":"move","value":[-0.6]},
+            {"observation":[0.3,-0.2],"action":"move","value":[-0.25]},
+            {"observation":[-0.1,-0.2],"action":"stop"},{"observation":[0,0],"action":null}],
+            "annotation":[["go","move"],["move"],[null,"stop"],[null]]}"#,
+    ]
+    .iter()
+    .map(|t| Trace::parse(serde_json::from_str(t).unwrap(), &schema).unwrap())
+    .collect();
+    (schema, h, traces)
+}
+
+#[test]
+fn the_batched_loss_equals_the_decision_by_decision_loss_with_continuous_values() {
+    let (schema, h, traces) = tiny_continuous();
+    let (_, vb) = Params::seeded(8);
+    let model = HvilModel::new(HvilConfig::default(), h, schema.observation_dim(), vb).unwrap();
+    assert!(model.generator[1].values.is_some() && model.posterior[1].values.is_none());
+    let (packed, ctx, d) = sampled_with_annotations(&model, &traces, 4);
+    let batched = batch_loss(&model, &packed, &ctx, &d, None, None).unwrap();
+    let (seq, _) = sequential_loss(&model, &packed, &d).unwrap();
+    let (b, q) = (
+        batched.loss.to_scalar::<f32>().unwrap(),
+        seq.to_scalar::<f32>().unwrap(),
+    );
+    assert!(
+        ((b - q) / q.abs().max(1.0)).abs() < 1e-5,
+        "batched {b} vs sequential {q}"
+    );
+    // The values are in the ELBO: moving one demonstrated value changes it.
+    let mut moved = traces.clone();
+    let mut spec = moved[0].to_spec(&schema);
+    spec.steps[1].value = Some(vec![-0.9]);
+    moved[0] = Trace::parse(spec, &schema).unwrap();
+    let refs: Vec<&Trace> = moved.iter().collect();
+    let packed = Packed::new(&refs, &model.hierarchy);
+    let other = batch_loss(&model, &packed, &ctx, &d, None, None).unwrap();
+    assert!(
+        (other.kl_sum - batched.kl_sum).abs() > 1e-3,
+        "{} {}",
+        other.kl_sum,
+        batched.kl_sum
+    );
+}
+
+#[test]
+fn the_loss_gradient_matches_finite_differences_with_continuous_values() {
+    let (schema, h, traces) = tiny_continuous();
+    // As above, a seed whose ReLUs sit clear of their kinks (about half of seeds 14–29 have a
+    // hidden unit within the step of one; the value heads' parameters matched in all 16).
+    check_gradients(&schema, h, &traces, 14);
 }

@@ -627,11 +627,19 @@ class Client:
         return self._json("GET", _alias(dataset_id, name) + "/history")["moves"]
 
     def create_alias_session(
-        self, dataset_id: int, name: str, task: Optional[Sequence[float]] = None
+        self,
+        dataset_id: int,
+        name: str,
+        task: Optional[Sequence[float]] = None,
+        *,
+        sample: bool = False,
     ) -> SessionCreated:
         """``POST /v1/datasets/{id}/aliases/{name}/sessions``: a session of the policy the
-        alias points at now (it keeps that policy when the alias moves)."""
-        body = {"task": [float(x) for x in task]} if task is not None else {}
+        alias points at now (it keeps that policy when the alias moves); ``sample`` as for
+        :meth:`create_session`."""
+        body: Dict[str, Any] = {"task": [float(x) for x in task]} if task is not None else {}
+        if sample:
+            body["sample"] = True
         return self._json("POST", _alias(dataset_id, name) + "/sessions", json_body=body)
 
     def act_alias(
@@ -676,10 +684,13 @@ class Client:
     # ---------------------------------------------------------------- rollout
 
     def create_session(
-        self, policy_id: int, task: Optional[Sequence[float]] = None
+        self, policy_id: int, task: Optional[Sequence[float]] = None, *, sample: bool = False
     ) -> SessionCreated:
-        """``POST /v1/policies/{id}/sessions``: a rollout session on ``task``."""
-        body = {"task": [float(x) for x in task]} if task is not None else {}
+        """``POST /v1/policies/{id}/sessions``: a rollout session on ``task``; ``sample``:
+        continuous actions' values are drawn from the policy's Gaussian, not its mean."""
+        body: Dict[str, Any] = {"task": [float(x) for x in task]} if task is not None else {}
+        if sample:
+            body["sample"] = True
         return self._json("POST", f"/v1/policies/{int(policy_id)}/sessions", json_body=body)
 
     def get_session(self, session_id: str) -> SessionInfo:

@@ -48,7 +48,8 @@ class Action:
     ``name`` is the action's name, or ``None`` when the policy terminates the episode;
     ``index`` its index in the schema's actions (``None`` for termination); ``arg`` its
     argument, if the action takes one; ``done``: the policy's episode is over; ``stack``: the
-    call stack (procedure names, root first) it acted in.
+    call stack (procedure names, root first) it acted in; ``value``: a continuous action's
+    value.
     """
 
     name: Optional[str]
@@ -56,6 +57,8 @@ class Action:
     arg: Optional[int]
     done: bool
     stack: List[str] = field(default_factory=list)
+    #: A continuous action's value (``None`` for other actions).
+    value: Optional[List[float]] = None
 
     @property
     def terminate(self) -> bool:
@@ -137,6 +140,7 @@ class Policy:
             arg=answer.get("arg"),
             done=bool(answer.get("done")),
             stack=list(answer.get("stack") or []),
+            value=answer.get("value"),
         )
 
     __call__ = act

@@ -144,6 +144,8 @@ class StepAnswer(TypedDict, total=False):
     done: bool
     stack: List[str]
     arg: int
+    #: A continuous action's value (its ``dim`` numbers).
+    value: List[float]
 
 
 class ActAnswer(StepAnswer, total=False):
