@@ -1923,6 +1923,7 @@ components:
             properties:
               observation: {type: array, items: {type: number}}
               action: {type: [string, "null"]}
+              value: {type: array, items: {type: number}, description: "A continuous action's value, as the step answered it (absent otherwise)."}
               stack: {type: array, items: {type: string}}
               decisions:
                 type: array

@@ -279,6 +279,15 @@ async fn every_algorithm_fits_a_continuous_reach_task_and_serves_its_values() {
         draws.push(a["value"][0].as_f64().unwrap() as f32);
     }
     assert!(draws.iter().all(|v| (-1.0..=1.0).contains(v)), "{draws:?}");
+    // The session's trajectory keeps each step's value.
+    let id = created["id"].as_str().unwrap();
+    let t = s.get(&format!("/v1/sessions/{id}/trajectory")).await;
+    assert_eq!(t["steps"][0]["action"], "move", "{t}");
+    assert_eq!(
+        t["steps"][0]["value"][0].as_f64().unwrap() as f32,
+        mean,
+        "{t}"
+    );
     assert!(
         draws.iter().any(|v| (v - mean).abs() > 1e-4),
         "{draws:?} vs {mean}"

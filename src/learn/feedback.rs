@@ -433,6 +433,9 @@ pub struct StepView {
     /// The call stack (procedure names, root first) when the step's action was taken.
     pub stack: Vec<String>,
     pub decisions: Vec<DecisionView>,
+    /// The value of a continuous action, as the step answered it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub value: Option<Vec<f32>>,
 }
 
 impl Rollout {
@@ -477,6 +480,7 @@ impl Rollout {
                         Vec::new()
                     },
                     decisions,
+                    value: s.value.clone(),
                 }
             })
             .collect()
