@@ -214,6 +214,12 @@ pub fn parse_choice(
         .iter()
         .position(|&c| h.callee_name(c) == name)
         .ok_or_else(|| format!("procedure {:?} cannot call {name:?}", p.name))?;
+    if h.callee_value(p.callees[callee]).is_some() {
+        return Err(format!(
+            "{name:?} is a continuous action: a label carries no value, so labels cannot choose \
+             it (upload a demonstration of the step instead)"
+        ));
+    }
     Ok(Choice::Call { callee, arg })
 }
 
@@ -427,6 +433,9 @@ pub struct StepView {
     /// The call stack (procedure names, root first) when the step's action was taken.
     pub stack: Vec<String>,
     pub decisions: Vec<DecisionView>,
+    /// The value of a continuous action, as the step answered it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub value: Option<Vec<f32>>,
 }
 
 impl Rollout {
@@ -471,6 +480,7 @@ impl Rollout {
                         Vec::new()
                     },
                     decisions,
+                    value: s.value.clone(),
                 }
             })
             .collect()
@@ -540,6 +550,7 @@ impl Rollout {
                 observation: s.observation.clone(),
                 action,
                 decisions,
+                value: None,
             });
         }
         Ok(Rollout {
