@@ -19,7 +19,7 @@ pub struct PackedTrace {
     pub observations: Vec<u8>,
     pub actions: Vec<u8>,
     pub args: Option<Vec<u8>>,
-    /// The continuous steps' values, packed step after step (see migration 0008).
+    /// The continuous steps' values, packed step after step (see migration 0007).
     pub values: Option<Vec<u8>>,
     pub annotation: Option<String>,
 }
