@@ -38,17 +38,29 @@ pub fn run(args: GenArgs) -> anyhow::Result<()> {
         None => Box::new(std::io::stdout().lock()),
     };
     let mut out = std::io::BufWriter::new(out);
+    match write_traces(&args, &schema, &mut out) {
+        // The reader went away (`hilt gen bubblesort | head`): what it wanted, it has.
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        r => r.context("writing the traces"),
+    }
+}
+
+/// One trace a line, then a flush.
+fn write_traces(
+    args: &GenArgs,
+    schema: &crate::domain::Schema,
+    out: &mut impl Write,
+) -> std::io::Result<()> {
     for trace in args.env.generate(args.traces, args.seed, args.dart_noise) {
         let trace = if args.no_annotation {
             trace.without_annotation()
         } else {
             trace
         };
-        serde_json::to_writer(&mut out, &trace.to_spec(&schema))?;
+        serde_json::to_writer(&mut *out, &trace.to_spec(schema))?;
         out.write_all(b"\n")?;
     }
-    out.flush()?;
-    Ok(())
+    out.flush()
 }
 
 fn parse_probability(s: &str) -> Result<f64, String> {

@@ -210,6 +210,17 @@ impl CallStack {
                 f.arg.iter().all(|v| v.is_finite()),
                 "frame {i}: non-finite argument"
             );
+            // A called procedure's argument is what a call pushes: one-hot over its
+            // `arg_size` values (the root's is the task, any finite vector).
+            if i > 0 && !f.arg.is_empty() {
+                let ones = f.arg.iter().filter(|&&v| v == 1.0).count();
+                anyhow::ensure!(
+                    ones == 1 && f.arg.iter().all(|&v| v == 0.0 || v == 1.0),
+                    "frame {i}: the argument of {:?} must be one-hot over its {} values",
+                    p.name,
+                    f.arg.len()
+                );
+            }
             anyhow::ensure!(
                 f.last.is_none_or(|c| c < p.callees.len()),
                 "frame {i}: bad last callee"

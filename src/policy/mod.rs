@@ -136,6 +136,49 @@ mod tests {
     }
 
     #[test]
+    fn a_handed_in_stack_whose_procedure_argument_is_not_one_hot_is_refused() {
+        let schema: crate::domain::Schema = serde_json::from_value::<crate::domain::SchemaSpec>(
+            serde_json::json!({"observation_dim": 1, "actions": ["a", "b"]}),
+        )
+        .unwrap()
+        .try_into()
+        .unwrap();
+        let h = Hierarchy::new(
+            serde_json::from_value(serde_json::json!({"root": "main", "procedures": [
+                {"name": "main", "calls": ["go"]},
+                {"name": "go", "calls": ["a", "b"], "arg_size": 3},
+            ]}))
+            .unwrap(),
+            &schema,
+        )
+        .unwrap();
+        let mut stack = CallStack::new(&h, &[], 10);
+        let call = Choice::Call {
+            callee: 0,
+            arg: Some(2),
+        };
+        stack.apply(&h, call).unwrap();
+        stack.validate(&h).unwrap();
+        let json = serde_json::to_value(&stack).unwrap();
+        assert_eq!(json["frames"][1]["arg"], serde_json::json!([0.0, 0.0, 1.0]));
+        for bad in [
+            [0.0, 0.0, 0.0],
+            [1.0, 0.0, 1.0],
+            [0.0, 0.5, 0.5],
+            [0.0, 2.0, 0.0],
+        ] {
+            let mut tampered = json.clone();
+            tampered["frames"][1]["arg"] = serde_json::json!(bad);
+            let stack: CallStack = serde_json::from_value(tampered).unwrap();
+            let e = stack.validate(&h).unwrap_err().to_string();
+            assert!(
+                e.contains("must be one-hot over its 3 values"),
+                "{bad:?}: {e}"
+            );
+        }
+    }
+
+    #[test]
     fn posterior_masks_force_the_observed_action_and_keep_the_root_running() {
         let h = bubblesort::hierarchy();
         let stack = CallStack::new(&h, &[3.0], 100);

@@ -53,8 +53,8 @@ async fn episode(
     } = instance;
     let schema = env.schema();
     let expected = teacher.actions();
-    // A policy that never terminates is cut off well past the teacher's length.
-    let limit = 2 * teacher.len() + 10;
+    // Cut off where the in-process judge cuts it off (`Environment::success`).
+    let limit = env.episode_limit(&teacher);
     let task = episode.task();
     let session = client
         .open_session(policy, &CreateSession { task: task.clone() })
@@ -90,7 +90,7 @@ async fn episode(
                 terminated = true;
                 break;
             }
-            Some(a) => episode.act(a, None),
+            Some(a) => episode.act(a, answer.arg),
         }
     }
     // Closed now rather than left to the idle expiry.
