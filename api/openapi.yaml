@@ -326,7 +326,9 @@ paths:
         The dataset's traces and feedback are deleted; the jobs and policies made from it keep
         their `dataset_id` (a policy trained on it still serves, and still names it), and every
         dataset route answers 404 for it from then on. While a job on the dataset is queued or
-        running the answer is 409 and nothing is deleted: cancel the job first.
+        running the answer is 409 and nothing is deleted: cancel the job first. A job submitted
+        at the same moment is either queued first (and this is a 409) or refused; an upload
+        still streaming in is refused (404) and stores nothing.
       x-scope: write
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
@@ -345,7 +347,8 @@ paths:
       description: |
         The trace leaves its dataset and the dataset's counts. Policies trained on it keep
         serving. While a job on its dataset is queued or running the answer is 409 and nothing
-        is deleted: cancel the job first.
+        is deleted: cancel the job first. A job submitted at the same moment is either queued
+        first (and this is a 409) or refused.
       x-scope: write
       parameters: [{$ref: "#/components/parameters/id"}]
       responses:
@@ -774,7 +777,16 @@ paths:
         (`/hierarchy/...`, or `/hierarchy` with `trace_id` and `trace_pointer` for the first
         annotation that does not replay and `traces`, a list of `{trace_id, pointer, detail}`
         naming every one).
-        `hvil` needs a hierarchy; the flat algorithms ignore it.
+        `hvil` needs a hierarchy; the flat algorithms ignore it. An `hvil` job that gives neither
+        `hierarchy` nor `preset` inherits its dataset's (the one given when the dataset was
+        created; the job's answer carries it). A job may still give its own: it is checked
+        against every annotated trace like any, so the same unannotated demos can train several
+        skeletons.
+
+        A job is queued only on the data it was checked against: a delete of the dataset that
+        commits first makes it a 422 at `/dataset_id`, a delete of one of its traces while
+        the job was being checked a 409 (submit it again); once it is queued, both deletes
+        answer 409 until it ends.
 
         Every training parameter is checked here, so that an accepted job does not fail later
         for a reason that could have been seen now. Model sizes are capped: every width

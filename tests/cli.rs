@@ -337,3 +337,116 @@ async fn without_hilt_token_the_cli_reads_the_admin_token_from_the_data_dir() {
     );
     s.stop().await;
 }
+
+fn write_traces(path: &std::path::Path, specs: &[hilt::domain::TraceSpec]) {
+    let mut body = String::new();
+    for spec in specs {
+        body.push_str(&serde_json::to_string(spec).unwrap());
+        body.push('\n');
+    }
+    std::fs::write(path, body).unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn upload_create_takes_a_hierarchy_that_refuses_bad_annotations_and_train_inherits_it() {
+    // No worker: the job stays queued; what it inherited is in its answer.
+    let s = common::start_with(|c| c.workers = 0).await;
+    let schema = bubblesort::schema();
+    let spec = bubblesort::hierarchy_spec();
+    let dir = s.dir.path();
+    let hierarchy = dir.join("hierarchy.json");
+    std::fs::write(&hierarchy, serde_json::to_string(&spec).unwrap()).unwrap();
+    let good = dir.join("good.ndjson");
+    let demos: Vec<_> = bubblesort::generate(3, 6)
+        .iter()
+        .map(|t| t.to_spec(&schema))
+        .collect();
+    write_traces(&good, &demos);
+
+    let up = hilt(
+        &s.url,
+        ADMIN,
+        &[
+            "upload",
+            "--create",
+            "own",
+            "--preset",
+            "bubblesort",
+            "--hierarchy",
+            hierarchy.to_str().unwrap(),
+            good.to_str().unwrap(),
+        ],
+    )
+    .await;
+    assert!(up.status.success(), "{}", stderr(&up));
+    let dataset = number_after(&stdout(&up), "created dataset ");
+    let ds: hilt::wire::Dataset = s.get(&format!("/v1/datasets/{dataset}")).await.parse();
+    assert_eq!(ds.hierarchy.as_ref(), Some(&spec));
+    assert_eq!(ds.trace_count, 3);
+
+    // `hilt train` without --preset or --hierarchy: HVIL trains on the dataset's.
+    let train = hilt(
+        &s.url,
+        ADMIN,
+        &["train", "--dataset", &dataset.to_string(), "--steps", "40"],
+    )
+    .await;
+    assert!(train.status.success(), "{}", stderr(&train));
+    let job = number_after(&stdout(&train), "job ");
+    let stored: hilt::wire::Job = s.get(&format!("/v1/jobs/{job}")).await.parse();
+    assert_eq!(stored.hierarchy.as_ref(), Some(&spec));
+
+    // The preset's hierarchy by name; an annotation that does not replay refuses the upload.
+    let mut bad = demos[0].clone();
+    let ann = bad.annotation.as_mut().unwrap();
+    let first = ann[0].iter().position(Option::is_some).unwrap();
+    ann[0][first] = Some(hilt::domain::DecisionSpec::Call("bstep".into()));
+    let bad_file = dir.join("bad.ndjson");
+    write_traces(&bad_file, &[bad]);
+    let refused = hilt(
+        &s.url,
+        ADMIN,
+        &[
+            "upload",
+            "--create",
+            "named",
+            "--preset",
+            "bubblesort",
+            "--hierarchy-preset",
+            "bubblesort",
+            bad_file.to_str().unwrap(),
+        ],
+    )
+    .await;
+    assert_eq!(refused.status.code(), Some(1), "{}", stdout(&refused));
+    let err = stderr(&refused);
+    assert!(
+        err.contains(&format!("(at /traces/0/annotation/0/{first})")),
+        "{err}"
+    );
+    let named = number_after(&stdout(&refused), "created dataset ");
+    let ds: hilt::wire::Dataset = s.get(&format!("/v1/datasets/{named}")).await.parse();
+    assert_eq!((ds.hierarchy.as_ref(), ds.trace_count), (Some(&spec), 0));
+    s.stop().await;
+}
+
+#[test]
+fn gen_into_a_pipe_closed_early_exits_quietly() {
+    use std::io::BufRead;
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_hilt"))
+        .args(["gen", "bubblesort", "--traces", "2000"])
+        .env("RUST_BACKTRACE", "1")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("the hilt binary runs");
+    // `hilt gen bubblesort | head -1`: one line read, then the pipe closed.
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    assert!(line.starts_with("{\"task\":"), "{line}");
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{:?}", out.status);
+    assert_eq!(String::from_utf8_lossy(&out.stderr), "");
+}

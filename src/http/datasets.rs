@@ -13,7 +13,7 @@ use crate::domain::{Hierarchy, HierarchySpec, Schema, SchemaSpec};
 use crate::envs;
 use crate::store::datasets::{self, DatasetRow};
 use crate::store::rfc3339;
-use crate::wire::Dataset;
+use crate::wire::{Dataset, DatasetHierarchy};
 
 pub const MAX_NAME_CHARS: usize = 200;
 
@@ -39,14 +39,14 @@ struct NewDataset {
     hierarchy: Option<HierarchySpec>,
 }
 
-/// Reads the optional `"hierarchy"`: a hierarchy object, or a preset's name for that
-/// environment's hierarchy; validated against the dataset's schema (pointers under
-/// `/hierarchy`).
+/// Reads the optional `"hierarchy"` ([`DatasetHierarchy`]): a hierarchy object, or a preset's
+/// name for that environment's hierarchy; validated against the dataset's schema (pointers
+/// under `/hierarchy`).
 fn parse_hierarchy(value: Value, schema: &Schema) -> ApiResult<HierarchySpec> {
     let spec = match value {
-        Value::String(preset) => envs::get(&preset)
-            .ok_or_else(|| unknown_preset(&Value::String(preset)).at("/hierarchy"))?
-            .hierarchy_spec(),
+        Value::String(preset) => DatasetHierarchy::Preset(preset.clone())
+            .spec()
+            .ok_or_else(|| unknown_preset(&Value::String(preset)).at("/hierarchy"))?,
         other => serde_path_to_error::deserialize(super::strict::Strict(other)).map_err(|e| {
             ApiError::invalid(
                 format!("/hierarchy{}", pointer_of(e.path())),
@@ -166,19 +166,21 @@ pub async fn get_one(
 /// running (cancel it first): an accepted job must not fail later for lack of data.
 pub async fn remove(State(state): State<AppState>, PathId(id): PathId) -> ApiResult<Response> {
     let mut tx = state.db.write().await?;
-    if datasets::get(&mut *tx, id).await?.is_none() {
+    // The row first (its lock on PostgreSQL), then the jobs: dropped, `tx` rolls back.
+    if !datasets::mark_deleted(&mut *tx, id, crate::store::now_ms()).await? {
         return Err(ApiError::not_found(format!("no dataset {id}")));
     }
     refuse_while_training(&mut tx, id).await?;
     crate::store::traces::delete_all(&mut *tx, id).await?;
     datasets::delete_feedback(&mut *tx, id).await?;
-    datasets::mark_deleted(&mut *tx, id, crate::store::now_ms()).await?;
     tx.commit().await?;
     Ok(StatusCode::NO_CONTENT.into_response())
 }
 
-/// 409 when a job on the dataset is queued or running (in the deleting transaction, so no job
-/// is claimed or finished in between on SQLite's single writer).
+/// 409 when a job on the dataset is queued or running. Called in the deleting transaction
+/// after its first write to the dataset's row, so a job is queued either before (and counted
+/// here) or after (and refused: [`datasets::lock_for_job`]), on SQLite's single writer and
+/// under PostgreSQL's row lock alike.
 pub async fn refuse_while_training(tx: &mut crate::store::WriteTx, id: i64) -> ApiResult<()> {
     let active = datasets::active_jobs(&mut **tx, id).await?;
     if active > 0 {
@@ -273,6 +275,7 @@ mod tests {
             annotated_count: 0,
             created_at: 0,
             hierarchy: None,
+            deletions: 0,
         };
         for env in crate::envs::all() {
             let v = to_json(&row(json!({"name": "d", "preset": env.name()})));

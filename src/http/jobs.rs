@@ -117,6 +117,8 @@ pub async fn create(
                 .hierarchy_spec(),
         ),
         (Some(spec), None) => Some(spec),
+        // A dataset given a hierarchy lends it to the jobs that need one and name none.
+        (None, None) if algorithm.needs_hierarchy() => dataset.hierarchy.clone(),
         (None, None) => None,
     };
     let hierarchy = match spec.clone() {
@@ -128,7 +130,8 @@ pub async fn create(
             return Err(ApiError::invalid(
                 "/hierarchy",
                 format!(
-                    "{} needs a hierarchy: give one, or preset {}",
+                    "{} needs a hierarchy: give one, or preset {} (or create the dataset with \
+                     one, which its jobs then inherit)",
                     algorithm.name(),
                     envs::quoted_names()
                 ),
@@ -177,8 +180,29 @@ pub async fn create(
 
     let config_json = serde_json::to_string(&config).expect("a config serialises");
     let hierarchy_json = spec.map(|s| serde_json::to_string(&s).expect("a hierarchy serialises"));
+    // Checked against the dataset as it was read above; queued only if that still holds. The
+    // transaction takes the dataset's row first (SQLite's writer is exclusive; PostgreSQL
+    // locks the row), so a delete of the dataset or of one of its traces commits either
+    // before (and the job is refused here) or after (and sees the job: 409).
+    let mut tx = state.db.write().await?;
+    match crate::store::datasets::lock_for_job(&mut *tx, dataset.id).await? {
+        None => {
+            return Err(ApiError::invalid(
+                "/dataset_id",
+                format!("no dataset {}", dataset.id),
+            ))
+        }
+        Some(deletions) if deletions != dataset.deletions => {
+            return Err(ApiError::conflict(format!(
+                "traces of dataset {} were deleted while the job was being checked: submit it \
+                 again",
+                dataset.id
+            )))
+        }
+        Some(_) => {}
+    }
     let job = q::insert(
-        &state.db.writer,
+        &mut *tx,
         &q::NewJob {
             dataset_id: dataset.id,
             algorithm: algorithm.name(),
@@ -189,6 +213,7 @@ pub async fn create(
         },
     )
     .await?;
+    tx.commit().await?;
     state.jobs.notify_queued();
     Ok((
         StatusCode::ACCEPTED,

@@ -238,11 +238,17 @@ pub async fn upload(
     let annotated = packed.iter().filter(|p| p.annotation.is_some()).count() as i64;
     let now = crate::store::now_ms();
     let mut wtx = state.db.write().await?;
+    // The dataset's row first: deleted while the body streamed in, the upload goes nowhere.
+    let live =
+        crate::store::datasets::add_counts(&mut *wtx, id, packed.len() as i64, steps, annotated)
+            .await?;
+    if !live {
+        return Err(ApiError::not_found(format!("no dataset {id}")));
+    }
     let mut ids = Vec::with_capacity(packed.len());
     for p in &packed {
         ids.push(store::insert(&mut *wtx, id, p, now).await?);
     }
-    crate::store::datasets::add_counts(&mut *wtx, id, ids.len() as i64, steps, annotated).await?;
     wtx.commit().await?;
     state.telemetry.traces_uploaded.inc_by(ids.len() as u64);
     state.telemetry.steps_uploaded.inc_by(steps as u64);
@@ -274,19 +280,24 @@ pub async fn list(
 /// trained on it keep serving: a policy holds its weights, not its traces.
 pub async fn remove(State(state): State<AppState>, PathId(id): PathId) -> ApiResult<Response> {
     let mut tx = state.db.write().await?;
-    let meta = store::meta(&mut *tx, id)
-        .await?
-        .ok_or_else(|| ApiError::not_found(format!("no trace {id}")))?;
-    datasets::refuse_while_training(&mut tx, meta.dataset_id).await?;
-    store::delete(&mut *tx, id).await?;
-    crate::store::datasets::add_counts(
+    let gone = || ApiError::not_found(format!("no trace {id}"));
+    let meta = store::meta(&mut *tx, id).await?.ok_or_else(gone)?;
+    // The dataset's row first (its lock on PostgreSQL), then the jobs, then the trace (deleted
+    // by another request meanwhile: 404); every early return drops `tx`, which rolls back.
+    let counted = crate::store::datasets::count_deletion(
         &mut *tx,
         meta.dataset_id,
-        -1,
-        -meta.steps,
-        -i64::from(meta.annotated),
+        meta.steps,
+        meta.annotated,
     )
     .await?;
+    if !counted {
+        return Err(gone());
+    }
+    datasets::refuse_while_training(&mut tx, meta.dataset_id).await?;
+    if !store::delete(&mut *tx, id).await? {
+        return Err(gone());
+    }
     tx.commit().await?;
     Ok(StatusCode::NO_CONTENT.into_response())
 }

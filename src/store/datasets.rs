@@ -20,10 +20,14 @@ pub struct DatasetRow {
     pub step_count: i64,
     pub annotated_count: i64,
     pub created_at: i64,
+    /// How many of its traces have been deleted: a job checked against the dataset is queued
+    /// only while this is what it was ([`lock_for_job`]).
+    pub deletions: i64,
 }
 
 const COLUMNS: &str =
-    "id, name, schema_json, trace_count, step_count, annotated_count, created_at, hierarchy_json";
+    "id, name, schema_json, trace_count, step_count, annotated_count, created_at, \
+                       hierarchy_json, deletions";
 
 fn decode(r: sqlx::any::AnyRow) -> anyhow::Result<DatasetRow> {
     Ok(DatasetRow {
@@ -38,6 +42,7 @@ fn decode(r: sqlx::any::AnyRow) -> anyhow::Result<DatasetRow> {
             .get::<Option<&str>, _>(7)
             .map(|t| from_json(t, "dataset hierarchy"))
             .transpose()?,
+        deletions: r.get(8),
     })
 }
 
@@ -101,17 +106,19 @@ pub async fn list<'e, E: Executor<'e, Database = Any>>(
     rows.into_iter().map(decode).collect()
 }
 
-/// Adds to the running counts (in the transaction that inserts the traces).
+/// Adds an upload to a live dataset's running counts, in the transaction that inserts its
+/// traces; false when the dataset is gone (deleted meanwhile: the upload must roll back).
+/// On PostgreSQL the update takes the dataset's row lock, which a concurrent delete holds.
 pub async fn add_counts<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     id: i64,
     traces: i64,
     steps: i64,
     annotated: i64,
-) -> sqlx::Result<()> {
-    sqlx::query(
+) -> sqlx::Result<bool> {
+    let done = sqlx::query(
         "UPDATE datasets SET trace_count = trace_count + $1, step_count = step_count + $2,
-             annotated_count = annotated_count + $3 WHERE id = $4",
+             annotated_count = annotated_count + $3 WHERE id = $4 AND deleted_at IS NULL",
     )
     .bind(traces)
     .bind(steps)
@@ -119,7 +126,47 @@ pub async fn add_counts<'e, E: Executor<'e, Database = Any>>(
     .bind(id)
     .execute(ex)
     .await?;
-    Ok(())
+    Ok(done.rows_affected() == 1)
+}
+
+/// Takes one deleted trace off a live dataset's counts and counts the deletion (the first
+/// statement of the deleting transaction: on PostgreSQL it takes the dataset's row lock, so a
+/// job being queued on the dataset waits for it, or it for the job); false when the dataset
+/// is gone.
+pub async fn count_deletion<'e, E: Executor<'e, Database = Any>>(
+    ex: E,
+    id: i64,
+    steps: i64,
+    annotated: bool,
+) -> sqlx::Result<bool> {
+    let done = sqlx::query(
+        "UPDATE datasets SET trace_count = trace_count - 1, step_count = step_count - $1,
+             annotated_count = annotated_count - $2, deletions = deletions + 1
+         WHERE id = $3 AND deleted_at IS NULL",
+    )
+    .bind(steps)
+    .bind(i64::from(annotated))
+    .bind(id)
+    .execute(ex)
+    .await?;
+    Ok(done.rows_affected() == 1)
+}
+
+/// What the transaction that queues a job finds of its dataset: its `deletions`, or `None`
+/// when it has been deleted. On PostgreSQL the row stays locked until the
+/// transaction ends (a no-op update takes the lock on both stores; SQLite's writer is
+/// already exclusive), so no delete of the dataset or of a trace commits in between.
+pub async fn lock_for_job<'e, E: Executor<'e, Database = Any>>(
+    ex: E,
+    id: i64,
+) -> sqlx::Result<Option<i64>> {
+    sqlx::query_scalar(
+        "UPDATE datasets SET deletions = deletions WHERE id = $1 AND deleted_at IS NULL
+         RETURNING deletions",
+    )
+    .bind(id)
+    .fetch_optional(ex)
+    .await
 }
 
 /// How many jobs on the dataset are queued or running.
@@ -134,7 +181,9 @@ pub async fn active_jobs<'e, E: Executor<'e, Database = Any>>(ex: E, id: i64) ->
 
 /// Marks a live dataset deleted and zeroes its counts; false when there is no live dataset `id`.
 /// (Its traces and feedback go with [`crate::store::traces::delete_all`] and
-/// [`delete_feedback`], in the same transaction.)
+/// [`delete_feedback`], in the same transaction.) The first statement of the deleting
+/// transaction: on PostgreSQL it takes the dataset's row lock before the transaction counts
+/// the jobs on it, so a job queued meanwhile is either counted or refused.
 pub async fn mark_deleted<'e, E: Executor<'e, Database = Any>>(
     ex: E,
     id: i64,

@@ -6,13 +6,38 @@ use crate::domain::{HierarchySpec, Schema, SchemaSpec, TraceSpec};
 
 pub use crate::store::traces::TraceSummary;
 
-/// `POST /v1/datasets`: a name and either a preset or a whole schema. (The server reads the
-/// body field by field, to point at the one that is wrong; this is what a client sends.)
+/// `POST /v1/datasets`: a name, either a preset or a whole schema, and optionally the
+/// hierarchy annotated uploads are replayed through. (The server reads the body field by
+/// field, to point at the one that is wrong; this is what a client sends.)
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct CreateDataset {
     pub name: String,
     #[serde(flatten)]
     pub source: DatasetSource,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hierarchy: Option<DatasetHierarchy>,
+}
+
+/// A dataset's hierarchy as `POST /v1/datasets` takes it: a preset's name (that environment's
+/// hierarchy) or a whole hierarchy object.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum DatasetHierarchy {
+    /// `"hierarchy": "bubblesort"`.
+    Preset(String),
+    /// `"hierarchy": {"root", "procedures"}`.
+    Spec(HierarchySpec),
+}
+
+impl DatasetHierarchy {
+    /// The hierarchy it names: a preset's (`None` when no environment has that name) or the
+    /// object itself.
+    pub fn spec(&self) -> Option<HierarchySpec> {
+        match self {
+            DatasetHierarchy::Preset(name) => crate::envs::get(name).map(|e| e.hierarchy_spec()),
+            DatasetHierarchy::Spec(spec) => Some(spec.clone()),
+        }
+    }
 }
 
 /// Where a new dataset's schema comes from.
@@ -33,7 +58,23 @@ impl CreateDataset {
             source: DatasetSource::Preset {
                 preset: preset.into(),
             },
+            hierarchy: None,
         }
+    }
+
+    /// A dataset with its own schema.
+    pub fn schema(name: impl Into<String>, spec: SchemaSpec) -> CreateDataset {
+        CreateDataset {
+            name: name.into(),
+            source: DatasetSource::Schema(spec),
+            hierarchy: None,
+        }
+    }
+
+    /// The same dataset, its annotated uploads replayed through `hierarchy`.
+    pub fn with_hierarchy(mut self, hierarchy: DatasetHierarchy) -> CreateDataset {
+        self.hierarchy = Some(hierarchy);
+        self
     }
 }
 

@@ -21,7 +21,9 @@ pub mod tokens;
 use serde::{Deserialize, Serialize};
 
 pub use client::Client;
-pub use datasets::{CreateDataset, Dataset, DatasetSource, TraceSummary, UploadTraces, Uploaded};
+pub use datasets::{
+    CreateDataset, Dataset, DatasetHierarchy, DatasetSource, TraceSummary, UploadTraces, Uploaded,
+};
 pub use feedback::{
     CreateFeedback, FeedbackCreated, FeedbackSummary, LabelRequest, RoundCost, Trajectory,
     TrajectorySegment,
@@ -98,6 +100,29 @@ mod tests {
             serde_json::from_value(json!({"name": "x", "observation_dim": 2, "actions": ["a"]}))
                 .unwrap();
         assert!(matches!(own.source, DatasetSource::Schema(_)));
+        assert_eq!(own.hierarchy, None);
+    }
+
+    #[test]
+    fn a_new_datasets_hierarchy_is_a_presets_name_or_an_object() {
+        let named = CreateDataset::preset("bs", "bubblesort")
+            .with_hierarchy(DatasetHierarchy::Preset("bubblesort".into()));
+        assert_eq!(
+            serde_json::to_value(&named).unwrap(),
+            json!({"name": "bs", "preset": "bubblesort", "hierarchy": "bubblesort"})
+        );
+        let spec = crate::envs::bubblesort::hierarchy_spec();
+        assert_eq!(
+            named.hierarchy.as_ref().unwrap().spec().as_ref(),
+            Some(&spec)
+        );
+        let given: CreateDataset = serde_json::from_value(json!({
+            "name": "x", "observation_dim": 22, "actions": ["a"], "hierarchy": spec,
+        }))
+        .unwrap();
+        assert!(matches!(given.source, DatasetSource::Schema(_)));
+        assert_eq!(given.hierarchy, Some(DatasetHierarchy::Spec(spec)));
+        assert_eq!(DatasetHierarchy::Preset("chess".into()).spec(), None);
     }
 
     #[test]

@@ -8,11 +8,11 @@ use clap::{Args, Subcommand};
 use serde::de::DeserializeOwned;
 
 use super::{block_on, watch, Connection};
-use crate::domain::{HierarchySpec, SchemaSpec};
+use crate::domain::HierarchySpec;
 use crate::envs::env_arg;
 use crate::envs::Environment;
 use crate::learn::TrainConfig;
-use crate::wire::{CreateDataset, CreateJob, DatasetSource, Job, Policy};
+use crate::wire::{CreateDataset, CreateJob, DatasetHierarchy, Job, Policy};
 
 #[derive(Args, Debug)]
 pub struct UploadArgs {
@@ -31,6 +31,13 @@ pub struct UploadArgs {
     /// --create makes.
     #[arg(long, requires = "create")]
     pub schema: Option<PathBuf>,
+    /// A JSON file `{"root", "procedures": [...]}`: the hierarchy every annotated upload to the
+    /// dataset --create makes is replayed through (an upload that does not replay is refused).
+    #[arg(long, requires = "create", conflicts_with = "hierarchy_preset")]
+    pub hierarchy: Option<PathBuf>,
+    /// As --hierarchy, a built-in environment's hierarchy.
+    #[arg(long, requires = "create", value_parser = env_arg())]
+    pub hierarchy_preset: Option<&'static dyn Environment>,
     /// NDJSON traces, one a line (`-` for standard input), as `hilt gen` writes them.
     pub file: PathBuf,
 }
@@ -116,17 +123,23 @@ pub fn upload(args: UploadArgs) -> anyhow::Result<()> {
         let dataset = match (args.dataset, &args.create) {
             (Some(id), _) => id,
             (None, Some(name)) => {
-                let create = match (args.preset, &args.schema) {
+                let mut create = match (args.preset, &args.schema) {
                     (Some(env), _) => CreateDataset::preset(name, env.name()),
                     (None, Some(path)) => {
-                        let spec: SchemaSpec = read_json_file(path, "a schema")?;
-                        CreateDataset {
-                            name: name.clone(),
-                            source: DatasetSource::Schema(spec),
-                        }
+                        CreateDataset::schema(name, read_json_file(path, "a schema")?)
                     }
                     (None, None) => anyhow::bail!("--create needs --preset or --schema"),
                 };
+                match (args.hierarchy_preset, &args.hierarchy) {
+                    (Some(env), _) => {
+                        create.hierarchy = Some(DatasetHierarchy::Preset(env.name().into()))
+                    }
+                    (None, Some(path)) => {
+                        create.hierarchy =
+                            Some(DatasetHierarchy::Spec(read_json_file(path, "a hierarchy")?))
+                    }
+                    (None, None) => {}
+                }
                 let id = client.create_dataset(&create).await?.id;
                 println!("created dataset {id} ({name})");
                 id
