@@ -20,7 +20,7 @@ pub use super::algorithm::check_labelled;
 
 /// Every algorithm, in the order error messages list them.
 pub static ALGORITHMS: &[&dyn AlgorithmModule] =
-    &[&HvilAlgorithm, &BcLstmAlgorithm, &BcMlpAlgorithm];
+    &[&HvilAlgorithm, &BcLstmAlgorithm::NEW, &BcMlpAlgorithm::NEW];
 
 /// A training method, by name (`"hvil"`, `"bc-lstm"`, `"bc-mlp"` in JSON and on the command
 /// line).
@@ -33,9 +33,9 @@ impl Algorithm {
     /// Variational inference of control programs (the HVIL paper): needs a hierarchy.
     pub const Hvil: Algorithm = Algorithm(&HvilAlgorithm);
     /// End-to-end recurrent baseline: 4-layer 64-unit LSTM with 64-unit MLPs in and out.
-    pub const BcLstm: Algorithm = Algorithm(&BcLstmAlgorithm);
+    pub const BcLstm: Algorithm = Algorithm(&BcLstmAlgorithm::NEW);
     /// Reactive baseline: an MLP from (task, observation) to the action.
-    pub const BcMlp: Algorithm = Algorithm(&BcMlpAlgorithm);
+    pub const BcMlp: Algorithm = Algorithm(&BcMlpAlgorithm::NEW);
 }
 
 impl Algorithm {

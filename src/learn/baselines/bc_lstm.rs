@@ -9,10 +9,9 @@ use serde::{Deserialize, Serialize};
 use super::{arg_head, arg_head_footprint, arg_nll, cross_entropy_sum, greedy, target, BcModel};
 use crate::domain::{ActionId, FieldError, Schema, Trace};
 use crate::learn::algorithm::{
-    at_least_one, at_most, AlgorithmModule, ArgHead, CpuArgHead, Footprint, Learner, LearnerInput,
-    ModelInput, ServedModel, MAX_LAYERS, MAX_WIDTH,
+    at_least_one, at_most, ArgHead, CpuArgHead, Footprint, ServedModel, MAX_LAYERS, MAX_WIDTH,
 };
-use crate::learn::api::{RolloutState, StepResult, MAX_ROLLOUT_STEPS};
+use crate::learn::api::{RolloutState, StepResult};
 use crate::learn::conv::{ConvConfig, CpuObsInput, ObsInput};
 use crate::learn::kernels::Seq;
 use crate::learn::lstm::{CpuDense, CpuLstm, Dense, LstmLayer};
@@ -236,44 +235,10 @@ impl CpuBcLstm {
 }
 
 /// The `bc-lstm` algorithm.
-pub struct BcLstmAlgorithm;
-
-impl AlgorithmModule for BcLstmAlgorithm {
-    fn name(&self) -> &'static str {
-        "bc-lstm"
-    }
-    fn needs_hierarchy(&self) -> bool {
-        false
-    }
-    fn check_model(
-        &self,
-        model: Option<&serde_json::Value>,
-    ) -> std::result::Result<(), FieldError> {
-        super::check_model::<BcLstm>(model)
-    }
-    fn footprint(
-        &self,
-        model: Option<&serde_json::Value>,
-        schema: &Schema,
-        _: Option<&crate::domain::Hierarchy>,
-    ) -> std::result::Result<Footprint, FieldError> {
-        super::footprint::<BcLstm>(model, schema)
-    }
-    fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>> {
-        super::learner::<BcLstm>(input)
-    }
-    fn load(&self, input: ModelInput<'_>) -> anyhow::Result<Box<dyn ServedModel>> {
-        let s = input.schema;
-        let m: BcLstm = super::load(input)?;
-        Ok(Box::new(ServedBcLstm {
-            cpu: m.to_cpu()?,
-            task_dim: s.task_dim(),
-            num_actions: s.num_actions(),
-        }))
-    }
-}
+pub type BcLstmAlgorithm = super::Flat<BcLstm>;
 
 impl BcModel for BcLstm {
+    const NAME: &'static str = "bc-lstm";
     type Config = BcLstmConfig;
     fn check(c: &BcLstmConfig) -> std::result::Result<(), FieldError> {
         at_least_one(&[("hidden", c.hidden), ("layers", c.layers), ("mlp", c.mlp)])?;
@@ -295,6 +260,13 @@ impl BcModel for BcLstm {
     }
     fn config(&self) -> &BcLstmConfig {
         &self.cfg
+    }
+    fn serve(self, s: &Schema) -> anyhow::Result<Box<dyn ServedModel>> {
+        Ok(Box::new(ServedBcLstm {
+            cpu: self.to_cpu()?,
+            task_dim: s.task_dim(),
+            num_actions: s.num_actions(),
+        }))
     }
 }
 
@@ -361,12 +333,7 @@ impl ServedModel for ServedBcLstm {
         else {
             bail!("the state is of another kind of policy");
         };
-        if *done {
-            bail!("the episode is over: the policy has terminated");
-        }
-        if *steps >= MAX_ROLLOUT_STEPS {
-            bail!("the episode exceeded its limit of {MAX_ROLLOUT_STEPS} steps");
-        }
+        super::check_step(*done, *steps)?;
         let (action, arg) = self.cpu.act(task, observation, *prev_action, h, c);
         *prev_action = action;
         *steps += 1;

@@ -8,10 +8,9 @@ use serde::{Deserialize, Serialize};
 use super::{arg_head, arg_head_footprint, arg_nll, cross_entropy_sum, greedy, target, BcModel};
 use crate::domain::{FieldError, Schema, Trace};
 use crate::learn::algorithm::{
-    at_least_one, at_most, AlgorithmModule, ArgHead, CpuArgHead, Footprint, Learner, LearnerInput,
-    ModelInput, ServedModel, MAX_WIDTH,
+    at_least_one, at_most, ArgHead, CpuArgHead, Footprint, ServedModel, MAX_WIDTH,
 };
-use crate::learn::api::{RolloutState, StepResult, MAX_ROLLOUT_STEPS};
+use crate::learn::api::{RolloutState, StepResult};
 use crate::learn::conv::{ConvConfig, CpuObsInput, ObsInput};
 use crate::learn::lstm::{CpuDense, Dense};
 use crate::policy::executor::RecordedDecision;
@@ -151,44 +150,10 @@ impl CpuBcMlp {
 }
 
 /// The `bc-mlp` algorithm.
-pub struct BcMlpAlgorithm;
-
-impl AlgorithmModule for BcMlpAlgorithm {
-    fn name(&self) -> &'static str {
-        "bc-mlp"
-    }
-    fn needs_hierarchy(&self) -> bool {
-        false
-    }
-    fn check_model(
-        &self,
-        model: Option<&serde_json::Value>,
-    ) -> std::result::Result<(), FieldError> {
-        super::check_model::<BcMlp>(model)
-    }
-    fn footprint(
-        &self,
-        model: Option<&serde_json::Value>,
-        schema: &Schema,
-        _: Option<&crate::domain::Hierarchy>,
-    ) -> std::result::Result<Footprint, FieldError> {
-        super::footprint::<BcMlp>(model, schema)
-    }
-    fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>> {
-        super::learner::<BcMlp>(input)
-    }
-    fn load(&self, input: ModelInput<'_>) -> anyhow::Result<Box<dyn ServedModel>> {
-        let s = input.schema;
-        let m: BcMlp = super::load(input)?;
-        Ok(Box::new(ServedBcMlp {
-            cpu: m.to_cpu()?,
-            task_dim: s.task_dim(),
-            num_actions: s.num_actions(),
-        }))
-    }
-}
+pub type BcMlpAlgorithm = super::Flat<BcMlp>;
 
 impl BcModel for BcMlp {
+    const NAME: &'static str = "bc-mlp";
     type Config = BcMlpConfig;
     fn check(c: &BcMlpConfig) -> std::result::Result<(), FieldError> {
         at_least_one(&[("hidden", c.hidden)])?;
@@ -206,6 +171,13 @@ impl BcModel for BcMlp {
     }
     fn config(&self) -> &BcMlpConfig {
         &self.cfg
+    }
+    fn serve(self, s: &Schema) -> anyhow::Result<Box<dyn ServedModel>> {
+        Ok(Box::new(ServedBcMlp {
+            cpu: self.to_cpu()?,
+            task_dim: s.task_dim(),
+            num_actions: s.num_actions(),
+        }))
     }
 }
 
@@ -244,12 +216,7 @@ impl ServedModel for ServedBcMlp {
         let RolloutState::Reactive { task, steps, done } = state else {
             bail!("the state is of another kind of policy");
         };
-        if *done {
-            bail!("the episode is over: the policy has terminated");
-        }
-        if *steps >= MAX_ROLLOUT_STEPS {
-            bail!("the episode exceeded its limit of {MAX_ROLLOUT_STEPS} steps");
-        }
+        super::check_step(*done, *steps)?;
         let (action, arg) = self.cpu.act(task, observation, self.num_actions);
         *steps += 1;
         *done = action.is_none();

@@ -13,15 +13,16 @@ use candle_core::{Device, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::algorithm::{
-    arg_footprint, parse_model, ArgHead, CpuArgHead, Footprint, Learner, LearnerInput, LossOut,
-    ModelInput,
+    arg_footprint, parse_model, AlgorithmModule, ArgHead, CpuArgHead, Footprint, Learner,
+    LearnerInput, LossOut, ModelInput, ServedModel,
 };
+use super::api::MAX_ROLLOUT_STEPS;
 use super::kernels;
 use super::params::Params;
 use crate::domain::{ActionId, FieldError, Schema, Trace};
 
-pub use bc_lstm::{BcLstm, BcLstmConfig, CpuBcLstm};
-pub use bc_mlp::{BcMlp, BcMlpConfig, CpuBcMlp};
+pub use bc_lstm::{BcLstm, BcLstmAlgorithm, BcLstmConfig, CpuBcLstm};
+pub use bc_mlp::{BcMlp, BcMlpAlgorithm, BcMlpConfig, CpuBcMlp};
 
 /// Target class of step `t`: its action, or `A` for termination.
 pub(super) fn target(trace: &Trace, t: usize, num_actions: usize) -> u32 {
@@ -90,6 +91,8 @@ pub(super) fn arg_head_footprint(input: u64, schema: &Schema) -> (u64, u64) {
 
 /// A flat model: a summed cross-entropy over whole traces.
 pub(super) trait BcModel: Sync + Sized {
+    /// The algorithm's name (`"bc-lstm"`).
+    const NAME: &'static str;
     /// Its sizes, `config.model` of a job and the `model` of a policy's configuration.
     type Config: serde::Serialize + serde::de::DeserializeOwned + Default;
     /// Checks the sizes of a parsed configuration (pointers relative to the model object).
@@ -101,21 +104,57 @@ pub(super) trait BcModel: Sync + Sized {
     fn build(cfg: Self::Config, schema: &Schema, vb: VarBuilder) -> Result<Self>;
     fn loss(&self, traces: &[&Trace]) -> Result<Tensor>;
     fn config(&self) -> &Self::Config;
+    /// The trained model, ready to serve rollouts of `schema`.
+    fn serve(self, schema: &Schema) -> anyhow::Result<Box<dyn ServedModel>>;
 }
 
-/// Either baseline's [`check_model`](super::algorithm::AlgorithmModule::check_model).
-pub(super) fn check_model<M: BcModel>(
-    model: Option<&serde_json::Value>,
-) -> std::result::Result<(), FieldError> {
-    M::check(&parse_model(model)?)
+/// Either baseline as an algorithm of the registry: `Flat::<BcLstm>::NEW` is `bc-lstm`. What
+/// the two differ in is their [`BcModel`]; the rest (no hierarchy, the model config parsed and
+/// checked, the shared learner, loading) is this one impl.
+pub struct Flat<M>(std::marker::PhantomData<fn() -> M>);
+
+impl<M> Flat<M> {
+    pub const NEW: Flat<M> = Flat(std::marker::PhantomData);
 }
 
-/// Either baseline's [`footprint`](super::algorithm::AlgorithmModule::footprint).
-pub(super) fn footprint<M: BcModel>(
-    model: Option<&serde_json::Value>,
-    schema: &Schema,
-) -> std::result::Result<Footprint, FieldError> {
-    Ok(M::footprint(&parse_model(model)?, schema))
+impl<M: BcModel + 'static> AlgorithmModule for Flat<M> {
+    fn name(&self) -> &'static str {
+        M::NAME
+    }
+    fn needs_hierarchy(&self) -> bool {
+        false
+    }
+    fn check_model(
+        &self,
+        model: Option<&serde_json::Value>,
+    ) -> std::result::Result<(), FieldError> {
+        M::check(&parse_model(model)?)
+    }
+    fn footprint(
+        &self,
+        model: Option<&serde_json::Value>,
+        schema: &Schema,
+        _: Option<&crate::domain::Hierarchy>,
+    ) -> std::result::Result<Footprint, FieldError> {
+        Ok(M::footprint(&parse_model(model)?, schema))
+    }
+    fn learner<'a>(&self, input: LearnerInput<'a>) -> anyhow::Result<Box<dyn Learner + 'a>> {
+        learner::<M>(input)
+    }
+    fn load(&self, input: ModelInput<'_>) -> anyhow::Result<Box<dyn ServedModel>> {
+        let schema = input.schema;
+        load::<M>(input)?.serve(schema)
+    }
+}
+
+/// What a flat model's step checks first: the episode is not over, nor past its step limit.
+pub(super) fn check_step(done: bool, steps: usize) -> anyhow::Result<()> {
+    ensure!(!done, "the episode is over: the policy has terminated");
+    ensure!(
+        steps < MAX_ROLLOUT_STEPS,
+        "the episode exceeded its limit of {MAX_ROLLOUT_STEPS} steps"
+    );
+    Ok(())
 }
 
 /// Either baseline's learner: no labelled rollouts, the model built from `config.model`.

@@ -526,7 +526,7 @@ fn the_memory_footprint_counts_the_argument_heads() {
         crate::learn::baselines::BcMlp::new(Default::default(), s, vb).unwrap();
         (
             params.count() as u64,
-            BcMlpAlgorithm.footprint(None, s, None).unwrap(),
+            BcMlpAlgorithm::NEW.footprint(None, s, None).unwrap(),
         )
     };
     let (count, f) = plain(&schema);
