@@ -1,17 +1,22 @@
 #!/usr/bin/env bash
-# The Python client package (clients/python): installed with pip into a fresh virtualenv,
-# then its tests (standard-library unittest, no test dependency) against a real `hilt serve`
-# on a temporary data directory and a free port, with a fresh admin token.
+# The Python client package (clients/python): installed with pip into a fresh virtualenv with
+# its minari and pointmaze extras (Minari, Gymnasium, Gymnasium-Robotics, MuJoCo, every version
+# pinned by clients/python/constraints.txt; ~45 s on this 2-core machine, cold or warm pip
+# cache: unpacking jaxlib, mujoco and scipy is most of it), then its tests (standard-library
+# unittest) against a real `hilt serve` on a temporary data directory and a free port, with a
+# fresh admin token.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # shellcheck source=start-hilt.sh
 source .ci/start-hilt.sh
 
 python3 -m venv "$data/venv"
-"$data/venv/bin/pip" install -q ./clients/python
+"$data/venv/bin/pip" install -q -c clients/python/constraints.txt "./clients/python[pointmaze]"
 # From the tests' directory's parent, so that `hilt_client` is the installed package.
+# HILT_REQUIRE_MINARI: the Minari tests must run here, not skip.
 root=$PWD
 (cd clients/python && HILT_SERVER="$url" HILT_TOKEN="$token" HILT_BIN="$root/$bin" \
+    HILT_REQUIRE_MINARI=1 \
     "$data/venv/bin/python" -m unittest discover -s tests -t . -v) || {
     echo "the Python client's tests failed; the server's log:"
     tail -n 50 "$data/stderr"

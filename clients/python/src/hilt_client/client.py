@@ -168,7 +168,12 @@ class Client:
             # A stream: its own connection, chunked; it cannot be replayed.
             conn = self._connect()
             try:
-                conn.request(method, target, body=body, headers=headers, encode_chunked=True)
+                try:
+                    conn.request(method, target, body=body, headers=headers, encode_chunked=True)
+                except (BrokenPipeError, ConnectionResetError):
+                    # The server answered before reading the whole body (it refuses an
+                    # upload at its first bad trace) and closed: its answer is waiting.
+                    pass
                 return self._finish(conn.getresponse())
             finally:
                 conn.close()
@@ -303,7 +308,8 @@ class Client:
         hierarchy: Union[None, str, Mapping[str, Any]] = None,
     ) -> Dataset:
         """``POST /v1/datasets``: a dataset with a built-in schema (``preset="bubblesort"``)
-        or its own (``observation_dim``, ``actions``: names or ``{"name", "arg_choices"}``,
+        or its own (``observation_dim``, ``actions``: names, ``{"name", "arg_choices"}``
+        or a continuous action ``{"name", "continuous": {"dim", "low", "high"}}``,
         ``task_dim``). With a ``hierarchy`` (``{"root", "procedures"}`` or a preset's name),
         annotated uploads are replayed through it and refused whole when one does not fit."""
         body: Dict[str, Any] = {"name": name}
@@ -667,19 +673,26 @@ class Client:
             json_body=_evaluate_body(on_dataset, traces, max_traces),
         )
 
-    def policy(self, policy_id: int, *, mode: str = "session") -> "_Policy":
+    def policy(self, policy_id: int, *, mode: str = "session", sample: bool = False) -> "_Policy":
         """A :class:`~hilt_client.Policy` wrapper acting from observations (see there)."""
         from .policy import Policy as _P
 
-        return _P(self, policy_id, mode=mode)
+        return _P(self, policy_id, mode=mode, sample=sample)
 
     # ---------------------------------------------------------------- rollout
 
     def create_session(
-        self, policy_id: int, task: Optional[Sequence[float]] = None
+        self,
+        policy_id: int,
+        task: Optional[Sequence[float]] = None,
+        *,
+        sample: Optional[bool] = None,
     ) -> SessionCreated:
-        """``POST /v1/policies/{id}/sessions``: a rollout session on ``task``."""
-        body = {"task": [float(x) for x in task]} if task is not None else {}
+        """``POST /v1/policies/{id}/sessions``: a rollout session on ``task``. A continuous
+        action's ``value`` is the Gaussian's mean unless ``sample`` (then a draw from it)."""
+        body: Dict[str, Any] = {"task": [float(x) for x in task]} if task is not None else {}
+        if sample is not None:
+            body["sample"] = bool(sample)
         return self._json("POST", f"/v1/policies/{int(policy_id)}/sessions", json_body=body)
 
     def get_session(self, session_id: str) -> SessionInfo:

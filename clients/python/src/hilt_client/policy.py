@@ -47,8 +47,9 @@ class Action:
 
     ``name`` is the action's name, or ``None`` when the policy terminates the episode;
     ``index`` its index in the schema's actions (``None`` for termination); ``arg`` its
-    argument, if the action takes one; ``done``: the policy's episode is over; ``stack``: the
-    call stack (procedure names, root first) it acted in.
+    argument, if the action takes one; ``value`` its argument vector, if it is a continuous
+    action; ``done``: the policy's episode is over; ``stack``: the call stack (procedure
+    names, root first) it acted in.
     """
 
     name: Optional[str]
@@ -56,6 +57,7 @@ class Action:
     arg: Optional[int]
     done: bool
     stack: List[str] = field(default_factory=list)
+    value: Optional[List[float]] = None
 
     @property
     def terminate(self) -> bool:
@@ -85,14 +87,19 @@ class Policy:
         policy_id: the policy.
         mode: ``"session"`` (state on the server, a session per episode, its trajectory
             kept for feedback) or ``"act"`` (state handed back by the client at each step).
+        sample: continuous actions drawn from the policy's Gaussian instead of its mean
+            (session mode).
     """
 
-    def __init__(self, client: PolicyClient, policy_id: int, *, mode: str = "session") -> None:
+    def __init__(
+        self, client: PolicyClient, policy_id: int, *, mode: str = "session", sample: bool = False
+    ) -> None:
         if mode not in ("session", "act"):
             raise ValueError(f"mode is 'session' or 'act', not {mode!r}")
         self.client = client
         self.id = int(policy_id)
         self.mode = mode
+        self.sample = sample
         config = client.policy_config(self.id)
         actions = (config.get("schema") or {}).get("actions") or []
         #: The schema's action names, in index order.
@@ -111,7 +118,8 @@ class Policy:
         self.state = None
         self._started = True
         if self.mode == "session":
-            self.session_id = self.client.create_session(self.id, self._task)["id"]
+            kw = {"sample": True} if self.sample else {}
+            self.session_id = self.client.create_session(self.id, self._task, **kw)["id"]
 
     def act(self, observation: Sequence[float]) -> Action:
         """The policy's action for ``observation`` (call :meth:`reset` first)."""
@@ -137,6 +145,7 @@ class Policy:
             arg=answer.get("arg"),
             done=bool(answer.get("done")),
             stack=list(answer.get("stack") or []),
+            value=answer.get("value"),
         )
 
     __call__ = act
@@ -173,7 +182,7 @@ class Policy:
         """One episode of a Gymnasium-style ``env`` (``reset(seed=, options=) -> (obs,
         info)``, ``step(action) -> (obs, reward, terminated, truncated, info)``) driven by
         the policy; the task is ``info["task"]`` (empty if absent). The env receives action
-        indices. Stops when the policy terminates, the env terminates or truncates, or after
+        indices, or a continuous action's value (a list of floats). Stops when the policy terminates, the env terminates or truncates, or after
         ``max_steps`` actions."""
         obs, info = env.reset(seed=seed, options=options)
         self.reset(task=(info or {}).get("task", []))
@@ -188,7 +197,9 @@ class Policy:
                 if a.terminate:
                     by_policy = True
                     break
-                obs, r, terminated, truncated, info = env.step(a.index)
+                obs, r, terminated, truncated, info = env.step(
+                    a.index if a.value is None else a.value
+                )
                 reward += float(r)
                 if terminated or truncated:
                     break

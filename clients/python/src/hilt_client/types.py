@@ -22,6 +22,8 @@ class TraceStep(TypedDict, total=False):
     observation: List[float]
     action: Optional[str]
     arg: int
+    #: A continuous action's argument vector (``dim`` floats within its bounds).
+    value: List[float]
 
 
 class Trace(TypedDict, total=False):
@@ -144,6 +146,8 @@ class StepAnswer(TypedDict, total=False):
     done: bool
     stack: List[str]
     arg: int
+    #: A continuous action's argument vector.
+    value: List[float]
 
 
 class ActAnswer(StepAnswer, total=False):
