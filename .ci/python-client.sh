@@ -22,3 +22,13 @@ root=$PWD
     tail -n 50 "$data/stderr"
     exit 1
 }
+# The PointMaze benchmark's smoke version (README "PointMaze"), ~20 s: the teacher recorded by
+# Minari's DataCollector, imported, each method trained a few traces and rolled out over the
+# step API, with the nine discrete moves.
+(cd clients/python && HILT_SERVER="$url" HILT_TOKEN="$token" "$data/venv/bin/python" \
+    -m hilt_client.bench.pointmaze --smoke --actions discrete --out "$data/pointmaze" \
+    --minari-dir "$data/minari") || {
+    echo "the PointMaze smoke run failed; the server's log:"
+    tail -n 50 "$data/stderr"
+    exit 1
+}

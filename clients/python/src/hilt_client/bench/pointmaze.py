@@ -11,7 +11,9 @@ For each seed ``s``:
 2. That dataset is imported into hilt twice with :func:`hilt_client.minari.import_minari`
    (observation ``observation`` then ``desired_goal``: position, velocity, goal, 6 floats;
    one continuous action ``move`` of dimension 2 in [-1, 1]): plain, and annotated with the
-   teacher's options (a dataset with :data:`~hilt_client.envs.pointmaze.HIERARCHY`).
+   teacher's options (a dataset with the hierarchy, :func:`~hilt_client.envs.pointmaze.hierarchy`).
+   ``--actions discrete``: the nine moves of :class:`~hilt_client.envs.pointmaze.DiscreteMoves`
+   instead (the teacher's force quantized), nine named actions.
 3. Each method trains on the first 10, 20, 50 demonstrations (``max_traces``), seed ``s``:
    ``hvil`` (the hierarchy, unannotated), ``h-bc`` (HVIL on the annotated traces),
    ``bc-mlp``, ``bc-lstm``.
@@ -51,7 +53,13 @@ def observation(obs: Dict[str, np.ndarray]) -> List[float]:
     return [float(x) for k in OBSERVATION_KEYS for x in np.asarray(obs[k]).reshape(-1)]
 
 
-def record(maze: str, pairs: Sequence[Tuple[pm.Cell, pm.Cell]], dataset_id: str, seed: int) -> Any:
+def record(
+    maze: str,
+    pairs: Sequence[Tuple[pm.Cell, pm.Cell]],
+    dataset_id: str,
+    seed: int,
+    discrete: bool = False,
+) -> Any:
     """The teacher's demonstrations on ``pairs``, recorded by Minari's DataCollector into the
     local Minari dataset ``dataset_id`` (under ``$MINARI_DATASETS_PATH``); returns it."""
     import gymnasium as gym
@@ -79,12 +87,13 @@ def record(maze: str, pairs: Sequence[Tuple[pm.Cell, pm.Cell]], dataset_id: str,
             assert self.last is not None
             return obs, r, term, trunc, dict(info, option=self.last.option, called=self.last.called)
 
-    inner = TeacherInfo(pm.make_env(maze))
+    inner = TeacherInfo(pm.make_env(maze, discrete=discrete))
     env = DataCollector(inner, record_infos=True)
     for i, pair in enumerate(pairs):
         env.reset(seed=seed * 100_000 + i, options=pm.reset_options(pair))
         while True:
-            _, _, term, trunc, _ = env.step(inner.decide().action)
+            a = inner.decide().action
+            _, _, term, trunc, _ = env.step(pm.quantize(a) if discrete else a)
             if term or trunc:
                 break
     ds = env.create_dataset(
@@ -99,10 +108,13 @@ def record(maze: str, pairs: Sequence[Tuple[pm.Cell, pm.Cell]], dataset_id: str,
 
 
 def annotate(episode: Any) -> List[List[Any]]:
-    """The teacher's options of a recorded episode as hilt's annotation."""
+    """The teacher's options of a recorded episode as hilt's annotation (the discrete
+    variant's action names from its actions)."""
     options = [int(o) for o in np.asarray(episode.infos["option"])[1:]]
     called = [bool(c) for c in np.asarray(episode.infos["called"])[1:]]
-    return pm.annotation(options, called)
+    acts = np.asarray(episode.actions)
+    names = None if acts.ndim > 1 else [pm.MOVE_NAMES[int(a)] for a in acts]
+    return pm.annotation(options, called, names)
 
 
 def held_out_pairs(env: Any, count: int, seed: int, exclude: set) -> List[Tuple[pm.Cell, pm.Cell]]:
@@ -127,10 +139,11 @@ def rollouts(
     *,
     seed: int,
     max_steps: Optional[int] = None,
+    discrete: bool = False,
 ) -> Dict[str, Any]:
     """Rolls the policy out on every pair at once (one env and session each, one batch step
     per tick); returns success rate, successes, and the steps of the successful episodes."""
-    envs = [pm.make_env(maze, max_episode_steps=max_steps) for _ in pairs]
+    envs = [pm.make_env(maze, max_episode_steps=max_steps, discrete=discrete) for _ in pairs]
     obs = [
         e.reset(seed=seed + i, options=pm.reset_options(p))[0]
         for i, (e, p) in enumerate(zip(envs, pairs))
@@ -149,8 +162,11 @@ def rollouts(
                 res = ans["result"]
                 if res.get("action") is None:  # the policy terminated before the goal
                     continue
-                value = np.clip(np.asarray(res["value"], dtype=np.float64), -1.0, 1.0)
-                obs[i], _, term, trunc, info = envs[i].step(value)
+                if discrete:
+                    act: Any = pm.MOVE_NAMES.index(res["action"])
+                else:
+                    act = np.clip(np.asarray(res["value"], dtype=np.float64), -1.0, 1.0)
+                obs[i], _, term, trunc, info = envs[i].step(act)
                 steps[i] += 1
                 if term or trunc:
                     success[i] = bool(info.get("success"))
@@ -248,19 +264,25 @@ def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
     rows: List[Dict[str, Any]] = []
     model = json.loads(args.model) if args.model else {}
     for s in seeds:
-        did = f"pointmaze/{args.maze}-teacher-s{s}-v0"
+        discrete = args.actions == "discrete"
+        did = f"pointmaze/{args.maze}-{args.actions}-teacher-s{s}-v0"
         import minari
 
         if did in minari.list_local_datasets():
             minari.delete_dataset(did)
         t0 = time.monotonic()
-        ds = record(args.maze, train_pairs[s], did, seed=s)
+        ds = record(args.maze, train_pairs[s], did, seed=s, discrete=discrete)
         took = time.monotonic() - t0
         log(f"seed {s}: {ds.total_episodes} demos, {ds.total_steps} steps recorded in {took:.1f} s")
-        kw = dict(observation_keys=list(OBSERVATION_KEYS), action_name=pm.ACTION)
+        kw: Dict[str, Any] = dict(observation_keys=list(OBSERVATION_KEYS))
+        if discrete:
+            kw["action_names"] = pm.MOVE_NAMES
+        else:
+            kw["action_name"] = pm.ACTION
+        hierarchy = pm.hierarchy(pm.MOVE_NAMES if discrete else (pm.ACTION,))
         plain = import_minari(client, ds, name=f"{did}-plain", **kw)["dataset"]["id"]
         annotated = import_minari(
-            client, ds, name=f"{did}-annotated", annotate=annotate, hierarchy=pm.HIERARCHY, **kw
+            client, ds, name=f"{did}-annotated", annotate=annotate, hierarchy=hierarchy, **kw
         )["dataset"]["id"]
         for n in demos:
             for m in args.methods:
@@ -274,7 +296,7 @@ def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
                     config["model"] = model[m]
                 job: Dict[str, Any] = {"config": config}
                 if m in ("hvil", "h-bc"):
-                    job["hierarchy"] = pm.HIERARCHY
+                    job["hierarchy"] = hierarchy
                 algorithm = "hvil" if m == "h-bc" else m
                 t0 = time.monotonic()
                 done = client.train(annotated if m == "h-bc" else plain, algorithm, **job)
@@ -286,9 +308,11 @@ def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
                     test,
                     seed=2_000_000,
                     max_steps=args.max_steps,
+                    discrete=discrete,
                 )
                 row = {
                     "maze": args.maze,
+                    "actions": args.actions,
                     "method": m,
                     "demos": n,
                     "seed": s,
@@ -311,7 +335,7 @@ def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
                 rows,
                 args.methods,
                 demos,
-                f"PointMaze {args.maze}: success on {args.test} held-out start/goal pairs",
+                f"PointMaze {args.maze} ({args.actions}): success on {args.test} held-out start/goal pairs",
             )
         )
     for m in args.methods:
@@ -336,6 +360,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--server", default=None, help="default $HILT_SERVER")
     p.add_argument("--token", default=None, help="default $HILT_TOKEN")
     p.add_argument("--maze", default="medium", choices=sorted(pm.MAZES))
+    p.add_argument(
+        "--actions",
+        default="continuous",
+        choices=["continuous", "discrete"],
+        help="the ball's force (one continuous action) or nine discrete moves",
+    )
     p.add_argument("--demos", type=lambda s: [int(x) for x in s.split(",")], default=[10, 20, 50])
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--methods", type=lambda s: s.split(","), default=list(METHODS))

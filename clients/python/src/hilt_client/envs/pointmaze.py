@@ -12,6 +12,10 @@ As a hilt hierarchy (:data:`HIERARCHY`), the root ``navigate`` calls the five op
 option calls ``move``; :func:`annotation` writes a recorded episode's options as hilt's
 annotation (README "The annotation format").
 
+A discrete variant (:class:`DiscreteMoves`, :func:`quantize`) gives the ball nine actions,
+each force component in {-1, 0, 1} (:data:`MOVES`, named :data:`MOVE_NAMES`); the teacher's
+force is quantized (a component beyond ±1/3 becomes ±1); :func:`hierarchy` names them.
+
 Needs the ``pointmaze`` extra (gymnasium-robotics, mujoco).
 """
 
@@ -21,6 +25,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
+import gymnasium as gym
 import numpy as np
 
 #: The options, in index order: a direction of the cell grid (row −1, +1, column −1, +1),
@@ -29,11 +34,21 @@ OPTIONS = ("north", "south", "west", "east", "reach")
 _STEP = {0: (-1, 0), 1: (1, 0), 2: (0, -1), 3: (0, 1)}
 ROOT = "navigate"
 ACTION = "move"
-HIERARCHY: Dict[str, Any] = {
-    "root": ROOT,
-    "procedures": [{"name": ROOT, "calls": list(OPTIONS)}]
-    + [{"name": o, "calls": [ACTION]} for o in OPTIONS],
-}
+#: The discrete variant's actions, ``(x, y)`` force (x east, y north), and their names.
+MOVES = [(dx, dy) for dy in (1, 0, -1) for dx in (-1, 0, 1)]
+MOVE_NAMES = ["nw", "n", "ne", "w", "still", "e", "sw", "s", "se"]
+
+
+def hierarchy(actions: Sequence[str] = (ACTION,)) -> Dict[str, Any]:
+    """The root calls the options, each option the ``actions``."""
+    return {
+        "root": ROOT,
+        "procedures": [{"name": ROOT, "calls": list(OPTIONS)}]
+        + [{"name": o, "calls": list(actions)} for o in OPTIONS],
+    }
+
+
+HIERARCHY: Dict[str, Any] = hierarchy()
 #: Gymnasium ids of the mazes, by short name.
 MAZES = {
     "umaze": "PointMaze_UMaze-v3",
@@ -131,32 +146,55 @@ class WaypointTeacher:
         return Decision(a.astype(np.float32), self.option, called)
 
 
-def annotation(options: Sequence[int], called: Sequence[bool]) -> List[List[Any]]:
-    """hilt's annotation of an episode of ``T`` actions whose action ``t`` was taken under
-    option ``options[t]``, called at that step when ``called[t]``: ``T + 1`` lists, the last
-    one returning from the option and the root."""
+def annotation(
+    options: Sequence[int], called: Sequence[bool], actions: Optional[Sequence[str]] = None
+) -> List[List[Any]]:
+    """hilt's annotation of an episode of ``T`` actions whose action ``t`` (``actions[t]``,
+    default ``move``) was taken under option ``options[t]``, called at that step when
+    ``called[t]``: ``T + 1`` lists, the last one returning from the option and the root."""
     out: List[List[Any]] = []
     for t, (o, c) in enumerate(zip(options, called)):
+        a = ACTION if actions is None else actions[t]
         if t == 0:
-            out.append([OPTIONS[o], ACTION])
+            out.append([OPTIONS[o], a])
         elif c:
-            out.append([None, OPTIONS[o], ACTION])
+            out.append([None, OPTIONS[o], a])
         else:
-            out.append([ACTION])
+            out.append([a])
     out.append([None, None])
     return out
 
 
-def make_env(maze: str = "umaze", *, max_episode_steps: Optional[int] = None) -> Any:
-    """A PointMaze environment that ends when the goal is reached (``continuing_task=False``)."""
-    import gymnasium as gym
+def quantize(action: Sequence[float], threshold: float = 1 / 3) -> int:
+    """The index in :data:`MOVES` of a force: each component beyond ``±threshold`` as ±1."""
+    dx, dy = (int(np.sign(v)) if abs(v) > threshold else 0 for v in action)
+    return MOVES.index((dx, dy))
+
+
+def make_env(
+    maze: str = "umaze", *, max_episode_steps: Optional[int] = None, discrete: bool = False
+) -> Any:
+    """A PointMaze environment that ends when the goal is reached (``continuing_task=False``);
+    ``discrete``: with the nine actions of :class:`DiscreteMoves`."""
     import gymnasium_robotics
 
     gym.register_envs(gymnasium_robotics)
     kw: Dict[str, Any] = {"continuing_task": False}
     if max_episode_steps is not None:
         kw["max_episode_steps"] = max_episode_steps
-    return gym.make(MAZES.get(maze, maze), **kw)
+    env = gym.make(MAZES.get(maze, maze), **kw)
+    return DiscreteMoves(env) if discrete else env
+
+
+class DiscreteMoves(gym.ActionWrapper):
+    """PointMaze with ``Discrete(9)`` actions: :data:`MOVES`, by index."""
+
+    def __init__(self, env: Any) -> None:
+        super().__init__(env)
+        self.action_space = gym.spaces.Discrete(len(MOVES))
+
+    def action(self, action: Any) -> np.ndarray:
+        return np.array(MOVES[int(action)], dtype=np.float64)
 
 
 def start_goal_pairs(env: Any, count: int, seed: int) -> List[Tuple[Cell, Cell]]:
