@@ -263,8 +263,15 @@ def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
     probe.close()
     rows: List[Dict[str, Any]] = []
     model = json.loads(args.model) if args.model else {}
+    discrete = args.actions == "discrete"
+    hierarchy = pm.hierarchy(pm.MOVE_NAMES if discrete else (pm.ACTION,))
+    kw: Dict[str, Any] = dict(observation_keys=list(OBSERVATION_KEYS))
+    if discrete:
+        kw["action_names"] = pm.MOVE_NAMES
+    else:
+        kw["action_name"] = pm.ACTION
+    datasets: Dict[int, Tuple[int, int]] = {}  # seed -> (plain, annotated) hilt datasets
     for s in seeds:
-        discrete = args.actions == "discrete"
         did = f"pointmaze/{args.maze}-{args.actions}-teacher-s{s}-v0"
         import minari
 
@@ -274,17 +281,15 @@ def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
         ds = record(args.maze, train_pairs[s], did, seed=s, discrete=discrete)
         took = time.monotonic() - t0
         log(f"seed {s}: {ds.total_episodes} demos, {ds.total_steps} steps recorded in {took:.1f} s")
-        kw: Dict[str, Any] = dict(observation_keys=list(OBSERVATION_KEYS))
-        if discrete:
-            kw["action_names"] = pm.MOVE_NAMES
-        else:
-            kw["action_name"] = pm.ACTION
-        hierarchy = pm.hierarchy(pm.MOVE_NAMES if discrete else (pm.ACTION,))
         plain = import_minari(client, ds, name=f"{did}-plain", **kw)["dataset"]["id"]
         annotated = import_minari(
             client, ds, name=f"{did}-annotated", annotate=annotate, hierarchy=hierarchy, **kw
         )["dataset"]["id"]
-        for n in demos:
+        datasets[s] = (plain, annotated)
+    # Demonstration counts outermost: a run cut short has every seed of its first counts.
+    for n in demos:
+        for s in seeds:
+            plain, annotated = datasets[s]
             for m in args.methods:
                 config: Dict[str, Any] = {
                     "steps": args.steps,
@@ -321,23 +326,15 @@ def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
                     "policy_id": done["policy_id"],
                 }
                 rows.append(row)
+                # After every row: a run cut short keeps what it measured.
+                write_csv(args.out + ".csv", rows)
                 log(
                     f"seed {s} {m:8} {n:3} demos: success {r['success']:.2f} "
                     f"({r['successes']}/{r['episodes']}), trained in {took:.0f} s"
                 )
-    with open(args.out + ".csv", "w", newline="") as f:
-        wr = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
-        wr.writeheader()
-        wr.writerows(rows)
     with open(args.out + ".svg", "w") as f:
-        f.write(
-            svg(
-                rows,
-                args.methods,
-                demos,
-                f"PointMaze {args.maze} ({args.actions}): success on {args.test} held-out start/goal pairs",
-            )
-        )
+        title = f"PointMaze {args.maze} ({args.actions}): success on {args.test} held-out pairs"
+        f.write(svg(rows, args.methods, demos, title))
     for m in args.methods:
         cells = []
         for n in demos:
@@ -345,6 +342,29 @@ def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
             cells.append(f"{n}: {np.mean(v):.2f}")
         log(f"{m:8} " + "  ".join(cells))
     return rows
+
+
+def write_csv(path: str, rows: Sequence[Dict[str, Any]]) -> None:
+    with open(path, "w", newline="") as f:
+        wr = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
+        wr.writeheader()
+        wr.writerows(rows)
+
+
+def svg_from_csv(path: str) -> str:
+    """:func:`svg` of a CSV this module wrote (``python -m ... --plot --out OUT``)."""
+    with open(path) as f:
+        rows: List[Dict[str, Any]] = [
+            dict(r, demos=int(r["demos"]), success=float(r["success"])) for r in csv.DictReader(f)
+        ]
+    methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
+    demos = sorted({r["demos"] for r in rows})
+    first = rows[0]
+    title = (
+        f"PointMaze {first['maze']} ({first.get('actions', 'continuous')}): success on "
+        f"{first['episodes']} held-out pairs"
+    )
+    return svg(rows, methods, demos, title)
 
 
 def log(msg: str) -> None:
@@ -387,11 +407,18 @@ def parser() -> argparse.ArgumentParser:
         help="where the Minari datasets go (default $MINARI_DATASETS_PATH, else Minari's own)",
     )
     p.add_argument("--smoke", action="store_true", help="the seconds-long pipeline check CI runs")
+    p.add_argument(
+        "--plot", action="store_true", help="only redraw OUT.svg from OUT.csv (a run cut short)"
+    )
     return p
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     args = parser().parse_args(argv)
+    if args.plot:
+        with open(args.out + ".svg", "w") as f:
+            f.write(svg_from_csv(args.out + ".csv"))
+        return 0
     if args.smoke:
         args.maze, args.demos, args.seeds, args.test = "umaze", [2], 1, 2
         args.steps, args.batch_size, args.max_steps = 8, 2, 40
