@@ -21,7 +21,7 @@ from ._server import server
 
 try:
     import gymnasium as gym
-    import minari
+    import minari  # noqa: F401 - the tests need it installed
     import numpy as np
 
     HAVE_MINARI = True
@@ -129,7 +129,9 @@ class DiscreteImport(unittest.TestCase):
         from hilt_client.minari import import_minari
 
         ds, ended = cartpole_dataset("cartpole/terminate-v0", 4)
-        out = import_minari(client(), ds, name="cartpole-all", truncated="terminate")
+        # By path: the dataset's directory on disk.
+        path = os.path.join(_root, "cartpole", "terminate-v0")
+        out = import_minari(client(), path, name="cartpole-all", truncated="terminate")
         self.assertEqual((out["episode_ids"], out["skipped"]), ([0, 1, 2, 3], []))
         self.assertEqual(out["dataset"]["actions"], ["0", "1"])
         first = next(client().download_traces(out["dataset"]["id"]))
@@ -222,7 +224,6 @@ class ContinuousConversion(unittest.TestCase):
         self.assertEqual(
             t["steps"][-1], {"observation": t["steps"][-1]["observation"], "action": None}
         )
-
 
 if __name__ == "__main__":
     unittest.main()
