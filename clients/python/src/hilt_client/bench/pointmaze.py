@@ -100,6 +100,9 @@ def record(
         dataset_id,
         eval_env=pm.MAZES[maze],
         algorithm_name="hilt waypoint teacher (hilt_client.envs.pointmaze)",
+        author="hilt",
+        author_email="-",
+        description=f"{len(pairs)} demonstrations of the waypoint teacher in PointMaze {maze}",
         ref_min_score=0.0,
         ref_max_score=1.0,
     )
