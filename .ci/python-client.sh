@@ -24,10 +24,12 @@ root=$PWD
 }
 # The PointMaze benchmark's smoke version (README "PointMaze"), ~20 s: the teacher recorded by
 # Minari's DataCollector, imported, each method trained a few traces and rolled out over the
-# step API, with the nine discrete moves.
+# step API, with the nine discrete moves and with the continuous force.
 (cd clients/python && HILT_SERVER="$url" HILT_TOKEN="$token" "$data/venv/bin/python" \
     -m hilt_client.bench.pointmaze --smoke --actions discrete --out "$data/pointmaze" \
-    --minari-dir "$data/minari") || {
+    --minari-dir "$data/minari" &&
+    HILT_SERVER="$url" HILT_TOKEN="$token" "$data/venv/bin/python" \
+    -m hilt_client.bench.pointmaze --smoke --out "$data/pointmaze-c" --minari-dir "$data/minari") || {
     echo "the PointMaze smoke run failed; the server's log:"
     tail -n 50 "$data/stderr"
     exit 1

@@ -225,5 +225,44 @@ class ContinuousConversion(unittest.TestCase):
             t["steps"][-1], {"observation": t["steps"][-1]["observation"], "action": None}
         )
 
+
+@unittest.skipUnless(HAVE_MINARI, "needs minari")
+class ContinuousImport(unittest.TestCase):
+    def test_a_pointmaze_dataset_imports_with_its_continuous_action_value_for_value(self):
+        from hilt_client.minari import import_minari
+
+        ds = pointmaze_dataset("pointmaze/import-v0", 3)
+        out = import_minari(
+            client(),
+            ds,
+            name="pointmaze-import",
+            observation_keys=["observation"],
+            task_keys=["desired_goal"],
+            action_name="move",
+            truncated="terminate",
+        )
+        made = out["dataset"]
+        self.assertEqual((made["observation_dim"], made["task_dim"]), (4, 2))
+        self.assertEqual(
+            made["actions"],
+            [{"name": "move", "continuous": {"dim": 2, "low": [-1.0, -1.0], "high": [1.0, 1.0]}}],
+        )
+        stored = list(client().download_traces(made["id"]))
+        self.assertEqual(len(stored), 3)
+        for trace, ep in zip(stored, ds.iterate_episodes()):
+            steps = trace["steps"]
+            np.testing.assert_array_equal(
+                np.float32([s["value"] for s in steps[:-1]]), ep.actions.astype(np.float32)
+            )
+            np.testing.assert_array_equal(
+                np.float32([s["observation"] for s in steps]),
+                ep.observations["observation"].astype(np.float32),
+            )
+            np.testing.assert_array_equal(
+                np.float32(trace["task"]), ep.observations["desired_goal"][0].astype(np.float32)
+            )
+            self.assertEqual([s["action"] for s in steps], ["move"] * (len(steps) - 1) + [None])
+
+
 if __name__ == "__main__":
     unittest.main()
