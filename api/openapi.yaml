@@ -1692,6 +1692,7 @@ components:
         patience: {type: integer, minimum: 0, default: 0}
         checkpoint_every: {type: integer, minimum: 1, default: 5000}
         learning_rate: {type: number, exclusiveMinimum: 0, maximum: 1, default: 0.001}
+        lr_schedule: {type: string, enum: [constant, cosine], default: constant, description: "How the learning rate moves over each restart's steps: constant, or cosine from learning_rate down to a twentieth of it at the last step."}
         weight_decay: {type: number, minimum: 0, default: 0.001}
         threads: {type: integer, minimum: 1, maximum: 64, default: 1, description: Threads for one job (data-parallel over the batch).}
         restarts: {type: integer, minimum: 1, maximum: 16, default: 1, description: Models trained from different seeds one after the other; the best validation score or else the lowest training objective is kept. steps counts per restart.}
@@ -1716,7 +1717,10 @@ components:
               `score_baseline` (false): subtract a running mean of the KL still to come from the
               score-function weights (unbiased, lower variance; off in the authors' method);
               `shared_encoder` (true): the generator's procedures share one convolutional
-              encoder (false: each has its own); `conv` (below).
+              encoder (false: each has its own); `posterior_samples` (1, at most 16): call
+              stacks sampled from the posterior per training trace, the trace's loss their
+              mean, each sample's score-function weights less its siblings' mean (a
+              leave-one-out control variate; replaces `score_baseline`); `conv` (below).
             - **bc-lstm** (`src/learn/baselines/bc_lstm.rs`): `hidden` (64): units of every
               LSTM layer; `layers` (4): stacked LSTM layers; `mlp` (64): units of the input and
               output MLPs; `conv` (below).

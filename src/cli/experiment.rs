@@ -49,6 +49,10 @@ pub struct ExperimentArgs {
     /// Model settings as JSON, passed to every run (e.g. `{"score_baseline": true}`).
     #[arg(long, value_parser = parse_json)]
     pub model: Option<serde_json::Value>,
+    /// Training settings as JSON, over the defaults of every run (e.g. `{"lr_schedule": "cosine"}`);
+    /// `--steps`, the seed, `--validation` and `--restarts` still apply.
+    #[arg(long, value_parser = parse_json)]
+    pub config: Option<serde_json::Value>,
     /// After each run, list where the policy first departs from the failed test traces.
     #[arg(long)]
     pub explain: bool,
@@ -181,6 +185,10 @@ fn run_on(env: &dyn Environment, args: ExperimentArgs) -> Result<()> {
             args.jobs
         );
     }
+    let base: TrainConfig = match &args.config {
+        Some(v) => serde_json::from_value(v.clone()).context("--config")?,
+        None => TrainConfig::default(),
+    };
     let queue = Mutex::new(cells.into_iter());
     // Runs kept from the CSV, so the counter shows this invocation's progress.
     let resumed = earlier.len();
@@ -198,7 +206,7 @@ fn run_on(env: &dyn Environment, args: ExperimentArgs) -> Result<()> {
                     patience: if args.validation > 0.0 { 5 } else { 0 },
                     model: args.model.clone(),
                     restarts: args.restarts,
-                    ..TrainConfig::default()
+                    ..base.clone()
                 };
                 let traces = &pools[seed as usize][..demos];
                 let outcome = learn::train(

@@ -29,6 +29,9 @@ pub struct TrainConfig {
     /// Training traces between two checkpoints.
     pub checkpoint_every: usize,
     pub learning_rate: f64,
+    /// How the learning rate moves over each restart's `steps`: `constant` (the paper), or
+    /// `cosine`, from `learning_rate` down to a twentieth of it at the last step.
+    pub lr_schedule: LrSchedule,
     /// Coupled L2 weight decay, as in PyTorch's Adam (not AdamW).
     pub weight_decay: f64,
     /// Worker threads for one job (data-parallel over the batch).
@@ -71,11 +74,38 @@ impl Default for TrainConfig {
             patience: 0,
             checkpoint_every: 5_000,
             learning_rate: 1e-3,
+            lr_schedule: LrSchedule::Constant,
             weight_decay: 1e-3,
             threads: 1,
             restarts: 1,
             model: None,
             feedback_rounds: None,
+        }
+    }
+}
+
+/// The learning rate over a training run (see [`TrainConfig::lr_schedule`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LrSchedule {
+    #[default]
+    Constant,
+    Cosine,
+}
+
+impl LrSchedule {
+    /// What the cosine schedule ends at, as a fraction of the configured rate.
+    pub const COSINE_FLOOR: f64 = 0.05;
+
+    /// The factor on the configured rate after `done` of `total` training traces.
+    pub fn factor(self, done: usize, total: usize) -> f64 {
+        match self {
+            LrSchedule::Constant => 1.0,
+            LrSchedule::Cosine => {
+                let x = (done as f64 / total.max(1) as f64).clamp(0.0, 1.0);
+                let f = Self::COSINE_FLOOR;
+                f + (1.0 - f) * 0.5 * (1.0 + (std::f64::consts::PI * x).cos())
+            }
         }
     }
 }

@@ -21,6 +21,10 @@ pub struct BatchLoss {
     /// Per batch trace and time step `t`: the KL of the sampled decisions after step `t`
     /// (what the score-function baseline estimates).
     pub future_kl: Vec<Vec<f32>>,
+    /// Per packed trace: `log p(x, z) − log q(z | x)` of its sampled call stack (annotated
+    /// decisions add their `log p(z)` only), the log importance weight of
+    /// [`log_mean_exp`]'s estimate of `log p(x)`.
+    pub log_weights: Vec<f64>,
 }
 
 /// Running means of the KL still to come after each time step, per training trace: the
@@ -147,6 +151,23 @@ pub fn batch_loss(
     frozen_weights: Option<&[f32]>,
     baselines: Option<&[Option<Vec<f32>>]>,
 ) -> Result<BatchLoss> {
+    batch_loss_grouped(model, packed, ctx, batch, frozen_weights, baselines, 1)
+}
+
+/// [`batch_loss`] over packed traces that come in groups of `group` posterior samples of one
+/// demonstration each ([`posterior_samples`](super::HvilConfig::posterior_samples)): the surrogate and `kl_sum` are the
+/// means over a group's samples, and each sample's score-function weights are less the mean
+/// future KL of its siblings (a leave-one-out baseline, in place of `baselines`).
+pub fn batch_loss_grouped(
+    model: &HvilModel,
+    packed: &Packed,
+    ctx: &Tensor,
+    batch: &BatchDecisions,
+    frozen_weights: Option<&[f32]>,
+    baselines: Option<&[Option<Vec<f32>>]>,
+    group: usize,
+) -> Result<BatchLoss> {
+    let baselines = if group > 1 { None } else { baselines };
     let dev = Device::Cpu;
     let h = &model.hierarchy;
     let n_rows = packed.rows;
@@ -234,18 +255,89 @@ pub fn batch_loss(
     let kl_vals = kl.to_vec1::<f32>()?;
     let logp_vals = logp_z.to_vec1::<f32>()?;
 
+    let logq_vals = logq_z.to_vec1::<f32>()?;
+
     // Coefficients per decision (in grouped order): which terms it contributes to.
     let total = batch.decisions.len();
     let mut pos = vec![0usize; total];
     for (j, &id) in order.iter().enumerate() {
         pos[id] = j;
     }
+    let running = |trace: usize, t: usize| {
+        baselines
+            .and_then(|b| b[trace].as_ref())
+            .map_or(0.0, |m| m[t])
+    };
+    let mut w = walk(batch, packed, &pos, &kl_vals, &logp_vals, &running);
+    if group > 1 {
+        // Each trace's siblings are the other samples of the same demonstration: the mean of
+        // their future KLs does not depend on this sample, so the gradient stays unbiased.
+        let loo = sibling_baselines(&w.future_kl, group);
+        w = walk(batch, packed, &pos, &kl_vals, &logp_vals, &|trace, t| {
+            loo[trace][t]
+        });
+    }
+    let Walk {
+        a_kl,
+        c_sup,
+        mut w_sf,
+        kl_sum,
+        future_kl,
+    } = w;
+    let mut log_weights = vec![0.0f64; packed.seqs.len()];
+    for (id, (trace, _, kind, _)) in batch.decisions.iter().enumerate() {
+        let j = pos[id];
+        log_weights[*trace] += f64::from(logp_vals[j]);
+        if *kind == DecisionKind::Sampled {
+            log_weights[*trace] -= f64::from(logq_vals[j]);
+        }
+    }
+    if let Some(w) = frozen_weights {
+        for (id, &v) in w.iter().enumerate() {
+            w_sf[pos[id]] = v;
+        }
+    }
+    let t = |v: Vec<f32>| Tensor::from_vec(v, total, &dev);
+    let loss = ((kl * t(a_kl)?)?.sum_all()? + (&logq_z * t(w_sf)?)?.sum_all()?
+        - ((logp_z + logq_z)? * t(c_sup)?)?.sum_all()?)?;
+    let per_sample = 1.0 / group as f64;
+    Ok(BatchLoss {
+        loss: if group > 1 {
+            (loss * per_sample)?
+        } else {
+            loss
+        },
+        kl_sum: kl_sum * per_sample,
+        future_kl,
+        log_weights,
+    })
+}
+
+/// The per-decision coefficients of the surrogate, from the decisions' KLs.
+struct Walk {
+    a_kl: Vec<f32>,
+    c_sup: Vec<f32>,
+    w_sf: Vec<f32>,
+    kl_sum: f64,
+    future_kl: Vec<Vec<f32>>,
+}
+
+/// Walks the decisions backwards: which terms each contributes to, and the score-function
+/// weights `Σ` of the KLs of the *later* decisions of the same trace, less `baseline(trace, t)`
+/// of the decision's time step `t`. `pos` maps a decision to its grouped position.
+fn walk(
+    batch: &BatchDecisions,
+    packed: &Packed,
+    pos: &[usize],
+    kl_vals: &[f32],
+    logp_vals: &[f32],
+    baseline: &dyn Fn(usize, usize) -> f32,
+) -> Walk {
+    let total = batch.decisions.len();
     let mut a_kl = vec![0.0f32; total];
     let mut c_sup = vec![0.0f32; total];
     let mut w_sf = vec![0.0f32; total];
     let mut kl_sum = 0.0f64;
-    // Score-function weights: Σ of the KLs of the *later* decisions of the same trace, less
-    // the baseline of the decision's time step when there is one.
     let mut future_kl: Vec<Vec<f32>> = packed.seqs.iter().map(|q| vec![0.0; q.len]).collect();
     let mut future = 0.0f32;
     let mut current_trace = usize::MAX;
@@ -271,10 +363,7 @@ pub fn batch_loss(
         match kind {
             DecisionKind::Sampled => {
                 a_kl[j] = 1.0;
-                let b = baselines
-                    .and_then(|b| b[*trace].as_ref())
-                    .map_or(0.0, |m| m[t]);
-                w_sf[j] = future - b;
+                w_sf[j] = future - baseline(*trace, t);
                 future += kl_vals[j];
                 kl_sum += f64::from(kl_vals[j]);
             }
@@ -284,19 +373,43 @@ pub fn batch_loss(
             }
         }
     }
-    if let Some(w) = frozen_weights {
-        for (id, &v) in w.iter().enumerate() {
-            w_sf[pos[id]] = v;
-        }
-    }
-    let t = |v: Vec<f32>| Tensor::from_vec(v, total, &dev);
-    let loss = ((kl * t(a_kl)?)?.sum_all()? + (&logq_z * t(w_sf)?)?.sum_all()?
-        - ((logp_z + logq_z)? * t(c_sup)?)?.sum_all()?)?;
-    Ok(BatchLoss {
-        loss,
+    Walk {
+        a_kl,
+        c_sup,
+        w_sf,
         kl_sum,
         future_kl,
-    })
+    }
+}
+
+/// Leave-one-out baselines of packed traces that come in groups of `group` samples of one
+/// demonstration each (`future_kl[g·group + k]`, sample `k` of group `g`): per sample and time
+/// step, the mean future KL of the group's other samples.
+pub fn sibling_baselines(future_kl: &[Vec<f32>], group: usize) -> Vec<Vec<f32>> {
+    let mut out = Vec::with_capacity(future_kl.len());
+    for g in future_kl.chunks(group) {
+        let len = g[0].len();
+        let sum: Vec<f32> = (0..len).map(|t| g.iter().map(|s| s[t]).sum()).collect();
+        let others = (g.len().max(2) - 1) as f32;
+        for s in g {
+            out.push(sum.iter().zip(s).map(|(a, b)| (a - b) / others).collect());
+        }
+    }
+    out
+}
+
+/// The importance-sampled estimate of `log p(x)` from `K` samples' log weights
+/// `log p(x, z_k) − log q(z_k | x)`: `log (1/K) Σ_k exp(w_k)`, computed stably.
+pub fn log_mean_exp(log_weights: &[f64]) -> f64 {
+    let max = log_weights
+        .iter()
+        .copied()
+        .fold(f64::NEG_INFINITY, f64::max);
+    if !max.is_finite() {
+        return max;
+    }
+    let sum: f64 = log_weights.iter().map(|w| (w - max).exp()).sum();
+    max + (sum / log_weights.len() as f64).ln()
 }
 
 /// A teacher's label on a learner's decision: the observation and frame the learner decided

@@ -28,6 +28,8 @@ mod sampling;
 mod serve;
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod tests_samples;
 
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -47,6 +49,9 @@ use super::params::Params;
 use crate::domain::{FieldError, Hierarchy, Schema, Trace};
 use crate::policy::executor::Choice;
 
+/// The most call stacks [`HvilConfig::posterior_samples`] draws per trace.
+pub const MAX_POSTERIOR_SAMPLES: usize = 16;
+
 /// The HVIL algorithm (`"hvil"`): needs a hierarchy, learns from labels.
 pub struct HvilAlgorithm;
 
@@ -62,10 +67,19 @@ impl AlgorithmModule for HvilAlgorithm {
     }
     fn check_model(&self, model: Option<&serde_json::Value>) -> Result<(), FieldError> {
         let c: HvilConfig = parse_model(model)?;
-        at_least_one(&[("php_hidden", c.php_hidden), ("lstm_hidden", c.lstm_hidden)])?;
+        at_least_one(&[
+            ("php_hidden", c.php_hidden),
+            ("lstm_hidden", c.lstm_hidden),
+            ("posterior_samples", c.posterior_samples),
+        ])?;
         at_most(&[
             ("php_hidden", c.php_hidden, MAX_WIDTH),
             ("lstm_hidden", c.lstm_hidden, MAX_WIDTH),
+            (
+                "posterior_samples",
+                c.posterior_samples,
+                MAX_POSTERIOR_SAMPLES,
+            ),
         ])?;
         c.conv.check().map_err(|e| e.under("/conv"))
     }
@@ -168,24 +182,42 @@ impl Learner for HvilLearner<'_> {
         let batch = batch.as_slice();
         let cpu = self.model.to_cpu()?;
         let traces: Vec<&Trace> = batch.iter().map(|&i| self.traces[i]).collect();
-        let ann: Vec<_> = batch.iter().map(|&i| self.annotations[i].clone()).collect();
         let packed = Packed::new(&traces, &self.model.hierarchy);
         let ctx = self.model.packed_context(&packed)?;
+        let k = self.model.cfg.posterior_samples.max(1);
+        // K samples of each trace, side by side, reading the one context of their trace.
+        let (traces, packed, ctx) = if k > 1 {
+            let dup: Vec<&Trace> = traces
+                .iter()
+                .flat_map(|&t| std::iter::repeat_n(t, k))
+                .collect();
+            let rows = packed.repeated_rows(k);
+            let rows = Tensor::from_vec(rows, packed.rows * k, &candle_core::Device::Cpu)?;
+            let ctx = ctx.index_select(&rows, 0)?;
+            (dup.clone(), Packed::new(&dup, &self.model.hierarchy), ctx)
+        } else {
+            (traces, packed, ctx)
+        };
+        let ann: Vec<_> = batch
+            .iter()
+            .flat_map(|&i| std::iter::repeat_n(self.annotations[i].clone(), k))
+            .collect();
         let ctx_values = ctx.flatten_all()?.to_vec1::<f32>()?;
         let decisions = sample_batch(&self.model, &cpu, &traces, &packed, &ctx_values, rng, &ann)?;
         let baselines: Option<Vec<Option<Vec<f32>>>> = self.model.cfg.score_baseline.then(|| {
             let b = self.baselines.lock().expect("baselines");
             batch.iter().map(|&i| b.means[i].clone()).collect()
         });
-        let l = batch_loss(
+        let l = batch_loss_grouped(
             &self.model,
             &packed,
             &ctx,
             &decisions,
             None,
             baselines.as_deref(),
+            k,
         )?;
-        let updates = if self.model.cfg.score_baseline {
+        let updates = if self.model.cfg.score_baseline && k == 1 {
             batch.iter().copied().zip(l.future_kl).collect()
         } else {
             Vec::new()

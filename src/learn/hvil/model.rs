@@ -31,6 +31,11 @@ pub struct HvilConfig {
     pub conv: ConvConfig,
     /// Whether the generator's procedures share one encoder (`true`) or each has its own.
     pub shared_encoder: bool,
+    /// Call stacks sampled from the posterior per training trace (the paper: 1). With `K > 1`
+    /// the trace's loss is the mean over its `K` samples, and each sample's score-function
+    /// weights are less the mean of its siblings' (a leave-one-out control variate, in place
+    /// of `score_baseline`); the posterior's LSTM still runs once per trace.
+    pub posterior_samples: usize,
 }
 
 impl Default for HvilConfig {
@@ -41,6 +46,7 @@ impl Default for HvilConfig {
             score_baseline: false,
             conv: ConvConfig::default(),
             shared_encoder: true,
+            posterior_samples: 1,
         }
     }
 }
@@ -409,6 +415,16 @@ pub struct Packed {
 }
 
 impl Packed {
+    /// The rows of this packing that a packing of its traces each repeated `k` times (`t₀ ×
+    /// k, t₁ × k, …`) reads, row by row: what gathers this packing's context for that one.
+    pub fn repeated_rows(&self, k: usize) -> Vec<u32> {
+        self.seqs
+            .iter()
+            .flat_map(|q| std::iter::repeat_n(q.start as u32..(q.start + q.len) as u32, k))
+            .flatten()
+            .collect()
+    }
+
     pub fn new(traces: &[&Trace], h: &Hierarchy) -> Self {
         let (num_actions, max_arg) = (h.num_actions(), max_action_arg(h));
         let mut seqs = Vec::with_capacity(traces.len());

@@ -11,7 +11,7 @@ use crate::envs::bubblesort;
 use crate::learn::params::Params;
 use rand::SeedableRng;
 
-fn tiny() -> (Schema, Hierarchy, Vec<Trace>) {
+pub(super) fn tiny() -> (Schema, Hierarchy, Vec<Trace>) {
     let a = |n: &str| ActionSpec {
         name: n.into(),
         arg_choices: 0,
@@ -112,7 +112,7 @@ fn arg_trace(schema: &Schema, acts: &str, annotation: Option<&str>) -> Trace {
     Trace::parse(spec, schema).unwrap()
 }
 
-fn sampled(model: &HvilModel, traces: &[Trace], seed: u64) -> (Packed, BatchDecisions) {
+pub(super) fn sampled(model: &HvilModel, traces: &[Trace], seed: u64) -> (Packed, BatchDecisions) {
     let refs: Vec<&Trace> = traces.iter().collect();
     let packed = Packed::new(&refs, &model.hierarchy);
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
@@ -408,7 +408,7 @@ fn the_batched_loss_equals_the_decision_by_decision_loss_with_arguments() {
 }
 
 /// `log softmax(logits)` over the allowed entries, in f64 (`None` where masked).
-fn log_softmax_masked(logits: &[f32], allowed: &[bool]) -> Vec<Option<f64>> {
+pub(super) fn log_softmax_masked(logits: &[f32], allowed: &[bool]) -> Vec<Option<f64>> {
     let max = logits
         .iter()
         .zip(allowed)

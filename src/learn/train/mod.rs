@@ -302,6 +302,7 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
         let offset = r * c.steps;
         while st.step < c.steps {
             let b = c.batch_size.min(c.steps - st.step);
+            adam.lr = c.learning_rate * c.lr_schedule.factor(st.step, c.steps);
             let mut rng = batch_rng(cfg.seed, st.batches, u64::MAX);
             let batch: Vec<usize> = (0..b).map(|_| rng.random_range(0..n_train)).collect();
             let g = gradients(
