@@ -35,6 +35,11 @@ pub struct HvilConfig {
     /// Continuous actions: the standard deviation of a generator's value heads (see
     /// [`ValueStd`]).
     pub value_std: ValueStd,
+    /// Call stacks sampled from the posterior per training trace (the paper: 1). With `K > 1`
+    /// the trace's loss is the mean over its `K` samples, and each sample's score-function
+    /// weights are less the mean of its siblings' (a leave-one-out control variate, in place
+    /// of `score_baseline`); the posterior's LSTM still runs once per trace.
+    pub posterior_samples: usize,
 }
 
 impl Default for HvilConfig {
@@ -46,6 +51,7 @@ impl Default for HvilConfig {
             conv: ConvConfig::default(),
             shared_encoder: true,
             value_std: ValueStd::Global,
+            posterior_samples: 1,
         }
     }
 }
@@ -492,6 +498,16 @@ pub struct Packed {
 }
 
 impl Packed {
+    /// The rows of this packing that a packing of its traces each repeated `k` times (`t₀ ×
+    /// k, t₁ × k, …`) reads, row by row: what gathers this packing's context for that one.
+    pub fn repeated_rows(&self, k: usize) -> Vec<u32> {
+        self.seqs
+            .iter()
+            .flat_map(|q| std::iter::repeat_n(q.start as u32..(q.start + q.len) as u32, k))
+            .flatten()
+            .collect()
+    }
+
     pub fn new(traces: &[&Trace], h: &Hierarchy) -> Self {
         let mut seqs = Vec::with_capacity(traces.len());
         let mut actions = Vec::new();

@@ -11,7 +11,7 @@ use crate::envs::bubblesort;
 use crate::learn::params::Params;
 use rand::SeedableRng;
 
-fn tiny() -> (Schema, Hierarchy, Vec<Trace>) {
+pub(super) fn tiny() -> (Schema, Hierarchy, Vec<Trace>) {
     let a = ActionSpec::named;
     let schema = Schema::new(2, vec![a("l"), a("r")], 1).unwrap();
     let p = |name: &str, calls: &[&str], clocked| ProcedureSpec {
@@ -137,7 +137,7 @@ fn sampled_with_annotations(
     (packed, ctx, d)
 }
 
-fn sampled(model: &HvilModel, traces: &[Trace], seed: u64) -> (Packed, BatchDecisions) {
+pub(super) fn sampled(model: &HvilModel, traces: &[Trace], seed: u64) -> (Packed, BatchDecisions) {
     let refs: Vec<&Trace> = traces.iter().collect();
     let packed = Packed::new(&refs, &model.hierarchy);
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
@@ -420,7 +420,7 @@ fn the_batched_loss_equals_the_decision_by_decision_loss_with_arguments() {
 }
 
 /// `log softmax(logits)` over the allowed entries, in f64 (`None` where masked).
-fn log_softmax_masked(logits: &[f32], allowed: &[bool]) -> Vec<Option<f64>> {
+pub(super) fn log_softmax_masked(logits: &[f32], allowed: &[bool]) -> Vec<Option<f64>> {
     let max = logits
         .iter()
         .zip(allowed)
