@@ -16,8 +16,8 @@ use super::algorithm::{
     arg_footprint, parse_model, AlgorithmModule, ArgHead, CpuArgHead, Footprint, Learner,
     LearnerInput, LossOut, ModelInput, ServedModel,
 };
-use super::continuous::{value_footprint, CpuValueHead, ValueHead, ValueStd};
 use super::api::MAX_ROLLOUT_STEPS;
+use super::continuous::{value_footprint, CpuValueHead, ValueHead, ValueStd};
 use super::kernels;
 use super::params::Params;
 use crate::domain::{ActionId, FieldError, Schema, Trace};
