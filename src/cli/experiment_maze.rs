@@ -269,7 +269,13 @@ fn run_one(
 ) -> Result<()> {
     let started = Instant::now();
     if method == MazeMethod::HgDaggerQ {
-        return super::hgq::run_maze_method(args, seed, first_map(seed), &mut |p| {
+        let run = super::hgq::MazeRun {
+            schedule: &args.schedule,
+            test: args.test,
+            hgq: args.hgq.as_ref(),
+            out: &args.out,
+        };
+        return super::hgq::run_maze_method(&run, seed, first_map(seed), &mut |p| {
             report(Row {
                 method,
                 seed,

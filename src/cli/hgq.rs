@@ -205,17 +205,26 @@ static POINTS: std::sync::Mutex<Vec<Point>> = std::sync::Mutex::new(Vec::new());
 /// The trap penalty when `--hgq` does not set `trap_penalty`.
 pub const TRAP_PENALTY: f32 = 1.0;
 
+/// What `hilt experiment maze` hands hg-DAgger/Q: its cumulative episode counts, the number
+/// of held-out maps, `--hgq` and the output directory.
+pub struct MazeRun<'a> {
+    pub schedule: &'a [usize],
+    pub test: usize,
+    pub hgq: Option<&'a serde_json::Value>,
+    pub out: &'a std::path::Path,
+}
+
 /// `hilt experiment maze`'s hg-DAgger/Q on `seed` from training map `first_map`: its
 /// schedule, its held-out maps, `--hgq` (an [`HgqConfig`] plus `trap_penalty` and
 /// `warm_start`, true by default, and `teacher_subgoals`, false); every point
 /// is reported and rewrites `hgq.csv`.
 pub fn run_maze_method(
-    args: &super::experiment_maze::MazeArgs,
+    args: &MazeRun<'_>,
     seed: u64,
     first_map: u64,
     report: &mut dyn FnMut(&Point) -> Result<()>,
 ) -> Result<()> {
-    let mut json = args.hgq.clone().unwrap_or_else(|| serde_json::json!({}));
+    let mut json = args.hgq.cloned().unwrap_or_else(|| serde_json::json!({}));
     let trap_penalty = match json.as_object_mut().and_then(|o| o.remove("trap_penalty")) {
         Some(v) => v.as_f64().context("--hgq: trap_penalty must be a number")? as f32,
         None => TRAP_PENALTY,
@@ -239,7 +248,7 @@ pub fn run_maze_method(
         .check(&maze::schema())
         .map_err(|e| anyhow::anyhow!("--hgq{}: {}", e.pointer, e.message))?;
     let run = Run {
-        schedule: &args.schedule,
+        schedule: args.schedule,
         test: args.test,
         first_map,
         config,
@@ -251,7 +260,7 @@ pub fn run_maze_method(
         report(&p)?;
         let mut all = POINTS.lock().expect("points");
         all.push(p);
-        write_csv(&args.out, &all)
+        write_csv(args.out, &all)
     })
 }
 
