@@ -36,7 +36,7 @@ use std::collections::HashMap;
 use std::sync::Mutex;
 
 use anyhow::Context;
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 
 pub use loss::*;
 pub use model::*;
@@ -189,15 +189,9 @@ impl Learner for HvilLearner<'_> {
             .iter()
             .flat_map(|&i| std::iter::repeat_n(self.annotations[i].clone(), k))
             .collect();
-        // A batch of annotated traces samples nothing: its posterior reads a zero context
-        // instead of running the LSTM and (for images) the posterior's encoder, half the cost
-        // of an image batch. The generator's loss and gradient are the same.
-        let ctx = if ann.iter().all(Option::is_some) {
-            let width = 2 * self.model.cfg.lstm_hidden;
-            Tensor::zeros((packed.rows, width), DType::F32, &Device::Cpu)?
-        } else {
-            self.model.packed_context(&packed)?
-        };
+        // The posterior runs on annotated batches too: it is what recovers an h-BC policy's
+        // structure on held-out traces (a zero context there was tried and left it untrained).
+        let ctx = self.model.packed_context(&packed)?;
         // K samples of each trace, side by side, reading the one context of their trace.
         let (traces, packed, ctx) = if k > 1 {
             let dup: Vec<&Trace> = traces
