@@ -647,6 +647,15 @@ paths:
                   type: boolean
                   default: false
                   description: "Continuous actions: draw each step's value from the policy's (squashed) Gaussian instead of answering its mean (the default, deterministic)."
+                epsilon:
+                  type: [number, "null"]
+                  minimum: 0
+                  maximum: 1
+                  description: |
+                    An hg-dagger-q policy only (422 at `/epsilon` for any other): its options act
+                    ε-greedily with this ε (a random action with probability ε, else the greedy
+                    one) so that the session explores; absent, the session is greedy (the
+                    default). The meta-controller's choice of option stays greedy.
       responses:
         "405": {$ref: "#/components/responses/Problem"}
         "413": {$ref: "#/components/responses/Problem"}
@@ -820,7 +829,7 @@ paths:
               additionalProperties: false
               properties:
                 dataset_id: {type: integer}
-                algorithm: {enum: [hvil, bc-lstm, bc-mlp]}
+                algorithm: {enum: [hvil, bc-lstm, bc-mlp, hg-dagger-q]}
                 hierarchy: {oneOf: [{$ref: "#/components/schemas/Hierarchy"}, {type: "null"}]}
                 preset: {enum: [bubblesort, maze, null]}
                 config: {oneOf: [{$ref: "#/components/schemas/TrainConfig"}, {type: "null"}]}
@@ -1017,6 +1026,15 @@ paths:
                   type: boolean
                   default: false
                   description: "Continuous actions: draw each step's value from the policy's (squashed) Gaussian instead of answering its mean (the default, deterministic)."
+                epsilon:
+                  type: [number, "null"]
+                  minimum: 0
+                  maximum: 1
+                  description: |
+                    An hg-dagger-q policy only (422 at `/epsilon` for any other): its options act
+                    ε-greedily with this ε (a random action with probability ε, else the greedy
+                    one) so that the session explores; absent, the session is greedy (the
+                    default). The meta-controller's choice of option stays greedy.
       responses:
         "405": {$ref: "#/components/responses/Problem"}
         "413": {$ref: "#/components/responses/Problem"}
@@ -1191,6 +1209,24 @@ paths:
               additionalProperties: false
               properties:
                 observation: {type: array, items: {type: number}}
+                reward:
+                  type: [number, "null"]
+                  minimum: -1000000000
+                  maximum: 1000000000
+                  description: |
+                    The reward the client's environment gave for the session's previous action
+                    (422 at `/reward` on the session's first step, which has none). Stored with
+                    the recorded trajectory when the session finishes: the replay data of
+                    hg-dagger-q jobs on the policy's dataset (see the README, "hg-DAgger/Q",
+                    "Over HTTP").
+                terminated:
+                  type: boolean
+                  default: false
+                  description: |
+                    The environment ended the episode after the previous action: `observation`
+                    is its last one, `reward` is required (422 at `/reward`), the policy takes no
+                    step and the session finishes (the answer has `action: null`, `done: true`).
+                    422 at `/terminated` on the first step.
       responses:
         "405": {$ref: "#/components/responses/Problem"}
         "413": {$ref: "#/components/responses/Problem"}
@@ -1227,9 +1263,12 @@ paths:
                   items:
                     type: object
                     required: [session_id, observation]
+                    additionalProperties: false
                     properties:
                       session_id: {type: string}
                       observation: {type: array, items: {type: number}}
+                      reward: {type: [number, "null"], minimum: -1000000000, maximum: 1000000000, description: "As step's `reward`."}
+                      terminated: {type: boolean, default: false, description: "As step's `terminated`."}
       responses:
         "405": {$ref: "#/components/responses/Problem"}
         "413": {$ref: "#/components/responses/Problem"}
@@ -1767,6 +1806,16 @@ components:
               output MLPs; `conv` (below).
             - **bc-mlp** (`src/learn/baselines/bc_mlp.rs`): `hidden` (64): units of both hidden
               layers of `[task ‖ o_t] → hidden → hidden → actions + 1`; `conv` (below).
+            - **hg-dagger-q** (`src/learn/hgq/`): `meta` {`conv`, `hidden` (128), …}: the
+              meta-controller over the root's options; `q` {`conv`, `crop` (9: the window of an
+              image observation the option reads; `null` for flat observations, which a job
+              refuses otherwise at `/config/model/q/crop`), `crop_channel`, `hidden` (64)}: each
+              option's Q-network; `learning` {`gamma` (0.99), `batch` (32: transitions drawn per
+              option per batch), `target_sync` (250: batches between target-network copies),
+              …}; `replay` {`capacity`, `alpha`, `beta`, `beta_updates`, `epsilon`}:
+              prioritized replay. The job needs a hierarchy root → options → actions, high-level
+              labels (annotated traces or labelled rollouts) and `validation_split` 0; its
+              options learn from the rewards of the dataset's recorded sessions.
             - **conv**, every algorithm (`src/learn/conv.rs`), used only when the dataset's
               schema has an `observation_shape`: `blocks` ([32, 64]): output channels of each
               block of two `kernel × kernel` convolutions (the first padded, the second not)

@@ -93,7 +93,7 @@ async fn session_loop(
             }
             let start = Instant::now();
             let observation = trace.observation(t).to_vec();
-            let r = client.step(&id, &Step { observation }).await;
+            let r = client.step(&id, &Step::new(observation)).await;
             tally
                 .latencies_us
                 .push(start.elapsed().as_micros().min(u32::MAX as u128) as u32);

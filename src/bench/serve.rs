@@ -415,9 +415,7 @@ async fn measure_steps(
                         {
                             break;
                         }
-                        let body = Step {
-                            observation: episode.observation(),
-                        };
+                        let body = Step::new(episode.observation());
                         let t = Instant::now();
                         let res = client.request(Method::POST, &path).json(&body).send().await;
                         let answer = match res {

@@ -241,6 +241,7 @@ pub async fn create(
         serde_json::to_string(&LabelledRollout {
             rollout,
             labels: feedback.labels().to_vec(),
+            rewards: Vec::new(),
         })
         .expect("a labelled rollout serialises")
     });

@@ -83,6 +83,52 @@ pub fn to_json(job: &JobRow, live: Option<Progress>) -> ApiResult<Job> {
     })
 }
 
+/// What an algorithm that learns from recorded sessions' rewards (hg-dagger-q) needs at
+/// submit: rollouts that fit the hierarchy, and high-level labels for its meta-controller
+/// (annotated traces or the teacher's labels); experience alone trains no meta-controller.
+async fn check_experience(
+    state: &AppState,
+    config: &TrainConfig,
+    algorithm: Algorithm,
+    dataset: &crate::store::datasets::DatasetRow,
+    h: &Hierarchy,
+) -> ApiResult<()> {
+    use crate::learn::hgq::job::{check_rollouts, Shape};
+    let shape = Shape::of(h).map_err(|e| ApiError::from(e.under("/hierarchy")))?;
+    let rollouts = crate::store::experience::training_rollouts(
+        &state.db.reader,
+        dataset.id,
+        config.feedback_rounds.as_deref(),
+    )
+    .await?;
+    if let Err(i) = check_rollouts(&shape, &dataset.schema, &rollouts) {
+        return Err(ApiError::invalid(
+            "/hierarchy",
+            format!(
+                "recorded rollout {i} of dataset {} (experience or feedback, which {} trains \
+                 on) does not fit this hierarchy: it was recorded on a policy of another one",
+                dataset.id,
+                algorithm.name()
+            ),
+        ));
+    }
+    if dataset.annotated_count == 0 && rollouts.iter().all(|l| l.labels.is_empty()) {
+        let experience = rollouts.iter().map(|l| l.rewards.len()).sum::<usize>();
+        return Err(ApiError::invalid(
+            "/dataset_id",
+            format!(
+                "{} trains its meta-controller on high-level labels, and dataset {} has none: \
+                 no annotated traces and no labelled rollouts ({experience} transitions of \
+                 experience alone do not say which option to choose); upload annotated \
+                 demonstrations or give high-level feedback first",
+                algorithm.name(),
+                dataset.id
+            ),
+        ));
+    }
+    Ok(())
+}
+
 pub async fn create(
     State(state): State<AppState>,
     JsonBody(body): JsonBody<CreateJob>,
@@ -139,7 +185,14 @@ pub async fn create(
         }
         None => None,
     };
+    algorithm
+        .module()
+        .check_job(config.validation_split, hierarchy.as_ref())
+        .map_err(ApiError::from)?;
     check_memory(&state, &config, algorithm, &dataset, hierarchy.as_ref()).await?;
+    if let (Some(h), true) = (&hierarchy, algorithm.module().learns_experience()) {
+        check_experience(&state, &config, algorithm, &dataset, h).await?;
+    }
     if let (Some(h), true) = (&hierarchy, algorithm.learns_labels()) {
         let labelled = crate::store::feedback::labelled(
             &state.db.reader,

@@ -43,7 +43,14 @@ pub(super) async fn open_on(
     let loaded = state.policies.get(&state.db, policy_id).await?;
     let id = state
         .sessions
-        .open(&state.db, loaded, owner, &body.task, body.sample)
+        .open(
+            &state.db,
+            loaded,
+            owner,
+            &body.task,
+            body.sample,
+            body.epsilon,
+        )
         .await?;
     Ok((
         StatusCode::CREATED,
@@ -64,9 +71,10 @@ fn step_session(
     id: &str,
     owner: &str,
     obs: &[f32],
+    env: serving::sessions::EnvFeedback,
     pointer: &str,
 ) -> serving::Result<StepAnswer> {
-    let answer = state.sessions.step(id, owner, obs, pointer)?;
+    let answer = state.sessions.step(id, owner, obs, env, pointer)?;
     state.telemetry.rollout_steps.inc();
     Ok(answer)
 }
@@ -106,7 +114,11 @@ pub async fn step(
     Caller(caller): Caller,
     JsonBody(body): JsonBody<Step>,
 ) -> ApiResult<Json<StepAnswer>> {
-    let outcome = step_session(&state, &id, &caller.token_id, &body.observation, "");
+    let env = serving::sessions::EnvFeedback {
+        reward: body.reward,
+        terminated: body.terminated,
+    };
+    let outcome = step_session(&state, &id, &caller.token_id, &body.observation, env, "");
     settle(&state, &id, &caller.token_id, outcome)
         .await
         .map(Json)
@@ -190,6 +202,10 @@ pub async fn batch_step(
                         &item.session_id,
                         &owner,
                         &item.observation,
+                        serving::sessions::EnvFeedback {
+                            reward: item.reward,
+                            terminated: item.terminated,
+                        },
                         &format!("/steps/{i}"),
                     );
                     (item.session_id, outcome)

@@ -153,7 +153,16 @@ async fn prepare(jobs: &Jobs, job: &JobRow) -> anyhow::Result<Prepared> {
     if let Some(c) = &resume {
         tracing::info!(job = job.id, step = c.step, "resuming from checkpoint");
     }
-    let labelled = if algorithm.learns_labels() {
+    let labelled = if algorithm.module().learns_experience() {
+        // hg-DAgger/Q: the labelled rollouts, and the recorded sessions with their rewards
+        // (its replay buffers are rebuilt from these on every attempt).
+        crate::store::experience::training_rollouts(
+            &jobs.db.reader,
+            job.dataset_id,
+            config.feedback_rounds.as_deref(),
+        )
+        .await?
+    } else if algorithm.learns_labels() {
         crate::store::feedback::labelled(
             &jobs.db.reader,
             job.dataset_id,

@@ -30,6 +30,21 @@ pub trait AlgorithmModule: Send + Sync + 'static {
     fn learns_labels(&self) -> bool {
         false
     }
+    /// Whether it trains on the experience (rewards) of recorded sessions, given with the
+    /// labelled rollouts ([`LabelledRollout::rewards`]).
+    fn learns_experience(&self) -> bool {
+        false
+    }
+    /// What a job of this algorithm refuses at submit beyond its model: a training setting
+    /// or a hierarchy it cannot train with. Pointers are relative to the job request
+    /// (`/config/validation_split`, `/hierarchy`).
+    fn check_job(
+        &self,
+        _validation_split: f64,
+        _hierarchy: Option<&Hierarchy>,
+    ) -> Result<(), FieldError> {
+        Ok(())
+    }
     /// Checks `config.model` (`None`: every size takes its default). Pointers are relative to
     /// the model object (`/php_hidden`).
     fn check_model(&self, model: Option<&serde_json::Value>) -> Result<(), FieldError>;

@@ -268,6 +268,20 @@ pub enum RolloutState {
         steps: usize,
         done: bool,
     },
+    /// An hg-DAgger/Q policy: the option in force (an index into the root's callees), the
+    /// root's and the option's step counts, the option's last action (an index into its
+    /// callees), and the session's exploration (`epsilon`, 0: greedy).
+    Options {
+        task: Vec<f32>,
+        option: Option<usize>,
+        calls: u32,
+        option_steps: u32,
+        last_action: Option<usize>,
+        steps: usize,
+        done: bool,
+        #[serde(default)]
+        epsilon: f64,
+    },
 }
 
 /// The policy's answer to one observation.

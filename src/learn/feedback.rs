@@ -309,6 +309,19 @@ pub fn demonstration_cost(h: &Hierarchy, trace: &Trace) -> Result<Cost, FieldErr
 pub struct LabelledRollout {
     pub rollout: Rollout,
     pub labels: Vec<Label>,
+    /// What the environment gave for the rollout's actions (hg-DAgger/Q's replay data, from a
+    /// session's client): empty for feedback alone.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub rewards: Vec<StepReward>,
+}
+
+/// The environment's answer to the action of one step of a recorded rollout: the reward, and
+/// whether the episode ended there (its next observation is then the last one).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct StepReward {
+    pub step: usize,
+    pub reward: f32,
+    pub terminal: bool,
 }
 
 impl LabelledRollout {
@@ -401,6 +414,7 @@ pub fn hg_dagger_feedback(expert: &dyn Expert, rollout: &Rollout) -> Vec<Feedbac
 pub fn aggregate(rollout: &Rollout, feedback: &[Feedback]) -> Option<LabelledRollout> {
     let labels: Vec<Label> = feedback.iter().flat_map(|f| f.labels()).copied().collect();
     (!labels.is_empty()).then(|| LabelledRollout {
+        rewards: Vec::new(),
         rollout: rollout.clone(),
         labels,
     })

@@ -19,8 +19,12 @@ use crate::domain::FieldError;
 pub use super::algorithm::check_labelled;
 
 /// Every algorithm, in the order error messages list them.
-pub static ALGORITHMS: &[&dyn AlgorithmModule] =
-    &[&HvilAlgorithm, &BcLstmAlgorithm::NEW, &BcMlpAlgorithm::NEW];
+pub static ALGORITHMS: &[&dyn AlgorithmModule] = &[
+    &HvilAlgorithm,
+    &BcLstmAlgorithm::NEW,
+    &BcMlpAlgorithm::NEW,
+    &super::hgq::job::HgqAlgorithm,
+];
 
 /// A training method, by name (`"hvil"`, `"bc-lstm"`, `"bc-mlp"` in JSON and on the command
 /// line).
@@ -306,7 +310,7 @@ mod tests {
         }
         assert_eq!(
             "bc-gru".parse::<Algorithm>().unwrap_err(),
-            "unknown algorithm \"bc-gru\" (expected hvil, bc-lstm or bc-mlp)"
+            "unknown algorithm \"bc-gru\" (expected hvil, bc-lstm, bc-mlp or hg-dagger-q)"
         );
         assert!(Algorithm::Hvil.needs_hierarchy() && !Algorithm::BcMlp.needs_hierarchy());
     }

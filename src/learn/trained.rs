@@ -192,7 +192,9 @@ fn stack_names(policy: &Policy, state: &RolloutState) -> Vec<String> {
 fn is_done(state: &RolloutState) -> bool {
     match state {
         RolloutState::Stack { stack } => stack.is_finished(),
-        RolloutState::Recurrent { done, .. } | RolloutState::Reactive { done, .. } => *done,
+        RolloutState::Recurrent { done, .. }
+        | RolloutState::Reactive { done, .. }
+        | RolloutState::Options { done, .. } => *done,
     }
 }
 

@@ -17,10 +17,22 @@ use std::time::{Duration, Instant};
 use rand::RngCore;
 
 use super::{Error, Loaded, PolicyCache, Result, StepAnswer};
+use crate::domain::FieldError;
+use crate::learn::feedback::StepReward;
 use crate::learn::rollout::{Rollout, RolloutStep};
 use crate::learn::{RolloutState, StepResult};
-use crate::policy::executor::RecordedDecision;
+use crate::policy::executor::{Choice, RecordedDecision};
+use crate::store::experience::NewTransition;
 use crate::store::{rollouts as store, Db};
+use crate::wire::sessions::MAX_REWARD;
+
+/// What the client's environment said about the session's previous action, sent with a step.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct EnvFeedback {
+    pub reward: Option<f64>,
+    /// The episode ended after the previous action: the step's observation is the last one.
+    pub terminated: bool,
+}
 
 /// Most steps of a session's trajectory kept for feedback; a longer rollout goes on, but its
 /// trajectory is marked truncated and takes no feedback.
@@ -42,11 +54,56 @@ pub struct Session {
     pub truncated: bool,
     /// The finished trajectory is in the database.
     pub stored: bool,
-    /// Created with `sample`: continuous values are drawn from this generator.
+    /// Created with `sample` (continuous values are drawn from this generator) or an
+    /// `epsilon` (the options' ε-greedy draws).
     pub noise: Option<rand::rngs::StdRng>,
+    /// The rewards the client sent, per recorded step whose action they answer.
+    pub rewards: Vec<StepReward>,
 }
 
 impl Session {
+    /// Records the reward of the last recorded step's action (nothing when that step was not
+    /// recorded: the trajectory is truncated).
+    fn record_reward(&mut self, reward: f32, terminal: bool) {
+        let step = self.steps as usize - 1;
+        if step < self.trajectory.steps.len() && self.trajectory.steps[step].action.is_some() {
+            self.rewards.push(StepReward {
+                step,
+                reward,
+                terminal,
+            });
+        }
+    }
+
+    /// The rewarded transitions of the trajectory, with the option in force at each (the
+    /// root's callee last called) and the action: what [`crate::store::experience`] keeps.
+    pub fn transitions(&self) -> Vec<NewTransition> {
+        let mut option = Vec::with_capacity(self.trajectory.steps.len());
+        let mut cur = None;
+        for st in &self.trajectory.steps {
+            for d in st.decisions.iter().filter(|d| d.depth == 0) {
+                cur = match d.choice {
+                    Choice::Call { callee, .. } => Some(callee as i64),
+                    Choice::Terminate => None,
+                };
+            }
+            option.push(cur);
+        }
+        self.rewards
+            .iter()
+            .filter_map(|r| {
+                let action = self.trajectory.steps.get(r.step)?.action?;
+                Some(NewTransition {
+                    step: r.step as i64,
+                    option: option[r.step],
+                    action: action as i64,
+                    reward: f64::from(r.reward),
+                    terminal: r.terminal,
+                })
+            })
+            .collect()
+    }
+
     /// Records one step (`decisions` taken on `observation`).
     fn record(
         &mut self,
@@ -126,8 +183,30 @@ impl Sessions {
         owner: &str,
         task: &[f32],
         sample: bool,
+        epsilon: Option<f64>,
     ) -> Result<String> {
-        let state = policy.start(task)?;
+        let mut state = policy.start(task)?;
+        if let Some(e) = epsilon {
+            if !(0.0..=1.0).contains(&e) {
+                return Err(FieldError::new("/epsilon", "must be between 0 and 1").into());
+            }
+            match &mut state {
+                RolloutState::Options { epsilon, .. } => *epsilon = e,
+                _ => {
+                    return Err(FieldError::new(
+                        "/epsilon",
+                        format!(
+                            "only an hg-dagger-q policy explores (its options act ε-greedily); \
+                             policy {} is {}",
+                            policy.id,
+                            policy.config().algorithm.name()
+                        ),
+                    )
+                    .into())
+                }
+            }
+        }
+        let explores = epsilon.is_some_and(|e| e > 0.0);
         if self.map.read().unwrap().len() >= self.capacity {
             return Err(self.full());
         }
@@ -155,8 +234,9 @@ impl Sessions {
             },
             truncated: false,
             stored: false,
-            noise: sample
+            noise: (sample || explores)
                 .then(|| <rand::rngs::StdRng as rand::SeedableRng>::from_rng(&mut rand::rng())),
+            rewards: Vec::new(),
         };
         let mut map = self.map.write().unwrap();
         if map.len() >= self.capacity {
@@ -201,13 +281,102 @@ impl Sessions {
     /// trajectory; `prefix` is the request's path to the step (e.g. `/steps/2` in a batch)
     /// for bad observation values. A rollout that cannot go on (its step limit reached) ends
     /// the session: it is `done` from then on.
-    pub fn step(&self, id: &str, owner: &str, obs: &[f32], prefix: &str) -> Result<StepAnswer> {
+    ///
+    /// `env` is what the client's environment gave for the previous action: its reward is
+    /// recorded for that action (refused on the first step, which has none); `terminated`
+    /// records `obs` as the episode's last observation and finishes the session without a
+    /// step of the policy (its answer takes no action).
+    pub fn step(
+        &self,
+        id: &str,
+        owner: &str,
+        obs: &[f32],
+        env: EnvFeedback,
+        prefix: &str,
+    ) -> Result<StepAnswer> {
         let session = self.get(id, Some(owner))?;
         let mut s = session.lock().unwrap();
         if s.done {
             return Err(Error::Conflict(format!(
                 "session {id} has terminated: start a new one"
             )));
+        }
+        let at = |f: &str| format!("{prefix}/{f}");
+        if let Some(r) = env.reward {
+            if !(r.is_finite() && r.abs() <= MAX_REWARD) {
+                return Err(FieldError::new(
+                    at("reward"),
+                    format!("must be a finite number between -{MAX_REWARD:e} and {MAX_REWARD:e}"),
+                )
+                .into());
+            }
+            if s.steps == 0 {
+                return Err(FieldError::new(
+                    at("reward"),
+                    "the session's first step has no previous action to reward",
+                )
+                .into());
+            }
+        }
+        if env.terminated {
+            if s.steps == 0 {
+                return Err(FieldError::new(
+                    at("terminated"),
+                    "the session's first step has no previous action that could end the episode",
+                )
+                .into());
+            }
+            if env.reward.is_none() {
+                return Err(FieldError::new(
+                    at("reward"),
+                    "give the reward of the action that ended the episode with terminated",
+                )
+                .into());
+            }
+            let schema = &s.policy.config().schema;
+            if obs.len() != schema.observation_dim() {
+                return Err(FieldError::new(
+                    at("observation"),
+                    format!(
+                        "has {} values, the policy's observation_dim is {}",
+                        obs.len(),
+                        schema.observation_dim()
+                    ),
+                )
+                .into());
+            }
+            if let Some(i) = obs.iter().position(|v| !v.is_finite()) {
+                return Err(FieldError::new(
+                    format!("{prefix}/observation/{i}"),
+                    "must be a finite number",
+                )
+                .into());
+            }
+        }
+        if let Some(r) = env.reward {
+            s.record_reward(r as f32, env.terminated);
+        }
+        if env.terminated {
+            if s.trajectory.steps.len() < MAX_TRAJECTORY_STEPS {
+                s.trajectory.steps.push(RolloutStep {
+                    observation: obs.to_vec(),
+                    action: None,
+                    decisions: Vec::new(),
+                    value: None,
+                });
+            } else {
+                s.truncated = true;
+            }
+            s.trajectory.terminated = true;
+            s.done = true;
+            s.last_used = Instant::now();
+            return Ok(StepAnswer {
+                action: None,
+                arg: None,
+                value: None,
+                done: true,
+                stack: Vec::new(),
+            });
         }
         let policy = s.policy.clone();
         let mut decisions = Vec::new();
@@ -252,14 +421,17 @@ impl Sessions {
         };
         let snapshot = {
             let s = session.lock().unwrap();
-            (s.done && !s.stored).then(|| (s.steps, s.truncated, s.trajectory.clone()))
+            (s.done && !s.stored)
+                .then(|| (s.steps, s.truncated, s.trajectory.clone(), s.transitions()))
         };
-        let Some((steps, truncated, rollout)) = snapshot else {
+        let Some((steps, truncated, rollout, transitions)) = snapshot else {
             return Ok(());
         };
         let json = serde_json::to_string(&rollout).expect("a rollout serialises");
-        store::finish(
-            &db.writer,
+        // The trajectory and its replay data commit together.
+        let mut tx = db.write().await?;
+        let stored = store::finish(
+            &mut *tx,
             id,
             steps as i64,
             rollout.terminated,
@@ -267,6 +439,12 @@ impl Sessions {
             &json,
         )
         .await?;
+        if stored {
+            for t in &transitions {
+                crate::store::experience::insert(&mut *tx, id, t).await?;
+            }
+        }
+        tx.commit().await?;
         session.lock().unwrap().stored = true;
         Ok(())
     }

@@ -14,6 +14,7 @@
 //! same tables (`migrations/sqlite`, `migrations/postgres`).
 
 pub mod datasets;
+pub mod experience;
 pub mod feedback;
 pub mod jobs;
 pub mod policies;

@@ -16,7 +16,14 @@ pub struct CreateSession {
     /// its mean (the default, deterministic).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub sample: bool,
+    /// An hg-dagger-q policy only: its options act ε-greedily with this `epsilon` (in
+    /// `[0, 1]`) instead of greedily (the default). Refused for any other policy.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub epsilon: Option<f64>,
 }
+
+/// The largest reward magnitude a step may carry.
+pub const MAX_REWARD: f64 = 1e9;
 
 /// The session opened.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -31,6 +38,25 @@ pub struct SessionCreated {
 #[serde(deny_unknown_fields)]
 pub struct Step {
     pub observation: Vec<f32>,
+    /// The reward the environment gave for the session's previous action (none on the first
+    /// step): stored with the recorded trajectory as replay data.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reward: Option<f64>,
+    /// The environment ended the episode after the previous action: `observation` is its
+    /// last one, the policy takes no step, and the session finishes (`reward` required).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub terminated: bool,
+}
+
+impl Step {
+    /// A step carrying only an observation.
+    pub fn new(observation: Vec<f32>) -> Step {
+        Step {
+            observation,
+            reward: None,
+            terminated: false,
+        }
+    }
 }
 
 /// The answer to one observation.
@@ -71,6 +97,12 @@ pub struct BatchStep {
 pub struct BatchItem {
     pub session_id: String,
     pub observation: Vec<f32>,
+    /// As [`Step::reward`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reward: Option<f64>,
+    /// As [`Step::terminated`].
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub terminated: bool,
 }
 
 /// The batch's answers, in the request's order.

@@ -70,14 +70,7 @@ async fn episode(
     let mut terminated = false;
     while steps.len() < limit {
         let observation = episode.observation();
-        let answer = client
-            .step(
-                sid,
-                &Step {
-                    observation: observation.clone(),
-                },
-            )
-            .await?;
+        let answer = client.step(sid, &Step::new(observation.clone())).await?;
         let action = match answer.action.as_deref() {
             None => None,
             Some(name) => Some(

@@ -254,7 +254,7 @@ async fn roll_out(
     let mut steps = 0;
     let mut terminated = false;
     while instance.horizon.is_none_or(|horizon| steps < horizon) {
-        let answer = match client.step(&session, &Step { observation }).await {
+        let answer = match client.step(&session, &Step::new(observation)).await {
             Ok(a) => a,
             Err(e) if e.downcast_ref::<Problem>().is_some_and(|p| p.status == 409) => break,
             Err(e) => return Err(e),

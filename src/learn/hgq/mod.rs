@@ -22,6 +22,7 @@
 //! (line 23).
 
 pub mod dqn;
+pub mod job;
 pub mod meta;
 pub mod option;
 pub mod replay;

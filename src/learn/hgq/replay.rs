@@ -190,6 +190,26 @@ impl PrioritizedReplay {
         }
     }
 
+    /// The sampling masses of the stored transitions and the largest priority seen: what a
+    /// checkpoint keeps of a buffer whose transitions are rebuilt from stored data.
+    pub fn priorities(&self) -> (Vec<f64>, f64) {
+        let masses = (0..self.data.len()).map(|i| self.tree.get(i)).collect();
+        (masses, self.max_priority)
+    }
+
+    /// Restores what [`PrioritizedReplay::priorities`] gave, on a buffer holding the same
+    /// transitions; `false` (and nothing changed) when the count differs.
+    pub fn set_priorities(&mut self, masses: &[f64], max_priority: f64) -> bool {
+        if masses.len() != self.data.len() {
+            return false;
+        }
+        for (i, &m) in masses.iter().enumerate() {
+            self.tree.set(i, m);
+        }
+        self.max_priority = max_priority;
+        true
+    }
+
     /// Sets the priorities of replayed transitions from their TD errors: `p = |δ| + ε`.
     pub fn update(&mut self, indices: &[usize], td_errors: &[f32]) {
         for (&i, &d) in indices.iter().zip(td_errors) {
