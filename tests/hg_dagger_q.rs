@@ -291,6 +291,10 @@ async fn one_round_over_http_trains_the_options_on_the_rewards_the_client_sent_a
     // Round 0: the high-level labels of the demonstrations alone. The meta-controller learns
     // which option each state calls for; the options are untrained.
     let p0 = api.trained(job(ds, 400, None)).await;
+    let mut solved0 = 0;
+    for start in 0..N - 1 {
+        solved0 += usize::from(api.episode(p0, None, start, 3 * N).await.1);
+    }
 
     // Episodes on the client's side, exploring: every action at random (ε = 1).
     let mut sessions = Vec::new();
@@ -327,9 +331,14 @@ async fn one_round_over_http_trains_the_options_on_the_rewards_the_client_sent_a
         solved += usize::from(ok);
     }
     eprintln!(
-        "hg-dagger-q over HTTP: {transitions} transitions ({rewarded} rewarded) from 12 \
-         random episodes; the trained policy solves {solved} of {} starts greedily",
-        N - 1
+        "hg-dagger-q over HTTP: round 0 (labels only) solves {solved0} of {n} starts greedily; \
+         {transitions} transitions ({rewarded} rewarded) from 12 random episodes; round 1 \
+         solves {solved} of {n}",
+        n = N - 1
+    );
+    assert!(
+        solved0 < N - 1,
+        "untrained options do not solve the corridor"
     );
     assert_eq!(solved, N - 1, "the trained options walk there and back");
 
