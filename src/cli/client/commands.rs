@@ -48,7 +48,7 @@ pub struct TrainArgs {
     pub conn: Connection,
     #[arg(long)]
     pub dataset: i64,
-    /// hvil, bc-lstm, bc-mlp or hbc.
+    /// An algorithm name: hvil, bc-lstm, bc-mlp or hg-dagger-q (h-BC is hvil on annotated demos).
     #[arg(long, default_value = "hvil")]
     pub algorithm: String,
     /// A built-in hierarchy.
