@@ -4,7 +4,7 @@
 //! observations (`benches/conv_torch.py` is the same network in PyTorch,
 //! `benches/conv_vs_torch.sh` runs the two back to back and prints the ratio).
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Args;
 
 use rand::{Rng, SeedableRng};
@@ -43,6 +43,22 @@ pub struct BenchTrainArgs {
     /// Training samples per convolutional measurement.
     #[arg(long, default_value_t = 6_400)]
     pub conv_samples: usize,
+    /// A model setting as JSON (e.g. `{"posterior_samples": 4}`), measured beside the
+    /// algorithm's default model in the same run, with the ratio of the two; repeatable.
+    #[arg(long, value_parser = parse_json)]
+    pub model: Vec<serde_json::Value>,
+    /// Training settings as JSON over the defaults of every run (e.g. `{"batch_size": 8}`);
+    /// `--steps`, the thread count and the seed still apply.
+    #[arg(long, value_parser = parse_json)]
+    pub config: Option<serde_json::Value>,
+    /// Measurements of every (algorithm, model) pair, interleaved (A B A B …), so that a load
+    /// that changes during the run falls on each alike.
+    #[arg(long, default_value_t = 1)]
+    pub rounds: usize,
+}
+
+fn parse_json(s: &str) -> Result<serde_json::Value, String> {
+    serde_json::from_str(s).map_err(|e| e.to_string())
 }
 
 pub fn run(args: BenchTrainArgs) -> Result<()> {
@@ -82,70 +98,100 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
     );
     // On images, HVIL twice: its procedures sharing one generator encoder (the default), and
     // one encoder per procedure.
-    let mut runs: Vec<(Algorithm, Option<serde_json::Value>, &str)> = Vec::new();
+    let mut runs: Vec<(Algorithm, Option<serde_json::Value>, String)> = Vec::new();
     for &algorithm in &args.algorithms {
         match (algorithm == Algorithm::Hvil, image) {
             (true, Some(_)) => {
                 runs.push((
                     algorithm,
                     None,
-                    " (conv encoders, shared by the procedures)",
+                    " (conv encoders, shared by the procedures)".to_string(),
                 ));
                 runs.push((
                     algorithm,
                     Some(serde_json::json!({"shared_encoder": false})),
-                    " (conv encoders, one per procedure)",
+                    " (conv encoders, one per procedure)".to_string(),
                 ));
             }
-            (_, Some(_)) => runs.push((algorithm, None, " (conv encoders)")),
-            (_, None) => runs.push((algorithm, None, "")),
+            (_, Some(_)) => runs.push((algorithm, None, " (conv encoders)".to_string())),
+            (_, None) => runs.push((algorithm, None, String::new())),
+        }
+        for m in &args.model {
+            runs.push((algorithm, Some(m.clone()), format!(" (model {m})")));
         }
     }
+    let base: TrainConfig = match &args.config {
+        Some(v) => serde_json::from_value(v.clone()).context("--config")?,
+        None => TrainConfig::default(),
+    };
     for &threads in &args.threads {
-        for (algorithm, model, label) in &runs {
-            let algorithm = *algorithm;
-            let config = TrainConfig {
-                steps: traces,
-                threads,
-                seed: 1,
-                model: model.clone(),
-                ..TrainConfig::default()
-            };
-            let r = learn::train(
-                TrainRequest {
-                    algorithm,
-                    schema: &schema,
-                    hierarchy: Some(&hierarchy),
-                    traces: &demos,
-                    config: &config,
-                    resume: None,
-                    labelled: &[],
-                    warm_start: None,
-                },
-                &mut NoObserver,
-            )?;
-            let TrainResult::Finished { metrics, .. } = r else {
-                anyhow::bail!("cancelled")
-            };
-            let per_trace = if algorithm == Algorithm::Hvil {
-                decisions
-            } else {
-                steps
-            } as f64
-                / args.demos as f64;
-            let unit = if algorithm == Algorithm::Hvil {
-                "decision"
-            } else {
-                "step"
-            };
-            println!(
-                "{}{label}: {:.1} traces/s ({} thread{}, {:.2} µs per {unit})",
+        // The first run of each algorithm at this thread count (its default model), per round:
+        // (traces/s, traces per CPU-second), for the ratios.
+        let mut reference: std::collections::HashMap<(Algorithm, usize), (f64, f64)> =
+            Default::default();
+        for round in 0..args.rounds.max(1) {
+            for (algorithm, model, label) in &runs {
+                let algorithm = *algorithm;
+                let config = TrainConfig {
+                    steps: traces,
+                    threads,
+                    seed: 1,
+                    model: model.clone(),
+                    ..base.clone()
+                };
+                let cpu_start = cpu_seconds();
+                let r = learn::train(
+                    TrainRequest {
+                        algorithm,
+                        schema: &schema,
+                        hierarchy: Some(&hierarchy),
+                        traces: &demos,
+                        config: &config,
+                        resume: None,
+                        labelled: &[],
+                        warm_start: None,
+                    },
+                    &mut NoObserver,
+                )?;
+                let cpu = cpu_seconds() - cpu_start;
+                let TrainResult::Finished { metrics, .. } = r else {
+                    anyhow::bail!("cancelled")
+                };
+                let per_cpu = metrics.steps as f64 / cpu.max(1e-9);
+                let per_trace = if algorithm == Algorithm::Hvil {
+                    decisions
+                } else {
+                    steps
+                } as f64
+                    / args.demos as f64;
+                let unit = if algorithm == Algorithm::Hvil {
+                    "decision"
+                } else {
+                    "step"
+                };
+                let rate = metrics.traces_per_second;
+                let ratio = match reference.get(&(algorithm, round)) {
+                    Some(&(r, c)) => format!(
+                        "; ×{:.2} the first's traces/s, ×{:.2} per CPU-second",
+                        rate / r,
+                        per_cpu / c
+                    ),
+                    None => {
+                        reference.insert((algorithm, round), (rate, per_cpu));
+                        String::new()
+                    }
+                };
+                println!(
+                "{}{}{label}: {:.1} traces/s, {:.1} per CPU-second ({} thread{}, {:.2} µs per {unit}{ratio})",
+                if args.rounds > 1 { format!("[round {}] ", round + 1) } else { String::new() },
                 algorithm.name(),
-                metrics.traces_per_second,
+                rate,
+                per_cpu,
                 threads,
                 if threads == 1 { "" } else { "s" },
-                1e6 / (metrics.traces_per_second * per_trace)
+                1e6 / (rate * per_trace)
             );
+            }
         }
     }
     if let Some(shape) = image {
