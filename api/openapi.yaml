@@ -1607,6 +1607,23 @@ components:
                       high: {type: array, items: {type: number}}
                     example: {dim: 2, low: [-1, -1], high: [1, 1]}
         task_dim: {type: integer, minimum: 0, default: 0}
+        goal:
+          type: object
+          required: [achieved, desired]
+          additionalProperties: false
+          description: |
+            Optional: the goal of a goal-conditioned task, as observation dimensions (indices
+            into the observation). `achieved`: where the agent is in goal space (a ball's
+            position); `desired`: as many dimensions, in the same order, holding the goal it
+            is commanded to reach. Both sit in the observation (as Gymnasium's goal
+            environments put `achieved_goal` and `desired_goal` beside it), so a session
+            feeds its goal with every observation. Each dimension exists and appears once
+            (422 under `/goal`). A job's `config.relabel` relabels the demonstrations with
+            goals they reached.
+          properties:
+            achieved: {type: array, minItems: 1, items: {type: integer, minimum: 0}}
+            desired: {type: array, minItems: 1, items: {type: integer, minimum: 0}}
+          example: {achieved: [0, 1], desired: [4, 5]}
     Dataset:
       allOf:
         - {$ref: "#/components/schemas/Schema"}
@@ -1744,6 +1761,27 @@ components:
           uniqueItems: true
           items: {type: integer, minimum: 0}
           description: "Train on the teacher's feedback of these interactive rounds only (omitted or null: every round). Checked at submit: 1 to 1,000 distinct rounds, each >= 0."
+        relabel:
+          type: [object, "null"]
+          additionalProperties: false
+          required: [strategy]
+          description: |
+            Goal-conditioned behaviour cloning with hindsight relabelling: before training,
+            each of the job's demonstrations (the first `max_traces`) is rewritten with goals
+            it reached, in the `desired` observation dimensions of its schema's `goal` (a
+            dataset without `goal` is refused at submit, 422 at `/config/relabel`). `final`:
+            the demonstration, every step's desired goal set to the achieved goal of its last
+            observation. `future`: that, and `k` prefixes of it, each cut at a step `j` drawn
+            (distinct, from the seed) from `1..T`, terminating there, every step's desired goal
+            set to the achieved goal at `j`. `keep_original` also keeps each demonstration as
+            uploaded. Works with every algorithm (the relabelled set is what trains; cut
+            prefixes train unannotated). A served policy is conditioned on the goal the
+            session's observations carry in their `desired` dimensions.
+          properties:
+            strategy: {type: string, enum: [final, future]}
+            k: {type: integer, minimum: 1, maximum: 64, default: 4}
+            keep_original: {type: boolean, default: false}
+          example: {strategy: future, k: 4}
         model:
           type: [object, "null"]
           description: |

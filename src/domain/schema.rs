@@ -130,6 +130,66 @@ pub struct SchemaSpec {
     pub actions: Vec<ActionInput>,
     #[serde(default)]
     pub task_dim: usize,
+    /// Which observation dimensions form the goal (goal-conditioned tasks; see [`GoalSpec`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub goal: Option<GoalSpec>,
+}
+
+/// The goal of a goal-conditioned task, as observation dimensions: `achieved` are the
+/// dimensions that say where the agent is in goal space (a ball's position), `desired` the
+/// same number of dimensions holding the goal it is commanded to reach (in the same order).
+/// Both sit in the observation, as Gymnasium's goal environments (and their Minari datasets,
+/// flattened) put `achieved_goal`/`desired_goal` beside the observation: a session then feeds
+/// the commanded goal with every observation, and hindsight relabelling
+/// (`config.relabel` of a job) rewrites the `desired` dimensions of a demonstration with an
+/// `achieved` value the demonstration actually reached.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GoalSpec {
+    pub achieved: Vec<usize>,
+    pub desired: Vec<usize>,
+}
+
+impl GoalSpec {
+    /// Checks the dimensions against the observation width (pointers relative to the spec).
+    fn check(&self, observation_dim: usize) -> Result<(), FieldError> {
+        if self.achieved.is_empty() {
+            return Err(FieldError::new(
+                "/achieved",
+                "a goal needs at least one dimension",
+            ));
+        }
+        if self.desired.len() != self.achieved.len() {
+            return Err(FieldError::new(
+                "/desired",
+                format!(
+                    "has {} dimensions, achieved has {}: each desired dimension is the goal                      of the achieved one at the same place",
+                    self.desired.len(),
+                    self.achieved.len()
+                ),
+            ));
+        }
+        let mut seen = vec![false; observation_dim];
+        for (name, dims) in [("achieved", &self.achieved), ("desired", &self.desired)] {
+            for (k, &d) in dims.iter().enumerate() {
+                if d >= observation_dim {
+                    return Err(FieldError::new(
+                        format!("/{name}/{k}"),
+                        format!(
+                            "observation dimension {d} does not exist (observation_dim is                              {observation_dim})"
+                        ),
+                    ));
+                }
+                if std::mem::replace(&mut seen[d], true) {
+                    return Err(FieldError::new(
+                        format!("/{name}/{k}"),
+                        format!("observation dimension {d} is listed twice in the goal"),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
 /// What every trace of a dataset shares: observation size (and, for images, shape),
@@ -141,6 +201,7 @@ pub struct Schema {
     observation_shape: Option<ObservationShape>,
     actions: Vec<ActionSpec>,
     task_dim: usize,
+    goal: Option<GoalSpec>,
 }
 
 /// The shape of an image observation, `[channels, height, width]`: an observation is the
@@ -233,6 +294,17 @@ impl Schema {
             observation_shape: None,
             actions,
             task_dim,
+            goal: None,
+        })
+    }
+
+    /// The schema with goal dimensions (see [`GoalSpec`]).
+    pub fn with_goal(self, goal: GoalSpec) -> Result<Self, FieldError> {
+        goal.check(self.observation_dim)
+            .map_err(|e| e.under("/goal"))?;
+        Ok(Schema {
+            goal: Some(goal),
+            ..self
         })
     }
 
@@ -265,6 +337,10 @@ impl Schema {
     }
     pub fn task_dim(&self) -> usize {
         self.task_dim
+    }
+    /// The goal dimensions, when the schema declares them.
+    pub fn goal(&self) -> Option<&GoalSpec> {
+        self.goal.as_ref()
     }
     pub fn actions(&self) -> &[ActionSpec] {
         &self.actions
@@ -352,8 +428,12 @@ impl TryFrom<SchemaSpec> for Schema {
             })
             .collect();
         let schema = Schema::new(dim, actions, s.task_dim)?;
-        match shape {
-            Some(shape) => schema.with_observation_shape(shape),
+        let schema = match shape {
+            Some(shape) => schema.with_observation_shape(shape)?,
+            None => schema,
+        };
+        match s.goal {
+            Some(goal) => schema.with_goal(goal),
             None => Ok(schema),
         }
     }
@@ -376,6 +456,7 @@ impl From<Schema> for SchemaSpec {
                 })
                 .collect(),
             task_dim: s.task_dim,
+            goal: s.goal,
         }
     }
 }

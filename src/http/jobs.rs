@@ -98,6 +98,14 @@ pub async fn create(
         .ok_or_else(|| {
             ApiError::invalid("/dataset_id", format!("no dataset {}", body.dataset_id))
         })?;
+    if let Some(r) = &config.relabel {
+        r.check_schema(&dataset.schema).map_err(|e| {
+            ApiError::invalid(
+                format!("/config/relabel{}", e.pointer),
+                format!("dataset {}: {}", dataset.id, e.message),
+            )
+        })?;
+    }
     if dataset.trace_count == 0 {
         return Err(ApiError::conflict(format!(
             "dataset {} has no traces yet: upload some first",

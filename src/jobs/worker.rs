@@ -144,6 +144,18 @@ async fn prepare(jobs: &Jobs, job: &JobRow) -> anyhow::Result<Prepared> {
     })
     .await??;
     anyhow::ensure!(!traces.is_empty(), "the dataset has no traces");
+    // Hindsight relabelling (goal-conditioned BC) of the first max_traces demonstrations,
+    // fetched above: the relabelled set is what trains, whole.
+    let (traces, config) = match &config.relabel {
+        None => (traces, config),
+        Some(r) => (
+            r.apply(&schema, &traces, config.seed)?,
+            TrainConfig {
+                max_traces: None,
+                ..config
+            },
+        ),
+    };
     let resume = q::load_checkpoint(&jobs.db.reader, job.id)
         .await?
         .map(|(step, bytes)| Checkpoint {

@@ -47,6 +47,10 @@ pub struct TrainConfig {
     /// round); at most [`TrainConfig::MAX_FEEDBACK_ROUNDS`] distinct rounds, each >= 0.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub feedback_rounds: Option<Vec<i64>>,
+    /// Hindsight goal relabelling of the demonstrations before training (goal-conditioned
+    /// BC; the dataset's schema must declare its goal dimensions): see [`super::relabel`].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub relabel: Option<super::relabel::Relabel>,
 }
 
 impl TrainConfig {
@@ -80,6 +84,7 @@ impl Default for TrainConfig {
             restarts: 1,
             model: None,
             feedback_rounds: None,
+            relabel: None,
         }
     }
 }

@@ -31,6 +31,7 @@ pub mod kernels;
 pub mod lstm;
 pub mod params;
 mod registry;
+pub mod relabel;
 pub mod rollout;
 mod train;
 mod trained;

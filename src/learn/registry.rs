@@ -284,6 +284,9 @@ impl TrainConfig {
                 }
             }
         }
+        if let Some(r) = &self.relabel {
+            r.check().map_err(|e| e.under("/relabel"))?;
+        }
         algorithm
             .module()
             .check_model(self.model.as_ref())

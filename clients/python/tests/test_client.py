@@ -128,6 +128,28 @@ class Datasets(unittest.TestCase):
         # The first batch is stored, the refused one is not (all or nothing per batch).
         self.assertEqual(c.get_dataset(ds)["trace_count"], 5)
 
+    def test_a_goal_schema_reads_back_and_a_relabel_job_needs_one(self):
+        c = client()
+        goal = {"achieved": [0], "desired": [1]}
+        ds = c.create_dataset("py-goal", observation_dim=2, actions=["left", "right"], goal=goal)
+        self.assertEqual(c.get_dataset(ds["id"])["goal"], goal)
+        plain = c.create_dataset("py-no-goal", observation_dim=2, actions=["left", "right"])
+        walk = {
+            "steps": [
+                {"observation": [0.0, 1.0], "action": "right"},
+                {"observation": [1.0, 1.0], "action": None},
+            ]
+        }
+        for d in (ds, plain):
+            c.upload_traces(d["id"], [walk])
+        relabel = {"steps": 4, "relabel": {"strategy": "future", "k": 2}}
+        with self.assertRaises(Problem) as e:
+            c.create_job(plain["id"], "bc-mlp", config=relabel)
+        self.assertEqual((e.exception.status, e.exception.pointer), (422, "/config/relabel"))
+        job = c.train(ds["id"], "bc-mlp", config=relabel)
+        self.assertEqual(job["config"]["relabel"]["strategy"], "future")
+        self.assertIsNotNone(job["policy_id"])
+
 
 class Problems(unittest.TestCase):
     def test_a_refused_request_raises_a_problem_with_status_title_detail_and_pointer(self):

@@ -306,12 +306,16 @@ class Client:
         actions: Optional[Sequence[Union[str, Mapping[str, Any]]]] = None,
         task_dim: Optional[int] = None,
         hierarchy: Union[None, str, Mapping[str, Any]] = None,
+        goal: Optional[Mapping[str, Sequence[int]]] = None,
     ) -> Dataset:
         """``POST /v1/datasets``: a dataset with a built-in schema (``preset="bubblesort"``)
         or its own (``observation_dim``, ``actions``: names, ``{"name", "arg_choices"}``
         or a continuous action ``{"name", "continuous": {"dim", "low", "high"}}``,
         ``task_dim``). With a ``hierarchy`` (``{"root", "procedures"}`` or a preset's name),
-        annotated uploads are replayed through it and refused whole when one does not fit."""
+        annotated uploads are replayed through it and refused whole when one does not fit.
+        ``goal`` (``{"achieved": [dims], "desired": [dims]}``, observation dimensions)
+        declares a goal-conditioned task, which a job can relabel in hindsight
+        (``config={"relabel": {"strategy": "future"}}``)."""
         body: Dict[str, Any] = {"name": name}
         if hierarchy is not None:
             body["hierarchy"] = hierarchy if isinstance(hierarchy, str) else dict(hierarchy)
@@ -323,6 +327,8 @@ class Client:
             body["actions"] = list(actions)
         if task_dim is not None:
             body["task_dim"] = task_dim
+        if goal is not None:
+            body["goal"] = {k: [int(d) for d in v] for k, v in goal.items()}
         return self._json("POST", "/v1/datasets", json_body=body)
 
     def get_dataset(self, dataset_id: int) -> Dataset:

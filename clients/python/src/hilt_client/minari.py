@@ -325,6 +325,7 @@ def import_minari(
     *,
     name: Optional[str] = None,
     hierarchy: Union[None, str, Dict[str, Any]] = None,
+    goal: Optional[Dict[str, List[int]]] = None,
     batch_traces: int = 200,
     batch_bytes: int = 8 << 20,
     **rules: Any,
@@ -339,7 +340,8 @@ def import_minari(
     ``ValueError`` names the episode and step), then the dataset is created and the traces
     uploaded in NDJSON batches of at most ``batch_traces`` traces and about ``batch_bytes``
     bytes. ``hierarchy`` is handed to :meth:`~hilt_client.Client.create_dataset` (annotated
-    uploads are replayed through it).
+    uploads are replayed through it), and so is ``goal`` (the goal's observation dimensions
+    in the flattened layout, ``{"achieved": [...], "desired": [...]}``).
     """
     if "skipped" in rules:
         raise TypeError("skipped is returned, not given")
@@ -367,6 +369,7 @@ def import_minari(
         actions=actions,
         task_dim=task_layout[-1][2] if task_layout else 0,
         hierarchy=hierarchy,
+        goal=goal,
     )
     episode_ids: List[int] = []
 

@@ -16,7 +16,11 @@ For each seed ``s``:
    instead (the teacher's force quantized), nine named actions.
 3. Each method trains on the first 10, 20, 50 demonstrations (``max_traces``), seed ``s``:
    ``hvil`` (the hierarchy, unannotated), ``h-bc`` (HVIL on the annotated traces),
-   ``bc-mlp``, ``bc-lstm``.
+   ``bc-mlp``, ``bc-lstm``; and, given in ``--methods``, goal-conditioned BC:
+   ``bc-mlp-relabel``, ``bc-lstm-relabel``, the same baselines on the same plain
+   demonstrations relabelled in hindsight by the server (``config.relabel``, default
+   ``{"strategy": "future", "k": 4}``: each demonstration with the goal it ended at, and 4
+   prefixes each with the position it reached; the datasets declare the goal, ``GOAL``).
 4. Each policy is rolled out in Gymnasium from here over the step API (one session per
    episode, all episodes stepped together through ``POST /v1/sessions/batch``, the policy's
    mean action) on the held-out pairs: drawn by their own seed, none of them a pair any seed
@@ -25,7 +29,8 @@ For each seed ``s``:
 
 Writes ``<out>.csv`` (one row per method, demonstration count and seed) and ``<out>.svg``.
 ``--smoke`` is the seconds-long version CI runs (UMaze, 2 demonstrations, 1 seed, a few
-training traces, 2 pairs of 40 steps): it checks the pipeline, not the learning.
+training traces, 2 pairs of 40 steps; the relabelled baselines too unless ``--methods`` is
+given): it checks the pipeline, not the learning.
 """
 
 from __future__ import annotations
@@ -45,7 +50,16 @@ from ..envs import pointmaze as pm
 from ..minari import import_minari
 
 METHODS = ("hvil", "h-bc", "bc-mlp", "bc-lstm")
+# Goal-conditioned BC: the flat baselines on the same plain demonstrations, relabelled in
+# hindsight by the server (``config.relabel``, see ``RELABEL``).
+RELABELLED = ("bc-mlp-relabel", "bc-lstm-relabel")
 OBSERVATION_KEYS = ("observation", "desired_goal")
+# The goal in the flattened observation: the ball's position (``achieved_goal`` is
+# ``observation[:2]`` in PointMaze) and ``desired_goal``.
+GOAL = {"achieved": [0, 1], "desired": [4, 5]}
+# Each demonstration relabelled with its own end, and 4 of its prefixes each with the
+# position it reached.
+RELABEL = {"strategy": "future", "k": 4}
 
 
 def observation(obs: Dict[str, np.ndarray]) -> List[float]:
@@ -199,7 +213,14 @@ def svg(
     """A line chart by hand: mean success per method against demonstrations, each seed a dot."""
     w, h, left, right, top, bottom = 640, 400, 60, 150, 40, 50
     pw, ph = w - left - right, h - top - bottom
-    colours = {"hvil": "#1f77b4", "h-bc": "#d62728", "bc-mlp": "#2ca02c", "bc-lstm": "#9467bd"}
+    colours = {
+        "hvil": "#1f77b4",
+        "h-bc": "#d62728",
+        "bc-mlp": "#2ca02c",
+        "bc-lstm": "#9467bd",
+        "bc-mlp-relabel": "#98df8a",
+        "bc-lstm-relabel": "#c5b0d5",
+    }
     xs = {d: left + (pw * i / max(1, len(demos) - 1)) for i, d in enumerate(demos)}
 
     def y(v: float) -> float:
@@ -255,12 +276,12 @@ def svg(
 
 def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
     client = Client(args.server, args.token, timeout=600)
-    demos = sorted(args.demos)
+    demos = list(dict.fromkeys(args.demos))  # run in the order given (the plot sorts)
     seeds = list(range(args.seeds))
     if args.minari_dir:
         os.environ["MINARI_DATASETS_PATH"] = os.path.abspath(args.minari_dir)
     probe = pm.make_env(args.maze)
-    train_pairs = {s: pm.start_goal_pairs(probe, demos[-1], seed=s) for s in seeds}
+    train_pairs = {s: pm.start_goal_pairs(probe, max(demos), seed=s) for s in seeds}
     seen = {p for ps in train_pairs.values() for p in ps}
     test = held_out_pairs(probe, args.test, 1_000_000, seen)
     probe.close()
@@ -268,7 +289,7 @@ def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
     model = json.loads(args.model) if args.model else {}
     discrete = args.actions == "discrete"
     hierarchy = pm.hierarchy(pm.MOVE_NAMES if discrete else (pm.ACTION,))
-    kw: Dict[str, Any] = dict(observation_keys=list(OBSERVATION_KEYS))
+    kw: Dict[str, Any] = dict(observation_keys=list(OBSERVATION_KEYS), goal=GOAL)
     if discrete:
         kw["action_names"] = pm.MOVE_NAMES
     else:
@@ -302,10 +323,12 @@ def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
                 }
                 if m in model:
                     config["model"] = model[m]
+                if m in RELABELLED:
+                    config["relabel"] = json.loads(args.relabel)
                 job: Dict[str, Any] = {"config": config}
                 if m in ("hvil", "h-bc"):
                     job["hierarchy"] = hierarchy
-                algorithm = "hvil" if m == "h-bc" else m
+                algorithm = {"h-bc": "hvil"}.get(m, m.removesuffix("-relabel"))
                 t0 = time.monotonic()
                 done = client.train(annotated if m == "h-bc" else plain, algorithm, **job)
                 took = time.monotonic() - t0
@@ -326,6 +349,9 @@ def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
                     "seed": s,
                     **r,
                     "train_seconds": round(took, 1),
+                    # How well it reproduces its own training demos (the job's training_fit:
+                    # per-step accuracy, a value within tolerance of the teacher's counting).
+                    "fit_per_step": (done.get("training_fit") or {}).get("per_step_accuracy"),
                     "policy_id": done["policy_id"],
                 }
                 rows.append(row)
@@ -337,10 +363,10 @@ def run(args: argparse.Namespace) -> List[Dict[str, Any]]:
                 )
     with open(args.out + ".svg", "w") as f:
         title = f"PointMaze {args.maze} ({args.actions}): success on {args.test} held-out pairs"
-        f.write(svg(rows, args.methods, demos, title))
+        f.write(svg(rows, args.methods, sorted(demos), title))
     for m in args.methods:
         cells = []
-        for n in demos:
+        for n in sorted(demos):
             v = [r["success"] for r in rows if r["method"] == m and r["demos"] == n]
             cells.append(f"{n}: {np.mean(v):.2f}")
         log(f"{m:8} " + "  ".join(cells))
@@ -360,7 +386,7 @@ def svg_from_csv(path: str) -> str:
         rows: List[Dict[str, Any]] = [
             dict(r, demos=int(r["demos"]), success=float(r["success"])) for r in csv.DictReader(f)
         ]
-    methods = [m for m in METHODS if any(r["method"] == m for r in rows)]
+    methods = [m for m in METHODS + RELABELLED if any(r["method"] == m for r in rows)]
     demos = sorted({r["demos"] for r in rows})
     first = rows[0]
     title = (
@@ -403,6 +429,11 @@ def parser() -> argparse.ArgumentParser:
         default=None,
         help='JSON: model config per method, e.g. {"bc-mlp": {"hidden": 64}}',
     )
+    p.add_argument(
+        "--relabel",
+        default=json.dumps(RELABEL),
+        help="JSON: config.relabel of the -relabel methods (goal-conditioned BC)",
+    )
     p.add_argument("--out", default="results/pointmaze", help="writes OUT.csv and OUT.svg")
     p.add_argument(
         "--minari-dir",
@@ -425,9 +456,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.smoke:
         args.maze, args.demos, args.seeds, args.test = "umaze", [2], 1, 2
         args.steps, args.batch_size, args.max_steps = 8, 2, 40
+        if args.methods == list(METHODS):  # the relabelled baselines too
+            args.methods = list(METHODS + RELABELLED)
     for m in args.methods:
-        if m not in METHODS:
-            raise SystemExit(f"unknown method {m!r} (known: {', '.join(METHODS)})")
+        if m not in METHODS + RELABELLED:
+            known = ", ".join(METHODS + RELABELLED)
+            raise SystemExit(f"unknown method {m!r} (known: {known})")
     rows = run(args)
     if args.smoke:
         assert len(rows) == len(args.methods), rows
