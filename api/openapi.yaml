@@ -1736,7 +1736,10 @@ components:
         lr_schedule: {type: string, enum: [constant, cosine], default: constant, description: "How the learning rate moves over each restart's steps: constant, or cosine from learning_rate down to a twentieth of it at the last step."}
         weight_decay: {type: number, minimum: 0, default: 0.001}
         threads: {type: integer, minimum: 1, maximum: 64, default: 1, description: Threads for one job (data-parallel over the batch).}
-        restarts: {type: integer, minimum: 1, maximum: 16, default: 1, description: Models trained from different seeds one after the other; the best validation score or else the lowest training objective is kept. steps counts per restart.}
+        restarts: {type: integer, minimum: 1, maximum: 16, default: 1, description: "Models trained from different seeds one after the other; the best validation score or else the lowest training objective is kept (with select, the best held-out figure). steps counts per restart."}
+        select:
+          oneOf: [{$ref: "#/components/schemas/SelectConfig"}, {type: "null"}]
+          description: "Model selection on held-out demonstrations (omitted or null: none). See SelectConfig."
         feedback_rounds:
           type: [array, "null"]
           minItems: 1
@@ -1772,6 +1775,70 @@ components:
               block of two `kernel × kernel` convolutions (the first padded, the second not)
               and a 2×2 max-pool, at most 6 blocks of 1 to 512; `kernel` (3): odd, at most 9;
               `dense` (256): the embedding's width, 1 to 4096.
+            - **value_std**, every algorithm, used only when the schema has continuous actions:
+              `global` (the default): one learned log standard deviation per component of a
+              continuous action's Gaussian, the same in every state; `state`: a linear head
+              gives it from the same input as the mean.
+
+            Sizes are at most 4096 (`php_hidden`, `lstm_hidden`, `hidden`, `mlp`) and 16
+            (`layers`, `posterior_samples`).
+    SelectConfig:
+      type: object
+      additionalProperties: false
+      description: |
+        Model selection on held-out demonstrations. The job holds out `holdout` of its training
+        demos (drawn from `seed`; disjoint from the training and validation parts; reported in
+        `Job.selection.held_out`), trains every candidate model × every restart on the rest,
+        one after the other (`steps` each), scores each run on the held-out demos and keeps the
+        best; `Job.selection` reports every run's figures and the choice. Refused at submit
+        (pointer `/config/select/holdout`) when fewer than 2 demos remain after
+        `validation_split`; refused with `warm_start` (a warm start has its policy's model).
+        A job killed mid-sweep resumes in the run it was in.
+      properties:
+        holdout: {type: number, exclusiveMinimum: 0, maximum: 0.5, default: 0.2, description: "Fraction of the training demos held out (rounded; at least 1, and at least 1 left to train on)."}
+        by:
+          type: string
+          enum: [log_likelihood, exact_match]
+          default: log_likelihood
+          description: "What ranks the runs: the mean held-out log-likelihood per demo (hvil: importance-sampled with `samples` posterior samples; the baselines: exact), or the held-out exact match, ties broken by the log-likelihood."
+        candidates:
+          type: array
+          maxItems: 8
+          default: []
+          items: {type: object}
+          description: "Model configurations to choose from, each merged over config.model (a candidate's field replaces the same field there) and checked as config.model is (pointer /config/select/candidates/{i}/...). Empty: the configured model only, and the selection ranks its restarts. Candidates × restarts is at most 16."
+        samples: {type: integer, minimum: 1, maximum: 16, default: 8, description: "hvil: posterior call stacks sampled per held-out demo for its log-likelihood estimate, log (1/K) sum_k p(x, z_k) / q(z_k | x); ignored by the baselines."}
+        refit: {type: boolean, default: false, description: "Retrain the chosen model from its seed on all the training demos (held-out ones included) instead of keeping the run that was scored."}
+    Selection:
+      type: object
+      required: [by, holdout_traces, held_out, train_traces, chosen, refit, runs]
+      description: What a model selection did (config.select).
+      properties:
+        by: {type: string, enum: [log_likelihood, exact_match]}
+        holdout_traces: {type: integer, minimum: 1, description: Demos held out to score the runs.}
+        held_out:
+          type: array
+          items: {type: integer, minimum: 0}
+          description: Their positions among the job's traces (0-based, in upload order).
+        train_traces: {type: integer, minimum: 1, description: Demos each run trained on.}
+        chosen: {type: integer, minimum: 0, description: Index in runs of the kept run.}
+        refit: {type: boolean, description: "Whether the kept policy was retrained on all the training demos (its figures are then not the chosen run's)."}
+        runs:
+          type: array
+          items: {$ref: "#/components/schemas/SelectionRun"}
+          description: Every candidate × restart, in the order they ran (candidate-major).
+    SelectionRun:
+      type: object
+      required: [candidate, restart, model, log_likelihood, log_likelihood_per_step, exact_match, per_step_accuracy, validation_exact_match]
+      properties:
+        candidate: {type: integer, minimum: 0, description: Index in config.select.candidates (0 when there are none).}
+        restart: {type: integer, minimum: 0}
+        model: {type: object, description: The full model configuration the run trained.}
+        log_likelihood: {type: number, description: "Mean held-out log-likelihood per demo, in nats (higher is better)."}
+        log_likelihood_per_step: {type: number}
+        exact_match: {type: number, minimum: 0, maximum: 1, description: Fraction of the held-out demos the run reproduces exactly.}
+        per_step_accuracy: {type: number, minimum: 0, maximum: 1}
+        validation_exact_match: {type: [number, "null"]}
     Progress:
       type: object
       properties:
@@ -1831,6 +1898,9 @@ components:
         training_fit:
           oneOf: [{$ref: "#/components/schemas/TrainingFit"}, {type: "null"}]
           description: A succeeded job's policy on its own training demos; null before the job succeeds (and for a job trained on labelled rollouts only).
+        selection:
+          oneOf: [{$ref: "#/components/schemas/Selection"}, {type: "null"}]
+          description: "A succeeded job's model selection (config.select): every run's held-out figures and the choice. Absent without one."
     TrainingFit:
       type: object
       required: [traces, exact_match, per_step_accuracy, underfits, warning]

@@ -79,6 +79,7 @@ pub fn to_json(job: &JobRow, live: Option<Progress>) -> ApiResult<Job> {
         finished_at: job.finished_at.map(rfc3339),
         heartbeat_at: job.heartbeat_at.map(rfc3339),
         training_fit: stored_progress(job).and_then(|p| p.training_fit),
+        selection: stored_progress(job).and_then(|p| p.selection),
         attempts: None,
     })
 }
@@ -103,6 +104,17 @@ pub async fn create(
             "dataset {} has no traces yet: upload some first",
             dataset.id
         )));
+    }
+    // A model selection needs demos to hold out (config.select).
+    config
+        .check_traces(usize::try_from(dataset.trace_count).unwrap_or(0))
+        .map_err(|e| ApiError::invalid(format!("/config{}", e.pointer), e.message))?;
+    if body.warm_start.is_some() && config.select.is_some() {
+        return Err(ApiError::invalid(
+            "/config/select",
+            "a warm-started job trains its policy's model: it has no model to select (drop \
+             warm_start or config.select)",
+        ));
     }
     let spec: Option<HierarchySpec> = match (body.hierarchy, body.preset) {
         (Some(_), Some(_)) => {

@@ -317,6 +317,7 @@ mod tests {
             traces_per_second: 1.0,
             eta_seconds: 1.0,
             training_fit: None,
+            selection: None,
         }
     }
 

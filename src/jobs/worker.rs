@@ -350,16 +350,22 @@ async fn run_job(
     // The last reports join the curve before the job ends (fenced: a lost attempt writes none).
     heartbeat(jobs, &run, id, attempt).await;
     let mut fit = None;
+    let mut selection = None;
     let outcome = outcome.map(|r| {
         r.map(|(result, f)| {
             fit = f;
+            if let TrainResult::Finished { metrics, .. } = &result {
+                selection = metrics.selection.clone();
+            }
             result
         })
     });
-    // A finished job's last report carries the policy's fit to its own training demos.
+    // A finished job's last report carries the policy's fit to its own training demos, and
+    // what a model selection did.
     let progress_json = run.latest.lock().unwrap().as_ref().map(|p| {
         let p = Progress {
             training_fit: fit.clone(),
+            selection: selection.clone(),
             ..p.clone()
         };
         serde_json::to_string(&p).expect("progress serialises")
@@ -488,7 +494,7 @@ fn training_fit(
     artifact: &learn::PolicyArtifact,
 ) -> anyhow::Result<Option<TrainingFit>> {
     let policy = learn::Policy::load(artifact)?;
-    let (train_set, _) = learn::training_split(&p.traces, &p.config, true)?;
+    let train_set = learn::training_split(&p.traces, &p.config, true)?;
     let sample = &train_set[..train_set.len().min(TrainingFit::MAX_TRACES)];
     if sample.is_empty() {
         return Ok(None);

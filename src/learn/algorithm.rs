@@ -101,6 +101,21 @@ pub trait Learner: Sync {
     fn objective_samples(&self) -> usize {
         1
     }
+    /// Per training item of `items`, an estimate of its log-likelihood `log p(actions |
+    /// observations)` under the model, in nats: by default minus the loss's report (exact
+    /// for a model whose loss is the cross-entropy); a latent-variable model estimates it
+    /// from `samples` posterior samples. A model selection scores held-out demos with it.
+    fn log_likelihood(
+        &self,
+        items: &[usize],
+        _samples: usize,
+        rng: &mut rand::rngs::StdRng,
+    ) -> anyhow::Result<Vec<f64>> {
+        items
+            .iter()
+            .map(|&i| Ok(-self.loss(&[i], rng)?.report))
+            .collect()
+    }
 }
 
 /// The loss of one batch.

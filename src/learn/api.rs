@@ -37,7 +37,8 @@ pub struct TrainConfig {
     /// Worker threads for one job (data-parallel over the batch).
     pub threads: usize,
     /// Models trained from different seeds, one after the other; the one with the best
-    /// validation score (or, without validation, the lowest training objective) is kept.
+    /// validation score (or, without validation, the lowest training objective; with
+    /// `select`, the best figure on the held-out demos) is kept.
     /// `steps` counts per restart.
     pub restarts: usize,
     /// Model sizes, algorithm-specific (e.g. `{"php_hidden": 16, "lstm_hidden": 32}` for
@@ -47,6 +48,11 @@ pub struct TrainConfig {
     /// round); at most [`TrainConfig::MAX_FEEDBACK_ROUNDS`] distinct rounds, each >= 0.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub feedback_rounds: Option<Vec<i64>>,
+    /// Model selection on held-out demonstrations: hold out part of the training demos,
+    /// train every candidate model (and every restart) on the rest, keep the one that
+    /// explains the held-out demos best (see [`SelectConfig`]). `None`: no selection.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub select: Option<SelectConfig>,
 }
 
 impl TrainConfig {
@@ -80,8 +86,139 @@ impl Default for TrainConfig {
             restarts: 1,
             model: None,
             feedback_rounds: None,
+            select: None,
         }
     }
+}
+
+/// `config.select`: model selection on held-out demonstrations (the design is in the
+/// training loop's `select` module).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SelectConfig {
+    /// Fraction of the training demos held out to score the candidates (at least one demo,
+    /// and at least one left to train on).
+    pub holdout: f64,
+    /// What ranks the candidates on the held-out demos.
+    pub by: SelectBy,
+    /// Model configurations to choose from, each merged over `config.model` (a field of the
+    /// candidate replaces the same field there); empty: the configured model only, and the
+    /// selection ranks its restarts.
+    pub candidates: Vec<serde_json::Value>,
+    /// Posterior samples per held-out trace of HVIL's importance-sampled `log p(x)`
+    /// (ignored by the baselines, whose likelihood is exact).
+    pub samples: usize,
+    /// Retrain the chosen model on all the training demos (the held-out ones included) from
+    /// its seed, instead of keeping the run that was scored.
+    pub refit: bool,
+}
+
+impl SelectConfig {
+    /// The most candidates one job trains.
+    pub const MAX_CANDIDATES: usize = 8;
+    /// The most runs (candidates × restarts) one job trains.
+    pub const MAX_RUNS: usize = 16;
+    /// The largest fraction of the demos held out.
+    pub const MAX_HOLDOUT: f64 = 0.5;
+
+    /// The model of every candidate, each merged over `base` (`config.model`); the configured
+    /// model alone when there are no candidates.
+    pub fn models(&self, base: Option<&serde_json::Value>) -> Vec<Option<serde_json::Value>> {
+        if self.candidates.is_empty() {
+            return vec![base.cloned()];
+        }
+        self.candidates
+            .iter()
+            .map(|c| match (base, c) {
+                (Some(serde_json::Value::Object(b)), serde_json::Value::Object(c)) => {
+                    let mut m = b.clone();
+                    m.extend(c.clone());
+                    Some(serde_json::Value::Object(m))
+                }
+                _ => Some(c.clone()),
+            })
+            .collect()
+    }
+
+    /// How many of `n` training demos are held out: `holdout · n` rounded, at least 1 and at
+    /// most `n − 1`; `None` when `n < 2` (nothing can be both held out and trained on).
+    pub fn holdout_size(&self, n: usize) -> Option<usize> {
+        (n >= 2).then(|| ((self.holdout * n as f64).round() as usize).clamp(1, n - 1))
+    }
+}
+
+impl Default for SelectConfig {
+    fn default() -> Self {
+        SelectConfig {
+            holdout: 0.2,
+            by: SelectBy::LogLikelihood,
+            candidates: Vec::new(),
+            samples: 8,
+            refit: false,
+        }
+    }
+}
+
+/// What ranks candidates on held-out demos ([`SelectConfig::by`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SelectBy {
+    /// The mean held-out log-likelihood per demo (HVIL: importance-sampled with the
+    /// posterior; the baselines: exact).
+    #[default]
+    LogLikelihood,
+    /// The held-out exact-match rate, ties broken by the log-likelihood.
+    ExactMatch,
+}
+
+/// The sizes of the parts of `n` traces that [`TrainConfig::validation_split`] splits:
+/// `(training, validation)`.
+pub fn validation_sizes(validation_split: f64, n: usize) -> (usize, usize) {
+    let n_val = if validation_split > 0.0 && n >= 2 {
+        ((validation_split * n as f64).round() as usize).clamp(1, n - 1)
+    } else {
+        0
+    };
+    (n - n_val, n_val)
+}
+
+/// What a model selection did ([`TrainConfig::select`]): every run's held-out figures and
+/// the choice.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Selection {
+    pub by: SelectBy,
+    /// Demos held out to score the runs.
+    pub holdout_traces: usize,
+    /// Which: their positions among the job's traces (0-based, in upload order).
+    pub held_out: Vec<usize>,
+    /// Demos each run trained on.
+    pub train_traces: usize,
+    /// Index in `runs` of the chosen run.
+    pub chosen: usize,
+    /// Whether the kept policy was retrained on all the demos (`config.select.refit`).
+    pub refit: bool,
+    /// Every candidate × restart, in the order they ran.
+    pub runs: Vec<SelectionRun>,
+}
+
+/// One run of a selection and its figures on the held-out demos.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SelectionRun {
+    /// Index in `config.select.candidates` (0 when there are none).
+    pub candidate: usize,
+    pub restart: usize,
+    /// The full model configuration the run trained.
+    pub model: serde_json::Value,
+    /// Mean held-out log-likelihood per demo, in nats (HVIL: the importance-sampled estimate
+    /// of `log p(actions | observations)` with `samples` posterior samples; higher is better).
+    pub log_likelihood: f64,
+    /// The same, per held-out step.
+    pub log_likelihood_per_step: f64,
+    /// Fraction of the held-out demos the run reproduces exactly.
+    pub exact_match: f64,
+    pub per_step_accuracy: f64,
+    /// Validation exact match of the run's kept model, when there is a validation split.
+    pub validation_exact_match: Option<f64>,
 }
 
 /// The learning rate over a training run (see [`TrainConfig::lr_schedule`]).
@@ -131,6 +268,10 @@ pub struct Progress {
     /// training demos (see [`TrainingFit`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub training_fit: Option<TrainingFit>,
+    /// Set on a finished job's last report only, when it selected a model
+    /// ([`TrainConfig::select`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selection: Option<Selection>,
 }
 
 /// How well a trained policy reproduces its own training demos (a bounded sample of them),
@@ -243,6 +384,9 @@ pub struct TrainMetrics {
     pub final_kl: Option<f64>,
     pub seconds: f64,
     pub traces_per_second: f64,
+    /// What the model selection did, when the run selected one ([`TrainConfig::select`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selection: Option<Selection>,
 }
 
 /// The memory of one rollout, serialisable so that a stateless API can hand it to the client.

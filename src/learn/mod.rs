@@ -37,7 +37,7 @@ mod trained;
 
 pub use api::*;
 pub use registry::{check_labelled, Algorithm, MemoryRefusal, TraceLengths, ALGORITHMS};
-pub(crate) use train::split as training_split;
+pub(crate) use train::kept_training_split as training_split;
 pub use train::{train, TrainRequest, TrainResult};
 pub use trained::{
     evaluate, score_trace, Divergence, Policy, PolicyArtifact, PolicyConfig, TraceScore,

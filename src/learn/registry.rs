@@ -159,7 +159,61 @@ impl TrainConfig {
         lengths: &TraceLengths,
         limit: u64,
     ) -> Result<u64, MemoryRefusal> {
-        let model = self.model.as_ref();
+        let Some(sel) = &self.select else {
+            return self.check_memory_of(
+                self.model.as_ref(),
+                0,
+                algorithm,
+                schema,
+                hierarchy,
+                lengths,
+                limit,
+            );
+        };
+        // A selection trains every candidate, one at a time, and scores each on one held-out
+        // trace at a time with `samples` posterior samples side by side.
+        let longest = lengths.longest.first().copied().unwrap_or(0);
+        let scoring = sel.samples as u64 * longest;
+        let mut need = 0;
+        for (i, model) in sel.models(self.model.as_ref()).iter().enumerate() {
+            let got = self
+                .check_memory_of(
+                    model.as_ref(),
+                    scoring,
+                    algorithm,
+                    schema,
+                    hierarchy,
+                    lengths,
+                    limit,
+                )
+                .map_err(|e| match e {
+                    MemoryRefusal::Config(f) if !sel.candidates.is_empty() => {
+                        let pointer = match f.pointer.strip_prefix("/model") {
+                            Some(rest) => format!("/select/candidates/{i}{rest}"),
+                            None => f.pointer,
+                        };
+                        MemoryRefusal::Config(FieldError::new(pointer, f.message))
+                    }
+                    e => e,
+                })?;
+            need = need.max(got);
+        }
+        Ok(need)
+    }
+
+    /// [`TrainConfig::check_memory`] of one model, with `extra_rows` trace steps alive at
+    /// once besides the batch (a selection's scoring).
+    #[allow(clippy::too_many_arguments)]
+    fn check_memory_of(
+        &self,
+        model: Option<&serde_json::Value>,
+        extra_rows: u64,
+        algorithm: Algorithm,
+        schema: &crate::domain::Schema,
+        hierarchy: Option<&crate::domain::Hierarchy>,
+        lengths: &TraceLengths,
+        limit: u64,
+    ) -> Result<u64, MemoryRefusal> {
         let f = algorithm
             .module()
             .footprint(model, schema, hierarchy)
@@ -168,7 +222,12 @@ impl TrainConfig {
         // A batch draws with replacement: the longest trace may fill it. The objective's
         // chunk of the longest traces comes on top (measured: it is not freed before).
         let batch_rows = self.batch_size as u64 * longest;
-        let chunk_rows: u64 = lengths.longest.iter().take(Self::OBJECTIVE_CHUNK).sum();
+        let chunk_rows: u64 = lengths
+            .longest
+            .iter()
+            .take(Self::OBJECTIVE_CHUNK)
+            .sum::<u64>()
+            .max(extra_rows);
         let rows = batch_rows.saturating_add(chunk_rows);
         let params = 4 * f.params * (Self::PARAM_COPIES + self.threads as u64);
         let per_row = f.per_step * Self::BYTES_PER_ACTIVATION;
@@ -287,7 +346,88 @@ impl TrainConfig {
         algorithm
             .module()
             .check_model(self.model.as_ref())
-            .map_err(|e| e.under("/model"))
+            .map_err(|e| e.under("/model"))?;
+        match &self.select {
+            Some(sel) => self.check_select(sel, algorithm),
+            None => Ok(()),
+        }
+    }
+
+    /// `config.select`'s own limits, and every candidate's model as the algorithm checks it.
+    fn check_select(
+        &self,
+        sel: &super::api::SelectConfig,
+        algorithm: Algorithm,
+    ) -> Result<(), FieldError> {
+        use super::api::SelectConfig;
+        let bad = |field: &str, msg: String| Err(FieldError::new(format!("/select/{field}"), msg));
+        if !(sel.holdout > 0.0 && sel.holdout <= SelectConfig::MAX_HOLDOUT) {
+            return bad(
+                "holdout",
+                format!(
+                    "must be above 0 and at most {} (a fraction of the training demos)",
+                    SelectConfig::MAX_HOLDOUT
+                ),
+            );
+        }
+        let max_samples = super::hvil::MAX_POSTERIOR_SAMPLES;
+        if !(1..=max_samples).contains(&sel.samples) {
+            return bad("samples", format!("must be between 1 and {max_samples}"));
+        }
+        if sel.candidates.len() > SelectConfig::MAX_CANDIDATES {
+            return bad(
+                "candidates",
+                format!("names at most {} candidates", SelectConfig::MAX_CANDIDATES),
+            );
+        }
+        for (i, c) in sel.candidates.iter().enumerate() {
+            if !c.is_object() {
+                return bad(
+                    &format!("candidates/{i}"),
+                    "must be an object of model fields (merged over config.model)".into(),
+                );
+            }
+        }
+        for (i, m) in sel.models(self.model.as_ref()).iter().enumerate() {
+            algorithm
+                .module()
+                .check_model(m.as_ref())
+                .map_err(|e| e.under(&format!("/select/candidates/{i}")))?;
+        }
+        let runs = sel.candidates.len().max(1) * self.restarts;
+        if runs > SelectConfig::MAX_RUNS {
+            return bad(
+                "candidates",
+                format!(
+                    "{} candidates × {} restarts make {runs} runs, past the limit of {}",
+                    sel.candidates.len().max(1),
+                    self.restarts,
+                    SelectConfig::MAX_RUNS
+                ),
+            );
+        }
+        Ok(())
+    }
+
+    /// What [`TrainConfig::validate`] cannot check without the dataset: that a selection has
+    /// demos to hold out, given the `n_traces` the dataset has. Pointers as `validate`'s.
+    pub fn check_traces(&self, n_traces: usize) -> Result<(), FieldError> {
+        let Some(sel) = &self.select else {
+            return Ok(());
+        };
+        let n = self.max_traces.map_or(n_traces, |m| m.min(n_traces));
+        let (train, _) = super::api::validation_sizes(self.validation_split, n);
+        if sel.holdout_size(train).is_none() {
+            return Err(FieldError::new(
+                "/select/holdout",
+                format!(
+                    "the job trains on {train} demo(s) (of {n}, after validation_split): a \
+                     selection needs at least 2, one held out and one to train on; upload \
+                     more demos, or leave config.select out"
+                ),
+            ));
+        }
+        Ok(())
     }
 }
 

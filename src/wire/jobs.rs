@@ -130,6 +130,10 @@ pub struct Job {
     /// null before the job succeeds.
     #[serde(default)]
     pub training_fit: Option<crate::learn::TrainingFit>,
+    /// A succeeded job's model selection (`config.select`): every run's held-out figures and
+    /// the choice; null without one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub selection: Option<crate::learn::Selection>,
     /// The history of its attempts: `GET /v1/jobs/{id}` only.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub attempts: Option<Vec<JobAttempt>>,
@@ -229,6 +233,7 @@ mod tests {
             traces_per_second: 700.0,
             eta_seconds: f64::NAN,
             training_fit: None,
+            selection: None,
         };
         let stored = serde_json::to_string(&p).unwrap();
         let read: Progress = serde_json::from_str(&stored).unwrap();

@@ -180,46 +180,8 @@ impl Learner for HvilLearner<'_> {
                 updates: Vec::new(),
             });
         }
-        let batch = batch.as_slice();
-        let cpu = self.model.to_cpu()?;
-        let traces: Vec<&Trace> = batch.iter().map(|&i| self.traces[i]).collect();
-        let packed = Packed::new(&traces, &self.model.hierarchy);
         let k = self.model.cfg.posterior_samples.max(1);
-        let ann: Vec<_> = batch
-            .iter()
-            .flat_map(|&i| std::iter::repeat_n(self.annotations[i].clone(), k))
-            .collect();
-        // The posterior runs on annotated batches too: it is what recovers an h-BC policy's
-        // structure on held-out traces (a zero context there was tried and left it untrained).
-        let ctx = self.model.packed_context(&packed)?;
-        // K samples of each trace, side by side, reading the one context of their trace.
-        let (traces, packed, ctx) = if k > 1 {
-            let dup: Vec<&Trace> = traces
-                .iter()
-                .flat_map(|&t| std::iter::repeat_n(t, k))
-                .collect();
-            let rows = packed.repeated_rows(k);
-            let rows = Tensor::from_vec(rows, packed.rows * k, &Device::Cpu)?;
-            let ctx = ctx.index_select(&rows, 0)?;
-            (dup.clone(), Packed::new(&dup, &self.model.hierarchy), ctx)
-        } else {
-            (traces, packed, ctx)
-        };
-        let ctx_values = ctx.flatten_all()?.to_vec1::<f32>()?;
-        let decisions = sample_batch(&self.model, &cpu, &traces, &packed, &ctx_values, rng, &ann)?;
-        let baselines: Option<Vec<Option<Vec<f32>>>> = self.model.cfg.score_baseline.then(|| {
-            let b = self.baselines.lock().expect("baselines");
-            batch.iter().map(|&i| b.means[i].clone()).collect()
-        });
-        let l = batch_loss_grouped(
-            &self.model,
-            &packed,
-            &ctx,
-            &decisions,
-            None,
-            baselines.as_deref(),
-            k,
-        )?;
+        let l = self.sampled_loss(&batch, k, rng)?;
         let updates = if self.model.cfg.score_baseline && k == 1 {
             batch.iter().copied().zip(l.future_kl).collect()
         } else {
@@ -240,6 +202,24 @@ impl Learner for HvilLearner<'_> {
     }
     fn objective_samples(&self) -> usize {
         4
+    }
+    /// The importance-sampled estimate `log (1/K) Σ_k p(x, z_k) / q(z_k | x)` with `K =
+    /// samples` call stacks drawn from the posterior per trace (one trace at a time).
+    fn log_likelihood(
+        &self,
+        items: &[usize],
+        samples: usize,
+        rng: &mut rand::rngs::StdRng,
+    ) -> anyhow::Result<Vec<f64>> {
+        let k = samples.max(1);
+        let n = self.traces.len();
+        let mut out = Vec::with_capacity(items.len());
+        for &i in items {
+            anyhow::ensure!(i < n, "only demonstrations have a likelihood");
+            let l = self.sampled_loss(&[i], k, rng)?;
+            out.push(log_mean_exp(&l.log_weights));
+        }
+        Ok(out)
     }
     fn apply(&self, updates: Vec<(usize, Vec<f32>)>) {
         let mut b = self.baselines.lock().expect("baselines");
@@ -269,6 +249,56 @@ impl Learner for HvilLearner<'_> {
                 .transpose()?;
         }
         Ok(())
+    }
+}
+
+impl HvilLearner<'_> {
+    /// The surrogate loss of the demonstrations `batch` (indices below the traces' count),
+    /// with `k` call stacks sampled from the posterior per trace, side by side.
+    fn sampled_loss(
+        &self,
+        batch: &[usize],
+        k: usize,
+        rng: &mut rand::rngs::StdRng,
+    ) -> anyhow::Result<BatchLoss> {
+        let cpu = self.model.to_cpu()?;
+        let traces: Vec<&Trace> = batch.iter().map(|&i| self.traces[i]).collect();
+        let packed = Packed::new(&traces, &self.model.hierarchy);
+        let ann: Vec<_> = batch
+            .iter()
+            .flat_map(|&i| std::iter::repeat_n(self.annotations[i].clone(), k))
+            .collect();
+        // The posterior runs on annotated batches too: it is what recovers an h-BC policy's
+        // structure on held-out traces (a zero context there was tried and left it untrained).
+        let ctx = self.model.packed_context(&packed)?;
+        // K samples of each trace, side by side, reading the one context of their trace.
+        let (traces, packed, ctx) = if k > 1 {
+            let dup: Vec<&Trace> = traces
+                .iter()
+                .flat_map(|&t| std::iter::repeat_n(t, k))
+                .collect();
+            let rows = packed.repeated_rows(k);
+            let rows = Tensor::from_vec(rows, packed.rows * k, &Device::Cpu)?;
+            let ctx = ctx.index_select(&rows, 0)?;
+            (dup.clone(), Packed::new(&dup, &self.model.hierarchy), ctx)
+        } else {
+            (traces, packed, ctx)
+        };
+        let ctx_values = ctx.flatten_all()?.to_vec1::<f32>()?;
+        let decisions = sample_batch(&self.model, &cpu, &traces, &packed, &ctx_values, rng, &ann)?;
+        let baselines: Option<Vec<Option<Vec<f32>>>> = self.model.cfg.score_baseline.then(|| {
+            let b = self.baselines.lock().expect("baselines");
+            batch.iter().map(|&i| b.means[i].clone()).collect()
+        });
+        Ok(batch_loss_grouped(
+            &self.model,
+            &packed,
+            &ctx,
+            &decisions,
+            None,
+            baselines.as_deref(),
+            k,
+        )?)
     }
 }
 

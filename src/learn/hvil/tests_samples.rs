@@ -173,3 +173,93 @@ fn a_learner_with_several_posterior_samples_reports_the_kl_per_trace() {
         assert!(e.pointer.ends_with("/posterior_samples"), "{}", e.pointer);
     }
 }
+
+/// An HVIL learner of `h` over `traces`, weights drawn from `seed`.
+fn learner<'a>(
+    schema: &'a crate::domain::Schema,
+    h: &'a crate::domain::Hierarchy,
+    traces: &'a [Trace],
+    seed: u64,
+) -> Box<dyn crate::learn::algorithm::Learner + 'a> {
+    use crate::learn::algorithm::{AlgorithmModule, LearnerInput};
+    let (params, vb) = Params::seeded(seed);
+    HvilAlgorithm
+        .learner(LearnerInput {
+            schema,
+            hierarchy: Some(h),
+            traces: traces.iter().collect(),
+            labelled: &[],
+            model: None,
+            params,
+            vb,
+        })
+        .unwrap()
+}
+
+#[test]
+fn the_held_out_estimate_is_the_exact_likelihood_by_hand_where_no_call_is_latent() {
+    use rand::SeedableRng;
+    // The root calls the actions directly: the call stack is the actions, q has no choice,
+    // and log p(x) = Σ_t log p(a_t | frame, o_t) + log p(terminate | …), whatever K.
+    let (schema, _, traces) = tiny();
+    let spec: crate::domain::HierarchySpec = serde_json::from_value(serde_json::json!({
+        "root": "top", "procedures": [{"name": "top", "calls": ["l", "r"]}]
+    }))
+    .unwrap();
+    let h = crate::domain::Hierarchy::new(spec, &schema).unwrap();
+    let l = learner(&schema, &h, &traces, 4);
+    let (_, vb) = Params::seeded(4);
+    let model = HvilModel::new(
+        HvilConfig::default(),
+        h.clone(),
+        schema.observation_dim(),
+        vb,
+    )
+    .unwrap();
+    let (packed, d) = sampled(&model, &traces, 1);
+    let cpu = model.to_cpu().unwrap();
+    let mut by_hand = vec![0.0f64; traces.len()];
+    for (trace, row, _, r) in &d.decisions {
+        let t = row - packed.seqs[*trace].start;
+        let mut xp = r.features.clone();
+        xp.extend_from_slice(traces[*trace].observation(t));
+        let mut allowed = vec![true; r.mask_q.len()];
+        allowed[0] = !r.fresh;
+        let lp = log_softmax_masked(&cpu.generator[r.proc].logits(&xp), &allowed);
+        by_hand[*trace] += lp[r.choice].unwrap();
+    }
+    let items: Vec<usize> = (0..traces.len()).collect();
+    for k in [1, 8] {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(k as u64);
+        let got = l.log_likelihood(&items, k, &mut rng).unwrap();
+        for (g, w) in got.iter().zip(&by_hand) {
+            assert!((g - w).abs() < 1e-3, "K = {k}: {g} vs {w} by hand");
+        }
+    }
+    assert!(by_hand.iter().all(|&w| w < 0.0 && w.is_finite()));
+}
+
+#[test]
+fn the_held_out_estimate_of_a_latent_stack_rises_with_the_posterior_samples_on_average() {
+    use rand::SeedableRng;
+    // log (1/K) Σ_k w_k is a lower bound on log p(x) in expectation that tightens with K
+    // (Burda et al.): over many draws, K = 16 averages above K = 1 (the ELBO).
+    let (schema, h, traces) = tiny();
+    let l = learner(&schema, &h, &traces, 6);
+    let mean = |k: usize| {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(21);
+        let draws = 40;
+        let mut total = 0.0;
+        for _ in 0..draws {
+            total += l
+                .log_likelihood(&[0, 1], k, &mut rng)
+                .unwrap()
+                .iter()
+                .sum::<f64>();
+        }
+        total / draws as f64
+    };
+    let (one, many) = (mean(1), mean(16));
+    assert!(one < many, "K = 1: {one}, K = 16: {many}");
+    assert!(many < 0.0, "a log-probability of discrete actions: {many}");
+}

@@ -8,7 +8,7 @@ use anyhow::{Context, Result};
 use candle_core::Tensor;
 
 use crate::learn::algorithm::Learner;
-use crate::learn::api::Checkpoint;
+use crate::learn::api::{Checkpoint, SelectionRun};
 use crate::learn::params::{self, Adam};
 
 /// Where the loop of one restart stands; all of it goes into checkpoints.
@@ -38,14 +38,15 @@ fn opt_str(v: Option<f64>) -> String {
     v.map_or(String::new(), |v| v.to_string())
 }
 
-/// A checkpoint of restart `restart` where its loop stands (`st`), with the kept model of the
-/// earlier restarts (`chosen`).
+/// A checkpoint of restart (or selection run) `restart` where its loop stands (`st`), with the
+/// kept model of the earlier runs (`chosen`) and a selection's figures of them (`runs`).
 pub(super) fn save_checkpoint(
     restart: usize,
     st: &LoopState,
     learner: &dyn Learner,
     adam: &Adam,
     chosen: Option<&Candidate>,
+    runs: &[SelectionRun],
     steps_per_restart: usize,
 ) -> Result<Checkpoint> {
     let mut tensors: HashMap<String, Tensor> = learner
@@ -84,11 +85,75 @@ pub(super) fn save_checkpoint(
         meta.insert("cand_objective".into(), ch.objective.to_string());
         meta.insert("cand_validation".into(), opt_str(ch.validation));
         meta.insert("cand_best_step".into(), ch.best_step.to_string());
+        meta.insert("cand_run".into(), ch.run.to_string());
+        meta.insert("cand_model".into(), ch.model.to_string());
+        meta.insert(
+            "cand_heldout".into(),
+            ch.heldout
+                .map_or(String::new(), |(a, b)| format!("{a},{b}")),
+        );
+    }
+    if !runs.is_empty() {
+        meta.insert("selection_runs".into(), runs_to_text(runs));
     }
     Ok(Checkpoint {
         step: restart * steps_per_restart + st.step,
         bytes: params::to_safetensors(&tensors, Some(meta))?,
     })
+}
+
+/// The figures of a selection's finished runs as text: JSON, with every figure a string
+/// in Rust's shortest round-trip form (a JSON number may read back a unit in the last place
+/// off, and a resumed run must rank and report exactly what an uninterrupted one does).
+fn runs_to_text(runs: &[SelectionRun]) -> String {
+    let rows: Vec<serde_json::Value> = runs
+        .iter()
+        .map(|r| {
+            serde_json::json!({
+                "candidate": r.candidate,
+                "restart": r.restart,
+                "model": r.model,
+                "figures": [
+                    r.log_likelihood.to_string(),
+                    r.log_likelihood_per_step.to_string(),
+                    r.exact_match.to_string(),
+                    r.per_step_accuracy.to_string(),
+                    opt_str(r.validation_exact_match),
+                ],
+            })
+        })
+        .collect();
+    serde_json::Value::Array(rows).to_string()
+}
+
+fn runs_from_text(text: &str) -> Result<Vec<SelectionRun>> {
+    #[derive(serde::Deserialize)]
+    struct Row {
+        candidate: usize,
+        restart: usize,
+        model: serde_json::Value,
+        figures: [String; 5],
+    }
+    let rows: Vec<Row> = serde_json::from_str(text)?;
+    rows.into_iter()
+        .map(|r| {
+            let [ll, lls, em, psa, val] = r.figures;
+            Ok(SelectionRun {
+                candidate: r.candidate,
+                restart: r.restart,
+                model: r.model,
+                log_likelihood: ll.parse()?,
+                log_likelihood_per_step: lls.parse()?,
+                exact_match: em.parse()?,
+                per_step_accuracy: psa.parse()?,
+                validation_exact_match: if val.is_empty() {
+                    None
+                } else {
+                    Some(val.parse()?)
+                },
+            })
+        })
+        .collect()
 }
 
 /// The tensors named `prefix…`, with the prefix removed.
@@ -103,6 +168,8 @@ fn with_prefix(tensors: &HashMap<String, Tensor>, prefix: &str) -> HashMap<Strin
 pub(super) struct SavedRun {
     pub(super) restart: usize,
     pub(super) candidate: Option<Candidate>,
+    /// A selection's figures of the runs finished before it.
+    pub(super) runs: Vec<SelectionRun>,
     tensors: HashMap<String, Tensor>,
     meta: HashMap<String, String>,
 }
@@ -117,6 +184,11 @@ pub(super) fn read_checkpoint(ckpt: &Checkpoint) -> Result<SavedRun> {
             .with_context(|| format!("the checkpoint lacks {k}"))
     };
     let restart = get("restart")?.parse()?;
+    // Written since selections exist; a checkpoint of an earlier version has none.
+    let json = |k: &str| {
+        meta.get(k)
+            .map(|v| serde_json::from_str::<serde_json::Value>(v))
+    };
     let cand = strip("cand.");
     let candidate = if cand.is_empty() {
         None
@@ -127,11 +199,22 @@ pub(super) fn read_checkpoint(ckpt: &Checkpoint) -> Result<SavedRun> {
             objective: get("cand_objective")?.parse()?,
             validation: if v.is_empty() { None } else { Some(v.parse()?) },
             best_step: get("cand_best_step")?.parse()?,
+            run: meta.get("cand_run").map_or(Ok(0), |v| v.parse())?,
+            model: json("cand_model").transpose()?.unwrap_or_default(),
+            heldout: match meta.get("cand_heldout").map(|v| v.split_once(',')) {
+                Some(Some((a, b))) => Some((a.parse()?, b.parse()?)),
+                _ => None,
+            },
         })
+    };
+    let runs = match meta.get("selection_runs") {
+        Some(v) => runs_from_text(v).context("the checkpoint's selection runs")?,
+        None => Vec::new(),
     };
     Ok(SavedRun {
         restart,
         candidate,
+        runs,
         tensors,
         meta,
     })
@@ -180,11 +263,21 @@ pub(super) struct Candidate {
     pub(super) objective: f64,
     pub(super) validation: Option<f64>,
     pub(super) best_step: usize,
+    /// The run it came from (a restart, or a selection's run).
+    pub(super) run: usize,
+    /// Its full model configuration.
+    pub(super) model: serde_json::Value,
+    /// A selection's ranking key on the held-out demos (higher is better).
+    pub(super) heldout: Option<(f64, f64)>,
 }
 
 impl Candidate {
-    /// Whether `self` beats `other`: better validation if there is one, else a lower objective.
+    /// Whether `self` beats `other`: a better held-out figure in a selection; else better
+    /// validation if there is one, else a lower objective.
     pub(super) fn beats(&self, other: &Candidate) -> bool {
+        if let (Some(a), Some(b)) = (self.heldout, other.heldout) {
+            return a > b;
+        }
         match (self.validation, other.validation) {
             (Some(a), Some(b)) if a != b => a > b,
             _ => self.objective < other.objective,

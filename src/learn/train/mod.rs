@@ -4,6 +4,7 @@
 //! comes in as a [`Learner`] its module builds.
 
 mod checkpoint;
+mod select;
 
 use std::collections::HashMap;
 use std::time::Instant;
@@ -181,12 +182,7 @@ pub(crate) fn split<'a>(
         }
         bail!("there are no traces to train on");
     }
-    let mut n_val = (c.validation_split * all.len() as f64).round() as usize;
-    if c.validation_split > 0.0 && all.len() >= 2 {
-        n_val = n_val.clamp(1, all.len() - 1);
-    } else {
-        n_val = 0;
-    }
+    let (_, n_val) = crate::learn::api::validation_sizes(c.validation_split, all.len());
     let mut rng = batch_rng(c.seed, u64::MAX, 7);
     for i in (1..all.len()).rev() {
         all.swap(i, rng.random_range(0..=i));
@@ -210,14 +206,20 @@ fn restart_seed(seed: u64, r: usize) -> u64 {
 /// other, and keeps the one with the best validation score, or, without a validation split,
 /// the lowest training objective (the negative ELBO for HVIL): latent-structure models have
 /// local optima, and the objective on the training demos alone tells them apart.
+///
+/// With `config.select` it holds out part of the training demos, trains every candidate
+/// model × restart on the rest, and keeps the run that explains the held-out demos best
+/// (see [`select`]); the result's metrics report every run's held-out figures.
 pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<TrainResult> {
     let _denormals = kernels::flush_denormals();
     let c = req.config;
     c.validate(req.algorithm)
         .map_err(|e| anyhow::anyhow!("config{}: {}", e.pointer.replace('/', "."), e.message))?;
     let (train_set, validation) = split(req.traces, c, !req.labelled.is_empty())?;
-    // Labelled rollouts always train: validation is on demonstrations only.
-    let n_train = train_set.len() + req.labelled.len();
+    ensure!(
+        req.warm_start.is_none() || c.select.is_none(),
+        "config.select: a warm-started job trains its policy's model, it has none to select"
+    );
     let model_override;
     let c = match req.warm_start {
         Some(ws) => {
@@ -249,30 +251,74 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
         ),
         None => None,
     };
-    let total_steps = c.steps * c.restarts;
     let reports_kl = req.algorithm.module().reports_kl();
+    // A selection's sweep (candidates × restarts), then its refit; else the restarts.
+    let select = c.select.as_ref();
+    let sweep: Vec<select::Run> = match select {
+        Some(sel) => select::runs(c, sel),
+        None => (0..c.restarts)
+            .map(|r| select::Run {
+                candidate: 0,
+                restart: r,
+                model: c.model.clone(),
+                seed: restart_seed(c.seed, r),
+            })
+            .collect(),
+    };
+    let refit = select.is_some_and(|s| s.refit);
+    let n_runs = sweep.len() + usize::from(refit);
+    let (sweep_train, held) = match select {
+        Some(sel) => select::holdout(&train_set, sel, c.seed).context(
+            "config.select: too few demos to hold any out (at least 2 must remain after the \
+             validation split)",
+        )?,
+        None => (train_set.clone(), Vec::new()),
+    };
+    let total_steps = c.steps * n_runs;
     let mut resume = match req.resume {
         Some(ckpt) => Some(read_checkpoint(ckpt)?),
         None => None,
     };
     let first = resume.as_ref().map_or(0, |r| r.restart);
+    ensure!(
+        first < n_runs,
+        "the checkpoint is of run {first}, past this job's {n_runs}"
+    );
     let mut chosen: Option<Candidate> = resume.as_mut().and_then(|r| r.candidate.take());
+    let mut reports: Vec<crate::learn::api::SelectionRun> = resume
+        .as_mut()
+        .map(|r| std::mem::take(&mut r.runs))
+        .unwrap_or_default();
     let started = Instant::now();
     let start_step = first * c.steps + resume.as_ref().map_or(0, |r| r.state_step());
     let mut stop = StopReason::Completed;
     let (mut loss, mut kl) = (f64::NAN, f64::NAN);
     let mut steps_done = 0;
-    let mut model_config = serde_json::Value::Null;
-    for r in first..c.restarts {
+    // The model of the last run: every restart's without a selection (a checkpoint written
+    // before selections existed does not name its kept model's).
+    let mut last_model = serde_json::Value::Null;
+    for r in first..n_runs {
+        let is_refit = r == sweep.len();
+        // The refit trains the chosen run's model, from its seed, on every training demo.
+        let (run, traces) = if is_refit {
+            let ch = chosen.as_ref().context("no run to refit")?;
+            let mut run = sweep[ch.run].clone();
+            run.model = (!ch.model.is_null()).then(|| ch.model.clone());
+            (run, train_set.clone())
+        } else {
+            (sweep[r].clone(), sweep_train.clone())
+        };
+        let n_train = traces.len() + req.labelled.len();
         let cfg = TrainConfig {
-            seed: restart_seed(c.seed, r),
+            seed: run.seed,
+            model: run.model.clone(),
             ..c.clone()
         };
         let learner = build(
             req.algorithm,
             req.schema,
             req.hierarchy,
-            train_set.clone(),
+            traces,
             req.labelled,
             &cfg,
         )?;
@@ -282,7 +328,7 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
                 .load(w)
                 .context("warm_start: the policy's weights do not fit the model")?;
         }
-        model_config = learner.model_config();
+        last_model = learner.model_config();
         let mut adam = Adam::new(learner.params(), c.learning_rate, c.weight_decay);
         let mut st = match resume.take() {
             Some(saved) => saved.restore(learner.as_ref(), &mut adam)?,
@@ -363,14 +409,24 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
                 traces_per_second: rate,
                 eta_seconds: (total_steps - global) as f64 / rate.max(1e-9),
                 training_fit: None,
+                selection: None,
+            };
+            let ckpt = |st: &LoopState| {
+                save_checkpoint(
+                    r,
+                    st,
+                    learner.as_ref(),
+                    &adam,
+                    chosen.as_ref(),
+                    &reports,
+                    c.steps,
+                )
             };
             match observer.progress(&progress) {
                 Control::Continue => {}
                 Control::Cancel => return Ok(TrainResult::Cancelled { step: global }),
                 Control::Suspend => {
-                    let ckpt =
-                        save_checkpoint(r, &st, learner.as_ref(), &adam, chosen.as_ref(), c.steps)?;
-                    observer.checkpoint(&ckpt)?;
+                    observer.checkpoint(&ckpt(&st)?)?;
                     return Ok(TrainResult::Cancelled { step: global });
                 }
             }
@@ -378,37 +434,68 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
                 break;
             }
             if crossed(c.checkpoint_every) && st.step < c.steps {
-                let ckpt =
-                    save_checkpoint(r, &st, learner.as_ref(), &adam, chosen.as_ref(), c.steps)?;
-                observer.checkpoint(&ckpt)?;
+                observer.checkpoint(&ckpt(&st)?)?;
             }
         }
         steps_done = offset + st.step;
+        let tensors = st.best.take().unwrap_or_else(|| learner.params().tensors());
+        let heldout = match select {
+            Some(sel) if !is_refit => {
+                let m = learner.model_config();
+                let h = select::score(&req, c, sel, Some(&m), &tensors, &held)?;
+                reports.push(h.report(&run, m, st.best_score));
+                Some(h.key(sel.by))
+            }
+            _ => None,
+        };
         let candidate = Candidate {
-            objective: if c.restarts > 1 {
+            objective: if select.is_none() && c.restarts > 1 {
                 objective(learner.as_ref(), n_train)?
             } else {
                 0.0
             },
             validation: st.best_score,
-            best_step: if st.best.is_some() {
+            best_step: if st.best_score.is_some() {
                 st.best_step
             } else {
                 offset + st.step
             },
-            tensors: st.best.take().unwrap_or_else(|| learner.params().tensors()),
+            tensors,
+            run: if is_refit {
+                chosen.as_ref().map_or(r, |ch| ch.run)
+            } else {
+                r
+            },
+            model: learner.model_config(),
+            heldout,
         };
-        if chosen.as_ref().is_none_or(|ch| candidate.beats(ch)) {
+        if is_refit || chosen.as_ref().is_none_or(|ch| candidate.beats(ch)) {
             chosen = Some(candidate);
         }
-        if stop == StopReason::PerfectValidation {
+        // A perfect validation ends the restarts; a selection still scores every candidate.
+        if stop == StopReason::PerfectValidation && select.is_none() {
             break;
         }
-        if stop == StopReason::Plateau && r + 1 < c.restarts {
+        if stop != StopReason::Completed && r + 1 < n_runs {
             stop = StopReason::Completed;
         }
     }
-    let chosen = chosen.context("no restart ran")?;
+    let mut chosen = chosen.context("no restart ran")?;
+    if chosen.model.is_null() {
+        chosen.model = last_model;
+    }
+    let selection = select.map(|sel| crate::learn::api::Selection {
+        by: sel.by,
+        holdout_traces: held.len(),
+        held_out: held
+            .iter()
+            .filter_map(|&h| req.traces.iter().position(|t| std::ptr::eq(t, h)))
+            .collect(),
+        train_traces: sweep_train.len(),
+        chosen: chosen.run,
+        refit,
+        runs: reports,
+    });
     let seconds = started.elapsed().as_secs_f64();
     Ok(TrainResult::Finished {
         policy: PolicyArtifact {
@@ -416,14 +503,18 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
                 algorithm: req.algorithm,
                 schema: req.schema.clone(),
                 hierarchy: req.hierarchy.map(|h| h.spec().clone()),
-                model: model_config,
+                model: chosen.model.clone(),
             },
             weights: params::to_safetensors(&chosen.tensors, None)?,
         },
         metrics: TrainMetrics {
             steps: steps_done,
             stop_reason: stop,
-            train_traces: n_train,
+            train_traces: if refit || select.is_none() {
+                train_set.len() + req.labelled.len()
+            } else {
+                sweep_train.len() + req.labelled.len()
+            },
             validation_traces: validation.len(),
             validation_exact_match: chosen.validation,
             best_step: chosen.best_step,
@@ -431,6 +522,21 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
             final_kl: reports_kl.then_some(kl),
             seconds,
             traces_per_second: (steps_done - start_step) as f64 / seconds.max(1e-9),
+            selection,
         },
+    })
+}
+
+/// The training demos of the policy a job keeps, as [`train`] drew them: the training split,
+/// less a selection's held-out demos unless the chosen model was refitted on them.
+pub(crate) fn kept_training_split<'a>(
+    traces: &'a [Trace],
+    c: &TrainConfig,
+    has_labels: bool,
+) -> Result<Vec<&'a Trace>> {
+    let (train, _) = split(traces, c, has_labels)?;
+    Ok(match &c.select {
+        Some(sel) if !sel.refit => select::holdout(&train, sel, c.seed).map_or(train, |(t, _)| t),
+        _ => train,
     })
 }
