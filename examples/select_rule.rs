@@ -53,6 +53,12 @@ struct Args {
     out: std::path::PathBuf,
 }
 
+/// Demos of a task: `count` of them, deterministic in the seed.
+type Generator = dyn Fn(usize, u64) -> Vec<Trace>;
+
+/// A run's candidate, held-out log-likelihood and exact match, and test exact match.
+type Row = (usize, f64, f64, f64);
+
 /// CPU seconds of this process so far.
 fn cpu_seconds() -> f64 {
     let mut u: libc::rusage = unsafe { std::mem::zeroed() };
@@ -64,7 +70,7 @@ fn cpu_seconds() -> f64 {
 fn main() -> Result<()> {
     let args = Args::parse();
     let candidates: Vec<Value> = serde_json::from_str(&args.candidates).context("--candidates")?;
-    let (schema, hierarchy, generate): (Schema, Hierarchy, Box<dyn Fn(usize, u64) -> Vec<Trace>>) =
+    let (schema, hierarchy, generate): (Schema, Hierarchy, Box<Generator>) =
         match args.task.as_str() {
             "tidy" => (tidy::schema(), tidy::hierarchy(), Box::new(tidy::generate)),
             name => {
@@ -109,7 +115,7 @@ fn main() -> Result<()> {
             .into_iter()
             .map(|t| if annotated { t } else { t.without_annotation() })
             .collect();
-        let mut rows = Vec::new();
+        let mut rows: Vec<Row> = Vec::new();
         for (i, cand) in candidates.iter().enumerate() {
             let mut config = TrainConfig {
                 steps: args.steps,
@@ -157,7 +163,7 @@ fn main() -> Result<()> {
             writeln!(out, "{line}")?;
             rows.push((i, run.log_likelihood, run.exact_match, eval.exact_match));
         }
-        let by = |f: &dyn Fn(&(usize, f64, f64, f64)) -> (f64, f64)| {
+        let by = |f: &dyn Fn(&Row) -> (f64, f64)| {
             rows.iter()
                 .max_by(|a, b| f(a).partial_cmp(&f(b)).unwrap())
                 .unwrap()
