@@ -1761,7 +1761,14 @@ components:
               encoder (false: each has its own); `posterior_samples` (1, at most 16): call
               stacks sampled from the posterior per training trace, the trace's loss their
               mean, each sample's score-function weights less its siblings' mean (a
-              leave-one-out control variate; replaces `score_baseline`); `conv` (below).
+              leave-one-out control variate; replaces `score_baseline`); `conv` (below);
+              `option_encoder` (null): image observations only, the encoder of the
+              procedures below the root, one shared by them, while the root reads the image
+              through `conv` — an object `{"conv": {…}, "crop": {"size": 9, "channel": 0}}`
+              (`conv` as below; `crop` (null): an odd `size` (at most 65) window of the
+              image centred on the cell where `channel` is largest in magnitude, zeros
+              outside the image: an egocentric view for options that need only the
+              agent's neighbourhood).
             - **bc-lstm** (`src/learn/baselines/bc_lstm.rs`): `hidden` (64): units of every
               LSTM layer; `layers` (4): stacked LSTM layers; `mlp` (64): units of the input and
               output MLPs; `conv` (below).

@@ -72,9 +72,9 @@ pub fn feedback(method: Method, expert: &dyn Expert, rollout: &Rollout) -> Vec<F
 /// the episode succeeded; else the high-level labels of every root decision, a low-level
 /// inspection of every segment whose subgoal agrees with the teacher's, and the low-level
 /// labels of each of those that fails it (Algorithm 2 as written stops at the first
-/// disagreement or the first failed segment). Their per-state condition inside a failed
-/// segment (a label only where the teacher's own subgoal is still the learner's) is not
-/// applied: the [`Expert`] answers for the frames of a rollout only.
+/// disagreement or the first failed segment), with their per-state condition inside a failed
+/// segment: a low-level label only where the teacher's own subgoal is still the learner's, or
+/// the subgoal is reached ([`Expert::pursues`]).
 pub fn authors_hg_dagger_feedback(expert: &dyn Expert, rollout: &Rollout) -> Vec<Feedback> {
     let passed = expert.inspect_full(rollout);
     let mut out = vec![Feedback::FullInspection { passed }];
@@ -91,14 +91,11 @@ pub fn authors_hg_dagger_feedback(expert: &dyn Expert, rollout: &Rollout) -> Vec
         .collect();
     let mut low = Vec::new();
     for (i, seg) in rollout.segments().iter().enumerate() {
-        let agrees = high.iter().any(|l| {
-            l.at == seg.root
-                && l.choice
-                    == Choice::Call {
-                        callee: seg.callee,
-                        arg: None,
-                    }
-        });
+        // The learner's call (with its argument) is the teacher's.
+        let called = rollout.decision(seg.root).map(|d| d.choice);
+        let agrees = high
+            .iter()
+            .any(|l| l.at == seg.root && Some(l.choice) == called);
         if !agrees {
             continue;
         }
@@ -113,6 +110,7 @@ pub fn authors_hg_dagger_feedback(expert: &dyn Expert, rollout: &Rollout) -> Vec
                 labels: seg
                     .decisions
                     .iter()
+                    .filter(|&&at| expert.pursues(rollout, seg, at))
                     .map(|&at| Label {
                         at,
                         choice: expert.label(rollout, at),

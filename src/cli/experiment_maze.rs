@@ -43,10 +43,16 @@ pub enum MazeMethod {
     /// hg-DAgger/Q (Algorithm 3): high-level labels only, the options by Q-learning
     /// (`super::hgq`).
     HgDaggerQ,
+    /// h-BC in the maze with one parametrized option, `go(direction)` and `stay`
+    /// (`maze::go_hierarchy`; issue 13).
+    HBcGo,
+    /// HVIL on unannotated demonstrations in `maze::go_hierarchy`: the directions of `go`
+    /// are latent.
+    HvilGo,
 }
 
 impl MazeMethod {
-    const ALL: [MazeMethod; 7] = [
+    const ALL: [MazeMethod; 9] = [
         MazeMethod::FlatBc,
         MazeMethod::HBc,
         MazeMethod::FlatDagger,
@@ -54,6 +60,8 @@ impl MazeMethod {
         MazeMethod::Hvil,
         MazeMethod::BcLstm,
         MazeMethod::HgDaggerQ,
+        MazeMethod::HBcGo,
+        MazeMethod::HvilGo,
     ];
     pub fn name(&self) -> &'static str {
         match self {
@@ -64,17 +72,22 @@ impl MazeMethod {
             MazeMethod::Hvil => "hvil",
             MazeMethod::BcLstm => "bc-lstm",
             MazeMethod::HgDaggerQ => "hg-dagger-q",
+            MazeMethod::HBcGo => "h-bc-go",
+            MazeMethod::HvilGo => "hvil-go",
         }
     }
-    /// The interactive driver's method and whether the policy is flat, for the four of the
-    /// paper.
-    fn driver(&self) -> Option<(Method, bool)> {
+    /// The interactive driver's method and its policy's hierarchy, for the four of the
+    /// paper and h-BC over `go(direction)`.
+    fn driver(&self) -> Option<(Method, Hierarchy)> {
         match self {
-            MazeMethod::FlatBc => Some((Method::HBc, true)),
-            MazeMethod::HBc => Some((Method::HBc, false)),
-            MazeMethod::FlatDagger => Some((Method::Dagger, true)),
-            MazeMethod::HgDagger => Some((Method::HgDaggerAuthors, false)),
-            MazeMethod::Hvil | MazeMethod::BcLstm | MazeMethod::HgDaggerQ => None,
+            MazeMethod::FlatBc => Some((Method::HBc, maze::flat_hierarchy())),
+            MazeMethod::HBc => Some((Method::HBc, maze::hierarchy())),
+            MazeMethod::FlatDagger => Some((Method::Dagger, maze::flat_hierarchy())),
+            MazeMethod::HgDagger => Some((Method::HgDaggerAuthors, maze::hierarchy())),
+            MazeMethod::HBcGo => Some((Method::HBc, maze::go_hierarchy())),
+            MazeMethod::Hvil | MazeMethod::BcLstm | MazeMethod::HgDaggerQ | MazeMethod::HvilGo => {
+                None
+            }
         }
     }
 }
@@ -122,6 +135,11 @@ pub struct MazeArgs {
     /// The convolutional encoder as JSON (`--encoder conv`), e.g. `{"blocks": [16], "dense": 64}`.
     #[arg(long, value_parser = parse_json)]
     pub conv: Option<serde_json::Value>,
+    /// The hierarchical policies' encoder of the procedures below the root as JSON (HVIL's
+    /// `option_encoder`), e.g. `{"conv": {"blocks": [32], "dense": 128}, "crop": {"size": 9,
+    /// "channel": 0}}`: the options see a window centred on the agent, the root the image.
+    #[arg(long, value_parser = parse_json)]
+    pub option_encoder: Option<serde_json::Value>,
     /// Train every method on the aggregate and its images under the maze's eight symmetries
     /// (the same labels; a refit's gradient steps are still counted on the aggregate).
     #[arg(long)]
@@ -129,6 +147,10 @@ pub struct MazeArgs {
     /// Held-out test maps (seed 1's first ones).
     #[arg(long, default_value_t = 100)]
     pub test: usize,
+    /// The seed of the held-out maps: 1, the test maps; another (e.g. 2) gives validation
+    /// maps to tune settings on without touching the test maps.
+    #[arg(long, default_value_t = maze::TEST_SEED)]
+    pub test_seed: u64,
     /// Runs at once (one core each).
     #[arg(long, default_value_t = 2)]
     pub jobs: usize,
@@ -251,10 +273,18 @@ fn config(args: &MazeArgs, seed: u64, round: usize, items: usize) -> TrainConfig
 
 /// The model settings of `algorithm` (HVIL: procedure width; bc-lstm: its defaults), with the
 /// convolutional encoder's if given.
-fn with_model(mut c: TrainConfig, args: &MazeArgs, algorithm: Algorithm) -> TrainConfig {
+fn with_model(
+    mut c: TrainConfig,
+    args: &MazeArgs,
+    algorithm: Algorithm,
+    hierarchical: bool,
+) -> TrainConfig {
     let m = c.model.get_or_insert_with(|| serde_json::json!({}));
     if algorithm == Algorithm::Hvil {
         m["php_hidden"] = args.php_hidden.into();
+        if let (true, Some(e)) = (hierarchical, &args.option_encoder) {
+            m["option_encoder"] = e.clone();
+        }
     }
     c
 }
@@ -297,16 +327,18 @@ fn run_one(
             .in_hierarchy(h)
             .starting_at(first_map(seed))
     };
-    if let Some((driver, flat)) = method.driver() {
-        let h = if flat {
-            maze::flat_hierarchy()
-        } else {
-            maze::hierarchy()
-        };
+    if let Some((driver, h)) = method.driver() {
+        let flat = h.procedures().len() == 1;
         let mut teaching = teaching(h.clone());
         let first = args.schedule[0];
-        let cfg =
-            |round, items| with_model(config(args, seed, round, items), args, Algorithm::Hvil);
+        let cfg = |round, items| {
+            with_model(
+                config(args, seed, round, items),
+                args,
+                Algorithm::Hvil,
+                !flat,
+            )
+        };
         let augment: Option<super::driver::Augment> =
             args.symmetries.then_some(maze::with_symmetric_copies);
         let mut state = Interactive::start_augmented(
@@ -328,7 +360,7 @@ fn run_one(
                     .round(schema, &h, &mut teaching, new, &cfg(round, items))?
                     .passed;
             }
-            let (success, accuracy) = success(env, &state.policy, args.test)?;
+            let (success, accuracy) = success(env, &state.policy, args.test, args.test_seed)?;
             report(Row {
                 method,
                 seed,
@@ -346,6 +378,7 @@ fn run_one(
     // same cost (one low-level label per action).
     let (algorithm, h) = match method {
         MazeMethod::Hvil => (Algorithm::Hvil, Some(maze::hierarchy())),
+        MazeMethod::HvilGo => (Algorithm::Hvil, Some(maze::go_hierarchy())),
         _ => (Algorithm::BcLstm, None),
     };
     let mut teaching = teaching(maze::flat_hierarchy());
@@ -359,7 +392,12 @@ fn run_one(
             labels.add_demonstration(&flat, &d);
             demos.push(d.without_annotation());
         }
-        let cfg = with_model(config(args, seed, round, demos.len()), args, algorithm);
+        let cfg = with_model(
+            config(args, seed, round, demos.len()),
+            args,
+            algorithm,
+            h.is_some(),
+        );
         let copies;
         let train = if args.symmetries {
             copies = maze::with_symmetric_copies(schema, &flat, &demos, &[]).0;
@@ -376,7 +414,7 @@ fn run_one(
             &cfg,
             policy.as_ref(),
         )?;
-        let (success, accuracy) = success(env, &trained, args.test)?;
+        let (success, accuracy) = success(env, &trained, args.test, args.test_seed)?;
         report(Row {
             method,
             seed,
@@ -392,12 +430,18 @@ fn run_one(
     Ok(())
 }
 
-/// The fraction of the first `test` held-out maps (seed [`maze::TEST_SEED`]) on which the
+/// The fraction of the first `test` held-out maps (of `seed`: [`maze::TEST_SEED`], or
+/// validation maps) on which the
 /// policy reaches the goal within the episode limit, and its per-step accuracy on the
 /// teacher's demonstrations there.
-fn success(env: &dyn Environment, policy: &PolicyArtifact, test: usize) -> Result<(f64, f64)> {
+fn success(
+    env: &dyn Environment,
+    policy: &PolicyArtifact,
+    test: usize,
+    seed: u64,
+) -> Result<(f64, f64)> {
     let policy = learn::Policy::load(policy)?;
-    let instances = env.instances(test, maze::TEST_SEED);
+    let instances = env.instances(test, seed);
     let demos: Vec<Trace> = instances
         .iter()
         .map(|i| i.demonstration.without_annotation())

@@ -17,6 +17,10 @@ pub struct GenArgs {
     pub traces: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Another hierarchy of the environment's task, its annotations in that hierarchy (the
+    /// maze: `go`, the root calling `go(direction)` and `stay`).
+    #[arg(long)]
+    pub hierarchy: Option<String>,
     /// Leave out the teacher's call-stack annotation (plain observation/action demos).
     #[arg(long)]
     pub no_annotation: bool,
@@ -29,7 +33,13 @@ pub struct GenArgs {
     pub output: Option<std::path::PathBuf>,
 }
 
-pub fn run(args: GenArgs) -> anyhow::Result<()> {
+pub fn run(mut args: GenArgs) -> anyhow::Result<()> {
+    if let Some(name) = &args.hierarchy {
+        args.env = args
+            .env
+            .variant(name)
+            .with_context(|| format!("{} has no hierarchy named {name:?}", args.env.name()))?;
+    }
     let schema = args.env.schema();
     let out: Box<dyn Write> = match &args.output {
         Some(path) => Box::new(

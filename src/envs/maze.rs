@@ -54,6 +54,9 @@ pub const OPTIONS: [&str; 5] = ["go_north", "go_south", "go_west", "go_east", "s
 pub const ROOT: &str = "navigate";
 /// The one procedure of [`flat_hierarchy`].
 pub const FLAT_ROOT: &str = "act";
+/// The parametrized option of [`go_hierarchy`]: `go(direction)`, its argument an index of
+/// [`ACTIONS`] (N0 S1 W2 E3), ending as the option `OPTIONS[direction]` does.
+pub const GO: &str = "go";
 pub const STAY: usize = 4;
 pub const CORNERS: [Pos; 4] = [(1, 1), (1, 15), (15, 1), (15, 15)];
 pub const SEGMENTS: usize = 24;
@@ -523,6 +526,35 @@ pub fn hierarchy() -> Hierarchy {
     Hierarchy::new(hierarchy_spec(), &schema()).expect("the maze hierarchy is valid")
 }
 
+/// The maze with one parametrized option (issue 13's public proof of learned arguments): the
+/// root `navigate` calls `go(direction)` (`arg_size` 4, the direction an index of
+/// [`ACTIONS`]) and `stay`; each calls the four actions. `go(d)` is the option `OPTIONS[d]`.
+pub fn go_hierarchy_spec() -> HierarchySpec {
+    let p = |name: &str, arg_size: u32| ProcedureSpec {
+        name: name.into(),
+        calls: ACTIONS.iter().map(|a| a.to_string()).collect(),
+        clocked: false,
+        arg_size,
+    };
+    HierarchySpec {
+        root: ROOT.into(),
+        procedures: vec![
+            ProcedureSpec {
+                name: ROOT.into(),
+                calls: vec![GO.into(), OPTIONS[STAY].into()],
+                clocked: false,
+                arg_size: 0,
+            },
+            p(GO, 4),
+            p(OPTIONS[STAY], 0),
+        ],
+    }
+}
+
+pub fn go_hierarchy() -> Hierarchy {
+    Hierarchy::new(go_hierarchy_spec(), &schema()).expect("the go(direction) maze is valid")
+}
+
 /// The flat policy of Le et al.'s flat baselines: one procedure, [`FLAT_ROOT`], calling the
 /// four actions (unclocked, as the maze's procedures are).
 pub fn flat_hierarchy_spec() -> HierarchySpec {
@@ -559,13 +591,10 @@ pub fn teacher_choice(env: &Env, plan: &Plan, h: &Hierarchy, f: &Frame) -> Choic
         return if env.at_goal() && f.tau > 0 {
             Choice::Terminate
         } else {
-            call(env.expert_option(plan))
+            option_choice(h, f.proc, env.expert_option(plan))
         };
     }
-    let option = OPTIONS
-        .iter()
-        .position(|o| *o == name)
-        .expect("a maze procedure");
+    let option = frame_option(h, f);
     let from = env.trail[env.steps().saturating_sub(f.tau as usize)];
     let done = env.at_goal() || (!env.trapped() && option_done(option, from, env.pos));
     if done && f.tau > 0 {
@@ -573,6 +602,46 @@ pub fn teacher_choice(env: &Env, plan: &Plan, h: &Hierarchy, f: &Frame) -> Choic
     } else {
         call(env.expert_action(plan))
     }
+}
+
+/// The option (an index of [`OPTIONS`]) a frame of `h` below the root pursues: its
+/// procedure's, or for `go(d)` direction `d` (the argument's one-hot).
+pub fn frame_option(h: &Hierarchy, f: &Frame) -> usize {
+    let name = h.procedure(f.proc).name.as_str();
+    if name == GO {
+        return f
+            .arg
+            .iter()
+            .position(|&v| v > 0.5)
+            .expect("go has a direction");
+    }
+    OPTIONS
+        .iter()
+        .position(|o| *o == name)
+        .expect("a maze procedure")
+}
+
+/// The root's call of option `option` (an index of [`OPTIONS`]) in `h`: the option's own
+/// procedure, or `go(option)` where the root calls `go`.
+pub fn option_choice(h: &Hierarchy, root: usize, option: usize) -> Choice {
+    let p = h.procedure(root);
+    let named = |n: &str| p.callees.iter().position(|&c| h.callee_name(c) == n);
+    match named(OPTIONS[option]) {
+        Some(callee) => Choice::Call { callee, arg: None },
+        None => Choice::Call {
+            callee: named(GO).expect("the root calls the options or go"),
+            arg: Some(option as u32),
+        },
+    }
+}
+
+/// The option (an index of [`OPTIONS`]) the root's `choice` calls in `h`.
+pub fn chosen_option(h: &Hierarchy, root: usize, callee: usize, arg: Option<u32>) -> usize {
+    let name = h.callee_name(h.procedure(root).callees[callee]);
+    if name == GO {
+        return arg.map_or(0, |a| a as usize);
+    }
+    OPTIONS.iter().position(|o| *o == name).unwrap_or(STAY)
 }
 
 /// The teacher's annotated demonstration on `map` (with `plan`). With DART noise `noise` the
@@ -608,11 +677,31 @@ fn planned(seed: u64, i: u64) -> (Arc<Map>, Arc<Plan>) {
 /// `count` annotated teacher demonstrations on maps `(seed, 0..count)`, with DART noise
 /// `noise` (its own stream per map, so the maps are those of `noise` = 0).
 pub fn generate(count: usize, seed: u64, noise: f64) -> Vec<Trace> {
+    generate_in(&hierarchy(), count, seed, noise)
+}
+
+/// [`generate`] annotated in hierarchy `h` (the maze's, [`go_hierarchy`] or the flat one).
+pub fn generate_in(h: &Hierarchy, count: usize, seed: u64, noise: f64) -> Vec<Trace> {
     (0..count as u64)
         .map(|i| {
             let (map, plan) = planned(seed, i);
             let mut rng = rand::rngs::StdRng::seed_from_u64(map_seed(seed, i) ^ 0xDA27_DA27);
-            demonstrate(&map, &plan, noise, &mut rng)
+            demonstrate_in(h, &map, &plan, noise, &mut rng)
+        })
+        .collect()
+}
+
+/// Instances `(seed, 0..count)` with the teacher's demonstrations and judges in `h`.
+fn instances_in(h: &Hierarchy, count: usize, seed: u64) -> Vec<super::Instance> {
+    (0..count as u64)
+        .map(|i| {
+            let (map, plan) = planned(seed, i);
+            let rng = &mut rand::rngs::StdRng::seed_from_u64(0);
+            super::Instance {
+                episode: Box::new(Env::new(map.clone())),
+                demonstration: demonstrate_in(h, &map, &plan, 0.0, rng),
+                judge: Box::new(Judge::in_hierarchy(h.clone(), map, plan)),
+            }
         })
         .collect()
 }
@@ -687,11 +776,27 @@ impl Expert for Judge {
     fn inspect_low(&self, rollout: &Rollout, segment: &Segment) -> bool {
         let from = self.state_at(rollout, segment.root.step).pos;
         let last = self.state_at(rollout, segment.returned_at.unwrap_or(rollout.steps.len()));
-        if segment.callee == STAY {
+        let arg = match rollout.decision(segment.root).map(|d| d.choice) {
+            Some(Choice::Call { arg, .. }) => arg,
+            _ => None,
+        };
+        let option = chosen_option(&self.h, self.h.root(), segment.callee, arg);
+        if option == STAY {
             last.at_goal()
         } else {
-            option_done(segment.callee, from, last.pos)
+            option_done(option, from, last.pos)
         }
+    }
+    /// The teacher's own option here is the segment's, or the option ends here.
+    fn pursues(&self, rollout: &Rollout, segment: &Segment, at: DecisionRef) -> bool {
+        let env = self.state_at(rollout, at.step);
+        let Some(d) = rollout.decision(at) else {
+            return true;
+        };
+        let option = frame_option(&self.h, &d.frame);
+        env.expert_option(&self.plan) == option
+            || teacher_choice(&env, &self.plan, &self.h, &d.frame) == Choice::Terminate
+            || segment.decisions.is_empty()
     }
 }
 
@@ -776,22 +881,59 @@ impl super::Environment for Maze {
         Box::new(Teaching::new(seed))
     }
     fn instances(&self, count: usize, seed: u64) -> Vec<super::Instance> {
-        (0..count as u64)
-            .map(|i| {
-                let (map, plan) = planned(seed, i);
-                let rng = &mut rand::rngs::StdRng::seed_from_u64(0);
-                super::Instance {
-                    episode: Box::new(Env::new(map.clone())),
-                    demonstration: demonstrate(&map, &plan, 0.0, rng),
-                    judge: Box::new(Judge::new(map, plan)),
-                }
-            })
-            .collect()
+        instances_in(&hierarchy(), count, seed)
     }
     fn episodes(&self, seed: u64) -> super::Episodes<'_> {
         Box::new((0..).map(move |i| {
             Box::new(Env::new(Arc::new(Map::draw(seed, i)))) as Box<dyn Episode + Send>
         }))
+    }
+    fn dashboard_module(&self) -> Option<&'static str> {
+        Some(include_str!("maze.js"))
+    }
+    fn variant(&self, name: &str) -> Option<&'static dyn super::Environment> {
+        (name == GO).then_some(&MazeGo as &'static dyn super::Environment)
+    }
+}
+
+/// The maze with the parametrized option `go(direction)` ([`go_hierarchy`]), the maze's
+/// variant `"go"` (`hilt gen maze --hierarchy go`; not a preset of its own): the same maps, observations, teacher and judge as [`Maze`], the teacher's
+/// annotations written `["go", d]`.
+pub struct MazeGo;
+
+impl super::Environment for MazeGo {
+    fn name(&self) -> &'static str {
+        "maze-go"
+    }
+    fn title(&self) -> &'static str {
+        "Maze, go(direction)"
+    }
+    fn goal_reached(&self) -> &'static str {
+        "reached the goal"
+    }
+    fn schema(&self) -> Schema {
+        schema()
+    }
+    fn hierarchy_spec(&self) -> HierarchySpec {
+        go_hierarchy_spec()
+    }
+    fn hierarchy(&self) -> Hierarchy {
+        go_hierarchy()
+    }
+    fn generate(&self, count: usize, seed: u64, noise: f64) -> Vec<Trace> {
+        generate_in(&go_hierarchy(), count, seed, noise)
+    }
+    fn episode_limit(&self, _: &Trace) -> usize {
+        HORIZON
+    }
+    fn teaching(&self, seed: u64) -> Box<dyn crate::learn::rollout::Teaching> {
+        Box::new(Teaching::new(seed).in_hierarchy(go_hierarchy()))
+    }
+    fn instances(&self, count: usize, seed: u64) -> Vec<super::Instance> {
+        instances_in(&go_hierarchy(), count, seed)
+    }
+    fn episodes(&self, seed: u64) -> super::Episodes<'_> {
+        Maze.episodes(seed)
     }
     fn dashboard_module(&self) -> Option<&'static str> {
         Some(include_str!("maze.js"))
@@ -888,6 +1030,9 @@ impl Symmetry {
         if let Some(ann) = &mut spec.annotation {
             for d in ann.iter_mut().flatten().flatten() {
                 match d {
+                    crate::domain::DecisionSpec::CallWithArg(n, v) if n == GO => {
+                        *v = self.direction(*v as usize) as u32;
+                    }
                     crate::domain::DecisionSpec::Call(n)
                     | crate::domain::DecisionSpec::CallWithArg(n, _) => {
                         let image = self.name(n).to_string();
@@ -921,7 +1066,10 @@ impl Symmetry {
         match c {
             Choice::Call { callee, arg } => Choice::Call {
                 callee: self.callee(h, proc, callee),
-                arg,
+                arg: match h.callee_name(h.procedure(proc).callees[callee]) {
+                    GO => arg.map(|v| self.direction(v as usize) as u32),
+                    _ => arg,
+                },
             },
             Choice::Terminate => Choice::Terminate,
         }
@@ -942,6 +1090,13 @@ impl Symmetry {
                 d.choice = self.choice(h, proc, d.choice);
                 d.frame.last = d.frame.last.map(|c| self.callee(h, proc, c));
                 d.frame.proc = self.proc(h, proc);
+                if h.procedure(proc).name == GO {
+                    let mut arg = vec![0.0; d.frame.arg.len()];
+                    for (v, &x) in d.frame.arg.iter().enumerate() {
+                        arg[self.direction(v)] = x;
+                    }
+                    d.frame.arg = arg;
+                }
             }
         }
         for (label, original) in out.labels.iter_mut().zip(&l.labels) {
@@ -1251,14 +1406,22 @@ mod tests {
     }
 
     /// The executor run by `decide` on `map` as a learner's rollout.
-    fn rollout_of(map: &Arc<Map>, mut decide: impl FnMut(&Env, &Frame) -> Choice) -> Rollout {
+    fn rollout_of(map: &Arc<Map>, decide: impl FnMut(&Env, &Frame) -> Choice) -> Rollout {
+        rollout_in(&hierarchy(), map, decide)
+    }
+
+    fn rollout_in(
+        h: &Hierarchy,
+        map: &Arc<Map>,
+        mut decide: impl FnMut(&Env, &Frame) -> Choice,
+    ) -> Rollout {
         struct D<'a, F>(&'a Env, &'a mut F);
         impl<F: FnMut(&Env, &Frame) -> Choice> Decider for D<'_, F> {
             fn decide(&mut self, _: &CallStack, f: &Frame, _: &[bool]) -> anyhow::Result<Choice> {
                 Ok((self.1)(self.0, f))
             }
         }
-        let h = hierarchy();
+        let h = h.clone();
         let mut env = Env::new(map.clone());
         let mut stack = CallStack::new(&h, &[], HORIZON);
         let mut steps = Vec::new();
@@ -1464,6 +1627,106 @@ mod tests {
                 .collect(),
             terminated: false,
         }));
+    }
+
+    /// The options a demonstration's root calls, as indices of [`OPTIONS`] (`go(d)`: `d`).
+    fn root_options(t: &Trace) -> Vec<usize> {
+        let ann = t.annotation().unwrap();
+        let mut out = Vec::new();
+        for d in ann.steps.iter().flatten() {
+            if let Decision::Call { name, arg } = d {
+                if name == GO {
+                    out.push(arg.unwrap() as usize);
+                } else if let Some(o) = OPTIONS.iter().position(|o| o == name) {
+                    out.push(o);
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn go_direction_annotations_replay_and_call_the_four_option_teachers_options() {
+        let (go, schema) = (go_hierarchy(), schema());
+        assert_eq!(go.procedure(go.proc_id(GO).unwrap()).arg_dim, 4);
+        let demos = generate_in(&go, 30, 7, 0.0);
+        for (t, f) in demos.iter().zip(generate(30, 7, 0.0)) {
+            crate::policy::replay_annotation(&go, t).unwrap();
+            assert_eq!(t.without_annotation(), f.without_annotation());
+            let options = root_options(t);
+            assert!(options.len() > MIN_ROOM_HOPS);
+            assert_eq!(options, root_options(&f));
+            // Every go has a direction; stay, none.
+            for d in t.annotation().unwrap().steps.iter().flatten() {
+                if let Decision::Call { name, arg } = d {
+                    assert_eq!(name == GO, arg.is_some(), "{d:?}");
+                }
+            }
+            // The images under the symmetries replay too, their directions mapped.
+            for s in Symmetry::all() {
+                let img = s.trace(t, &schema);
+                crate::policy::replay_annotation(&go, &img).unwrap();
+                let mapped: Vec<usize> = options
+                    .iter()
+                    .map(|&o| if o == STAY { STAY } else { s.direction(o) })
+                    .collect();
+                assert_eq!(root_options(&img), mapped);
+            }
+        }
+        // The variant's judge: the teacher's own rollout passes every inspection, its labels
+        // are its decisions, and a go the wrong way is caught.
+        let map = Arc::new(Map::draw(TEST_SEED, 3));
+        let plan = Arc::new(Plan::new(&map));
+        let judge = Judge::in_hierarchy(go.clone(), map.clone(), plan.clone());
+        let r = rollout_in(&go, &map, |env, f| teacher_choice(env, &plan, &go, f));
+        assert!(r.terminated);
+        assert!(r.segments().iter().all(|s| judge.inspect_low(&r, s)));
+        for (at, d) in r.decisions() {
+            assert_eq!(judge.label(&r, at), d.choice, "{at:?}");
+        }
+        let first = r.decision(r.high_level()[0]).unwrap().choice;
+        let Choice::Call {
+            arg: Some(right), ..
+        } = first
+        else {
+            panic!("{first:?}")
+        };
+        let bad = rollout_in(&go, &map, |_, f| {
+            if f.proc == go.root() {
+                Choice::Call {
+                    callee: 0,
+                    arg: Some((right + 1) % 4),
+                }
+            } else {
+                Choice::Call {
+                    callee: (right as usize + 1) % 4,
+                    arg: None,
+                }
+            }
+        });
+        assert!(!judge.inspect_full(&bad));
+        assert!(!judge.inspect_low(&bad, &bad.segments()[0]));
+        let fb = hg_dagger_feedback(&judge, &bad);
+        for f in &fb {
+            f.validate(&bad, &go).unwrap();
+        }
+        assert!(
+            matches!(&fb[1], Feedback::HighLevelLabels { labels } if labels[0].choice == first)
+        );
+        // The within-segment rule: the teacher pursues its own options everywhere, not the
+        // wrong go below the first decision.
+        let pursued = |r: &Rollout| {
+            let s = &r.segments()[0];
+            s.decisions
+                .iter()
+                .filter(|&&at| judge.pursues(r, s, at))
+                .count()
+        };
+        assert_eq!(pursued(&r), r.segments()[0].decisions.len());
+        assert!(pursued(&bad) * 2 < bad.segments()[0].decisions.len());
+        use crate::envs::Environment;
+        assert_eq!(MazeGo.hierarchy_spec(), go_hierarchy_spec());
+        assert_eq!(Maze.variant(GO).map(|e| e.name()), Some("maze-go"));
     }
 
     #[test]

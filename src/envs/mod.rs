@@ -89,6 +89,11 @@ pub trait Environment: Send + Sync + 'static {
             drawn = count;
         }))
     }
+    /// The environment with another hierarchy of the same task (`hilt gen ENV --hierarchy
+    /// NAME`; the maze: `go`, one parametrized option), if it has one by that name.
+    fn variant(&self, _name: &str) -> Option<&'static dyn Environment> {
+        None
+    }
     /// The dashboard's drawing module for this environment, if it has one (JavaScript,
     /// served at `/dashboard/envs/<name>.js`; the interface it implements is documented in
     /// `src/http/dashboard/app.js`, section "environment modules").

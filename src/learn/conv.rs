@@ -72,6 +72,110 @@ pub struct ConvConfig {
     pub dense: usize,
 }
 
+/// An egocentric window: an encoder with a crop reads a `size × size` crop of the image
+/// centred on the cell where channel `channel` is largest in magnitude (e.g. the agent's
+/// marker), zeros outside the image, in place of the whole image
+/// ([`ConvEncoder::cropped`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Crop {
+    /// Side of the window (odd, so that the marked cell is its centre).
+    pub size: usize,
+    /// The channel whose largest-magnitude cell is the centre (first in row-major order on
+    /// ties; the image's centre when the channel is all zero).
+    pub channel: usize,
+}
+
+/// A convolutional encoder with an optional egocentric window (a model's second encoder,
+/// e.g. HVIL's `option_encoder`).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EncoderConfig {
+    pub conv: ConvConfig,
+    pub crop: Option<Crop>,
+}
+
+impl EncoderConfig {
+    /// Checks both; pointers relative to this object.
+    pub fn check(&self, shape: Option<ObservationShape>) -> std::result::Result<(), FieldError> {
+        self.conv.check().map_err(|e| e.under("/conv"))?;
+        match &self.crop {
+            Some(c) => c.check(shape).map_err(|e| e.under("/crop")),
+            None => Ok(()),
+        }
+    }
+
+    /// [`ConvConfig::footprint`] on the window.
+    pub fn footprint(&self, shape: ObservationShape) -> (u64, u64, u64) {
+        self.conv
+            .footprint(self.crop.map_or(shape, |c| c.shape(shape)))
+    }
+}
+
+impl Crop {
+    pub const MAX_SIZE: usize = 65;
+
+    /// Checks the window against the images' shape, if known; pointers relative to the crop.
+    pub fn check(&self, shape: Option<ObservationShape>) -> std::result::Result<(), FieldError> {
+        if self.size.is_multiple_of(2) || self.size > Self::MAX_SIZE {
+            return Err(FieldError::new(
+                "/size",
+                format!("must be odd, between 1 and {}", Self::MAX_SIZE),
+            ));
+        }
+        if let Some(shape) = shape {
+            if self.channel >= shape[0] {
+                return Err(FieldError::new(
+                    "/channel",
+                    format!("the images have {} channels", shape[0]),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The shape the stack sees for images of `shape`.
+    pub fn shape(&self, shape: ObservationShape) -> ObservationShape {
+        [shape[0], self.size, self.size]
+    }
+
+    /// Appends the window of one image (`C·H·W` values, channel-first) to `out`.
+    pub fn apply(&self, shape: ObservationShape, image: &[f32], out: &mut Vec<f32>) {
+        let [c, h, w] = shape;
+        let marker = image
+            .get(self.channel * h * w..(self.channel + 1) * h * w)
+            .unwrap_or(&[]);
+        let mut at = (h / 2) * w + w / 2;
+        let mut best = 0.0f32;
+        for (i, v) in marker.iter().enumerate() {
+            if v.abs() > best {
+                (best, at) = (v.abs(), i);
+            }
+        }
+        let (cy, cx) = ((at / w) as isize, (at % w) as isize);
+        let r = (self.size / 2) as isize;
+        let start = out.len();
+        out.resize(start + c * self.size * self.size, 0.0);
+        for ch in 0..c {
+            let plane = &image[ch * h * w..(ch + 1) * h * w];
+            for dy in 0..self.size as isize {
+                let y = cy - r + dy;
+                if y < 0 || y >= h as isize {
+                    continue;
+                }
+                for dx in 0..self.size as isize {
+                    let x = cx - r + dx;
+                    if x < 0 || x >= w as isize {
+                        continue;
+                    }
+                    out[start + (ch * self.size + dy as usize) * self.size + dx as usize] =
+                        plane[y as usize * w + x as usize];
+                }
+            }
+        }
+    }
+}
+
 impl Default for ConvConfig {
     fn default() -> Self {
         ConvConfig {
@@ -622,15 +726,29 @@ pub struct ConvEncoder {
     layers: Vec<Layer>,
     out: usize,
     in_len: usize,
+    /// The egocentric window and the images' own shape.
+    crop: Option<(Crop, ObservationShape)>,
 }
 
 impl ConvEncoder {
     /// The stack for images of `shape`, weights `conv{i}.w`/`.b` and `dense.w`/`.b` under `vb`
     /// (PyTorch's default initialisation, `U(±1/√fan_in)`).
     pub fn new(cfg: &ConvConfig, shape: ObservationShape, vb: VarBuilder) -> Result<Self> {
+        Self::cropped(cfg, None, shape, vb)
+    }
+
+    /// The stack over `crop`'s window of images of `shape` (the whole image: `None`).
+    pub fn cropped(
+        cfg: &ConvConfig,
+        crop: Option<Crop>,
+        shape: ObservationShape,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         kernels::keep_freed_memory();
         let [c0, h0, w0] = shape;
-        let (mut h, mut w, mut c) = (h0, w0, c0);
+        let [_, ch, cw] = crop.map_or(shape, |c| c.shape(shape));
+        let crop = crop.map(|c| (c, shape));
+        let (mut h, mut w, mut c) = (ch, cw, c0);
         let mut layers = Vec::new();
         let mut conv = 0;
         for &out in &cfg.blocks {
@@ -656,6 +774,7 @@ impl ConvEncoder {
             layers,
             out: cfg.dense,
             in_len: c0 * h0 * w0,
+            crop,
         })
     }
 
@@ -675,7 +794,18 @@ impl ConvEncoder {
             );
         }
         // Images as channel-first values; the first im2col reads that layout.
-        let mut h = x.contiguous()?;
+        let mut h = match &self.crop {
+            None => x.contiguous()?,
+            Some((crop, shape)) => {
+                let values = x.flatten_all()?.to_vec1::<f32>()?;
+                let mut out = Vec::with_capacity(n * shape[0] * crop.size * crop.size);
+                for image in values.chunks_exact(self.in_len) {
+                    crop.apply(*shape, image, &mut out);
+                }
+                let len = out.len() / n.max(1);
+                Tensor::from_vec(out, (n, len), x.device())?
+            }
+        };
         for layer in &self.layers {
             h = match layer {
                 Layer::Conv(g, d) => h.apply_op3(&d.w, &d.b, ConvRelu(*g))?,
@@ -697,7 +827,10 @@ impl ConvEncoder {
                 })
             })
             .collect::<Result<_>>()?;
-        Ok(CpuConv { layers })
+        Ok(CpuConv {
+            layers,
+            crop: self.crop,
+        })
     }
 }
 
@@ -712,12 +845,20 @@ enum CpuLayer {
 #[derive(Debug, Clone)]
 pub struct CpuConv {
     layers: Vec<CpuLayer>,
+    crop: Option<(Crop, ObservationShape)>,
 }
 
 impl CpuConv {
     /// One observation (`C·H·W` values) → its embedding.
     pub fn embed(&self, obs: &[f32]) -> Vec<f32> {
-        let mut h = obs.to_vec();
+        let mut h = match &self.crop {
+            None => obs.to_vec(),
+            Some((crop, shape)) => {
+                let mut out = Vec::new();
+                crop.apply(*shape, obs, &mut out);
+                out
+            }
+        };
         for layer in &self.layers {
             h = match layer {
                 CpuLayer::Conv(g, d) => conv_relu(&h, g, &d.w, &d.b, 1),
@@ -961,6 +1102,85 @@ mod tests {
             }
         }
         assert!(checked > 20);
+    }
+
+    #[test]
+    fn a_crop_is_centred_on_the_marked_cell_with_zeros_outside_the_image() {
+        let crop = Crop {
+            size: 3,
+            channel: 0,
+        };
+        // Two channels of 4 × 5; the marker in the top-right corner, (y, x) = (0, 4).
+        let shape = [2, 4, 5];
+        let mut img = vec![0.0; 40];
+        img[4] = 0.4;
+        for i in 0..20 {
+            img[20 + i] = i as f32 + 1.0;
+        }
+        let mut out = Vec::new();
+        crop.apply(shape, &img, &mut out);
+        assert_eq!(crop.shape(shape), [2, 3, 3]);
+        assert_eq!(out.len(), 18);
+        assert_eq!(out[4], 0.4);
+        assert_eq!(&out[9..], &[0.0, 0.0, 0.0, 4.0, 5.0, 0.0, 9.0, 10.0, 0.0]);
+        // No marker: the image's centre.
+        let mut out = Vec::new();
+        crop.apply(shape, &[0.0; 40], &mut out);
+        assert!(out.iter().all(|&v| v == 0.0));
+        assert_eq!(crop.check(Some(shape)), Ok(()));
+        assert_eq!(crop.check(Some([1, 4, 5])).unwrap_err().pointer, "/channel");
+        let even = Crop { size: 4, ..crop };
+        assert_eq!(even.check(None).unwrap_err().pointer, "/size");
+    }
+
+    #[test]
+    fn a_cropped_encoder_sees_only_the_window_and_serves_as_it_trains() {
+        let (_, vb) = Params::seeded(4);
+        let crop = Crop {
+            size: 5,
+            channel: 0,
+        };
+        let cfg = ConvConfig {
+            blocks: vec![4],
+            kernel: 3,
+            dense: 6,
+        };
+        let shape = [2, 9, 9];
+        let e = ConvEncoder::cropped(&cfg, Some(crop), shape, vb).unwrap();
+        // The same 5 × 5 neighbourhood around the marker at two places of two images whose
+        // values elsewhere differ: the same embedding.
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let mut a: Vec<f32> = (0..162).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let mut b: Vec<f32> = (0..162).map(|_| rng.random_range(-1.0..1.0)).collect();
+        a[..81].iter_mut().for_each(|v| *v = 0.0);
+        b[..81].iter_mut().for_each(|v| *v = 0.0);
+        let (ca, cb) = ((3, 3), (5, 6));
+        a[ca.0 * 9 + ca.1] = 1.0;
+        b[cb.0 * 9 + cb.1] = 1.0;
+        for dy in 0..5 {
+            for dx in 0..5 {
+                let from = 81 + (ca.0 + dy - 2) * 9 + ca.1 + dx - 2;
+                b[81 + (cb.0 + dy - 2) * 9 + cb.1 + dx - 2] = a[from];
+            }
+        }
+        let x = Tensor::from_vec([a.clone(), b.clone()].concat(), (2, 162), &Device::Cpu).unwrap();
+        let y: Vec<Vec<f32>> = e.forward(&x).unwrap().to_vec2().unwrap();
+        assert_eq!(y[0], y[1]);
+        let cpu = e.to_cpu().unwrap();
+        for (img, row) in [&a, &b].into_iter().zip(&y) {
+            let served = cpu.embed(img);
+            let diff = served
+                .iter()
+                .zip(row)
+                .map(|(s, t)| (s - t).abs())
+                .fold(0.0, f32::max);
+            assert!(diff < 1e-5, "{diff}");
+        }
+        // Without the crop the two differ.
+        let (_, vb) = Params::seeded(4);
+        let whole = ConvEncoder::new(&cfg, shape, vb).unwrap();
+        let y: Vec<Vec<f32>> = whole.forward(&x).unwrap().to_vec2().unwrap();
+        assert_ne!(y[0], y[1]);
     }
 
     #[test]

@@ -126,6 +126,14 @@ pub trait Expert {
     fn inspect_full(&self, rollout: &Rollout) -> bool;
     /// `Inspect_LO`: did the segment achieve its subgoal?
     fn inspect_low(&self, rollout: &Rollout, segment: &Segment) -> bool;
+    /// Le et al.'s within-segment rule: whether the teacher, at decision `at` inside
+    /// `segment`, would itself pursue the segment's subgoal (or the subgoal is reached
+    /// there). Their hg-DAgger labels a wrong segment's low-level states only where this
+    /// holds: elsewhere the teacher's action (toward the final goal) is not the subgoal's.
+    /// The default: everywhere.
+    fn pursues(&self, _rollout: &Rollout, _segment: &Segment, _at: DecisionRef) -> bool {
+        true
+    }
 }
 
 /// Where instances and the teacher come from, for the drivers.

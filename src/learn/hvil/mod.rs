@@ -82,7 +82,11 @@ impl AlgorithmModule for HvilAlgorithm {
                 MAX_POSTERIOR_SAMPLES,
             ),
         ])?;
-        c.conv.check().map_err(|e| e.under("/conv"))
+        c.conv.check().map_err(|e| e.under("/conv"))?;
+        match &c.option_encoder {
+            Some(e) => e.check(None).map_err(|e| e.under("/option_encoder")),
+            None => Ok(()),
+        }
     }
     fn footprint(
         &self,
@@ -289,7 +293,14 @@ fn footprint(c: &HvilConfig, schema: &Schema, hierarchy: Option<&Hierarchy>) -> 
     } else {
         h.procedures().len() as u64
     };
-    let (enc_params, enc_acts, od) = Footprint::observations(&c.conv, schema, generators + 1);
+    let (mut enc_params, mut enc_acts, od) =
+        Footprint::observations(&c.conv, schema, generators + 1);
+    // The option encoder in place of the shared one's share below the root (an estimate).
+    if let (Some(e), Some(shape)) = (&c.option_encoder, schema.observation_shape()) {
+        let (p, a, _) = e.footprint(shape);
+        enc_params += p;
+        enc_acts += a;
+    }
     let mut php_params = 0;
     let mut php_acts = 0;
     for (k, p) in h.procedures().iter().enumerate() {

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use crate::domain::{Callee, Hierarchy, ObservationShape, Schema, Trace};
 use crate::learn::algorithm::{ArgHead, CpuArgHead};
 use crate::learn::continuous::{CpuValueHead, Squash, ValueHead, ValueStd};
-use crate::learn::conv::{ConvConfig, ConvEncoder, CpuConv};
+use crate::learn::conv::{ConvConfig, ConvEncoder, CpuConv, EncoderConfig};
 use crate::learn::kernels::Seq;
 use crate::learn::lstm::{CpuDense, CpuLstm, Dense, LstmLayer};
 use crate::policy::executor;
@@ -32,6 +32,11 @@ pub struct HvilConfig {
     pub conv: ConvConfig,
     /// Whether the generator's procedures share one encoder (`true`) or each has its own.
     pub shared_encoder: bool,
+    /// Image observations: the encoder of the generator's procedures below the root, one
+    /// shared by them (e.g. an egocentric crop, for options that need only the agent's
+    /// neighbourhood), while the root reads the image through `conv`. `None` (the default):
+    /// every procedure as `shared_encoder` says.
+    pub option_encoder: Option<EncoderConfig>,
     /// Continuous actions: the standard deviation of a generator's value heads (see
     /// [`ValueStd`]).
     pub value_std: ValueStd,
@@ -50,6 +55,7 @@ impl Default for HvilConfig {
             score_baseline: false,
             conv: ConvConfig::default(),
             shared_encoder: true,
+            option_encoder: None,
             value_std: ValueStd::Global,
             posterior_samples: 1,
         }
@@ -160,6 +166,8 @@ pub struct HvilModel {
     /// Image observations: the generator's encoders (one shared, or one per procedure);
     /// empty for flat observations.
     pub(super) generator_encoders: Vec<ConvEncoder>,
+    /// Per procedure, the index of its encoder in `generator_encoders` (empty: none).
+    pub(super) encoder_of: Vec<usize>,
     /// Image observations: the posterior's encoder.
     posterior_encoder: Option<ConvEncoder>,
     lstm_fwd: LstmLayer,
@@ -286,16 +294,32 @@ impl HvilModel {
         let na = hierarchy.num_actions();
         // Encoders first: flat observations create none, so their weights are drawn as before.
         let mut generator_encoders = Vec::new();
+        let mut encoder_of = Vec::new();
         let mut posterior_encoder = None;
         if let Some(shape) = shape {
-            if cfg.shared_encoder {
+            let root = hierarchy.root();
+            if let Some(local) = &cfg.option_encoder {
+                let vb = vb.pp("generator");
+                generator_encoders.push(ConvEncoder::new(&cfg.conv, shape, vb.pp("encoder"))?);
+                generator_encoders.push(ConvEncoder::cropped(
+                    &local.conv,
+                    local.crop,
+                    shape,
+                    vb.pp("option_encoder"),
+                )?);
+                encoder_of = (0..hierarchy.procedures().len())
+                    .map(|k| usize::from(k != root))
+                    .collect();
+            } else if cfg.shared_encoder {
                 let vb = vb.pp("generator").pp("encoder");
                 generator_encoders.push(ConvEncoder::new(&cfg.conv, shape, vb)?);
+                encoder_of = vec![0; hierarchy.procedures().len()];
             } else {
                 for p in hierarchy.procedures() {
                     let vb = vb.pp("generator").pp(&p.name).pp("encoder");
                     generator_encoders.push(ConvEncoder::new(&cfg.conv, shape, vb)?);
                 }
+                encoder_of = (0..hierarchy.procedures().len()).collect();
             }
             let vb = vb.pp("posterior").pp("encoder");
             posterior_encoder = Some(ConvEncoder::new(&cfg.conv, shape, vb)?);
@@ -303,6 +327,11 @@ impl HvilModel {
         let obs_width = generator_encoders
             .first()
             .map_or(observation_dim, ConvEncoder::out_dim);
+        let width_of = |k: usize| {
+            encoder_of
+                .get(k)
+                .map_or(observation_dim, |&e| generator_encoders[e].out_dim())
+        };
         let mut generator = Vec::new();
         let mut posterior = Vec::new();
         for (k, p) in hierarchy.procedures().iter().enumerate() {
@@ -311,7 +340,7 @@ impl HvilModel {
             let args = callee_arg_sizes(&hierarchy, k);
             let values = callee_values(&hierarchy, k);
             generator.push(Php::new(
-                f + obs_width,
+                f + width_of(k),
                 cfg.php_hidden,
                 choices,
                 &args,
@@ -330,6 +359,7 @@ impl HvilModel {
         let lin = lstm_input_dim(na, action_extra(&hierarchy), obs_width);
         Ok(HvilModel {
             generator_encoders,
+            encoder_of,
             posterior_encoder,
             lstm_fwd: LstmLayer::new(lin, cfg.lstm_hidden, vb.pp("posterior").pp("lstm_fwd"))?,
             lstm_bwd: LstmLayer::new(lin, cfg.lstm_hidden, vb.pp("posterior").pp("lstm_bwd"))?,
@@ -384,7 +414,7 @@ impl HvilModel {
             (0, _) => obs.index_select(rows, 0),
             (1, Some(e)) => e.index_select(rows, 0),
             (1, None) => self.generator_encoders[0].forward(&obs.index_select(rows, 0)?),
-            _ => self.generator_encoders[k].forward(&obs.index_select(rows, 0)?),
+            _ => self.generator_encoders[self.encoder_of[k]].forward(&obs.index_select(rows, 0)?),
         }
     }
 
@@ -415,6 +445,7 @@ impl HvilModel {
                 .iter()
                 .map(ConvEncoder::to_cpu)
                 .collect::<Result<_>>()?,
+            encoder_of: self.encoder_of.clone(),
             posterior_encoder: self
                 .posterior_encoder
                 .as_ref()
@@ -442,6 +473,8 @@ pub struct CpuHvil {
     pub posterior: Vec<CpuPhp>,
     /// The generator's encoders (none, one shared, or one per procedure).
     pub generator_encoders: Vec<CpuConv>,
+    /// Per procedure, its encoder's index in `generator_encoders` (empty: none).
+    pub encoder_of: Vec<usize>,
     posterior_encoder: Option<CpuConv>,
     /// `(A + 1, observation_dim, row width)`: where a raw LSTM input row holds its
     /// observation.

@@ -28,6 +28,8 @@ pub struct PhpDecider<'a> {
     /// Image observations: `input` is the raw observation, which these encoders (one shared,
     /// or one per procedure) embed, once per step and encoder, before a PHP reads it.
     encoders: &'a [CpuConv],
+    /// Per procedure, its encoder's index in `encoders`.
+    encoder_of: &'a [usize],
     embedded: Vec<Option<Vec<f32>>>,
     scratch: Vec<f32>,
 }
@@ -84,6 +86,7 @@ impl<'a> PhpDecider<'a> {
             record: None,
             action_arg: None,
             encoders: &[],
+            encoder_of: &[],
             embedded: Vec::new(),
             scratch: Vec::new(),
         }
@@ -93,6 +96,7 @@ impl<'a> PhpDecider<'a> {
     pub fn generator(h: &'a Hierarchy, cpu: &'a CpuHvil, obs: &'a [f32]) -> Self {
         PhpDecider {
             encoders: &cpu.generator_encoders,
+            encoder_of: &cpu.encoder_of,
             embedded: vec![None; cpu.generator_encoders.len()],
             ..PhpDecider::new(h, &cpu.generator, obs)
         }
@@ -107,7 +111,7 @@ impl Decider for PhpDecider<'_> {
         let input = match self.encoders.len() {
             0 => self.input,
             n => {
-                let e = if n == 1 { 0 } else { f.proc };
+                let e = if n == 1 { 0 } else { self.encoder_of[f.proc] };
                 let input = self.input;
                 self.embedded[e]
                     .get_or_insert_with(|| self.encoders[e].embed(input))

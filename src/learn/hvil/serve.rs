@@ -48,7 +48,9 @@ impl ServedHvil {
         match self.cpu.generator_encoders.len() {
             0 => x.extend_from_slice(observation),
             1 => x.extend(self.cpu.generator_encoders[0].embed(observation)),
-            _ => x.extend(self.cpu.generator_encoders[frame.proc].embed(observation)),
+            _ => x.extend(
+                self.cpu.generator_encoders[self.cpu.encoder_of[frame.proc]].embed(observation),
+            ),
         }
         let Choice::Call { callee, .. } = *choice else {
             bail!("a termination takes no value");
