@@ -1128,7 +1128,11 @@ mod tests {
         crop.apply(shape, &[0.0; 40], &mut out);
         assert!(out.iter().all(|&v| v == 0.0));
         assert_eq!(crop.check(Some(shape)), Ok(()));
-        assert_eq!(crop.check(Some([1, 4, 5])).unwrap_err().pointer, "/channel");
+        let second = Crop { channel: 1, ..crop };
+        assert_eq!(
+            second.check(Some([1, 4, 5])).unwrap_err().pointer,
+            "/channel"
+        );
         let even = Crop { size: 4, ..crop };
         assert_eq!(even.check(None).unwrap_err().pointer, "/size");
     }
