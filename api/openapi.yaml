@@ -1246,7 +1246,7 @@ paths:
     post:
       tags: [rollout]
       operationId: batchStep
-      summary: Step many sessions in one request (at most 1,024); each item succeeds or fails on its own.
+      summary: Step many sessions in one request (at most 1,024); each item succeeds or fails on its own, except that an item whose own fields are invalid (an empty session_id, a reward out of range, a malformed value) refuses the whole request with 422.
       x-scope: read
       requestBody:
         required: true
@@ -1265,7 +1265,7 @@ paths:
                     required: [session_id, observation]
                     additionalProperties: false
                     properties:
-                      session_id: {type: string}
+                      session_id: {type: string, minLength: 1}
                       observation: {type: array, items: {type: number}}
                       reward: {type: [number, "null"], minimum: -1000000000, maximum: 1000000000, description: "As step's `reward`."}
                       terminated: {type: boolean, default: false, description: "As step's `terminated`."}

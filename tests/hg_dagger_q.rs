@@ -367,19 +367,32 @@ async fn one_round_over_http_trains_the_options_on_the_rewards_the_client_sent_a
     assert_eq!(status, 200, "{b}");
     assert_eq!(b["results"][0]["result"]["action"], "left", "{b}");
     assert_eq!(b["results"][0]["result"]["stack"][1], "back", "{b}");
-    // A reward in a batch item is checked as on a single step.
-    let (_, b) = api
+    // A batch item's own bad field (a reward out of range, an empty session id) refuses the
+    // whole request, before any session is looked up or stepped.
+    let turned_obs = turned.observation();
+    api.refused(
+        "/v1/sessions/batch",
+        json!({"steps": [{"session_id": sid, "observation": turned_obs.clone()},
+                         {"session_id": "nosuch", "observation": turned_obs.clone(),
+                          "reward": 1e12}]}),
+        "/steps/1/reward",
+    )
+    .await;
+    api.refused(
+        "/v1/sessions/batch",
+        json!({"steps": [{"session_id": "", "observation": turned_obs.clone()}]}),
+        "/steps/0/session_id",
+    )
+    .await;
+    // The session itself is untouched by the refusals and steps on.
+    let (status, b) = api
         .post(
             "/v1/sessions/batch",
-            json!({"steps": [{"session_id": sid, "observation": turned.observation(),
-                              "reward": 1e12}]}),
+            json!({"steps": [{"session_id": sid, "observation": turned_obs}]}),
         )
         .await;
-    assert_eq!(b["results"][0]["ok"], false, "{b}");
-    assert_eq!(
-        b["results"][0]["error"]["pointer"], "/steps/0/reward",
-        "{b}"
-    );
+    assert_eq!(status, 200, "{b}");
+    assert_eq!(b["results"][0]["ok"], true, "{b}");
     server.stop().await;
 }
 

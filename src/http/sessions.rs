@@ -19,6 +19,7 @@ use super::error::{ApiError, ApiResult};
 use super::extract::{Caller, JsonBody, PathId, PathKey};
 use super::AppState;
 use crate::serving;
+use crate::wire::sessions::MAX_REWARD;
 use crate::wire::{
     Act, ActAnswer, BatchAnswer, BatchItem, BatchResult, BatchStep, CreateSession, SessionCreated,
     SessionInfo, Step, StepAnswer,
@@ -187,6 +188,24 @@ pub async fn batch_step(
             "/steps",
             format!("at most {MAX_BATCH} steps a request"),
         ));
+    }
+    // What an item's own fields break is the request's fault, refused whole, as a malformed
+    // item is; what depends on its session (unknown, finished, wrong width) is that item's.
+    for (i, item) in body.steps.iter().enumerate() {
+        if item.session_id.is_empty() {
+            return Err(ApiError::invalid(
+                format!("/steps/{i}/session_id"),
+                "must not be empty",
+            ));
+        }
+        if let Some(r) = item.reward {
+            if !(r.is_finite() && r.abs() <= MAX_REWARD) {
+                return Err(ApiError::invalid(
+                    format!("/steps/{i}/reward"),
+                    format!("must be a finite number between -{MAX_REWARD:e} and {MAX_REWARD:e}"),
+                ));
+            }
+        }
     }
     let owner = caller.token_id;
     type Outcome = (String, serving::Result<StepAnswer>);
