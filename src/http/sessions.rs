@@ -19,7 +19,7 @@ use super::error::{ApiError, ApiResult};
 use super::extract::{Caller, JsonBody, PathId, PathKey};
 use super::AppState;
 use crate::serving;
-use crate::wire::sessions::MAX_REWARD;
+use crate::wire::sessions::reward_problem;
 use crate::wire::{
     Act, ActAnswer, BatchAnswer, BatchItem, BatchResult, BatchStep, CreateSession, SessionCreated,
     SessionInfo, Step, StepAnswer,
@@ -198,13 +198,8 @@ pub async fn batch_step(
                 "must not be empty",
             ));
         }
-        if let Some(r) = item.reward {
-            if !(r.is_finite() && r.abs() <= MAX_REWARD) {
-                return Err(ApiError::invalid(
-                    format!("/steps/{i}/reward"),
-                    format!("must be a finite number between -{MAX_REWARD:e} and {MAX_REWARD:e}"),
-                ));
-            }
+        if let Some(problem) = item.reward.and_then(reward_problem) {
+            return Err(ApiError::invalid(format!("/steps/{i}/reward"), problem));
         }
     }
     let owner = caller.token_id;

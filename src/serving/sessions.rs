@@ -24,7 +24,7 @@ use crate::learn::{RolloutState, StepResult};
 use crate::policy::executor::{Choice, RecordedDecision};
 use crate::store::experience::NewTransition;
 use crate::store::{rollouts as store, Db};
-use crate::wire::sessions::MAX_REWARD;
+use crate::wire::sessions::reward_problem;
 
 /// What the client's environment said about the session's previous action, sent with a step.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -303,12 +303,8 @@ impl Sessions {
         }
         let at = |f: &str| format!("{prefix}/{f}");
         if let Some(r) = env.reward {
-            if !(r.is_finite() && r.abs() <= MAX_REWARD) {
-                return Err(FieldError::new(
-                    at("reward"),
-                    format!("must be a finite number between -{MAX_REWARD:e} and {MAX_REWARD:e}"),
-                )
-                .into());
+            if let Some(problem) = reward_problem(r) {
+                return Err(FieldError::new(at("reward"), problem).into());
             }
             if s.steps == 0 {
                 return Err(FieldError::new(

@@ -25,6 +25,13 @@ pub struct CreateSession {
 /// The largest reward magnitude a step may carry.
 pub const MAX_REWARD: f64 = 1e9;
 
+/// Why a step's `reward` is refused, if it is: it must be finite, within ±[`MAX_REWARD`]
+/// (the single step and every batch item check it so).
+pub fn reward_problem(r: f64) -> Option<String> {
+    (!(r.is_finite() && r.abs() <= MAX_REWARD))
+        .then(|| format!("must be a finite number between -{MAX_REWARD:e} and {MAX_REWARD:e}"))
+}
+
 /// The session opened.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SessionCreated {
