@@ -103,34 +103,24 @@ fn demo(start: usize, annotated: bool) -> Value {
 }
 
 /// A client of one server (in-process or a child process), with the admin token.
+/// The shared test client ([`common::child::Api`]) with this file's corridor helpers.
 struct Api {
-    url: String,
-    http: reqwest::Client,
+    inner: common::child::Api,
 }
 
 impl Api {
     fn new(url: &str) -> Api {
         Api {
-            url: url.to_string(),
-            http: reqwest::Client::new(),
+            inner: common::child::Api {
+                url: url.to_string(),
+                http: reqwest::Client::new(),
+            },
         }
     }
 
     async fn send(&self, method: reqwest::Method, path: &str, body: Option<Value>) -> (u16, Value) {
-        let mut req = self
-            .http
-            .request(method, format!("{}{path}", self.url))
-            .bearer_auth(ADMIN);
-        if let Some(b) = body {
-            req = req.json(&b);
-        }
-        let res = req.send().await.expect("the request is answered");
-        let status = res.status().as_u16();
-        let bytes = res.bytes().await.unwrap();
-        (
-            status,
-            serde_json::from_slice(&bytes).unwrap_or(Value::Null),
-        )
+        let (status, value) = self.inner.call(method, path, body).await;
+        (status.as_u16(), value)
     }
 
     async fn post(&self, path: &str, body: Value) -> (u16, Value) {
@@ -160,8 +150,9 @@ impl Api {
             .map(|s| demo(s, annotated).to_string() + "\n")
             .collect();
         let res = self
+            .inner
             .http
-            .post(format!("{}/v1/datasets/{id}/traces", self.url))
+            .post(format!("{}/v1/datasets/{id}/traces", self.inner.url))
             .bearer_auth(ADMIN)
             .header("content-type", "application/x-ndjson")
             .body(body)
