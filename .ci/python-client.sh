@@ -4,7 +4,8 @@
 # pinned by clients/python/constraints.txt; ~45 s on this 2-core machine, cold or warm pip
 # cache: unpacking jaxlib, mujoco and scipy is most of it), then its tests (standard-library
 # unittest) against a real `hilt serve` on a temporary data directory and a free port, with a
-# fresh admin token.
+# fresh admin token (HILT_DATA_DIR: that directory, whose SQLite database the hg-DAgger/Q test
+# reads to check the experience the server stored).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # shellcheck source=start-hilt.sh
@@ -16,7 +17,7 @@ python3 -m venv "$data/venv"
 # HILT_REQUIRE_MINARI: the Minari tests must run here, not skip.
 root=$PWD
 (cd clients/python && HILT_SERVER="$url" HILT_TOKEN="$token" HILT_BIN="$root/$bin" \
-    HILT_REQUIRE_MINARI=1 \
+    HILT_DATA_DIR="$data/db" HILT_REQUIRE_MINARI=1 \
     "$data/venv/bin/python" -m unittest discover -s tests -t . -v) || {
     echo "the Python client's tests failed; the server's log:"
     tail -n 50 "$data/stderr"

@@ -1,6 +1,7 @@
 """The server the tests run against: ``$HILT_SERVER`` with ``$HILT_TOKEN`` (what
-.ci/python-client.sh passes), else a ``hilt serve`` started here on a temporary data
-directory and a free port (``$HILT_BIN``, default the repository's target/release/hilt)."""
+.ci/python-client.sh passes, with its data directory as ``$HILT_DATA_DIR``), else a
+``hilt serve`` started here on a temporary data directory and a free port (``$HILT_BIN``,
+default the repository's target/release/hilt)."""
 
 from __future__ import annotations
 
@@ -17,11 +18,12 @@ from typing import Optional, Tuple
 
 REPO = Path(__file__).resolve().parents[3]
 _started: Optional[Tuple[str, str]] = None
+_data_dir: Optional[str] = None
 
 
 def server() -> Tuple[str, str]:
     """``(url, admin token)`` of the server under test."""
-    global _started
+    global _started, _data_dir
     if os.environ.get("HILT_SERVER") and os.environ.get("HILT_TOKEN"):
         return os.environ["HILT_SERVER"], os.environ["HILT_TOKEN"]
     if _started is None:
@@ -50,6 +52,7 @@ def server() -> Tuple[str, str]:
                 m = re.search(r"hilt listening on (\S+)", f.read())
             if m:
                 _started = (m.group(1), token)
+                _data_dir = os.path.join(data, "db")
                 break
             if proc.poll() is not None:
                 raise RuntimeError(f"hilt serve exited with {proc.returncode}")
@@ -57,6 +60,15 @@ def server() -> Tuple[str, str]:
         else:
             raise RuntimeError("hilt serve did not start")
     return _started
+
+
+def data_dir() -> Optional[str]:
+    """The server's ``--data-dir`` (its SQLite database is ``hilt.sqlite`` there), when
+    known: ``$HILT_DATA_DIR`` for a server given from outside, else the one started here."""
+    if os.environ.get("HILT_SERVER") and os.environ.get("HILT_TOKEN"):
+        return os.environ.get("HILT_DATA_DIR") or None
+    server()
+    return _data_dir
 
 
 def hilt_bin() -> str:

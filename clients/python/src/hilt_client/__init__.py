@@ -5,8 +5,10 @@
   act, evaluate, feedback, tokens); refusals raise :class:`Problem`.
 - :class:`Policy`: a trained policy acting from observations in a Gymnasium-style loop.
 - :func:`dagger`, :func:`hg_dagger` (and :func:`h_bc`): interactive rounds whose teacher is
-  your own object (:class:`Teacher`).
-- :mod:`hilt_client.envs.bubblesort`: BubbleSort and its teacher, ported from hilt.
+  your own object (:class:`Teacher`); :func:`hg_dagger_q`: hg-DAgger/Q rounds, the
+  environment's rewards sent from your side, the options learnt by Q-learning on the server.
+- :mod:`hilt_client.envs.bubblesort`: BubbleSort and its teacher, ported from hilt;
+  :mod:`hilt_client.envs.corridor`: the README's hg-DAgger/Q corridor.
 """
 
 from .client import Client
@@ -16,6 +18,7 @@ from .interactive import (
     DecisionRef,
     Feedback,
     Instance,
+    PseudoReward,
     RoundResult,
     Segment,
     Teacher,
@@ -26,6 +29,8 @@ from .interactive import (
     h_bc,
     hg_dagger,
     hg_dagger_feedback,
+    hg_dagger_q,
+    hg_dagger_q_feedback,
     roll_out,
 )
 from .policy import Action, EpisodeResult, Policy
@@ -44,6 +49,7 @@ __all__ = [
     "JobFailed",
     "Policy",
     "Problem",
+    "PseudoReward",
     "RoundResult",
     "Segment",
     "Teacher",
@@ -56,5 +62,7 @@ __all__ = [
     "h_bc",
     "hg_dagger",
     "hg_dagger_feedback",
+    "hg_dagger_q",
+    "hg_dagger_q_feedback",
     "roll_out",
 ]

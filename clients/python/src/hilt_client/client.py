@@ -9,6 +9,7 @@ from __future__ import annotations
 import http.client
 import itertools
 import json
+import math
 import os
 import socket
 import threading
@@ -645,14 +646,15 @@ class Client:
         task: Optional[Sequence[float]] = None,
         *,
         sample: bool = False,
+        epsilon: Optional[float] = None,
     ) -> SessionCreated:
         """``POST /v1/datasets/{id}/aliases/{name}/sessions``: a session of the policy the
-        alias points at now (it keeps that policy when the alias moves); ``sample`` as for
-        :meth:`create_session`."""
-        body: Dict[str, Any] = {"task": [float(x) for x in task]} if task is not None else {}
-        if sample:
-            body["sample"] = True
-        return self._json("POST", _alias(dataset_id, name) + "/sessions", json_body=body)
+        alias points at now (it keeps that policy when the alias moves); ``sample`` and
+        ``epsilon`` as for :meth:`create_session`."""
+        return self._json(
+            "POST", _alias(dataset_id, name) + "/sessions",
+            json_body=_session_body(task, sample or None, epsilon),
+        )
 
     def act_alias(
         self,
@@ -701,13 +703,16 @@ class Client:
         task: Optional[Sequence[float]] = None,
         *,
         sample: Optional[bool] = None,
+        epsilon: Optional[float] = None,
     ) -> SessionCreated:
         """``POST /v1/policies/{id}/sessions``: a rollout session on ``task``. A continuous
-        action's ``value`` is the Gaussian's mean unless ``sample`` (then a draw from it)."""
-        body: Dict[str, Any] = {"task": [float(x) for x in task]} if task is not None else {}
-        if sample is not None:
-            body["sample"] = bool(sample)
-        return self._json("POST", f"/v1/policies/{int(policy_id)}/sessions", json_body=body)
+        action's ``value`` is the Gaussian's mean unless ``sample`` (then a draw from it).
+        ``epsilon`` (in [0, 1], an ``hg-dagger-q`` policy only, else 422 at ``/epsilon``):
+        its options act ε-greedily, so that the session explores; absent, greedily."""
+        return self._json(
+            "POST", f"/v1/policies/{int(policy_id)}/sessions",
+            json_body=_session_body(task, sample, epsilon),
+        )
 
     def get_session(self, session_id: str) -> SessionInfo:
         """``GET /v1/sessions/{id}``: steps taken, done, age and idle time."""
@@ -717,24 +722,51 @@ class Client:
         """``DELETE /v1/sessions/{id}``: end the session."""
         self.request("DELETE", f"/v1/sessions/{_key(session_id)}")
 
-    def step(self, session_id: str, observation: Sequence[float]) -> StepAnswer:
-        """``POST /v1/sessions/{id}/step``: one observation in, the policy's action out."""
+    def step(
+        self,
+        session_id: str,
+        observation: Sequence[float],
+        *,
+        reward: Optional[float] = None,
+        terminated: bool = False,
+    ) -> StepAnswer:
+        """``POST /v1/sessions/{id}/step``: one observation in, the policy's action out.
+
+        ``reward``: what the client's environment gave for the session's previous action
+        (none on the first step), stored as replay data of ``hg-dagger-q`` jobs when the
+        session finishes. ``terminated``: the environment ended the episode after the
+        previous action; ``observation`` is its last one, ``reward`` is required, and the
+        session finishes without a step of the policy (``action`` ``None``, ``done``). The
+        server refuses a reward beyond ±10⁹, or either on the first step, with a 422 naming
+        ``/reward`` or ``/terminated``; a reward that is not a finite number raises
+        ``ValueError`` here (JSON has no NaN)."""
         return self._json(
             "POST",
             f"/v1/sessions/{_key(session_id)}/step",
-            json_body={"observation": [float(x) for x in observation]},
+            json_body=_step_body(observation, reward, terminated),
         )
 
     def batch_step(
-        self, steps: Iterable[Tuple[str, Sequence[float]]]
+        self,
+        steps: Iterable[
+            Union[
+                Tuple[str, Sequence[float]],
+                Tuple[str, Sequence[float], Optional[float]],
+                Tuple[str, Sequence[float], Optional[float], bool],
+            ]
+        ],
     ) -> List[BatchResult]:
         """``POST /v1/sessions/batch``: one step of each of many sessions (at most 1,024),
-        given as ``(session_id, observation)`` pairs. Each item succeeds or fails on its own:
-        a result holds ``ok`` and either ``result`` (the step's answer) or ``error`` (a
-        problem object)."""
-        items = [
-            {"session_id": s, "observation": [float(x) for x in o]} for s, o in steps
-        ]
+        given as ``(session_id, observation)`` pairs, or ``(session_id, observation,
+        reward[, terminated])`` (as for :meth:`step`). Each item succeeds or fails on its
+        own: a result holds ``ok`` and either ``result`` (the step's answer) or ``error`` (a
+        problem object); an item whose own fields are invalid (a reward out of range, an
+        empty session id) refuses the whole request, 422 at ``/steps/{i}/...``."""
+        items = []
+        for s, o, *env in steps:
+            reward = env[0] if env else None
+            terminated = bool(env[1]) if len(env) > 1 else False
+            items.append({"session_id": s, **_step_body(o, reward, terminated)})
         return self._json("POST", "/v1/sessions/batch", json_body={"steps": items})["results"]
 
     def act(
@@ -819,6 +851,31 @@ class Client:
 
 def _alias(dataset_id: int, name: str) -> str:
     return f"/v1/datasets/{int(dataset_id)}/aliases/{_key(name)}"
+
+
+def _session_body(
+    task: Optional[Sequence[float]], sample: Optional[bool], epsilon: Optional[float]
+) -> Dict[str, Any]:
+    body: Dict[str, Any] = {"task": [float(x) for x in task]} if task is not None else {}
+    if sample is not None:
+        body["sample"] = bool(sample)
+    if epsilon is not None:
+        body["epsilon"] = float(epsilon)
+    return body
+
+
+def _step_body(
+    observation: Sequence[float], reward: Optional[float], terminated: bool
+) -> Dict[str, Any]:
+    body: Dict[str, Any] = {"observation": [float(x) for x in observation]}
+    if reward is not None:
+        r = float(reward)
+        if not math.isfinite(r):
+            raise ValueError(f"reward must be a finite number, not {reward!r}")
+        body["reward"] = r
+    if terminated:
+        body["terminated"] = True
+    return body
 
 
 def _act_body(

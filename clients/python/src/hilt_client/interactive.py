@@ -1,4 +1,5 @@
-"""Interactive imitation with a client-side teacher: flat DAgger and hg-DAgger rounds.
+"""Interactive imitation with a client-side teacher: flat DAgger, hg-DAgger and hg-DAgger/Q
+rounds.
 
 A round rolls the current policy out over sessions on the teacher's instances, reads each
 session's recorded trajectory, asks the **teacher** (any object with the four methods of
@@ -16,6 +17,12 @@ per inspection (each posted piece's ``cost`` is checked against the server's).
   rollout; on a failure the high-level labels (the root's decisions), then segment by segment
   while the learner's subgoal agrees with the teacher's, a low-level inspection, and the
   low-level labels of the first segment that fails it.
+- **hg-DAgger/Q** (:func:`hg_dagger_q`, Algorithm 3): the rollouts explore (``epsilon``) and
+  send the environment's reward (or the option's pseudo-reward) and termination with each
+  observation; the teacher inspects each episode and labels the high-level decisions of a
+  failed one only; an ``hg-dagger-q`` job trains the meta-controller on those labels and the
+  options by Q-learning on the sessions' experience (the server's hierarchical guidance keeps
+  a labelled session's experience up to its first corrected subgoal).
 - **h-BC** (:func:`h_bc`), for comparison: more annotated demonstrations each round.
 """
 
@@ -326,11 +333,14 @@ def dagger_feedback(teacher: Any, trajectory: Trajectory) -> List[Feedback]:
     return [Feedback("full_labels", labels=list(zip(refs, choices)))]
 
 
-def hg_dagger_feedback(teacher: Teacher, trajectory: Trajectory) -> List[Feedback]:
+def hg_dagger_feedback(
+    teacher: Teacher, trajectory: Trajectory, *, low_level: bool = True
+) -> List[Feedback]:
     """hg-DAgger's feedback on one rollout (Algorithm 2, lines 13-19): only a full
     inspection if the episode succeeded; else the high-level labels, then, segment by segment
     while the learner's subgoal agrees with the teacher's, a low-level inspection, and the
-    low-level labels of the first segment that fails it."""
+    low-level labels of the first segment that fails it. Without ``low_level``, the
+    inspection and the high-level labels only (:func:`hg_dagger_q_feedback`)."""
     passed = bool(teacher.inspect_episode(trajectory))
     out = [Feedback("full_inspection", passed=passed)]
     if passed:
@@ -338,7 +348,7 @@ def hg_dagger_feedback(teacher: Teacher, trajectory: Trajectory) -> List[Feedbac
     high = [(at, teacher.label(trajectory, at)) for at in trajectory.high_level]
     by_root = {s.root: s for s in trajectory.segments}
     low: List[Feedback] = []
-    for at, choice in high:
+    for at, choice in high if low_level else ():
         if _norm(trajectory.decision(at).chosen) != _norm(choice):
             break
         seg = by_root.get(at)
@@ -361,6 +371,20 @@ def hg_dagger_feedback(teacher: Teacher, trajectory: Trajectory) -> List[Feedbac
         out.append(Feedback("high_level_labels", labels=high))
     out.extend(low)
     return out
+
+
+def hg_dagger_q_feedback(teacher: Any, trajectory: Trajectory) -> List[Feedback]:
+    """hg-DAgger/Q's feedback on one rollout (Algorithm 3, lines 16-18): a full inspection,
+    and on a failure the teacher's labels at the root's decisions (``D*``). Nothing below the
+    root: the options learn from the rewards. The teacher needs only ``inspect_episode`` and
+    ``label``."""
+    return hg_dagger_feedback(teacher, trajectory, low_level=False)
+
+
+#: Algorithm 3's ``pseudo(s; g)``: the reward to send for one move under option ``option``
+#: (the root's callee in force, the step answer's ``stack[1]``) from ``observation`` to
+#: ``next_observation``, given the environment's own ``reward`` for it.
+PseudoReward = Callable[[str, Sequence[float], Sequence[float], float], float]
 
 
 @dataclass
@@ -389,24 +413,42 @@ class Teaching(Protocol):
 
 
 def roll_out(
-    client: "Client", policy_id: int, instance: Instance, *, actions: Optional[Sequence[str]] = None
+    client: "Client",
+    policy_id: int,
+    instance: Instance,
+    *,
+    actions: Optional[Sequence[str]] = None,
+    epsilon: Optional[float] = None,
+    rewards: bool = False,
+    pseudo_reward: Optional[PseudoReward] = None,
 ) -> Trajectory:
     """Rolls ``policy_id`` out on ``instance`` over a session and returns its trajectory,
     finished (stored by the server, ready for feedback; the session stays open until
     deleted). Stops when the policy terminates, the env ends the episode, the horizon is
     reached (the rollout is then finished where it stands: cut, not terminated) or the server
     answers a step 409 (the policy cannot go on, e.g. its step limit: the in-process rollout
-    stops there too). Any other refusal (a bad observation: 422) is raised."""
+    stops there too). Any other refusal (a bad observation: 422) is raised.
+
+    For hg-DAgger/Q: ``epsilon`` opens an exploring session (an ``hg-dagger-q`` policy
+    only). With ``rewards`` (or a ``pseudo_reward``) each step after the first sends the
+    reward of the previous action: the environment's, or ``pseudo_reward(option,
+    observation, next_observation, reward)`` for the option the answer's stack named; when
+    the environment terminates the episode, its last observation goes with that reward and
+    ``terminated``, which finishes the session (its experience then holds every action). A
+    truncated or cut-off episode is finished where it stands; its last action's reward is
+    not sent (the server keeps no transition without its next observation)."""
     if actions is None:
         cfg = client.policy_config(policy_id)
         actions = [a if isinstance(a, str) else a["name"] for a in cfg["schema"]["actions"]]
     index = {a: i for i, a in enumerate(actions)}
-    sid = client.create_session(policy_id, list(instance.task))["id"]
+    sid = client.create_session(policy_id, list(instance.task), epsilon=epsilon)["id"]
+    send = rewards or pseudo_reward is not None
     obs = instance.observation
+    reward: Optional[float] = None
     steps = 0
     while instance.horizon is None or steps < instance.horizon:
         try:
-            answer = client.step(sid, obs)
+            answer = client.step(sid, obs, reward=reward)
         except Problem as p:
             if p.status == 409:
                 break
@@ -417,7 +459,18 @@ def roll_out(
             break
         if answer.get("done"):
             break
-        obs, _, terminated, truncated, _ = instance.env.step(index[action])
+        nxt, r, terminated, truncated, _ = instance.env.step(index[action])
+        if send:
+            stack = answer.get("stack") or ()
+            option = stack[1] if len(stack) > 1 else None
+            if pseudo_reward is not None:
+                if option is None:
+                    raise ValueError(f"no option in force for a pseudo-reward: stack {stack!r}")
+                r = pseudo_reward(option, obs, nxt, float(r))
+            reward = float(r)
+            if terminated:
+                client.step(sid, nxt, reward=reward, terminated=True)
+        obs = nxt
         if terminated or truncated:
             break
     return Trajectory.from_json(client.finish_session(sid))
@@ -426,7 +479,8 @@ def roll_out(
 @dataclass
 class RoundResult:
     """What one round did: the policy it rolled out and the one its retrain made, the job,
-    the rollouts (``passed``: those that passed the full inspection, for hg-DAgger; those the
+    the rollouts (``passed``: those that passed the full inspection, for hg-DAgger and
+    hg-DAgger/Q; those the
     teacher's labels found nothing to correct, for flat DAgger), the round's cost, and the
     feedback ids the server stored."""
 
@@ -467,6 +521,8 @@ def _interactive_rounds(
     on_round: Optional[Callable[[RoundResult], None]],
     seed_for_round: Optional[Callable[[int], int]],
     alias: Optional[str],
+    algorithm: str = "hvil",
+    explore: Optional[Callable[[int], Mapping[str, Any]]] = None,
 ) -> List[RoundResult]:
     cfg = client.policy_config(policy_id)
     actions = [a if isinstance(a, str) else a["name"] for a in cfg["schema"]["actions"]]
@@ -477,9 +533,10 @@ def _interactive_rounds(
         cost = Cost()
         passed = labelled = 0
         ids: List[int] = []
+        how = explore(r) if explore is not None else {}
         for _ in range(episodes):
             inst = teaching.instance()
-            traj = roll_out(client, policy_id, inst, actions=actions)
+            traj = roll_out(client, policy_id, inst, actions=actions, **how)
             fb = feedback_fn(inst.teacher, traj)
             for f in fb:
                 created = client.post_feedback(
@@ -491,7 +548,7 @@ def _interactive_rounds(
                     )
                 ids.append(created["id"])
                 cost.add_feedback(f)
-            if method == "hg-dagger":
+            if method in ("hg-dagger", "hg-dagger-q"):
                 clean = bool(fb) and fb[0].kind == "full_inspection" and bool(fb[0].passed)
             else:
                 clean = all(
@@ -500,7 +557,9 @@ def _interactive_rounds(
             passed += int(clean)
             labelled += int(any(f.labels for f in fb))
             client.delete_session(traj.session_id)
-        job = _retrain(client, dataset_id, policy_id, train, preset, hierarchy, r, seed_for_round)
+        job = _retrain(
+            client, dataset_id, policy_id, train, preset, hierarchy, r, seed_for_round, algorithm
+        )
         result = RoundResult(
             method, r, policy_id, job["policy_id"], job["id"], episodes, passed, cost, ids,
             labelled=labelled, alias=alias,
@@ -514,6 +573,14 @@ def _interactive_rounds(
     return results
 
 
+#: The defaults of the round keywords of :func:`dagger` and :func:`hg_dagger`, for
+#: :func:`hg_dagger_q`, which takes them as ``**options``.
+_ROUND_DEFAULTS: Dict[str, Any] = {
+    "rounds": 1, "episodes": 5, "train": None, "preset": None, "hierarchy": None,
+    "first_round": 1, "on_round": None, "seed_for_round": None, "alias": None,
+}
+
+
 def _retrain(
     client: "Client",
     dataset_id: int,
@@ -523,6 +590,7 @@ def _retrain(
     hierarchy: Optional[Mapping[str, Any]],
     round_: int,
     seed_for_round: Optional[Callable[[int], int]],
+    algorithm: str = "hvil",
 ) -> Dict[str, Any]:
     config = dict(train or {"steps": 2000})
     if seed_for_round is not None:
@@ -530,7 +598,7 @@ def _retrain(
     return dict(
         client.train(
             dataset_id,
-            "hvil",
+            algorithm,
             preset=preset,
             hierarchy=None if preset is not None else hierarchy,
             config=config,
@@ -620,6 +688,47 @@ def hg_dagger(
         on_round=on_round,
         seed_for_round=seed_for_round,
         alias=alias,
+    )
+
+
+def hg_dagger_q(
+    client: "Client",
+    teaching: Teaching,
+    *,
+    dataset_id: int,
+    policy_id: int,
+    epsilon: Union[float, Callable[[int], float]] = 1.0,
+    pseudo_reward: Optional[PseudoReward] = None,
+    **options: Any,
+) -> List[RoundResult]:
+    """hg-DAgger/Q rounds (Le et al. 2018, Algorithm 3) with the environment on the
+    client's side; ``policy_id`` is an ``hg-dagger-q`` policy of ``dataset_id`` (round 0:
+    a job on the dataset's annotated demonstrations, whose high-level labels train the
+    meta-controller).
+
+    Each round: ``episodes`` rollouts on ``teaching.instance()``s in sessions that explore
+    with ``epsilon`` (a number, or a function of the round: an annealing schedule), each
+    step sending the reward of the previous action (``pseudo_reward``: Algorithm 3's
+    ``pseudo(s; g)`` for the option in force; ``None``: the environment's own reward) and
+    the environment's termination (:func:`roll_out`); the teacher's full inspection of each
+    episode and, for a failed one, its labels at the root's decisions
+    (:func:`hg_dagger_q_feedback`, posted to ``dataset_id`` with the round number); then an
+    ``hg-dagger-q`` job warm-started from the current policy (``train``: its TrainConfig,
+    ``model`` included, e.g. ``{"q": {"crop": None}}`` for flat observations), which trains
+    the meta-controller on every high-level label and the options by Double DQN on every
+    rewarded session of the dataset's policies. The next round rolls out its policy.
+    The other keywords are :func:`dagger`'s (``rounds``, ``episodes``, ``train``,
+    ``hierarchy``, ``first_round``, ``on_round``, ``seed_for_round``, ``alias``). Returns one
+    :class:`RoundResult` a round (``passed``: episodes that passed the inspection)."""
+
+    def explore(r: int) -> Dict[str, Any]:
+        e = epsilon(r) if callable(epsilon) else epsilon
+        return {"epsilon": e, "rewards": True, "pseudo_reward": pseudo_reward}
+
+    return _interactive_rounds(
+        "hg-dagger-q", hg_dagger_q_feedback, client, teaching, dataset_id=dataset_id,
+        policy_id=policy_id, algorithm="hg-dagger-q", explore=explore,
+        **{**_ROUND_DEFAULTS, **options},
     )
 
 

@@ -10,7 +10,7 @@ from typing import Any, Dict, List, Literal, Optional, TypedDict, Union
 
 Scope = Literal["read", "write", "admin"]
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
-Algorithm = Literal["hvil", "bc-lstm", "bc-mlp"]
+Algorithm = Literal["hvil", "bc-lstm", "bc-mlp", "hg-dagger-q"]
 FeedbackKind = Literal[
     "full_inspection", "full_labels", "high_level_labels", "low_level_labels", "low_level_inspection"
 ]
