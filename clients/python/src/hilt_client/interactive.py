@@ -480,9 +480,8 @@ def roll_out(
 class RoundResult:
     """What one round did: the policy it rolled out and the one its retrain made, the job,
     the rollouts (``passed``: those that passed the full inspection, for hg-DAgger and
-    hg-DAgger/Q; those the
-    teacher's labels found nothing to correct, for flat DAgger), the round's cost, and the
-    feedback ids the server stored."""
+    hg-DAgger/Q; those the teacher's labels found nothing to correct, for flat DAgger), the
+    round's cost, and the feedback ids the server stored."""
 
     method: str
     round: int
