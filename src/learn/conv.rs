@@ -54,6 +54,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Stora
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
+use super::grid::{CpuGrid, GridConfig, GridEncoder};
 use super::kernels::{self, Mat};
 use super::lstm::CpuDense;
 use crate::domain::{FieldError, ObservationShape, Schema};
@@ -70,6 +71,10 @@ pub struct ConvConfig {
     pub kernel: usize,
     /// Units of the dense layer after the last block: the embedding's width. The authors: 256.
     pub dense: usize,
+    /// A patch grid in place of the blocks (then `blocks` and `kernel` are not used; `dense`
+    /// is still the embedding's width): see [`super::grid`]. Absent by default.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub grid: Option<GridConfig>,
 }
 
 /// An egocentric window: an encoder with a crop reads a `size × size` crop of the image
@@ -182,6 +187,7 @@ impl Default for ConvConfig {
             blocks: vec![32, 64],
             kernel: 3,
             dense: 256,
+            grid: None,
         }
     }
 }
@@ -198,6 +204,9 @@ impl ConvConfig {
     /// (im2col columns, each convolution's output before and after the ReLU, the pooled maps,
     /// the dense layer's), and the width of the embedding.
     pub fn footprint(&self, shape: ObservationShape) -> (u64, u64, u64) {
+        if let Some(g) = &self.grid {
+            return g.footprint(shape, self.dense);
+        }
         let [c0, h0, w0] = shape;
         let (mut ch, mut h, mut w) = (c0 as u64, h0 as u64, w0 as u64);
         let k = self.kernel as u64;
@@ -252,7 +261,10 @@ impl ConvConfig {
                 format!("must be between 1 and {}", Self::MAX_DENSE),
             ));
         }
-        Ok(())
+        match &self.grid {
+            Some(g) => g.check(None).map_err(|e| e.under("/grid")),
+            None => Ok(()),
+        }
     }
 }
 
@@ -728,6 +740,8 @@ pub struct ConvEncoder {
     in_len: usize,
     /// The egocentric window and the images' own shape.
     crop: Option<(Crop, ObservationShape)>,
+    /// The patch grid, in place of `layers`.
+    grid: Option<GridEncoder>,
 }
 
 impl ConvEncoder {
@@ -748,6 +762,15 @@ impl ConvEncoder {
         let [c0, h0, w0] = shape;
         let [_, ch, cw] = crop.map_or(shape, |c| c.shape(shape));
         let crop = crop.map(|c| (c, shape));
+        if let Some(g) = cfg.grid {
+            return Ok(ConvEncoder {
+                layers: Vec::new(),
+                out: cfg.dense,
+                in_len: c0 * h0 * w0,
+                crop,
+                grid: Some(GridEncoder::new(g, cfg.dense, [c0, ch, cw], vb.pp("grid"))?),
+            });
+        }
         let (mut h, mut w, mut c) = (ch, cw, c0);
         let mut layers = Vec::new();
         let mut conv = 0;
@@ -775,6 +798,7 @@ impl ConvEncoder {
             out: cfg.dense,
             in_len: c0 * h0 * w0,
             crop,
+            grid: None,
         })
     }
 
@@ -806,6 +830,9 @@ impl ConvEncoder {
                 Tensor::from_vec(out, (n, len), x.device())?
             }
         };
+        if let Some(g) = &self.grid {
+            return g.forward(&h);
+        }
         for layer in &self.layers {
             h = match layer {
                 Layer::Conv(g, d) => h.apply_op3(&d.w, &d.b, ConvRelu(*g))?,
@@ -830,6 +857,7 @@ impl ConvEncoder {
         Ok(CpuConv {
             layers,
             crop: self.crop,
+            grid: self.grid.as_ref().map(GridEncoder::to_cpu).transpose()?,
         })
     }
 }
@@ -846,6 +874,7 @@ enum CpuLayer {
 pub struct CpuConv {
     layers: Vec<CpuLayer>,
     crop: Option<(Crop, ObservationShape)>,
+    grid: Option<CpuGrid>,
 }
 
 impl CpuConv {
@@ -859,6 +888,9 @@ impl CpuConv {
                 out
             }
         };
+        if let Some(g) = &self.grid {
+            return g.embed(&h);
+        }
         for layer in &self.layers {
             h = match layer {
                 CpuLayer::Conv(g, d) => conv_relu(&h, g, &d.w, &d.b, 1),
@@ -1044,6 +1076,7 @@ mod tests {
             blocks: vec![3],
             kernel: 3,
             dense: 4,
+            grid: None,
         };
         let e = ConvEncoder::new(&cfg, [2, 6, 5], vb).unwrap();
         // A tracked input too: the gradient through col2im and the pool.
@@ -1148,6 +1181,7 @@ mod tests {
             blocks: vec![4],
             kernel: 3,
             dense: 6,
+            grid: None,
         };
         let shape = [2, 9, 9];
         let e = ConvEncoder::cropped(&cfg, Some(crop), shape, vb).unwrap();

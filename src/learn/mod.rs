@@ -6,7 +6,7 @@
 //!
 //! The modules, each importing only those above it in this list:
 //! - [`kernels`], [`lstm`], [`params`]: numerics (fused LSTM, tiny MLPs, parameters, Adam).
-//! - [`conv`]: the convolutional encoder of image observations.
+//! - [`grid`], [`conv`]: the convolutional encoders of image observations.
 //! - `api`: the plain types (training configuration, progress, checkpoints, rollout state).
 //! - [`rollout`], [`feedback`]: a learner's rollouts, and a teacher's feedback on them.
 //! - [`algorithm`]: the trait an algorithm implements ([`algorithm::AlgorithmModule`]).
@@ -25,6 +25,7 @@ pub mod baselines;
 pub mod continuous;
 pub mod conv;
 pub mod feedback;
+pub mod grid;
 pub mod hgq;
 pub mod hvil;
 pub mod kernels;

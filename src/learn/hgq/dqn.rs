@@ -37,6 +37,7 @@ impl Default for QConfig {
                 blocks: vec![16],
                 kernel: 3,
                 dense: 64,
+                grid: None,
             },
             crop: Some(9),
             crop_channel: 0,

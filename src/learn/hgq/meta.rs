@@ -40,6 +40,7 @@ impl Default for MetaConfig {
                 blocks: vec![16, 32],
                 kernel: 3,
                 dense: 128,
+                grid: None,
             },
             hidden: 128,
             learning_rate: 1e-3,
