@@ -23,7 +23,7 @@ use crate::domain::{Hierarchy, Schema, Trace};
 use crate::envs::maze;
 use crate::envs::Environment;
 use crate::learn::rollout::Teaching;
-use crate::learn::{self, Algorithm, PolicyArtifact, TrainConfig};
+use crate::learn::{self, Algorithm, LrSchedule, PolicyArtifact, TrainConfig};
 
 /// The methods of the comparison.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, ValueEnum)]
@@ -127,6 +127,9 @@ pub struct MazeArgs {
     pub batch: usize,
     #[arg(long, default_value_t = 1e-3)]
     pub learning_rate: f64,
+    /// The learning rate over each refit: `constant`, or `cosine` (down to a twentieth).
+    #[arg(long, value_parser = parse_lr_schedule, default_value = "constant")]
+    pub lr_schedule: LrSchedule,
     #[arg(long, value_enum, default_value = "flat")]
     pub encoder: Encoder,
     /// Hidden units of HVIL's procedures (and the flat policy's).
@@ -160,6 +163,11 @@ pub struct MazeArgs {
     /// Where `maze.csv` and `maze.svg` go.
     #[arg(long, default_value = "results")]
     pub out: PathBuf,
+}
+
+fn parse_lr_schedule(s: &str) -> Result<LrSchedule, String> {
+    serde_json::from_value(serde_json::Value::String(s.into()))
+        .map_err(|_| format!("{s:?}: constant or cosine"))
 }
 
 fn parse_json(s: &str) -> Result<serde_json::Value, String> {
@@ -266,6 +274,7 @@ fn config(args: &MazeArgs, seed: u64, round: usize, items: usize) -> TrainConfig
         batch_size: args.batch,
         seed: seed * 1_000 + round as u64,
         learning_rate: args.learning_rate,
+        lr_schedule: args.lr_schedule,
         model: Some(model),
         ..TrainConfig::default()
     }
