@@ -1868,7 +1868,13 @@ components:
               schema has an `observation_shape`: `blocks` ([32, 64]): output channels of each
               block of two `kernel × kernel` convolutions (the first padded, the second not)
               and a 2×2 max-pool, at most 6 blocks of 1 to 512; `kernel` (3): odd, at most 9;
-              `dense` (256): the embedding's width, 1 to 4096.
+              `dense` (256): the embedding's width, 1 to 4096; `grid` (null): a patch grid in
+              place of the blocks (`src/learn/grid.rs`; `blocks` and `kernel` then unused),
+              `{"patch": 5, "stride": 4, "channels": 32, "rounds": 8, "marker": 0}`: windows of
+              `patch` (1 to 17) every `stride` (1 to `patch`) cells through `channels` (1 to
+              256), `rounds` (at most 32) 3×3 convolutions across the grid, read out at the
+              windows holding the largest-magnitude cell of channel `marker` and at the grid's
+              maximum, then `dense` units (the maze: one cell per room, README "Maze").
             - **value_std**, every algorithm, used only when the schema has continuous actions:
               `global` (the default): one learned log standard deviation per component of a
               continuous action's Gaussian, the same in every state; `state`: a linear head

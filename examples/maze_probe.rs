@@ -8,7 +8,7 @@
 //! RAYON_NUM_THREADS=1 target/release/examples/maze_probe MODE [MAPS [EPOCHS [LR]]]
 //! ```
 //!
-//! `MAPS` training maps (seed 0; default 300) and 200 held-out maps (seed 1); Adam, batch 32.
+//! `MAPS` training maps (seed 0; default 300) and 200 held-out validation maps (seed 2); Adam, batch 32.
 //! Modes, the root's decisions (which room next, 5 classes) from the whole image:
 //! `root` (the authors' stack), `root-mlp` (one dense layer of 256 on the raw image),
 //! `root-crop` (the authors' stack on a 33×33 window centred on the agent), `root-rooms` and
@@ -303,7 +303,8 @@ fn main() -> candle_core::Result<()> {
     let epochs: usize = args.get(3).and_then(|s| s.parse().ok()).unwrap_or(10);
     let lr: f64 = args.get(4).and_then(|s| s.parse().ok()).unwrap_or(1e-3);
     let train_s = data(0, maps);
-    let test_s = data(1, 200);
+    // The validation maps (seed 2), not the benchmark's test maps (seed 1).
+    let test_s = data(2, 200);
     let onehot = |o: usize| {
         let mut v = vec![0f32; 5];
         v[o] = 1.0;

@@ -740,8 +740,8 @@ pub struct ConvEncoder {
     in_len: usize,
     /// The egocentric window and the images' own shape.
     crop: Option<(Crop, ObservationShape)>,
-    /// The patch grid, in place of `layers`.
-    grid: Option<GridEncoder>,
+    /// The patch grid, in place of `layers` (boxed: most encoders have none).
+    grid: Option<Box<GridEncoder>>,
 }
 
 impl ConvEncoder {
@@ -768,7 +768,12 @@ impl ConvEncoder {
                 out: cfg.dense,
                 in_len: c0 * h0 * w0,
                 crop,
-                grid: Some(GridEncoder::new(g, cfg.dense, [c0, ch, cw], vb.pp("grid"))?),
+                grid: Some(Box::new(GridEncoder::new(
+                    g,
+                    cfg.dense,
+                    [c0, ch, cw],
+                    vb.pp("grid"),
+                )?)),
             });
         }
         let (mut h, mut w, mut c) = (ch, cw, c0);
@@ -857,7 +862,11 @@ impl ConvEncoder {
         Ok(CpuConv {
             layers,
             crop: self.crop,
-            grid: self.grid.as_ref().map(GridEncoder::to_cpu).transpose()?,
+            grid: self
+                .grid
+                .as_ref()
+                .map(|g| g.to_cpu().map(Box::new))
+                .transpose()?,
         })
     }
 }
@@ -874,7 +883,7 @@ enum CpuLayer {
 pub struct CpuConv {
     layers: Vec<CpuLayer>,
     crop: Option<(Crop, ObservationShape)>,
-    grid: Option<CpuGrid>,
+    grid: Option<Box<CpuGrid>>,
 }
 
 impl CpuConv {
