@@ -54,7 +54,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Stora
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use super::grid::{CpuGrid, GridConfig, GridEncoder};
+use super::grid::{check_channel, marker_cell, CpuGrid, GridConfig, GridEncoder};
 use super::kernels::{self, Mat};
 use super::lstm::CpuDense;
 use crate::domain::{FieldError, ObservationShape, Schema};
@@ -128,15 +128,7 @@ impl Crop {
                 format!("must be odd, between 1 and {}", Self::MAX_SIZE),
             ));
         }
-        if let Some(shape) = shape {
-            if self.channel >= shape[0] {
-                return Err(FieldError::new(
-                    "/channel",
-                    format!("the images have {} channels", shape[0]),
-                ));
-            }
-        }
-        Ok(())
+        check_channel("/channel", self.channel, shape)
     }
 
     /// The shape the stack sees for images of `shape`.
@@ -147,16 +139,7 @@ impl Crop {
     /// Appends the window of one image (`C·H·W` values, channel-first) to `out`.
     pub fn apply(&self, shape: ObservationShape, image: &[f32], out: &mut Vec<f32>) {
         let [c, h, w] = shape;
-        let marker = image
-            .get(self.channel * h * w..(self.channel + 1) * h * w)
-            .unwrap_or(&[]);
-        let mut at = (h / 2) * w + w / 2;
-        let mut best = 0.0f32;
-        for (i, v) in marker.iter().enumerate() {
-            if v.abs() > best {
-                (best, at) = (v.abs(), i);
-            }
-        }
+        let at = marker_cell(shape, image, self.channel);
         let (cy, cx) = ((at / w) as isize, (at % w) as isize);
         let r = (self.size / 2) as isize;
         let start = out.len();

@@ -80,15 +80,7 @@ impl GridConfig {
                 format!("at most {}", Self::MAX_ROUNDS),
             ));
         }
-        if let Some(shape) = shape {
-            if self.marker >= shape[0] {
-                return Err(FieldError::new(
-                    "/marker",
-                    format!("the images have {} channels", shape[0]),
-                ));
-            }
-        }
-        Ok(())
+        check_channel("/marker", self.marker, shape)
     }
 
     /// The grid's side along an image side of `d` (an image smaller than a window is padded
@@ -113,12 +105,27 @@ impl GridConfig {
     }
 }
 
-/// Where the readout looks in one image: per grid cell, `1/k` if it is one of the `k`
-/// windows holding the marker cell, else 0.
-fn readout_mask(cfg: &GridConfig, shape: ObservationShape, image: &[f32], out: &mut Vec<f32>) {
+/// Refuses a channel the images do not have (at `pointer`), when their shape is known.
+pub(crate) fn check_channel(
+    pointer: &str,
+    channel: usize,
+    shape: Option<ObservationShape>,
+) -> std::result::Result<(), FieldError> {
+    match shape {
+        Some(shape) if channel >= shape[0] => Err(FieldError::new(
+            pointer,
+            format!("the images have {} channels", shape[0]),
+        )),
+        _ => Ok(()),
+    }
+}
+
+/// The cell (`y · W + x`) of `image` where `channel` is largest in magnitude (first in
+/// row-major order on ties); the image's centre when the channel is all zero or missing.
+pub(crate) fn marker_cell(shape: ObservationShape, image: &[f32], channel: usize) -> usize {
     let [_, h, w] = shape;
     let plane = image
-        .get(cfg.marker * h * w..(cfg.marker + 1) * h * w)
+        .get(channel * h * w..(channel + 1) * h * w)
         .unwrap_or(&[]);
     let mut at = (h / 2) * w + w / 2;
     let mut best = 0.0f32;
@@ -127,6 +134,14 @@ fn readout_mask(cfg: &GridConfig, shape: ObservationShape, image: &[f32], out: &
             (best, at) = (v.abs(), i);
         }
     }
+    at
+}
+
+/// Where the readout looks in one image: per grid cell, `1/k` if it is one of the `k`
+/// windows holding the marker cell, else 0.
+fn readout_mask(cfg: &GridConfig, shape: ObservationShape, image: &[f32], out: &mut Vec<f32>) {
+    let [_, h, w] = shape;
+    let at = marker_cell(shape, image, cfg.marker);
     let (y, x) = (at / w, at % w);
     let (gh, gw) = (cfg.cells(h), cfg.cells(w));
     let covers = |v: usize, i: usize| v >= i * cfg.stride && v < i * cfg.stride + cfg.patch;
