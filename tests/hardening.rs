@@ -1160,3 +1160,14 @@ async fn a_locked_database_is_answered_503_with_retry_after() {
     );
     s.stop();
 }
+
+#[test]
+fn a_sigterm_the_moment_the_server_answers_shuts_it_down_cleanly() {
+    // The signal handlers are registered before the server starts answering: a supervisor
+    // that stops a server as soon as it is up (here: as soon as it prints that it listens)
+    // gets a clean exit, not death by the signal's default action (seen once in a CI
+    // rehearsal under load: killed by the SIGTERM, 24 ms after it).
+    for _ in 0..5 {
+        serve(&[]).stop();
+    }
+}

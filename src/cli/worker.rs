@@ -30,6 +30,7 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
         .build()
         .context("starting the async runtime")?;
     rt.block_on(async move {
+        let stop_signal = shutdown_signal();
         let db = Db::connect(&config.database, READERS).await?;
         let jobs = Jobs::new(db.clone(), config.clone());
         let (stop, stop_rx) = watch::channel(false);
@@ -39,7 +40,7 @@ pub fn run(args: WorkerArgs) -> anyhow::Result<()> {
             config.workers,
             db.describe()
         );
-        shutdown_signal().await;
+        stop_signal.await;
         // As in `serve`: running jobs checkpoint at their next batch and go back to the
         // queue with their lease released, so another process resumes them at once.
         tracing::info!("shutting down: checkpointing running jobs");
