@@ -752,7 +752,7 @@ paths:
                   traces: {type: integer}
                   exact_match: {type: number}
                   per_step_accuracy: {type: number}
-                  structure_recovery: {type: [number, "null"]}
+                  structure_recovery: {type: [number, "null"], description: "Hierarchical policies, on annotated traces: the fraction of steps at which the posterior's most likely call stack equals the annotation's, frame by frame (procedure, argument, step count, last callee); null when no trace is annotated."}
                   value_mse: {type: number, description: "Continuous actions: the mean squared error of the policy's values, per component, at the steps where it took the trace's continuous action (absent when none was reached). Such a step matches only when every component is within 0.1 of the trace's value, as a fraction of the half-width of its bounds (absolute for an unbounded component)."}
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
@@ -1131,7 +1131,7 @@ paths:
                   traces: {type: integer}
                   exact_match: {type: number}
                   per_step_accuracy: {type: number}
-                  structure_recovery: {type: [number, "null"]}
+                  structure_recovery: {type: [number, "null"], description: "Hierarchical policies, on annotated traces: the fraction of steps at which the posterior's most likely call stack equals the annotation's, frame by frame (procedure, argument, step count, last callee); null when no trace is annotated."}
                   value_mse: {type: number, description: "Continuous actions: the mean squared error of the policy's values, per component, at the steps where it took the trace's continuous action (absent when none was reached). Such a step matches only when every component is within 0.1 of the trace's value, as a fraction of the half-width of its bounds (absolute for an unbounded component)."}
         "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
@@ -1909,6 +1909,7 @@ components:
           description: "Model configurations to choose from, each merged over config.model (a candidate's field replaces the same field there) and checked as config.model is (pointer /config/select/candidates/{i}/...). Empty: the configured model only, and the selection ranks its restarts. Candidates × restarts is at most 16."
         samples: {type: integer, minimum: 1, maximum: 16, default: 8, description: "hvil: posterior call stacks sampled per held-out demo for its log-likelihood estimate, log (1/K) sum_k p(x, z_k) / q(z_k | x); ignored by the baselines."}
         refit: {type: boolean, default: false, description: "Retrain the chosen model from its seed on all the training demos (held-out ones included) instead of keeping the run that was scored."}
+        refit_from: {type: string, enum: [seed, chosen], default: seed, description: "Where a refit starts: `seed`, a fresh model from the chosen run's seed; `chosen`, the chosen run's trained weights, trained on for `steps` more traces on all the training demos (it stays in the optimum the selection chose). Only with refit: true (else 422 at /config/select/refit_from)."}
     Selection:
       type: object
       required: [by, holdout_traces, held_out, train_traces, chosen, refit, runs]

@@ -131,6 +131,15 @@ fn a_latent_procedure_argument_is_inferred_from_unannotated_demos() {
     let p = train_policy(Algorithm::Hvil, &schema, Some(&h), &demos, &go_config(2));
     let e = learn::evaluate(&p, &all_go_demos(1)).unwrap();
     assert_eq!(e.exact_match, 1.0, "{e:?}");
+    // The posterior's imputed call stacks of the unannotated demos, latent arguments
+    // included, replay through the hierarchy as an uploaded annotation would.
+    for t in &demos {
+        let a = p
+            .impute(t)
+            .unwrap()
+            .expect("an HVIL policy has a posterior");
+        hilt::policy::replay_annotation(&h, &t.with_annotation(a)).unwrap();
+    }
     // The control: without the argument, `go` cannot know which action to take after its
     // wait (its observation and frame are the same for both), so at most one of the two
     // demos (the one it guesses) is matched.
@@ -159,6 +168,11 @@ fn annotated_procedure_arguments_are_supervised_and_recovered() {
     assert_eq!(e.exact_match, 1.0, "{e:?}");
     // The posterior's MAP call stacks, arguments included, are the teacher's.
     assert_eq!(e.structure_recovery, Some(1.0), "{e:?}");
+    // And imputed as annotations, they are the teacher's, decision by decision.
+    for t in all_go_demos(2) {
+        let a = p.impute(&t.without_annotation()).unwrap();
+        assert_eq!(a.as_ref(), t.annotation());
+    }
     // The served step names the stack it acts in.
     let mut state = p.start(&[]).unwrap();
     let r = p.step(&mut state, &[0.0, 1.0, 1.0]).unwrap();

@@ -148,6 +148,13 @@ async fn a_selection_is_refused_at_submit_where_it_cannot_hold_demos_out_or_pass
         let (status, v) = submit(&s, job(five, json!({ "select": bad }))).await;
         assert_eq!(status, 422, "{bad}: {v}");
     }
+    // A refit's starting point without a refit.
+    refused_at(
+        &s,
+        job(five, json!({"select": {"refit_from": "chosen"}})),
+        "/config/select/refit_from",
+    )
+    .await;
     // A warm start brings its own model.
     let (status, v) = submit(
         &s,

@@ -21,6 +21,10 @@ pub struct ExperimentArgs {
     /// Seeds per (algorithm, demos) cell.
     #[arg(long, default_value_t = 3)]
     pub seeds: u64,
+    /// Train only these of the seeds (comma-separated, each below `--seeds`), e.g. to add a
+    /// few pools to a grid; the others are left as they are in the CSV.
+    #[arg(long, value_delimiter = ',')]
+    pub only_seeds: Option<Vec<u64>>,
     #[arg(long, value_delimiter = ',', default_value = "hvil,bc-lstm")]
     pub algorithms: Vec<Algorithm>,
     /// Training traces per run (the paper: 50K).
@@ -53,6 +57,12 @@ pub struct ExperimentArgs {
     /// `--steps`, the seed, `--validation` and `--restarts` still apply.
     #[arg(long, value_parser = parse_json)]
     pub config: Option<serde_json::Value>,
+    /// Then, for HVIL on unannotated demos: annotate the training demos with the trained
+    /// posterior's most likely call stacks and train a fresh model on them (hierarchical
+    /// behaviour cloning on the imputed stacks) for this many traces; the run's figures are
+    /// that model's (0: off).
+    #[arg(long, default_value_t = 0)]
+    pub refit_imputed: usize,
     /// After each run, list where the policy first departs from the failed test traces.
     #[arg(long)]
     pub explain: bool,
@@ -127,6 +137,13 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
 }
 
 fn run_on(env: &dyn Environment, args: ExperimentArgs) -> Result<()> {
+    if let Some(bad) = args.only_seeds.iter().flatten().find(|&&s| s >= args.seeds) {
+        anyhow::bail!(
+            "--only-seeds {bad}: the seeds are 0 to {} (--seeds {})",
+            args.seeds.saturating_sub(1),
+            args.seeds
+        );
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let schema = env.schema();
@@ -134,13 +151,16 @@ fn run_on(env: &dyn Environment, args: ExperimentArgs) -> Result<()> {
     // One fixed test set; per seed one pool of demos, so that 20 demos contain the 10.
     let test = env.generate(args.test, 1_000_003, 0.0);
     let max_demos = args.demos.iter().copied().max().unwrap_or(0);
-    let pools: Vec<_> = (0..args.seeds)
-        .map(|s| {
-            let pool = env.generate(max_demos, 10_000 + s, args.dart_noise);
+    let annotated: Vec<_> = (0..args.seeds)
+        .map(|s| env.generate(max_demos, 10_000 + s, args.dart_noise))
+        .collect();
+    let pools: Vec<Vec<_>> = annotated
+        .iter()
+        .map(|pool| {
             if args.annotated {
-                pool
+                pool.clone()
             } else {
-                pool.into_iter().map(|t| t.without_annotation()).collect()
+                pool.iter().map(|t| t.without_annotation()).collect()
             }
         })
         .collect();
@@ -158,7 +178,8 @@ fn run_on(env: &dyn Environment, args: ExperimentArgs) -> Result<()> {
                 let done = earlier
                     .iter()
                     .any(|r| r.algorithm == algorithm && r.demos == demos && r.seed == seed);
-                if !done && !args.report_only {
+                let wanted = args.only_seeds.as_ref().is_none_or(|o| o.contains(&seed));
+                if !done && wanted && !args.report_only {
                     cells.push((algorithm, demos, seed));
                 }
             }
@@ -223,6 +244,69 @@ fn run_on(env: &dyn Environment, args: ExperimentArgs) -> Result<()> {
                     &mut NoObserver,
                 )
                 .and_then(|r| match r {
+                    TrainResult::Finished { policy, metrics } if args.refit_imputed > 0 => {
+                        let p = learn::Policy::load(&policy)?;
+                        let first = learn::evaluate(&p, &test)?;
+                        let imputed = traces
+                            .iter()
+                            .map(|t| {
+                                let a = p.impute(t)?.context("the policy has no posterior")?;
+                                Ok(t.with_annotation(a))
+                            })
+                            .collect::<Result<Vec<_>>>()?;
+                        let truth = &annotated[seed as usize][..demos];
+                        let same = imputed
+                            .iter()
+                            .zip(truth)
+                            .filter(|(a, b)| a.annotation() == b.annotation())
+                            .count();
+                        // Where the first imputed annotation that is not the teacher's departs.
+                        let departs = imputed.iter().zip(truth).find_map(|(a, b)| {
+                            let (a, b) = (a.annotation()?, b.annotation()?);
+                            let t = (0..a.steps.len()).find(|&t| a.steps.get(t) != b.steps.get(t))?;
+                            Some(format!(
+                                "; the first departs at step {t} of {}: imputed {:?}, teacher {:?}",
+                                a.steps.len(),
+                                a.steps[t],
+                                b.steps.get(t)
+                            ))
+                        });
+                        println!(
+                            "  {} demos={demos} seed={seed}: before the refit exact match {:.2}; imputed stacks equal the teacher's on {same} of {demos} demos{}",
+                            algorithm.name(),
+                            first.exact_match,
+                            departs.unwrap_or_default()
+                        );
+                        let refit = TrainConfig {
+                            steps: args.refit_imputed,
+                            ..config.clone()
+                        };
+                        match learn::train(
+                            TrainRequest {
+                                algorithm,
+                                schema: &schema,
+                                hierarchy: Some(&hierarchy),
+                                traces: &imputed,
+                                config: &refit,
+                                resume: None,
+                                labelled: &[],
+                                warm_start: None,
+                            },
+                            &mut NoObserver,
+                        )? {
+                            TrainResult::Finished { policy, metrics: m } => {
+                                let p = learn::Policy::load(&policy)?;
+                                let why = if args.explain { explain(&schema, &p, &test)? } else { String::new() };
+                                let metrics = learn::TrainMetrics {
+                                    steps: metrics.steps + m.steps,
+                                    seconds: metrics.seconds + m.seconds,
+                                    ..m
+                                };
+                                Ok((learn::evaluate(&p, &test)?, metrics, why))
+                            }
+                            TrainResult::Cancelled { .. } => anyhow::bail!("cancelled"),
+                        }
+                    }
                     TrainResult::Finished { policy, metrics } => {
                         let p = learn::Policy::load(&policy)?;
                         let why = if args.explain { explain(&schema, &p, &test)? } else { String::new() };
@@ -261,6 +345,18 @@ fn run_on(env: &dyn Environment, args: ExperimentArgs) -> Result<()> {
                             run.seconds,
                             if run.stop == StopReason::Completed { String::new() } else { format!(" (stopped early: {:?})", run.stop) }
                         );
+                        if let Some(sel) = &metrics.selection {
+                            for s in &sel.runs {
+                                println!(
+                                    "  restart {}{}: held-out log-likelihood {:.2} per demo, exact match {:.2}",
+                                    s.restart,
+                                    if s.candidate > 0 { format!(" of candidate {}", s.candidate) } else { String::new() },
+                                    s.log_likelihood,
+                                    s.exact_match
+                                );
+                            }
+                            println!("  chosen: run {}{}", sel.chosen, if sel.refit { ", refitted on every demo" } else { "" });
+                        }
                         if !why.is_empty() {
                             println!("{why}");
                         }

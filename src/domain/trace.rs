@@ -302,6 +302,14 @@ impl Trace {
     pub fn annotation(&self) -> Option<&Annotation> {
         self.annotation.as_ref()
     }
+    /// The same trace with `annotation` (not checked here: replaying it through the hierarchy,
+    /// [`crate::policy::replay_annotation`], does that).
+    pub fn with_annotation(&self, annotation: Annotation) -> Trace {
+        Trace {
+            annotation: Some(annotation),
+            ..self.clone()
+        }
+    }
     /// The same trace without its annotation (what an unannotated demo looks like).
     pub fn without_annotation(&self) -> Trace {
         Trace {

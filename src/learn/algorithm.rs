@@ -168,6 +168,12 @@ pub trait ServedModel: Send + Sync {
     fn structure_recovery(&self, _traces: &[Trace]) -> anyhow::Result<Option<f64>> {
         Ok(None)
     }
+    /// For models with a posterior over call stacks: the trace's most likely call stack as an
+    /// annotation, decided greedily by the posterior decision by decision (the stack
+    /// [`Self::structure_recovery`] compares with the teacher's). `None`: the model has none.
+    fn impute(&self, _trace: &Trace) -> anyhow::Result<Option<crate::domain::Annotation>> {
+        Ok(None)
+    }
 }
 
 /// Parses a model configuration (`None`: the defaults), refusing a field the configuration

@@ -116,6 +116,21 @@ pub struct SelectConfig {
     /// Retrain the chosen model on all the training demos (the held-out ones included) from
     /// its seed, instead of keeping the run that was scored.
     pub refit: bool,
+    /// Where a refit starts: afresh from the chosen run's seed, or from the chosen run's
+    /// weights (it then continues the scored run on all the demos, in the optimum the
+    /// selection chose).
+    pub refit_from: RefitFrom,
+}
+
+/// Where a selection's refit starts ([`SelectConfig::refit_from`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RefitFrom {
+    /// A fresh model from the chosen run's seed.
+    #[default]
+    Seed,
+    /// The chosen run's trained weights.
+    Chosen,
 }
 
 impl SelectConfig {
@@ -160,6 +175,7 @@ impl Default for SelectConfig {
             candidates: Vec::new(),
             samples: 8,
             refit: false,
+            refit_from: RefitFrom::Seed,
         }
     }
 }

@@ -377,6 +377,12 @@ impl TrainConfig {
                 ),
             );
         }
+        if sel.refit_from == super::api::RefitFrom::Chosen && !sel.refit {
+            return bad(
+                "refit_from",
+                "applies only to a refit: set refit to true, or leave refit_from out".into(),
+            );
+        }
         let max_samples = super::hvil::MAX_POSTERIOR_SAMPLES;
         if !(1..=max_samples).contains(&sel.samples) {
             return bad("samples", format!("must be between 1 and {max_samples}"));

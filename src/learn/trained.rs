@@ -91,6 +91,12 @@ impl Policy {
         self.model.hierarchy()
     }
 
+    /// The posterior's most likely call stack of `trace` as an annotation
+    /// ([`ServedModel::impute`]); `None` for a model without a posterior.
+    pub fn impute(&self, trace: &Trace) -> Result<Option<crate::domain::Annotation>> {
+        self.model.impute(trace)
+    }
+
     /// A fresh rollout state for a task. A task of the wrong length or with a non-finite value
     /// is a [`FieldError`] at `/task` or `/task/{i}`.
     pub fn start(&self, task: &[f32]) -> Result<RolloutState> {

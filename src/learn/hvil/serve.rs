@@ -5,7 +5,7 @@ use anyhow::{bail, Context, Result};
 
 use super::model::{CpuHvil, HvilConfig, HvilModel, Packed};
 use super::sampling::PhpDecider;
-use crate::domain::{Hierarchy, Trace};
+use crate::domain::{Annotation, Decision, Hierarchy, Trace};
 use crate::learn::algorithm::{ModelInput, ServedModel};
 use crate::learn::api::{RolloutState, StepResult, MAX_ROLLOUT_STEPS};
 use crate::policy::executor::{
@@ -127,7 +127,7 @@ impl ServedModel for ServedHvil {
     }
 
     /// Fraction of action steps of the annotated traces at which the posterior's MAP call
-    /// stack equals the teacher's; `None` if no trace is annotated.
+    /// stack equals the teacher's, frame by frame; `None` if no trace is annotated.
     fn structure_recovery(&self, traces: &[Trace]) -> Result<Option<f64>> {
         struct Fixed<'a>(&'a [Choice], usize);
         impl Decider for Fixed<'_> {
@@ -156,16 +156,51 @@ impl ServedModel for ServedHvil {
                 d.action_arg = trace.action_arg(t);
                 map.run_step(h, guide, &mut d)?;
                 total += 1;
-                // The procedures and their arguments (the root's is the task, the same).
-                let procs = |s: &CallStack| {
-                    s.frames()
-                        .iter()
-                        .map(|f| (f.proc, f.arg.clone()))
-                        .collect::<Vec<_>>()
-                };
-                same += usize::from(procs(&teacher) == procs(&map));
+                // Whole frames: the procedures, their arguments, step counts and last callees.
+                // (Procedures and arguments alone would count a procedure that returns and is
+                // called again the same as one that goes on: in BubbleSort, `bstep` looping
+                // over `rshift` instead of returning to `bubble` after each comparison.)
+                same += usize::from(teacher.frames() == map.frames());
             }
         }
         Ok((total > 0).then(|| same as f64 / total as f64))
+    }
+
+    fn impute(&self, trace: &Trace) -> Result<Option<Annotation>> {
+        let (h, cpu) = (&self.hierarchy, &self.cpu);
+        let packed = Packed::new(&[trace], h);
+        let ctx = cpu.context(&packed.lstm_inputs, &packed.seqs);
+        let cw = ctx.len() / trace.len();
+        let mut stack = CallStack::new(h, trace.task(), trace.len());
+        let mut steps = Vec::with_capacity(trace.len());
+        for t in 0..trace.len() - 1 {
+            let mut d = PhpDecider::new(h, &cpu.posterior, &ctx[t * cw..(t + 1) * cw]);
+            d.action_arg = trace.action_arg(t);
+            let mut out = Vec::new();
+            stack.run_step(
+                h,
+                Guide::Observed(trace.action(t)),
+                &mut Recording {
+                    inner: d,
+                    out: &mut out,
+                },
+            )?;
+            steps.push(
+                out.iter()
+                    .map(|r| match r.choice {
+                        Choice::Terminate => Decision::Return,
+                        Choice::Call { callee, arg } => Decision::Call {
+                            name: h
+                                .callee_name(h.procedure(r.frame.proc).callees[callee])
+                                .to_string(),
+                            arg,
+                        },
+                    })
+                    .collect(),
+            );
+        }
+        // The final step: every frame still open returns (the posterior's only choice there).
+        steps.push(vec![Decision::Return; stack.frames().len()]);
+        Ok(Some(Annotation { steps }))
     }
 }

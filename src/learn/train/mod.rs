@@ -299,7 +299,8 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
     let mut last_model = serde_json::Value::Null;
     for r in first..n_runs {
         let is_refit = r == sweep.len();
-        // The refit trains the chosen run's model, from its seed, on every training demo.
+        // The refit trains the chosen run's model on every training demo, from its seed or
+        // from its weights (`refit_from`).
         let (run, traces) = if is_refit {
             let ch = chosen.as_ref().context("no run to refit")?;
             let mut run = sweep[ch.run].clone();
@@ -327,6 +328,13 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
                 .params()
                 .load(w)
                 .context("warm_start: the policy's weights do not fit the model")?;
+        }
+        if is_refit && select.is_some_and(|s| s.refit_from == RefitFrom::Chosen) {
+            let ch = chosen.as_ref().context("no run to refit")?;
+            learner
+                .params()
+                .load(&ch.tensors)
+                .context("refit_from: the chosen run's weights do not fit its model")?;
         }
         last_model = learner.model_config();
         let mut adam = Adam::new(learner.params(), c.learning_rate, c.weight_decay);

@@ -30,7 +30,11 @@
 //! - **Keep or refit** (`refit`, default `false`): the kept run is the one whose held-out
 //!   figures the job reports; a refit gains the held-out demos but re-rolls the optimisation
 //!   (another run from the same seed on other data lands in its own optimum, the very spread
-//!   restarts fight), so its figures are not those the choice was made on.
+//!   restarts fight), so its figures are not those the choice was made on. `refit_from:
+//!   "chosen"` starts the refit from the chosen run's weights instead: it continues the scored
+//!   run on all the demos and stays in the optimum that was chosen (issue 16: on BubbleSort
+//!   two hierarchies fit 20 demos alike and generalise differently, and a fresh start can
+//!   land in either).
 //! - Refused at submit when the job's demos cannot be split (fewer than two left after
 //!   `validation_split`), with the pointer `/config/select/holdout`.
 //! - Checkpoints: a run index (candidate-major, restart-minor, then the refit) and the figures
@@ -238,6 +242,78 @@ mod tests {
             .collect();
         assert!(others.iter().any(|o| *o != hp), "{others:?}");
         assert!(holdout(&refs[..1], &sel, 3).is_none());
+    }
+
+    #[test]
+    fn a_refit_from_the_chosen_run_starts_where_that_run_ended_and_one_from_its_seed_afresh() {
+        use crate::envs::bubblesort;
+        use crate::learn::api::{Checkpoint, Control, Progress, RefitFrom, TrainObserver};
+        use crate::learn::{Algorithm, TrainResult};
+        /// The loss of every batch, by step.
+        struct Losses(Vec<(usize, f64)>);
+        impl TrainObserver for Losses {
+            fn progress(&mut self, p: &Progress) -> Control {
+                self.0.push((p.step, p.loss));
+                Control::Continue
+            }
+            fn checkpoint(&mut self, _: &Checkpoint) -> Result<()> {
+                Ok(())
+            }
+        }
+        let demos: Vec<Trace> = (0..10u8)
+            .map(|i| bubblesort::demonstrate(bubblesort::Env::new(vec![i % 4, 3, 1, 2])))
+            .collect();
+        let schema = bubblesort::schema();
+        let steps = 2000;
+        let losses = |from: RefitFrom| {
+            let config = TrainConfig {
+                steps,
+                seed: 2,
+                select: Some(SelectConfig {
+                    refit: true,
+                    refit_from: from,
+                    ..SelectConfig::default()
+                }),
+                ..TrainConfig::default()
+            };
+            let mut seen = Losses(Vec::new());
+            let req = TrainRequest {
+                algorithm: Algorithm::BcMlp,
+                schema: &schema,
+                hierarchy: None,
+                traces: &demos,
+                config: &config,
+                resume: None,
+                labelled: &[],
+                warm_start: None,
+            };
+            let r = crate::learn::train(req, &mut seen).unwrap();
+            assert!(matches!(r, TrainResult::Finished { .. }));
+            seen.0
+        };
+        let (chosen, seed) = (losses(RefitFrom::Chosen), losses(RefitFrom::Seed));
+        // The sweep (one run) is the same in both; the refit is the second run.
+        let sweep = |l: &[(usize, f64)]| {
+            l.iter()
+                .filter(|r| r.0 <= steps)
+                .copied()
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(sweep(&chosen), sweep(&seed));
+        let (began, ended) = (sweep(&chosen)[0].1, sweep(&chosen).last().unwrap().1);
+        let first_refit = |l: &[(usize, f64)]| l.iter().find(|r| r.0 > steps).unwrap().1;
+        let (c, s) = (first_refit(&chosen), first_refit(&seed));
+        // From the chosen weights the refit's first batch is nearer where the sweep ended than
+        // where it began; from the seed it starts untrained again, as the sweep did.
+        let middle = (began + ended) / 2.0;
+        assert!(
+            c < middle,
+            "from chosen: {c}; the sweep went from {began} to {ended}"
+        );
+        assert!(
+            s > middle,
+            "from the seed: {s}; the sweep went from {began} to {ended}"
+        );
     }
 
     #[test]
