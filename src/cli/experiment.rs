@@ -230,22 +230,27 @@ fn run_on(env: &dyn Environment, args: ExperimentArgs) -> Result<()> {
                     ..base.clone()
                 };
                 let traces = &pools[seed as usize][..demos];
-                let outcome = learn::train(
-                    TrainRequest {
+                // One training run to its end: the loaded policy and its metrics.
+                let fit = |traces: &[crate::domain::Trace], config: &TrainConfig| {
+                    let req = TrainRequest {
                         algorithm,
                         schema: &schema,
                         hierarchy: Some(&hierarchy),
                         traces,
-                        config: &config,
+                        config,
                         resume: None,
                         labelled: &[],
                         warm_start: None,
-                    },
-                    &mut NoObserver,
-                )
-                .and_then(|r| match r {
-                    TrainResult::Finished { policy, metrics } if args.refit_imputed > 0 => {
-                        let p = learn::Policy::load(&policy)?;
+                    };
+                    match learn::train(req, &mut NoObserver)? {
+                        TrainResult::Finished { policy, metrics } => {
+                            Ok((learn::Policy::load(&policy)?, metrics))
+                        }
+                        TrainResult::Cancelled { .. } => anyhow::bail!("cancelled"),
+                    }
+                };
+                let outcome = fit(traces, &config).and_then(|(p, metrics)| {
+                    let (p, metrics) = if args.refit_imputed > 0 {
                         let first = learn::evaluate(&p, &test)?;
                         let imputed = traces
                             .iter()
@@ -281,38 +286,18 @@ fn run_on(env: &dyn Environment, args: ExperimentArgs) -> Result<()> {
                             steps: args.refit_imputed,
                             ..config.clone()
                         };
-                        match learn::train(
-                            TrainRequest {
-                                algorithm,
-                                schema: &schema,
-                                hierarchy: Some(&hierarchy),
-                                traces: &imputed,
-                                config: &refit,
-                                resume: None,
-                                labelled: &[],
-                                warm_start: None,
-                            },
-                            &mut NoObserver,
-                        )? {
-                            TrainResult::Finished { policy, metrics: m } => {
-                                let p = learn::Policy::load(&policy)?;
-                                let why = if args.explain { explain(&schema, &p, &test)? } else { String::new() };
-                                let metrics = learn::TrainMetrics {
-                                    steps: metrics.steps + m.steps,
-                                    seconds: metrics.seconds + m.seconds,
-                                    ..m
-                                };
-                                Ok((learn::evaluate(&p, &test)?, metrics, why))
-                            }
-                            TrainResult::Cancelled { .. } => anyhow::bail!("cancelled"),
-                        }
-                    }
-                    TrainResult::Finished { policy, metrics } => {
-                        let p = learn::Policy::load(&policy)?;
-                        let why = if args.explain { explain(&schema, &p, &test)? } else { String::new() };
-                        Ok((learn::evaluate(&p, &test)?, metrics, why))
-                    }
-                    TrainResult::Cancelled { .. } => anyhow::bail!("cancelled"),
+                        let (p, m) = fit(&imputed, &refit)?;
+                        let metrics = learn::TrainMetrics {
+                            steps: metrics.steps + m.steps,
+                            seconds: metrics.seconds + m.seconds,
+                            ..m
+                        };
+                        (p, metrics)
+                    } else {
+                        (p, metrics)
+                    };
+                    let why = if args.explain { explain(&schema, &p, &test)? } else { String::new() };
+                    Ok((learn::evaluate(&p, &test)?, metrics, why))
                 });
                 match outcome {
                     Ok((eval, metrics, why)) => {

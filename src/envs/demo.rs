@@ -22,16 +22,8 @@ where
 {
     fn decide(&mut self, _: &CallStack, f: &Frame, _: &[bool]) -> anyhow::Result<Choice> {
         let choice = (self.teacher)(self.env, f)?;
-        self.decisions.push(match choice {
-            Choice::Terminate => Decision::Return,
-            Choice::Call { callee, arg } => Decision::Call {
-                name: self
-                    .h
-                    .callee_name(self.h.procedure(f.proc).callees[callee])
-                    .to_string(),
-                arg,
-            },
-        });
+        self.decisions
+            .push(crate::policy::decision_of(self.h, f, choice));
         Ok(choice)
     }
 }

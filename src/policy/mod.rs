@@ -5,6 +5,19 @@ pub mod executor;
 use crate::domain::{Decision, FieldError, Hierarchy, Trace};
 use executor::{CallStack, Choice, Decider, Frame, Guide, StepOutcome};
 
+/// A choice of `frame`'s procedure as an annotation's decision (the callee by name).
+pub fn decision_of(h: &Hierarchy, frame: &Frame, choice: Choice) -> Decision {
+    match choice {
+        Choice::Terminate => Decision::Return,
+        Choice::Call { callee, arg } => Decision::Call {
+            name: h
+                .callee_name(h.procedure(frame.proc).callees[callee])
+                .to_string(),
+            arg,
+        },
+    }
+}
+
 /// Replays a trace's annotation through the executor and returns its decisions as choices,
 /// one list per step. Fails, naming the decision, if the annotation does not fit the
 /// hierarchy or the trace (a call the procedure cannot make, a wrong action, a stack that

@@ -35,6 +35,34 @@ impl ServedHvil {
 }
 
 impl ServedHvil {
+    /// Runs the posterior's most likely call stack through `trace`'s actions, deciding greedily
+    /// decision by decision; after each action step `t`, calls `each(t, stack, decisions of
+    /// the step)`. Returns the stack before the final (termination) step.
+    fn posterior_map(
+        &self,
+        trace: &Trace,
+        mut each: impl FnMut(usize, &CallStack, &[RecordedDecision]) -> Result<()>,
+    ) -> Result<CallStack> {
+        let (h, cpu) = (&self.hierarchy, &self.cpu);
+        let packed = Packed::new(&[trace], h);
+        let ctx = cpu.context(&packed.lstm_inputs, &packed.seqs);
+        let cw = ctx.len() / trace.len();
+        let mut stack = CallStack::new(h, trace.task(), trace.len());
+        let mut decided = Vec::new();
+        for t in 0..trace.len() - 1 {
+            let mut d = PhpDecider::new(h, &cpu.posterior, &ctx[t * cw..(t + 1) * cw]);
+            d.action_arg = trace.action_arg(t);
+            decided.clear();
+            let mut rec = Recording {
+                inner: d,
+                out: &mut decided,
+            };
+            stack.run_step(h, Guide::Observed(trace.action(t)), &mut rec)?;
+            each(t, &stack, &decided)?;
+        }
+        Ok(stack)
+    }
+
     /// The value of the continuous action `choice` took in `frame` on `observation`.
     fn value(
         &self,
@@ -139,68 +167,44 @@ impl ServedModel for ServedHvil {
                     .context("annotation ran out of decisions")
             }
         }
-        let (h, cpu) = (&self.hierarchy, &self.cpu);
+        let h = &self.hierarchy;
         let (mut same, mut total) = (0usize, 0usize);
         for trace in traces.iter().filter(|t| t.annotation().is_some()) {
             let choices =
                 crate::policy::replay_annotation(h, trace).map_err(|e| anyhow::anyhow!("{e}"))?;
-            let packed = Packed::new(&[trace], h);
-            let ctx = cpu.context(&packed.lstm_inputs, &packed.seqs);
-            let cw = ctx.len() / trace.len();
             let mut teacher = CallStack::new(h, trace.task(), trace.len());
-            let mut map = CallStack::new(h, trace.task(), trace.len());
-            for t in 0..trace.len() - 1 {
-                let guide = Guide::Observed(trace.action(t));
-                teacher.run_step(h, guide, &mut Fixed(&choices[t], 0))?;
-                let mut d = PhpDecider::new(h, &cpu.posterior, &ctx[t * cw..(t + 1) * cw]);
-                d.action_arg = trace.action_arg(t);
-                map.run_step(h, guide, &mut d)?;
+            self.posterior_map(trace, |t, map, _| {
+                teacher.run_step(
+                    h,
+                    Guide::Observed(trace.action(t)),
+                    &mut Fixed(&choices[t], 0),
+                )?;
                 total += 1;
                 // Whole frames: the procedures, their arguments, step counts and last callees.
                 // (Procedures and arguments alone would count a procedure that returns and is
                 // called again the same as one that goes on: in BubbleSort, `bstep` looping
                 // over `rshift` instead of returning to `bubble` after each comparison.)
                 same += usize::from(teacher.frames() == map.frames());
-            }
+                Ok(())
+            })?;
         }
         Ok((total > 0).then(|| same as f64 / total as f64))
     }
 
     fn impute(&self, trace: &Trace) -> Result<Option<Annotation>> {
-        let (h, cpu) = (&self.hierarchy, &self.cpu);
-        let packed = Packed::new(&[trace], h);
-        let ctx = cpu.context(&packed.lstm_inputs, &packed.seqs);
-        let cw = ctx.len() / trace.len();
-        let mut stack = CallStack::new(h, trace.task(), trace.len());
+        let h = &self.hierarchy;
         let mut steps = Vec::with_capacity(trace.len());
-        for t in 0..trace.len() - 1 {
-            let mut d = PhpDecider::new(h, &cpu.posterior, &ctx[t * cw..(t + 1) * cw]);
-            d.action_arg = trace.action_arg(t);
-            let mut out = Vec::new();
-            stack.run_step(
-                h,
-                Guide::Observed(trace.action(t)),
-                &mut Recording {
-                    inner: d,
-                    out: &mut out,
-                },
-            )?;
+        let map = self.posterior_map(trace, |_, _, decided| {
             steps.push(
-                out.iter()
-                    .map(|r| match r.choice {
-                        Choice::Terminate => Decision::Return,
-                        Choice::Call { callee, arg } => Decision::Call {
-                            name: h
-                                .callee_name(h.procedure(r.frame.proc).callees[callee])
-                                .to_string(),
-                            arg,
-                        },
-                    })
+                decided
+                    .iter()
+                    .map(|r| crate::policy::decision_of(h, &r.frame, r.choice))
                     .collect(),
             );
-        }
+            Ok(())
+        })?;
         // The final step: every frame still open returns (the posterior's only choice there).
-        steps.push(vec![Decision::Return; stack.frames().len()]);
+        steps.push(vec![Decision::Return; map.frames().len()]);
         Ok(Some(Annotation { steps }))
     }
 }
