@@ -113,7 +113,8 @@ fn explain(
         .join("\n"))
 }
 
-fn parse_json(s: &str) -> Result<serde_json::Value, String> {
+/// A command-line argument read as JSON (`--model`, `--config`, …).
+pub(super) fn parse_json(s: &str) -> Result<serde_json::Value, String> {
     serde_json::from_str(s).map_err(|e| e.to_string())
 }
 

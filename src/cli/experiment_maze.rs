@@ -19,6 +19,7 @@ use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 
 use super::driver::{fit, Interactive, LabelCount, Method};
+use super::experiment::parse_json;
 use crate::domain::{Hierarchy, Schema, Trace};
 use crate::envs::maze;
 use crate::envs::Environment;
@@ -135,6 +136,14 @@ pub struct MazeArgs {
     /// Hidden units of HVIL's procedures (and the flat policy's).
     #[arg(long, default_value_t = 64)]
     pub php_hidden: usize,
+    /// HVIL's call stacks sampled per training trace (`posterior_samples`). The maze's figures
+    /// were measured with 1, the paper's (hilt's default is 4, chosen on BubbleSort).
+    #[arg(long, default_value_t = 1)]
+    pub posterior_samples: usize,
+    /// HVIL's linear path beside each procedure's hidden layer (`php_linear`, hilt's default).
+    /// The maze's figures were measured without it.
+    #[arg(long)]
+    pub php_linear: bool,
     /// The convolutional encoder as JSON (`--encoder conv`), e.g. `{"blocks": [16], "dense": 64}`.
     #[arg(long, value_parser = parse_json)]
     pub conv: Option<serde_json::Value>,
@@ -168,10 +177,6 @@ pub struct MazeArgs {
 fn parse_lr_schedule(s: &str) -> Result<LrSchedule, String> {
     serde_json::from_value(serde_json::Value::String(s.into()))
         .map_err(|_| format!("{s:?}: constant or cosine"))
-}
-
-fn parse_json(s: &str) -> Result<serde_json::Value, String> {
-    serde_json::from_str(s).map_err(|e| e.to_string())
 }
 
 #[derive(Debug, Clone)]
@@ -291,6 +296,8 @@ fn with_model(
     let m = c.model.get_or_insert_with(|| serde_json::json!({}));
     if algorithm == Algorithm::Hvil {
         m["php_hidden"] = args.php_hidden.into();
+        m["posterior_samples"] = args.posterior_samples.into();
+        m["php_linear"] = args.php_linear.into();
         if let (true, Some(e)) = (hierarchical, &args.option_encoder) {
             m["option_encoder"] = e.clone();
         }

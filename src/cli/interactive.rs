@@ -52,6 +52,11 @@ pub struct InteractiveArgs {
     /// Runs at once (one core each).
     #[arg(long, default_value_t = 2)]
     pub jobs: usize,
+    /// Model settings as JSON, over the algorithm's defaults for every run. The README's
+    /// figures were measured with the paper's HVIL model, hilt's default before session 8:
+    /// `{"php_hidden": 16, "posterior_samples": 1, "php_linear": false}`.
+    #[arg(long, value_parser = super::experiment::parse_json)]
+    pub model: Option<serde_json::Value>,
     /// Where `interactive.csv` and `interactive.svg` go.
     #[arg(long, default_value = "results/interactive")]
     pub out: PathBuf,
@@ -100,6 +105,7 @@ pub fn run(args: InteractiveArgs) -> Result<()> {
     let config = |seed: u64, steps: usize| TrainConfig {
         steps,
         seed,
+        model: args.model.clone(),
         ..TrainConfig::default()
     };
     let csv = args.out.join("interactive.csv");

@@ -214,6 +214,12 @@ impl Dense {
         })
     }
 
+    /// The width of the rows the layer takes.
+    #[cfg(test)]
+    pub fn input_dim(&self) -> usize {
+        self.w.dims()[0]
+    }
+
     pub fn to_cpu(&self) -> Result<CpuDense> {
         Ok(CpuDense {
             w: self.w.flatten_all()?.to_vec1()?,

@@ -340,6 +340,9 @@ fn footprint(c: &HvilConfig, schema: &Schema, hierarchy: Option<&Hierarchy>) -> 
         php_params += Footprint::dense(f + od, ph)
             + Footprint::dense(f + 2 * lh, ph)
             + 2 * Footprint::dense(ph, choices);
+        if c.php_linear {
+            php_params += (f + od + f + 2 * lh) * choices;
+        }
         // Per decision: inputs, hidden before and after the ReLU, logits, in p and q.
         php_acts += 2 * (f + od + 2 * lh + 2 * ph + 2 * choices);
         // The argument heads of p and q, when callees take arguments.

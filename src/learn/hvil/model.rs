@@ -17,7 +17,9 @@ use crate::policy::executor;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct HvilConfig {
-    /// Hidden units of every PHP's MLP (the paper: 16).
+    /// Hidden units of every PHP's MLP (the paper: 16; hilt's default: 128, which with
+    /// `posterior_samples: 4` and `php_linear` learns BubbleSort from 20 demos at 0.887 where
+    /// the paper's settings give 0.633; the README's issue-16 section).
     pub php_hidden: usize,
     /// Units of each direction of the posterior's LSTM (the paper: 32).
     pub lstm_hidden: usize,
@@ -40,24 +42,32 @@ pub struct HvilConfig {
     /// Continuous actions: the standard deviation of a generator's value heads (see
     /// [`ValueStd`]).
     pub value_std: ValueStd,
-    /// Call stacks sampled from the posterior per training trace (the paper: 1). With `K > 1`
+    /// Call stacks sampled from the posterior per training trace (the paper: 1; hilt's
+    /// default: 4). With `K > 1`
     /// the trace's loss is the mean over its `K` samples, and each sample's score-function
     /// weights are less the mean of its siblings' (a leave-one-out control variate, in place
     /// of `score_baseline`); the posterior's LSTM still runs once per trace.
     pub posterior_samples: usize,
+    /// A linear path from every PHP's input straight to its choice logits, beside the hidden
+    /// layer (`out(relu(hidden(x))) + linear(x)`; off in the authors' method). A decision that
+    /// is additive in one-hot inputs (a comparison of two digits, say) is then one weight per
+    /// input value, learnt from the pairs seen and carried over to pairs never seen together.
+    /// On by default.
+    pub php_linear: bool,
 }
 
 impl Default for HvilConfig {
     fn default() -> Self {
         HvilConfig {
-            php_hidden: 16,
+            php_hidden: 128,
             lstm_hidden: 32,
             score_baseline: false,
             conv: ConvConfig::default(),
             shared_encoder: true,
             option_encoder: None,
             value_std: ValueStd::Global,
-            posterior_samples: 1,
+            posterior_samples: 4,
+            php_linear: true,
         }
     }
 }
@@ -74,24 +84,35 @@ impl Default for HvilConfig {
 pub struct Php {
     hidden: Dense,
     out: Dense,
+    /// [`HvilConfig::php_linear`]: `input → choices`, no bias (`out` has one).
+    linear: Option<Tensor>,
     pub args: Option<ArgHead>,
     pub values: Option<ValueHead>,
 }
 
 impl Php {
+    /// `(hidden, linear)`: the hidden layer's width and whether a linear path runs beside it;
     /// `arg_sizes`: per callee, the values its argument takes (0: none); `values`: per callee,
     /// its continuous value (empty: no value head, as for the posterior).
     pub fn new(
         input: usize,
-        hidden: usize,
+        (hidden, linear): (usize, bool),
         choices: usize,
         arg_sizes: &[u32],
         values: (&[Option<&crate::domain::ContinuousSpec>], ValueStd),
         vb: VarBuilder,
     ) -> Result<Self> {
+        let linear = linear
+            .then(|| {
+                let k = 1.0 / (input.max(1) as f64).sqrt();
+                let init = candle_nn::Init::Uniform { lo: -k, up: k };
+                vb.get_with_hints((input, choices), "linear", init)
+            })
+            .transpose()?;
         Ok(Php {
             hidden: Dense::new(input, hidden, vb.pp("hidden"))?,
             out: Dense::new(hidden, choices, vb.pp("out"))?,
+            linear,
             args: ArgHead::new(input, arg_sizes, vb.pp("args"))?,
             values: ValueHead::new(input + hidden, values.0, values.1, vb.pp("values"))?,
         })
@@ -99,6 +120,22 @@ impl Php {
 
     /// `x`: `n × input` → logits `n × choices` (unmasked).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = self.out.forward(&self.hidden.forward(x)?.relu()?)?;
+        match &self.linear {
+            Some(w) => y + x.matmul(w)?,
+            None => Ok(y),
+        }
+    }
+
+    /// The width of the input rows [`Php::forward`] takes.
+    #[cfg(test)]
+    pub fn hidden_input_dim(&self) -> usize {
+        self.hidden.input_dim()
+    }
+
+    /// `x`: `n × input` → the logits without the linear path, `n × choices`.
+    #[cfg(test)]
+    pub fn forward_hidden_only(&self, x: &Tensor) -> Result<Tensor> {
         self.out.forward(&self.hidden.forward(x)?.relu()?)
     }
 
@@ -111,6 +148,11 @@ impl Php {
         Ok(CpuPhp {
             hidden: self.hidden.to_cpu()?,
             out: self.out.to_cpu()?,
+            linear: self
+                .linear
+                .as_ref()
+                .map(|w| w.flatten_all()?.to_vec1())
+                .transpose()?,
             args: self.args.as_ref().map(ArgHead::to_cpu).transpose()?,
             values: self.values.as_ref().map(ValueHead::to_cpu).transpose()?,
         })
@@ -122,6 +164,8 @@ impl Php {
 pub struct CpuPhp {
     hidden: CpuDense,
     out: CpuDense,
+    /// The linear path's `input × choices` weights, row-major (`None`: no linear path).
+    linear: Option<Vec<f32>>,
     pub args: Option<CpuArgHead>,
     pub values: Option<CpuValueHead>,
 }
@@ -152,6 +196,12 @@ impl CpuPhp {
         h.iter_mut().for_each(|v| *v = v.max(0.0));
         let mut y = vec![0.0; self.out.out_dim()];
         self.out.apply(&h, &mut y);
+        if let Some(w) = &self.linear {
+            let c = y.len();
+            for (xi, row) in x.iter().zip(w.chunks_exact(c)) {
+                y.iter_mut().zip(row).for_each(|(v, wi)| *v += xi * wi);
+            }
+        }
         y
     }
 }
@@ -341,7 +391,7 @@ impl HvilModel {
             let values = callee_values(&hierarchy, k);
             generator.push(Php::new(
                 f + width_of(k),
-                cfg.php_hidden,
+                (cfg.php_hidden, cfg.php_linear),
                 choices,
                 &args,
                 (&values, cfg.value_std),
@@ -349,7 +399,7 @@ impl HvilModel {
             )?);
             posterior.push(Php::new(
                 f + ctx,
-                cfg.php_hidden,
+                (cfg.php_hidden, cfg.php_linear),
                 choices,
                 &args,
                 (&[], cfg.value_std),

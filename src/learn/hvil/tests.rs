@@ -235,20 +235,70 @@ fn the_loss_gradient_matches_finite_differences_with_latent_and_observed_argumen
     check_gradients(&schema, h, &traces, 12);
 }
 
-fn check_gradients(schema: &Schema, h: Hierarchy, traces: &[Trace], seed: u64) {
-    let (params, vb) = Params::seeded(seed);
-    let model = HvilModel::new(
+#[test]
+fn the_loss_gradient_matches_finite_differences_through_the_linear_path() {
+    let (schema, h, traces) = tiny();
+    // As below: a seed whose ReLUs sit clear of their kinks (seeds 11–13 put a hidden unit
+    // within the step of zero, and the central difference of its weight straddles the kink).
+    check_gradients_of(
         HvilConfig {
-            php_hidden: 6,
-            lstm_hidden: 4,
-            score_baseline: false,
-            ..HvilConfig::default()
+            php_linear: true,
+            ..gradient_config()
         },
+        &schema,
         h,
-        schema.observation_dim(),
-        vb,
-    )
-    .unwrap();
+        &traces,
+        14,
+    );
+}
+
+#[test]
+fn a_php_with_a_linear_path_gives_the_same_logits_on_the_cpu_copy_as_in_training() {
+    let h = bubblesort::hierarchy();
+    let (_, vb) = Params::seeded(3);
+    let cfg = HvilConfig {
+        php_linear: true,
+        ..HvilConfig::default()
+    };
+    let model = HvilModel::new(cfg, h, bubblesort::OBSERVATION_DIM, vb).unwrap();
+    let cpu = model.to_cpu().unwrap();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(4);
+    for (php, cpu_php) in model.generator.iter().zip(&cpu.generator) {
+        let input = php.hidden_input_dim();
+        let x: Vec<f32> = (0..input).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let t = Tensor::from_slice(&x, (1, input), &Device::Cpu).unwrap();
+        let want = php.forward(&t).unwrap().flatten_all().unwrap();
+        let want = want.to_vec1::<f32>().unwrap();
+        // Without the linear path the logits differ: the path is read, not ignored.
+        let hidden_only = php.forward_hidden_only(&t).unwrap().flatten_all().unwrap();
+        assert_ne!(want, hidden_only.to_vec1::<f32>().unwrap());
+        let got = cpu_php.logits(&x);
+        for (a, b) in got.iter().zip(&want) {
+            assert!((a - b).abs() < 1e-5, "{got:?} vs {want:?}");
+        }
+    }
+}
+
+/// A small model of the paper's kind (one posterior sample, no linear path), whose seeds
+/// below were chosen to keep the ReLUs clear of their kinks.
+fn gradient_config() -> HvilConfig {
+    HvilConfig {
+        php_hidden: 6,
+        lstm_hidden: 4,
+        score_baseline: false,
+        posterior_samples: 1,
+        php_linear: false,
+        ..HvilConfig::default()
+    }
+}
+
+fn check_gradients(schema: &Schema, h: Hierarchy, traces: &[Trace], seed: u64) {
+    check_gradients_of(gradient_config(), schema, h, traces, seed)
+}
+
+fn check_gradients_of(cfg: HvilConfig, schema: &Schema, h: Hierarchy, traces: &[Trace], seed: u64) {
+    let (params, vb) = Params::seeded(seed);
+    let model = HvilModel::new(cfg, h, schema.observation_dim(), vb).unwrap();
     let (packed, d) = sampled(&model, traces, 2);
     // Hold the score-function weights fixed at their sampled values, as the estimator does.
     let (_, kls) = sequential_loss(&model, &packed, &d).unwrap();
