@@ -1832,13 +1832,15 @@ components:
             `training_fit.underfits` is true usually wants a larger size here.
 
             - **hvil** (`src/learn/hvil/model.rs`):
-              `php_hidden` (16): hidden units of every procedure's MLP (`[features ‖ context] →
-              hidden → choices`), the size that decides whether the policy fits its demos;
+              `php_hidden` (128; the paper: 16): hidden units of every procedure's MLP
+              (`[features ‖ context] → hidden → choices`), the size that decides whether the
+              policy fits its demos; `php_linear` (true; the paper: false): a linear path from
+              every procedure's input to its choice logits beside the hidden layer;
               `lstm_hidden` (32): units of each direction of the posterior's bidirectional LSTM;
               `score_baseline` (false): subtract a running mean of the KL still to come from the
               score-function weights (unbiased, lower variance; off in the authors' method);
               `shared_encoder` (true): the generator's procedures share one convolutional
-              encoder (false: each has its own); `posterior_samples` (1, at most 16): call
+              encoder (false: each has its own); `posterior_samples` (4, at most 16; the paper: 1): call
               stacks sampled from the posterior per training trace, the trace's loss their
               mean, each sample's score-function weights less its siblings' mean (a
               leave-one-out control variate; replaces `score_baseline`); `conv` (below);
@@ -2012,7 +2014,7 @@ components:
         does. A policy that reproduces fewer than 90% of them exactly **underfits**: it lacks
         the capacity or the training to imitate even the demos it saw, and held-out figures will
         be no better. Try a larger model (`config.model.php_hidden` for hvil, whose default of
-        16 was chosen for BubbleSort; `hidden` for the baselines), more `steps`, or `restarts`
+        128 was chosen on BubbleSort; `hidden` for the baselines), more `steps`, or `restarts`
         (HVIL has local optima). A bc-mlp policy also underfits any task whose actions depend on
         more than the current observation: it is reactive.
       properties:

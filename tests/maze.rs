@@ -113,6 +113,8 @@ fn h_bc_with_the_convolutional_encoder_fits_a_few_maps_from_their_images() {
         learning_rate: 3e-3,
         model: Some(serde_json::json!({
             "php_hidden": 64,
+            "posterior_samples": 1,
+            "php_linear": false,
             "conv": {"blocks": [16, 32], "dense": 128}
         })),
         ..TrainConfig::default()
@@ -138,6 +140,8 @@ fn the_patch_grid_at_the_root_and_the_agents_window_below_it_generalise_to_held_
         learning_rate: 3e-3,
         model: Some(serde_json::json!({
             "php_hidden": 64,
+            "posterior_samples": 1,
+            "php_linear": false,
             "conv": {"grid": {"patch": 5, "stride": 4, "channels": 32, "rounds": 8, "marker": 0},
                      "dense": 128},
             "option_encoder": {"conv": {"blocks": [], "dense": 256},

@@ -73,10 +73,21 @@ fn config(steps: usize) -> TrainConfig {
     }
 }
 
+/// HVIL's cases train the paper's model, hilt's default when the hashes were recorded (the
+/// default has since grown; these cases guard the arithmetic, not the default).
+fn paper_hvil(steps: usize) -> TrainConfig {
+    TrainConfig {
+        model: Some(serde_json::json!(
+            {"php_hidden": 16, "posterior_samples": 1, "php_linear": false}
+        )),
+        ..config(steps)
+    }
+}
+
 #[test]
 fn hvil_trained_from_a_fixed_seed_gives_the_recorded_weights() {
     assert_recorded(
-        &weights(Algorithm::Hvil, &config(200)),
+        &weights(Algorithm::Hvil, &paper_hvil(200)),
         &[
             "4643165ec9da852b05175e5617c23fb7e38b92c64ebe5f5b4cde34250cb04035",
             "526f0f32e81262270d6b04284923cb682239bdeadd739f567f0496e9fb268160",
@@ -111,7 +122,9 @@ fn restarts_validation_and_two_threads_give_the_recorded_weights() {
         eval_every: 40,
         threads: 2,
         batch_size: 8,
-        model: Some(serde_json::json!({"php_hidden": 8, "lstm_hidden": 16})),
+        model: Some(serde_json::json!(
+            {"php_hidden": 8, "lstm_hidden": 16, "posterior_samples": 1, "php_linear": false}
+        )),
         ..config(120)
     };
     assert_recorded(
@@ -149,7 +162,7 @@ fn a_checkpoint_and_a_labelled_warm_retrain_give_the_recorded_bytes() {
     let c = TrainConfig {
         eval_every: 50,
         validation_split: 0.2,
-        ..config(200)
+        ..paper_hvil(200)
     };
     assert!(matches!(
         run(Algorithm::Hvil, &c, &[], None, &mut obs),
@@ -172,7 +185,7 @@ fn a_checkpoint_and_a_labelled_warm_retrain_give_the_recorded_bytes() {
 
     let first = finished(run(
         Algorithm::Hvil,
-        &config(100),
+        &paper_hvil(100),
         &[],
         None,
         &mut NoObserver,
@@ -186,7 +199,7 @@ fn a_checkpoint_and_a_labelled_warm_retrain_give_the_recorded_bytes() {
         .collect();
     let again = finished(run(
         Algorithm::Hvil,
-        &config(100),
+        &paper_hvil(100),
         &data,
         Some(&first),
         &mut NoObserver,
