@@ -30,6 +30,10 @@ pub trait AlgorithmModule: Send + Sync + 'static {
     fn learns_labels(&self) -> bool {
         false
     }
+    /// A stored policy's model configuration (its `config.model`, every size as it was
+    /// trained), brought up to today's fields: a field added since takes the value that
+    /// reproduces the stored weights, not today's default. Default: as stored.
+    fn upgrade_stored_model(&self, _model: &mut serde_json::Value) {}
     /// Whether it trains on the experience (rewards) of recorded sessions, given with the
     /// labelled rollouts ([`LabelledRollout::rewards`]).
     fn learns_experience(&self) -> bool {

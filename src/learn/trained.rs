@@ -17,8 +17,12 @@ use super::rollout::{Episode, Rollout, RolloutStep};
 use crate::domain::{FieldError, Hierarchy, HierarchySpec, Schema, Trace};
 use crate::policy::executor::RecordedDecision;
 
-/// What a trained policy is built from: enough to rebuild its models exactly.
+/// What a trained policy is built from: enough to rebuild its models exactly. Read back, the
+/// model configuration is brought up to today's fields by its algorithm
+/// ([`AlgorithmModule::upgrade_stored_model`](super::algorithm::AlgorithmModule)), so a policy
+/// stored before a field existed loads as it was trained.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(from = "StoredPolicyConfig")]
 pub struct PolicyConfig {
     pub algorithm: Algorithm,
     pub schema: Schema,
@@ -26,6 +30,28 @@ pub struct PolicyConfig {
     pub hierarchy: Option<HierarchySpec>,
     /// The model's own configuration (sizes), algorithm-specific.
     pub model: serde_json::Value,
+}
+
+/// [`PolicyConfig`] as stored, before its model configuration is upgraded.
+#[derive(Deserialize)]
+struct StoredPolicyConfig {
+    algorithm: Algorithm,
+    schema: Schema,
+    hierarchy: Option<HierarchySpec>,
+    model: serde_json::Value,
+}
+
+impl From<StoredPolicyConfig> for PolicyConfig {
+    fn from(s: StoredPolicyConfig) -> Self {
+        let mut model = s.model;
+        s.algorithm.module().upgrade_stored_model(&mut model);
+        PolicyConfig {
+            algorithm: s.algorithm,
+            schema: s.schema,
+            hierarchy: s.hierarchy,
+            model,
+        }
+    }
 }
 
 /// An immutable trained policy: `config.json` beside safetensors weights.
@@ -377,6 +403,64 @@ mod tests {
             TrainResult::Finished { policy, .. } => Policy::load(&policy).unwrap(),
             TrainResult::Cancelled { .. } => panic!("cancelled"),
         }
+    }
+
+    fn artifact(algorithm: Algorithm, model: serde_json::Value) -> PolicyArtifact {
+        let schema = bubblesort::schema();
+        let h = bubblesort::hierarchy();
+        let traces = bubblesort::generate(2, 1);
+        let config = TrainConfig {
+            steps: 2,
+            model: Some(model),
+            ..TrainConfig::default()
+        };
+        let req = TrainRequest {
+            algorithm,
+            schema: &schema,
+            hierarchy: Some(&h),
+            traces: &traces,
+            config: &config,
+            resume: None,
+            labelled: &[],
+            warm_start: None,
+        };
+        match train(req, &mut NoObserver).unwrap() {
+            TrainResult::Finished { policy, .. } => policy,
+            TrainResult::Cancelled { .. } => panic!("cancelled"),
+        }
+    }
+
+    #[test]
+    fn an_hvil_policy_stored_before_the_linear_path_existed_loads_without_one() {
+        let paper =
+            serde_json::json!({"php_hidden": 16, "posterior_samples": 1, "php_linear": false});
+        let a = artifact(Algorithm::Hvil, paper);
+        // Its config as a policy of session 7 stored it: every field but `php_linear`.
+        let mut stored = serde_json::to_value(&a.config).unwrap();
+        stored["model"]
+            .as_object_mut()
+            .unwrap()
+            .remove("php_linear");
+        let config: PolicyConfig = serde_json::from_value(stored).unwrap();
+        assert_eq!(config.model["php_linear"], false);
+        let old = PolicyArtifact {
+            config,
+            weights: a.weights.clone(),
+        };
+        let test = bubblesort::generate(3, 5);
+        let (then, now) = (Policy::load(&a).unwrap(), Policy::load(&old).unwrap());
+        assert_eq!(
+            crate::learn::evaluate(&then, &test).unwrap(),
+            crate::learn::evaluate(&now, &test).unwrap()
+        );
+        // Today's policies store the field and read back as they were written.
+        let today = artifact(Algorithm::Hvil, serde_json::json!({"php_hidden": 8}));
+        assert_eq!(today.config.model["php_linear"], true);
+        let text = serde_json::to_string(&today.config).unwrap();
+        assert_eq!(
+            serde_json::from_str::<PolicyConfig>(&text).unwrap(),
+            today.config
+        );
     }
 
     fn pointer(e: anyhow::Error) -> Option<String> {

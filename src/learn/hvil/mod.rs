@@ -66,6 +66,12 @@ impl AlgorithmModule for HvilAlgorithm {
     fn learns_labels(&self) -> bool {
         true
     }
+    /// Policies stored before `php_linear` existed (session 8) have no linear path.
+    fn upgrade_stored_model(&self, model: &mut serde_json::Value) {
+        if let Some(m) = model.as_object_mut() {
+            m.entry("php_linear").or_insert(false.into());
+        }
+    }
     fn check_model(&self, model: Option<&serde_json::Value>) -> Result<(), FieldError> {
         let c: HvilConfig = parse_model(model)?;
         at_least_one(&[

@@ -18,8 +18,8 @@ use crate::policy::executor;
 #[serde(default, deny_unknown_fields)]
 pub struct HvilConfig {
     /// Hidden units of every PHP's MLP (the paper: 16; hilt's default: 128, which with
-    /// `posterior_samples: 4` and `php_linear` learns BubbleSort from 20 demos at 0.887 where
-    /// the paper's settings give 0.633; the README's issue-16 section).
+    /// `posterior_samples: 4` and `php_linear` learns BubbleSort from 20 demos at 0.662 on
+    /// fresh demo pools where the paper's settings give 0.590; the README's issue-16 section).
     pub php_hidden: usize,
     /// Units of each direction of the posterior's LSTM (the paper: 32).
     pub lstm_hidden: usize,
