@@ -1834,8 +1834,8 @@ components:
             - **hvil** (`src/learn/hvil/model.rs`):
               `php_hidden` (128; the paper: 16): hidden units of every procedure's MLP
               (`[features ‖ context] → hidden → choices`), the size that decides whether the
-              policy fits its demos; `php_linear` (true; the paper: false): a linear path from
-              every procedure's input to its choice logits beside the hidden layer;
+              policy fits its demos; `php_linear` (false): a linear path from every
+              procedure's input to its choice logits beside the hidden layer;
               `lstm_hidden` (32): units of each direction of the posterior's bidirectional LSTM;
               `score_baseline` (false): subtract a running mean of the KL still to come from the
               score-function weights (unbiased, lower variance; off in the authors' method);

@@ -140,8 +140,8 @@ pub struct MazeArgs {
     /// were measured with 1, the paper's (hilt's default is 4, chosen on BubbleSort).
     #[arg(long, default_value_t = 1)]
     pub posterior_samples: usize,
-    /// HVIL's linear path beside each procedure's hidden layer (`php_linear`, hilt's default).
-    /// The maze's figures were measured without it.
+    /// HVIL's linear path beside each procedure's hidden layer (`php_linear`). The maze's
+    /// figures were measured without it.
     #[arg(long)]
     pub php_linear: bool,
     /// The convolutional encoder as JSON (`--encoder conv`), e.g. `{"blocks": [16], "dense": 64}`.

@@ -54,7 +54,7 @@ pub struct InteractiveArgs {
     pub jobs: usize,
     /// Model settings as JSON, over the algorithm's defaults for every run. The README's
     /// figures were measured with the paper's HVIL model, hilt's default before session 8:
-    /// `{"php_hidden": 16, "posterior_samples": 1, "php_linear": false}`.
+    /// `{"php_hidden": 16, "posterior_samples": 1}`.
     #[arg(long, value_parser = super::experiment::parse_json)]
     pub model: Option<serde_json::Value>,
     /// Where `interactive.csv` and `interactive.svg` go.

@@ -454,7 +454,8 @@ mod tests {
             crate::learn::evaluate(&now, &test).unwrap()
         );
         // Today's policies store the field and read back as they were written.
-        let today = artifact(Algorithm::Hvil, serde_json::json!({"php_hidden": 8}));
+        let model = serde_json::json!({"php_hidden": 8, "php_linear": true});
+        let today = artifact(Algorithm::Hvil, model);
         assert_eq!(today.config.model["php_linear"], true);
         let text = serde_json::to_string(&today.config).unwrap();
         assert_eq!(

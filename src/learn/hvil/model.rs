@@ -18,8 +18,8 @@ use crate::policy::executor;
 #[serde(default, deny_unknown_fields)]
 pub struct HvilConfig {
     /// Hidden units of every PHP's MLP (the paper: 16; hilt's default: 128, which with
-    /// `posterior_samples: 4` and `php_linear` learns BubbleSort from 20 demos at 0.662 on
-    /// fresh demo pools where the paper's settings give 0.590; the README's issue-16 section).
+    /// `posterior_samples: 4` learns BubbleSort from 20 demos at 0.712 on fresh demo pools
+    /// where the paper's settings give 0.590; the README's issue-16 section).
     pub php_hidden: usize,
     /// Units of each direction of the posterior's LSTM (the paper: 32).
     pub lstm_hidden: usize,
@@ -52,7 +52,8 @@ pub struct HvilConfig {
     /// layer (`out(relu(hidden(x))) + linear(x)`; off in the authors' method). A decision that
     /// is additive in one-hot inputs (a comparison of two digits, say) is then one weight per
     /// input value, learnt from the pairs seen and carried over to pairs never seen together.
-    /// On by default.
+    /// Off by default: on BubbleSort it helped on the demo pools it was tried on and lost 0.05
+    /// on fresh ones (the README's issue-16 section).
     pub php_linear: bool,
 }
 
@@ -67,7 +68,7 @@ impl Default for HvilConfig {
             option_encoder: None,
             value_std: ValueStd::Global,
             posterior_samples: 4,
-            php_linear: true,
+            php_linear: false,
         }
     }
 }
