@@ -382,36 +382,16 @@ mod tests {
     use crate::learn::{train, NoObserver, TrainConfig, TrainRequest, TrainResult};
 
     fn policy(algorithm: Algorithm) -> Policy {
-        let schema = bubblesort::schema();
-        let h = bubblesort::hierarchy();
-        let traces = bubblesort::generate(2, 1);
-        let config = TrainConfig {
-            steps: 2,
-            ..TrainConfig::default()
-        };
-        let req = TrainRequest {
-            algorithm,
-            schema: &schema,
-            hierarchy: Some(&h),
-            traces: &traces,
-            config: &config,
-            resume: None,
-            labelled: &[],
-            warm_start: None,
-        };
-        match train(req, &mut NoObserver).unwrap() {
-            TrainResult::Finished { policy, .. } => Policy::load(&policy).unwrap(),
-            TrainResult::Cancelled { .. } => panic!("cancelled"),
-        }
+        Policy::load(&artifact(algorithm, None)).unwrap()
     }
 
-    fn artifact(algorithm: Algorithm, model: serde_json::Value) -> PolicyArtifact {
+    fn artifact(algorithm: Algorithm, model: Option<serde_json::Value>) -> PolicyArtifact {
         let schema = bubblesort::schema();
         let h = bubblesort::hierarchy();
         let traces = bubblesort::generate(2, 1);
         let config = TrainConfig {
             steps: 2,
-            model: Some(model),
+            model,
             ..TrainConfig::default()
         };
         let req = TrainRequest {
@@ -434,7 +414,7 @@ mod tests {
     fn an_hvil_policy_stored_before_the_linear_path_existed_loads_without_one() {
         let paper =
             serde_json::json!({"php_hidden": 16, "posterior_samples": 1, "php_linear": false});
-        let a = artifact(Algorithm::Hvil, paper);
+        let a = artifact(Algorithm::Hvil, Some(paper));
         // Its config as a policy of session 7 stored it: every field but `php_linear`.
         let mut stored = serde_json::to_value(&a.config).unwrap();
         stored["model"]
@@ -455,7 +435,7 @@ mod tests {
         );
         // Today's policies store the field and read back as they were written.
         let model = serde_json::json!({"php_hidden": 8, "php_linear": true});
-        let today = artifact(Algorithm::Hvil, model);
+        let today = artifact(Algorithm::Hvil, Some(model));
         assert_eq!(today.config.model["php_linear"], true);
         let text = serde_json::to_string(&today.config).unwrap();
         assert_eq!(
