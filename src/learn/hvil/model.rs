@@ -121,7 +121,7 @@ impl Php {
 
     /// `x`: `n × input` → logits `n × choices` (unmasked).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.out.forward(&self.hidden.forward(x)?.relu()?)?;
+        let y = self.hidden_logits(x)?;
         match &self.linear {
             Some(w) => y + x.matmul(w)?,
             None => Ok(y),
@@ -134,9 +134,9 @@ impl Php {
         self.hidden.input_dim()
     }
 
-    /// `x`: `n × input` → the logits without the linear path, `n × choices`.
-    #[cfg(test)]
-    pub fn forward_hidden_only(&self, x: &Tensor) -> Result<Tensor> {
+    /// `x`: `n × input` → the hidden layer's share of the logits (all of them without the
+    /// linear path), `n × choices`.
+    pub fn hidden_logits(&self, x: &Tensor) -> Result<Tensor> {
         self.out.forward(&self.hidden.forward(x)?.relu()?)
     }
 

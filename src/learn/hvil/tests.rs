@@ -270,7 +270,7 @@ fn a_php_with_a_linear_path_gives_the_same_logits_on_the_cpu_copy_as_in_training
         let want = php.forward(&t).unwrap().flatten_all().unwrap();
         let want = want.to_vec1::<f32>().unwrap();
         // Without the linear path the logits differ: the path is read, not ignored.
-        let hidden_only = php.forward_hidden_only(&t).unwrap().flatten_all().unwrap();
+        let hidden_only = php.hidden_logits(&t).unwrap().flatten_all().unwrap();
         assert_ne!(want, hidden_only.to_vec1::<f32>().unwrap());
         let got = cpu_php.logits(&x);
         for (a, b) in got.iter().zip(&want) {
