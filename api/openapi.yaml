@@ -1836,6 +1836,11 @@ components:
               (`[features ‖ context] → hidden → choices`), the size that decides whether the
               policy fits its demos; `php_linear` (false): a linear path from every
               procedure's input to its choice logits beside the hidden layer;
+              `train_posterior` (true): annotated traces train the posterior beside the
+              generator; false trains the generator alone on them (the same updates, at the
+              generator's cost), the posterior then learning from unannotated traces only
+              (a flat hierarchy's posterior, with no call to infer, is never trained on
+              them; with continuous actions the field has no effect);
               `lstm_hidden` (32): units of each direction of the posterior's bidirectional LSTM;
               `score_baseline` (false): subtract a running mean of the KL still to come from the
               score-function weights (unbiased, lower variance; off in the authors' method);

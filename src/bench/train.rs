@@ -55,6 +55,9 @@ pub struct BenchTrainArgs {
     /// that changes during the run falls on each alike.
     #[arg(long, default_value_t = 1)]
     pub rounds: usize,
+    /// Train on the teacher's annotated demonstrations (h-BC), not on their actions alone.
+    #[arg(long)]
+    pub annotated: bool,
 }
 
 fn parse_json(s: &str) -> Result<serde_json::Value, String> {
@@ -75,7 +78,11 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
         })
         .sum();
     let steps: usize = demos.iter().map(|t| t.len()).sum();
-    let demos: Vec<_> = demos.into_iter().map(|t| t.without_annotation()).collect();
+    let demos: Vec<_> = if args.annotated {
+        demos
+    } else {
+        demos.into_iter().map(|t| t.without_annotation()).collect()
+    };
     let image = schema.observation_shape();
     anyhow::ensure!(
         image.is_some() || !args.conv_only,
@@ -89,9 +96,10 @@ pub fn run(args: BenchTrainArgs) -> Result<()> {
         .steps
         .unwrap_or(if image.is_some() { 100 } else { 4_000 });
     println!(
-        "{}, {} demos ({:.0} steps and {:.0} call-stack decisions per trace), batch 4, {} traces per run",
+        "{}, {} {}demos ({:.0} steps and {:.0} call-stack decisions per trace), batch 4, {} traces per run",
         env.title(),
         args.demos,
+        if args.annotated { "annotated " } else { "" },
         steps as f64 / args.demos as f64,
         decisions as f64 / args.demos as f64,
         traces

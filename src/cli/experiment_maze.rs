@@ -347,13 +347,19 @@ fn run_one(
         let flat = h.procedures().len() == 1;
         let mut teaching = teaching(h.clone());
         let first = args.schedule[0];
+        // Annotated demonstrations and labelled rollouts only: the posterior, which only
+        // unannotated traces need, is not trained (the generator learns the same).
         let cfg = |round, items| {
-            with_model(
+            let mut c = with_model(
                 config(args, seed, round, items),
                 args,
                 Algorithm::Hvil,
                 !flat,
-            )
+            );
+            if let Some(m) = c.model.as_mut() {
+                m["train_posterior"] = false.into();
+            }
+            c
         };
         let augment: Option<super::driver::Augment> =
             args.symmetries.then_some(maze::with_symmetric_copies);

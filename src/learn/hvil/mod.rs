@@ -48,7 +48,7 @@ use super::algorithm::{
 };
 use super::params::Params;
 use crate::domain::{FieldError, Hierarchy, Schema, Trace};
-use crate::policy::executor::Choice;
+use crate::policy::executor::{Choice, Frame};
 
 /// The most call stacks [`HvilConfig::posterior_samples`] draws per trace.
 pub const MAX_POSTERIOR_SAMPLES: usize = 16;
@@ -135,12 +135,24 @@ impl AlgorithmModule for HvilAlgorithm {
         }
         let labelled: Vec<Vec<LabelledDecision>> =
             labelled.iter().map(|l| l.examples().collect()).collect();
+        let generator_only = generator_only(&model.cfg, &model.hierarchy);
+        let teacher = traces
+            .iter()
+            .zip(&annotations)
+            .map(|(t, a): (&&Trace, &Option<Vec<Vec<Choice>>>)| match a {
+                Some(choices) if generator_only => {
+                    annotated_frames(&model.hierarchy, t, choices).map(Some)
+                }
+                _ => Ok(None),
+            })
+            .collect::<anyhow::Result<_>>()?;
         Ok(Box::new(HvilLearner {
             model,
             params,
             traces,
             labelled,
             annotations,
+            teacher,
             baselines,
         }))
     }
@@ -157,6 +169,9 @@ struct HvilLearner<'a> {
     labelled: Vec<Vec<LabelledDecision<'a>>>,
     /// The teacher's decisions of annotated traces.
     annotations: Vec<Option<Vec<Vec<Choice>>>>,
+    /// Annotated traces that train the generator alone ([`generator_only`]): per decision its
+    /// time step, frame and choice, learnt like a teacher's labels.
+    teacher: Vec<Option<Vec<(usize, Frame, Choice)>>>,
     baselines: Mutex<ScoreBaselines>,
 }
 
@@ -167,9 +182,18 @@ impl Learner for HvilLearner<'_> {
     fn loss(&self, batch: &[usize], rng: &mut rand::rngs::StdRng) -> anyhow::Result<LossOut> {
         let n = self.traces.len();
         let (batch, rollouts): (Vec<usize>, Vec<usize>) = batch.iter().partition(|&&i| i < n);
+        let (taught, batch): (Vec<usize>, Vec<usize>) =
+            batch.iter().partition(|&&i| self.teacher[i].is_some());
         let labels: Vec<LabelledDecision> = rollouts
             .iter()
             .flat_map(|&i| self.labelled[i - n].iter().copied())
+            .chain(taught.iter().flat_map(|&i| {
+                let trace = self.traces[i];
+                self.teacher[i]
+                    .iter()
+                    .flatten()
+                    .map(move |(t, f, c)| (trace.observation(*t), f, *c))
+            }))
             .collect();
         let labelled = (!labels.is_empty())
             .then(|| labelled_loss(&self.model, &labels))
@@ -310,6 +334,20 @@ impl HvilLearner<'_> {
             k,
         )?)
     }
+}
+
+/// Whether annotated traces train the generator alone ([`HvilConfig::train_posterior`]): asked
+/// for, or a flat hierarchy (its root calls actions only, so its call stacks are known); not
+/// with continuous actions, whose value terms only the full loss computes.
+fn generator_only(c: &HvilConfig, h: &Hierarchy) -> bool {
+    let flat = h
+        .procedure(h.root())
+        .callees
+        .iter()
+        .all(|c| matches!(c, crate::domain::Callee::Action(_)));
+    let continuous =
+        (0..h.procedures().len()).any(|k| callee_values(h, k).iter().any(Option::is_some));
+    (flat || !c.train_posterior) && !continuous
 }
 
 /// What an HVIL model of `c` holds while it trains on `schema` (the memory estimate of

@@ -55,6 +55,15 @@ pub struct HvilConfig {
     /// Off by default: on BubbleSort it helped on the demo pools it was tried on and lost 0.05
     /// on fresh ones (the README's issue-16 section).
     pub php_linear: bool,
+    /// Whether annotated traces train the posterior (its encoder, LSTM and PHPs) beside the
+    /// generator. An annotated trace's generator term `−log p(z)` does not read the posterior,
+    /// so `false` trains the generator exactly as `true` does, at the generator's cost alone
+    /// (on the maze the posterior's encoder runs at every step, the root's at one in four);
+    /// the posterior then learns only from unannotated traces, and without any its structure
+    /// recovery on held-out traces means nothing. A flat hierarchy's call stacks are its
+    /// actions, so its posterior has nothing to learn and is skipped either way. Annotated
+    /// traces with continuous actions always take the full path.
+    pub train_posterior: bool,
 }
 
 impl Default for HvilConfig {
@@ -69,6 +78,7 @@ impl Default for HvilConfig {
             value_std: ValueStd::Global,
             posterior_samples: 4,
             php_linear: false,
+            train_posterior: true,
         }
     }
 }

@@ -289,3 +289,43 @@ impl Decider for Replayed<'_> {
         Ok(c)
     }
 }
+
+/// The teacher's decisions of an annotated trace with the frames they were taken in: per
+/// decision its time step, frame and choice (the labels a generator-only loss reads, see
+/// [`HvilConfig::train_posterior`](super::HvilConfig::train_posterior)). `choices` is the
+/// trace's replayed annotation ([`crate::policy::replay_annotation`]).
+pub fn annotated_frames(
+    h: &Hierarchy,
+    trace: &Trace,
+    choices: &[Vec<Choice>],
+) -> anyhow::Result<Vec<(usize, Frame, Choice)>> {
+    struct Frames<'a> {
+        t: usize,
+        choices: &'a [Choice],
+        next: usize,
+        out: &'a mut Vec<(usize, Frame, Choice)>,
+    }
+    impl Decider for Frames<'_> {
+        fn decide(&mut self, _: &CallStack, f: &Frame, _: &[bool]) -> anyhow::Result<Choice> {
+            let c = *self
+                .choices
+                .get(self.next)
+                .ok_or_else(|| anyhow::anyhow!("annotation ran out of decisions"))?;
+            self.next += 1;
+            self.out.push((self.t, f.clone(), c));
+            Ok(c)
+        }
+    }
+    let mut out = Vec::new();
+    let mut stack = CallStack::new(h, trace.task(), trace.len());
+    for (t, step) in choices.iter().enumerate().take(trace.len()) {
+        let mut d = Frames {
+            t,
+            choices: step,
+            next: 0,
+            out: &mut out,
+        };
+        stack.run_step(h, Guide::Observed(trace.action(t)), &mut d)?;
+    }
+    Ok(out)
+}
