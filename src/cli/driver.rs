@@ -69,7 +69,9 @@ pub fn feedback(method: Method, expert: &dyn Expert, rollout: &Rollout) -> Vec<F
 }
 
 /// hg-DAgger's feedback as Le et al.'s code gives it: nothing more than a full inspection if
-/// the episode succeeded; else the high-level labels of every root decision, a low-level
+/// the episode succeeded; else the high-level labels of every root decision (one per
+/// distinct [location](Expert::location): a root decision where the learner has already
+/// been told the way gets none, nor does its segment), a low-level
 /// inspection of every segment whose subgoal agrees with the teacher's, and the low-level
 /// labels of each of those that fails it (Algorithm 2 as written stops at the first
 /// disagreement or the first failed segment), with their per-state condition inside a failed
@@ -81,9 +83,15 @@ pub fn authors_hg_dagger_feedback(expert: &dyn Expert, rollout: &Rollout) -> Vec
     if passed {
         return out;
     }
+    let mut told = std::collections::HashSet::new();
     let high: Vec<Label> = rollout
         .high_level()
         .into_iter()
+        .filter(|at| {
+            expert
+                .location(rollout, at.step)
+                .is_none_or(|place| told.insert(place))
+        })
         .map(|at| Label {
             at,
             choice: expert.label(rollout, at),
@@ -427,6 +435,44 @@ mod tests {
         let data: Vec<LabelledRollout> = aggregate(&r, &fb).into_iter().collect();
         assert_eq!(data[0].examples().count() as u64, fb[0].cost());
         train_hvil(None, &schema, &h, &[], &data, &cfg, Some(&first)).unwrap();
+    }
+
+    #[test]
+    fn the_authors_rule_tells_a_learner_the_way_once_per_place_it_decides_in() {
+        use crate::envs::maze;
+        use std::sync::Arc;
+        let map = Arc::new(maze::Map::draw(maze::TEST_SEED, 3));
+        let plan = Arc::new(maze::Plan::new(&map));
+        let judge = maze::Judge::new(map.clone(), plan);
+        // A learner whose options take one step west and return: it walks into the west wall
+        // and stays there, its root deciding again after every step.
+        let west = 2;
+        let r = maze::tests::rollout_of(&map, |_, f| {
+            if f.proc != 0 && f.tau > 0 {
+                Choice::Terminate
+            } else {
+                Choice::Call {
+                    callee: west,
+                    arg: None,
+                }
+            }
+        });
+        let decisions = r.high_level();
+        let places: std::collections::HashSet<u64> = decisions
+            .iter()
+            .map(|at| judge.location(&r, at.step).unwrap())
+            .collect();
+        assert!(places.len() < 5 && decisions.len() > 50, "{places:?}");
+        let fb = authors_hg_dagger_feedback(&judge, &r);
+        let Some(Feedback::HighLevelLabels { labels }) = fb.get(1) else {
+            panic!("{fb:?}")
+        };
+        // One label per place, at the first decision taken there.
+        assert_eq!(labels.len(), places.len());
+        assert_eq!(labels[0].at, decisions[0]);
+        for f in &fb {
+            f.validate(&r, &maze::hierarchy()).unwrap();
+        }
     }
 
     #[test]

@@ -117,6 +117,11 @@ pub struct MazeArgs {
     /// teacher's demonstrations every method starts from (DAgger's warm start).
     #[arg(long, value_delimiter = ',', default_value = "20,40,80,140,220,320")]
     pub schedule: Vec<usize>,
+    /// hg-DAgger's own schedule (default: `--schedule`), starting from the same first count:
+    /// a rollout that passes the full inspection costs no label, so at the others' label
+    /// counts hg-DAgger has run many more episodes.
+    #[arg(long, value_delimiter = ',')]
+    pub hg_schedule: Option<Vec<usize>>,
     /// Passes over the aggregate (traces and labelled rollouts) per refit.
     #[arg(long, default_value_t = 4.0)]
     pub epochs: f64,
@@ -128,6 +133,10 @@ pub struct MazeArgs {
     pub batch: usize,
     #[arg(long, default_value_t = 1e-3)]
     pub learning_rate: f64,
+    /// The learning rate of every warm refit after the first fit (default: `--learning-rate`):
+    /// a refit starts from a policy that already fits most of the aggregate.
+    #[arg(long)]
+    pub refit_learning_rate: Option<f64>,
     /// The learning rate over each refit: `constant`, or `cosine` (down to a twentieth).
     #[arg(long, value_parser = parse_lr_schedule, default_value = "constant")]
     pub lr_schedule: LrSchedule,
@@ -201,15 +210,43 @@ fn first_map(seed: u64) -> u64 {
     seed * 333
 }
 
+impl MazeArgs {
+    /// The cumulative episode counts `method` refits and is evaluated at.
+    fn schedule(&self, method: MazeMethod) -> &[usize] {
+        match (method, &self.hg_schedule) {
+            (MazeMethod::HgDagger, Some(s)) => s,
+            _ => &self.schedule,
+        }
+    }
+
+    /// Every count of every method's schedule, in order (the table's rows).
+    fn all_counts(&self) -> Vec<usize> {
+        let mut all: Vec<usize> = self
+            .methods
+            .iter()
+            .flat_map(|&m| self.schedule(m).iter().copied())
+            .collect();
+        all.sort_unstable();
+        all.dedup();
+        all
+    }
+}
+
 pub fn run(args: MazeArgs) -> Result<()> {
-    anyhow::ensure!(
-        !args.schedule.is_empty(),
-        "--schedule needs at least one count"
-    );
-    anyhow::ensure!(
-        args.schedule.windows(2).all(|w| w[0] < w[1]),
-        "--schedule must increase"
-    );
+    let schedules = [
+        ("--schedule", Some(&args.schedule)),
+        ("--hg-schedule", args.hg_schedule.as_ref()),
+    ];
+    for (flag, s) in schedules {
+        let Some(s) = s else { continue };
+        anyhow::ensure!(!s.is_empty(), "{flag} needs at least one count");
+        anyhow::ensure!(s.windows(2).all(|w| w[0] < w[1]), "{flag} must increase");
+        anyhow::ensure!(
+            s[0] == args.schedule[0],
+            "{flag} starts from the demonstrations every method starts from: {}",
+            args.schedule[0]
+        );
+    }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let image = maze::schema();
@@ -224,7 +261,7 @@ pub fn run(args: MazeArgs) -> Result<()> {
         .flat_map(|s| args.methods.iter().map(move |&m| (s, m)))
         .collect();
     println!(
-        "{} runs: {} × {} seeds, schedule {:?}, {} encoder, {} at once",
+        "{} runs: {} × {} seeds, schedule {:?}{}, {} encoder, {} at once",
         tasks.len(),
         args.methods
             .iter()
@@ -233,6 +270,9 @@ pub fn run(args: MazeArgs) -> Result<()> {
             .join(","),
         args.seeds,
         args.schedule,
+        args.hg_schedule
+            .as_ref()
+            .map_or(String::new(), |s| format!(" (hg-dagger {s:?})")),
         match args.encoder {
             Encoder::Flat => "flat",
             Encoder::Conv => "conv",
@@ -260,7 +300,7 @@ pub fn run(args: MazeArgs) -> Result<()> {
     })?;
     let rows = rows.into_inner().expect("rows");
     println!("\nall runs in {:.0} s\n", started.elapsed().as_secs_f64());
-    print_table(&rows, &args.methods, &args.schedule);
+    print_table(&rows, &args.methods, &args.all_counts());
     plot(&args.out.join("maze.svg"), &rows, &args.methods)?;
     if args.methods.contains(&MazeMethod::HgDaggerQ) {
         super::hgq::figure(&args.out)?;
@@ -278,7 +318,10 @@ fn config(args: &MazeArgs, seed: u64, round: usize, items: usize) -> TrainConfig
         steps: ((args.epochs * items as f64).ceil() as usize).max(args.min_steps),
         batch_size: args.batch,
         seed: seed * 1_000 + round as u64,
-        learning_rate: args.learning_rate,
+        learning_rate: match (round, args.refit_learning_rate) {
+            (1.., Some(lr)) => lr,
+            _ => args.learning_rate,
+        },
         lr_schedule: args.lr_schedule,
         model: Some(model),
         ..TrainConfig::default()
@@ -346,7 +389,8 @@ fn run_one(
     if let Some((driver, h)) = method.driver() {
         let flat = h.procedures().len() == 1;
         let mut teaching = teaching(h.clone());
-        let first = args.schedule[0];
+        let schedule = args.schedule(method);
+        let first = schedule[0];
         // Annotated demonstrations and labelled rollouts only: the posterior, which only
         // unannotated traces need, is not trained (the generator learns the same).
         let cfg = |round, items| {
@@ -373,9 +417,9 @@ fn run_one(
             augment,
         )?;
         let mut passed = 0;
-        for (round, &episodes) in args.schedule.iter().enumerate() {
+        for (round, &episodes) in schedule.iter().enumerate() {
             if round > 0 {
-                let new = episodes - args.schedule[round - 1];
+                let new = episodes - schedule[round - 1];
                 // The aggregate after this round: its demonstrations and labelled rollouts.
                 let items = state.demos.len() + state.labelled.len() + new;
                 passed = state

@@ -798,6 +798,10 @@ impl Expert for Judge {
             || teacher_choice(&env, &self.plan, &self.h, &d.frame) == Choice::Terminate
             || segment.decisions.is_empty()
     }
+    /// The agent's cell.
+    fn location(&self, rollout: &Rollout, step: usize) -> Option<u64> {
+        Some(cell(self.state_at(rollout, step).pos) as u64)
+    }
 }
 
 /// Maps `(seed, 0), (seed, 1), …` with the teacher, for the interactive drivers: every
@@ -1129,7 +1133,7 @@ pub fn with_symmetric_copies(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::domain::Decision;
     use crate::learn::feedback::{hg_dagger_feedback, Feedback};
@@ -1406,7 +1410,10 @@ mod tests {
     }
 
     /// The executor run by `decide` on `map` as a learner's rollout.
-    fn rollout_of(map: &Arc<Map>, decide: impl FnMut(&Env, &Frame) -> Choice) -> Rollout {
+    pub(crate) fn rollout_of(
+        map: &Arc<Map>,
+        decide: impl FnMut(&Env, &Frame) -> Choice,
+    ) -> Rollout {
         rollout_in(&hierarchy(), map, decide)
     }
 

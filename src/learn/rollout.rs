@@ -134,6 +134,13 @@ pub trait Expert {
     fn pursues(&self, _rollout: &Rollout, _segment: &Segment, _at: DecisionRef) -> bool {
         true
     }
+    /// Where the learner was before step `step`'s action, as Le et al.'s hg-DAgger tells
+    /// states apart: it labels the high level once per distinct location of a rollout (a
+    /// learner going round in circles is told the way once per place). `None`, the default:
+    /// every decision is a place of its own.
+    fn location(&self, _rollout: &Rollout, _step: usize) -> Option<u64> {
+        None
+    }
 }
 
 /// Where instances and the teacher come from, for the drivers.
