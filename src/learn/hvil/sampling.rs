@@ -248,6 +248,15 @@ pub fn sample_batch(
     Ok(BatchDecisions { decisions })
 }
 
+/// The step's next annotated choice (`next` counts those taken).
+fn next_annotated(choices: &[Choice], next: &mut usize) -> anyhow::Result<Choice> {
+    let c = *choices
+        .get(*next)
+        .ok_or_else(|| anyhow::anyhow!("annotation ran out of decisions"))?;
+    *next += 1;
+    Ok(c)
+}
+
 /// Replays known choices, recording them like sampled ones.
 struct Replayed<'a> {
     h: &'a Hierarchy,
@@ -261,11 +270,7 @@ struct Replayed<'a> {
 
 impl Decider for Replayed<'_> {
     fn decide(&mut self, _: &CallStack, f: &Frame, mask: &[bool]) -> anyhow::Result<Choice> {
-        let c = *self
-            .choices
-            .get(self.next)
-            .ok_or_else(|| anyhow::anyhow!("annotation ran out of decisions"))?;
-        self.next += 1;
+        let c = next_annotated(self.choices, &mut self.next)?;
         let mut features = Vec::new();
         executor::push_frame_features(self.h, f, &mut features);
         self.record.push(Recorded {
@@ -307,11 +312,7 @@ pub fn annotated_frames(
     }
     impl Decider for Frames<'_> {
         fn decide(&mut self, _: &CallStack, f: &Frame, _: &[bool]) -> anyhow::Result<Choice> {
-            let c = *self
-                .choices
-                .get(self.next)
-                .ok_or_else(|| anyhow::anyhow!("annotation ran out of decisions"))?;
-            self.next += 1;
+            let c = next_annotated(self.choices, &mut self.next)?;
             self.out.push((self.t, f.clone(), c));
             Ok(c)
         }

@@ -670,3 +670,79 @@ fn the_loss_gradient_matches_finite_differences_with_continuous_values() {
     // hidden unit within the step of one; the value heads' parameters matched in all 16).
     check_gradients(&schema, h, &traces, 14);
 }
+
+/// The gradient of every parameter (by name) after `loss`, zero where none reached it.
+fn gradients(
+    params: &Params,
+    loss: &candle_core::Tensor,
+) -> std::collections::HashMap<String, Vec<f32>> {
+    let grads = loss.backward().unwrap();
+    params
+        .vars()
+        .into_iter()
+        .map(|(name, v)| {
+            let g = match grads.get(v.as_tensor()) {
+                Some(g) => g.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                None => vec![0.0; v.as_tensor().elem_count()],
+            };
+            (name, g)
+        })
+        .collect()
+}
+
+#[test]
+fn annotated_traces_without_the_posterior_train_the_generator_exactly_as_with_it() {
+    use crate::learn::algorithm::{AlgorithmModule, LearnerInput};
+    let schema = bubblesort::schema();
+    let h = bubblesort::hierarchy();
+    let traces = bubblesort::generate(3, 5);
+    assert!(traces.iter().all(|t| t.annotation().is_some()));
+    let refs: Vec<&Trace> = traces.iter().collect();
+    let run = |train_posterior: bool| {
+        let model = serde_json::json!({ "train_posterior": train_posterior });
+        let (params, vb) = Params::seeded(21);
+        let learner = HvilAlgorithm
+            .learner(LearnerInput {
+                schema: &schema,
+                hierarchy: Some(&h),
+                traces: refs.clone(),
+                labelled: &[],
+                model: Some(&model),
+                params: params.clone(),
+                vb,
+            })
+            .unwrap();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let out = learner.loss(&[0, 1, 2], &mut rng).unwrap();
+        (out.report, gradients(&params, &out.loss))
+    };
+    let (full_report, full) = run(true);
+    let (alone_report, alone) = run(false);
+    // The same reported −Σ log p(z), the same generator gradient, and no posterior gradient.
+    assert!(
+        (full_report - alone_report).abs() < 1e-3 * full_report.abs(),
+        "{full_report} vs {alone_report}"
+    );
+    let norm = |g: &[f32]| g.iter().map(|x| x * x).sum::<f32>().sqrt();
+    let (mut generator, mut posterior) = (0.0, 0.0);
+    for (name, g) in &full {
+        let a = &alone[name];
+        if name.starts_with("generator") {
+            generator += norm(g);
+            let d: Vec<f32> = g.iter().zip(a).map(|(x, y)| x - y).collect();
+            assert!(
+                norm(&d) <= 1e-4 * norm(g).max(1.0),
+                "{name}: {} vs {}",
+                norm(g),
+                norm(a)
+            );
+        } else {
+            posterior += norm(g);
+            assert_eq!(norm(a), 0.0, "{name} learns without the posterior");
+        }
+    }
+    assert!(
+        generator > 0.0 && posterior > 0.0,
+        "{generator} {posterior}"
+    );
+}
