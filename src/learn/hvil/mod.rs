@@ -345,9 +345,7 @@ fn generator_only(c: &HvilConfig, h: &Hierarchy) -> bool {
         .callees
         .iter()
         .all(|c| matches!(c, crate::domain::Callee::Action(_)));
-    let continuous =
-        (0..h.procedures().len()).any(|k| callee_values(h, k).iter().any(Option::is_some));
-    (flat || !c.train_posterior) && !continuous
+    (flat || !c.train_posterior) && max_action_value(h) == 0
 }
 
 /// What an HVIL model of `c` holds while it trains on `schema` (the memory estimate of
