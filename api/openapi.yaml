@@ -1881,7 +1881,11 @@ components:
               `patch` (1 to 17) every `stride` (1 to `patch`) cells through `channels` (1 to
               256), `rounds` (at most 32) 3×3 convolutions across the grid, read out at the
               windows holding the largest-magnitude cell of channel `marker` and at the grid's
-              maximum, then `dense` units (the maze: one cell per room, README "Maze").
+              maximum, then `dense` units (the maze: one cell per room, README "Maze");
+              `beside` (null): a second encoder read beside this one, an object like
+              `option_encoder`'s (`{"conv": {…}, "crop": {…}}`, its `conv` without a `beside`
+              of its own), its embedding appended (e.g. the agent's window beside the patch
+              grid, for a flat maze policy).
             - **value_std**, every algorithm, used only when the schema has continuous actions:
               `global` (the default): one learned log standard deviation per component of a
               continuous action's Gaussian, the same in every state; `state`: a linear head

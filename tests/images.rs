@@ -157,7 +157,16 @@ async fn an_image_dataset_uploads_trains_and_steps_over_http() {
         .await
         .problem(422);
     assert_eq!(p["pointer"], "/config/model/conv/kernel");
-    let small = json!({"php_hidden": 16, "conv": {"blocks": [8], "dense": 32}});
+    let window = json!({"conv": {"blocks": [], "dense": 8}, "crop": {"size": 5, "channel": 0}});
+    let mut nested = window.clone();
+    nested["conv"]["beside"] = window.clone();
+    let p = s
+        .post("/v1/jobs", &job(json!({"conv": {"beside": nested}})))
+        .await
+        .problem(422);
+    assert_eq!(p["pointer"], "/config/model/conv/beside/conv/beside");
+    // The policy reads a window around the bright pixel beside the stack (`conv.beside`).
+    let small = json!({"php_hidden": 16, "conv": {"blocks": [8], "dense": 32, "beside": window}});
     let a = s.post("/v1/jobs", &job(small)).await;
     assert_eq!(a.status, 202, "{}", String::from_utf8_lossy(&a.body));
     let job_id = a.json()["id"].as_i64().unwrap();

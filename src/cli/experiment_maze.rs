@@ -9,6 +9,13 @@
 //! has gathered that many episodes (demonstrations for the behaviour-cloning methods, the
 //! learner's own rollouts with the teacher's feedback for the DAgger ones), refits warm from
 //! its last policy for `--epochs` passes over everything aggregated, and is evaluated.
+//! hg-DAgger (`--hg-schedule`) and flat DAgger (`--dagger-schedule`, whose first count is its
+//! own warm start: the authors' is 200 demonstrations) may have schedules of their own.
+//!
+//! Encoders: `--conv` for the root (and the flat policies), `--option-encoder` for the
+//! hierarchy's options; `--flat-window` gives the flat policies the options' encoder beside
+//! the root's (`conv.beside`), so that a flat network sees what the hierarchy's procedures see
+//! together.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -122,6 +129,10 @@ pub struct MazeArgs {
     /// counts hg-DAgger has run many more episodes.
     #[arg(long, value_delimiter = ',')]
     pub hg_schedule: Option<Vec<usize>>,
+    /// Flat DAgger's own schedule (default: `--schedule`). Its first count is its warm start,
+    /// teacher demonstrations, and may be larger than the others' (the authors: 200).
+    #[arg(long, value_delimiter = ',')]
+    pub dagger_schedule: Option<Vec<usize>>,
     /// Passes over the aggregate (traces and labelled rollouts) per refit.
     #[arg(long, default_value_t = 4.0)]
     pub epochs: f64,
@@ -161,6 +172,11 @@ pub struct MazeArgs {
     /// "channel": 0}}`: the options see a window centred on the agent, the root the image.
     #[arg(long, value_parser = parse_json)]
     pub option_encoder: Option<serde_json::Value>,
+    /// The flat policies (flat BC, flat DAgger, bc-lstm) read `--option-encoder` beside
+    /// `--conv` (`conv.beside`): the views the hierarchy's root and options have, in one
+    /// network.
+    #[arg(long, requires = "option_encoder")]
+    pub flat_window: bool,
     /// Train every method on the aggregate and its images under the maze's eight symmetries
     /// (the same labels; a refit's gradient steps are still counted on the aggregate).
     #[arg(long)]
@@ -213,8 +229,8 @@ fn first_map(seed: u64) -> u64 {
 impl MazeArgs {
     /// The cumulative episode counts `method` refits and is evaluated at.
     fn schedule(&self, method: MazeMethod) -> &[usize] {
-        match (method, &self.hg_schedule) {
-            (MazeMethod::HgDagger, Some(s)) => s,
+        match (method, &self.hg_schedule, &self.dagger_schedule) {
+            (MazeMethod::HgDagger, Some(s), _) | (MazeMethod::FlatDagger, _, Some(s)) => s,
             _ => &self.schedule,
         }
     }
@@ -232,21 +248,28 @@ impl MazeArgs {
     }
 }
 
-pub fn run(args: MazeArgs) -> Result<()> {
+/// Every schedule increases; all but flat DAgger's start from the same demonstrations.
+fn check_schedules(args: &MazeArgs) -> Result<()> {
     let schedules = [
         ("--schedule", Some(&args.schedule)),
         ("--hg-schedule", args.hg_schedule.as_ref()),
+        ("--dagger-schedule", args.dagger_schedule.as_ref()),
     ];
     for (flag, s) in schedules {
         let Some(s) = s else { continue };
         anyhow::ensure!(!s.is_empty(), "{flag} needs at least one count");
         anyhow::ensure!(s.windows(2).all(|w| w[0] < w[1]), "{flag} must increase");
         anyhow::ensure!(
-            s[0] == args.schedule[0],
+            flag == "--dagger-schedule" || s[0] == args.schedule[0],
             "{flag} starts from the demonstrations every method starts from: {}",
             args.schedule[0]
         );
     }
+    Ok(())
+}
+
+pub fn run(args: MazeArgs) -> Result<()> {
+    check_schedules(&args)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let image = maze::schema();
@@ -270,9 +293,13 @@ pub fn run(args: MazeArgs) -> Result<()> {
             .join(","),
         args.seeds,
         args.schedule,
-        args.hg_schedule
-            .as_ref()
-            .map_or(String::new(), |s| format!(" (hg-dagger {s:?})")),
+        [
+            ("hg-dagger", &args.hg_schedule),
+            ("flat-dagger", &args.dagger_schedule)
+        ]
+        .iter()
+        .filter_map(|(m, s)| s.as_ref().map(|s| format!(" ({m} {s:?})")))
+        .collect::<String>(),
         match args.encoder {
             Encoder::Flat => "flat",
             Encoder::Conv => "conv",
@@ -329,7 +356,8 @@ fn config(args: &MazeArgs, seed: u64, round: usize, items: usize) -> TrainConfig
 }
 
 /// The model settings of `algorithm` (HVIL: procedure width; bc-lstm: its defaults), with the
-/// convolutional encoder's if given.
+/// convolutional encoder's if given (a flat policy's with the window beside it, under
+/// `--flat-window`).
 fn with_model(
     mut c: TrainConfig,
     args: &MazeArgs,
@@ -337,6 +365,9 @@ fn with_model(
     hierarchical: bool,
 ) -> TrainConfig {
     let m = c.model.get_or_insert_with(|| serde_json::json!({}));
+    if let (false, true, Some(e)) = (hierarchical, args.flat_window, &args.option_encoder) {
+        m["conv"]["beside"] = e.clone();
+    }
     if algorithm == Algorithm::Hvil {
         m["php_hidden"] = args.php_hidden.into();
         m["posterior_samples"] = args.posterior_samples.into();
@@ -671,4 +702,65 @@ fn plot(path: &Path, rows: &[Row], methods: &[MazeMethod]) -> Result<()> {
         .draw()?;
     root.present()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        maze: MazeArgs,
+    }
+
+    fn args(extra: &[&str]) -> MazeArgs {
+        let window = r#"{"conv":{"blocks":[],"dense":256},"crop":{"size":7,"channel":0}}"#;
+        let mut argv = vec![
+            "maze",
+            "--conv",
+            r#"{"dense":128}"#,
+            "--option-encoder",
+            window,
+        ];
+        argv.extend_from_slice(extra);
+        Cli::try_parse_from(argv).expect("arguments").maze
+    }
+
+    #[test]
+    fn flat_policies_read_the_options_window_beside_the_root_encoder_under_flat_window() {
+        let window = args(&[]).option_encoder.unwrap();
+        let a = args(&["--flat-window"]);
+        let model = |hierarchical, algorithm| {
+            with_model(config(&a, 0, 0, 10), &a, algorithm, hierarchical)
+                .model
+                .unwrap()
+        };
+        let flat = model(false, Algorithm::Hvil);
+        assert_eq!(flat["conv"]["beside"], window);
+        assert_eq!(flat["conv"]["dense"], 128);
+        assert_eq!(model(false, Algorithm::BcLstm)["conv"]["beside"], window);
+        // The hierarchy's root keeps its encoder; its options read the window.
+        let deep = model(true, Algorithm::Hvil);
+        assert!(deep["conv"].get("beside").is_none());
+        assert_eq!(deep["option_encoder"], window);
+        // Without the flag a flat policy reads the root's encoder alone.
+        let plain = args(&[]);
+        let m = with_model(config(&plain, 0, 0, 10), &plain, Algorithm::Hvil, false);
+        assert!(m.model.unwrap()["conv"].get("beside").is_none());
+    }
+
+    #[test]
+    fn flat_daggers_schedule_may_start_from_its_own_warm_start_and_hg_daggers_may_not() {
+        let a = args(&["--schedule", "50,100", "--dagger-schedule", "200,300"]);
+        check_schedules(&a).unwrap();
+        assert_eq!(a.schedule(MazeMethod::FlatDagger), &[200, 300]);
+        assert_eq!(a.schedule(MazeMethod::FlatBc), &[50, 100]);
+        assert_eq!(a.all_counts(), vec![50, 100, 200, 300]);
+        let a = args(&["--schedule", "50,100", "--hg-schedule", "200,300"]);
+        assert!(check_schedules(&a).is_err());
+        let a = args(&["--schedule", "50,100", "--dagger-schedule", "300,200"]);
+        assert!(check_schedules(&a).is_err());
+    }
 }

@@ -75,6 +75,12 @@ pub struct ConvConfig {
     /// is still the embedding's width): see [`super::grid`]. Absent by default.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub grid: Option<GridConfig>,
+    /// A second encoder read beside this one, its embedding after this one's (the widths
+    /// add): e.g. an egocentric window beside the patch grid, for a flat maze policy that
+    /// must both plan over the rooms and step through a door. Its weights are under
+    /// `beside`; it may not have a `beside` of its own. Absent by default.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub beside: Option<Box<EncoderConfig>>,
 }
 
 /// An egocentric window: an encoder with a crop reads a `size × size` crop of the image
@@ -171,6 +177,7 @@ impl Default for ConvConfig {
             kernel: 3,
             dense: 256,
             grid: None,
+            beside: None,
         }
     }
 }
@@ -187,6 +194,18 @@ impl ConvConfig {
     /// (im2col columns, each convolution's output before and after the ReLU, the pooled maps,
     /// the dense layer's), and the width of the embedding.
     pub fn footprint(&self, shape: ObservationShape) -> (u64, u64, u64) {
+        let own = self.own_footprint(shape);
+        match &self.beside {
+            None => own,
+            Some(b) => {
+                let (p, a, w) = b.footprint(shape);
+                (own.0 + p, own.1 + a, own.2 + w)
+            }
+        }
+    }
+
+    /// [`ConvConfig::footprint`] without `beside`.
+    fn own_footprint(&self, shape: ObservationShape) -> (u64, u64, u64) {
         if let Some(g) = &self.grid {
             return g.footprint(shape, self.dense);
         }
@@ -244,8 +263,15 @@ impl ConvConfig {
                 format!("must be between 1 and {}", Self::MAX_DENSE),
             ));
         }
-        match &self.grid {
-            Some(g) => g.check(None).map_err(|e| e.under("/grid")),
+        if let Some(g) = &self.grid {
+            g.check(None).map_err(|e| e.under("/grid"))?;
+        }
+        match &self.beside {
+            Some(b) if b.conv.beside.is_some() => Err(FieldError::new(
+                "/beside/conv/beside",
+                "an encoder read beside another has no second one of its own",
+            )),
+            Some(b) => b.check(None).map_err(|e| e.under("/beside")),
             None => Ok(()),
         }
     }
@@ -725,6 +751,8 @@ pub struct ConvEncoder {
     crop: Option<(Crop, ObservationShape)>,
     /// The patch grid, in place of `layers` (boxed: most encoders have none).
     grid: Option<Box<GridEncoder>>,
+    /// [`ConvConfig::beside`]'s encoder.
+    beside: Option<Box<ConvEncoder>>,
 }
 
 impl ConvEncoder {
@@ -736,6 +764,28 @@ impl ConvEncoder {
 
     /// The stack over `crop`'s window of images of `shape` (the whole image: `None`).
     pub fn cropped(
+        cfg: &ConvConfig,
+        crop: Option<Crop>,
+        shape: ObservationShape,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let mut own = Self::own(cfg, crop, shape, vb.clone())?;
+        if let Some(b) = &cfg.beside {
+            if b.conv.beside.is_some() {
+                candle_core::bail!("conv: an encoder read beside another has no second one");
+            }
+            own.beside = Some(Box::new(Self::cropped(
+                &b.conv,
+                b.crop,
+                shape,
+                vb.pp("beside"),
+            )?));
+        }
+        Ok(own)
+    }
+
+    /// The encoder of `cfg` without its `beside`.
+    fn own(
         cfg: &ConvConfig,
         crop: Option<Crop>,
         shape: ObservationShape,
@@ -757,6 +807,7 @@ impl ConvEncoder {
                     [c0, ch, cw],
                     vb.pp("grid"),
                 )?)),
+                beside: None,
             });
         }
         let (mut h, mut w, mut c) = (ch, cw, c0);
@@ -787,16 +838,27 @@ impl ConvEncoder {
             in_len: c0 * h0 * w0,
             crop,
             grid: None,
+            beside: None,
         })
     }
 
-    /// Width of an embedding.
+    /// Width of an embedding: `dense`, plus the `beside` encoder's.
     pub fn out_dim(&self) -> usize {
-        self.out
+        self.out + self.beside.as_ref().map_or(0, |b| b.out_dim())
     }
 
-    /// `x`: `n × (C·H·W)` → `n × dense`.
+    /// `x`: `n × (C·H·W)` → `n × out_dim()`: this encoder's `dense` values, then the `beside`
+    /// encoder's.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let own = self.own_forward(x)?;
+        match &self.beside {
+            None => Ok(own),
+            Some(b) => Tensor::cat(&[own, b.forward(x)?], 1),
+        }
+    }
+
+    /// `x`: `n × (C·H·W)` → `n × dense`, without `beside`.
+    fn own_forward(&self, x: &Tensor) -> Result<Tensor> {
         let n = x.dim(0)?;
         if x.dim(1)? != self.in_len {
             candle_core::bail!(
@@ -850,6 +912,11 @@ impl ConvEncoder {
                 .as_ref()
                 .map(|g| g.to_cpu().map(Box::new))
                 .transpose()?,
+            beside: self
+                .beside
+                .as_ref()
+                .map(|b| b.to_cpu().map(Box::new))
+                .transpose()?,
         })
     }
 }
@@ -867,11 +934,21 @@ pub struct CpuConv {
     layers: Vec<CpuLayer>,
     crop: Option<(Crop, ObservationShape)>,
     grid: Option<Box<CpuGrid>>,
+    beside: Option<Box<CpuConv>>,
 }
 
 impl CpuConv {
-    /// One observation (`C·H·W` values) → its embedding.
+    /// One observation (`C·H·W` values) → its embedding (the `beside` encoder's after it).
     pub fn embed(&self, obs: &[f32]) -> Vec<f32> {
+        let mut own = self.own_embed(obs);
+        if let Some(b) = &self.beside {
+            own.extend(b.embed(obs));
+        }
+        own
+    }
+
+    /// [`CpuConv::embed`] without `beside`.
+    fn own_embed(&self, obs: &[f32]) -> Vec<f32> {
         let mut h = match &self.crop {
             None => obs.to_vec(),
             Some((crop, shape)) => {
@@ -1069,6 +1146,7 @@ mod tests {
             kernel: 3,
             dense: 4,
             grid: None,
+            beside: None,
         };
         let e = ConvEncoder::new(&cfg, [2, 6, 5], vb).unwrap();
         // A tracked input too: the gradient through col2im and the pool.
@@ -1174,6 +1252,7 @@ mod tests {
             kernel: 3,
             dense: 6,
             grid: None,
+            beside: None,
         };
         let shape = [2, 9, 9];
         let e = ConvEncoder::cropped(&cfg, Some(crop), shape, vb).unwrap();
@@ -1211,6 +1290,66 @@ mod tests {
         let whole = ConvEncoder::new(&cfg, shape, vb).unwrap();
         let y: Vec<Vec<f32>> = whole.forward(&x).unwrap().to_vec2().unwrap();
         assert_ne!(y[0], y[1]);
+    }
+
+    #[test]
+    fn an_encoder_beside_another_appends_its_embedding_and_serves_as_it_trains() {
+        let window = EncoderConfig {
+            conv: ConvConfig {
+                blocks: vec![],
+                dense: 5,
+                ..ConvConfig::default()
+            },
+            crop: Some(Crop {
+                size: 3,
+                channel: 0,
+            }),
+        };
+        let alone = ConvConfig {
+            blocks: vec![2],
+            kernel: 3,
+            dense: 4,
+            grid: None,
+            beside: None,
+        };
+        let both = ConvConfig {
+            beside: Some(Box::new(window.clone())),
+            ..alone.clone()
+        };
+        let shape = [2, 6, 5];
+        let e = ConvEncoder::new(&both, shape, Params::seeded(3).1).unwrap();
+        assert_eq!(e.out_dim(), 9);
+        let x = images(3, 60, 4);
+        let y = e.forward(&x).unwrap().to_vec2::<f32>().unwrap();
+        // The first four values are the encoder's own (its weights are drawn first), the
+        // last five the window's.
+        let own = ConvEncoder::new(&alone, shape, Params::seeded(3).1).unwrap();
+        let own = own.forward(&x).unwrap().to_vec2::<f32>().unwrap();
+        let cpu = e.to_cpu().unwrap();
+        for ((row, own), image) in y.iter().zip(&own).zip(x.to_vec2::<f32>().unwrap()) {
+            assert_eq!(&row[..4], &own[..]);
+            let served = cpu.embed(&image);
+            assert_eq!(served.len(), 9);
+            let diff = served
+                .iter()
+                .zip(row)
+                .map(|(s, t)| (s - t).abs())
+                .fold(0.0, f32::max);
+            assert!(diff < 1e-5, "{diff}");
+        }
+        // The memory estimate adds the window's parameters and width.
+        let (p, _, w) = both.footprint(shape);
+        let (pa, _, wa) = alone.footprint(shape);
+        let (pw, _, ww) = window.footprint(shape);
+        assert_eq!((p, w), (pa + pw, wa + ww));
+        // A window of the window is refused, naming it.
+        let mut nested = window.clone();
+        nested.conv.beside = Some(Box::new(window));
+        let bad = ConvConfig {
+            beside: Some(Box::new(nested)),
+            ..alone
+        };
+        assert_eq!(bad.check().unwrap_err().pointer, "/beside/conv/beside");
     }
 
     #[test]

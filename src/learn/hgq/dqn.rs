@@ -38,6 +38,7 @@ impl Default for QConfig {
                 kernel: 3,
                 dense: 64,
                 grid: None,
+                beside: None,
             },
             crop: Some(9),
             crop_channel: 0,

@@ -41,6 +41,7 @@ impl Default for MetaConfig {
                 kernel: 3,
                 dense: 128,
                 grid: None,
+                beside: None,
             },
             hidden: 128,
             learning_rate: 1e-3,
