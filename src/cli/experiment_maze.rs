@@ -136,9 +136,17 @@ pub struct MazeArgs {
     /// Passes over the aggregate (traces and labelled rollouts) per refit.
     #[arg(long, default_value_t = 4.0)]
     pub epochs: f64,
+    /// Passes over the aggregate per warm refit after the first fit (default: `--epochs`).
+    #[arg(long)]
+    pub refit_epochs: Option<f64>,
     /// Fewest training items of a refit.
     #[arg(long, default_value_t = 200)]
     pub min_steps: usize,
+    /// Between two counts of a schedule, refit after every this many new episodes (the
+    /// authors' schedule: 1, with `--epochs 1 --min-steps 1`), evaluating only at the counts.
+    /// Default: once, at the count.
+    #[arg(long)]
+    pub refit_every: Option<usize>,
     /// Training items per batch.
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
@@ -211,7 +219,7 @@ struct Row {
     /// Episodes so far: demonstrations and the learner's rollouts.
     episodes: usize,
     labels: LabelCount,
-    /// The learner's rollouts of the last round that needed no labels.
+    /// The learner's rollouts since the last count that needed no labels.
     passed: usize,
     success: f64,
     /// Per-step accuracy on the teacher's demonstrations on the test maps.
@@ -265,7 +273,18 @@ fn check_schedules(args: &MazeArgs) -> Result<()> {
             args.schedule[0]
         );
     }
+    anyhow::ensure!(args.refit_every != Some(0), "--refit-every is at least 1");
     Ok(())
+}
+
+/// The chunks of new episodes between two counts of a schedule, a refit after each.
+fn chunks(args: &MazeArgs, new: usize) -> Vec<usize> {
+    let every = args.refit_every.unwrap_or(new).max(1);
+    let mut out = vec![every; new / every];
+    if !new.is_multiple_of(every) {
+        out.push(new % every);
+    }
+    out
 }
 
 pub fn run(args: MazeArgs) -> Result<()> {
@@ -341,8 +360,12 @@ fn config(args: &MazeArgs, seed: u64, round: usize, items: usize) -> TrainConfig
     if let Some(conv) = &args.conv {
         model["conv"] = conv.clone();
     }
+    let epochs = match (round, args.refit_epochs) {
+        (1.., Some(e)) => e,
+        _ => args.epochs,
+    };
     TrainConfig {
-        steps: ((args.epochs * items as f64).ceil() as usize).max(args.min_steps),
+        steps: ((epochs * items as f64).ceil() as usize).max(args.min_steps),
         batch_size: args.batch,
         seed: seed * 1_000 + round as u64,
         learning_rate: match (round, args.refit_learning_rate) {
@@ -448,14 +471,18 @@ fn run_one(
             augment,
         )?;
         let mut passed = 0;
+        let mut refits = 0;
         for (round, &episodes) in schedule.iter().enumerate() {
             if round > 0 {
-                let new = episodes - schedule[round - 1];
-                // The aggregate after this round: its demonstrations and labelled rollouts.
-                let items = state.demos.len() + state.labelled.len() + new;
-                passed = state
-                    .round(schema, &h, &mut teaching, new, &cfg(round, items))?
-                    .passed;
+                passed = 0;
+                for new in chunks(args, episodes - schedule[round - 1]) {
+                    refits += 1;
+                    // The aggregate after this refit: demonstrations and labelled rollouts.
+                    let items = state.demos.len() + state.labelled.len() + new;
+                    passed += state
+                        .round(schema, &h, &mut teaching, new, &cfg(refits, items))?
+                        .passed;
+                }
             }
             let (success, accuracy) = success(env, &state.policy, args.test, args.test_seed)?;
             report(Row {
@@ -483,35 +510,44 @@ fn run_one(
     let mut labels = LabelCount::default();
     let flat = maze::flat_hierarchy();
     let mut policy: Option<PolicyArtifact> = None;
+    let mut refits = 0;
     for (round, &episodes) in args.schedule.iter().enumerate() {
-        while demos.len() < episodes {
-            let d = teaching.demonstrate();
-            labels.add_demonstration(&flat, &d);
-            demos.push(d.without_annotation());
-        }
-        let cfg = with_model(
-            config(args, seed, round, demos.len()),
-            args,
-            algorithm,
-            h.is_some(),
-        );
-        let copies;
-        let train = if args.symmetries {
-            copies = maze::with_symmetric_copies(schema, &flat, &demos, &[]).0;
-            &copies
-        } else {
-            &demos
+        let steps = match round {
+            0 => vec![episodes],
+            _ => chunks(args, episodes - args.schedule[round - 1]),
         };
-        let trained = fit(
-            algorithm,
-            schema,
-            h.as_ref(),
-            train,
-            &[],
-            &cfg,
-            policy.as_ref(),
-        )?;
-        let (success, accuracy) = success(env, &trained, args.test, args.test_seed)?;
+        for new in steps {
+            for _ in 0..new {
+                let d = teaching.demonstrate();
+                labels.add_demonstration(&flat, &d);
+                demos.push(d.without_annotation());
+            }
+            let cfg = with_model(
+                config(args, seed, refits, demos.len()),
+                args,
+                algorithm,
+                h.is_some(),
+            );
+            refits += 1;
+            let copies;
+            let train = if args.symmetries {
+                copies = maze::with_symmetric_copies(schema, &flat, &demos, &[]).0;
+                &copies
+            } else {
+                &demos
+            };
+            policy = Some(fit(
+                algorithm,
+                schema,
+                h.as_ref(),
+                train,
+                &[],
+                &cfg,
+                policy.as_ref(),
+            )?);
+        }
+        let trained = policy.as_ref().expect("a fit at every count");
+        let (success, accuracy) = success(env, trained, args.test, args.test_seed)?;
         report(Row {
             method,
             seed,
@@ -522,7 +558,6 @@ fn run_one(
             accuracy,
             seconds: started.elapsed().as_secs_f64(),
         })?;
-        policy = Some(trained);
     }
     Ok(())
 }
@@ -749,6 +784,21 @@ mod tests {
         let plain = args(&[]);
         let m = with_model(config(&plain, 0, 0, 10), &plain, Algorithm::Hvil, false);
         assert!(m.model.unwrap()["conv"].get("beside").is_none());
+    }
+
+    #[test]
+    fn refit_every_cuts_the_new_episodes_into_chunks_and_without_it_one_refit_takes_them_all() {
+        assert_eq!(chunks(&args(&[]), 50), vec![50]);
+        assert_eq!(chunks(&args(&["--refit-every", "1"]), 3), vec![1, 1, 1]);
+        assert_eq!(
+            chunks(&args(&["--refit-every", "20"]), 50),
+            vec![20, 20, 10]
+        );
+        assert!(check_schedules(&args(&["--refit-every", "0"])).is_err());
+        // The first fit takes `--epochs`, every refit after it `--refit-epochs`.
+        let a = args(&["--epochs", "10", "--refit-epochs", "1", "--min-steps", "1"]);
+        assert_eq!(config(&a, 0, 0, 50).steps, 500);
+        assert_eq!(config(&a, 0, 7, 57).steps, 57);
     }
 
     #[test]
