@@ -1040,6 +1040,14 @@ mod tests {
     use candle_core::{Device, Var};
     use rand::{Rng, SeedableRng};
 
+    /// The largest difference between two embeddings, value by value.
+    fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
+    }
+
     fn images(n: usize, len: usize, seed: u64) -> Tensor {
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
         let v: Vec<f32> = (0..n * len).map(|_| rng.random_range(-1.0..1.0)).collect();
@@ -1129,11 +1137,7 @@ mod tests {
         let rows = x.to_vec2::<f32>().unwrap();
         for (r, want) in rows.iter().zip(&y) {
             let got = cpu.embed(r);
-            let diff = got
-                .iter()
-                .zip(want)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f32::max);
+            let diff = max_diff(&got, want);
             assert!(diff < 1e-5, "{diff}");
         }
     }
@@ -1278,11 +1282,7 @@ mod tests {
         let cpu = e.to_cpu().unwrap();
         for (img, row) in [&a, &b].into_iter().zip(&y) {
             let served = cpu.embed(img);
-            let diff = served
-                .iter()
-                .zip(row)
-                .map(|(s, t)| (s - t).abs())
-                .fold(0.0, f32::max);
+            let diff = max_diff(&served, row);
             assert!(diff < 1e-5, "{diff}");
         }
         // Without the crop the two differ.
@@ -1330,11 +1330,7 @@ mod tests {
             assert_eq!(&row[..4], &own[..]);
             let served = cpu.embed(&image);
             assert_eq!(served.len(), 9);
-            let diff = served
-                .iter()
-                .zip(row)
-                .map(|(s, t)| (s - t).abs())
-                .fold(0.0, f32::max);
+            let diff = max_diff(&served, row);
             assert!(diff < 1e-5, "{diff}");
         }
         // The memory estimate adds the window's parameters and width.
