@@ -1,4 +1,4 @@
-"""BubbleSort and its hierarchical teacher, ported from hilt's ``src/envs/bubblesort.rs``.
+"""BubbleSort and its hierarchical teacher, ported from the server's ``bubblesort`` environment.
 
 An array of ``n ~ U{2..9}`` digits and two pointers clamped to the array. The observation is
 ``onehot(a[p1]) + end(p1) + onehot(a[p2]) + end(p2)`` (22 floats), the task ``[n]``. The
