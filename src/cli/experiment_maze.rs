@@ -143,8 +143,8 @@ pub struct MazeArgs {
     #[arg(long, default_value_t = 200)]
     pub min_steps: usize,
     /// Between two counts of a schedule, refit after every this many new episodes (the
-    /// authors' schedule: 1, with `--epochs 1 --min-steps 1`), evaluating only at the counts.
-    /// Default: once, at the count.
+    /// authors' schedule: 1, with `--refit-epochs 1 --min-steps 1`), evaluating only at the
+    /// counts. Default: once, at the count.
     #[arg(long)]
     pub refit_every: Option<usize>,
     /// Training items per batch.
