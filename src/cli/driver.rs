@@ -213,6 +213,9 @@ pub struct Interactive {
     /// What every retrain sees of the aggregate (e.g. the maze's symmetric copies of it);
     /// `None`: the aggregate as it is.
     pub augment: Option<Augment>,
+    /// Whether a round whose rollouts added nothing to the aggregate (every one passed)
+    /// still retrains; Le et al.'s code does not. `true` unless set.
+    pub retrain_unchanged: bool,
 }
 
 /// Maps the aggregate (demonstrations, labelled rollouts) to the training set of a retrain.
@@ -327,6 +330,7 @@ impl Interactive {
             policy,
             rounds: 0,
             augment,
+            retrain_unchanged: true,
         })
     }
 
@@ -341,6 +345,7 @@ impl Interactive {
         config: &TrainConfig,
     ) -> anyhow::Result<RoundReport> {
         let before = self.cost.labels();
+        let aggregated = (self.demos.len(), self.labelled.len());
         let mut passed = 0;
         if self.method == Method::HBc {
             for _ in 0..episodes {
@@ -365,15 +370,17 @@ impl Interactive {
                 self.labelled.extend(aggregate(&r, &fb));
             }
         }
-        self.policy = train_hvil(
-            self.augment,
-            schema,
-            h,
-            &self.demos,
-            &self.labelled,
-            config,
-            Some(&self.policy),
-        )?;
+        if self.retrain_unchanged || aggregated != (self.demos.len(), self.labelled.len()) {
+            self.policy = train_hvil(
+                self.augment,
+                schema,
+                h,
+                &self.demos,
+                &self.labelled,
+                config,
+                Some(&self.policy),
+            )?;
+        }
         self.rounds += 1;
         Ok(RoundReport {
             rollouts: episodes,
@@ -435,6 +442,54 @@ mod tests {
         let data: Vec<LabelledRollout> = aggregate(&r, &fb).into_iter().collect();
         assert_eq!(data[0].examples().count() as u64, fb[0].cost());
         train_hvil(None, &schema, &h, &[], &data, &cfg, Some(&first)).unwrap();
+    }
+
+    #[test]
+    fn a_round_whose_rollouts_all_pass_retrains_only_if_asked_to() {
+        use crate::learn::rollout::{Episode, Segment};
+        /// BubbleSort's teacher, except that every rollout passes its full inspection.
+        struct Lenient(bubblesort::Teaching);
+        struct Pass(Box<dyn Expert>);
+        impl Expert for Pass {
+            fn label(&self, r: &Rollout, at: crate::learn::rollout::DecisionRef) -> Choice {
+                self.0.label(r, at)
+            }
+            fn inspect_full(&self, _: &Rollout) -> bool {
+                true
+            }
+            fn inspect_low(&self, r: &Rollout, s: &Segment) -> bool {
+                self.0.inspect_low(r, s)
+            }
+        }
+        impl Teaching for Lenient {
+            fn instance(&mut self) -> (Box<dyn Episode>, Box<dyn Expert>, usize) {
+                let (env, expert, horizon) = self.0.instance();
+                (env, Box::new(Pass(expert)), horizon)
+            }
+            fn demonstrate(&mut self) -> Trace {
+                self.0.demonstrate()
+            }
+        }
+        let schema = bubblesort::schema();
+        let h = bubblesort::hierarchy();
+        let cfg = TrainConfig {
+            steps: 20,
+            ..TrainConfig::default()
+        };
+        let mut teaching = Lenient(bubblesort::Teaching::new(3));
+        let first =
+            Interactive::start(Method::HgDagger, &schema, &h, &mut teaching, 3, &cfg).unwrap();
+        let mut kept = first.clone();
+        kept.retrain_unchanged = false;
+        let r = kept.round(&schema, &h, &mut teaching, 2, &cfg).unwrap();
+        assert_eq!((r.passed, r.labels), (2, 0));
+        assert_eq!(kept.policy.weights, first.policy.weights);
+        assert!(kept.labelled.is_empty());
+        let mut retrained = first.clone();
+        retrained
+            .round(&schema, &h, &mut teaching, 2, &cfg)
+            .unwrap();
+        assert_ne!(retrained.policy.weights, first.policy.weights);
     }
 
     #[test]

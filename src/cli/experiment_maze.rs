@@ -147,6 +147,10 @@ pub struct MazeArgs {
     /// counts. Default: once, at the count.
     #[arg(long)]
     pub refit_every: Option<usize>,
+    /// No refit after rollouts that all passed (nothing new in the aggregate), as the
+    /// authors' code does.
+    #[arg(long)]
+    pub no_refit_on_pass: bool,
     /// Training items per batch.
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
@@ -470,6 +474,7 @@ fn run_one(
             &cfg(0, first),
             augment,
         )?;
+        state.retrain_unchanged = !args.no_refit_on_pass;
         let mut passed = 0;
         let mut refits = 0;
         for (round, &episodes) in schedule.iter().enumerate() {
