@@ -262,23 +262,33 @@ impl MazeArgs {
 
 /// Every schedule increases; all but flat DAgger's start from the same demonstrations.
 fn check_schedules(args: &MazeArgs) -> Result<()> {
+    // (flag, schedule, whether it may start from more demonstrations than the others)
     let schedules = [
-        ("--schedule", Some(&args.schedule)),
-        ("--hg-schedule", args.hg_schedule.as_ref()),
-        ("--dagger-schedule", args.dagger_schedule.as_ref()),
+        ("--schedule", Some(&args.schedule), false),
+        ("--hg-schedule", args.hg_schedule.as_ref(), false),
+        ("--dagger-schedule", args.dagger_schedule.as_ref(), true),
     ];
-    for (flag, s) in schedules {
+    for (flag, s, own_start) in schedules {
         let Some(s) = s else { continue };
         anyhow::ensure!(!s.is_empty(), "{flag} needs at least one count");
         anyhow::ensure!(s.windows(2).all(|w| w[0] < w[1]), "{flag} must increase");
         anyhow::ensure!(
-            flag == "--dagger-schedule" || s[0] == args.schedule[0],
+            own_start || s[0] == args.schedule[0],
             "{flag} starts from the demonstrations every method starts from: {}",
             args.schedule[0]
         );
     }
     anyhow::ensure!(args.refit_every != Some(0), "--refit-every is at least 1");
     Ok(())
+}
+
+/// The new episodes of each fit that leads up to count `round` of `schedule`: all of the
+/// first count's at once, then the chunks between two counts.
+fn fits_up_to(args: &MazeArgs, schedule: &[usize], round: usize) -> Vec<usize> {
+    match round {
+        0 => vec![schedule[0]],
+        _ => chunks(args, schedule[round] - schedule[round - 1]),
+    }
 }
 
 /// The chunks of new episodes between two counts of a schedule, a refit after each.
@@ -480,7 +490,7 @@ fn run_one(
         for (round, &episodes) in schedule.iter().enumerate() {
             if round > 0 {
                 passed = 0;
-                for new in chunks(args, episodes - schedule[round - 1]) {
+                for new in fits_up_to(args, schedule, round) {
                     refits += 1;
                     // The aggregate after this refit: demonstrations and labelled rollouts.
                     let items = state.demos.len() + state.labelled.len() + new;
@@ -517,11 +527,7 @@ fn run_one(
     let mut policy: Option<PolicyArtifact> = None;
     let mut refits = 0;
     for (round, &episodes) in args.schedule.iter().enumerate() {
-        let steps = match round {
-            0 => vec![episodes],
-            _ => chunks(args, episodes - args.schedule[round - 1]),
-        };
-        for new in steps {
+        for new in fits_up_to(args, &args.schedule, round) {
             for _ in 0..new {
                 let d = teaching.demonstrate();
                 labels.add_demonstration(&flat, &d);

@@ -771,9 +771,6 @@ impl ConvEncoder {
     ) -> Result<Self> {
         let mut own = Self::own(cfg, crop, shape, vb.clone())?;
         if let Some(b) = &cfg.beside {
-            if b.conv.beside.is_some() {
-                candle_core::bail!("conv: an encoder read beside another has no second one");
-            }
             own.beside = Some(Box::new(Self::cropped(
                 &b.conv,
                 b.crop,
@@ -1040,6 +1037,16 @@ mod tests {
     use candle_core::{Device, Var};
     use rand::{Rng, SeedableRng};
 
+    /// A small stack of 3×3 convolutions: `blocks` channels, `dense` outputs.
+    fn small(blocks: Vec<usize>, dense: usize) -> ConvConfig {
+        ConvConfig {
+            blocks,
+            kernel: 3,
+            dense,
+            ..ConvConfig::default()
+        }
+    }
+
     /// The largest difference between two embeddings, value by value.
     fn max_diff(a: &[f32], b: &[f32]) -> f32 {
         a.iter()
@@ -1145,13 +1152,7 @@ mod tests {
     #[test]
     fn the_encoder_gradient_matches_finite_differences() {
         let (params, vb) = Params::seeded(7);
-        let cfg = ConvConfig {
-            blocks: vec![3],
-            kernel: 3,
-            dense: 4,
-            grid: None,
-            beside: None,
-        };
+        let cfg = small(vec![3], 4);
         let e = ConvEncoder::new(&cfg, [2, 6, 5], vb).unwrap();
         // A tracked input too: the gradient through col2im and the pool.
         let x = Var::from_tensor(&images(2, 60, 8)).unwrap();
@@ -1251,13 +1252,7 @@ mod tests {
             size: 5,
             channel: 0,
         };
-        let cfg = ConvConfig {
-            blocks: vec![4],
-            kernel: 3,
-            dense: 6,
-            grid: None,
-            beside: None,
-        };
+        let cfg = small(vec![4], 6);
         let shape = [2, 9, 9];
         let e = ConvEncoder::cropped(&cfg, Some(crop), shape, vb).unwrap();
         // The same 5 × 5 neighbourhood around the marker at two places of two images whose
@@ -1295,23 +1290,13 @@ mod tests {
     #[test]
     fn an_encoder_beside_another_appends_its_embedding_and_serves_as_it_trains() {
         let window = EncoderConfig {
-            conv: ConvConfig {
-                blocks: vec![],
-                dense: 5,
-                ..ConvConfig::default()
-            },
+            conv: small(vec![], 5),
             crop: Some(Crop {
                 size: 3,
                 channel: 0,
             }),
         };
-        let alone = ConvConfig {
-            blocks: vec![2],
-            kernel: 3,
-            dense: 4,
-            grid: None,
-            beside: None,
-        };
+        let alone = small(vec![2], 4);
         let both = ConvConfig {
             beside: Some(Box::new(window.clone())),
             ..alone.clone()
