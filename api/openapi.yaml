@@ -1761,7 +1761,16 @@ components:
             properties:
               name: {$ref: "#/components/schemas/Name"}
               calls: {type: array, items: {$ref: "#/components/schemas/Name"}}
-              clocked: {type: boolean, default: false}
+              clocked: {type: boolean, default: false, description: Whether the procedure reads its own step counter τ.}
+              sees_last_call:
+                type: boolean
+                default: true
+                description: |
+                  Whether the procedure reads which callee it called last (one-hot, with
+                  "none"), HVIL's own input. Off, it decides on its argument, τ if clocked,
+                  and the observation alone, as Le et al.'s maze networks do: a policy that
+                  reads its own last action can learn to repeat it rather than read the
+                  observation, and rollouts of its own then teach it little.
               arg_size:
                 type: integer
                 minimum: 0

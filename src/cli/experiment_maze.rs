@@ -100,6 +100,16 @@ impl MazeMethod {
     }
 }
 
+/// Which policies' procedures `--no-last-call` makes blind to their last call.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Policies {
+    /// Flat BC's and flat DAgger's one procedure.
+    Flat,
+    /// Every procedure of the hierarchical methods (h-BC, hg-DAgger, hvil and their `go`
+    /// variants).
+    Hierarchical,
+}
+
 /// The observation encoder of every policy.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Encoder {
@@ -189,6 +199,10 @@ pub struct MazeArgs {
     /// network.
     #[arg(long, requires = "option_encoder")]
     pub flat_window: bool,
+    /// Policies whose procedures do not read their last callee (`sees_last_call: false`), as
+    /// Le et al.'s networks read the image alone: `flat`, `hierarchical`, or both.
+    #[arg(long, value_delimiter = ',')]
+    pub no_last_call: Vec<Policies>,
     /// Train every method on the aggregate and its images under the maze's eight symmetries
     /// (the same labels; a refit's gradient steps are still counted on the aggregate).
     #[arg(long)]
@@ -239,6 +253,20 @@ fn first_map(seed: u64) -> u64 {
 }
 
 impl MazeArgs {
+    /// `h` as the policy of a flat method (`flat`) or a hierarchical one reads it: blind to
+    /// its last calls under `--no-last-call`.
+    fn sighted(&self, h: Hierarchy, flat: bool) -> Hierarchy {
+        let which = if flat {
+            Policies::Flat
+        } else {
+            Policies::Hierarchical
+        };
+        if self.no_last_call.contains(&which) {
+            h.blind_to_last_calls()
+        } else {
+            h
+        }
+    }
     /// The cumulative episode counts `method` refits and is evaluated at.
     fn schedule(&self, method: MazeMethod) -> &[usize] {
         match (method, &self.hg_schedule, &self.dagger_schedule) {
@@ -456,6 +484,7 @@ fn run_one(
     };
     if let Some((driver, h)) = method.driver() {
         let flat = h.procedures().len() == 1;
+        let h = args.sighted(h, flat);
         let mut teaching = teaching(h.clone());
         let schedule = args.schedule(method);
         let first = schedule[0];
@@ -520,6 +549,7 @@ fn run_one(
         MazeMethod::HvilGo => (Algorithm::Hvil, Some(maze::go_hierarchy())),
         _ => (Algorithm::BcLstm, None),
     };
+    let h = h.map(|h| args.sighted(h, false));
     let mut teaching = teaching(maze::flat_hierarchy());
     let mut demos: Vec<Trace> = Vec::new();
     let mut labels = LabelCount::default();
@@ -772,6 +802,21 @@ mod tests {
         ];
         argv.extend_from_slice(extra);
         Cli::try_parse_from(argv).expect("arguments").maze
+    }
+
+    #[test]
+    fn no_last_call_blinds_the_procedures_of_the_policies_it_names_and_no_others() {
+        let blind = |h: &Hierarchy| h.procedures().iter().all(|p| !p.sees_last_call);
+        let sees = |h: &Hierarchy| h.procedures().iter().all(|p| p.sees_last_call);
+        let flat_only = args(&["--no-last-call", "flat"]);
+        assert!(blind(&flat_only.sighted(maze::flat_hierarchy(), true)));
+        assert!(sees(&flat_only.sighted(maze::hierarchy(), false)));
+        let both = args(&["--no-last-call", "flat,hierarchical"]);
+        assert!(blind(&both.sighted(maze::hierarchy(), false)));
+        assert!(blind(&both.sighted(maze::go_hierarchy(), false)));
+        let none = args(&[]);
+        assert!(sees(&none.sighted(maze::flat_hierarchy(), true)));
+        assert!(sees(&none.sighted(maze::hierarchy(), false)));
     }
 
     #[test]

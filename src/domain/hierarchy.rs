@@ -21,6 +21,12 @@ pub struct ProcedureSpec {
     /// Whether the procedure sees its own step counter τ.
     #[serde(default)]
     pub clocked: bool,
+    /// Whether the procedure sees which callee it called last (one-hot, with "none"): HVIL's
+    /// own input, on by default. Off, the procedure decides on its argument, τ if clocked, and
+    /// the observation alone, as Le et al.'s maze networks do; a policy that reads its own
+    /// last action can learn to repeat it instead of reading the observation.
+    #[serde(default = "yes", skip_serializing_if = "is_true")]
+    pub sees_last_call: bool,
     /// Number of values of the categorical argument its caller hands it (0: none). The root
     /// takes the trace's task vector instead.
     #[serde(default, skip_serializing_if = "is_zero")]
@@ -29,6 +35,14 @@ pub struct ProcedureSpec {
 
 fn is_zero(v: &u32) -> bool {
     *v == 0
+}
+
+fn yes() -> bool {
+    true
+}
+
+fn is_true(v: &bool) -> bool {
+    *v
 }
 
 /// The program skeleton as written in JSON: `{"root": …, "procedures": […]}`.
@@ -52,6 +66,8 @@ pub struct Procedure {
     pub name: String,
     pub callees: Vec<Callee>,
     pub clocked: bool,
+    /// Whether its network reads the one-hot of its last callee.
+    pub sees_last_call: bool,
     /// Size of the argument vector the procedure reads: the task size for the root, the
     /// one-hot size of its categorical argument otherwise.
     pub arg_dim: usize,
@@ -262,6 +278,7 @@ impl Hierarchy {
                     name: p.name.clone(),
                     callees: cs,
                     clocked: p.clocked,
+                    sees_last_call: p.sees_last_call,
                     arg_dim: if i == root {
                         schema.task_dim()
                     } else {
@@ -290,6 +307,7 @@ impl Hierarchy {
                 name: "root".into(),
                 calls: schema.actions().iter().map(|a| a.name.clone()).collect(),
                 clocked: true,
+                sees_last_call: true,
                 arg_size: 0,
             }],
         };
@@ -298,6 +316,16 @@ impl Hierarchy {
 
     pub fn spec(&self) -> &HierarchySpec {
         &self.spec
+    }
+    /// The same hierarchy, its procedures blind to their last calls (`sees_last_call` off).
+    pub fn blind_to_last_calls(mut self) -> Self {
+        for p in &mut self.spec.procedures {
+            p.sees_last_call = false;
+        }
+        for p in &mut self.procedures {
+            p.sees_last_call = false;
+        }
+        self
     }
     pub fn procedures(&self) -> &[Procedure] {
         &self.procedures

@@ -31,6 +31,7 @@ pub fn hierarchy_spec() -> HierarchySpec {
         name: name.into(),
         calls: calls.iter().map(|c| c.to_string()).collect(),
         clocked,
+        sees_last_call: true,
         arg_size: 0,
     };
     HierarchySpec {

@@ -511,6 +511,7 @@ pub fn hierarchy_spec() -> HierarchySpec {
         name: name.into(),
         calls,
         clocked: false,
+        sees_last_call: true,
         arg_size: 0,
     };
     let actions: Vec<String> = ACTIONS.iter().map(|a| a.to_string()).collect();
@@ -534,6 +535,7 @@ pub fn go_hierarchy_spec() -> HierarchySpec {
         name: name.into(),
         calls: ACTIONS.iter().map(|a| a.to_string()).collect(),
         clocked: false,
+        sees_last_call: true,
         arg_size,
     };
     HierarchySpec {
@@ -543,6 +545,7 @@ pub fn go_hierarchy_spec() -> HierarchySpec {
                 name: ROOT.into(),
                 calls: vec![GO.into(), OPTIONS[STAY].into()],
                 clocked: false,
+                sees_last_call: true,
                 arg_size: 0,
             },
             p(GO, 4),
@@ -564,6 +567,7 @@ pub fn flat_hierarchy_spec() -> HierarchySpec {
             name: FLAT_ROOT.into(),
             calls: ACTIONS.iter().map(|a| a.to_string()).collect(),
             clocked: false,
+            sees_last_call: true,
             arg_size: 0,
         }],
     }

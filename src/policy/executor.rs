@@ -367,10 +367,16 @@ impl CallStack {
 }
 
 /// Number of features a procedure's network reads from its frame (before the observation or
-/// posterior context): the argument, τ if clocked, and the one-hot last callee (with "none").
+/// posterior context): the argument, τ if clocked, and the one-hot last callee (with "none")
+/// if it sees its last call.
 pub fn frame_feature_dim(h: &Hierarchy, proc: ProcId) -> usize {
     let p = h.procedure(proc);
-    p.arg_dim + usize::from(p.clocked) + 1 + p.callees.len()
+    let last = if p.sees_last_call {
+        1 + p.callees.len()
+    } else {
+        0
+    };
+    p.arg_dim + usize::from(p.clocked) + last
 }
 
 /// Appends the frame features of `frame` (see [`frame_feature_dim`]) to `out`.
@@ -381,7 +387,9 @@ pub fn push_frame_features(h: &Hierarchy, frame: &Frame, out: &mut Vec<f32>) {
     if p.clocked {
         out.push(frame.tau as f32);
     }
-    let start = out.len();
-    out.resize(start + 1 + p.callees.len(), 0.0);
-    out[start + frame.last.map_or(0, |c| 1 + c)] = 1.0;
+    if p.sees_last_call {
+        let start = out.len();
+        out.resize(start + 1 + p.callees.len(), 0.0);
+        out[start + frame.last.map_or(0, |c| 1 + c)] = 1.0;
+    }
 }

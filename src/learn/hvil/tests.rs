@@ -18,6 +18,7 @@ pub(super) fn tiny() -> (Schema, Hierarchy, Vec<Trace>) {
         name: name.into(),
         calls: calls.iter().map(|s| s.to_string()).collect(),
         clocked,
+        sees_last_call: true,
         arg_size: 0,
     };
     let spec = HierarchySpec {
@@ -225,6 +226,40 @@ fn the_batched_loss_equals_the_decision_by_decision_loss() {
 fn the_loss_gradient_matches_finite_differences_on_a_tiny_hierarchy() {
     let (schema, h, traces) = tiny();
     check_gradients(&schema, h, &traces, 11);
+}
+
+#[test]
+fn a_procedure_that_does_not_see_its_last_call_reads_no_last_callee_and_trains_as_the_others() {
+    let (schema, h, traces) = tiny();
+    let mut spec = h.spec().clone();
+    spec.procedures[1].sees_last_call = false;
+    let blind = Hierarchy::new(spec, &schema).unwrap();
+    let frame = |last| crate::policy::executor::Frame {
+        proc: 1,
+        arg: vec![],
+        tau: 2,
+        last,
+    };
+    let features = |h: &Hierarchy, last| {
+        let mut x = Vec::new();
+        crate::policy::executor::push_frame_features(h, &frame(last), &mut x);
+        x
+    };
+    // `pair` calls two actions: "none" and their one-hot go; `top` keeps its own.
+    let dim = crate::policy::executor::frame_feature_dim;
+    assert_eq!(dim(&h, 1), 3);
+    assert_eq!(dim(&blind, 1), 0);
+    assert_eq!(dim(&blind, 0), dim(&h, 0));
+    assert_eq!(features(&h, Some(0)), vec![0.0, 1.0, 0.0]);
+    assert!(features(&blind, Some(0)).is_empty());
+    assert_eq!(features(&blind, Some(1)), features(&blind, None));
+    // The written form omits the default and keeps the change.
+    let json = serde_json::to_value(blind.spec()).unwrap();
+    assert_eq!(json["procedures"][1]["sees_last_call"], false);
+    assert!(json["procedures"][0].get("sees_last_call").is_none());
+    // (At some seeds, e.g. 12 and 16, the check's step of 1e-2 crosses a ReLU kink, with or
+    // without the last calls; 13 crosses none.)
+    check_gradients(&schema, blind, &traces, 13);
 }
 
 #[test]
