@@ -7,8 +7,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::domain::{Callee, Decision, Hierarchy, Schema, Trace};
 use crate::learn::feedback::{
-    aggregate, dagger_feedback, demonstration_cost, hg_dagger_feedback, Cost, Feedback, Label,
-    LabelledRollout,
+    aggregate, dagger_feedback, dagger_feedback_once_per_state, demonstration_cost,
+    hg_dagger_feedback, Cost, Feedback, Label, LabelledRollout,
 };
 use crate::learn::rollout::{Expert, Rollout, Teaching};
 use crate::learn::{
@@ -216,6 +216,10 @@ pub struct Interactive {
     /// Whether a round whose rollouts added nothing to the aggregate (every one passed)
     /// still retrains; Le et al.'s code does not. `true` unless set.
     pub retrain_unchanged: bool,
+    /// Flat DAgger asks the teacher once per state of a rollout
+    /// ([`dagger_feedback_once_per_state`]) rather than at every decision, as Le et al.'s
+    /// code does. `false` unless set.
+    pub once_per_state: bool,
 }
 
 /// Maps the aggregate (demonstrations, labelled rollouts) to the training set of a retrain.
@@ -331,6 +335,7 @@ impl Interactive {
             rounds: 0,
             augment,
             retrain_unchanged: true,
+            once_per_state: false,
         })
     }
 
@@ -361,7 +366,12 @@ impl Interactive {
             for _ in 0..episodes {
                 let (mut env, expert, horizon) = teaching.instance();
                 let r = policy.rollout(env.as_mut(), horizon)?;
-                let fb = feedback(self.method, expert.as_ref(), &r);
+                let fb = match self.method {
+                    Method::Dagger if self.once_per_state => {
+                        dagger_feedback_once_per_state(expert.as_ref(), &r, h)
+                    }
+                    method => feedback(method, expert.as_ref(), &r),
+                };
                 for f in &fb {
                     self.cost.add_feedback(f);
                 }

@@ -199,6 +199,11 @@ pub struct MazeArgs {
     /// network.
     #[arg(long, requires = "option_encoder")]
     pub flat_window: bool,
+    /// Flat DAgger asks the teacher once per state of a rollout: a state its policy reads
+    /// exactly as an earlier one of the same rollout (a learner stuck in a wall) gets no
+    /// label and no copy in the aggregate. Le et al. label every state.
+    #[arg(long)]
+    pub dagger_once_per_state: bool,
     /// Policies whose procedures do not read their last callee (`sees_last_call: false`), as
     /// Le et al.'s networks read the image alone: `flat`, `hierarchical`, or both.
     #[arg(long, value_delimiter = ',')]
@@ -514,6 +519,7 @@ fn run_one(
             augment,
         )?;
         state.retrain_unchanged = !args.no_refit_on_pass;
+        state.once_per_state = args.dagger_once_per_state;
         let mut passed = 0;
         let mut refits = 0;
         for (round, &episodes) in schedule.iter().enumerate() {

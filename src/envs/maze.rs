@@ -1371,6 +1371,50 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn dagger_once_per_state_labels_a_learner_stuck_in_a_wall_once_and_every_step_otherwise() {
+        use crate::learn::feedback::{dagger_feedback, dagger_feedback_once_per_state};
+        let map = Arc::new(Map::draw(TEST_SEED, 3));
+        let plan = Arc::new(Plan::new(&map));
+        // Out through the outer wall beside the start, then on against it: one free state, then
+        // the same trapped state for the rest of the episode.
+        let out = if map.start.0 == 1 { 2 } else { 3 };
+        let labels = |h: &Hierarchy, once: bool| {
+            let judge = Judge::in_hierarchy(h.clone(), map.clone(), plan.clone());
+            let r = rollout_in(h, &map, |_, _| Choice::Call {
+                callee: out,
+                arg: None,
+            });
+            assert_eq!(r.steps.len(), HORIZON);
+            let fb = if once {
+                dagger_feedback_once_per_state(&judge, &r, h)
+            } else {
+                dagger_feedback(&judge, &r)
+            };
+            fb.iter()
+                .flat_map(|f| f.labels().to_vec())
+                .collect::<Vec<_>>()
+        };
+        let flat = flat_hierarchy();
+        assert_eq!(labels(&flat, false).len(), HORIZON);
+        let once = labels(&flat, true);
+        assert_eq!(once.len(), 2, "{once:?}");
+        assert_eq!((once[0].at.step, once[1].at.step), (0, 1));
+        // The teacher's way back (onto the start, the one visited cell) is the label, as at
+        // every copy of the state.
+        let back = Choice::Call {
+            callee: 5 - out,
+            arg: None,
+        };
+        assert_eq!(once[1].choice, back);
+        assert!(labels(&flat, false)[1..].iter().all(|l| l.choice == back));
+        // A procedure that reads its step counter never reads the same state twice.
+        let mut spec = flat.spec().clone();
+        spec.procedures[0].clocked = true;
+        let clocked = Hierarchy::new(spec, &schema()).unwrap();
+        assert_eq!(labels(&clocked, true).len(), HORIZON);
+    }
+
+    #[test]
     fn a_labelled_rollouts_images_keep_every_label_on_its_image_decision() {
         let h = hierarchy();
         let map = Arc::new(Map::draw(TEST_SEED, 3));

@@ -359,6 +359,40 @@ pub fn dagger_feedback(expert: &dyn Expert, rollout: &Rollout) -> Vec<Feedback> 
     }]
 }
 
+/// Flat DAgger's feedback asked once per state: [`dagger_feedback`], except that a decision
+/// whose procedure reads exactly what an earlier decision of the same rollout read (the same
+/// observation and the same frame features under `h`, as
+/// [`push_frame_features`](crate::policy::executor::push_frame_features) gives them) is not
+/// labelled again. The teacher's answer there is the one it gave already: asking again costs
+/// a label and adds a copy of it to the aggregate. A learner stuck in one state (the maze's
+/// agent in a wall, pushing against it for the rest of the episode) would otherwise fill the
+/// aggregate with copies of that one state, and its training with them.
+pub fn dagger_feedback_once_per_state(
+    expert: &dyn Expert,
+    rollout: &Rollout,
+    h: &Hierarchy,
+) -> Vec<Feedback> {
+    let mut seen = HashSet::new();
+    let mut features = Vec::new();
+    let first: Vec<DecisionRef> = rollout
+        .decisions()
+        .filter(|(at, d)| {
+            features.clear();
+            crate::policy::executor::push_frame_features(h, &d.frame, &mut features);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
+            let observation = &rollout.steps[at.step].observation;
+            seen.insert((d.frame.proc, bits(&features), bits(observation)))
+        })
+        .map(|(at, _)| at)
+        .collect();
+    if first.is_empty() {
+        return Vec::new();
+    }
+    vec![Feedback::FullLabels {
+        labels: label_all(expert, rollout, &first),
+    }]
+}
+
 /// hg-DAgger's feedback on one rollout (Algorithm 2, lines 13–19): nothing more than a full
 /// inspection if the episode succeeded; else the high-level labels, then, segment by segment
 /// while the learner's subgoal agrees with the teacher's, a low-level inspection, and the
