@@ -351,11 +351,17 @@ fn label_all(expert: &dyn Expert, rollout: &Rollout, at: &[DecisionRef]) -> Vec<
 /// whatever its outcome.
 pub fn dagger_feedback(expert: &dyn Expert, rollout: &Rollout) -> Vec<Feedback> {
     let all: Vec<DecisionRef> = rollout.decisions().map(|(r, _)| r).collect();
-    if all.is_empty() {
+    full_labels(expert, rollout, &all)
+}
+
+/// The teacher's labels of the decisions `at` as one [`Feedback::FullLabels`] (none if `at` is
+/// empty).
+fn full_labels(expert: &dyn Expert, rollout: &Rollout, at: &[DecisionRef]) -> Vec<Feedback> {
+    if at.is_empty() {
         return Vec::new();
     }
     vec![Feedback::FullLabels {
-        labels: label_all(expert, rollout, &all),
+        labels: label_all(expert, rollout, at),
     }]
 }
 
@@ -372,6 +378,7 @@ pub fn dagger_feedback_once_per_state(
     rollout: &Rollout,
     h: &Hierarchy,
 ) -> Vec<Feedback> {
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
     let mut seen = HashSet::new();
     let mut features = Vec::new();
     let first: Vec<DecisionRef> = rollout
@@ -379,18 +386,12 @@ pub fn dagger_feedback_once_per_state(
         .filter(|(at, d)| {
             features.clear();
             crate::policy::executor::push_frame_features(h, &d.frame, &mut features);
-            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<u32>>();
             let observation = &rollout.steps[at.step].observation;
             seen.insert((d.frame.proc, bits(&features), bits(observation)))
         })
         .map(|(at, _)| at)
         .collect();
-    if first.is_empty() {
-        return Vec::new();
-    }
-    vec![Feedback::FullLabels {
-        labels: label_all(expert, rollout, &first),
-    }]
+    full_labels(expert, rollout, &first)
 }
 
 /// hg-DAgger's feedback on one rollout (Algorithm 2, lines 13–19): nothing more than a full
