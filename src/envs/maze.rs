@@ -1395,7 +1395,8 @@ pub(crate) mod tests {
                 .collect::<Vec<_>>()
         };
         let flat = flat_hierarchy();
-        assert_eq!(labels(&flat, false).len(), HORIZON);
+        let every = labels(&flat, false);
+        assert_eq!(every.len(), HORIZON);
         let once = labels(&flat, true);
         assert_eq!(once.len(), 2, "{once:?}");
         assert_eq!((once[0].at.step, once[1].at.step), (0, 1));
@@ -1406,7 +1407,7 @@ pub(crate) mod tests {
             arg: None,
         };
         assert_eq!(once[1].choice, back);
-        assert!(labels(&flat, false)[1..].iter().all(|l| l.choice == back));
+        assert!(every[1..].iter().all(|l| l.choice == back));
         // A procedure that reads its step counter never reads the same state twice.
         let mut spec = flat.spec().clone();
         spec.procedures[0].clocked = true;
