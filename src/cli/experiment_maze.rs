@@ -204,6 +204,22 @@ pub struct MazeArgs {
     /// label and no copy in the aggregate. Le et al. label every state.
     #[arg(long)]
     pub dagger_once_per_state: bool,
+    /// Flat DAgger gathers teacher demonstrations, exactly as flat BC does, up to this count
+    /// of its schedule, and rolls out from there on: its warm start is then flat BC's own
+    /// run, and what follows compares rollouts with more demonstrations from the same policy.
+    /// Default: only the schedule's first count is demonstrations.
+    #[arg(long)]
+    pub dagger_demos: Option<usize>,
+    /// Flat DAgger's rounds of rollouts refit after every this many rollouts (default: as
+    /// `--refit-every`), so that later rollouts come from a policy that learned from the
+    /// earlier ones.
+    #[arg(long)]
+    pub dagger_refit_every: Option<usize>,
+    /// Passes over the aggregate per refit of flat DAgger's rounds of rollouts (default: as
+    /// `--refit-epochs`): with `--dagger-refit-every`, e.g. a fifth of `--epochs` at a fifth of
+    /// the rollouts keeps the gradient steps of a round.
+    #[arg(long)]
+    pub dagger_refit_epochs: Option<f64>,
     /// Policies whose procedures do not read their last callee (`sees_last_call: false`), as
     /// Le et al.'s networks read the image alone: `flat`, `hierarchical`, or both.
     #[arg(long, value_delimiter = ',')]
@@ -312,6 +328,16 @@ fn check_schedules(args: &MazeArgs) -> Result<()> {
         );
     }
     anyhow::ensure!(args.refit_every != Some(0), "--refit-every is at least 1");
+    anyhow::ensure!(
+        args.dagger_refit_every != Some(0),
+        "--dagger-refit-every is at least 1"
+    );
+    if let Some(n) = args.dagger_demos {
+        anyhow::ensure!(
+            args.schedule(MazeMethod::FlatDagger).contains(&n),
+            "--dagger-demos {n} is not a count of flat DAgger's schedule"
+        );
+    }
     Ok(())
 }
 
@@ -326,7 +352,12 @@ fn fits_up_to(args: &MazeArgs, schedule: &[usize], round: usize) -> Vec<usize> {
 
 /// The chunks of new episodes between two counts of a schedule, a refit after each.
 fn chunks(args: &MazeArgs, new: usize) -> Vec<usize> {
-    let every = args.refit_every.unwrap_or(new).max(1);
+    chunks_of(args.refit_every.unwrap_or(new), new)
+}
+
+/// `new` episodes in chunks of `every` (the last one shorter), a refit after each.
+fn chunks_of(every: usize, new: usize) -> Vec<usize> {
+    let every = every.max(1);
     let mut out = vec![every; new / every];
     if !new.is_multiple_of(every) {
         out.push(new % every);
@@ -525,13 +556,31 @@ fn run_one(
         for (round, &episodes) in schedule.iter().enumerate() {
             if round > 0 {
                 passed = 0;
-                for new in fits_up_to(args, schedule, round) {
+                let rolls_out = method == MazeMethod::FlatDagger
+                    && args.dagger_demos.is_none_or(|n| episodes > n);
+                let fits = match (rolls_out, method == MazeMethod::FlatDagger) {
+                    (false, true) => {
+                        state.method = Method::HBc;
+                        fits_up_to(args, schedule, round)
+                    }
+                    (true, _) => {
+                        state.method = Method::Dagger;
+                        match args.dagger_refit_every {
+                            Some(every) => chunks_of(every, episodes - schedule[round - 1]),
+                            None => fits_up_to(args, schedule, round),
+                        }
+                    }
+                    _ => fits_up_to(args, schedule, round),
+                };
+                for new in fits {
                     refits += 1;
                     // The aggregate after this refit: demonstrations and labelled rollouts.
                     let items = state.demos.len() + state.labelled.len() + new;
-                    passed += state
-                        .round(schema, &h, &mut teaching, new, &cfg(refits, items))?
-                        .passed;
+                    let mut c = cfg(refits, items);
+                    if let (true, Some(e)) = (rolls_out, args.dagger_refit_epochs) {
+                        c.steps = ((e * items as f64).ceil() as usize).max(args.min_steps);
+                    }
+                    passed += state.round(schema, &h, &mut teaching, new, &c)?.passed;
                 }
             }
             let (success, accuracy) = success(env, &state.policy, args.test, args.test_seed)?;
@@ -874,5 +923,76 @@ mod tests {
         assert!(check_schedules(&a).is_err());
         let a = args(&["--schedule", "50,100", "--dagger-schedule", "300,200"]);
         assert!(check_schedules(&a).is_err());
+    }
+
+    #[test]
+    fn dagger_demos_must_be_a_count_of_flat_daggers_schedule() {
+        let a = args(&[
+            "--schedule",
+            "50,100",
+            "--dagger-schedule",
+            "50,100,200",
+            "--dagger-demos",
+            "100",
+        ]);
+        check_schedules(&a).unwrap();
+        let a = args(&[
+            "--schedule",
+            "50,100",
+            "--dagger-schedule",
+            "50,100,200",
+            "--dagger-demos",
+            "150",
+        ]);
+        assert!(check_schedules(&a).is_err());
+    }
+
+    #[test]
+    fn flat_dagger_with_dagger_demos_is_flat_bc_up_to_that_count_and_rolls_out_after_it() {
+        let a = args(&[
+            "--schedule",
+            "2,4",
+            "--dagger-schedule",
+            "2,4,6",
+            "--dagger-demos",
+            "4",
+            "--encoder",
+            "flat",
+            "--epochs",
+            "1",
+            "--min-steps",
+            "5",
+            "--php-hidden",
+            "8",
+            "--test",
+            "2",
+            "--jobs",
+            "1",
+        ]);
+        check_schedules(&a).unwrap();
+        let schema = maze::schema();
+        let schema = Schema::new(schema.observation_dim(), schema.actions().to_vec(), 0).unwrap();
+        let rows = |method| {
+            let mut rows = Vec::new();
+            run_one(&a, &schema, 0, method, &mut |r: Row| {
+                rows.push(r);
+                Ok(())
+            })
+            .unwrap();
+            rows
+        };
+        let (bc, dagger) = (rows(MazeMethod::FlatBc), rows(MazeMethod::FlatDagger));
+        assert_eq!((bc.len(), dagger.len()), (2, 3));
+        for (b, d) in bc.iter().zip(&dagger) {
+            assert_eq!(b.episodes, d.episodes);
+            assert_eq!(b.labels.low_level, d.labels.low_level);
+            assert_eq!((b.success, b.accuracy), (d.success, d.accuracy));
+        }
+        // Two rollouts after the demonstrations: labelled, at no more than 100 steps each.
+        let added = dagger[2].labels.low_level - dagger[1].labels.low_level;
+        assert!(
+            (1..=200).contains(&added),
+            "{added} labels from two rollouts"
+        );
     }
 }
