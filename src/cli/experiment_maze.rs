@@ -927,24 +927,13 @@ mod tests {
 
     #[test]
     fn dagger_demos_must_be_a_count_of_flat_daggers_schedule() {
-        let a = args(&[
-            "--schedule",
-            "50,100",
-            "--dagger-schedule",
-            "50,100,200",
-            "--dagger-demos",
-            "100",
-        ]);
-        check_schedules(&a).unwrap();
-        let a = args(&[
-            "--schedule",
-            "50,100",
-            "--dagger-schedule",
-            "50,100,200",
-            "--dagger-demos",
-            "150",
-        ]);
-        assert!(check_schedules(&a).is_err());
+        let with = |n| {
+            let schedules = ["--schedule", "50,100", "--dagger-schedule", "50,100,200"];
+            args(&[&schedules[..], &["--dagger-demos", n]].concat())
+        };
+        check_schedules(&with("100")).unwrap();
+        assert!(check_schedules(&with("150")).is_err());
+        assert!(check_schedules(&args(&["--dagger-refit-every", "0"])).is_err());
     }
 
     #[test]
