@@ -433,6 +433,11 @@ pub fn run(args: MazeArgs) -> Result<()> {
     Ok(())
 }
 
+/// Gradient steps of a refit: `epochs` passes over `items`, at least `--min-steps`.
+fn steps(args: &MazeArgs, epochs: f64, items: usize) -> usize {
+    ((epochs * items as f64).ceil() as usize).max(args.min_steps)
+}
+
 fn config(args: &MazeArgs, seed: u64, round: usize, items: usize) -> TrainConfig {
     let mut model = serde_json::json!({});
     if let Some(conv) = &args.conv {
@@ -443,7 +448,7 @@ fn config(args: &MazeArgs, seed: u64, round: usize, items: usize) -> TrainConfig
         _ => args.epochs,
     };
     TrainConfig {
-        steps: ((epochs * items as f64).ceil() as usize).max(args.min_steps),
+        steps: steps(args, epochs, items),
         batch_size: args.batch,
         seed: seed * 1_000 + round as u64,
         learning_rate: match (round, args.refit_learning_rate) {
@@ -558,18 +563,15 @@ fn run_one(
                 passed = 0;
                 let rolls_out = method == MazeMethod::FlatDagger
                     && args.dagger_demos.is_none_or(|n| episodes > n);
-                let fits = match (rolls_out, method == MazeMethod::FlatDagger) {
-                    (false, true) => {
-                        state.method = Method::HBc;
-                        fits_up_to(args, schedule, round)
-                    }
-                    (true, _) => {
-                        state.method = Method::Dagger;
-                        match args.dagger_refit_every {
-                            Some(every) => chunks_of(every, episodes - schedule[round - 1]),
-                            None => fits_up_to(args, schedule, round),
-                        }
-                    }
+                if method == MazeMethod::FlatDagger {
+                    state.method = if rolls_out {
+                        Method::Dagger
+                    } else {
+                        Method::HBc
+                    };
+                }
+                let fits = match (rolls_out, args.dagger_refit_every) {
+                    (true, Some(every)) => chunks_of(every, episodes - schedule[round - 1]),
                     _ => fits_up_to(args, schedule, round),
                 };
                 for new in fits {
@@ -578,7 +580,7 @@ fn run_one(
                     let items = state.demos.len() + state.labelled.len() + new;
                     let mut c = cfg(refits, items);
                     if let (true, Some(e)) = (rolls_out, args.dagger_refit_epochs) {
-                        c.steps = ((e * items as f64).ceil() as usize).max(args.min_steps);
+                        c.steps = steps(args, e, items);
                     }
                     passed += state.round(schema, &h, &mut teaching, new, &c)?.passed;
                 }
