@@ -58,10 +58,18 @@ impl std::str::FromStr for Method {
     }
 }
 
-/// Feedback on one rollout, as a driver's method asks for it.
-pub fn feedback(method: Method, expert: &dyn Expert, rollout: &Rollout) -> Vec<Feedback> {
+/// Feedback on one rollout of a policy in `h`, as a driver's method asks for it; flat DAgger
+/// asks once per state when `once_per_state` ([`dagger_feedback_once_per_state`]).
+pub fn feedback(
+    method: Method,
+    expert: &dyn Expert,
+    rollout: &Rollout,
+    h: &Hierarchy,
+    once_per_state: bool,
+) -> Vec<Feedback> {
     match method {
         Method::HBc => Vec::new(),
+        Method::Dagger if once_per_state => dagger_feedback_once_per_state(expert, rollout, h),
         Method::Dagger => dagger_feedback(expert, rollout),
         Method::HgDagger => hg_dagger_feedback(expert, rollout),
         Method::HgDaggerAuthors => authors_hg_dagger_feedback(expert, rollout),
@@ -366,12 +374,7 @@ impl Interactive {
             for _ in 0..episodes {
                 let (mut env, expert, horizon) = teaching.instance();
                 let r = policy.rollout(env.as_mut(), horizon)?;
-                let fb = match self.method {
-                    Method::Dagger if self.once_per_state => {
-                        dagger_feedback_once_per_state(expert.as_ref(), &r, h)
-                    }
-                    method => feedback(method, expert.as_ref(), &r),
-                };
+                let fb = feedback(self.method, expert.as_ref(), &r, h, self.once_per_state);
                 for f in &fb {
                     self.cost.add_feedback(f);
                 }

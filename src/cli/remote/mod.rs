@@ -404,7 +404,7 @@ async fn drive(
                         roll_out(client, teacher, policy, through, &h).await?;
                     let feedback = {
                         let expert = RemoteExpert::new(teacher, &h, &trajectory, &rollout)?;
-                        let fb = driver::feedback(method, &expert, &rollout);
+                        let fb = driver::feedback(method, &expert, &rollout, &h, false);
                         expert.finish()?;
                         fb
                     };
