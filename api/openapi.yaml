@@ -1663,6 +1663,26 @@ components:
             achieved: {type: array, minItems: 1, items: {type: integer, minimum: 0}}
             desired: {type: array, minItems: 1, items: {type: integer, minimum: 0}}
           example: {achieved: [0, 1], desired: [4, 5]}
+        ordinal:
+          type: object
+          required: [size, blocks]
+          additionalProperties: false
+          description: |
+            Optional: an invariance of the task. `blocks` one-hot blocks of the observation,
+            each `size` dimensions starting at the listed index, over one alphabet of `size`
+            ordered values, which the teacher's choices depend on only through their order
+            (the `bubblesort` preset declares its two pointers' digits: `{size: 10, blocks:
+            [0, 11]}`). Relabelling the values a demonstration shows by a strictly increasing
+            map then gives a demonstration the teacher would have given as well (same actions
+            and annotation), and training adds such images of each demonstration beside it
+            (a job's `config.invariant_images`; by default 9 per demo while demos and images
+            stay within 2,000 traces). A promise about the task: declared wrongly, it teaches
+            the wrong task. `size` 2 to `observation_dim`; 1 to 1,024 blocks, each within the
+            observation, none overlapping (422 under `/ordinal`).
+          properties:
+            size: {type: integer, minimum: 2}
+            blocks: {type: array, minItems: 1, maxItems: 1024, items: {type: integer, minimum: 0}}
+          example: {size: 10, blocks: [0, 11]}
     Dataset:
       allOf:
         - {$ref: "#/components/schemas/Schema"}
@@ -1812,6 +1832,20 @@ components:
           uniqueItems: true
           items: {type: integer, minimum: 0}
           description: "Train on the teacher's feedback of these interactive rounds only (omitted or null: every round). Checked at submit: 1 to 1,000 distinct rounds, each >= 0."
+        invariant_images:
+          type: [integer, "null"]
+          minimum: 0
+          maximum: 64
+          description: |
+            Images per training demonstration under the invariance the dataset's schema
+            declares (its `ordinal` blocks relabelled by a random strictly increasing map,
+            drawn from the seed and the demo's content), trained on beside the demos (never
+            beside validation or held-out ones); every algorithm. Omitted or null: 9 when the
+            schema declares an invariance, as long as demos and images stay within 2,000
+            traces (fewer per demo past that, none from 2,000 demos), else 0. Checked at
+            submit (422 at `/config/invariant_images`): a positive count needs the schema's
+            `ordinal`, and demos × (1 + count) at most 100,000 traces. The job's
+            `metrics.invariant_images` says how many it used.
         relabel:
           type: [object, "null"]
           additionalProperties: false
@@ -2063,7 +2097,9 @@ components:
         algorithm: {type: string}
         config: {type: object}
         train_config: {$ref: "#/components/schemas/TrainConfig"}
-        metrics: {type: object}
+        metrics:
+          type: object
+          description: "How the training ran: steps, stop_reason, train_traces (demos and labelled rollouts), validation_traces, best_step, final_loss, seconds, traces_per_second, and invariant_images (images per training demo trained on beside them, when there were any; see TrainConfig.invariant_images)."
         weights_bytes: {type: integer}
         created_at: {type: string, format: date-time}
         links:

@@ -65,10 +65,13 @@ fn assert_recorded(actual: &str, recorded: &[&str]) {
     );
 }
 
+/// Without the images BubbleSort's schema has declared since (`invariant_images`, on by
+/// default there): the recorded hashes are of the demos alone.
 fn config(steps: usize) -> TrainConfig {
     TrainConfig {
         steps,
         seed: 7,
+        invariant_images: Some(0),
         ..TrainConfig::default()
     }
 }

@@ -9,8 +9,8 @@ mod trace;
 
 pub use hierarchy::{Callee, Hierarchy, HierarchySpec, ProcId, Procedure, ProcedureSpec};
 pub use schema::{
-    ActionId, ActionSpec, ContinuousSpec, GoalSpec, ObservationShape, Schema, SchemaSpec,
-    MAX_VALUE_DIM,
+    ActionId, ActionSpec, ContinuousSpec, GoalSpec, ObservationShape, OrdinalSpec, Schema,
+    SchemaSpec, MAX_VALUE_DIM,
 };
 pub use trace::{Annotation, Decision, DecisionSpec, StepSpec, Trace, TraceSpec, MAX_TRACE_STEPS};
 

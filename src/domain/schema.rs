@@ -133,6 +133,10 @@ pub struct SchemaSpec {
     /// Which observation dimensions form the goal (goal-conditioned tasks; see [`GoalSpec`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub goal: Option<GoalSpec>,
+    /// One-hot blocks over an ordered alphabet whose values matter only through their order
+    /// (see [`OrdinalSpec`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ordinal: Option<OrdinalSpec>,
 }
 
 /// The goal of a goal-conditioned task, as observation dimensions: `achieved` are the
@@ -192,6 +196,70 @@ impl GoalSpec {
     }
 }
 
+/// An invariance of the task a schema may declare: `blocks` one-hot blocks of the
+/// observation, each `size` dimensions starting at the listed index, over one alphabet of
+/// `size` ordered values (BubbleSort: the digits under its two pointers, `size` 10 at 0 and
+/// 11), which the teacher's choices depend on only through their order. Relabelling the
+/// values a demonstration shows by any strictly increasing map of the alphabet then gives a
+/// demonstration the teacher would have given just as well (same actions, same call stacks):
+/// training adds such images of each demonstration (`config.invariant_images` of a job), which
+/// shows the learner comparisons between values its demonstrations never compared. The
+/// declaration is a promise about the task; a schema that makes it wrongly teaches the wrong
+/// task.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OrdinalSpec {
+    /// The alphabet's size: each block's width.
+    pub size: usize,
+    /// The first observation dimension of each block.
+    pub blocks: Vec<usize>,
+}
+
+/// The most blocks an [`OrdinalSpec`] lists.
+pub const MAX_ORDINAL_BLOCKS: usize = 1_024;
+
+impl OrdinalSpec {
+    /// Checks the blocks against the observation width (pointers relative to the spec).
+    fn check(&self, observation_dim: usize) -> Result<(), FieldError> {
+        if self.size < 2 || self.size > observation_dim {
+            return Err(FieldError::new(
+                "/size",
+                format!(
+                    "must be between 2 and the observation_dim ({observation_dim}): an alphabet \
+                     of one value has no order"
+                ),
+            ));
+        }
+        if self.blocks.is_empty() || self.blocks.len() > MAX_ORDINAL_BLOCKS {
+            return Err(FieldError::new(
+                "/blocks",
+                format!("must list between 1 and {MAX_ORDINAL_BLOCKS} blocks"),
+            ));
+        }
+        let mut seen = vec![false; observation_dim];
+        for (k, &start) in self.blocks.iter().enumerate() {
+            if start.saturating_add(self.size) > observation_dim {
+                return Err(FieldError::new(
+                    format!("/blocks/{k}"),
+                    format!(
+                        "a block of {} dimensions at {start} ends past the observation_dim \
+                         ({observation_dim})",
+                        self.size
+                    ),
+                ));
+            }
+            if let Some(d) = (start..start + self.size).find(|&d| seen[d]) {
+                return Err(FieldError::new(
+                    format!("/blocks/{k}"),
+                    format!("overlaps an earlier block at observation dimension {d}"),
+                ));
+            }
+            seen[start..start + self.size].fill(true);
+        }
+        Ok(())
+    }
+}
+
 /// What every trace of a dataset shares: observation size (and, for images, shape),
 /// elementary actions, task size.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -202,6 +270,7 @@ pub struct Schema {
     actions: Vec<ActionSpec>,
     task_dim: usize,
     goal: Option<GoalSpec>,
+    ordinal: Option<OrdinalSpec>,
 }
 
 /// The shape of an image observation, `[channels, height, width]`: an observation is the
@@ -295,6 +364,7 @@ impl Schema {
             actions,
             task_dim,
             goal: None,
+            ordinal: None,
         })
     }
 
@@ -304,6 +374,17 @@ impl Schema {
             .map_err(|e| e.under("/goal"))?;
         Ok(Schema {
             goal: Some(goal),
+            ..self
+        })
+    }
+
+    /// The schema with an ordinal invariance (see [`OrdinalSpec`]).
+    pub fn with_ordinal(self, ordinal: OrdinalSpec) -> Result<Self, FieldError> {
+        ordinal
+            .check(self.observation_dim)
+            .map_err(|e| e.under("/ordinal"))?;
+        Ok(Schema {
+            ordinal: Some(ordinal),
             ..self
         })
     }
@@ -341,6 +422,17 @@ impl Schema {
     /// The goal dimensions, when the schema declares them.
     pub fn goal(&self) -> Option<&GoalSpec> {
         self.goal.as_ref()
+    }
+    /// The ordinal invariance, when the schema declares one.
+    pub fn ordinal(&self) -> Option<&OrdinalSpec> {
+        self.ordinal.as_ref()
+    }
+    /// The same schema without its ordinal declaration: the data it describes.
+    pub fn without_ordinal(&self) -> Schema {
+        Schema {
+            ordinal: None,
+            ..self.clone()
+        }
     }
     pub fn actions(&self) -> &[ActionSpec] {
         &self.actions
@@ -432,8 +524,12 @@ impl TryFrom<SchemaSpec> for Schema {
             Some(shape) => schema.with_observation_shape(shape)?,
             None => schema,
         };
-        match s.goal {
-            Some(goal) => schema.with_goal(goal),
+        let schema = match s.goal {
+            Some(goal) => schema.with_goal(goal)?,
+            None => schema,
+        };
+        match s.ordinal {
+            Some(ordinal) => schema.with_ordinal(ordinal),
             None => Ok(schema),
         }
     }
@@ -457,6 +553,7 @@ impl From<Schema> for SchemaSpec {
                 .collect(),
             task_dim: s.task_dim,
             goal: s.goal,
+            ordinal: s.ordinal,
         }
     }
 }
@@ -551,6 +648,51 @@ mod tests {
             "/observation_shape"
         );
         assert_eq!(at(serde_json::json!({"actions": a})), "/observation_dim");
+    }
+
+    #[test]
+    fn an_ordinal_declaration_round_trips_and_bad_blocks_are_refused_with_a_pointer() {
+        let spec = |ordinal: serde_json::Value| {
+            parse(serde_json::json!({"observation_dim": 22, "actions": ["a"], "ordinal": ordinal}))
+        };
+        let s = spec(serde_json::json!({"size": 10, "blocks": [0, 11]})).unwrap();
+        assert_eq!(
+            s.ordinal(),
+            Some(&OrdinalSpec {
+                size: 10,
+                blocks: vec![0, 11]
+            })
+        );
+        assert_eq!(
+            serde_json::from_value::<Schema>(serde_json::to_value(&s).unwrap()).unwrap(),
+            s
+        );
+        for (ordinal, pointer, says) in [
+            (
+                serde_json::json!({"size": 1, "blocks": [0]}),
+                "/ordinal/size",
+                "no order",
+            ),
+            (
+                serde_json::json!({"size": 10, "blocks": []}),
+                "/ordinal/blocks",
+                "between 1",
+            ),
+            (
+                serde_json::json!({"size": 10, "blocks": [0, 13]}),
+                "/ordinal/blocks/1",
+                "ends past",
+            ),
+            (
+                serde_json::json!({"size": 10, "blocks": [0, 9]}),
+                "/ordinal/blocks/1",
+                "dimension 9",
+            ),
+        ] {
+            let e = spec(ordinal.clone()).unwrap_err();
+            assert_eq!(e.pointer, pointer, "{ordinal}: {e:?}");
+            assert!(e.message.contains(says), "{ordinal}: {e:?}");
+        }
     }
 
     #[test]

@@ -317,6 +317,16 @@ impl Trace {
             ..self.clone()
         }
     }
+    /// The same trace with every observation passed through `f` (in place, one step's
+    /// observation at a time): the image of a demonstration under an invariance of its task
+    /// (`learn::invariance`).
+    pub fn map_observations(&self, mut f: impl FnMut(&mut [f32])) -> Trace {
+        let mut image = self.clone();
+        for o in image.observations.chunks_exact_mut(self.observation_dim) {
+            f(o);
+        }
+        image
+    }
 }
 
 /// A step's `value`: present exactly when its action is continuous, `dim` finite values within

@@ -7,7 +7,9 @@
 use rand::{Rng, SeedableRng};
 
 use crate::domain::ActionId;
-use crate::domain::{ActionSpec, Hierarchy, HierarchySpec, ProcedureSpec, Schema, Trace};
+use crate::domain::{
+    ActionSpec, Hierarchy, HierarchySpec, OrdinalSpec, ProcedureSpec, Schema, Trace,
+};
 use crate::learn::rollout::{DecisionRef, Episode, Expert, Rollout, Segment};
 use crate::policy::executor::{CallStack, Choice, Event, Frame};
 
@@ -16,12 +18,22 @@ pub const OBSERVATION_DIM: usize = 22;
 pub const MIN_LEN: usize = 2;
 pub const MAX_LEN: usize = 9;
 
+/// The schema, which declares the task's invariance: the digits under the two pointers
+/// matter only through their order (`bstep` swaps when `a[p1] > a[p2]`), so training adds
+/// images of each demonstration with its digits relabelled in order (see
+/// [`crate::learn::invariance`]).
 pub fn schema() -> Schema {
     Schema::new(
         OBSERVATION_DIM,
         ACTIONS.iter().map(|a| ActionSpec::named(*a)).collect(),
         1,
     )
+    .and_then(|s| {
+        s.with_ordinal(OrdinalSpec {
+            size: 10,
+            blocks: vec![0, 11],
+        })
+    })
     .expect("the BubbleSort schema is valid")
 }
 
@@ -409,6 +421,42 @@ pub(crate) mod tests {
             run_teacher_to_end(vec![9, 8, 7, 6, 5, 4, 3, 2, 1]).0.len(),
             301
         );
+    }
+
+    #[test]
+    fn a_demonstration_with_its_digits_relabelled_is_the_teachers_demonstration_of_the_relabelled_array(
+    ) {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let mut moved = 0;
+        for _ in 0..200 {
+            let env = Env::random(&mut rng);
+            let trace = demonstrate(env.clone());
+            let image =
+                crate::learn::invariance::relabel(&trace, schema().ordinal().unwrap(), &mut rng);
+            // Read the relabelling off the observations: between them the pointers see every
+            // element, so each value's image is where its one-hot went.
+            let mut map = [None; 10];
+            for (o, i) in trace
+                .observations()
+                .chunks_exact(OBSERVATION_DIM)
+                .zip(image.observations().chunks_exact(OBSERVATION_DIM))
+            {
+                let digit = |o: &[f32]| o.iter().position(|&x| x == 1.0).unwrap();
+                map[digit(&o[..10])] = Some(digit(&i[..10]) as u8);
+                map[digit(&o[11..21])] = Some(digit(&i[11..21]) as u8);
+            }
+            let values: Vec<u8> = env
+                .values
+                .iter()
+                .map(|&v| map[v as usize].unwrap())
+                .collect();
+            for (i, j) in (0..values.len()).flat_map(|i| (0..values.len()).map(move |j| (i, j))) {
+                assert_eq!(values[i].cmp(&values[j]), env.values[i].cmp(&env.values[j]));
+            }
+            moved += usize::from(values != env.values);
+            assert_eq!(image, demonstrate(Env::new(values)), "{:?}", env.values);
+        }
+        assert!(moved > 150, "only {moved} of 200 arrays were relabelled");
     }
 
     #[test]

@@ -146,9 +146,15 @@ pub fn quoted_names() -> String {
         .join(", ")
 }
 
-/// The environment whose schema `schema` is, if any (the first in registry order).
+/// The environment whose schema `schema` is, if any (the first in registry order); the
+/// invariance a schema declares does not count (a BubbleSort dataset made before its schema
+/// declared one is still BubbleSort's).
 pub fn with_schema(schema: &Schema) -> Option<&'static dyn Environment> {
-    REGISTRY.iter().copied().find(|e| e.schema() == *schema)
+    let schema = schema.without_ordinal();
+    REGISTRY
+        .iter()
+        .copied()
+        .find(|e| e.schema().without_ordinal() == schema)
 }
 
 /// The registry as a command-line argument: parses an environment by its preset name, and

@@ -159,9 +159,11 @@ pub async fn create(
             dataset.id
         )));
     }
-    // A model selection needs demos to hold out (config.select).
+    // A model selection needs demos to hold out (config.select); images need an invariance.
+    let n_traces = usize::try_from(dataset.trace_count).unwrap_or(0);
     config
-        .check_traces(usize::try_from(dataset.trace_count).unwrap_or(0))
+        .check_traces(n_traces)
+        .and_then(|()| config.check_images(&dataset.schema, n_traces))
         .map_err(|e| ApiError::invalid(format!("/config{}", e.pointer), e.message))?;
     if body.warm_start.is_some() && config.select.is_some() {
         return Err(ApiError::invalid(

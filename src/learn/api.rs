@@ -57,6 +57,12 @@ pub struct TrainConfig {
     /// explains the held-out demos best (see [`SelectConfig`]). `None`: no selection.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub select: Option<SelectConfig>,
+    /// Images per demonstration under the invariance the dataset's schema declares
+    /// (`ordinal`; see [`super::invariance`]), trained on beside the demonstrations (not
+    /// beside validation or held-out ones). `None`: 9 when the schema declares one, as long
+    /// as demos and images stay within 2,000 traces (fewer past that), else none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub invariant_images: Option<usize>,
 }
 
 impl TrainConfig {
@@ -92,6 +98,7 @@ impl Default for TrainConfig {
             feedback_rounds: None,
             relabel: None,
             select: None,
+            invariant_images: None,
         }
     }
 }
@@ -408,6 +415,14 @@ pub struct TrainMetrics {
     /// What the model selection did, when the run selected one ([`TrainConfig::select`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub selection: Option<Selection>,
+    /// Images per training demo it trained on beside them, under the invariance the schema
+    /// declares ([`TrainConfig::invariant_images`]); not counted in `train_traces`.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub invariant_images: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 /// The memory of one rollout, serialisable so that a stateless API can hand it to the client.

@@ -28,6 +28,7 @@ pub mod feedback;
 pub mod grid;
 pub mod hgq;
 pub mod hvil;
+pub mod invariance;
 pub mod kernels;
 pub mod lstm;
 pub mod params;

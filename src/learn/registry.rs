@@ -13,7 +13,7 @@ use super::algorithm::AlgorithmModule;
 use super::api::TrainConfig;
 use super::baselines::{bc_lstm::BcLstmAlgorithm, bc_mlp::BcMlpAlgorithm};
 use super::hvil::HvilAlgorithm;
-use crate::domain::FieldError;
+use crate::domain::{FieldError, Schema};
 
 /// At submit, the HTTP API checks labels as HVIL's learner does.
 pub use super::algorithm::check_labelled;
@@ -350,6 +350,15 @@ impl TrainConfig {
         if let Some(r) = &self.relabel {
             r.check().map_err(|e| e.under("/relabel"))?;
         }
+        if self
+            .invariant_images
+            .is_some_and(|k| k > super::invariance::MAX_PER_DEMO)
+        {
+            return bad(
+                "invariant_images",
+                between(0, super::invariance::MAX_PER_DEMO),
+            );
+        }
         algorithm
             .module()
             .check_model(self.model.as_ref())
@@ -424,6 +433,33 @@ impl TrainConfig {
 
     /// What [`TrainConfig::validate`] cannot check without the dataset: that a selection has
     /// demos to hold out, given the `n_traces` the dataset has. Pointers as `validate`'s.
+    /// `invariant_images` against the dataset's schema and its `n_traces` traces: images
+    /// need an invariance the schema declares, and must keep the training set within
+    /// [`super::invariance::MAX_TRACES`] traces.
+    pub fn check_images(&self, schema: &Schema, n_traces: usize) -> Result<(), FieldError> {
+        use super::invariance::MAX_TRACES;
+        let Some(k) = self.invariant_images.filter(|&k| k > 0) else {
+            return Ok(());
+        };
+        let bad = |msg: String| Err(FieldError::new("/invariant_images", msg));
+        if schema.ordinal().is_none() {
+            return bad(
+                "the dataset's schema declares no invariance to draw images under (its \
+                 `ordinal` blocks): leave invariant_images out or at 0"
+                    .into(),
+            );
+        }
+        let n = self.max_traces.map_or(n_traces, |m| m.min(n_traces));
+        if n.saturating_mul(k + 1) > MAX_TRACES {
+            return bad(format!(
+                "{n} demos with {k} images each make {} traces, more than the {MAX_TRACES} a \
+                 job trains on: ask for fewer images, or set max_traces",
+                n.saturating_mul(k + 1)
+            ));
+        }
+        Ok(())
+    }
+
     pub fn check_traces(&self, n_traces: usize) -> Result<(), FieldError> {
         let Some(sel) = &self.select else {
             return Ok(());
@@ -520,5 +556,35 @@ mod tests {
         assert!(model(json!({"layers": 2}))
             .validate(Algorithm::BcLstm)
             .is_ok());
+    }
+
+    #[test]
+    fn images_need_a_declared_invariance_and_must_keep_the_job_within_its_trace_limit() {
+        use crate::domain::{ActionSpec, OrdinalSpec};
+        let plain = Schema::new(4, vec![ActionSpec::named("a")], 0).unwrap();
+        let ordinal = plain
+            .clone()
+            .with_ordinal(OrdinalSpec {
+                size: 4,
+                blocks: vec![0],
+            })
+            .unwrap();
+        let images = |k: Option<usize>, max_traces: Option<usize>| TrainConfig {
+            invariant_images: k,
+            max_traces,
+            ..TrainConfig::default()
+        };
+        for k in [None, Some(0)] {
+            assert!(images(k, None).check_images(&plain, 10).is_ok());
+        }
+        let e = images(Some(1), None).check_images(&plain, 10).unwrap_err();
+        assert_eq!(e.pointer, "/invariant_images");
+        assert!(e.message.contains("declares no invariance"), "{}", e.message);
+        assert!(images(Some(64), None).check_images(&ordinal, 1_538).is_ok());
+        let e = images(Some(64), None).check_images(&ordinal, 1_539).unwrap_err();
+        assert!(e.message.contains("100035 traces"), "{}", e.message);
+        assert!(images(Some(64), Some(1_000)).check_images(&ordinal, 1_539).is_ok());
+        let e = images(Some(65), None).validate(Algorithm::Hvil).unwrap_err();
+        assert_eq!(e.pointer, "/invariant_images");
     }
 }
