@@ -17,6 +17,9 @@ use hilt::store::jobs::JobStatus;
 use hilt::wire::Job;
 
 /// The job config of the crash tests: long enough to be killed mid-way, several checkpoints.
+/// The demos alone (`invariant_images` 0): with the images the BubbleSort schema declares, a
+/// job reaches a perfect validation score at its first evaluation and stops there, before
+/// the kills these tests time.
 fn crash_job_config() -> TrainConfig {
     TrainConfig {
         steps: 6000,
@@ -25,6 +28,7 @@ fn crash_job_config() -> TrainConfig {
         batch_size: 4,
         validation_split: 0.25,
         eval_every: 2000,
+        invariant_images: Some(0),
         ..TrainConfig::default()
     }
 }

@@ -22,8 +22,10 @@ async fn trained(s: &common::TestServer, extra: Value) -> (i64, i64, Job) {
         .map(|v| bubblesort::demonstrate(Env::new(v)))
         .collect();
     assert_eq!(s.upload_ndjson(ds, &demos).await.status, 201);
+    // The four demos alone (no images of them under the preset's invariance): a first
+    // policy that still fails longer arrays, so that its rollouts draw feedback.
     let mut body = json!({"dataset_id": ds, "algorithm": "hvil", "preset": "bubblesort",
-                          "config": {"steps": 600, "seed": 3}});
+                          "config": {"steps": 600, "seed": 3, "invariant_images": 0}});
     for (k, v) in extra.as_object().unwrap() {
         body[k] = v.clone();
     }

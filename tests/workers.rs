@@ -140,9 +140,12 @@ async fn the_server_streams_the_whole_curve_of_a_job_a_worker_process_trained() 
     let job = server
         .job(
             ds,
+            // The demos alone: with the preset's images the validation is perfect early
+            // and the job stops before the curve's end this test reads.
             TrainConfig {
                 validation_split: 0.25,
                 eval_every: 200,
+                invariant_images: Some(0),
                 ..config(1200, 2)
             },
         )
