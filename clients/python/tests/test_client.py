@@ -150,6 +150,25 @@ class Datasets(unittest.TestCase):
         self.assertEqual(job["config"]["relabel"]["strategy"], "future")
         self.assertIsNotNone(job["policy_id"])
 
+    def test_an_ordinal_schema_reads_back_and_its_jobs_train_on_images(self):
+        c = client()
+        ordinal = {"size": 3, "blocks": [0, 3]}
+        ds = c.create_dataset("py-ordinal", observation_dim=6, actions=["a", "b"], ordinal=ordinal)
+        self.assertEqual(c.get_dataset(ds["id"])["ordinal"], ordinal)
+        walk = {
+            "steps": [
+                {"observation": [1.0, 0.0, 0.0, 0.0, 0.0, 1.0], "action": "a"},
+                {"observation": [0.0, 0.0, 1.0, 1.0, 0.0, 0.0], "action": None},
+            ]
+        }
+        c.upload_traces(ds["id"], [walk])
+        job = c.train(ds["id"], "bc-mlp", config={"steps": 4, "invariant_images": 2})
+        policy = c.get_policy(job["policy_id"])
+        self.assertEqual(policy["metrics"]["invariant_images"], 2)
+        with self.assertRaises(Problem) as e:
+            c.create_dataset("py-bad-ordinal", observation_dim=6, actions=["a"], ordinal={"size": 3, "blocks": [0, 2]})
+        self.assertEqual((e.exception.status, e.exception.pointer), (422, "/ordinal/blocks/1"))
+
 
 class Problems(unittest.TestCase):
     def test_a_refused_request_raises_a_problem_with_status_title_detail_and_pointer(self):

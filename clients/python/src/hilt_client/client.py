@@ -308,6 +308,7 @@ class Client:
         task_dim: Optional[int] = None,
         hierarchy: Union[None, str, Mapping[str, Any]] = None,
         goal: Optional[Mapping[str, Sequence[int]]] = None,
+        ordinal: Optional[Mapping[str, Any]] = None,
     ) -> Dataset:
         """``POST /v1/datasets``: a dataset with a built-in schema (``preset="bubblesort"``)
         or its own (``observation_dim``, ``actions``: names, ``{"name", "arg_choices"}``
@@ -316,7 +317,10 @@ class Client:
         annotated uploads are replayed through it and refused whole when one does not fit.
         ``goal`` (``{"achieved": [dims], "desired": [dims]}``, observation dimensions)
         declares a goal-conditioned task, which a job can relabel in hindsight
-        (``config={"relabel": {"strategy": "future"}}``)."""
+        (``config={"relabel": {"strategy": "future"}}``). ``ordinal`` (``{"size": n,
+        "blocks": [first dims]}``) declares one-hot blocks whose values matter only through
+        their order: jobs then train on images of each demo with them relabelled in order
+        (``config={"invariant_images": k}``, 9 by default)."""
         body: Dict[str, Any] = {"name": name}
         if hierarchy is not None:
             body["hierarchy"] = hierarchy if isinstance(hierarchy, str) else dict(hierarchy)
@@ -330,6 +334,8 @@ class Client:
             body["task_dim"] = task_dim
         if goal is not None:
             body["goal"] = {k: [int(d) for d in v] for k, v in goal.items()}
+        if ordinal is not None:
+            body["ordinal"] = dict(ordinal)
         return self._json("POST", "/v1/datasets", json_body=body)
 
     def get_dataset(self, dataset_id: int) -> Dataset:
