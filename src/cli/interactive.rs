@@ -57,6 +57,11 @@ pub struct InteractiveArgs {
     /// `{"php_hidden": 16, "posterior_samples": 1}`.
     #[arg(long, value_parser = super::experiment::parse_json)]
     pub model: Option<serde_json::Value>,
+    /// Training settings as JSON, over the defaults of every fit (e.g. `{"invariant_images":
+    /// 0}`: the README's figures were measured before BubbleSort's schema declared its
+    /// invariance, so without images); the steps and the seed still apply.
+    #[arg(long, value_parser = super::experiment::parse_json)]
+    pub config: Option<serde_json::Value>,
     /// Where `interactive.csv` and `interactive.svg` go.
     #[arg(long, default_value = "results/interactive")]
     pub out: PathBuf,
@@ -102,11 +107,15 @@ pub fn run(args: InteractiveArgs) -> Result<()> {
     let schema = env.schema();
     let h = env.hierarchy();
     let test = env.generate(args.test, TEST_SEED, 0.0);
+    let base: TrainConfig = match &args.config {
+        Some(v) => serde_json::from_value(v.clone()).context("--config")?,
+        None => TrainConfig::default(),
+    };
     let config = |seed: u64, steps: usize| TrainConfig {
         steps,
         seed,
         model: args.model.clone(),
-        ..TrainConfig::default()
+        ..base.clone()
     };
     let csv = args.out.join("interactive.csv");
     let rows: Mutex<Vec<Row>> = Mutex::new(Vec::new());

@@ -579,12 +579,22 @@ mod tests {
         }
         let e = images(Some(1), None).check_images(&plain, 10).unwrap_err();
         assert_eq!(e.pointer, "/invariant_images");
-        assert!(e.message.contains("declares no invariance"), "{}", e.message);
+        assert!(
+            e.message.contains("declares no invariance"),
+            "{}",
+            e.message
+        );
         assert!(images(Some(64), None).check_images(&ordinal, 1_538).is_ok());
-        let e = images(Some(64), None).check_images(&ordinal, 1_539).unwrap_err();
+        let e = images(Some(64), None)
+            .check_images(&ordinal, 1_539)
+            .unwrap_err();
         assert!(e.message.contains("100035 traces"), "{}", e.message);
-        assert!(images(Some(64), Some(1_000)).check_images(&ordinal, 1_539).is_ok());
-        let e = images(Some(65), None).validate(Algorithm::Hvil).unwrap_err();
+        assert!(images(Some(64), Some(1_000))
+            .check_images(&ordinal, 1_539)
+            .is_ok());
+        let e = images(Some(65), None)
+            .validate(Algorithm::Hvil)
+            .unwrap_err();
         assert_eq!(e.pointer, "/invariant_images");
     }
 }
