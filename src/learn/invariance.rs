@@ -96,7 +96,8 @@ pub fn relabel(trace: &Trace, spec: &OrdinalSpec, rng: &mut impl Rng) -> Trace {
             if block.iter().all(|&x| x == 0.0) {
                 continue;
             }
-            let shift = map[argmax(block)] as isize - argmax(block) as isize;
+            let value = argmax(block);
+            let shift = map[value] as isize - value as isize;
             moved.fill(0.0);
             for (v, &x) in block.iter().enumerate() {
                 let w = v as isize + shift;

@@ -433,6 +433,12 @@ impl TrainConfig {
 
     /// What [`TrainConfig::validate`] cannot check without the dataset: that a selection has
     /// demos to hold out, given the `n_traces` the dataset has. Pointers as `validate`'s.
+    /// The demos a job on a dataset of `n_traces` traces trains on, before any split: the
+    /// first `max_traces`.
+    fn demos_of(&self, n_traces: usize) -> usize {
+        self.max_traces.map_or(n_traces, |m| m.min(n_traces))
+    }
+
     /// `invariant_images` against the dataset's schema and its `n_traces` traces: images
     /// need an invariance the schema declares, and must keep the training set within
     /// [`super::invariance::MAX_TRACES`] traces.
@@ -449,7 +455,7 @@ impl TrainConfig {
                     .into(),
             );
         }
-        let n = self.max_traces.map_or(n_traces, |m| m.min(n_traces));
+        let n = self.demos_of(n_traces);
         if n.saturating_mul(k + 1) > MAX_TRACES {
             return bad(format!(
                 "{n} demos with {k} images each make {} traces, more than the {MAX_TRACES} a \
@@ -464,7 +470,7 @@ impl TrainConfig {
         let Some(sel) = &self.select else {
             return Ok(());
         };
-        let n = self.max_traces.map_or(n_traces, |m| m.min(n_traces));
+        let n = self.demos_of(n_traces);
         let (train, _) = super::api::validation_sizes(self.validation_split, n);
         if sel.holdout_size(train).is_none() {
             return Err(FieldError::new(
