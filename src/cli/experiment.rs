@@ -114,6 +114,14 @@ fn explain(
 }
 
 /// A command-line argument read as JSON (`--model`, `--config`, …).
+/// `--config JSON` of an experiment: training settings over the defaults.
+pub(super) fn base_config(config: Option<&serde_json::Value>) -> Result<TrainConfig> {
+    match config {
+        Some(v) => serde_json::from_value(v.clone()).context("--config"),
+        None => Ok(TrainConfig::default()),
+    }
+}
+
 pub(super) fn parse_json(s: &str) -> Result<serde_json::Value, String> {
     serde_json::from_str(s).map_err(|e| e.to_string())
 }
@@ -207,10 +215,7 @@ fn run_on(env: &dyn Environment, args: ExperimentArgs) -> Result<()> {
             args.jobs
         );
     }
-    let base: TrainConfig = match &args.config {
-        Some(v) => serde_json::from_value(v.clone()).context("--config")?,
-        None => TrainConfig::default(),
-    };
+    let base = base_config(args.config.as_ref())?;
     let queue = Mutex::new(cells.into_iter());
     // Runs kept from the CSV, so the counter shows this invocation's progress.
     let resumed = earlier.len();

@@ -107,10 +107,7 @@ pub fn run(args: InteractiveArgs) -> Result<()> {
     let schema = env.schema();
     let h = env.hierarchy();
     let test = env.generate(args.test, TEST_SEED, 0.0);
-    let base: TrainConfig = match &args.config {
-        Some(v) => serde_json::from_value(v.clone()).context("--config")?,
-        None => TrainConfig::default(),
-    };
+    let base = super::experiment::base_config(args.config.as_ref())?;
     let config = |seed: u64, steps: usize| TrainConfig {
         steps,
         seed,

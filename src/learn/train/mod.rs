@@ -196,30 +196,6 @@ pub(crate) fn split<'a>(
     Ok((all, val))
 }
 
-/// `demos` and their images: `images` holds `per_demo` of each of `all` in turn, and
-/// `demos` is some of `all`.
-fn with_images<'t>(
-    demos: &[&'t Trace],
-    all: &[&Trace],
-    images: &'t [Trace],
-    per_demo: usize,
-) -> Vec<&'t Trace> {
-    let mut out = demos.to_vec();
-    if per_demo == 0 {
-        return out;
-    }
-    let place: HashMap<*const Trace, usize> = all
-        .iter()
-        .enumerate()
-        .map(|(i, d)| (*d as *const Trace, i))
-        .collect();
-    for demo in demos {
-        let i = place[&(*demo as *const Trace)];
-        out.extend(&images[i * per_demo..(i + 1) * per_demo]);
-    }
-    out
-}
-
 /// The seed of restart `r` (restart 0 uses the configured seed itself).
 fn restart_seed(seed: u64, r: usize) -> u64 {
     seed.wrapping_add((r as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15))
@@ -300,16 +276,26 @@ pub fn train(req: TrainRequest<'_>, observer: &mut dyn TrainObserver) -> Result<
         None => (train_set.clone(), Vec::new()),
     };
     // Images under the schema's invariance train beside the demos they are images of, never
-    // beside validation or held-out demos: a demo's images follow it into the sweep's set
-    // and the refit's. Fewer per demo if they would pass the most traces a job trains on (a
+    // beside validation or held-out demos. A demo's images depend on its content only, so
+    // the sweep's demos (a selection's, less the held-out ones) get the images they have in
+    // the refit's set. Fewer per demo if they would pass the most traces a job trains on (a
     // dataset grown since the job was accepted).
     let per_demo = invariance::per_demo(req.schema, c.invariant_images, train_set.len())
         .min((invariance::MAX_TRACES / train_set.len().max(1)).saturating_sub(1));
     let images = invariance::images(req.schema, &train_set, per_demo, c.seed);
-    let (train_images, sweep_images) = (
-        with_images(&train_set, &train_set, &images, per_demo),
-        with_images(&sweep_train, &train_set, &images, per_demo),
-    );
+    let sweep_own_images = match select {
+        Some(_) => invariance::images(req.schema, &sweep_train, per_demo, c.seed),
+        None => Vec::new(),
+    };
+    let train_images: Vec<&Trace> = train_set.iter().copied().chain(&images).collect();
+    let sweep_images: Vec<&Trace> = match select {
+        Some(_) => sweep_train
+            .iter()
+            .copied()
+            .chain(&sweep_own_images)
+            .collect(),
+        None => train_images.clone(),
+    };
     let total_steps = c.steps * n_runs;
     let mut resume = match req.resume {
         Some(ckpt) => Some(read_checkpoint(ckpt)?),
