@@ -124,6 +124,10 @@ pub struct MazeArgs {
     /// Seeds (each: its own training maps, model initialisation and sampling).
     #[arg(long, default_value_t = 3)]
     pub seeds: u64,
+    /// Run only these of the seeds (comma-separated, each below `--seeds`), e.g. to add seeds
+    /// to a comparison in a directory of their own.
+    #[arg(long, value_delimiter = ',')]
+    pub only_seeds: Option<Vec<u64>>,
     #[arg(
         long,
         value_delimiter = ',',
@@ -288,6 +292,13 @@ impl MazeArgs {
             h
         }
     }
+    /// The seeds this run trains: `0..--seeds`, or those of `--only-seeds`.
+    fn seeds_to_run(&self) -> Vec<u64> {
+        (0..self.seeds)
+            .filter(|s| self.only_seeds.as_ref().is_none_or(|o| o.contains(s)))
+            .collect()
+    }
+
     /// The cumulative episode counts `method` refits and is evaluated at.
     fn schedule(&self, method: MazeMethod) -> &[usize] {
         match (method, &self.hg_schedule, &self.dagger_schedule) {
@@ -328,6 +339,13 @@ fn check_schedules(args: &MazeArgs) -> Result<()> {
         );
     }
     anyhow::ensure!(args.refit_every != Some(0), "--refit-every is at least 1");
+    if let Some(bad) = args.only_seeds.iter().flatten().find(|&&s| s >= args.seeds) {
+        anyhow::bail!(
+            "--only-seeds {bad}: the seeds are 0 to {} (--seeds {})",
+            args.seeds.saturating_sub(1),
+            args.seeds
+        );
+    }
     anyhow::ensure!(
         args.dagger_refit_every != Some(0),
         "--dagger-refit-every is at least 1"
@@ -377,8 +395,10 @@ pub fn run(args: MazeArgs) -> Result<()> {
     let csv = args.out.join("maze.csv");
     let rows: Mutex<Vec<Row>> = Mutex::new(Vec::new());
     let started = Instant::now();
-    let tasks: Vec<(u64, MazeMethod)> = (0..args.seeds)
-        .flat_map(|s| args.methods.iter().map(move |&m| (s, m)))
+    let seeds = args.seeds_to_run();
+    let tasks: Vec<(u64, MazeMethod)> = seeds
+        .iter()
+        .flat_map(|&s| args.methods.iter().map(move |&m| (s, m)))
         .collect();
     println!(
         "{} runs: {} × {} seeds, schedule {:?}{}, {} encoder, {} at once",
@@ -388,7 +408,7 @@ pub fn run(args: MazeArgs) -> Result<()> {
             .map(|m| m.name())
             .collect::<Vec<_>>()
             .join(","),
-        args.seeds,
+        seeds.len(),
         args.schedule,
         [
             ("hg-dagger", &args.hg_schedule),
@@ -925,6 +945,15 @@ mod tests {
         assert!(check_schedules(&a).is_err());
         let a = args(&["--schedule", "50,100", "--dagger-schedule", "300,200"]);
         assert!(check_schedules(&a).is_err());
+    }
+
+    #[test]
+    fn only_seeds_runs_those_seeds_and_each_must_be_below_seeds() {
+        assert_eq!(args(&[]).seeds_to_run(), vec![0, 1, 2]);
+        let a = args(&["--seeds", "9", "--only-seeds", "3,4,8"]);
+        check_schedules(&a).unwrap();
+        assert_eq!(a.seeds_to_run(), vec![3, 4, 8]);
+        assert!(check_schedules(&args(&["--only-seeds", "3"])).is_err());
     }
 
     #[test]
