@@ -225,6 +225,12 @@ async fn bench(args: &BenchServeArgs, dir: PathBuf) -> Result<()> {
         .await
         .with_context(|| format!("policy {policy_id}"))?;
 
+    let decode = decode_step_body(env);
+    println!(
+        "step body: {} floats, {} bytes of JSON; the server decodes it (strictly, as every \
+         body) in {:.1} µs (median of {} in this thread)",
+        decode.floats, decode.bytes, decode.median_us, DECODES
+    );
     println!(
         "{:>5} {:<24} {:>8} {:>6} {:>10} {:>10} {:>10} {:>10} {:>8} {:>7}",
         "conc",
@@ -278,6 +284,45 @@ async fn bench(args: &BenchServeArgs, dir: PathBuf) -> Result<()> {
     );
     println!("targets: step p50 <= 200 µs, p99 <= 1000 µs, throughput >= 0.70 x bare");
     server.shutdown().await
+}
+
+/// Decodes timed by [`decode_step_body`].
+const DECODES: usize = 2_000;
+
+/// What decoding one step's body costs the server.
+struct Decode {
+    floats: usize,
+    bytes: usize,
+    median_us: f64,
+}
+
+/// The step body of an episode's first observation, decoded [`DECODES`] times the way the
+/// server decodes it ([`crate::http::error::parse_json`], strict): its share of the step's
+/// time inside the server says whether a more compact observation encoding than JSON floats
+/// would pay (the maze's 867 floats against BubbleSort's 22).
+fn decode_step_body(env: &dyn Environment) -> Decode {
+    let observation = env
+        .episodes(0)
+        .next()
+        .map(|e| e.observation())
+        .unwrap_or_default();
+    let floats = observation.len();
+    let body = serde_json::to_vec(&Step::new(observation)).expect("a step serialises");
+    let mut times: Vec<f64> = (0..DECODES)
+        .map(|_| {
+            let t = Instant::now();
+            let step: Step = crate::http::error::parse_json(std::hint::black_box(&body))
+                .expect("the server's own body decodes");
+            std::hint::black_box(step);
+            t.elapsed().as_secs_f64() * 1e6
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    Decode {
+        floats,
+        bytes: body.len(),
+        median_us: percentile(&times, 0.5),
+    }
 }
 
 async fn train_policy(

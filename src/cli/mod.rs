@@ -74,7 +74,7 @@ pub enum Experiment {
     /// Interactive imitation: exact match against expert cost for h-BC, DAgger and hg-DAgger.
     Interactive(interactive::InteractiveArgs),
     /// Le et al.'s maze: success on held-out maps against expert cost, flat and hierarchical.
-    Maze(experiment_maze::MazeArgs),
+    Maze(Box<experiment_maze::MazeArgs>),
 }
 
 #[derive(Subcommand, Debug)]
@@ -95,7 +95,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Gen(args) => gen::run(args),
         Command::Experiment(Experiment::Bubblesort(args)) => experiment::run(args),
         Command::Experiment(Experiment::Interactive(args)) => interactive::run(args),
-        Command::Experiment(Experiment::Maze(args)) => experiment_maze::run(args),
+        Command::Experiment(Experiment::Maze(args)) => experiment_maze::run(*args),
         Command::Bench(Bench::Train(args)) => crate::bench::train::run(args),
         Command::Bench(Bench::Serve(args)) => crate::bench::serve::run(args),
         Command::Bench(Bench::Workers(args)) => crate::bench::workers::run(args),
