@@ -139,6 +139,17 @@ struct Run {
     seconds: f64,
 }
 
+/// `--only-seeds`: each of them below `--seeds`.
+pub fn check_only_seeds(only: Option<&[u64]>, seeds: u64) -> Result<()> {
+    if let Some(bad) = only.into_iter().flatten().find(|&&s| s >= seeds) {
+        anyhow::bail!(
+            "--only-seeds {bad}: the seeds are 0 to {} (--seeds {seeds})",
+            seeds.saturating_sub(1)
+        );
+    }
+    Ok(())
+}
+
 /// `hilt experiment bubblesort`: the experiment on the environment the command names.
 pub fn run(args: ExperimentArgs) -> Result<()> {
     let env = envs::get("bubblesort").context("no environment \"bubblesort\" in the registry")?;
@@ -146,13 +157,7 @@ pub fn run(args: ExperimentArgs) -> Result<()> {
 }
 
 fn run_on(env: &dyn Environment, args: ExperimentArgs) -> Result<()> {
-    if let Some(bad) = args.only_seeds.iter().flatten().find(|&&s| s >= args.seeds) {
-        anyhow::bail!(
-            "--only-seeds {bad}: the seeds are 0 to {} (--seeds {})",
-            args.seeds.saturating_sub(1),
-            args.seeds
-        );
-    }
+    check_only_seeds(args.only_seeds.as_deref(), args.seeds)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let schema = env.schema();

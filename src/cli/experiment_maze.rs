@@ -339,13 +339,7 @@ fn check_schedules(args: &MazeArgs) -> Result<()> {
         );
     }
     anyhow::ensure!(args.refit_every != Some(0), "--refit-every is at least 1");
-    if let Some(bad) = args.only_seeds.iter().flatten().find(|&&s| s >= args.seeds) {
-        anyhow::bail!(
-            "--only-seeds {bad}: the seeds are 0 to {} (--seeds {})",
-            args.seeds.saturating_sub(1),
-            args.seeds
-        );
-    }
+    super::experiment::check_only_seeds(args.only_seeds.as_deref(), args.seeds)?;
     anyhow::ensure!(
         args.dagger_refit_every != Some(0),
         "--dagger-refit-every is at least 1"
