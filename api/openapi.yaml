@@ -1205,10 +1205,21 @@ paths:
           application/json:
             schema:
               type: object
-              required: [observation]
+              oneOf:
+                - {required: [observation]}
+                - {required: [observation_f32]}
               additionalProperties: false
               properties:
                 observation: {type: array, items: {type: number}}
+                observation_f32:
+                  type: string
+                  format: byte
+                  description: |
+                    The observation in a compact form, instead of `observation`: the standard
+                    base64 (padded) of its values as little-endian 32-bit floats, 4 bytes each,
+                    every one finite (422 at `/observation_f32` otherwise, or when both are
+                    given). For image observations: the maze's 867 floats decode from it in a
+                    fraction of the JSON array's time (see the README, "Image observations").
                 reward:
                   type: [number, "null"]
                   minimum: -1000000000

@@ -200,5 +200,33 @@ async fn an_image_dataset_uploads_trains_and_steps_over_http() {
         .await
         .problem(422);
     assert_eq!(p["pointer"], "/observation");
+
+    // The same image in the compact form (base64 of little-endian f32) gets the same answer
+    // in a session of its own; a compact form that is not one is refused at its field.
+    let a = s
+        .post(
+            &format!("/v1/policies/{policy}/sessions"),
+            &json!({"task": []}),
+        )
+        .await;
+    let compact_session = a.json()["id"].as_str().unwrap().to_string();
+    let compact_step = format!("/v1/sessions/{compact_session}/step");
+    let encoded = hilt::wire::sessions::encode_f32(&img);
+    assert_eq!(hilt::wire::sessions::decode_f32(&encoded).unwrap(), img);
+    for bad in [
+        json!({"observation_f32": "not base64!"}),
+        json!({"observation_f32": "AAAA"}),
+        json!({"observation_f32": hilt::wire::sessions::encode_f32(&[0.0; 3])}),
+        json!({"observation_f32": hilt::wire::sessions::encode_f32(&[f32::NAN])}),
+        json!({"observation_f32": encoded, "observation": img}),
+    ] {
+        let p = s.post(&compact_step, &bad).await.problem(422);
+        assert_eq!(p["pointer"], "/observation_f32", "{bad}: {p}");
+    }
+    let a = s
+        .post(&compact_step, &json!({"observation_f32": encoded}))
+        .await;
+    assert_eq!(a.status, 200, "{}", String::from_utf8_lossy(&a.body));
+    assert_eq!(a.json(), r);
     s.stop().await;
 }

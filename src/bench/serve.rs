@@ -227,9 +227,10 @@ async fn bench(args: &BenchServeArgs, dir: PathBuf) -> Result<()> {
 
     let decode = decode_step_body(env);
     println!(
-        "step body: {} floats, {} bytes of JSON; the server decodes it (strictly, as every \
-         body) in {:.1} µs (median of {} in this thread)",
-        decode.floats, decode.bytes, decode.median_us, DECODES
+        "step body: {} floats; the server decodes it (strictly, as every body; median of {} \
+         in this thread) as JSON numbers ({} bytes) in {:.1} µs, in the compact form \
+         (observation_f32, {} bytes) in {:.1} µs",
+        decode.floats, DECODES, decode.json.0, decode.json.1, decode.compact.0, decode.compact.1
     );
     println!(
         "{:>5} {:<24} {:>8} {:>6} {:>10} {:>10} {:>10} {:>10} {:>8} {:>7}",
@@ -289,39 +290,43 @@ async fn bench(args: &BenchServeArgs, dir: PathBuf) -> Result<()> {
 /// Decodes timed by [`decode_step_body`].
 const DECODES: usize = 2_000;
 
-/// What decoding one step's body costs the server.
+/// What decoding one step's body costs the server, as JSON numbers and in the compact form:
+/// (bytes, median µs) each.
 struct Decode {
     floats: usize,
-    bytes: usize,
-    median_us: f64,
+    json: (usize, f64),
+    compact: (usize, f64),
 }
 
 /// The step body of an episode's first observation, decoded [`DECODES`] times the way the
-/// server decodes it ([`crate::http::error::parse_json`], strict): its share of the step's
-/// time inside the server says whether a more compact observation encoding than JSON floats
-/// would pay (the maze's 867 floats against BubbleSort's 22).
+/// server decodes it ([`crate::http::error::parse_json`], strict, then the observation out of
+/// either form): its share of the step's time inside the server says what the compact form
+/// saves (the maze's 867 floats against BubbleSort's 22).
 fn decode_step_body(env: &dyn Environment) -> Decode {
     let observation = env
         .episodes(0)
         .next()
         .map(|e| e.observation())
         .unwrap_or_default();
-    let floats = observation.len();
-    let body = serde_json::to_vec(&Step::new(observation)).expect("a step serialises");
-    let mut times: Vec<f64> = (0..DECODES)
-        .map(|_| {
-            let t = Instant::now();
-            let step: Step = crate::http::error::parse_json(std::hint::black_box(&body))
-                .expect("the server's own body decodes");
-            std::hint::black_box(step);
-            t.elapsed().as_secs_f64() * 1e6
-        })
-        .collect();
-    times.sort_by(f64::total_cmp);
+    let time = |step: &Step| {
+        let body = serde_json::to_vec(step).expect("a step serialises");
+        let mut times: Vec<f64> = (0..DECODES)
+            .map(|_| {
+                let t = Instant::now();
+                let step: Step = crate::http::error::parse_json(std::hint::black_box(&body))
+                    .expect("the server's own body decodes");
+                let values = step.observation().expect("the server's own observation");
+                std::hint::black_box(values.len());
+                t.elapsed().as_secs_f64() * 1e6
+            })
+            .collect();
+        times.sort_by(f64::total_cmp);
+        (body.len(), percentile(&times, 0.5))
+    };
     Decode {
-        floats,
-        bytes: body.len(),
-        median_us: percentile(&times, 0.5),
+        floats: observation.len(),
+        json: time(&Step::new(observation.clone())),
+        compact: time(&Step::compact(&observation)),
     }
 }
 

@@ -119,7 +119,19 @@ pub async fn step(
         reward: body.reward,
         terminated: body.terminated,
     };
-    let outcome = step_session(&state, &id, &caller.token_id, &body.observation, env, "");
+    let observation = body
+        .observation()
+        .map_err(|(field, problem)| ApiError::invalid(field, problem))?;
+    let outcome = match step_session(&state, &id, &caller.token_id, &observation, env, "") {
+        // A compact observation of the wrong length is the compact field's problem.
+        Err(serving::Error::Invalid(mut f))
+            if body.observation_f32.is_some() && f.pointer.starts_with("/observation") =>
+        {
+            f.pointer = "/observation_f32".into();
+            Err(serving::Error::Invalid(f))
+        }
+        other => other,
+    };
     settle(&state, &id, &caller.token_id, outcome)
         .await
         .map(Json)

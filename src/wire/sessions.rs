@@ -44,7 +44,13 @@ pub struct SessionCreated {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Step {
+    /// The observation as JSON numbers; or, instead, `observation_f32`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub observation: Vec<f32>,
+    /// The observation in its compact form: the standard base64 of its values as
+    /// little-endian `f32` ([`encode_f32`]). Exactly one of the two is given.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub observation_f32: Option<String>,
     /// The reward the environment gave for the session's previous action (none on the first
     /// step): stored with the recorded trajectory as replay data.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -60,9 +66,65 @@ impl Step {
     pub fn new(observation: Vec<f32>) -> Step {
         Step {
             observation,
+            observation_f32: None,
             reward: None,
             terminated: false,
         }
+    }
+
+    /// A step carrying only an observation, in the compact form.
+    pub fn compact(observation: &[f32]) -> Step {
+        Step {
+            observation: Vec::new(),
+            observation_f32: Some(encode_f32(observation)),
+            reward: None,
+            terminated: false,
+        }
+    }
+
+    /// The observation, from whichever form the step carries; `Err((field, problem))` when it
+    /// carries both, or a compact form that does not decode to finite numbers.
+    pub fn observation(&self) -> Result<std::borrow::Cow<'_, [f32]>, (&'static str, String)> {
+        match &self.observation_f32 {
+            None => Ok(std::borrow::Cow::Borrowed(&self.observation)),
+            Some(_) if !self.observation.is_empty() => Err((
+                "/observation_f32",
+                "give the observation once: observation or observation_f32, not both".into(),
+            )),
+            Some(s) => decode_f32(s)
+                .map(std::borrow::Cow::Owned)
+                .map_err(|e| ("/observation_f32", e)),
+        }
+    }
+}
+
+/// The compact form of an observation: standard base64 (with padding) of its values as
+/// little-endian `f32`, 4 bytes each.
+pub fn encode_f32(values: &[f32]) -> String {
+    use base64::Engine;
+    let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+    base64::engine::general_purpose::STANDARD.encode(bytes)
+}
+
+/// The values of a compact observation ([`encode_f32`]): every one finite.
+pub fn decode_f32(s: &str) -> Result<Vec<f32>, String> {
+    use base64::Engine;
+    let bytes = base64::engine::general_purpose::STANDARD
+        .decode(s)
+        .map_err(|e| format!("not standard base64: {e}"))?;
+    if bytes.len() % 4 != 0 {
+        return Err(format!(
+            "{} bytes: little-endian f32 values take 4 bytes each",
+            bytes.len()
+        ));
+    }
+    let values: Vec<f32> = bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(i) => Err(format!("value {i} is not a finite number")),
+        None => Ok(values),
     }
 }
 

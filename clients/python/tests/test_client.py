@@ -319,6 +319,11 @@ class Rollouts(unittest.TestCase):
         self.assertIn(answers[0]["result"]["action"], bs.ACTIONS + [None])
         one = c.step(sids[0], envs[0].observation())
         self.assertIn("stack", one)
+        # The compact form of the same observation, in a session at the same point: the same answer.
+        twin = c.create_session(pid, starts[0][1]["task"])["id"]
+        c.step(twin, starts[0][0], compact=True)
+        self.assertEqual(c.step(twin, envs[0].observation(), compact=True), one)
+        c.delete_session(twin)
         info = c.get_session(sids[0])
         self.assertEqual((info["steps"], info["policy_id"]), (2, pid))
         traj = hilt_client.Trajectory.from_json(c.trajectory(sids[0]))

@@ -6,12 +6,14 @@ rollout loop pays no TCP handshake per step; a refused request raises :class:`Pr
 
 from __future__ import annotations
 
+import base64
 import http.client
 import itertools
 import json
 import math
 import os
 import socket
+import struct
 import threading
 import time
 import urllib.parse
@@ -735,8 +737,13 @@ class Client:
         *,
         reward: Optional[float] = None,
         terminated: bool = False,
+        compact: bool = False,
     ) -> StepAnswer:
         """``POST /v1/sessions/{id}/step``: one observation in, the policy's action out.
+
+        ``compact``: send the observation as ``observation_f32`` (base64 of little-endian
+        32-bit floats) instead of JSON numbers: the same answer, less for the server to decode
+        on image observations.
 
         ``reward``: what the client's environment gave for the session's previous action
         (none on the first step), stored as replay data of ``hg-dagger-q`` jobs when the
@@ -749,7 +756,7 @@ class Client:
         return self._json(
             "POST",
             f"/v1/sessions/{_key(session_id)}/step",
-            json_body=_step_body(observation, reward, terminated),
+            json_body=_step_body(observation, reward, terminated, compact),
         )
 
     def batch_step(
@@ -871,9 +878,18 @@ def _session_body(
 
 
 def _step_body(
-    observation: Sequence[float], reward: Optional[float], terminated: bool
+    observation: Sequence[float],
+    reward: Optional[float],
+    terminated: bool,
+    compact: bool = False,
 ) -> Dict[str, Any]:
-    body: Dict[str, Any] = {"observation": [float(x) for x in observation]}
+    body: Dict[str, Any]
+    if compact:
+        values = [float(x) for x in observation]
+        packed = struct.pack(f"<{len(values)}f", *values)
+        body = {"observation_f32": base64.b64encode(packed).decode("ascii")}
+    else:
+        body = {"observation": [float(x) for x in observation]}
     if reward is not None:
         r = float(reward)
         if not math.isfinite(r):
