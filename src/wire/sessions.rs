@@ -1,6 +1,8 @@
 //! Rollouts: sessions (`/v1/policies/{id}/sessions`, `/v1/sessions/{id}[/step]`), the batch
 //! step (`/v1/sessions/batch`) and the stateless `/v1/policies/{id}/act`.
 
+use std::borrow::Cow;
+
 use serde::{Deserialize, Serialize};
 
 use super::Problem;
@@ -84,15 +86,15 @@ impl Step {
 
     /// The observation, from whichever form the step carries; `Err((field, problem))` when it
     /// carries both, or a compact form that does not decode to finite numbers.
-    pub fn observation(&self) -> Result<std::borrow::Cow<'_, [f32]>, (&'static str, String)> {
+    pub fn observation(&self) -> Result<Cow<'_, [f32]>, (&'static str, String)> {
         match &self.observation_f32 {
-            None => Ok(std::borrow::Cow::Borrowed(&self.observation)),
+            None => Ok(Cow::Borrowed(&self.observation)),
             Some(_) if !self.observation.is_empty() => Err((
                 "/observation_f32",
                 "give the observation once: observation or observation_f32, not both".into(),
             )),
             Some(s) => decode_f32(s)
-                .map(std::borrow::Cow::Owned)
+                .map(Cow::Owned)
                 .map_err(|e| ("/observation_f32", e)),
         }
     }

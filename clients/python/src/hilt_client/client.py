@@ -883,13 +883,13 @@ def _step_body(
     terminated: bool,
     compact: bool = False,
 ) -> Dict[str, Any]:
+    values = [float(x) for x in observation]
     body: Dict[str, Any]
     if compact:
-        values = [float(x) for x in observation]
         packed = struct.pack(f"<{len(values)}f", *values)
         body = {"observation_f32": base64.b64encode(packed).decode("ascii")}
     else:
-        body = {"observation": [float(x) for x in observation]}
+        body = {"observation": values}
     if reward is not None:
         r = float(reward)
         if not math.isfinite(r):
